@@ -1,0 +1,71 @@
+# trailmap: make demo (run the pipeline on the shipped sample) and make test (the test suite).
+# Every target installs what it needs, so each works alone on a fresh machine.
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+TRAILMAP := $(BIN)/trailmap
+SAMPLES := data/samples
+SMALL := $(SAMPLES)/small/trail_small.mcap
+SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/trailmap/robot.py \
+	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: setup samples demo test lint bench small-sample clean-samples clean help
+
+help:
+	@echo "make demo     run trailmap on the shipped sample recording"
+	@echo "make test     run the test suite (generates the standard samples first)"
+	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
+	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
+	@echo "make lint     ruff"
+
+# -- environment ------------------------------------------------------------------------------
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	@# open3d needs libusb-1.0 at import time
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { $(SUDO) apt-get update -qq && \
+		$(SUDO) apt-get install -y -qq libusb-1.0-0 libgomp1; }
+	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $@
+
+# -- sample recordings (deterministic from fixed seeds; git-ignored, reused when up to date) ---
+samples: $(SAMPLES)/.standard
+
+$(SAMPLES)/.standard: $(VENV)/.installed $(SIM_SOURCES)
+	$(TRAILMAP) simulate --route path1 --seed 1 --duration 25 --out $(SAMPLES)/trail_p1.mcap
+	$(TRAILMAP) simulate --route path2 --seed 2 --duration 25 --out $(SAMPLES)/trail_p2.mcap
+	$(TRAILMAP) simulate --route path1 --seed 3 --duration 4 \
+		--out $(SAMPLES)/formats/trail_p1_short.mcap \
+		--out $(SAMPLES)/formats/trail_p1_short.bag \
+		--out $(SAMPLES)/formats/trail_p1_short
+	@touch $@
+
+# The small committed recording (regenerate rarely: each regeneration grows the history).
+small-sample: $(VENV)/.installed
+	$(TRAILMAP) simulate --route path1 --seed 11 --duration 5 \
+		--sim-config configs/sim/small.yaml --out $(SMALL)
+
+clean-samples:
+	rm -rf $(SAMPLES)/.standard $(SAMPLES)/trail_p1.* $(SAMPLES)/trail_p2.* $(SAMPLES)/formats
+
+# -- the two commands of the README -----------------------------------------------------------
+demo: $(VENV)/.installed
+	$(TRAILMAP) info $(SMALL)
+	$(TRAILMAP) simulate --route path2 --seed 5 --duration 3 --out out/demo/sim_p2.mcap
+	@echo "demo outputs in out/demo/"
+
+test: $(VENV)/.installed $(SAMPLES)/.standard
+	$(BIN)/pytest -q
+
+lint: $(VENV)/.installed
+	$(BIN)/ruff check src tests bench
+
+bench: $(VENV)/.installed $(SAMPLES)/.standard
+	$(BIN)/python bench/run.py
+
+clean:
+	rm -rf out bench/results .pytest_cache .ruff_cache

@@ -1,0 +1,193 @@
+"""Configuration of the simulated hiking-trail world, its sensors and the recording.
+
+World files are YAML (see ``configs/worlds/``), validated into :class:`WorldConfig`. Units are
+metres, seconds and degrees where a name says ``_deg``; the world frame is ENU (REP-103).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from trailmap.configfile import load_yaml, validation_message
+from trailmap.errors import ConfigError
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Hill(_Model):
+    """A Gaussian hill: height (m) and standard deviation (m) at a world position."""
+
+    x: float
+    y: float
+    height: float
+    sigma: float = Field(gt=0)
+
+
+class TerrainConfig(_Model):
+    resolution: float = Field(0.25, gt=0.05, le=1.0, description="height-field mesh spacing, m")
+    hills: tuple[Hill, ...] = ()
+    random_hills: int = Field(8, ge=0, description="extra seeded hills")
+    random_hill_height: tuple[float, float] = (0.5, 2.5)
+    random_hill_sigma: tuple[float, float] = (8.0, 20.0)
+    max_slope_deg: float = Field(15.0, gt=0, lt=45)
+    grass_roughness: float = Field(0.01, ge=0, description="grass height noise, m")
+    rough_trail_roughness: float = Field(0.03, ge=0, description="rough-trail height noise, m")
+    trail_depression: float = Field(0.03, ge=0, description="how far trails sit below grass, m")
+
+
+class TrailConfig(_Model):
+    """A trail: a centre line through control points (m), smoothed by a Catmull-Rom spline."""
+
+    name: str
+    points: tuple[tuple[float, float], ...] = Field(min_length=2)
+    width: tuple[float, float] = (1.0, 1.5)
+    rough: tuple[tuple[float, float], ...] = Field(
+        (), description="arc-length ranges (m, from the trail's start) of rough trail"
+    )
+
+
+class HazardConfig(_Model):
+    """An impassable rock or fallen trunk on a trail, at arc length ``s`` (m)."""
+
+    trail: str
+    s: float = Field(ge=0)
+    kind: Literal["rock", "log"]
+    size: float = Field(0.5, gt=0, description="rock height or trunk radius·2, m")
+
+
+class StructureConfig(_Model):
+    """A human-made structure beside a trail (a bench or a sign post)."""
+
+    trail: str
+    s: float = Field(ge=0)
+    kind: Literal["bench", "sign"] = "bench"
+    offset: float = Field(1.6, description="lateral offset from the centre line, m (left +)")
+
+
+class ClearingConfig(_Model):
+    """A disc kept free of trees, bushes and rocks (e.g. a safe grass shortcut)."""
+
+    x: float
+    y: float
+    radius: float = Field(gt=0)
+
+
+class DensityConfig(_Model):
+    trees_per_100m2: float = Field(1.6, ge=0)
+    bushes_per_100m2: float = Field(2.5, ge=0)
+    rocks_per_100m2: float = Field(0.6, ge=0)
+    roots_per_10m: float = Field(1.4, ge=0, description="roots crossing the trail, per 10 m")
+    leaning_tree_fraction: float = Field(0.2, ge=0, le=1)
+
+
+class WorldConfig(_Model):
+    """A procedural hiking-trail world; deterministic from ``seed`` and these values."""
+
+    name: str = "world"
+    seed: int = 0
+    bounds: tuple[float, float, float, float] = (-50.0, 50.0, -50.0, 50.0)
+    terrain: TerrainConfig = TerrainConfig()
+    trails: tuple[TrailConfig, ...] = Field(min_length=1)
+    routes: dict[str, tuple[str, ...]] = Field(
+        description="route name -> trails driven in order (each starts where the last ends)"
+    )
+    hazards: tuple[HazardConfig, ...] = ()
+    structures: tuple[StructureConfig, ...] = ()
+    clearings: tuple[ClearingConfig, ...] = ()
+    density: DensityConfig = DensityConfig()
+    raster_resolution: float = Field(0.1, gt=0, le=0.1, description="ground-truth raster, m")
+
+    @model_validator(mode="after")
+    def _check_names(self) -> WorldConfig:
+        names = {t.name for t in self.trails}
+        if len(names) != len(self.trails):
+            raise ValueError("trail names must be unique")
+        for route, trails in self.routes.items():
+            missing = [t for t in trails if t not in names]
+            if missing or not trails:
+                raise ValueError(f"route {route!r} names unknown trails {missing}")
+        for item in (*self.hazards, *self.structures):
+            if item.trail not in names:
+                raise ValueError(f"{type(item).__name__} on unknown trail {item.trail!r}")
+        xmin, xmax, ymin, ymax = self.bounds
+        if not (xmin < xmax and ymin < ymax):
+            raise ValueError("bounds must be (xmin, xmax, ymin, ymax) with min < max")
+        return self
+
+
+class LidarConfig(_Model):
+    """Velodyne HDL-32E model: 32 lasers, spinning at ``rate_hz``."""
+
+    topic: str = "/velodyne_points"
+    frame_id: str = "velodyne"
+    rate_hz: float = Field(10.0, gt=0)
+    rings: int = Field(32, ge=1)
+    min_elevation_deg: float = -30.67
+    max_elevation_deg: float = 10.67
+    azimuth_step_deg: float = Field(0.16, gt=0)
+    min_range: float = 1.0
+    max_range: float = 100.0
+    range_noise: float = Field(0.02, ge=0, description="1-sigma range noise, m")
+
+
+class CameraConfig(_Model):
+    """ZED 2i left camera with registered depth (pinhole, no distortion after rectification)."""
+
+    namespace: str = "/zed2i/zed_node"
+    frame_id: str = "zed2i_left_camera_optical_frame"
+    rate_hz: float = Field(15.0, gt=0)
+    width: int = Field(640, ge=16)
+    height: int = Field(360, ge=16)
+    hfov_deg: float = Field(100.0, gt=10, lt=170)
+    min_depth: float = 0.3
+    max_depth: float = 20.0
+    depth_noise: float = Field(0.002, ge=0, description="depth sigma = this * Z^2, m")
+    depth_dropout: float = Field(0.003, ge=0, le=1, description="fraction of invalid pixels")
+    pixel_noise: float = Field(3.0, ge=0, description="RGB noise sigma, 0-255 units")
+    depth_encoding: Literal["32FC1", "16UC1"] = Field(
+        "32FC1", description="32FC1 metres (ZED default) or 16UC1 millimetres (OpenNI mode)"
+    )
+    labels_topic: str = "/zed2i/zed_node/semantic/labels"
+
+
+class OdometryConfig(_Model):
+    """LIO-SAM-style mapping odometry with slow drift (random walks)."""
+
+    topic: str = "/lio_sam/mapping/odometry"
+    frame_id: str = "odom"
+    child_frame_id: str = "odom_mapping"
+    rate_hz: float = Field(10.0, gt=0)
+    drift_xy: float = Field(0.003, ge=0, description="position random walk, m/sqrt(s)")
+    drift_z: float = Field(0.002, ge=0, description="height random walk, m/sqrt(s)")
+    drift_yaw: float = Field(0.0005, ge=0, description="yaw random walk, rad/sqrt(s)")
+
+
+class DriveConfig(_Model):
+    speed: float = Field(1.0, gt=0, le=3.0, description="cruise speed, m/s")
+    max_lateral_accel: float = Field(0.4, gt=0, description="slows the robot in turns, m/s^2")
+    wander: float = Field(0.12, ge=0, description="lateral wander amplitude, m")
+    detour_clearance: float = Field(0.75, ge=0, description="margin around on-trail hazards, m")
+
+
+class SimConfig(_Model):
+    """Everything ``trailmap simulate`` needs besides the world."""
+
+    lidar: LidarConfig = LidarConfig()
+    camera: CameraConfig = CameraConfig()
+    odometry: OdometryConfig = OdometryConfig()
+    drive: DriveConfig = DriveConfig()
+    dataset_every: int = Field(5, ge=1, description="export every n-th camera frame")
+
+
+def load_world(path: str | Path) -> WorldConfig:
+    """Load and validate a world YAML file."""
+    data = load_yaml(path)
+    try:
+        return WorldConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(validation_message(path, exc)) from None

@@ -1,0 +1,162 @@
+"""The simulated robot's drive along a route: true trajectory and LIO-SAM-style odometry.
+
+The robot follows the route's centre line with a small lateral wander, detours off the trail
+around impassable hazards, slows in tight turns and takes roll, pitch and height from the
+terrain under its wheels. Poses are base_link (on the ground under the robot's centre) in the
+world frame; the odometry frame starts aligned with the world frame and drifts slowly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial.transform import Rotation
+
+from trailmap.robot import RobotProfile
+from trailmap.sim.config import DriveConfig, OdometryConfig
+from trailmap.sim.world import TRAIL_SPACING, Polyline, World, resample
+from trailmap.types import Trajectory
+
+POSE_RATE_HZ = 200.0  # sampling of the true trajectory (sensors interpolate between samples)
+
+
+@dataclass(frozen=True)
+class Drive:
+    """A simulated drive: the true trajectory, the driven path and its odometry drift."""
+
+    route: str
+    truth: Trajectory  # base_link in world, POSE_RATE_HZ samples
+    path: Polyline  # the driven path (x, y), m
+    duration_s: float
+    drift: Trajectory  # odom <- world correction at the same stamps
+
+    def odometry(self, stamps_ns: np.ndarray) -> Trajectory:
+        """Odometry poses (base_link in odom, with drift) at ``stamps_ns``."""
+        true = self.truth.transforms_at(stamps_ns)
+        drift = self.drift.transforms_at(stamps_ns)
+        t = drift @ true
+        return Trajectory(
+            stamps_ns=np.asarray(stamps_ns, np.int64),
+            positions=t[:, :3, 3],
+            quaternions=Rotation.from_matrix(t[:, :3, :3]).as_quat(),
+            frame_id="odom",
+            child_frame_id="base_link",
+        )
+
+
+def _smoothstep_bump(x: np.ndarray, plateau: float, ramp: float) -> np.ndarray:
+    """1 on |x| <= plateau, cosine ramp to 0 at plateau + ramp."""
+    a = np.clip((np.abs(x) - plateau) / ramp, 0.0, 1.0)
+    return 0.5 + 0.5 * np.cos(np.pi * a)
+
+
+def _hazards_on_route(world: World, route: Polyline) -> list[tuple[float, float, float]]:
+    """(route arc length, bounding radius, detour side) of impassable objects near the route."""
+    out = []
+    for obj in world.objects:
+        if obj.traversable:
+            continue
+        d = np.hypot(route.xy[:, 0] - obj.x, route.xy[:, 1] - obj.y)
+        k = int(np.argmin(d))
+        if d[k] > obj.radius + 0.6:
+            continue
+        # go round on the side with more free room within 5 m
+        n = route.normal[k]
+        others = [
+            o
+            for o in world.objects
+            if o is not obj and not o.traversable and np.hypot(o.x - obj.x, o.y - obj.y) < 6.0
+        ]
+        left = sum(1 for o in others if (o.x - obj.x) * n[0] + (o.y - obj.y) * n[1] > 0)
+        right = len(others) - left
+        side = 1.0 if left <= right else -1.0
+        out.append((float(route.s[k]), obj.radius, side))
+    return out
+
+
+def plan_drive(
+    world: World,
+    route_name: str,
+    robot: RobotProfile,
+    cfg: DriveConfig,
+    odom: OdometryConfig,
+    duration_s: float | None,
+    rng: np.random.Generator,
+    start_ns: int,
+) -> Drive:
+    """Drive ``route_name`` for ``duration_s`` (None: to the route's end) from ``start_ns``."""
+    route = world.route(route_name)
+    s = route.s
+    phase = rng.uniform(0, 2 * np.pi, 2)
+    offset = cfg.wander * (
+        0.6 * np.sin(2 * np.pi * s / 17.0 + phase[0]) + 0.4 * np.sin(2 * np.pi * s / 7.3 + phase[1])
+    )
+    offset *= np.clip(s / 3.0, 0, 1)  # start on the centre line
+    for s_h, radius, side in _hazards_on_route(world, route):
+        amplitude = radius + robot.width / 2 + cfg.detour_clearance
+        offset += side * amplitude * _smoothstep_bump(s - s_h, radius * 0.5 + robot.length / 2, 4.0)
+    xy = route.xy + offset[:, None] * route.normal
+    path = resample(gaussian_filter1d(xy, 3.0, axis=0, mode="nearest"), TRAIL_SPACING)
+
+    # speed profile: cruise, slower in turns, gentle start
+    heading = np.unwrap(np.arctan2(*np.gradient(path.xy, axis=0)[:, ::-1].T))
+    curvature = np.abs(gaussian_filter1d(np.gradient(heading, path.s), 5.0))
+    speed = np.minimum(cfg.speed, np.sqrt(cfg.max_lateral_accel / np.maximum(curvature, 1e-6)))
+    speed = np.minimum(speed, np.sqrt(2 * 0.5 * path.s) + 0.05)  # 0.5 m/s^2 from rest
+    dt = np.diff(path.s) / (0.5 * (speed[1:] + speed[:-1]))
+    t_of_s = np.concatenate([[0.0], np.cumsum(dt)])
+    total = float(t_of_s[-1])
+    duration = total if duration_s is None else min(float(duration_s), total)
+
+    times = np.arange(0.0, duration + 1e-9, 1.0 / POSE_RATE_HZ)
+    u = np.interp(times, t_of_s, path.s)
+    pos2 = path.at(u)
+    yaw = np.interp(u, path.s, heading)
+    pose = _terrain_attitude(world, pos2, yaw, robot)
+    stamps = start_ns + np.round(times * 1e9).astype(np.int64)
+    truth = Trajectory(
+        stamps_ns=stamps,
+        positions=pose[0],
+        quaternions=pose[1],
+        frame_id="world",
+        child_frame_id="base_link",
+    )
+
+    # odometry drift: random walks in x, y, z and yaw, starting at zero
+    steps = np.sqrt(1.0 / POSE_RATE_HZ)
+    walk = np.cumsum(rng.normal(0, 1, (len(times), 4)) * steps, axis=0)
+    walk -= walk[0]
+    walk *= [odom.drift_xy, odom.drift_xy, odom.drift_z, odom.drift_yaw]
+    drift = Trajectory(
+        stamps_ns=stamps,
+        positions=walk[:, :3],
+        quaternions=Rotation.from_euler("z", walk[:, 3:4]).as_quat(),
+        frame_id="odom",
+        child_frame_id="world",
+    )
+    return Drive(route=route_name, truth=truth, path=path, duration_s=duration, drift=drift)
+
+
+def _terrain_attitude(world: World, xy: np.ndarray, yaw: np.ndarray, robot: RobotProfile):
+    """base_link position (on the ground) and orientation from the wheel contact heights."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    hx, hy = robot.wheelbase / 2, robot.track / 2
+    h = {}
+    for name, (ax, ay) in {
+        "fl": (hx, hy),
+        "fr": (hx, -hy),
+        "rl": (-hx, hy),
+        "rr": (-hx, -hy),
+    }.items():
+        wx = xy[:, 0] + c * ax - s * ay
+        wy = xy[:, 1] + s * ax + c * ay
+        h[name] = world.heightfield.height_at(wx, wy)
+    front, rear = (h["fl"] + h["fr"]) / 2, (h["rl"] + h["rr"]) / 2
+    left, right = (h["fl"] + h["rl"]) / 2, (h["fr"] + h["rr"]) / 2
+    pitch = np.arctan2(rear - front, robot.wheelbase)  # REP-103: positive pitch = nose down
+    roll = np.arctan2(left - right, robot.track)
+    z = (front + rear) / 2
+    quats = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], 1)).as_quat()
+    return np.column_stack([xy, z]), quats

@@ -1,0 +1,285 @@
+"""Sensor models rendered by ray casting: Velodyne HDL-32E and the ZED 2i left camera.
+
+The LiDAR fires its 32 lasers column by column while the robot moves, so each point is expressed
+in the sensor frame *at its own firing time*, as a real driver publishes it (motion skew). The
+camera casts one ray per pixel and derives depth (optical z, metres), a ground-truth class image
+and a textured, shaded colour image from the same hits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from trailmap.classes import NUM_CLASSES, UNKNOWN, TrailClass
+from trailmap.sim.config import CameraConfig, LidarConfig
+from trailmap.sim.world import World
+from trailmap.types import CameraIntrinsics, Trajectory
+
+# LiDAR reflectivity per class (0..1) for the intensity channel.
+REFLECTIVITY = np.array([0.35, 0.55, 0.25, 0.2, 0.7, 0.3, 0.4, 0.3], np.float32)
+
+
+def classify_hits(world: World, geometry_ids: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Class id per ray hit: object meshes by geometry id, terrain by the ground raster."""
+    miss = len(world.geometry_class) - 1
+    cls = world.geometry_class[np.minimum(geometry_ids.astype(np.int64), miss)]
+    terrain = cls == -1
+    if terrain.any():
+        cls[terrain] = world.raster.ground_class_at(points[terrain, 0], points[terrain, 1])
+    return cls.astype(np.uint8)
+
+
+def _cast(world: World, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
+    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+    out = world.scene.cast_rays(o3d.core.Tensor(rays))
+    return {
+        "t": out["t_hit"].numpy(),
+        "gid": out["geometry_ids"].numpy(),
+        "normal": out["primitive_normals"].numpy(),
+    }
+
+
+@dataclass(frozen=True)
+class LidarScanData:
+    """One HDL-32E turn: points (N, 3) float32 in the sensor frame at each firing time."""
+
+    points: np.ndarray
+    intensity: np.ndarray
+    ring: np.ndarray
+    time: np.ndarray  # s since the scan's stamp (start of the turn)
+    labels: np.ndarray  # ground-truth class per point (not published)
+
+
+class Hdl32e:
+    """Velodyne HDL-32E: ``rings`` lasers, clockwise rotation, one column per azimuth step."""
+
+    def __init__(self, cfg: LidarConfig) -> None:
+        self.cfg = cfg
+        self.elevations = np.radians(
+            np.linspace(cfg.min_elevation_deg, cfg.max_elevation_deg, cfg.rings)
+        )
+        self.columns = int(round(360.0 / cfg.azimuth_step_deg))
+        # clockwise seen from above (decreasing azimuth), starting behind the robot
+        az = np.pi - np.arange(self.columns) * 2 * np.pi / self.columns
+        self.column_time = np.arange(self.columns) / self.columns / cfg.rate_hz
+        ce, se = np.cos(self.elevations), np.sin(self.elevations)
+        d = np.stack(
+            [
+                np.cos(az)[:, None] * ce[None],
+                np.sin(az)[:, None] * ce[None],
+                np.broadcast_to(se[None], (self.columns, cfg.rings)),
+            ],
+            axis=-1,
+        )
+        self.directions = d.reshape(-1, 3)  # column-major firing order
+        self.ring = np.tile(np.arange(cfg.rings, dtype=np.uint16), self.columns)
+        self.time = np.repeat(self.column_time, cfg.rings).astype(np.float32)
+
+    @property
+    def points_per_turn(self) -> int:
+        return self.columns * self.cfg.rings
+
+    def scan(
+        self,
+        world: World,
+        truth: Trajectory,
+        t_base_sensor: np.ndarray,
+        stamp_ns: int,
+        rng: np.random.Generator,
+    ) -> LidarScanData:
+        """Render the turn that starts at ``stamp_ns`` (base_link poses from ``truth``)."""
+        cfg = self.cfg
+        stamps = stamp_ns + np.round(self.column_time * 1e9).astype(np.int64)
+        t_ws = truth.transforms_at(stamps) @ t_base_sensor  # world <- sensor per column
+        rot = t_ws[:, :3, :3]
+        dirs_w = np.einsum("cij,crj->cri", rot, self.directions.reshape(self.columns, cfg.rings, 3))
+        origins = np.repeat(t_ws[:, :3, 3], cfg.rings, axis=0)
+        hit = _cast(world, origins, dirs_w.reshape(-1, 3))
+        r = hit["t"]
+        valid = np.isfinite(r) & (r >= cfg.min_range) & (r <= cfg.max_range)
+        r_noisy = (r[valid] + rng.normal(0.0, cfg.range_noise, int(valid.sum()))).astype(np.float32)
+        d_local = self.directions[valid]
+        points = (d_local * r_noisy[:, None]).astype(np.float32)
+        world_pts = origins[valid] + dirs_w.reshape(-1, 3)[valid] * r[valid, None]
+        labels = classify_hits(world, hit["gid"][valid], world_pts)
+        cos_inc = np.abs(np.einsum("ij,ij->i", hit["normal"][valid], dirs_w.reshape(-1, 3)[valid]))
+        refl = REFLECTIVITY[np.minimum(labels, NUM_CLASSES - 1)]
+        intensity = np.clip(
+            255 * refl * (0.3 + 0.7 * cos_inc) * np.exp(-r[valid] / 150)
+            + rng.normal(0, 2.0, len(points)),
+            0,
+            255,
+        ).astype(np.float32)
+        return LidarScanData(points, intensity, self.ring[valid], self.time[valid], labels)
+
+
+# Base colours (RGB 0..1) and an alternative shade per class; texture mixes between them.
+_BASE = np.array(
+    [
+        [0.47, 0.55, 0.20],  # grass
+        [0.50, 0.49, 0.46],  # rock
+        [0.56, 0.44, 0.31],  # trail
+        [0.36, 0.24, 0.15],  # root
+        [0.55, 0.47, 0.37],  # structure (weathered wood)
+        [0.31, 0.24, 0.18],  # tree trunk
+        [0.22, 0.38, 0.14],  # vegetation
+        [0.47, 0.39, 0.30],  # rough trail
+    ],
+    np.float32,
+)
+_ALT = np.array(
+    [
+        [0.62, 0.58, 0.30],
+        [0.38, 0.38, 0.37],
+        [0.48, 0.39, 0.29],
+        [0.45, 0.32, 0.20],
+        [0.45, 0.40, 0.33],
+        [0.25, 0.20, 0.16],
+        [0.32, 0.45, 0.18],
+        [0.62, 0.60, 0.56],
+    ],
+    np.float32,
+)
+# texture scale (m per tile of 256 texels) and contrast per class
+_SCALE = np.array([2.0, 3.0, 6.0, 1.0, 2.5, 2.0, 3.0, 1.2], np.float32)
+_CONTRAST = np.array([0.35, 0.25, 0.15, 0.2, 0.2, 0.3, 0.35, 0.5], np.float32)
+_SKY_TOP = np.array([0.42, 0.60, 0.88], np.float32)
+_LEVELS = 32  # quantisation of the texture values
+
+
+def _colour_lut() -> np.ndarray:
+    """Surface colour for every (class, fine texture level, grain level)."""
+    q = (np.arange(_LEVELS, dtype=np.float32) + 0.5) / _LEVELS
+    mix = np.clip(q * 1.6 - 0.3, 0, 1)[None, :, None, None]
+    grain = q[None, None, :, None]
+    contrast = _CONTRAST[:, None, None, None]
+    colour = _BASE[:, None, None] * (1 - mix) + _ALT[:, None, None] * mix
+    colour = colour * (1 - contrast / 2 + contrast * grain)
+    gravel = np.broadcast_to(
+        _ALT[TrailClass.ROUGH_TRAIL] * (0.8 + 0.4 * q[:, None]), (_LEVELS, _LEVELS, 3)
+    )
+    rough = colour[TrailClass.ROUGH_TRAIL]
+    rough[:, q > 0.72] = gravel[:, q > 0.72]
+    return np.ascontiguousarray(colour.reshape(-1, 3), dtype=np.float32)
+
+
+_COLOUR_LUT = _colour_lut()
+_SKY_HORIZON = np.array([0.80, 0.85, 0.90], np.float32)
+
+
+def intrinsics_for(cfg: CameraConfig) -> CameraIntrinsics:
+    """Pinhole intrinsics of the simulated camera from its size and horizontal field of view."""
+    fx = (cfg.width / 2) / np.tan(np.radians(cfg.hfov_deg) / 2)
+    k = np.array([[fx, 0, (cfg.width - 1) / 2], [0, fx, (cfg.height - 1) / 2], [0, 0, 1]])
+    return CameraIntrinsics(cfg.width, cfg.height, k, np.zeros(5), "plumb_bob", cfg.frame_id)
+
+
+@dataclass(frozen=True)
+class CameraFrameData:
+    """One rendered camera frame: RGB (H, W, 3) uint8, depth (H, W) float32 m (NaN invalid),
+    ground-truth labels (H, W) uint8 (255 = sky/unknown)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    labels: np.ndarray
+
+
+class ZedCamera:
+    """ZED 2i left camera with depth registered to it."""
+
+    def __init__(self, cfg: CameraConfig, sun_azimuth: float = 0.8, sun_elevation: float = 0.9):
+        self.cfg = cfg
+        self.intrinsics = intrinsics_for(cfg)
+        k = self.intrinsics
+        u, v = np.meshgrid(np.arange(cfg.width), np.arange(cfg.height))
+        d = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u, float)], -1)
+        self.rays_optical = (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
+        self.sun = np.array(
+            [
+                np.cos(sun_elevation) * np.cos(sun_azimuth),
+                np.cos(sun_elevation) * np.sin(sun_azimuth),
+                np.sin(sun_elevation),
+            ],
+            np.float32,
+        )
+
+    def render(
+        self, world: World, t_world_cam: np.ndarray, rng: np.random.Generator, exposure: float = 1.0
+    ) -> CameraFrameData:
+        """Render depth, labels and colour from the camera pose ``t_world_cam`` (4x4)."""
+        cfg = self.cfg
+        dirs = (self.rays_optical @ t_world_cam[:3, :3].T).astype(np.float32)
+        origin = np.broadcast_to(t_world_cam[:3, 3].astype(np.float32), dirs.shape)
+        hit = _cast(world, origin, dirs)
+        t = hit["t"]
+        valid = np.isfinite(t)
+        idx = np.flatnonzero(valid)
+        pts = origin[idx] + dirs[idx] * t[idx, None]
+        labels = np.full(len(t), UNKNOWN, np.uint8)
+        labels[idx] = classify_hits(world, hit["gid"][idx], pts)
+
+        # depth: optical z, noise growing with Z^2, dropouts and range limits -> NaN
+        z = np.full(len(t), np.nan, np.float32)
+        zv = t[idx] * self.rays_optical[idx, 2].astype(np.float32)
+        zv += rng.normal(0.0, 1.0, len(zv)) * (cfg.depth_noise * zv * zv)
+        keep = (zv >= cfg.min_depth) & (zv <= cfg.max_depth)
+        keep &= rng.random(len(zv)) >= cfg.depth_dropout
+        z[idx[keep]] = zv[keep]
+
+        rgb = self._shade(world, pts, dirs, hit["normal"][idx], t[idx], labels[idx], idx)
+        noise = rng.normal(0.0, cfg.pixel_noise / 255.0, rgb.shape)
+        img = np.multiply(rgb, np.float32(255.0 * exposure), out=rgb)
+        img += noise * np.float32(255.0)
+        np.clip(img, 0, 255, out=img)
+        shape = (cfg.height, cfg.width)
+        img = cv2.GaussianBlur(img.astype(np.uint8).reshape(*shape, 3), (3, 3), 0.6)
+        return CameraFrameData(img, z.reshape(shape), labels.reshape(shape))
+
+    def _shade(self, world: World, pts, dirs, nrm, t, labels, idx) -> np.ndarray:
+        """Colour (N, 3) float32 in [0, 1]: sky gradient, or textured, lit surface with haze."""
+        elev = np.clip(dirs[:, 2], 0, 1)[:, None]
+        out = _SKY_HORIZON * (1 - elev) + _SKY_TOP * elev
+        if len(idx) == 0:
+            return out.astype(np.float32)
+        cls = np.minimum(labels, NUM_CLASSES - 1).astype(np.int32)
+        lambert = nrm @ self.sun
+        facing = np.einsum("ij,ij->i", nrm, dirs[idx]) > 0
+        lambert = np.where(facing, -lambert, lambert)
+        horizontal = np.abs(nrm[:, 2]) > 0.6
+        # planar texture coordinates: ground-like faces use (x, y), walls use (x + y, z)
+        a = np.where(horizontal, pts[:, 0], pts[:, 0] + pts[:, 1])
+        b = np.where(horizontal, pts[:, 1], pts[:, 2])
+        a = np.where(cls == TrailClass.TREE_TRUNK, a * 4.0, a)  # bark: stretched along the trunk
+        texq, size = world.texture_levels, world.textures.shape[1]
+        inv = np.float32(size) / _SCALE[cls]
+        layer = (cls % texq.shape[0]) * size * size
+        fine = texq.ravel()[
+            layer
+            + (
+                ((b * inv).astype(np.int32) & (size - 1)) * size
+                + ((a * inv).astype(np.int32) & (size - 1))
+            )
+        ]
+        inv2 = np.float32(size / 0.4)
+        layer2 = ((cls + 3) % texq.shape[0]) * size * size
+        grain = texq.ravel()[
+            layer2
+            + (
+                ((b * inv2).astype(np.int32) & (size - 1)) * size
+                + ((a * inv2).astype(np.int32) & (size - 1))
+            )
+        ]
+        colour = _COLOUR_LUT[(cls * _LEVELS + fine) * _LEVELS + grain]
+        light = (0.5 + 0.6 * np.clip(lambert, 0, 1)) * np.exp(-t / 90.0)
+        haze = 1.0 - np.exp(-t / 90.0)
+        out[idx] = colour * light[:, None] + _SKY_HORIZON * haze[:, None]
+        return out.astype(np.float32)
+
+
+def camera_poses(truth: Trajectory, t_base_cam: np.ndarray, stamps_ns) -> np.ndarray:
+    """World <- camera optical frame transforms at ``stamps_ns``."""
+    return truth.transforms_at(stamps_ns) @ t_base_cam
