@@ -61,6 +61,31 @@ def user_errors(fn):
     return wrapper
 
 
+# Topic-role overrides shared by every command that reads a log (see trailmap.io.roles).
+LidarTopic = Annotated[str | None, typer.Option("--lidar-topic", help="PointCloud2 topic")]
+RgbTopic = Annotated[str | None, typer.Option("--rgb-topic", help="RGB image topic")]
+DepthTopic = Annotated[str | None, typer.Option("--depth-topic", help="depth image topic")]
+CameraInfoTopic = Annotated[
+    str | None, typer.Option("--camera-info-topic", help="CameraInfo of the RGB image")
+]
+DepthInfoTopic = Annotated[
+    str | None, typer.Option("--depth-info-topic", help="CameraInfo of the depth image")
+]
+OdometryTopic = Annotated[str | None, typer.Option("--odometry-topic", help="nav_msgs/Odometry")]
+LabelsTopic = Annotated[
+    str | None, typer.Option("--labels-topic", help="ground-truth class image topic")
+]
+Recover = Annotated[
+    bool,
+    typer.Option("--recover", help="read what is readable from a damaged log and report the loss"),
+]
+
+
+def topic_overrides(**roles: str | None) -> dict[str, str]:
+    """Role -> topic for the roles the user set."""
+    return {role: topic for role, topic in roles.items() if topic}
+
+
 def progress_bar() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -150,6 +175,52 @@ def simulate(
         out.print(f"ground truth in {p}")
     if dataset:
         out.print(f"dataset: {summary.dataset_frames} frames added to {dataset}")
+
+
+@app.command()
+@user_errors
+def info(
+    logs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="log(s): .mcap, .bag (or split bags / a folder of them), rosbag2 folder"
+        ),
+    ],
+    lidar_topic: LidarTopic = None,
+    rgb_topic: RgbTopic = None,
+    depth_topic: DepthTopic = None,
+    camera_info_topic: CameraInfoTopic = None,
+    depth_info_topic: DepthInfoTopic = None,
+    odometry_topic: OdometryTopic = None,
+    labels_topic: LabelsTopic = None,
+    recover: Recover = False,
+    robot: Annotated[str, typer.Option(help="robot profile for missing TF")] = (
+        "husky_hdl32e_zed2i"
+    ),
+) -> None:
+    """Topics, rates, detected roles, encodings, pose coverage and warnings of a log."""
+    from trailmap.io import print_info
+    from trailmap.robot import load_profile
+
+    profile = load_profile(robot)
+    overrides = topic_overrides(
+        lidar=lidar_topic,
+        rgb=rgb_topic,
+        depth=depth_topic,
+        camera_info=camera_info_topic,
+        depth_info=depth_info_topic,
+        odometry=odometry_topic,
+        labels=labels_topic,
+    )
+    fallback = {name: e.matrix() for name, e in profile.sensors.items()}
+    print_info(
+        logs if len(logs) > 1 else logs[0],
+        out,
+        overrides,
+        recover=recover,
+        base_frame=profile.base_frame,
+        fallback_extrinsics=fallback,
+    )
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -1,7 +1,7 @@
 """Reading robot logs: open (MCAP, ROS1 .bag, ROS2 bag folders), detect topic roles, decode
 to numpy, align in time and interpolate poses. The only code that knows bag formats.
 
-Writing (ROS2-CDR MCAP) lives in :mod:`trailmap.io.mcap_writer`, not imported here.
+Writing (MCAP, ROS1 .bag, rosbag2) lives in :mod:`trailmap.io.writer`, not imported here.
 """
 
 from trailmap.io.decode import (
@@ -24,6 +24,7 @@ from trailmap.io.frames import (
     ScanReport,
     iter_lidar_scans,
     iter_rgbd_frames,
+    iter_sensor_frames,
     load_trajectory,
 )
 from trailmap.io.info import LogInfo, describe, info_renderables, inspect_log, print_info
@@ -64,6 +65,7 @@ __all__ = [
     "inspect_log",
     "iter_lidar_scans",
     "iter_rgbd_frames",
+    "iter_sensor_frames",
     "load_tf",
     "load_trajectory",
     "open_log",

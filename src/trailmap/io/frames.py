@@ -1,0 +1,536 @@
+"""Frames for the pipeline: the odometry trajectory, RGB-D frames and LiDAR scans.
+
+Everything is aligned on header stamps (ns), not log times. Streams are read once, in log
+order, with a small reorder window so out-of-order stamps come out sorted; memory stays bounded
+by that window whatever the log's length. Whatever is dropped (unpaired, outside pose coverage,
+corrupt, late) is counted in a report dataclass the caller passes in: never silently.
+"""
+
+from __future__ import annotations
+
+import bisect
+import heapq
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field, fields
+from itertools import count
+from typing import Any
+
+import numpy as np
+
+from trailmap.errors import InputError
+from trailmap.io.decode import (
+    CorruptMessage,
+    UnsupportedMessage,
+    decode_camera_info,
+    decode_depth,
+    decode_labels,
+    decode_odometry,
+    decode_pointcloud2,
+    decode_rgb,
+    stamp_ns,
+)
+from trailmap.io.reader import LogReader, Message
+from trailmap.io.roles import RoleAssignment
+from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame, Trajectory
+
+
+def _lines(report: Any, labels: dict[str, str]) -> list[str]:
+    out = [f"{getattr(report, k)} {text}" for k, text in labels.items() if getattr(report, k)]
+    return out + list(getattr(report, "notes", []))
+
+
+@dataclass
+class PoseReport:
+    """How the odometry was cleaned: counts of messages read, kept and dropped, and why."""
+
+    topic: str = ""
+    messages: int = 0
+    kept: int = 0
+    nan_dropped: int = 0
+    duplicates_dropped: int = 0
+    out_of_order: int = 0
+    corrupt: int = 0
+    stamps_from_log_time: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        return _lines(
+            self,
+            {
+                "nan_dropped": "odometry poses with NaN/inf or zero quaternion dropped",
+                "duplicates_dropped": "odometry poses with a duplicate stamp dropped",
+                "out_of_order": "odometry messages out of stamp order (sorted)",
+                "corrupt": "corrupt odometry messages skipped",
+                "stamps_from_log_time": "odometry messages without header stamp (log time used)",
+            },
+        )
+
+
+def _header_stamp(msg: Any, log_time_ns: int) -> tuple[int, bool]:
+    s = stamp_ns(msg.header)
+    return (s, False) if s > 0 else (log_time_ns, True)
+
+
+def load_trajectory(
+    reader: LogReader,
+    roles: RoleAssignment | None = None,
+    *,
+    topic: str | None = None,
+    max_backward_s: float = 1.0,
+) -> tuple[Trajectory, PoseReport]:
+    """The odometry as a :class:`Trajectory` (one pass over the odometry topic only).
+
+    Poses are sorted by header stamp; NaN/inf poses and zero quaternions are dropped, duplicate
+    stamps keep their first pose, quaternions are normalised; all of it is counted in the
+    returned :class:`PoseReport`. A backward jump over ``max_backward_s`` (clock reset, two runs
+    in one log) or fewer than two valid poses raise :class:`InputError`. The trajectory's frames
+    are the messages' ``frame_id`` / ``child_frame_id`` (LIO-SAM: ``odom`` / ``odom_mapping``).
+    """
+    if topic is None:
+        from trailmap.io.roles import roles_for
+
+        topic = (roles or roles_for(reader)).require("odometry")
+    report = PoseReport(topic=topic)
+    before = reader.report.corrupt[topic]
+    stamps: list[int] = []
+    pos: list[np.ndarray] = []
+    quat: list[np.ndarray] = []
+    frames = ("odom", "base_link")
+    prev = None
+    for m in reader.messages([topic]):
+        report.messages += 1
+        try:
+            pose = decode_odometry(m.msg)
+        except Exception:
+            report.corrupt += 1
+            continue
+        stamp, from_log = _header_stamp(m.msg, m.log_time_ns)
+        report.stamps_from_log_time += from_log
+        if prev is not None and stamp < prev:
+            report.out_of_order += 1
+            if (prev - stamp) * 1e-9 > max_backward_s:
+                raise InputError(
+                    f"odometry {topic} in {reader.name} jumps back {(prev - stamp) * 1e-9:.1f} s "
+                    f"at message {report.messages} (clock reset or two runs in one log?): "
+                    "split the log or pass another --odometry-topic"
+                )
+        prev = stamp if prev is None else max(prev, stamp)
+        if not (np.isfinite(pose.position).all() and np.isfinite(pose.quaternion).all()):
+            report.nan_dropped += 1
+            continue
+        norm = float(np.linalg.norm(pose.quaternion))
+        if norm < 1e-9:
+            report.nan_dropped += 1
+            continue
+        if not stamps:
+            frames = (pose.frame_id or "odom", pose.child_frame_id or "base_link")
+        stamps.append(stamp)
+        pos.append(pose.position)
+        quat.append(pose.quaternion / norm)
+    report.corrupt += reader.report.corrupt[topic] - before
+    if len(stamps) < 2:
+        raise InputError(
+            f"odometry {topic} in {reader.name} has {len(stamps)} valid pose(s) of "
+            f"{report.messages} messages: a trajectory needs at least two"
+        )
+    st = np.asarray(stamps, dtype=np.int64)
+    order = np.argsort(st, kind="stable")
+    st = st[order]
+    keep = np.ones(len(st), dtype=bool)
+    keep[1:] = np.diff(st) > 0
+    report.duplicates_dropped = int((~keep).sum())
+    idx = order[keep]
+    report.kept = len(idx)
+    traj = Trajectory(
+        stamps_ns=st[keep],
+        positions=np.asarray(pos)[idx],
+        quaternions=np.asarray(quat)[idx],
+        frame_id=frames[0],
+        child_frame_id=frames[1],
+    )
+    return traj, report
+
+
+class _PoseGate:
+    """Decides whether a stamp lies inside the trajectory and not within a large pose gap."""
+
+    def __init__(self, trajectory: Trajectory | None, max_gap_s: float | None) -> None:
+        self.traj = trajectory
+        self.max_gap_ns = None if max_gap_s is None else int(max_gap_s * 1e9)
+
+    def ok(self, stamp: int) -> bool:
+        if self.traj is None:
+            return True
+        st = self.traj.stamps_ns
+        if stamp < st[0] or stamp > st[-1]:
+            return False
+        if self.max_gap_ns is None:
+            return True
+        i = int(np.searchsorted(st, stamp))
+        if i == 0 or st[i] == stamp:
+            return True
+        return int(st[i] - st[i - 1]) <= self.max_gap_ns
+
+
+def _decode(func: Any, msg: Any, topic: str | None, reader: LogReader) -> Any:
+    """``func(msg)``; an :class:`UnsupportedMessage` is re-raised naming topic and log."""
+    try:
+        return func(msg)
+    except UnsupportedMessage as exc:
+        raise UnsupportedMessage(f"{topic} in {reader.name}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# RGB-D
+
+
+@dataclass
+class RGBDReport:
+    """Counts of the RGB-D pairing: what was read, yielded and dropped (with the reason)."""
+
+    rgb: int = 0
+    depth: int = 0
+    frames: int = 0
+    unpaired_rgb: int = 0
+    unpaired_depth: int = 0
+    outside_pose: int = 0
+    no_camera_info: int = 0
+    corrupt: int = 0
+    late: int = 0
+    labels_matched: int = 0
+    labels_missing: int = 0
+    stamps_from_log_time: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        return _lines(
+            self,
+            {
+                "unpaired_rgb": "RGB images without depth within the tolerance dropped",
+                "unpaired_depth": "depth images without RGB within the tolerance dropped",
+                "outside_pose": "RGB-D frames outside pose coverage dropped",
+                "no_camera_info": "RGB-D frames before the first camera_info dropped",
+                "corrupt": "corrupt RGB-D messages skipped",
+                "late": "RGB-D frames arriving after the reorder window dropped",
+                "labels_missing": "frames without a matching labels image",
+                "stamps_from_log_time": "images without header stamp (log time used)",
+            },
+        )
+
+    @property
+    def dropped(self) -> int:
+        return self.unpaired_rgb + self.outside_pose + self.no_camera_info + self.late
+
+
+def _pop_nearest(pending: list, stamp: int, tol: int) -> tuple[Any, int]:
+    """Remove entries too old to match ``stamp``; pop the nearest within ``tol``."""
+    old = 0
+    while pending and pending[0][0] < stamp - tol:
+        pending.pop(0)
+        old += 1
+    best = None
+    for j, entry in enumerate(pending):
+        if entry[0] > stamp + tol:
+            break
+        if best is None or abs(entry[0] - stamp) < abs(pending[best][0] - stamp):
+            best = j
+    return (pending.pop(best)[2] if best is not None else None), old
+
+
+class _RGBDPairer:
+    """Pairs RGB with depth (and labels) by stamp; fed messages, yields frames in stamp order."""
+
+    def __init__(
+        self,
+        reader: LogReader,
+        roles: RoleAssignment,
+        gate: _PoseGate,
+        tolerance_s: float,
+        reorder_window_s: float,
+        fallback: CameraIntrinsics | None,
+        report: RGBDReport,
+    ) -> None:
+        self.rgb = roles.require("rgb")
+        self.depth = roles.require("depth")
+        self.info = roles.get("camera_info")
+        self.dinfo = roles.get("depth_info") or self.info
+        if self.dinfo is None and fallback is None:
+            roles.require("camera_info", "or set the camera intrinsics in the robot profile")
+        self.labels = roles.get("labels")
+        self.topics = {t for t in (self.rgb, self.depth, self.info, self.dinfo, self.labels) if t}
+        self.reader, self.gate, self.fallback, self.rep = reader, gate, fallback, report
+        self.tol = int(tolerance_s * 1e9)
+        self.window = int(reorder_window_s * 1e9)
+        self.pend: dict[str, list] = {self.rgb: [], self.depth: []}
+        if self.labels:
+            self.pend[self.labels] = []
+        self.known: dict[str, CameraIntrinsics] = {}
+        self.seq = count()
+        self.newest = -math.inf
+        self.last = -math.inf
+        self.noted = False
+        self.before = {t: reader.report.corrupt[t] for t in self.pend}
+
+    def feed(self, m: Message) -> Iterator[RGBDFrame]:
+        if m.topic in (self.info, self.dinfo):
+            try:
+                self.known[m.topic] = _decode(decode_camera_info, m.msg, m.topic, self.reader)
+            except CorruptMessage:
+                self.rep.corrupt += 1
+            return
+        stamp, from_log = _header_stamp(m.msg, m.log_time_ns)
+        self.rep.stamps_from_log_time += from_log
+        if m.topic == self.rgb:
+            self.rep.rgb += 1
+        elif m.topic == self.depth:
+            self.rep.depth += 1
+        bisect.insort(self.pend[m.topic], (stamp, next(self.seq), m.msg))
+        self.newest = max(self.newest, stamp)
+        yield from self._flush(self.newest - self.window - self.tol)
+
+    def finish(self) -> Iterator[RGBDFrame]:
+        yield from self._flush(math.inf)
+        self.rep.unpaired_depth += len(self.pend[self.depth])
+        for t, n in self.before.items():
+            self.rep.corrupt += self.reader.report.corrupt[t] - n
+
+    def _flush(self, limit: float) -> Iterator[RGBDFrame]:
+        rep, queue = self.rep, self.pend[self.rgb]
+        while queue and queue[0][0] <= limit:
+            stamp, _, rmsg = queue.pop(0)
+            dmsg, old = _pop_nearest(self.pend[self.depth], stamp, self.tol)
+            rep.unpaired_depth += old
+            lmsg = _pop_nearest(self.pend[self.labels], stamp, self.tol)[0] if self.labels else None
+            if dmsg is None:
+                rep.unpaired_rgb += 1
+                continue
+            if stamp <= self.last:
+                rep.late += 1
+                continue
+            if not self.gate.ok(stamp):
+                rep.outside_pose += 1
+                continue
+            k_depth = (self.known.get(self.dinfo) if self.dinfo else None) or self.fallback
+            k_rgb = (self.known.get(self.info) if self.info else None) or self.fallback or k_depth
+            if k_depth is None:
+                rep.no_camera_info += 1
+                continue
+            try:
+                rgb_img = _decode(decode_rgb, rmsg, self.rgb, self.reader)
+                depth_img = _decode(decode_depth, dmsg, self.depth, self.reader)
+                lab = None
+                if lmsg is not None:
+                    lab = _decode(decode_labels, lmsg, self.labels, self.reader)
+            except CorruptMessage:
+                rep.corrupt += 1
+                continue
+            if self.labels:
+                if lab is None:
+                    rep.labels_missing += 1
+                else:
+                    rep.labels_matched += 1
+            size = (k_depth.width, k_depth.height)
+            if size != (depth_img.shape[1], depth_img.shape[0]) and not self.noted:
+                self.noted = True
+                rep.notes.append(
+                    f"camera_info is {size[0]}x{size[1]} but depth is "
+                    f"{depth_img.shape[1]}x{depth_img.shape[0]}: intrinsics do not fit the depth"
+                )
+            self.last = stamp
+            rep.frames += 1
+            yield RGBDFrame(stamp, rgb_img, depth_img, k_depth, lab, k_rgb)
+
+
+def iter_rgbd_frames(
+    reader: LogReader,
+    roles: RoleAssignment,
+    *,
+    trajectory: Trajectory | None = None,
+    tolerance_s: float = 0.02,
+    reorder_window_s: float = 0.5,
+    max_pose_gap_s: float | None = 1.0,
+    intrinsics: CameraIntrinsics | None = None,
+    report: RGBDReport | None = None,
+) -> Iterator[RGBDFrame]:
+    """RGB + depth (+ labels) paired by header stamp within ``tolerance_s``, in stamp order.
+
+    ``intrinsics`` is the fallback (robot profile) when the log has no camera_info. With a
+    ``trajectory``, frames outside its span or inside a pose gap over ``max_pose_gap_s`` are
+    dropped. Counts land in ``report``. Missing roles raise :class:`InputError` right away.
+    """
+    pairer = _RGBDPairer(
+        reader,
+        roles,
+        _PoseGate(trajectory, max_pose_gap_s),
+        tolerance_s,
+        reorder_window_s,
+        intrinsics,
+        report if report is not None else RGBDReport(),
+    )
+    return _run(reader, [pairer])
+
+
+@dataclass
+class ScanReport:
+    """Counts of the LiDAR stream: scans read, yielded and dropped (with the reason)."""
+
+    messages: int = 0
+    scans: int = 0
+    outside_pose: int = 0
+    corrupt: int = 0
+    late: int = 0
+    without_time: int = 0
+    without_ring: int = 0
+    stamps_from_log_time: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        return _lines(
+            self,
+            {
+                "outside_pose": "LiDAR scans outside pose coverage dropped",
+                "corrupt": "corrupt LiDAR scans skipped",
+                "late": "LiDAR scans arriving after the reorder window dropped",
+                "without_time": "LiDAR scans without per-point time (no deskew)",
+                "without_ring": "LiDAR scans without ring field",
+                "stamps_from_log_time": "LiDAR scans without header stamp (log time used)",
+            },
+        )
+
+
+class _ScanOrderer:
+    """Orders LiDAR scans by stamp within a window; fed messages, yields decoded scans."""
+
+    def __init__(
+        self,
+        reader: LogReader,
+        roles: RoleAssignment,
+        gate: _PoseGate,
+        reorder_window_s: float,
+        report: ScanReport,
+    ) -> None:
+        self.topic = roles.require("lidar")
+        self.topics = {self.topic}
+        self.reader, self.gate, self.rep = reader, gate, report
+        self.window = int(reorder_window_s * 1e9)
+        self.heap: list[tuple[int, int, Any]] = []
+        self.seq = count()
+        self.last = -math.inf
+        self.newest = -math.inf
+        self.before = reader.report.corrupt[self.topic]
+
+    def feed(self, m: Message) -> Iterator[LidarScan]:
+        self.rep.messages += 1
+        stamp, from_log = _header_stamp(m.msg, m.log_time_ns)
+        self.rep.stamps_from_log_time += from_log
+        heapq.heappush(self.heap, (stamp, next(self.seq), m.msg))
+        self.newest = max(self.newest, stamp)
+        yield from self._emit(self.newest - self.window)
+
+    def finish(self) -> Iterator[LidarScan]:
+        yield from self._emit(math.inf)
+        self.rep.corrupt += self.reader.report.corrupt[self.topic] - self.before
+
+    def _emit(self, limit: float) -> Iterator[LidarScan]:
+        rep = self.rep
+        while self.heap and self.heap[0][0] <= limit:
+            stamp, _, msg = heapq.heappop(self.heap)
+            if stamp <= self.last:
+                rep.late += 1
+                continue
+            if not self.gate.ok(stamp):
+                rep.outside_pose += 1
+                continue
+            try:
+                scan = _decode(decode_pointcloud2, msg, self.topic, self.reader)
+            except CorruptMessage:
+                rep.corrupt += 1
+                continue
+            if scan.stamp_ns != stamp:
+                scan = LidarScan(
+                    stamp, scan.frame_id, scan.points, scan.intensity, scan.ring, scan.time
+                )
+            rep.without_time += scan.time is None
+            rep.without_ring += scan.ring is None
+            self.last = stamp
+            rep.scans += 1
+            yield scan
+
+
+def iter_lidar_scans(
+    reader: LogReader,
+    roles: RoleAssignment,
+    *,
+    trajectory: Trajectory | None = None,
+    reorder_window_s: float = 0.5,
+    max_pose_gap_s: float | None = 1.0,
+    report: ScanReport | None = None,
+) -> Iterator[LidarScan]:
+    """LiDAR scans (sensor frame) in header-stamp order; counts land in ``report``.
+
+    With a ``trajectory``, scans outside its span or inside a pose gap are dropped and counted.
+    """
+    orderer = _ScanOrderer(
+        reader,
+        roles,
+        _PoseGate(trajectory, max_pose_gap_s),
+        reorder_window_s,
+        report if report is not None else ScanReport(),
+    )
+    return _run(reader, [orderer])
+
+
+def iter_sensor_frames(
+    reader: LogReader,
+    roles: RoleAssignment,
+    *,
+    trajectory: Trajectory | None = None,
+    tolerance_s: float = 0.02,
+    reorder_window_s: float = 0.5,
+    max_pose_gap_s: float | None = 1.0,
+    intrinsics: CameraIntrinsics | None = None,
+    rgbd_report: RGBDReport | None = None,
+    scan_report: ScanReport | None = None,
+) -> Iterator[RGBDFrame | LidarScan]:
+    """RGB-D frames and LiDAR scans from ONE pass over the log (each kind in stamp order).
+
+    Same options as :func:`iter_rgbd_frames` and :func:`iter_lidar_scans`; a standalone MCAP
+    interleaves all topics in its chunks, so one pass reads (and decompresses) it once.
+    """
+    gate = _PoseGate(trajectory, max_pose_gap_s)
+    procs: list[Any] = [
+        _RGBDPairer(
+            reader,
+            roles,
+            gate,
+            tolerance_s,
+            reorder_window_s,
+            intrinsics,
+            rgbd_report if rgbd_report is not None else RGBDReport(),
+        ),
+        _ScanOrderer(
+            reader,
+            roles,
+            gate,
+            reorder_window_s,
+            scan_report if scan_report is not None else ScanReport(),
+        ),
+    ]
+    return _run(reader, procs)
+
+
+def _run(reader: LogReader, procs: list[Any]) -> Iterator[Any]:
+    """One pass over the processors' topics, each message fed to the processors that want it."""
+    topics = sorted(set().union(*(p.topics for p in procs)))
+    for m in reader.messages(topics):
+        for p in procs:
+            if m.topic in p.topics:
+                yield from p.feed(m)
+    for p in procs:
+        yield from p.finish()
+
+
+def report_dict(report: Any) -> dict[str, Any]:
+    """A report dataclass as a plain dict (for JSON run summaries)."""
+    return {f.name: getattr(report, f.name) for f in fields(report)}

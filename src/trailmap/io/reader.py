@@ -1,0 +1,692 @@
+"""Open robot logs and stream their messages, deserialised with rosbags' typestores.
+
+Formats (guessed from the path, one reader per family):
+
+- standalone MCAP (``.mcap``, ``ros2`` or ``ros1`` profile): the ``mcap`` library reads records,
+  rosbags' typestore decodes CDR / ROS1 payloads from the schema text stored in the file;
+- ROS1 ``.bag`` (one file, split files, or a folder of them) and ROS2 bag folders
+  (``metadata.yaml``, sqlite3 or mcap storage): :class:`rosbags.highlevel.AnyReader`.
+
+Several paths are merged by log time. Times are integer nanoseconds; ``log_time_ns`` is the
+recorder's receive time, geometry uses the header stamp carried inside each message.
+"""
+
+from __future__ import annotations
+
+import heapq
+from abc import ABC, abstractmethod
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, Literal
+
+from trailmap.errors import InputError
+
+LogFormat = Literal["mcap", "ros1", "ros2"]
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+ROSBAG_MAGIC = b"#ROSBAG V2.0"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+_IDL_SEP = "=" * 80 + "\n"
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One topic of a log: normalised type name (``pkg/msg/Type``), message count, encoding."""
+
+    name: str
+    msgtype: str
+    count: int
+    encoding: str = "cdr"
+    decodable: bool = True
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Message:
+    """A deserialised message with its topic, type and log (receive) time in ns."""
+
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    msg: Any
+
+
+@dataclass
+class ReadReport:
+    """What could not be read: corrupt messages per topic, truncation, damaged chunks."""
+
+    corrupt: Counter[str] = field(default_factory=Counter)
+    first_error: dict[str, str] = field(default_factory=dict)
+    truncated: bool = False
+    bytes_lost: int = 0
+    damaged_chunks: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def add_corrupt(self, topic: str, error: object) -> None:
+        self.corrupt[topic] += 1
+        self.first_error.setdefault(topic, str(error).splitlines()[0][:160] if error else "")
+
+    @property
+    def ok(self) -> bool:
+        return not (self.corrupt or self.truncated or self.damaged_chunks or self.notes)
+
+    def lines(self) -> list[str]:
+        """One human-readable line per problem."""
+        out = list(self.notes)
+        if self.truncated:
+            out.append(f"log is truncated: {self.bytes_lost} bytes at its end were unreadable")
+        if self.damaged_chunks:
+            out.append(f"{self.damaged_chunks} damaged chunk(s) skipped with their messages")
+        for topic, n in sorted(self.corrupt.items()):
+            out.append(f"{n} corrupt message(s) skipped on {topic} ({self.first_error[topic]})")
+        return out
+
+
+def normalize_msgtype(name: str) -> str:
+    """``sensor_msgs/PointCloud2`` (ROS1) -> ``sensor_msgs/msg/PointCloud2``; ROS2 names kept."""
+    parts = name.strip().split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name.strip()
+
+
+class LogReader(ABC):
+    """A log opened for streaming; use as a context manager.
+
+    ``topics`` maps each topic to its :class:`TopicInfo`; ``start_ns``/``end_ns`` span the log
+    times (None for an empty log); ``report`` collects what could not be read.
+    """
+
+    format: LogFormat
+    paths: tuple[Path, ...]
+    topics: dict[str, TopicInfo]
+    start_ns: int | None
+    end_ns: int | None
+
+    def __init__(self) -> None:
+        self.report = ReadReport()
+
+    @property
+    def name(self) -> str:
+        """Short display name of the log (first path, with the count of further paths)."""
+        first = self.paths[0].name or str(self.paths[0])
+        return first if len(self.paths) == 1 else f"{first} (+{len(self.paths) - 1} more)"
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) * 1e-9
+
+    @property
+    def message_count(self) -> int:
+        return sum(t.count for t in self.topics.values())
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
+        """Deserialised messages of ``topics`` (all decodable topics if None) in log-time order.
+
+        Corrupt messages are skipped and counted in ``report``; asking for a topic that is not
+        in the log, or whose type cannot be decoded, raises :class:`InputError`.
+        """
+        if topics is None:
+            wanted = {t for t, info in self.topics.items() if info.decodable}
+        else:
+            wanted = set(topics)
+            for topic in sorted(wanted):
+                self._check_topic(topic)
+        if not wanted:
+            return iter(())
+        return self._iter(wanted)
+
+    def first_message(self, topic: str) -> Message | None:
+        """The first decodable message of ``topic`` (None when it has none)."""
+        gen = self.messages([topic])
+        try:
+            return next(gen, None)
+        finally:
+            close = getattr(gen, "close", None)
+            if close is not None:
+                close()
+
+    def topic_span(self, topic: str) -> tuple[int, int] | None:
+        """First and last log time (ns) of ``topic`` when the format indexes them cheaply."""
+        return None
+
+    def _check_topic(self, topic: str) -> None:
+        info = self.topics.get(topic)
+        if info is None:
+            known = ", ".join(sorted(self.topics)[:12]) or "none"
+            raise InputError(f"topic {topic} is not in {self.name} (its topics: {known})")
+        if not info.decodable:
+            raise InputError(
+                f"topic {topic} in {self.name} has type {info.msgtype} that cannot be decoded "
+                f"({info.reason}): record it with its message definition or use another topic"
+            )
+
+    @abstractmethod
+    def _iter(self, topics: set[str]) -> Iterator[Message]: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def __enter__(self) -> LogReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Standalone MCAP
+
+
+@dataclass
+class _Channel:
+    topic: str
+    msgtype: str
+    encoding: str
+    decode: Callable[[bytes], Any] | None
+    reason: str = ""
+
+
+class _TypeResolver:
+    """Builds per-channel deserialisers from MCAP schemas and rosbags' default typestores."""
+
+    def __init__(self) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self._stores = {
+            "cdr": get_typestore(Stores.LATEST),
+            "ros1": get_typestore(Stores.ROS1_NOETIC),
+        }
+        _add_tf_types(self._stores["ros1"])
+        self._private: dict[tuple[str, str, bytes], Any] = {}
+
+    def channel(self, topic: str, encoding: str, schema: Any | None) -> _Channel:
+        name = normalize_msgtype(schema.name) if schema is not None else "?"
+        if encoding not in self._stores:
+            return _Channel(topic, name, encoding, None, f"message encoding {encoding!r}")
+        if schema is None:
+            return _Channel(topic, name, encoding, None, "no schema")
+        store = self._stores[encoding]
+        data = bytes(schema.data)
+        if data:
+            try:
+                types = _parse_schema(schema.encoding, data.decode(), name)
+            except Exception as exc:
+                return _Channel(topic, name, encoding, None, f"bad schema: {exc}"[:120])
+            if types is None:
+                return _Channel(topic, name, encoding, None, f"schema {schema.encoding!r}")
+            store = self._register(encoding, name, data, types)
+        elif name not in store.fielddefs:
+            return _Channel(topic, name, encoding, None, "unknown type, no message definition")
+        if encoding == "cdr":
+            return _Channel(topic, name, encoding, lambda raw: store.deserialize_cdr(raw, name))
+        return _Channel(topic, name, encoding, lambda raw: store.deserialize_ros1(raw, name))
+
+    def _register(self, encoding: str, name: str, data: bytes, types: dict) -> Any:
+        from rosbags.typesys import Stores, TypesysError, get_typestore
+
+        store = self._stores[encoding]
+        try:
+            store.register(types)
+            return store
+        except TypesysError:
+            # The file's definition differs from the default store's: use it on its own.
+            key = (encoding, name, data)
+            if key not in self._private:
+                private = get_typestore(Stores.EMPTY)
+                private.register(types)
+                self._private[key] = private
+            return self._private[key]
+
+
+def _add_tf_types(store: Any) -> None:
+    """tf2_msgs/TFMessage and tf/tfMessage, absent from rosbags' Noetic store."""
+    from rosbags.typesys import get_types_from_msg
+
+    text = "geometry_msgs/TransformStamped[] transforms\n"
+    for name in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
+        if name not in store.fielddefs:
+            store.register(get_types_from_msg(text, name))
+
+
+def _parse_schema(encoding: str, text: str, name: str) -> dict | None:
+    """Types defined by a schema text (ros1msg / ros2msg with ``===`` sections, or ros2idl)."""
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+
+    if encoding in ("ros1msg", "ros2msg"):
+        return dict(get_types_from_msg(text, name))
+    if encoding == "ros2idl":
+        types: dict = {}
+        if text.startswith(_IDL_SEP + "IDL: "):
+            for part in text.split(_IDL_SEP)[1:]:
+                types.update(get_types_from_idl(part.split("\n", 1)[1]))
+        else:
+            types.update(get_types_from_idl(text))
+        return types
+    return None
+
+
+class McapLogReader(LogReader):
+    """A standalone MCAP file read with the ``mcap`` library.
+
+    Indexed files are read chunk by chunk in log-time order (``iter_messages``); files without
+    summary, and any file with ``recover=True``, are read linearly in file order, skipping
+    damaged chunks and stopping at a truncation (both reported).
+    """
+
+    format: LogFormat = "mcap"
+
+    def __init__(self, path: Path, *, recover: bool = False) -> None:
+        super().__init__()
+        from mcap.exceptions import InvalidMagic
+        from mcap.reader import make_reader
+
+        self.paths = (path,)
+        self._file: IO[bytes] = path.open("rb")
+        self._size = path.stat().st_size
+        self._types = _TypeResolver()
+        self._channels: dict[int, _Channel] = {}
+        self._spans: dict[int, tuple[int, int]] = {}
+        self._damaged: set[int] = set()
+        try:
+            self._reader = make_reader(self._file)
+            self.profile = self._reader.get_header().profile
+        except Exception as exc:
+            self._file.close()
+            if isinstance(exc, InvalidMagic):
+                raise InputError(f"{path} is not an MCAP file (bad magic bytes)") from None
+            raise InputError(f"{path} is not a readable MCAP file ({exc})") from None
+        summary, problem = self._read_summary()
+        self._indexed = bool(summary is not None and summary.chunk_indexes and not recover)
+        if problem and not recover:
+            self._file.close()
+            raise InputError(
+                f"{path} is truncated or damaged ({problem}): pass recover=True (CLI --recover) "
+                "to read its readable part"
+            )
+        if summary is not None and summary.statistics is not None and not problem:
+            counts = Counter(summary.statistics.channel_message_counts)
+            for cid, ch in summary.channels.items():
+                schema = summary.schemas.get(ch.schema_id)
+                self._channels[cid] = self._types.channel(ch.topic, ch.message_encoding, schema)
+            stats = summary.statistics
+            start = stats.message_start_time if stats.message_count else None
+            end = stats.message_end_time if stats.message_count else None
+        else:
+            counts, start, end = self._scan()
+        self.start_ns, self.end_ns = start, end
+        self.topics = _topic_table(self._channels, counts)
+
+    def _read_summary(self) -> tuple[Any, str]:
+        try:
+            return self._reader.get_summary(), ""
+        except Exception as exc:
+            return None, f"no valid summary at its end: {type(exc).__name__}"
+
+    def _scan(self) -> tuple[Counter[int], int | None, int | None]:
+        """Linear pass for counts and time span (files without summary, or in recovery)."""
+        from mcap.records import Message as McapMessage
+
+        counts: Counter[int] = Counter()
+        spans = self._spans
+        for rec in self._linear_records():
+            if isinstance(rec, McapMessage):
+                counts[rec.channel_id] += 1
+                t = rec.log_time
+                lo, hi = spans.get(rec.channel_id, (t, t))
+                spans[rec.channel_id] = (min(lo, t), max(hi, t))
+        start = min((lo for lo, _ in spans.values()), default=None)
+        end = max((hi for _, hi in spans.values()), default=None)
+        return counts, start, end
+
+    def topic_span(self, topic: str) -> tuple[int, int] | None:
+        ids = [cid for cid, ch in self._channels.items() if ch.topic == topic]
+        if not self._indexed:
+            found = [self._spans[c] for c in ids if c in self._spans]
+            return (min(a for a, _ in found), max(b for _, b in found)) if found else None
+        try:
+            first = next(self._reader.iter_messages(topics=[topic]), None)
+            last = next(self._reader.iter_messages(topics=[topic], reverse=True), None)
+        except Exception:
+            return None
+        if first is None or last is None:
+            return None
+        return first[2].log_time, last[2].log_time
+
+    def _linear_records(self) -> Iterator[Any]:
+        """Records in file order; channels/schemas registered on the way; a damaged chunk is
+        skipped and a truncation ends the pass, both recorded in ``report``."""
+        from mcap.records import Channel, Chunk, Schema
+        from mcap.stream_reader import StreamReader, breakup_chunk
+
+        schemas: dict[int, Any] = {}
+        damaged: set[int] = self._damaged
+        with self.paths[0].open("rb") as f:  # own handle: passes may interleave
+            records = StreamReader(f, emit_chunks=True).records
+            while True:
+                pos = f.tell()
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    return
+                except Exception:
+                    self.report.truncated = True
+                    self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
+                    return
+                if isinstance(rec, Chunk):
+                    try:
+                        inner = breakup_chunk(rec, validate_crc=True)
+                    except Exception:
+                        damaged.add(pos)
+                        self.report.damaged_chunks = len(damaged)
+                        continue
+                else:
+                    inner = [rec]
+                for r in inner:
+                    if isinstance(r, Schema):
+                        schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        if r.id not in self._channels:
+                            schema = schemas.get(r.schema_id)
+                            self._channels[r.id] = self._types.channel(
+                                r.topic, r.message_encoding, schema
+                            )
+                    else:
+                        yield r
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        from mcap.records import Message as McapMessage
+
+        if self._indexed:
+            try:
+                for _schema, channel, rec in self._reader.iter_messages(topics=topics):
+                    msg = self._decode(self._channels[channel.id], rec.log_time, rec.data)
+                    if msg is not None:
+                        yield msg
+            except InputError:
+                raise
+            except Exception as exc:
+                raise InputError(
+                    f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}): pass "
+                    "recover=True (CLI --recover) to skip damaged chunks"
+                ) from None
+            return
+        for rec in self._linear_records():
+            if isinstance(rec, McapMessage):
+                ch = self._channels.get(rec.channel_id)
+                if ch is not None and ch.topic in topics:
+                    msg = self._decode(ch, rec.log_time, rec.data)
+                    if msg is not None:
+                        yield msg
+
+    def _decode(self, ch: _Channel, log_time: int, data: bytes) -> Message | None:
+        assert ch.decode is not None
+        try:
+            return Message(ch.topic, ch.msgtype, log_time, ch.decode(data))
+        except Exception as exc:
+            self.report.add_corrupt(ch.topic, exc)
+            return None
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _topic_table(channels: dict[int, _Channel], counts: Counter[int]) -> dict[str, TopicInfo]:
+    topics: dict[str, TopicInfo] = {}
+    for cid, ch in sorted(channels.items()):
+        n = counts.get(cid, 0)
+        if ch.topic in topics:
+            prev = topics[ch.topic]
+            topics[ch.topic] = TopicInfo(
+                ch.topic, prev.msgtype, prev.count + n, prev.encoding, prev.decodable, prev.reason
+            )
+        else:
+            decodable = ch.decode is not None
+            topics[ch.topic] = TopicInfo(ch.topic, ch.msgtype, n, ch.encoding, decodable, ch.reason)
+    return topics
+
+
+# --------------------------------------------------------------------------------------------
+# ROS1 .bag and ROS2 bag folders
+
+
+class BagLogReader(LogReader):
+    """ROS1 ``.bag`` files (one or split) or ROS2 bag folders, via rosbags' AnyReader."""
+
+    def __init__(self, paths: Sequence[Path], fmt: LogFormat) -> None:
+        super().__init__()
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        self.paths = tuple(paths)
+        self.format = fmt
+        default = get_typestore(Stores.ROS1_NOETIC if fmt == "ros1" else Stores.LATEST)
+        if fmt == "ros1":
+            _add_tf_types(default)
+        try:
+            self._reader = AnyReader(list(paths), default_typestore=default)
+            self._reader.open()
+        except Exception as exc:
+            raise InputError(_bag_error(self.paths, fmt, exc)) from None
+        store = self._reader.typestore
+        self._connections: dict[str, list[Any]] = {}
+        topics: dict[str, TopicInfo] = {}
+        for conn in self._reader.connections:
+            self._connections.setdefault(conn.topic, []).append(conn)
+        for name, conns in sorted(self._connections.items()):
+            msgtype = conns[0].msgtype
+            if msgtype not in store.fielddefs:
+                _borrow_type(store, default, msgtype)
+            ok = msgtype in store.fielddefs
+            enc = "ros1" if fmt == "ros1" else "cdr"
+            count = sum(max(c.msgcount, 0) for c in conns)
+            reason = "" if ok else "unknown type, no message definition"
+            topics[name] = TopicInfo(name, msgtype, count, enc, ok, reason)
+        self.topics = topics
+        has_msgs = self._reader.message_count > 0
+        self.start_ns = self._reader.start_time if has_msgs else None
+        self.end_ns = self._reader.end_time - 1 if has_msgs else None  # AnyReader: last + 1
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        conns = [c for t in sorted(topics) for c in self._connections[t]]
+        deser = self._reader.deserialize
+        try:
+            for conn, log_time, raw in self._reader.messages(connections=conns):
+                try:
+                    yield Message(conn.topic, conn.msgtype, log_time, deser(raw, conn.msgtype))
+                except Exception as exc:
+                    self.report.add_corrupt(conn.topic, exc)
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+
+    def topic_span(self, topic: str) -> tuple[int, int] | None:
+        if self.format != "ros1":
+            return None
+        times = []
+        for conn in self._connections.get(topic, []):
+            index = getattr(conn.owner, "indexes", {}).get(conn.id)
+            if index:
+                times += [index[0].time, index[-1].time]
+        return (min(times), max(times)) if times else None
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+def _borrow_type(store: Any, default: Any, msgtype: str) -> None:
+    """Register ``msgtype`` (and what it nests) from ``default`` into ``store`` if known there."""
+    if msgtype not in default.fielddefs:
+        return
+    wanted: dict[str, Any] = {}
+    todo = [msgtype]
+    while todo:
+        name = todo.pop()
+        if name in wanted or name in store.fielddefs or name not in default.fielddefs:
+            continue
+        wanted[name] = default.fielddefs[name]
+        todo.extend(_nested_types(default.fielddefs[name][1]))
+    try:
+        store.register(wanted)
+    except Exception:
+        return
+
+
+def _nested_types(fields: Iterable[tuple[str, Any]]) -> list[str]:
+    out = []
+    for _name, desc in fields:
+        node, arg = desc
+        if node == 2:  # Nodetype.NAME
+            out.append(arg)
+        elif node in (3, 4):  # ARRAY, SEQUENCE
+            (sub_node, sub_arg), _n = arg
+            if sub_node == 2:
+                out.append(sub_arg)
+    return out
+
+
+def _bag_error(paths: Sequence[Path], fmt: LogFormat, exc: Exception) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    where = paths[0] if len(paths) == 1 else f"{paths[0]} (+{len(paths) - 1} more)"
+    if fmt == "ros1" and "index" in text.lower():
+        return (
+            f"{where} is not indexed (recording interrupted?): run `rosbag reindex` on it "
+            f"and retry ({text})"
+        )
+    kind = "ROS1 bag" if fmt == "ros1" else "ROS2 bag"
+    return f"{where} is not a readable {kind} ({text})"
+
+
+class MergedLogReader(LogReader):
+    """Several logs read as one, merged by log time."""
+
+    def __init__(self, readers: Sequence[LogReader]) -> None:
+        super().__init__()
+        self._readers = list(readers)
+        self.paths = tuple(p for r in readers for p in r.paths)
+        fmts = {r.format for r in readers}
+        self.format = fmts.pop() if len(fmts) == 1 else "mcap"
+        topics: dict[str, TopicInfo] = {}
+        for r in readers:
+            for name, info in r.topics.items():
+                if name in topics:
+                    prev = topics[name]
+                    info = TopicInfo(
+                        name,
+                        prev.msgtype,
+                        prev.count + info.count,
+                        prev.encoding,
+                        prev.decodable and info.decodable,
+                        prev.reason or info.reason,
+                    )
+                topics[name] = info
+        self.topics = topics
+        starts = [r.start_ns for r in readers if r.start_ns is not None]
+        ends = [r.end_ns for r in readers if r.end_ns is not None]
+        self.start_ns = min(starts) if starts else None
+        self.end_ns = max(ends) if ends else None
+        for r in readers:  # one shared report from here on
+            self.report.corrupt.update(r.report.corrupt)
+            for k, v in r.report.first_error.items():
+                self.report.first_error.setdefault(k, v)
+            self.report.truncated |= r.report.truncated
+            self.report.bytes_lost += r.report.bytes_lost
+            self.report.damaged_chunks += r.report.damaged_chunks
+            self.report.notes.extend(r.report.notes)
+            r.report = self.report
+
+    def topic_span(self, topic: str) -> tuple[int, int] | None:
+        spans = [s for r in self._readers if topic in r.topics and (s := r.topic_span(topic))]
+        return (min(a for a, _ in spans), max(b for _, b in spans)) if spans else None
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        gens = [r._iter(topics & set(r.topics)) for r in self._readers if topics & set(r.topics)]
+        yield from heapq.merge(*gens, key=lambda m: m.log_time_ns)
+
+    def close(self) -> None:
+        for r in self._readers:
+            r.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Format detection
+
+
+def _magic(path: Path, n: int = 16) -> bytes:
+    with path.open("rb") as f:
+        return f.read(n)
+
+
+def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
+    """Guess a log's format from its path; returns the format and the files/folders to open.
+
+    A folder is a ROS2 bag when it holds ``metadata.yaml``, else a set of ``.bag`` files, else a
+    set of ``.mcap`` files (e.g. a ROS2 recording that never wrote its metadata).
+    """
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise InputError(f"log not found: {p} (check the path)")
+    if p.is_dir():
+        if (p / "metadata.yaml").is_file():
+            return "ros2", [p]
+        bags = sorted(p.glob("*.bag"))
+        if bags:
+            return "ros1", bags
+        mcaps = sorted(p.glob("*.mcap"))
+        if mcaps:
+            return "mcap", mcaps
+        raise InputError(
+            f"{p} is a folder without metadata.yaml, .bag or .mcap files: pass a log file "
+            "or a ROS2 bag folder"
+        )
+    if p.name == "metadata.yaml":
+        return "ros2", [p.parent]
+    head = _magic(p)
+    if head.startswith(MCAP_MAGIC):
+        return "mcap", [p]
+    if head.startswith(ROSBAG_MAGIC):
+        if p.suffix != ".bag":
+            raise InputError(f"{p} is a ROS1 bag without the .bag suffix: rename it to *.bag")
+        return "ros1", [p]
+    if head.startswith(SQLITE_MAGIC) or p.suffix == ".db3":
+        raise InputError(f"{p} is one file of a ROS2 bag: pass its folder {p.parent} instead")
+    if p.suffix in (".mcap", ".bag"):
+        kind = "an MCAP" if p.suffix == ".mcap" else "a ROS1 bag"
+        raise InputError(f"{p} is not {kind} file (bad magic bytes): is it damaged or renamed?")
+    raise InputError(
+        f"{p} is not a robot log: expected an .mcap file, a ROS1 .bag or a ROS2 bag folder"
+    )
+
+
+def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False) -> LogReader:
+    """Open one log, or several merged by log time (e.g. split bags, several MCAP files).
+
+    ``recover=True`` reads what is readable of a truncated or damaged MCAP and reports the loss
+    in ``reader.report``. Raises :class:`InputError` for missing or unreadable inputs.
+    """
+    items = [paths] if isinstance(paths, str | Path) else list(paths)
+    if not items:
+        raise InputError("no log given: pass an .mcap file, a .bag file or a ROS2 bag folder")
+    groups: dict[LogFormat, list[Path]] = {}
+    for item in items:
+        fmt, found = detect_format(item)
+        groups.setdefault(fmt, []).extend(found)
+    readers: list[LogReader] = []
+    try:
+        for fmt, found in groups.items():
+            if fmt == "mcap":
+                for p in found:
+                    readers.append(McapLogReader(p, recover=recover))
+            else:
+                readers.append(BagLogReader(found, fmt))
+    except BaseException:
+        for r in readers:
+            r.close()
+        raise
+    return readers[0] if len(readers) == 1 else MergedLogReader(readers)

@@ -1,0 +1,301 @@
+"""Topic roles (lidar, rgb, depth, camera_info, odometry, labels, tf) from types and names.
+
+Detection never hard-codes a topic: it filters by message type, ranks by name hints (ZED,
+Velodyne and LIO-SAM conventions for ROS1 and ROS2), and takes the unique best candidate.
+Any role can be set explicitly (config / ``--<role>-topic`` flags); a role that is missing or
+ambiguous is only an error when a caller requires it, and the error lists ready-to-paste flags.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+from trailmap.errors import InputError
+from trailmap.io.reader import LogReader, TopicInfo
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+ODOMETRY = "nav_msgs/msg/Odometry"
+TF_TYPES = frozenset({"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"})
+IMAGE_TYPES = frozenset({IMAGE, COMPRESSED_IMAGE})
+
+ROLES: tuple[str, ...] = (
+    "lidar",
+    "rgb",
+    "depth",
+    "camera_info",
+    "depth_info",
+    "odometry",
+    "labels",
+    "tf",
+    "tf_static",
+)
+ROLE_TYPES: dict[str, frozenset[str]] = {
+    "lidar": frozenset({POINTCLOUD2}),
+    "rgb": IMAGE_TYPES,
+    "depth": IMAGE_TYPES,
+    "camera_info": frozenset({CAMERA_INFO}),
+    "depth_info": frozenset({CAMERA_INFO}),
+    "odometry": frozenset({ODOMETRY}),
+    "labels": IMAGE_TYPES,
+    "tf": TF_TYPES,
+    "tf_static": TF_TYPES,
+}
+ROLE_FLAGS: dict[str, str] = {r: f"--{r.replace('_', '-')}-topic" for r in ROLES}
+"""CLI flag per role, e.g. ``rgb`` -> ``--rgb-topic``."""
+
+LIO_SAM_ODOMETRY = "/lio_sam/mapping/odometry"
+_LABEL_WORDS = ("label", "semantic", "ground_truth", "groundtruth", "segmentation", "/gt/")
+_NOT_RGB = ("depth", "disparity", "confidence", "mask", "point_cloud", "normal", *_LABEL_WORDS)
+_TRANSPORTS = ("compressed", "compresseddepth", "theora", "zstd")
+
+
+@dataclass(frozen=True)
+class RoleAssignment:
+    """The topic chosen per role, and the candidates of roles that could not be decided.
+
+    ``topics`` maps role -> topic (decided roles only); ``candidates`` maps role -> the ranked
+    candidates when several fit (ambiguous when none was chosen); ``compatible`` maps each
+    undecided role -> the topics of a fitting type (hints for a missing role).
+    """
+
+    log_name: str
+    topics: dict[str, str]
+    candidates: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    overridden: frozenset[str] = frozenset()
+    empty: bool = False
+    compatible: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def get(self, role: str) -> str | None:
+        return self.topics.get(role)
+
+    def __getitem__(self, role: str) -> str:
+        return self.require(role)
+
+    def require(self, role: str, alternative: str = "") -> str:
+        """The topic of ``role``, or an :class:`InputError` that lists ready-to-paste flags.
+
+        ``alternative`` is appended to the advice, e.g. ``"or set the camera intrinsics in the
+        robot profile"``.
+        """
+        alt = f" {alternative}" if alternative else ""
+        if self.empty:
+            raise InputError(f"{self.log_name} has no messages: no {role} topic to use")
+        if role in self.topics:
+            return self.topics[role]
+        flag = ROLE_FLAGS[role]
+        cands = self.candidates.get(role, ())
+        if len(cands) > 1:
+            flags = " ".join(f"{flag} {c}" for c in cands)
+            raise InputError(f"no unique {role} topic in {self.log_name}: pass one of {flags}{alt}")
+        used = {t for r, t in self.topics.items() if r not in ("camera_info", "depth_info")}
+        others = [c for c in self.compatible.get(role, ()) if c not in used]
+        types = " or ".join(sorted(t.rsplit("/", 1)[-1] for t in ROLE_TYPES[role]))
+        if others:
+            flags = " ".join(f"{flag} {c}" for c in others)
+            one = "" if len(others) == 1 else "one of "
+            raise InputError(
+                f"no {role} topic detected in {self.log_name}: pass {one}{flags} if it is "
+                f"there{alt}"
+            )
+        raise InputError(
+            f"no {role} topic in {self.log_name} (no {types} topic fits): pass {flag} TOPIC{alt}"
+        )
+
+    def roles_of(self, topic: str) -> list[str]:
+        """Roles assigned to ``topic`` (for display)."""
+        return [r for r, t in self.topics.items() if t == topic]
+
+    def ambiguous(self) -> list[str]:
+        """Roles left undecided although several candidates exist."""
+        return [r for r, c in self.candidates.items() if len(c) > 1 and r not in self.topics]
+
+
+def _segments(topic: str) -> list[str]:
+    return [s for s in topic.lower().split("/") if s]
+
+
+def _base(topic: str) -> str:
+    """Topic without an image_transport suffix (``/x/image/compressed`` -> ``/x/image``)."""
+    segs = topic.rstrip("/").split("/")
+    if len(segs) > 1 and segs[-1].lower() in _TRANSPORTS:
+        return "/".join(segs[:-1])
+    return topic
+
+
+def _pick(cands: list[str], score: Callable[[str], float]) -> tuple[str | None, tuple[str, ...]]:
+    """The unique best-scoring candidate (or None) and all candidates, best first."""
+    ranked = sorted(cands, key=lambda t: (-score(t), t))
+    if not ranked:
+        return None, ()
+    if len(ranked) == 1 or score(ranked[0]) > score(ranked[1]):
+        return ranked[0], tuple(ranked)
+    return None, tuple(ranked)
+
+
+def _has(name: str, words: tuple[str, ...]) -> bool:
+    return any(w in name for w in words)
+
+
+def _lidar_score(t: str) -> float:
+    n = t.lower()
+    s = 0.0
+    s += 3 * _has(n, ("velodyne", "ouster", "os_cloud", "livox", "hesai", "hdl"))
+    s += 2 * _has(n, ("points_raw", "lidar"))
+    s += 1 * ("points" in n)
+    s -= 5 * _has(n, ("lio_sam", "zed", "camera", "trailmap", "semantic", "terrain"))
+    s -= 3 * _has(n, ("map", "deskew", "registered", "global", "feature", "corner", "surface"))
+    s -= 1 * _has(n, ("filtered", "downsampled"))
+    return s
+
+
+def _rgb_score(t: str, topics: Mapping[str, TopicInfo]) -> float:
+    n = t.lower()
+    s = 3.0 * _has(n, ("rgb", "color", "colour"))
+    s += 1 * ("rgb" in n) + 1 * ("rect" in n)
+    s -= 1 * ("raw" in n) + 2 * _has(n, ("right", "stereo", "mono", "gray"))
+    if topics[t].msgtype == COMPRESSED_IMAGE and _base(t) in topics:
+        s -= 2  # prefer the uncompressed twin
+    return s
+
+
+def _depth_score(t: str, topics: Mapping[str, TopicInfo]) -> float:
+    n = t.lower()
+    s = 2.0 * ("registered" in n) + 1 * ("depth_registered" in n) - 1 * ("raw" in n)
+    if topics[t].msgtype == COMPRESSED_IMAGE and _base(t) in topics:
+        s -= 2
+    return s
+
+
+def _odometry_score(t: str) -> float:
+    n = t.lower()
+    if t == LIO_SAM_ODOMETRY:
+        return 10.0
+    s = 4.0 * ("lio_sam" in n) + 3 * ("mapping" in n) + 1 * _has(n, ("slam", "lio", "loam"))
+    s -= 2 * _has(n, ("incremental", "imu")) + 1 * _has(n, ("wheel", "velocity_controller"))
+    return s
+
+
+def _labels_score(t: str) -> float:
+    n = t.lower()
+    return 2.0 * ("label" in n) + 1 * _has(n, ("ground_truth", "groundtruth", "/gt/"))
+
+
+def match_camera_info(image_topic: str, info_topics: list[str]) -> tuple[str | None, tuple]:
+    """CameraInfo topic of ``image_topic``: same namespace, else longest common prefix."""
+    ns = _segments(_base(image_topic))[:-1]
+
+    def score(t: str) -> float:
+        parent = _segments(t)[:-1]
+        common = 0
+        for a, b in zip(ns, parent, strict=False):
+            if a != b:
+                break
+            common += 1
+        return common + (100 if parent == ns else 0)
+
+    best, ranked = _pick(info_topics, score)
+    if best is None and len(info_topics) == 1:
+        best = info_topics[0]
+    return best, ranked
+
+
+def detect_roles(
+    topics: Mapping[str, TopicInfo],
+    overrides: Mapping[str, str | None] | None = None,
+    *,
+    log_name: str = "log",
+) -> RoleAssignment:
+    """Assign topics to roles from types and names; ``overrides`` (role -> topic) win.
+
+    An override naming a topic that is absent or of the wrong type raises :class:`InputError`.
+    """
+    chosen: dict[str, str] = {}
+    cands: dict[str, tuple[str, ...]] = {}
+    given = {r: t for r, t in (overrides or {}).items() if t}
+    for role, topic in given.items():
+        if role not in ROLE_TYPES:
+            raise InputError(f"unknown topic role {role!r}: use one of {', '.join(ROLES)}")
+        info = topics.get(topic)
+        if info is None:
+            same = sorted(t for t, i in topics.items() if i.msgtype in ROLE_TYPES[role])
+            hint = f"; {role} candidates there: {' '.join(same)}" if same else ""
+            raise InputError(f"{ROLE_FLAGS[role]} {topic}: no such topic in {log_name}{hint}")
+        if info.msgtype not in ROLE_TYPES[role]:
+            want = " or ".join(sorted(ROLE_TYPES[role]))
+            raise InputError(
+                f"{ROLE_FLAGS[role]} {topic}: it is a {info.msgtype} in {log_name}, "
+                f"{role} needs {want}"
+            )
+        chosen[role] = topic
+
+    def of(types: frozenset[str]) -> list[str]:
+        return sorted(
+            t for t, i in topics.items() if i.msgtype in types and i.decodable and i.count > 0
+        )
+
+    def decide(role: str, cand_list: list[str], score: Callable[[str], float]) -> None:
+        if role in chosen:
+            return
+        best, ranked = _pick(cand_list, score)
+        if best is not None:
+            chosen[role] = best
+        if len(ranked) > 1:
+            cands[role] = ranked
+
+    decide("lidar", of(ROLE_TYPES["lidar"]), _lidar_score)
+    decide("odometry", of(ROLE_TYPES["odometry"]), _odometry_score)
+    images = of(IMAGE_TYPES)
+    labels = [t for t in images if _has(t.lower(), _LABEL_WORDS)]
+    decide("labels", labels, _labels_score)
+    taken = {chosen.get("labels"), chosen.get("rgb"), chosen.get("depth")}
+    rgb = [
+        t
+        for t in images
+        if t not in taken
+        and not _has(t.lower(), _NOT_RGB)
+        and not (t.lower().endswith("compresseddepth"))
+    ]
+    decide("rgb", rgb, lambda t: _rgb_score(t, topics))
+    depth = [
+        t
+        for t in images
+        if t not in taken
+        and t != chosen.get("rgb")
+        and "depth" in t.lower()
+        and not _has(t.lower(), ("confidence", "point_cloud", *_LABEL_WORDS))
+        and (topics[t].msgtype == IMAGE or t.lower().endswith("compresseddepth"))
+    ]
+    decide("depth", depth, lambda t: _depth_score(t, topics))
+    infos = of(ROLE_TYPES["camera_info"])
+    for role, image_role in (("camera_info", "rgb"), ("depth_info", "depth")):
+        if role in chosen or not infos:
+            continue
+        image = chosen.get(image_role)
+        if image is None:
+            if len(infos) == 1:
+                chosen[role] = infos[0]
+            continue
+        best, ranked = match_camera_info(image, infos)
+        if best is None and role == "depth_info" and "camera_info" in chosen:
+            best = chosen["camera_info"]  # registered depth shares the RGB camera's intrinsics
+        if best is not None:
+            chosen[role] = best
+        else:
+            cands[role] = ranked
+    tf = of(TF_TYPES)
+    decide("tf", [t for t in tf if _segments(t)[-1:] == ["tf"]], lambda t: -len(t))
+    decide("tf_static", [t for t in tf if _segments(t)[-1:] == ["tf_static"]], lambda t: -len(t))
+    empty = sum(i.count for i in topics.values()) == 0
+    compatible = {r: tuple(of(ROLE_TYPES[r])) for r in ROLES if r not in chosen}
+    return RoleAssignment(log_name, chosen, cands, frozenset(given), empty, compatible)
+
+
+def roles_for(
+    reader: LogReader, overrides: Mapping[str, str | None] | None = None
+) -> RoleAssignment:
+    """:func:`detect_roles` on an open log."""
+    return detect_roles(reader.topics, overrides, log_name=reader.name)

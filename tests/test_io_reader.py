@@ -1,0 +1,354 @@
+"""Opening logs of every format, streaming their messages, and bad input."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.test_io_fixtures import (
+    KINDS,
+    LIDAR,
+    ODOM,
+    build,
+    rgb_pixels,
+    scenario,
+    store,
+    velodyne_points,
+    write_mcap,
+    write_ros1_bag,
+    write_ros2_bag,
+)
+from trailmap.errors import InputError
+from trailmap.io import decode_pointcloud2, decode_rgb, detect_format, open_log, roles_for
+from trailmap.io.reader import MergedLogReader
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("logs")
+    return {kind: build(kind, folder) for kind in KINDS}
+
+
+@pytest.fixture(scope="module")
+def ros2_items():
+    return scenario(False, "ros2")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_format_opens_with_same_content(logs, kind) -> None:
+    ros1 = kind in ("ros1_bag", "mcap_ros1")
+    _, items = scenario(
+        ros1,
+        "ros1" if ros1 else ("ros2_v51" if kind == "ros2_mcap" else "ros2"),
+        old_tf=kind == "mcap_ros1",
+    )
+    with open_log(logs[kind]) as r:
+        assert r.format == {"ros1_bag": "ros1", "mcap_ros2": "mcap", "mcap_ros1": "mcap"}.get(
+            kind, "ros2"
+        )
+        written = {}
+        for it in items:
+            written[it.topic] = written.get(it.topic, 0) + 1
+        assert {t: i.count for t, i in r.topics.items()} == written
+        assert r.topics[LIDAR].msgtype == "sensor_msgs/msg/PointCloud2"
+        assert r.topics["/tf"].msgtype == (
+            "tf/msg/tfMessage" if kind == "mcap_ros1" else "tf2_msgs/msg/TFMessage"
+        )
+        assert r.start_ns == items[0].log_time and r.end_ns == items[-1].log_time
+        msgs = list(r.messages([LIDAR]))
+        assert [m.topic for m in msgs] == [LIDAR] * 10
+        times = [m.log_time_ns for m in msgs]
+        assert times == sorted(times)
+        scan = decode_pointcloud2(msgs[3].msg)
+        pts = velodyne_points(3)
+        np.testing.assert_array_equal(scan.points[:, 0], pts["x"][np.isfinite(pts["x"])])
+        roles = roles_for(r)
+        rgb_msgs = list(r.messages([roles.require("rgb")]))
+        np.testing.assert_array_equal(decode_rgb(rgb_msgs[2].msg), rgb_pixels(2))
+        assert r.report.ok
+
+
+def test_all_messages_in_log_time_order(logs) -> None:
+    with open_log(logs["mcap_ros2"]) as r:
+        times = [m.log_time_ns for m in r.messages()]
+        assert len(times) == r.message_count
+        assert times == sorted(times)
+        assert r.first_message("/tf_static").topic == "/tf_static"
+
+
+def test_detect_format_and_bad_paths(tmp_path: Path, logs) -> None:
+    assert detect_format(logs["ros2_sqlite3"]) == ("ros2", [logs["ros2_sqlite3"]])
+    assert detect_format(logs["ros2_mcap"] / "metadata.yaml")[0] == "ros2"
+    assert detect_format(logs["mcap_ros1"])[0] == "mcap"
+    with pytest.raises(InputError, match="log not found"):
+        open_log(tmp_path / "nope.mcap")
+    text = tmp_path / "notes.txt"
+    text.write_text("hello")
+    with pytest.raises(InputError, match="not a robot log"):
+        open_log(text)
+    fake = tmp_path / "fake.mcap"
+    fake.write_text("definitely not mcap")
+    with pytest.raises(InputError, match="not an MCAP file"):
+        open_log(fake)
+    fake_bag = tmp_path / "fake.bag"
+    fake_bag.write_bytes(b"\0" * 64)
+    with pytest.raises(InputError, match="not a ROS1 bag"):
+        open_log(fake_bag)
+    db3 = next(logs["ros2_sqlite3"].glob("*.db3"))
+    with pytest.raises(InputError, match="pass its folder"):
+        open_log(db3)
+    (tmp_path / "empty_dir").mkdir()
+    with pytest.raises(InputError, match=r"without metadata\.yaml"):
+        open_log(tmp_path / "empty_dir")
+    with pytest.raises(InputError, match="no log given"):
+        open_log([])
+
+
+def test_split_bags_folder_and_several_files(tmp_path: Path) -> None:
+    ts, items = scenario(True, "ros1")
+    half = len(items) // 2
+    split = tmp_path / "split"
+    split.mkdir()
+    # rosbag split: every part carries the connections of what it holds
+    write_ros1_bag(split / "run_0.bag", ts, items[:half])
+    write_ros1_bag(split / "run_1.bag", ts, items[half:])
+    for source in (split, [split / "run_0.bag", split / "run_1.bag"]):
+        with open_log(source) as r:
+            assert len(r.paths) == 2 and r.format == "ros1"
+            assert r.message_count == len(items)
+            times = [m.log_time_ns for m in r.messages([ODOM, LIDAR])]
+            assert times == sorted(times) and len(times) == r.topics[ODOM].count + 10
+    ts2, items2 = scenario(False)
+    a = write_mcap(tmp_path / "a.mcap", ts2, items2[: len(items2) // 2])
+    b = write_mcap(tmp_path / "b.mcap", ts2, items2[len(items2) // 2 :])
+    with open_log([b, a]) as r:
+        assert isinstance(r, MergedLogReader)
+        assert r.message_count == len(items2)
+        times = [m.log_time_ns for m in r.messages([LIDAR])]
+        assert len(times) == 10 and times == sorted(times)
+        assert r.name == "b.mcap (+1 more)"
+
+
+def test_truncated_mcap_needs_recover_and_reports_loss(tmp_path: Path, ros2_items) -> None:
+    ts, items = ros2_items
+    full = write_mcap(tmp_path / "full.mcap", ts, items, chunk_size=16 * 1024)
+    cut = tmp_path / "cut.mcap"
+    data = full.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    with pytest.raises(InputError, match=r"cut\.mcap is truncated.*recover"):
+        open_log(cut)
+    with open_log(cut, recover=True) as r:
+        assert r.report.truncated and r.report.bytes_lost > 0
+        assert any("truncated" in line for line in r.report.lines())
+        n_odom = r.topics[ODOM].count
+        odom = list(r.messages([ODOM]))
+        assert 0 < len(odom) == n_odom < sum(it.topic == ODOM for it in items)
+        assert all(np.isfinite(m.msg.pose.pose.position.x) for m in odom)
+
+
+def test_damaged_chunk_is_skipped_with_recover(tmp_path: Path, ros2_items) -> None:
+    ts, items = ros2_items
+    path = write_mcap(tmp_path / "bad.mcap", ts, items, chunk_size=16 * 1024)
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    with open_log(path, recover=True) as r:
+        got = list(r.messages())
+        assert r.report.damaged_chunks + sum(r.report.corrupt.values()) >= 1
+        assert 0 < len(got) < len(items)
+
+
+def test_corrupt_messages_are_skipped_and_counted(tmp_path: Path, ros2_items) -> None:
+    ts, items = ros2_items
+    path = write_mcap(tmp_path / "c.mcap", ts, items, raw={LIDAR: b"\x00\x01\x00\x00garbage"})
+    with open_log(path) as r:
+        scans = list(r.messages([LIDAR]))
+        assert len(scans) == 9
+        assert r.report.corrupt[LIDAR] == 1
+        assert "1 corrupt message(s) skipped on /velodyne_points" in r.report.lines()[0]
+    # the same in a ROS1 bag: a payload cut short
+    ts1, items1 = scenario(True, "ros1")
+    from rosbags.rosbag1 import Writer
+
+    bag = tmp_path / "c.bag"
+    with Writer(bag) as w:
+        conns = {}
+        for i, it in enumerate(items1):
+            if it.topic not in conns:
+                conns[it.topic] = w.add_connection(it.topic, it.msgtype, typestore=ts1)
+            raw = bytes(ts1.serialize_ros1(it.msg, it.msgtype))
+            if it.topic == ODOM and i % 3 == 0:
+                raw = raw[:40]
+            w.write(conns[it.topic], it.log_time, raw)
+    bad = sum(1 for i, it in enumerate(items1) if it.topic == ODOM and i % 3 == 0)
+    with open_log(bag) as r:
+        assert len(list(r.messages([ODOM]))) == r.topics[ODOM].count - bad
+        assert r.report.corrupt[ODOM] == bad > 0
+
+
+def test_empty_logs(tmp_path: Path) -> None:
+    ts = store(False)
+    ts1 = store(True)
+    from rosbags.rosbag1 import Writer as Writer1
+
+    bag = tmp_path / "empty.bag"
+    with Writer1(bag) as w:
+        w.add_connection(LIDAR, "sensor_msgs/msg/PointCloud2", typestore=ts1)
+    empties = [
+        bag,
+        write_ros2_bag(tmp_path / "empty2", ts, []),
+        write_mcap(tmp_path / "e.mcap", ts, []),
+    ]
+    for path in empties:
+        with open_log(path) as r:
+            assert r.message_count == 0 and r.start_ns is None and r.duration_s == 0
+            assert list(r.messages()) == []
+            with pytest.raises(InputError, match="has no messages"):
+                roles_for(r).require("lidar")
+
+
+def test_unknown_vendor_type_is_listed_undecodable(tmp_path: Path, ros2_items) -> None:
+    ts, items = ros2_items
+    from tests.test_io_fixtures import Item
+
+    vendor = [
+        Item("/zed/zed_node/obj_det/objects", "zed_msgs/msg/ObjectsStamped", it.log_time, None)
+        for it in items[:3]
+    ]
+
+    path = tmp_path / "v.mcap"
+    from mcap.writer import Writer
+
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema("zed_msgs/msg/ObjectsStamped", "ros2msg", b"")
+        cid = w.register_channel(vendor[0].topic, "cdr", sid)
+        pc = w.register_schema(
+            "sensor_msgs/msg/PointCloud2",
+            "ros2msg",
+            ts.generate_msgdef("sensor_msgs/msg/PointCloud2", ros_version=2)[0].encode(),
+        )
+        lid = w.register_channel(LIDAR, "cdr", pc)
+        for it in vendor:
+            w.add_message(cid, it.log_time, b"\x00\x01\x00\x00\x01\x02\x03\x04", it.log_time)
+        lidar = [it for it in items if it.topic == LIDAR]
+        for it in lidar:
+            w.add_message(
+                lid, it.log_time, bytes(ts.serialize_cdr(it.msg, it.msgtype)), it.log_time
+            )
+        w.finish()
+    with open_log(path) as r:
+        info = r.topics[vendor[0].topic]
+        assert not info.decodable and "no message definition" in info.reason
+        assert info.count == 3
+        assert [m.topic for m in r.messages()] == [LIDAR] * len(lidar)
+        with pytest.raises(InputError, match="cannot be decoded"):
+            list(r.messages([vendor[0].topic]))
+        with pytest.raises(InputError, match=r"not in v\.mcap"):
+            list(r.messages(["/nope"]))
+
+
+def test_schema_differing_from_store_is_used_as_written(tmp_path: Path) -> None:
+    """A file's own definition wins over rosbags' store when they differ (vendor forks)."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    text = "float64 temperature\nfloat64 variance\nstring sensor\n"
+    name = "sensor_msgs/msg/Temperature"
+    ts = get_typestore(Stores.EMPTY)
+    ts.register(get_types_from_msg(text, name))
+    msg = ts.types[name](temperature=21.5, variance=0.1, sensor="zed")
+    path = tmp_path / "t.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        cid = w.register_channel("/temp", "cdr", w.register_schema(name, "ros2msg", text.encode()))
+        w.add_message(cid, 5, bytes(ts.serialize_cdr(msg, name)), 5)
+        w.finish()
+    with open_log(path) as r:
+        (m,) = list(r.messages(["/temp"]))
+        assert m.msg.temperature == 21.5 and m.msg.sensor == "zed"
+
+
+def test_mcap_without_summary_is_read_linearly(tmp_path: Path, ros2_items) -> None:
+    from mcap.writer import IndexType, Writer
+
+    ts, items = ros2_items
+    path = tmp_path / "nosummary.mcap"
+    with path.open("wb") as f:
+        w = Writer(
+            f,
+            index_types=IndexType.NONE,
+            repeat_channels=False,
+            repeat_schemas=False,
+            use_statistics=False,
+            use_summary_offsets=False,
+        )
+        w.start(profile="ros2")
+        chans = {}
+        for it in items:
+            if it.topic not in chans:
+                text = ts.generate_msgdef(it.msgtype, ros_version=2)[0].encode()
+                chans[it.topic] = w.register_channel(
+                    it.topic, "cdr", w.register_schema(it.msgtype, "ros2msg", text)
+                )
+            w.add_message(
+                chans[it.topic],
+                it.log_time,
+                bytes(ts.serialize_cdr(it.msg, it.msgtype)),
+                it.log_time,
+            )
+        w.finish()
+    with open_log(path) as r:
+        assert r.message_count == len(items)
+        assert len(list(r.messages([LIDAR]))) == 10
+        assert r.topic_span(LIDAR) is not None
+        assert r.report.ok
+
+
+def test_rosbag2_folder_copy_without_metadata_reads_as_mcap(tmp_path: Path, logs) -> None:
+    """A ROS2 recording killed before writing metadata.yaml still opens from its .mcap."""
+    folder = tmp_path / "killed"
+    shutil.copytree(logs["ros2_mcap"], folder)
+    (folder / "metadata.yaml").unlink()
+    with open_log(folder) as r:
+        assert r.format == "mcap"
+        assert r.topics[LIDAR].count == 10
+
+
+def test_ros2idl_schema_is_registered(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_types_from_idl, get_typestore
+
+    idl = (
+        "module trail_msgs {\n  module msg {\n    struct Marker {\n      int32 id;\n"
+        "      double height;\n    };\n  };\n};\n"
+    )
+    ts = get_typestore(Stores.EMPTY)
+    ts.register(get_types_from_idl(idl))
+    name = "trail_msgs/msg/Marker"
+    msg = ts.types[name](id=7, height=1.25)
+    path = tmp_path / "idl.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        sid = w.register_schema(name, "ros2idl", ("=" * 80 + f"\nIDL: {name}\n" + idl).encode())
+        cid = w.register_channel("/marker", "cdr", sid)
+        w.add_message(cid, 1, bytes(ts.serialize_cdr(msg, name)), 1)
+        w.finish()
+    with open_log(path) as r:
+        (m,) = list(r.messages(["/marker"]))
+        assert (m.msg.id, m.msg.height) == (7, 1.25)
+
+
+def test_truncated_ros1_bag_says_reindex(tmp_path: Path, logs) -> None:
+    data = logs["ros1_bag"].read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=r"cut\.bag is not indexed.*rosbag reindex"):
+        open_log(cut)
