@@ -47,7 +47,7 @@ def test_three_formats_give_identical_frames():
 
 
 def test_small_sample_decodes_with_openni_depth():
-    roles, traj, frames = _decode(SAMPLES / "small" / "trail_small.mcap")
+    _, traj, frames = _decode(SAMPLES / "small" / "trail_small.mcap")
     rgbd = [f for f in frames if isinstance(f, RGBDFrame)]
     assert len(rgbd) >= 18 and rgbd[0].depth.dtype == np.float32
     finite = rgbd[0].depth[np.isfinite(rgbd[0].depth)]
