@@ -102,14 +102,14 @@ def progress_bar() -> Progress:
 @user_errors
 def simulate(
     out_paths: Annotated[
-        list[Path],
+        list[Path] | None,
         typer.Option(
             "--out",
             "-o",
             help="output log: .mcap, .bag, or a folder for rosbag2; repeat to "
             "write the same messages in several formats",
         ),
-    ],
+    ] = None,
     world: Annotated[Path, typer.Option(help="world YAML")] = DEFAULT_WORLD,
     route: Annotated[str, typer.Option(help="route of the world to drive")] = "path1",
     seed: Annotated[int, typer.Option(help="seed of the sensor noise, wander and drift")] = 0,
@@ -141,6 +141,9 @@ def simulate(
 
     if fmt is not None and fmt not in ("mcap", "ros1", "ros2"):
         raise TrailmapError(f"--format {fmt!r}: use mcap, ros1 or ros2")
+    out_paths = out_paths or []
+    if not out_paths and dataset is None:
+        raise TrailmapError("nothing to write: give --out FILE (and/or --dataset DIR)")
     if fmt is not None and len(out_paths) > 1:
         raise TrailmapError("--format applies to a single --out; name each output by extension")
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
@@ -164,10 +167,10 @@ def simulate(
         table.add_row(topic, str(n))
     out.print(table)
     pts = summary.lidar_points
+    lidar = f"; {sum(pts) / len(pts):.0f} LiDAR points per turn" if pts else ""
     out.print(
         f"{summary.duration_s:.1f} s driven in {summary.wall_s:.1f} s "
-        f"({summary.realtime_factor:.2f}x real time); "
-        f"{(sum(pts) / max(len(pts), 1)):.0f} LiDAR points per turn"
+        f"({summary.realtime_factor:.2f}x real time){lidar}"
     )
     for p in summary.outputs:
         out.print(f"wrote {p}")

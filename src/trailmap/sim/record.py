@@ -265,7 +265,15 @@ def simulate(
             writer.write(topic, msgtype, log_ns, msg)
             summary.counts[topic] += 1
 
+        dataset_only = not outputs
+        if dataset_only and exporter is None:
+            raise ValueError("simulate needs at least one output or a dataset folder")
         for log_ns, _, kind, stamp in events:
+            if dataset_only and kind != "camera":
+                continue
+            if dataset_only and cam_index % sim.dataset_every:
+                cam_index += 1  # only the exported frames are rendered
+                continue
             if kind == "tf_static":
                 msg = {
                     "transforms": [
@@ -516,7 +524,7 @@ class DatasetExporter:
         return [(cid, poly) for _, cid, poly in out]
 
     def add(self, index: int, rgb: np.ndarray, labels: np.ndarray) -> None:
-        split = self.split_of(index)
+        split = self.split_of(self.count)
         name = f"{self.prefix}_{index:05d}"
         h, w = labels.shape
         lines = []
