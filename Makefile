@@ -11,7 +11,7 @@ SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/t
 	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup samples demo test lint bench small-sample clean-samples clean help
+.PHONY: setup samples demo test lint bench small-sample model clean-samples clean help
 
 help:
 	@echo "make demo     run trailmap on the shipped sample recording"
@@ -19,6 +19,7 @@ help:
 	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
 	@echo "make lint     ruff"
+	@echo "make model    retrain the shipped segmentation model (long)"
 
 # -- environment ------------------------------------------------------------------------------
 setup: $(VENV)/.installed
@@ -49,6 +50,20 @@ small-sample: $(VENV)/.installed
 	$(TRAILMAP) simulate --route path1 --seed 11 --duration 5 \
 		--sim-config configs/sim/small.yaml --out $(SMALL)
 
+# The shipped segmentation model: trained by train-seg on datasets exported by the simulator
+# (seeds distinct from the sample recordings'), evaluated on held-out simulated frames.
+DATASETS := data/datasets
+MODEL := $(SAMPLES)/models/trailnet.pt
+model: $(VENV)/.installed
+	rm -rf $(DATASETS)/sim_train $(DATASETS)/sim_heldout
+	$(TRAILMAP) simulate --route path1 --seed 101 --dataset $(DATASETS)/sim_train
+	$(TRAILMAP) simulate --route path2 --seed 102 --dataset $(DATASETS)/sim_train
+	$(TRAILMAP) simulate --route path1 --seed 201 --duration 60 --dataset $(DATASETS)/sim_heldout
+	$(TRAILMAP) simulate --route path2 --seed 202 --duration 60 --dataset $(DATASETS)/sim_heldout
+	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml --out $(MODEL)
+	$(TRAILMAP) eval-seg $(DATASETS)/sim_heldout --split all --model $(MODEL) \
+		--json $(SAMPLES)/models/trailnet.heldout.json
+
 clean-samples:
 	rm -rf $(SAMPLES)/.standard $(SAMPLES)/trail_p1.* $(SAMPLES)/trail_p2.* $(SAMPLES)/formats
 
@@ -65,6 +80,7 @@ lint: $(VENV)/.installed
 	$(BIN)/ruff check src tests bench
 
 bench: $(VENV)/.installed $(SAMPLES)/.standard
+	$(BIN)/pip install -q -e '.[dev,bench]'
 	$(BIN)/python bench/run.py
 
 clean:

@@ -7,6 +7,8 @@ summary. User mistakes (TrailmapError) become one ``error:`` line and a non-zero
 from __future__ import annotations
 
 import functools
+import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -17,6 +19,10 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from trailmap.errors import TrailmapError
+
+# torch's OpenMP threads spin while idle by default; on a shared few-core machine that slows
+# everything else (and torch itself) down. Set before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 app = typer.Typer(
     name="trailmap",
@@ -30,6 +36,7 @@ out = Console()
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_WORLD = REPO_ROOT / "configs" / "worlds" / "trail_park.yaml"
+DEFAULT_MODEL = REPO_ROOT / "data" / "samples" / "models" / "trailnet.pt"
 
 
 @app.callback()
@@ -224,6 +231,157 @@ def info(
         base_frame=profile.base_frame,
         fallback_extrinsics=fallback,
     )
+
+
+@app.command("train-seg")
+@user_errors
+def train_seg(
+    dataset: Annotated[
+        Path, typer.Argument(help="Roboflow / YOLO segmentation export (data.yaml)")
+    ],
+    out_model: Annotated[Path, typer.Option("--out", "-o", help="model checkpoint to write")] = (
+        Path("trailnet.pt")
+    ),
+    epochs: Annotated[int | None, typer.Option(min=1, help="training epochs")] = None,
+    batch_size: Annotated[int | None, typer.Option(min=1)] = None,
+    seed: Annotated[int | None, typer.Option()] = None,
+    resume: Annotated[bool, typer.Option(help="continue from <out>.state.pt")] = False,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            help="YAML with training settings (the `train:` keys of configs/default.yaml)"
+        ),
+    ] = None,
+) -> None:
+    """Train the trailnet segmentation network on a YOLO segmentation dataset."""
+    from pydantic import ValidationError
+
+    from trailmap.configfile import load_yaml, validation_message
+    from trailmap.perception.metrics import metrics_table
+    from trailmap.perception.params import TrainParams
+    from trailmap.perception.train import train_segmenter
+
+    values = load_yaml(config).get("train", {}) if config else {}
+    values.update(
+        {
+            k: v
+            for k, v in {
+                "epochs": epochs,
+                "batch_size": batch_size,
+                "seed": seed,
+                "resume": resume,
+            }.items()
+            if v is not None
+        }
+    )
+    try:
+        params = TrainParams.model_validate(values)
+    except ValidationError as exc:
+        raise TrailmapError(validation_message(config or "options", exc)) from None
+    with progress_bar() as bar:
+        task = bar.add_task("loading", total=None)
+
+        def tick(ev) -> None:
+            if ev.phase == "load":
+                bar.update(task, description="loading images", completed=ev.step, total=ev.steps)
+            elif ev.phase == "train":
+                loss = f" loss {ev.loss:.3f}" if ev.loss is not None else ""
+                bar.update(
+                    task,
+                    description=f"epoch {ev.epoch + 1}/{ev.epochs}{loss}",
+                    completed=ev.epoch * ev.steps + ev.step,
+                    total=ev.epochs * ev.steps,
+                )
+            elif ev.phase == "epoch" and ev.metrics is not None:
+                bar.console.print(f"epoch {ev.epoch + 1}: val mIoU {ev.metrics.miou:.3f}")
+
+        report = train_segmenter(dataset, out_model, params, tick)
+    for name, metrics in (("valid", report.valid), ("test", report.test)):
+        if metrics is not None:
+            out.print(metrics_table(metrics, title=f"{name} split"))
+    out.print(f"{report.num_params:,} parameters; model written to {report.model_path}")
+
+
+@app.command("eval-seg")
+@user_errors
+def eval_seg(
+    data: Annotated[
+        Path,
+        typer.Argument(
+            help="a YOLO segmentation dataset folder, or a recording with a labels topic"
+        ),
+    ],
+    model: Annotated[Path, typer.Option(help="trailnet checkpoint")] = DEFAULT_MODEL,
+    backend: Annotated[str, typer.Option(help="trailnet | labels | yolo | onnx")] = "trailnet",
+    split: Annotated[str, typer.Option(help="dataset split: train | val | test | all")] = "test",
+    every: Annotated[int, typer.Option(min=1, help="recordings: every n-th RGB frame")] = 5,
+    rgb_topic: RgbTopic = None,
+    labels_topic: LabelsTopic = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="also write metrics")] = None,
+) -> None:
+    """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data."""
+    from trailmap.perception.metrics import evaluate_dataset, evaluate_segmenter, metrics_table
+    from trailmap.perception.params import SegmenterParams
+    from trailmap.perception.segmenter import make_segmenter
+
+    segmenter = make_segmenter(SegmenterParams(backend=backend, model=model))
+    with progress_bar() as bar:
+        task = bar.add_task("segmenting", total=None)
+
+        def tick(*args) -> None:
+            bar.update(task, advance=1)
+
+        if (data / "data.yaml").exists():
+            if split == "all":
+                metrics = evaluate_segmenter(segmenter, _all_splits(data), progress=tick)
+            else:
+                metrics = evaluate_dataset(segmenter, data, split, progress=tick)
+            title = f"{data} [{split}]"
+        else:
+            metrics = evaluate_segmenter(
+                segmenter,
+                _labelled_frames(data, every, topic_overrides(rgb=rgb_topic, labels=labels_topic)),
+                progress=tick,
+            )
+            title = str(data)
+    out.print(metrics_table(metrics, title=title))
+    if json_out:
+        json_out.write_text(json.dumps({"data": str(data), "split": split, "model": str(model),
+                                        "backend": backend, **metrics.as_dict()}, indent=1))
+        out.print(f"metrics written to {json_out}")
+
+
+def _all_splits(dataset: Path):
+    """(rgb, labels) of every split of a dataset export."""
+    from trailmap.perception.dataset import SegDataset, read_data_yaml
+
+    spec = read_data_yaml(dataset / "data.yaml")
+    for split in ("train", "val", "test"):
+        folder = spec.splits.get(split)
+        if folder is not None and folder.is_dir() and any(folder.iterdir()):
+            yield from SegDataset.from_export(dataset, split)
+
+
+def _labelled_frames(log: Path, every: int, overrides: dict[str, str]):
+    """(rgb, labels) of every n-th frame of a recording that has a labels topic."""
+    from trailmap.io import decode_labels, decode_rgb, open_log, roles_for
+
+    with open_log(log) as reader:
+        roles = roles_for(reader, overrides)
+        rgb_topic = roles.require("rgb")
+        labels_topic = roles.require("labels", "eval-seg needs ground-truth label images")
+        pending: dict[int, object] = {}
+        count = 0
+        for m in reader.messages([rgb_topic, labels_topic]):
+            stamp = m.msg.header.stamp.sec * 1_000_000_000 + m.msg.header.stamp.nanosec
+            other = pending.pop(stamp, None)
+            if other is None:
+                pending[stamp] = m
+                continue
+            rgb_msg, lab_msg = (m, other) if m.topic == rgb_topic else (other, m)
+            if count % every == 0:
+                yield decode_rgb(rgb_msg.msg), decode_labels(lab_msg.msg)
+            count += 1
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -1,0 +1,175 @@
+"""Segmentation metrics: confusion matrix, per-class IoU, mIoU, pixel accuracy.
+
+Conventions: ground-truth pixels labelled 255 (unknown) are ignored. A prediction of 255 (the
+segmenter abstained, e.g. below ``min_confidence``) on a labelled pixel counts as a miss for
+that class (a false negative) and as no class's false positive; the confusion matrix keeps
+those in an extra last column. Rows = ground truth, columns = prediction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from trailmap.classes import CLASS_NAMES, NUM_CLASSES
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from trailmap.perception.segmenter import Segmenter
+
+
+def confusion_matrix(labels: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES
+                     ) -> np.ndarray:
+    """(C, C + 1) int64 counts: [true class, predicted class]; last column = predicted unknown.
+
+    Ground-truth pixels outside 0..C-1 (255 unknown) are ignored; predictions outside 0..C-1
+    count in the last column.
+    """
+    labels = np.asarray(labels).ravel()
+    pred = np.asarray(pred).ravel()
+    if labels.shape != pred.shape:
+        raise ValueError(f"label and prediction sizes differ: {labels.size} vs {pred.size}")
+    gt = labels.astype(np.int64)
+    pr = pred.astype(np.int64)
+    valid = (gt >= 0) & (gt < num_classes)
+    gt, pr = gt[valid], pr[valid]
+    pr = np.where((pr >= 0) & (pr < num_classes), pr, num_classes)
+    counts = np.bincount(gt * (num_classes + 1) + pr, minlength=num_classes * (num_classes + 1))
+    return counts.reshape(num_classes, num_classes + 1)
+
+
+@dataclass(frozen=True)
+class SegMetrics:
+    """Metrics of one evaluation.
+
+    ``confusion``: (C, C + 1) as :func:`confusion_matrix`; ``iou``: (C,) per class, NaN where
+    the class is neither in the ground truth nor predicted; ``miou``: mean IoU over the classes
+    present (ground truth or prediction); ``pixel_accuracy``: correct / labelled pixels.
+    """
+
+    confusion: np.ndarray
+    class_names: tuple[str, ...]
+    iou: np.ndarray
+    miou: float
+    pixel_accuracy: float
+    num_pixels: int
+    num_images: int = 0
+
+    @property
+    def present(self) -> np.ndarray:
+        """Classes that occur in the ground truth or the prediction."""
+        return ~np.isnan(self.iou)
+
+    @property
+    def support(self) -> np.ndarray:
+        """Labelled ground-truth pixels per class."""
+        return self.confusion.sum(axis=1)
+
+    def as_dict(self) -> dict:
+        """Plain-Python summary (JSON-friendly; NaN IoU -> None)."""
+        return {
+            "miou": self.miou,
+            "pixel_accuracy": self.pixel_accuracy,
+            "num_pixels": self.num_pixels,
+            "num_images": self.num_images,
+            "iou": {n: (None if np.isnan(v) else float(v))
+                    for n, v in zip(self.class_names, self.iou, strict=True)},
+            "support": {n: int(s) for n, s in zip(self.class_names, self.support, strict=True)},
+        }
+
+
+def metrics_from_confusion(confusion: np.ndarray, class_names: tuple[str, ...] = CLASS_NAMES,
+                           num_images: int = 0) -> SegMetrics:
+    """IoU_c = TP / (TP + FP + FN) per class, mIoU over present classes, pixel accuracy."""
+    conf = np.asarray(confusion, dtype=np.int64)
+    c = conf.shape[0]
+    if conf.shape == (c, c):  # a square matrix without the unknown column
+        conf = np.concatenate([conf, np.zeros((c, 1), np.int64)], axis=1)
+    if conf.shape != (c, c + 1):
+        raise ValueError(f"confusion must be (C, C) or (C, C + 1), got {conf.shape}")
+    tp = np.diag(conf[:, :c]).astype(np.float64)
+    gt = conf.sum(axis=1).astype(np.float64)
+    predicted = conf[:, :c].sum(axis=0).astype(np.float64)
+    union = gt + predicted - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(union > 0, tp / union, np.nan)
+    present = union > 0
+    total = int(gt.sum())
+    return SegMetrics(
+        confusion=conf,
+        class_names=tuple(class_names)[:c],
+        iou=iou,
+        miou=float(iou[present].mean()) if present.any() else float("nan"),
+        pixel_accuracy=float(tp.sum() / total) if total else float("nan"),
+        num_pixels=total,
+        num_images=num_images,
+    )
+
+
+def evaluate_segmenter(segmenter: Segmenter, samples: Iterable[tuple[np.ndarray, np.ndarray]],
+                       num_classes: int = NUM_CLASSES, class_names: tuple[str, ...] = CLASS_NAMES,
+                       progress=None) -> SegMetrics:
+    """Run ``segmenter.segment(rgb)`` over (rgb (H, W, 3) uint8 RGB, labels (H, W)) pairs.
+
+    The prediction is compared at the label image's size (resized nearest-neighbour if the
+    segmenter returns another size). ``progress(n)`` is called after each image with the count.
+    """
+    import cv2
+
+    total = np.zeros((num_classes, num_classes + 1), dtype=np.int64)
+    n = 0
+    for rgb, labels in samples:
+        pred = segmenter.segment(rgb).labels
+        if pred.shape != labels.shape[:2]:
+            h, w = labels.shape[:2]
+            pred = cv2.resize(pred, (w, h), interpolation=cv2.INTER_NEAREST)
+        total += confusion_matrix(labels, pred, num_classes)
+        n += 1
+        if progress is not None:
+            progress(n)
+    return metrics_from_confusion(total, class_names, num_images=n)
+
+
+def evaluate_dataset(segmenter: Segmenter, dataset_dir, split: str = "test",
+                     class_map: dict[str, str | int] | None = None, progress=None) -> SegMetrics:
+    """Evaluate on one split of a Roboflow / YOLO segmentation export (see ``dataset``)."""
+    from trailmap.perception.dataset import SegDataset
+
+    ds = SegDataset.from_export(dataset_dir, split, class_map=class_map)
+    return evaluate_segmenter(segmenter, ds, progress=progress)
+
+
+def metrics_table(metrics: SegMetrics, title: str = "segmentation") -> Table:
+    """A rich table: per-class IoU and pixel support, then mIoU and pixel accuracy."""
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("class")
+    table.add_column("IoU %", justify="right")
+    table.add_column("pixels", justify="right")
+    for name, iou, sup in zip(metrics.class_names, metrics.iou, metrics.support, strict=True):
+        table.add_row(name, "—" if np.isnan(iou) else f"{100 * iou:.1f}", f"{int(sup):,}")
+    miou = "—" if np.isnan(metrics.miou) else f"{100 * metrics.miou:.1f}"
+    acc = "—" if np.isnan(metrics.pixel_accuracy) else f"{100 * metrics.pixel_accuracy:.1f}"
+    table.add_section()
+    table.add_row("mIoU", miou, f"{metrics.num_pixels:,}", style="bold")
+    table.add_row("pixel accuracy", acc, "", style="bold")
+    # unknown predictions on labelled pixels (abstentions)
+    abst = int(metrics.confusion[:, -1].sum())
+    if abst:
+        table.add_row("predicted unknown", f"{100 * abst / max(metrics.num_pixels, 1):.1f}", "")
+    return table
+
+
+__all__ = [
+    "SegMetrics",
+    "confusion_matrix",
+    "evaluate_dataset",
+    "evaluate_segmenter",
+    "metrics_from_confusion",
+    "metrics_table",
+]

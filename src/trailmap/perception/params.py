@@ -1,0 +1,128 @@
+"""Pydantic parameter models of the perception stage; defaults are the paper's numbers.
+
+Units: metres, degrees where a name says ``_deg``, pixels for image sizes (width, height).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+BackendName = Literal["trailnet", "labels", "yolo", "onnx"]
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SegmenterParams(_Params):
+    """Which segmenter runs and how.
+
+    ``backend``: ``trailnet`` (this project's network, default), ``labels`` (the ground-truth
+    label image carried on each RGBDFrame, to study fusion without segmentation error),
+    ``yolo`` / ``onnx`` (reserved: not available in this install yet).
+    ``min_confidence``: pixels whose top softmax probability is below it become 255 (unknown).
+    ``input_size``: (width, height) the network runs at; None = the size it was trained at.
+    """
+
+    backend: BackendName = "trailnet"
+    model: Path | None = None
+    device: str = "cpu"
+    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
+    input_size: tuple[int, int] | None = None
+    num_threads: int | None = Field(None, ge=1)
+
+    @field_validator("input_size")
+    @classmethod
+    def _check_size(cls, v: tuple[int, int] | None) -> tuple[int, int] | None:
+        if v is not None and (v[0] < 16 or v[1] < 16):
+            raise ValueError("input_size must be at least 16 x 16 pixels (width, height)")
+        return v
+
+
+class SemanticCloudParams(_Params):
+    """Semantic point cloud per RGB-D frame (DESIGN.md §1, steps 2-7).
+
+    ``min_range``/``max_range``: kept distance from the camera (m), Euclidean
+    (``range_metric="euclidean"``) or along the optical axis (``"depth"``), both ends inclusive.
+    ``robot_height``: points with z in base_link (along the robot's up axis, so the robot's
+    attitude is respected) above it are dropped (m); the robot profile supplies it.
+    ``voxel_size``: voxel edge (m) of the map-aligned grid; each voxel -> centroid + majority label.
+    ``sor_k``/``sor_alpha``: two-sided statistical outlier removal on the voxel centroids.
+    """
+
+    min_range: float = Field(0.5, ge=0.0)
+    max_range: float = Field(6.0, gt=0.0)
+    range_metric: Literal["euclidean", "depth"] = "euclidean"
+    height_filter: bool = True
+    robot_height: float = 1.0
+    voxel_size: float = Field(0.1, ge=0.0)
+    sor: bool = True
+    sor_k: int = Field(10, ge=1)
+    sor_alpha: float = Field(2.0, gt=0.0)
+    drop_unknown: bool = False
+
+    @model_validator(mode="after")
+    def _check_range(self) -> SemanticCloudParams:
+        if self.max_range <= self.min_range:
+            raise ValueError("max_range must be larger than min_range")
+        return self
+
+
+class TrainParams(_Params):
+    """Training of trailnet from a Roboflow / YOLO segmentation export (CPU-sized defaults).
+
+    The paper trained YOLOv8-seg for 100 epochs at batch 64 on a GPU; trailnet is far smaller and
+    these defaults (40 epochs, batch 8, 384 x 224 input) fit a few-core CPU. Augmentation follows
+    the paper: rotation +-13 deg, shear +-4 deg, salt-and-pepper noise on up to 0.18 % of pixels;
+    horizontal flip and brightness/contrast jitter are extra options.
+    ``class_map``: export class name -> trailmap class name or id (255 / "unknown" = ignore);
+    names not listed are matched by the default synonym table.
+    ``class_weights``: "none", "inverse_sqrt" / "inverse" of training pixel frequencies, or 8
+    explicit weights. ``state_path``: resumable training state (default ``<out>.state.pt``).
+    """
+
+    epochs: int = Field(40, ge=1)
+    batch_size: int = Field(8, ge=1)
+    lr: float = Field(2e-3, gt=0.0)
+    weight_decay: float = Field(1e-4, ge=0.0)
+    schedule: Literal["onecycle", "cosine"] = "onecycle"
+    warmup_fraction: float = Field(0.1, gt=0.0, lt=1.0)
+    input_size: tuple[int, int] = (384, 224)
+    seed: int = 0
+    rotation_deg: float = Field(13.0, ge=0.0)
+    shear_deg: float = Field(4.0, ge=0.0)
+    noise_fraction: float = Field(0.0018, ge=0.0, le=1.0)
+    hflip: bool = True
+    brightness: float = Field(0.2, ge=0.0, le=1.0)
+    contrast: float = Field(0.2, ge=0.0, le=1.0)
+    class_weights: Literal["none", "inverse_sqrt", "inverse"] | list[float] = "none"
+    class_map: dict[str, str | int] = Field(default_factory=dict)
+    train_split: str = "train"
+    val_split: str = "val"
+    test_split: str = "test"
+    hparams: dict[str, int | float | list[int]] = Field(default_factory=dict)
+    eval_every: int = Field(1, ge=1)
+    num_threads: int | None = Field(None, ge=1)
+    device: str = "cpu"
+    resume: bool = False
+    state_path: Path | None = None
+
+    @field_validator("input_size")
+    @classmethod
+    def _check_size(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if v[0] < 16 or v[1] < 16:
+            raise ValueError("input_size must be at least 16 x 16 pixels (width, height)")
+        return v
+
+    @field_validator("class_weights")
+    @classmethod
+    def _check_weights(cls, v):
+        if isinstance(v, list) and (len(v) != 8 or any(w < 0 for w in v)):
+            raise ValueError("class_weights as a list needs 8 non-negative numbers")
+        return v
+
+
+__all__ = ["BackendName", "SegmenterParams", "SemanticCloudParams", "TrainParams"]

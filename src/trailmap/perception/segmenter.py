@@ -1,0 +1,234 @@
+"""One segmenter interface and its backends, chosen by name from ``SegmenterParams``.
+
+Every backend takes (H, W, 3) uint8 images in RGB order and returns a :class:`Segmentation`:
+class ids per pixel (trailmap ids, 255 = unknown) and a confidence in 0..1. Backends:
+``trailnet`` (this project's network), ``labels`` (the ground-truth label image carried on an
+RGBDFrame). ``yolo`` and ``onnx`` are reserved names; a later release registers them with
+:func:`register_backend`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from trailmap.classes import NUM_CLASSES, UNKNOWN
+from trailmap.errors import InputError
+from trailmap.perception.params import SegmenterParams
+from trailmap.types import RGBDFrame
+
+if TYPE_CHECKING:
+    from trailmap.perception.trailnet import TrailnetCheckpoint
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Per-pixel result: ``labels`` (H, W) uint8 trailmap ids (255 unknown), ``confidence``
+    (H, W) float32 in 0..1 (top class probability; 0 where unknown)."""
+
+    labels: np.ndarray
+    confidence: np.ndarray
+
+
+class Segmenter(ABC):
+    """RGB image -> :class:`Segmentation`. Subclasses implement :meth:`segment`."""
+
+    name: str = "segmenter"
+
+    @abstractmethod
+    def segment(self, rgb: np.ndarray) -> Segmentation:
+        """Segment one (H, W, 3) uint8 RGB image; the result has the image's size."""
+
+    def segment_batch(self, images: Sequence[np.ndarray]) -> list[Segmentation]:
+        """Segment several images (default: one at a time)."""
+        return [self.segment(im) for im in images]
+
+    def segment_frame(self, frame: RGBDFrame) -> Segmentation:
+        """Segment an RGB-D frame's RGB image (the labels backend reads its labels instead)."""
+        return self.segment(frame.rgb)
+
+    def fingerprint(self) -> str:
+        """A short string identifying this segmenter's output (for stage-cache keys)."""
+        return self.name
+
+
+def _check_rgb(rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+    return rgb
+
+
+def _apply_min_confidence(labels: np.ndarray, conf: np.ndarray, min_confidence: float) -> None:
+    if min_confidence > 0:
+        labels[conf < min_confidence] = UNKNOWN
+
+
+class LabelsSegmenter(Segmenter):
+    """Ground-truth backend: returns the label image carried on each RGBDFrame.
+
+    For studying fusion and mapping without segmentation error. Confidence is 1 on known
+    labels, 0 on unknown; ids outside the eight classes become 255.
+    """
+
+    name = "labels"
+
+    def segment(self, rgb: np.ndarray) -> Segmentation:
+        raise InputError(
+            "the 'labels' segmenter backend reads ground-truth label images from RGB-D frames, "
+            "not plain images; use it on a recording with a label topic, or choose 'trailnet'"
+        )
+
+    def segment_frame(self, frame: RGBDFrame) -> Segmentation:
+        if frame.labels is None:
+            raise InputError(
+                f"frame at {frame.stamp_ns} ns has no ground-truth label image; the 'labels' "
+                f"segmenter backend needs a recording with a label topic (or choose 'trailnet')"
+            )
+        return self.from_labels(frame.labels)
+
+    @staticmethod
+    def from_labels(labels: np.ndarray) -> Segmentation:
+        """Segmentation of a ground-truth (H, W) label image."""
+        raw = np.asarray(labels)
+        if raw.ndim == 3:
+            raw = raw[:, :, 0]
+        valid = (raw >= 0) & (raw < NUM_CLASSES)
+        lab = np.where(valid, raw, UNKNOWN).astype(np.uint8)
+        return Segmentation(labels=lab, confidence=valid.astype(np.float32))
+
+
+class TrailnetSegmenter(Segmenter):
+    """The trailnet network from a checkpoint (see :mod:`trailmap.perception.trailnet`).
+
+    The image is resized to the network's input size (``input_size`` or the checkpoint's),
+    converted to the checkpoint's channel order and normalisation; logits are upsampled
+    bilinearly to the image size; confidence = top softmax probability; pixels below
+    ``min_confidence`` become 255.
+    """
+
+    name = "trailnet"
+
+    def __init__(self, model: str | Path | TrailnetCheckpoint, device: str = "cpu",
+                 min_confidence: float = 0.0, input_size: tuple[int, int] | None = None,
+                 num_threads: int | None = None) -> None:
+        import torch
+
+        from trailmap.perception.trailnet import TrailnetCheckpoint, load_checkpoint
+
+        if num_threads:
+            torch.set_num_threads(int(num_threads))
+        self.device = torch.device(device)
+        ckpt = model if isinstance(model, TrailnetCheckpoint) else load_checkpoint(model, device)
+        self.checkpoint = ckpt
+        self.model = ckpt.model.to(self.device).eval()
+        self.input_size = tuple(input_size) if input_size else ckpt.input_size
+        self.min_confidence = float(min_confidence)
+        self.bgr = ckpt.channel_order == "BGR"
+        # mean / std are given in the checkpoint's channel order, applied after reordering
+        mean = np.asarray(ckpt.mean, np.float32) * 255.0
+        std = np.asarray(ckpt.std, np.float32) * 255.0
+        self._scale = (1.0 / std).astype(np.float32)
+        self._offset = (-mean / std).astype(np.float32)
+        self._lut = torch.tensor(ckpt.class_ids, dtype=torch.uint8)  # output channel -> id
+        self._identity = list(ckpt.class_ids) == list(range(len(ckpt.class_ids)))
+        self._digest: str | None = None
+
+    def fingerprint(self) -> str:
+        """``trailnet:<sha256 of the checkpoint file, 16 hex>:<input WxH>:min<confidence>``."""
+        if self._digest is None:
+            h = hashlib.sha256()
+            with open(Path(self.checkpoint.path), "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+            self._digest = h.hexdigest()[:16]
+        w, ht = self.input_size
+        return f"trailnet:{self._digest}:{w}x{ht}:min{self.min_confidence:g}"
+
+    def _prepare(self, rgb: np.ndarray) -> np.ndarray:
+        """(h, w, 3) float32 normalised network input in the checkpoint's channel order."""
+        w, h = self.input_size
+        if rgb.shape[1] != w or rgb.shape[0] != h:
+            shrink = rgb.shape[1] > w and rgb.shape[0] > h
+            interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+            rgb = cv2.resize(rgb, (w, h), interpolation=interp)
+        if self.bgr:
+            rgb = rgb[:, :, ::-1]
+        return rgb.astype(np.float32) * self._scale + self._offset
+
+    def segment_batch(self, images: Sequence[np.ndarray]) -> list[Segmentation]:
+        """Segment images; those of equal size run as one batch."""
+        import torch
+
+        images = [_check_rgb(im) for im in images]
+        out: list[Segmentation | None] = [None] * len(images)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, im in enumerate(images):
+            groups.setdefault(im.shape[:2], []).append(i)
+        for (h, w), idx in groups.items():
+            x = np.stack([self._prepare(images[i]) for i in idx]).transpose(0, 3, 1, 2)
+            with torch.inference_mode():
+                xt = torch.from_numpy(np.ascontiguousarray(x)).to(self.device)
+                logits = self.model(xt, output_size=(h, w))
+                top, arg = logits.max(dim=1)
+                # top softmax probability = 1 / sum(exp(l - l_max)), in place
+                conf = logits.sub_(top.unsqueeze(1)).exp_().sum(dim=1).reciprocal_()
+                lab = arg.to(torch.uint8) if self._identity else self._lut.to(arg.device)[arg]
+            lab_np = lab.cpu().numpy()
+            conf_np = conf.float().cpu().numpy()
+            for j, i in enumerate(idx):
+                lab_i, conf_i = lab_np[j].copy(), conf_np[j].copy()
+                _apply_min_confidence(lab_i, conf_i, self.min_confidence)
+                out[i] = Segmentation(labels=lab_i, confidence=conf_i)
+        return out  # type: ignore[return-value]
+
+    def segment(self, rgb: np.ndarray) -> Segmentation:
+        return self.segment_batch([rgb])[0]
+
+
+SegmenterFactory = Callable[[SegmenterParams], Segmenter]
+_BACKENDS: dict[str, SegmenterFactory] = {}
+
+
+def register_backend(name: str, factory: SegmenterFactory) -> None:
+    """Register (or replace) a segmenter backend by name: ``factory(params) -> Segmenter``."""
+    _BACKENDS[name] = factory
+
+
+def available_backends() -> tuple[str, ...]:
+    """Names of the backends usable in this install."""
+    return tuple(sorted(_BACKENDS))
+
+
+def _make_trailnet(params: SegmenterParams) -> Segmenter:
+    if params.model is None:
+        raise InputError(
+            "segmenter.model is not set; give the path of a trailnet checkpoint (.pt), e.g. one "
+            "written by `trailmap train-seg`, or choose segmenter backend 'labels'"
+        )
+    return TrailnetSegmenter(params.model, device=params.device,
+                             min_confidence=params.min_confidence,
+                             input_size=params.input_size, num_threads=params.num_threads)
+
+
+register_backend("trailnet", _make_trailnet)
+register_backend("labels", lambda params: LabelsSegmenter())
+
+
+def make_segmenter(params: SegmenterParams | None = None) -> Segmenter:
+    """The segmenter named by ``params.backend`` (InputError when it is not installed)."""
+    params = params or SegmenterParams()
+    factory = _BACKENDS.get(params.backend)
+    if factory is None:
+        raise InputError(
+            f"segmenter backend '{params.backend}' is not available in this install; use one "
+            f"of: {', '.join(available_backends())}"
+        )
+    return factory(params)

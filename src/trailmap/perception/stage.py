@@ -1,0 +1,79 @@
+"""Perception stage entry point: RGB-D frames with poses -> label images + semantic clouds.
+
+Each frame comes with its pose T_map_base (4x4, base_link -> map at the frame's stamp) supplied
+by the caller: ``run_perception_stage`` takes (frame, T_map_base) pairs; :func:`with_poses`
+builds them from a :class:`~trailmap.types.Trajectory` or any ``stamp_ns -> 4x4`` callable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from trailmap.perception.params import SemanticCloudParams
+from trailmap.perception.segmenter import Segmenter
+from trailmap.perception.semantic_cloud import build_semantic_cloud
+from trailmap.types import RGBDFrame, SemanticCloud, Trajectory
+
+PoseSource = Trajectory | Callable[[int], np.ndarray | None]
+
+
+@dataclass(frozen=True)
+class PerceptionResult:
+    """One frame's perception output, cacheable per frame.
+
+    ``labels`` (H, W) uint8 and ``confidence`` (H, W) float32 at the RGB image's size;
+    ``cloud`` in the ``map`` frame; ``T_map_base`` the pose it was built with.
+    """
+
+    stamp_ns: int
+    labels: np.ndarray
+    confidence: np.ndarray
+    cloud: SemanticCloud
+    T_map_base: np.ndarray
+
+
+def with_poses(frames: Iterable[RGBDFrame], poses: PoseSource
+               ) -> Iterator[tuple[RGBDFrame, np.ndarray]]:
+    """Pair frames with T_map_base at their stamps.
+
+    ``poses``: a Trajectory of base_link in the map (or odom) frame, interpolated at each stamp
+    (frames outside its time span are skipped), or a callable ``stamp_ns -> 4x4 | None``
+    (None skips the frame).
+    """
+    for frame in frames:
+        if isinstance(poses, Trajectory):
+            if not bool(poses.covers([frame.stamp_ns])[0]):
+                continue
+            yield frame, poses.transforms_at([frame.stamp_ns])[0]
+        else:
+            t = poses(frame.stamp_ns)
+            if t is not None:
+                yield frame, np.asarray(t, dtype=np.float64)
+
+
+def run_perception_stage(frames: Iterable[tuple[RGBDFrame, np.ndarray]], segmenter: Segmenter,
+                         T_base_camera: np.ndarray, params: SemanticCloudParams | None = None,
+                         progress: Callable[[int], None] | None = None
+                         ) -> Iterator[PerceptionResult]:
+    """Segment each frame and build its semantic cloud (lazy: one result per input pair).
+
+    ``frames``: (RGBDFrame, T_map_base 4x4) pairs, e.g. from :func:`with_poses`;
+    ``T_base_camera``: 4x4 depth-camera optical frame -> base_link (static extrinsic);
+    ``progress(n)``: called after each frame with the number of frames done.
+    The label image is taken at the RGB size and resized (nearest) to the depth size for the
+    cloud, so RGB and depth must be registered (same optical centre and field of view).
+    """
+    params = params or SemanticCloudParams()
+    t_bc = np.asarray(T_base_camera, dtype=np.float64)
+    for n, (frame, t_mb) in enumerate(frames, start=1):
+        seg = segmenter.segment_frame(frame)
+        cloud = build_semantic_cloud(frame.depth, seg.labels, seg.confidence, frame.intrinsics,
+                                     t_bc, t_mb, frame.stamp_ns, params)
+        yield PerceptionResult(stamp_ns=int(frame.stamp_ns), labels=seg.labels,
+                               confidence=seg.confidence, cloud=cloud,
+                               T_map_base=np.asarray(t_mb, dtype=np.float64))
+        if progress is not None:
+            progress(n)

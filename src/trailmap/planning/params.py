@@ -1,0 +1,201 @@
+"""Typed settings of the planning stage: RRT*, waypoint selection and the follower model.
+
+All lengths are metres, times seconds, angles radians, in the ``map`` frame (REP-103/REP-105).
+Defaults follow the paper (traversability-biased RRT* in R^3, one waypoint at a time to CMU's
+FALCO local planner, Clearpath Husky A200) where it gives a number and are stated choices where
+it does not.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class PlannerParams(_Frozen):
+    """Traversability-biased RRT* (paper §III-D) with this project's two fixed departures.
+
+    Departures from a literal reading (both switchable, see :meth:`paper_literal`):
+    a sample farther than ``step_m`` from the tree is steered towards (extend by ``step_m`` and
+    snap to the nearest map point) instead of being discarded, and every edge is checked along its
+    length (``edge_check="segment"``) rather than only at its two end nodes.
+    """
+
+    step_m: float = Field(2.0, gt=0, description="Step boundary: longest tree edge (m).")
+    traversability_weight: float = Field(
+        1.0, ge=0, description="W in the edge cost: c += W / mean(T) per edge (paper form)."
+    )
+    cost_form: Literal["paper", "per_metre"] = Field(
+        "paper",
+        description=(
+            "'paper': d + W / ((T_a + T_b) / 2), no penalty when T_a = T_b = 1; "
+            "'per_metre': d * (1 + W * (1 / mean(T) - 1)), a penalty that scales with length."
+        ),
+    )
+    obstacle_threshold: float = Field(
+        0.0, ge=0, lt=1, description="Map points with T <= this are obstacles, never vertices."
+    )
+    goal_bias: float = Field(0.05, ge=0, le=1, description="Probability a sample is the goal.")
+    reject_far_samples: bool = Field(
+        False,
+        description=(
+            "Paper-literal: discard a sample farther than step_m from the tree. "
+            "False: steer towards it by step_m and snap to the nearest map point."
+        ),
+    )
+    edge_check: Literal["segment", "nodes"] = Field(
+        "segment",
+        description=(
+            "'segment': no obstacle within robot_half_width_m of the edge and no unmapped gap "
+            "longer than max_gap_m along it; 'nodes' (paper-literal): only the end nodes."
+        ),
+    )
+    robot_half_width_m: float = Field(
+        0.35, gt=0, description="Half the robot's width (Husky A200: 0.67 m wide)."
+    )
+    corridor_below_m: float = Field(
+        0.5, ge=0, description="Obstacle points down to this far below an edge count."
+    )
+    corridor_above_m: float = Field(
+        1.0, ge=0, description="Obstacle points up to this far above an edge count (robot height)."
+    )
+    max_gap_m: float = Field(
+        0.8,
+        gt=0,
+        description=(
+            "Longest unmapped stretch allowed along an edge: a point of the edge farther than "
+            "max_gap_m / 2 from every map point marks a gap."
+        ),
+    )
+    voxel_size_m: float = Field(
+        0.25,
+        ge=0,
+        description=(
+            "Plan on a voxel-downsampled copy of the map (cell edge, m; 0 = use the map as is). "
+            "A voxel keeps the centroid and the minimum T of its points (obstacles survive)."
+        ),
+    )
+    snap_tolerance_m: float = Field(
+        1.0, gt=0, description="Start and goal snap to a traversable map point within this."
+    )
+    max_iterations: int | None = Field(
+        100_000, ge=1, description="Stop after this many samples (None: no limit)."
+    )
+    time_budget_s: float | None = Field(
+        10.0, gt=0, description="Stop after this much search time (None: no limit)."
+    )
+    convergence_window: int | None = Field(
+        5000,
+        ge=1,
+        description=(
+            "Stop once a path exists and its cost fell by less than convergence_rel_tol over "
+            "this many iterations (None: never stop on convergence)."
+        ),
+    )
+    convergence_rel_tol: float = Field(1e-3, ge=0, description="Relative cost change (see above).")
+    stall_iterations: int | None = Field(
+        20_000,
+        ge=1,
+        description="Stop when no vertex was added for this many iterations (tree saturated).",
+    )
+    rewire_factor: float = Field(
+        1.1, gt=0, description="Multiplies the RRT* gamma computed from the free-space measure."
+    )
+    gamma_m: float | None = Field(
+        None, gt=0, description="RRT* gamma (m) overriding the computed one."
+    )
+    rrt_dimension: int = Field(
+        2,
+        ge=1,
+        le=3,
+        description=(
+            "d in the RRT* radius gamma * (log n / n)^(1/d): the map is a terrain surface, so 2."
+        ),
+    )
+    sample_batch: int = Field(4096, ge=1, description="Samples drawn per vectorised batch.")
+    seed: int = Field(0, description="Seed of the numpy Generator (same seed, same tree).")
+
+    @model_validator(mode="after")
+    def _check(self) -> PlannerParams:
+        if self.voxel_size_m > 0 and self.max_gap_m < 2.0 * self.voxel_size_m:
+            raise ValueError(
+                f"max_gap_m ({self.max_gap_m}) must be at least twice voxel_size_m "
+                f"({self.voxel_size_m}), or every edge would see gaps between voxels"
+            )
+        if self.max_iterations is None and self.time_budget_s is None:
+            if self.convergence_window is None:
+                raise ValueError("set max_iterations, time_budget_s or convergence_window")
+        return self
+
+    @classmethod
+    def paper_literal(cls, **overrides) -> PlannerParams:
+        """The paper read literally: far samples discarded, edges checked at their nodes only."""
+        values = {"reject_far_samples": True, "edge_check": "nodes", **overrides}
+        return cls(**values)
+
+
+class WaypointParams(_Frozen):
+    """Waypoints for CMU's FALCO local planner, which takes one waypoint at a time.
+
+    The path is cut into waypoints at most ``spacing_m`` apart; a waypoint comes earlier where
+    the path bends so far that the straight line between two waypoints leaves it by more than
+    ``max_deviation_m`` (denser in turns), but never closer than ``min_spacing_m``.
+    """
+
+    spacing_m: float = Field(4.0, gt=0, description="Waypoint spacing on straight stretches (m).")
+    min_spacing_m: float = Field(1.5, gt=0, description="Closest spacing, in tight turns (m).")
+    max_deviation_m: float = Field(
+        0.3, gt=0, description="Largest offset of the path from a waypoint-to-waypoint chord (m)."
+    )
+    corner_angle_rad: float = Field(
+        0.5, gt=0, description="A heading change sharper than this is a corner worth a waypoint."
+    )
+    send_ahead_m: float = Field(
+        4.0,
+        gt=0,
+        description=(
+            "Receding horizon: the next waypoint is sent while the current one is still this far "
+            "ahead of the robot along the path (FALCO never waits for arrival)."
+        ),
+    )
+    resample_m: float = Field(0.1, gt=0, description="Path resampling step for the search (m).")
+    frame_id: str = Field("map", description="Frame of the waypoints.")
+
+    @model_validator(mode="after")
+    def _check(self) -> WaypointParams:
+        if self.min_spacing_m > self.spacing_m:
+            raise ValueError("min_spacing_m must not exceed spacing_m")
+        if self.resample_m > self.min_spacing_m / 2:
+            raise ValueError("resample_m must be at most half of min_spacing_m")
+        return self
+
+
+class FollowerParams(_Frozen):
+    """A kinematic model of the Husky A200 following the path (speed profile along it).
+
+    Speed is the least of the top speed scaled down on low traversability, the turn-rate limit
+    over the local curvature, and what the acceleration limits allow from the start (at rest) and
+    towards the goal (stop).
+    """
+
+    max_speed_mps: float = Field(1.0, gt=0, description="Top speed (Husky A200: 1.0 m/s).")
+    max_yaw_rate_rps: float = Field(1.0, gt=0, description="Turn-rate limit (rad/s).")
+    max_accel_mps2: float = Field(0.5, gt=0, description="Acceleration / braking limit (m/s^2).")
+    low_t_speed_factor: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="Speed at T = 0 as a fraction of max speed; linear in T up to 1 at T = 1.",
+    )
+    turn_smoothing_m: float = Field(
+        1.0, gt=0, description="A path corner's heading change is spread over this length (m)."
+    )
+    ds_m: float = Field(0.1, gt=0, description="Integration step along the path (m).")
+    initial_yaw_rad: float | None = Field(
+        None, description="Robot yaw at the start (map frame); None: already facing the path."
+    )

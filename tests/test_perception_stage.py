@@ -1,0 +1,59 @@
+"""Perception stage: frames + poses -> label images and map-frame semantic clouds."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from trailmap.geometry import transform_from_rpy
+from trailmap.perception.params import SemanticCloudParams
+from trailmap.perception.segmenter import LabelsSegmenter
+from trailmap.perception.semantic_cloud import build_semantic_cloud
+from trailmap.perception.stage import run_perception_stage, with_poses
+from trailmap.types import CameraIntrinsics, RGBDFrame, Trajectory
+
+W, H = 32, 24
+INTR = CameraIntrinsics(W, H, np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]]))
+T_BC = np.array([[0.0, 0, 1, 0.2], [-1, 0, 0, 0], [0, -1, 0, 0.6], [0, 0, 0, 1]])
+
+
+def frame(stamp: int, seed: int) -> RGBDFrame:
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(1.0, 5.0, (H, W)).astype(np.float32)
+    labels = rng.integers(0, 8, (H, W)).astype(np.uint8)
+    rgb = np.zeros((2 * H, 2 * W, 3), np.uint8)
+    return RGBDFrame(stamp, rgb, depth, INTR, labels=labels)
+
+
+def test_stage_with_trajectory_poses():
+    traj = Trajectory(
+        stamps_ns=np.array([1_000, 3_000], np.int64),
+        positions=np.array([[0.0, 0, 0], [2.0, 0, 0]]),
+        quaternions=np.array([[0.0, 0, 0, 1], [0.0, 0, 0, 1]]),
+        frame_id="map",
+    )
+    frames = [frame(500, 0), frame(2_000, 1), frame(3_000, 2), frame(4_000, 3)]
+    params = SemanticCloudParams(robot_height=0.8)
+    done = []
+    results = list(run_perception_stage(with_poses(frames, traj), LabelsSegmenter(), T_BC,
+                                        params, progress=done.append))
+    assert [r.stamp_ns for r in results] == [2_000, 3_000]  # outside the trajectory: skipped
+    assert done == [1, 2]
+    r = results[0]
+    np.testing.assert_allclose(r.T_map_base[:3, 3], [1.0, 0, 0])
+    assert np.array_equal(r.labels, frames[1].labels)
+    expected = build_semantic_cloud(frames[1].depth, frames[1].labels, r.confidence, INTR, T_BC,
+                                    r.T_map_base, 2_000, params)
+    np.testing.assert_allclose(r.cloud.points, expected.points)
+    assert np.array_equal(r.cloud.labels, expected.labels)
+    assert r.cloud.frame_id == "map" and len(r.cloud) > 50
+    assert (r.cloud.points[:, 2] <= 0.8 + 1e-9).all()  # flat robot: map z == base z
+
+
+def test_stage_with_pose_callable():
+    pose = transform_from_rpy([5.0, 1.0, 0.0], 0.0, 0.0, np.pi / 2)
+    frames = [frame(10, 4), frame(20, 5)]
+    results = list(run_perception_stage(
+        with_poses(frames, lambda s: pose if s == 20 else None), LabelsSegmenter(), T_BC))
+    assert len(results) == 1 and results[0].stamp_ns == 20
+    # camera looks along base x, which the yaw turns to map +y
+    assert (results[0].cloud.points[:, 1] > 1.0).all()
