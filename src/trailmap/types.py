@@ -157,3 +157,38 @@ class TerrainCloud:
 
     def __len__(self) -> int:
         return len(self.points)
+
+
+@dataclass(frozen=True)
+class TraversabilityMap:
+    """The global traversability map: points (N, 3) in ``frame_id`` (m) with the semantic cost
+    Cs and geometric cost Cg kept apart (each in [0, 1]), the majority class label (255 =
+    unknown) and the number of observations per point. ``weight`` is the w the map was built
+    with; T(w) = 1 − (w·Cs + (1 − w)·Cg) for any w is computed on demand. ``start`` is the
+    robot's first pose (4x4, ``frame_id`` <- base_link), the default start for planning."""
+
+    points: np.ndarray
+    semantic_cost: np.ndarray
+    geometric_cost: np.ndarray
+    labels: np.ndarray
+    observations: np.ndarray
+    weight: float = 0.75
+    frame_id: str = "map"
+    start: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.points)
+        if self.points.shape != (n, 3):
+            raise ValueError("map points must be (N, 3)")
+        for name in ("semantic_cost", "geometric_cost", "labels", "observations"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"map field {name} must have one value per point")
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def traversability(self, weight: float | None = None) -> np.ndarray:
+        """T(w) in [0, 1] per point (0 = not traversable, 1 = best)."""
+        w = self.weight if weight is None else float(weight)
+        cost = w * self.semantic_cost + (1.0 - w) * self.geometric_cost
+        return np.clip(1.0 - cost, 0.0, 1.0)
