@@ -70,8 +70,12 @@ def load_ground_truth(path: Path) -> GroundTruth:
         r = np.load(path / "raster.npz")
         t = np.load(path / "trajectory.npz")
         raster = TruthRaster(
-            float(r["x0"]), float(r["y0"]), float(r["resolution"]), r["ground_class"],
-            r["top_class"], r["height_mm"].astype(np.float32) / 1000,
+            float(r["x0"]),
+            float(r["y0"]),
+            float(r["resolution"]),
+            r["ground_class"],
+            r["top_class"],
+            r["height_mm"].astype(np.float32) / 1000,
             r["ground_height_mm"].astype(np.float32) / 1000,
         )
         trajectory = Trajectory(t["stamps_ns"], t["positions"], t["quaternions"], "world")
@@ -79,5 +83,7 @@ def load_ground_truth(path: Path) -> GroundTruth:
         trails = json.loads((path / "trails.json").read_text())
         meta = json.loads((path / "recording.json").read_text())
     except (OSError, KeyError, ValueError) as exc:
-        raise InputError(f"{path}: incomplete ground truth ({exc}); re-run trailmap simulate") from None
+        raise InputError(
+            f"{path}: incomplete ground truth ({exc}); re-run trailmap simulate"
+        ) from None
     return GroundTruth(path, raster, trajectory, objects, trails, meta)

@@ -1,0 +1,210 @@
+"""``trailmap terrain LOG``: the terrain-analysis stage alone, from a log to an MCAP of terrain
+clouds (PointCloud2 on ``/terrain_map`` in frame ``map``, ``intensity`` = height above the local
+ground in metres, as CMU's node publishes it), for inspection in Foxglove."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from trailmap.geometry import quaternion_of
+from trailmap.io import (
+    iter_lidar_scans,
+    load_tf,
+    load_trajectory,
+    open_log,
+    resolve_extrinsic,
+    roles_for,
+)
+from trailmap.io.frames import ScanReport
+from trailmap.io.writer import LogWriter, header
+from trailmap.robot import RobotProfile
+from trailmap.terrain.params import TerrainParams
+from trailmap.terrain.stage import StageReport, TerrainResult, run_terrain_stage
+from trailmap.types import Trajectory
+
+TERRAIN_TOPIC = "/terrain_map"
+_FIELDS = [
+    {"name": n, "offset": 4 * i, "datatype": 7, "count": 1}
+    for i, n in enumerate(("x", "y", "z", "intensity"))
+]
+
+
+@dataclass
+class TerrainRunSummary:
+    """What a terrain run read and wrote."""
+
+    log: Path
+    out: Path | None
+    lidar_topic: str
+    extrinsic_source: str
+    scans: ScanReport
+    stage: StageReport
+    points: int = 0
+    above_threshold: int = 0
+    threshold: float = 0.1
+    lines: list[str] = field(default_factory=list)
+
+    @property
+    def fraction_above(self) -> float:
+        return self.above_threshold / self.points if self.points else 0.0
+
+
+def terrain_cloud_msg(result: TerrainResult) -> dict:
+    """PointCloud2 dict (x, y, z, intensity = height above ground) in the map frame."""
+    c = result.cloud
+    data = np.empty((len(c), 4), "<f4")
+    data[:, :3] = c.points
+    data[:, 3] = c.height
+    return {
+        "header": header(result.stamp_ns, c.frame_id),
+        "height": 1,
+        "width": len(c),
+        "fields": _FIELDS,
+        "is_bigendian": False,
+        "point_step": 16,
+        "row_step": 16 * len(c),
+        "data": data.view(np.uint8).reshape(-1),
+        "is_dense": True,
+    }
+
+
+def _odom_msgs(trajectory: Trajectory, stamp: int) -> tuple[dict, dict]:
+    t = trajectory.transforms_at([stamp])[0]
+    q = quaternion_of(t)
+    pose = {
+        "position": {"x": t[0, 3], "y": t[1, 3], "z": t[2, 3]},
+        "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
+    }
+    return (
+        {"header": header(stamp, "map"), "pose": pose},
+        {
+            "transforms": [
+                {
+                    "header": header(stamp, "map"),
+                    "child_frame_id": "base_link",
+                    "transform": {"translation": pose["position"], "rotation": pose["orientation"]},
+                }
+            ]
+        },
+    )
+
+
+def iter_terrain(
+    log: Path | list[Path],
+    params: TerrainParams,
+    robot: RobotProfile,
+    overrides: Mapping[str, str] | None = None,
+    *,
+    deskew: bool | None = None,
+    recover: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[Iterator[TerrainResult], TerrainRunSummary, Trajectory]:
+    """Open ``log`` and return the lazy stream of terrain results with its (live) summary."""
+    reader = open_log(log, recover=recover)
+    try:
+        roles = roles_for(reader, overrides)
+        lidar_topic = roles.require("lidar")
+        trajectory, pose_report = load_trajectory(reader, roles)
+        tf = load_tf(reader, roles, dynamic=False)
+        first = reader.first_message(lidar_topic)
+        sensor_frame = first.msg.header.frame_id.lstrip("/") if first else "velodyne"
+        fallback = {name: e.matrix() for name, e in robot.sensors.items()}
+        extrinsic = resolve_extrinsic(tf, robot.base_frame, sensor_frame, fallback, role="lidar")
+    except BaseException:
+        reader.close()
+        raise
+    scan_report = ScanReport()
+    total = reader.topics[lidar_topic].count if lidar_topic in reader.topics else 0
+    summary = TerrainRunSummary(
+        Path(log if not isinstance(log, list) else log[0]),
+        None,
+        lidar_topic,
+        extrinsic.source,
+        scan_report,
+        StageReport(),
+        threshold=params.cost.threshold,
+    )
+    summary.lines.extend(pose_report.lines() if hasattr(pose_report, "lines") else [])
+    scans = iter_lidar_scans(reader, roles, trajectory=trajectory, report=scan_report)
+    done = [0]
+
+    def tick(n: int) -> None:
+        done[0] = n
+        if progress:
+            progress(n, total)
+
+    stage = run_terrain_stage(scans, trajectory, extrinsic.transform, params, deskew, tick)
+    summary.stage = stage.report
+
+    def results() -> Iterator[TerrainResult]:
+        with reader:
+            for r in stage:
+                summary.points += len(r.cloud)
+                summary.above_threshold += int(
+                    np.count_nonzero(r.cloud.height > params.cost.threshold)
+                )
+                yield r
+
+    return results(), summary, trajectory
+
+
+def run_terrain(
+    log: Path | list[Path],
+    out: Path | None,
+    params: TerrainParams,
+    robot: RobotProfile,
+    overrides: Mapping[str, str] | None = None,
+    *,
+    deskew: bool | None = None,
+    recover: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    on_result: Callable[[TerrainResult], None] | None = None,
+) -> TerrainRunSummary:
+    """Run the stage over a log; write the terrain clouds to ``out`` (MCAP) when given and hand
+    each result to ``on_result``. Memory stays bounded whatever the log's length."""
+    stream, summary, trajectory = iter_terrain(
+        log, params, robot, overrides, deskew=deskew, recover=recover, progress=progress
+    )
+    writer = LogWriter(out) if out is not None else None
+    try:
+        if writer:
+            writer.write(
+                "/tf_static",
+                "tf2_msgs/msg/TFMessage",
+                trajectory.start_ns,
+                {
+                    "transforms": [
+                        {
+                            "header": header(trajectory.start_ns, "map"),
+                            "child_frame_id": "odom",
+                            "transform": {"rotation": {"w": 1.0}},
+                        }
+                    ]
+                },
+            )
+        for result in stream:
+            if writer:
+                writer.write(
+                    TERRAIN_TOPIC,
+                    "sensor_msgs/msg/PointCloud2",
+                    result.stamp_ns,
+                    terrain_cloud_msg(result),
+                )
+                pose, tf_msg = _odom_msgs(trajectory, result.stamp_ns)
+                writer.write(
+                    "/trailmap/robot", "geometry_msgs/msg/PoseStamped", result.stamp_ns, pose
+                )
+                writer.write("/tf", "tf2_msgs/msg/TFMessage", result.stamp_ns, tf_msg)
+            if on_result:
+                on_result(result)
+        if writer:
+            summary.out = writer.close()
+    except BaseException:
+        if writer:
+            writer.abort()
+        raise
+    return summary

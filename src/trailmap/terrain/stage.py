@@ -1,0 +1,190 @@
+"""Terrain stage: LiDAR scans + trajectory -> terrain clouds with geometric cost, in the map frame.
+
+For each scan (sensor frame, e.g. ``velodyne``): de-skew it with the per-point times when it has
+them (else transform it with the pose at its stamp), hand it with the time-matched sensor pose
+to :class:`TerrainAnalyzer`, attach Cg = :func:`geometric_cost` of the heights. Nothing is
+dropped silently: scans outside the trajectory's time span, empty scans, state resets (pose
+jumps) and missing time fields are counted in :class:`StageReport` and logged at the end.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from trailmap.errors import InputError
+from trailmap.terrain.analysis import TerrainAnalyzer
+from trailmap.terrain.cost import geometric_cost
+from trailmap.terrain.deskew import deskew_scan, sensor_pose_at, transform_scan
+from trailmap.terrain.params import TerrainParams
+from trailmap.types import LidarScan, TerrainCloud, Trajectory
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TerrainResult:
+    """Terrain analysis of one scan: cloud (map frame, height above ground in m) and Cg in [0, 1].
+
+    ``sensor_pose``: map <- sensor at the stamp; ``deskewed``: per-point motion compensation was
+    applied; ``reset``: the analyser state was reset before this scan (pose jump / time jump);
+    ``n_points``: finite input points.
+    """
+
+    stamp_ns: int
+    cloud: TerrainCloud
+    cost: np.ndarray
+    sensor_pose: np.ndarray
+    deskewed: bool
+    reset: bool
+    n_points: int
+
+
+@dataclass
+class StageReport:
+    """Counts over one run of the stage.
+
+    Every input scan is either ``processed`` or skipped for ``no_pose`` (stamp outside the
+    trajectory); ``empty``, ``deskewed``, ``not_deskewed`` (no time field), ``time_clamped``
+    (point times partly outside the trajectory) and ``resets`` qualify processed scans.
+    """
+
+    scans: int = 0
+    processed: int = 0
+    no_pose: int = 0
+    empty: int = 0
+    resets: int = 0
+    deskewed: int = 0
+    not_deskewed: int = 0
+    time_clamped: int = 0
+    non_finite_points: int = 0
+    notices: list[str] = field(default_factory=list)
+
+    def notice(self, text: str) -> None:
+        """Record a notice once."""
+        if text not in self.notices:
+            self.notices.append(text)
+            log.info("terrain: %s", text)
+
+    def summary(self) -> str:
+        """One line for the log / CLI."""
+        return (
+            f"terrain: {self.processed}/{self.scans} scans processed, {self.no_pose} without "
+            f"pose, {self.empty} empty, {self.resets} resets, {self.deskewed} deskewed, "
+            f"{self.not_deskewed} not deskewed, {self.non_finite_points} non-finite points dropped"
+        )
+
+
+class TerrainStageRun(Iterator[TerrainResult]):
+    """Iterator over :class:`TerrainResult`; :attr:`report` is updated as it goes."""
+
+    def __init__(self, gen: Iterator[TerrainResult], report: StageReport) -> None:
+        self._gen = gen
+        self.report = report
+
+    def __iter__(self) -> TerrainStageRun:
+        return self
+
+    def __next__(self) -> TerrainResult:
+        return next(self._gen)
+
+
+def run_terrain_stage(
+    scans: Iterable[LidarScan],
+    trajectory: Trajectory,
+    T_base_sensor: np.ndarray,
+    params: TerrainParams | None = None,
+    deskew: bool | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> TerrainStageRun:
+    """Run the terrain analysis over ``scans`` (time order) and yield one result per usable scan.
+
+    ``trajectory``: base_link in the map/odom frame; ``T_base_sensor``: base_link <- sensor
+    (4x4). ``deskew``: None (auto) or True = de-skew every scan that has per-point times and
+    count/notice those that have none (they use the pose at the stamp); False = never de-skew
+    (nothing reported). ``progress`` is called with the number of scans consumed so far. The
+    returned iterator's ``report`` holds the counts; a summary is logged at the end.
+    """
+    p = params or TerrainParams()
+    report = StageReport()
+    t_bs = np.asarray(T_base_sensor, dtype=np.float64)
+    if t_bs.shape != (4, 4):
+        raise ValueError("T_base_sensor must be a 4x4 transform")
+    return TerrainStageRun(_run(scans, trajectory, t_bs, p, deskew, progress, report), report)
+
+
+def _run(
+    scans: Iterable[LidarScan],
+    trajectory: Trajectory,
+    t_bs: np.ndarray,
+    params: TerrainParams,
+    deskew: bool | None,
+    progress: Callable[[int], None] | None,
+    report: StageReport,
+) -> Iterator[TerrainResult]:
+    analyzer = TerrainAnalyzer(params, frame_id="map")
+    for scan in scans:
+        report.scans += 1
+        try:
+            stamp = int(scan.stamp_ns)
+            if not bool(trajectory.covers([stamp])[0]):
+                report.no_pose += 1
+                report.notice("scans outside the trajectory's time span were skipped")
+                continue
+            pts = np.asarray(scan.points, dtype=np.float64).reshape(-1, 3)
+            finite = np.isfinite(pts).all(axis=1)
+            n_bad = int(len(pts) - finite.sum())
+            if n_bad:
+                report.non_finite_points += n_bad
+                pts = pts[finite]
+            use_time = deskew is not False and scan.time is not None
+            if deskew is not False and scan.time is None:
+                report.not_deskewed += 1
+                report.notice("scans without a per-point time field were not deskewed")
+            if use_time and len(pts):
+                tt = np.asarray(scan.time, dtype=np.float64).reshape(-1)
+                if len(tt) != len(finite):
+                    raise InputError(
+                        f"LiDAR scan at {stamp} has {len(tt)} point times for {len(finite)} points"
+                    )
+                if n_bad:
+                    tt = tt[finite]
+                fin = tt[np.isfinite(tt)]
+                if (
+                    len(fin)
+                    and not trajectory.covers(
+                        [stamp + int(fin.min() * 1e9), stamp + int(fin.max() * 1e9)]
+                    ).all()
+                ):
+                    report.time_clamped += 1
+                    report.notice("point times beyond the trajectory span used its end poses")
+                pts_map = deskew_scan(pts, tt, stamp, trajectory, t_bs)
+                report.deskewed += 1
+            else:
+                pts_map = transform_scan(pts, stamp, trajectory, t_bs)
+            pose = sensor_pose_at(trajectory, stamp, t_bs)
+            cloud = analyzer.process(pts_map, pose, stamp)
+            if analyzer.last_reset:
+                report.resets += 1
+                report.notice(
+                    f"terrain state reset ({analyzer.last_reset_reason}) at stamp {stamp}"
+                )
+            if len(pts) == 0:
+                report.empty += 1
+            report.processed += 1
+            yield TerrainResult(
+                stamp_ns=stamp,
+                cloud=cloud,
+                cost=geometric_cost(cloud.height, params.cost),
+                sensor_pose=pose,
+                deskewed=bool(use_time and len(pts)),
+                reset=analyzer.last_reset,
+                n_points=len(pts),
+            )
+        finally:
+            if progress is not None:
+                progress(report.scans)
+    log.info(report.summary())

@@ -1,0 +1,172 @@
+"""Terrain stage: scans (sensor frame) + trajectory -> terrain results with Cg, and its report."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from trailmap.errors import InputError
+from trailmap.geometry import invert, transform_from_rpy
+from trailmap.terrain.cost import geometric_cost
+from trailmap.terrain.params import CostParams, TerrainParams
+from trailmap.terrain.stage import run_terrain_stage
+from trailmap.types import LidarScan, Trajectory
+
+T0_NS = 1_600_000_000_000_000_000
+DT_NS = 100_000_000
+T_BASE_SENSOR = transform_from_rpy([0.1, 0.0, 0.5], 0.0, 0.0, 0.0)  # velodyne on base_link
+BASE_XY = np.array([100.0, 50.0])  # base_link in odom (ground z = 0, base at z = 0.25)
+YAW = np.radians(30.0)
+BOX_LO, BOX_HI = np.array([102.0, 51.0, 0.0]), np.array([102.4, 51.4, 0.3])
+
+
+def trajectory(n=40, jump_at=None, jump=50.0) -> Trajectory:
+    """Static base_link pose (sample every 0.1 s); optionally jumps by ``jump`` m in x."""
+    stamps = T0_NS + np.arange(n) * DT_NS
+    pos = np.tile([BASE_XY[0], BASE_XY[1], 0.25], (n, 1))
+    if jump_at is not None:
+        pos[jump_at:, 0] += jump
+    quat = np.tile(Rotation.from_euler("z", YAW).as_quat(), (n, 1))
+    return Trajectory(stamps, pos, quat)
+
+
+def world_points(rng, center_xy) -> np.ndarray:
+    n = rng.poisson(150 * np.pi * 36)
+    r = 6 * np.sqrt(rng.random(n))
+    th = 2 * np.pi * rng.random(n)
+    g = np.column_stack([center_xy[0] + r * np.cos(th), center_xy[1] + r * np.sin(th), np.zeros(n)])
+    g = g[~np.all((g[:, :2] > BOX_LO[:2]) & (g[:, :2] < BOX_HI[:2]), axis=1)]
+    m = rng.poisson(2000 * 0.16)
+    top = np.column_stack(
+        [
+            rng.uniform(BOX_LO[0], BOX_HI[0], m),
+            rng.uniform(BOX_LO[1], BOX_HI[1], m),
+            np.full(m, BOX_HI[2]),
+        ]
+    )
+    return np.concatenate([g, top])
+
+
+def scans(traj, n, rng, with_time=True, start=0):
+    """Scans in the sensor frame, as the robot (static) would record them."""
+    out = []
+    for i in range(start, start + n):
+        stamp = T0_NS + i * DT_NS
+        t_ms = traj.transforms_at([min(max(stamp, traj.start_ns), traj.end_ns)])[0] @ T_BASE_SENSOR
+        w = world_points(rng, t_ms[:2, 3])
+        inv = invert(t_ms)
+        pts = w @ inv[:3, :3].T + inv[:3, 3]
+        time = np.linspace(0.0, 0.099, len(pts)) if with_time else None
+        out.append(LidarScan(stamp, "velodyne", pts.astype(np.float32), time=time))
+    return out
+
+
+def test_stage_basic_map_frame_and_cost():
+    rng = np.random.default_rng(0)
+    traj = trajectory()
+    run = run_terrain_stage(scans(traj, 20, rng), traj, T_BASE_SENSOR, TerrainParams())
+    results = list(run)
+    assert len(results) == 20 and run.report.processed == 20 and run.report.deskewed == 20
+    last = results[-1]
+    assert last.cloud.frame_id == "map" and last.deskewed and not last.reset
+    assert np.allclose(
+        last.sensor_pose[:3, 3],
+        [BASE_XY[0] + 0.1 * np.cos(YAW), BASE_XY[1] + 0.1 * np.sin(YAW), 0.75],
+    )
+    p, h, cg = last.cloud.points, last.cloud.height, last.cost
+    assert cg.shape == h.shape and np.all((cg >= 0) & (cg <= 1))
+    top = np.all((p >= BOX_LO + np.array([0.0, 0.0, 0.29])) & (p <= BOX_HI + 1e-6), axis=1)
+    assert top.sum() > 10  # the box appears at its map position
+    assert np.all(cg[top] == 1.0)  # 0.3 m > 0.1 m
+    far = np.linalg.norm(p[:, :2] - (BOX_LO[:2] + 0.2), axis=1) > 0.8
+    assert np.all(cg[far] < 1e-4)
+    assert run.report.summary().startswith("terrain: 20/20 scans processed")
+
+
+def test_stage_empty_and_all_nan_scans():
+    rng = np.random.default_rng(1)
+    traj = trajectory()
+    ss = scans(traj, 12, rng)
+    ss[5] = LidarScan(ss[5].stamp_ns, "velodyne", np.empty((0, 3)), time=np.empty(0))
+    ss[8] = LidarScan(ss[8].stamp_ns, "velodyne", np.full((1000, 3), np.nan), time=np.zeros(1000))
+    ss[9] = LidarScan(
+        ss[9].stamp_ns,
+        "velodyne",
+        np.concatenate([ss[9].points, [[np.inf, 0, 0]]]),
+        time=np.append(ss[9].time, 0.05),
+    )
+    run = run_terrain_stage(ss, traj, T_BASE_SENSOR, TerrainParams())
+    results = list(run)
+    assert len(results) == 12
+    assert run.report.empty == 2 and run.report.processed == 12
+    assert run.report.non_finite_points == 1001
+    assert results[5].n_points == 0 and results[8].n_points == 0
+    assert len(results[8].cloud) > 1000  # stored points are still output
+    assert all(np.all(np.isfinite(r.cloud.points)) for r in results)
+
+
+def test_stage_scans_without_pose_are_counted():
+    rng = np.random.default_rng(2)
+    traj = trajectory(n=20)
+    ss = scans(traj, 2, rng, start=-3) + scans(traj, 20, rng) + scans(traj, 2, rng, start=25)
+    run = run_terrain_stage(ss, traj, T_BASE_SENSOR, TerrainParams())
+    results = list(run)
+    assert len(results) == 20
+    assert run.report.no_pose == 4 and run.report.scans == 24 and run.report.processed == 20
+    assert any("time span" in n for n in run.report.notices)
+    # The last covered scan's point times run past the trajectory's end: reported.
+    assert run.report.time_clamped == 1
+
+
+def test_stage_pose_jump_resets_state():
+    rng = np.random.default_rng(3)
+    traj = trajectory(n=30, jump_at=15, jump=50.0)
+    run = run_terrain_stage(scans(traj, 30, rng), traj, T_BASE_SENSOR, TerrainParams())
+    results = list(run)
+    assert [r.reset for r in results].count(True) == 1 and results[15].reset
+    assert run.report.resets == 1
+    assert any("pose jump" in n for n in run.report.notices)
+    after = results[15].cloud.points
+    assert len(after) > 0
+    assert np.all(np.abs(after[:, 0] - (BASE_XY[0] + 50.0)) < 6.0)  # nothing from before
+    assert np.all(np.abs(results[14].cloud.points[:, 0] - BASE_XY[0]) < 6.0)
+
+
+def test_stage_missing_time_field_is_reported():
+    rng = np.random.default_rng(4)
+    traj = trajectory()
+    run = run_terrain_stage(scans(traj, 5, rng, with_time=False), traj, T_BASE_SENSOR)
+    results = list(run)
+    assert len(results) == 5 and not any(r.deskewed for r in results)
+    assert run.report.not_deskewed == 5 and run.report.deskewed == 0
+    assert any("not deskewed" in n for n in run.report.notices)
+    # deskew=False: no deskewing asked for, nothing to report; progress callback counts.
+    seen = []
+    run = run_terrain_stage(
+        scans(traj, 5, rng), traj, T_BASE_SENSOR, deskew=False, progress=seen.append
+    )
+    results = list(run)
+    assert not any(r.deskewed for r in results) and run.report.not_deskewed == 0
+    assert run.report.notices == [] and seen == [1, 2, 3, 4, 5]
+
+
+def test_stage_rejects_mismatched_time_field():
+    rng = np.random.default_rng(5)
+    traj = trajectory()
+    s = scans(traj, 1, rng)[0]
+    bad = LidarScan(s.stamp_ns, "velodyne", s.points, time=s.time[:-3])
+    with pytest.raises(InputError):
+        list(run_terrain_stage([bad], traj, T_BASE_SENSOR))
+    with pytest.raises(ValueError):
+        run_terrain_stage([], traj, np.eye(3))
+
+
+def test_geometric_cost_modes():
+    h = np.array([-0.01, 0.0, 0.05, 0.1, 0.15, 0.3, np.nan])
+    lin = geometric_cost(h)
+    assert np.allclose(lin[:6], [0.0, 0.0, 0.5, 1.0, 1.0, 1.0]) and np.isnan(lin[6])
+    step = geometric_cost(h, CostParams(mode="step", threshold=0.15))
+    assert np.array_equal(step[:6], [0, 0, 0, 0, 0, 1]) and np.isnan(step[6])
+    paper = geometric_cost(h, CostParams(mode="step", threshold=0.1))
+    assert np.array_equal(paper[:6], [0, 0, 0, 0, 1, 1])
