@@ -70,8 +70,10 @@ clean-samples:
 # -- the two commands of the README -----------------------------------------------------------
 demo: $(VENV)/.installed
 	$(TRAILMAP) info $(SMALL)
+	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap
+	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
 	$(TRAILMAP) simulate --route path2 --seed 5 --duration 3 --out out/demo/sim_p2.mcap
-	@echo "demo outputs in out/demo/"
+	@echo "demo outputs in out/demo/: terrain.mcap (open in Foxglove), sim_p2.mcap"
 
 test: $(VENV)/.installed $(SAMPLES)/.standard
 	$(BIN)/pytest -q

@@ -233,6 +233,82 @@ def info(
     )
 
 
+@app.command()
+@user_errors
+def terrain(
+    logs: Annotated[list[Path], typer.Argument(help="log(s) with LiDAR scans and odometry")],
+    out_path: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
+    ] = None,
+    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    deskew: Annotated[
+        bool | None,
+        typer.Option("--deskew/--no-deskew", help="default: deskew when scans have a time field"),
+    ] = None,
+    truth: Annotated[
+        bool,
+        typer.Option(
+            "--truth/--no-truth", help="compare with the simulator's ground truth if present"
+        ),
+    ] = True,
+    lidar_topic: LidarTopic = None,
+    odometry_topic: OdometryTopic = None,
+    recover: Recover = False,
+) -> None:
+    """CMU terrain analysis of the LiDAR scans only: terrain clouds (height above ground)."""
+    from trailmap.config import load_config
+    from trailmap.robot import load_profile
+    from trailmap.terrain.run import run_terrain
+
+    cfg = load_config(config)
+    profile = load_profile(cfg.robot)
+    log = logs if len(logs) > 1 else logs[0]
+    first = Path(logs[0])
+    stem = first.name[: -len(first.suffix)] if first.suffix else first.name
+    out_path = out_path or Path("out") / stem / "terrain.mcap"
+    overrides = {
+        **cfg.topics.overrides(),
+        **topic_overrides(lidar=lidar_topic, odometry=odometry_topic),
+    }
+    check = None
+    if truth:
+        from trailmap.evaluation.terrain_truth import TerrainTruthCheck
+        from trailmap.sim.truth import find_ground_truth, load_ground_truth
+
+        try:
+            gt = load_ground_truth(find_ground_truth(first))
+            check = TerrainTruthCheck(gt, threshold=cfg.terrain.cost.threshold)
+        except TrailmapError:
+            check = None
+    with progress_bar() as bar:
+        task = bar.add_task("terrain analysis", total=None)
+        summary = run_terrain(
+            log,
+            out_path,
+            cfg.terrain,
+            profile,
+            overrides,
+            deskew=deskew,
+            recover=recover,
+            progress=lambda n, total: bar.update(task, completed=n, total=total or None),
+            on_result=check.add if check else None,
+        )
+    stage = summary.stage
+    out.print(
+        f"{stage.processed} of {stage.scans} scans analysed "
+        f"(lidar {summary.lidar_topic}, extrinsic from {summary.extrinsic_source}); "
+        f"{summary.points:,} terrain points, {100 * summary.fraction_above:.1f} % "
+        f"above {summary.threshold} m"
+    )
+    for line in [*summary.scans.lines(), *stage.notices, *summary.lines]:
+        console.print(f"[yellow]note:[/] {line}")
+    if check is not None:
+        for line in check.report().lines():
+            out.print(f"ground truth: {line}")
+    out.print(f"wrote {summary.out}")
+
+
 @app.command("train-seg")
 @user_errors
 def train_seg(
@@ -346,8 +422,18 @@ def eval_seg(
             title = str(data)
     out.print(metrics_table(metrics, title=title))
     if json_out:
-        json_out.write_text(json.dumps({"data": str(data), "split": split, "model": str(model),
-                                        "backend": backend, **metrics.as_dict()}, indent=1))
+        json_out.write_text(
+            json.dumps(
+                {
+                    "data": str(data),
+                    "split": split,
+                    "model": str(model),
+                    "backend": backend,
+                    **metrics.as_dict(),
+                },
+                indent=1,
+            )
+        )
         out.print(f"metrics written to {json_out}")
 
 
@@ -382,6 +468,121 @@ def _labelled_frames(log: Path, every: int, overrides: dict[str, str]):
             if count % every == 0:
                 yield decode_rgb(rgb_msg.msg), decode_labels(lab_msg.msg)
             count += 1
+
+
+@app.command()
+@user_errors
+def plan(
+    goal: Annotated[
+        tuple[float, float, float],
+        typer.Option(
+            "--goal", metavar="X Y Z", help="goal in the map frame (m)", show_default=False
+        ),
+    ],
+    map_dir: Annotated[
+        Path,
+        typer.Option("--map", help="map folder written by `trailmap build-map` (or its map.npz)"),
+    ] = Path("out/map"),
+    start: Annotated[
+        tuple[float, float, float] | None,
+        typer.Option(
+            "--start", metavar="X Y Z", help="start in the map frame (m); default: the map's start"
+        ),
+    ] = None,
+    weight: Annotated[
+        float | None,
+        typer.Option(min=0.0, max=1.0, help="semantic weight w (default: the map's w)"),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="seed of the RRT* sampler")] = 0,
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", help="output folder (default: the map folder)")
+    ] = None,
+    time_budget: Annotated[
+        float | None,
+        typer.Option(
+            "--time-budget",
+            min=0.001,
+            help="search time limit in s (default 10; none when only --iterations is given)",
+        ),
+    ] = None,
+    iterations: Annotated[
+        int | None,
+        typer.Option(min=1, help="sample limit (default 100000); alone it gives a repeatable plan"),
+    ] = None,
+) -> None:
+    """Plan waypoints from the start to a goal on a traversability map (RRT*), with MCAP + PNG."""
+    from pydantic import ValidationError
+
+    from trailmap.configfile import validation_message
+    from trailmap.mapping.store import load_map, load_map_meta
+    from trailmap.planning.params import PlannerParams
+    from trailmap.planning.pipeline import (
+        GoalUnreachableError,
+        run_plan,
+        unreachable_message,
+        write_plan_outputs,
+    )
+
+    limits: dict[str, object] = {"seed": seed}
+    if iterations is not None:
+        limits["max_iterations"] = iterations
+        limits["time_budget_s"] = time_budget
+    elif time_budget is not None:
+        limits["time_budget_s"] = time_budget
+    try:
+        params = PlannerParams(**limits)
+    except ValidationError as exc:
+        raise TrailmapError(validation_message("options", exc)) from None
+    with console.status(f"loading the map {map_dir}") as status:
+        tmap = load_map(map_dir)
+        stamp_ns = int(load_map_meta(map_dir).get("stamp_ns", 0) or 0)
+        outcome = run_plan(
+            tmap,
+            goal,
+            start,
+            weight,
+            planner=params,
+            stamp_ns=stamp_ns,
+            progress=lambda msg: status.update(msg),
+        )
+        status.update("writing outputs")
+        target = (
+            out_dir if out_dir is not None else (map_dir if map_dir.is_dir() else map_dir.parent)
+        )
+        paths = write_plan_outputs(outcome, tmap, target)
+    p = outcome.plan
+    first = p.timing.first_solution_s
+
+    def xyz(v) -> str:
+        return "(" + ", ".join(f"{round(float(c), 2) + 0.0:.2f}" for c in v) + ")"
+
+    verdict = "goal reached" if p.reached else "goal NOT reached"
+    table = Table(
+        title=f"plan ({verdict}, w = {outcome.weight:g}, seed {seed})",
+        show_edge=False,
+        show_header=False,
+    )
+    table.add_column("", style="bold")
+    table.add_column("", justify="right")
+    for name, value in (
+        ("path length", f"{outcome.length_m:.2f} m"),
+        ("on trail", f"{100.0 * outcome.on_trail_fraction:.1f} %"),
+        ("estimated time", f"{outcome.time_s:.1f} s"),
+        ("cost", f"{outcome.cost:.2f}"),
+        ("waypoints", str(len(outcome.schedule.points))),
+        ("iterations", str(outcome.iterations)),
+        ("first solution", "-" if first is None else f"{first:.3f} s"),
+        ("planning time", f"{p.timing.total_s:.2f} s"),
+        ("stop reason", p.stop_reason),
+        ("start", f"{xyz(p.start)} (snapped {p.start_snap_m:.2f} m)"),
+        ("goal", f"{xyz(p.goal)} (snapped {p.goal_snap_m:.2f} m)"),
+    ):
+        table.add_row(name, value)
+    out.print(table)
+    for path in paths:
+        out.print(f"wrote {path}")
+    if not p.reached:
+        raise GoalUnreachableError(unreachable_message(outcome))
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -1,1 +1,75 @@
-"""planning."""
+"""planning: traversability-biased RRT*, waypoints for FALCO, the Husky follower model, plan
+pictures, and the plan stage end to end (:func:`run_plan`, :func:`write_plan_outputs`)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from trailmap.planning.follower import FollowerResult, follow_path
+from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
+from trailmap.planning.rrt_star import (
+    EmptyMapError,
+    GoalInObstacleError,
+    GoalOffMapError,
+    PlanningError,
+    PlanResult,
+    StartInObstacleError,
+    StartOffMapError,
+    plan_path,
+)
+from trailmap.planning.waypoints import (
+    Waypoints,
+    WaypointSchedule,
+    plan_waypoints,
+    schedule_waypoints,
+    select_waypoints,
+)
+
+if TYPE_CHECKING:
+    from trailmap.planning.pipeline import (
+        GoalUnreachableError,
+        PlanOutcome,
+        on_trail_fraction,
+        run_plan,
+        write_plan_outputs,
+    )
+
+# the end-to-end stage pulls in cv2 and the MCAP writer: imported on first use
+_PIPELINE = frozenset(
+    {"GoalUnreachableError", "PlanOutcome", "on_trail_fraction", "run_plan", "write_plan_outputs"}
+)
+
+
+def __getattr__(name: str):
+    if name in _PIPELINE:
+        from trailmap.planning import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module 'trailmap.planning' has no attribute {name!r}")
+
+
+__all__ = [
+    "EmptyMapError",
+    "FollowerParams",
+    "FollowerResult",
+    "GoalInObstacleError",
+    "GoalOffMapError",
+    "GoalUnreachableError",
+    "PlanOutcome",
+    "PlanResult",
+    "PlannerParams",
+    "PlanningError",
+    "StartInObstacleError",
+    "StartOffMapError",
+    "WaypointParams",
+    "WaypointSchedule",
+    "Waypoints",
+    "follow_path",
+    "on_trail_fraction",
+    "plan_path",
+    "plan_waypoints",
+    "run_plan",
+    "schedule_waypoints",
+    "select_waypoints",
+    "write_plan_outputs",
+]
