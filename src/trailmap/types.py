@@ -54,10 +54,16 @@ class Trajectory:
         s = np.clip(np.asarray(stamps_ns, dtype=np.int64), self.stamps_ns[0], self.stamps_ns[-1])
         if len(self) == 1:
             return (np.repeat(self.positions, len(s), 0), np.repeat(self.quaternions, len(s), 0))
-        ref = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64) * 1e-9
-        q = (s - self.stamps_ns[0]).astype(np.float64) * 1e-9
-        pos = np.stack([np.interp(q, ref, self.positions[:, i]) for i in range(3)], axis=1)
-        rot = Slerp(ref, Rotation.from_quat(self.quaternions))(q)
+        # only the key poses around the queried span take part (keeps long trajectories cheap)
+        lo = min(max(int(np.searchsorted(self.stamps_ns, s.min(), "right")) - 1, 0), len(self) - 2)
+        hi = min(int(np.searchsorted(self.stamps_ns, s.max(), "left")) + 1, len(self) - 1)
+        hi = max(hi, lo + 1)
+        keys = self.stamps_ns[lo : hi + 1]
+        ref = (keys - keys[0]).astype(np.float64) * 1e-9
+        q = (s - keys[0]).astype(np.float64) * 1e-9
+        p = self.positions[lo : hi + 1]
+        pos = np.stack([np.interp(q, ref, p[:, i]) for i in range(3)], axis=1)
+        rot = Slerp(ref, Rotation.from_quat(self.quaternions[lo : hi + 1]))(q)
         return pos, rot.as_quat()
 
     def transforms_at(self, stamps_ns) -> np.ndarray:

@@ -33,6 +33,17 @@ def classify_hits(world: World, geometry_ids: np.ndarray, points: np.ndarray) ->
     return cls.astype(np.uint8)
 
 
+def rotate(vectors: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 vectors rotated by a 3x3 matrix, without BLAS (fast on small inner dims)."""
+    r = rot.astype(np.float32)
+    return (vectors[:, 0:1] * r[:, 0] + vectors[:, 1:2] * r[:, 1]) + vectors[:, 2:3] * r[:, 2]
+
+
+def rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of two (N, 3) arrays."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def _cast(world: World, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
     rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
     out = world.scene.cast_rays(o3d.core.Tensor(rays))
@@ -75,7 +86,7 @@ class Hdl32e:
             ],
             axis=-1,
         )
-        self.directions = d.reshape(-1, 3)  # column-major firing order
+        self.directions = d.reshape(-1, 3).astype(np.float32)  # column-major firing order
         self.ring = np.tile(np.arange(cfg.rings, dtype=np.uint16), self.columns)
         self.time = np.repeat(self.column_time, cfg.rings).astype(np.float32)
 
@@ -96,7 +107,9 @@ class Hdl32e:
         stamps = stamp_ns + np.round(self.column_time * 1e9).astype(np.int64)
         t_ws = truth.transforms_at(stamps) @ t_base_sensor  # world <- sensor per column
         rot = t_ws[:, :3, :3]
-        dirs_w = np.einsum("cij,crj->cri", rot, self.directions.reshape(self.columns, cfg.rings, 3))
+        rot = rot.astype(np.float32)[:, None]  # (columns, 1, 3, 3)
+        d = self.directions.reshape(self.columns, cfg.rings, 3)
+        dirs_w = d[..., 0:1] * rot[..., 0] + d[..., 1:2] * rot[..., 1] + d[..., 2:3] * rot[..., 2]
         origins = np.repeat(t_ws[:, :3, 3], cfg.rings, axis=0)
         hit = _cast(world, origins, dirs_w.reshape(-1, 3))
         r = hit["t"]
@@ -106,7 +119,7 @@ class Hdl32e:
         points = (d_local * r_noisy[:, None]).astype(np.float32)
         world_pts = origins[valid] + dirs_w.reshape(-1, 3)[valid] * r[valid, None]
         labels = classify_hits(world, hit["gid"][valid], world_pts)
-        cos_inc = np.abs(np.einsum("ij,ij->i", hit["normal"][valid], dirs_w.reshape(-1, 3)[valid]))
+        cos_inc = np.abs(rowdot(hit["normal"][valid], dirs_w.reshape(-1, 3)[valid]))
         refl = REFLECTIVITY[np.minimum(labels, NUM_CLASSES - 1)]
         intensity = np.clip(
             255 * refl * (0.3 + 0.7 * cos_inc) * np.exp(-r[valid] / 150)
@@ -197,7 +210,8 @@ class ZedCamera:
         k = self.intrinsics
         u, v = np.meshgrid(np.arange(cfg.width), np.arange(cfg.height))
         d = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u, float)], -1)
-        self.rays_optical = (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
+        rays = (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
+        self.rays_optical = np.ascontiguousarray(rays, dtype=np.float32)
         self.sun = np.array(
             [
                 np.cos(sun_elevation) * np.cos(sun_azimuth),
@@ -212,7 +226,7 @@ class ZedCamera:
     ) -> CameraFrameData:
         """Render depth, labels and colour from the camera pose ``t_world_cam`` (4x4)."""
         cfg = self.cfg
-        dirs = (self.rays_optical @ t_world_cam[:3, :3].T).astype(np.float32)
+        dirs = rotate(self.rays_optical, t_world_cam[:3, :3])
         origin = np.broadcast_to(t_world_cam[:3, 3].astype(np.float32), dirs.shape)
         hit = _cast(world, origin, dirs)
         t = hit["t"]
@@ -224,7 +238,7 @@ class ZedCamera:
 
         # depth: optical z, noise growing with Z^2, dropouts and range limits -> NaN
         z = np.full(len(t), np.nan, np.float32)
-        zv = t[idx] * self.rays_optical[idx, 2].astype(np.float32)
+        zv = t[idx] * self.rays_optical[idx, 2]
         zv += rng.normal(0.0, 1.0, len(zv)) * (cfg.depth_noise * zv * zv)
         keep = (zv >= cfg.min_depth) & (zv <= cfg.max_depth)
         keep &= rng.random(len(zv)) >= cfg.depth_dropout
@@ -242,12 +256,12 @@ class ZedCamera:
     def _shade(self, world: World, pts, dirs, nrm, t, labels, idx) -> np.ndarray:
         """Colour (N, 3) float32 in [0, 1]: sky gradient, or textured, lit surface with haze."""
         elev = np.clip(dirs[:, 2], 0, 1)[:, None]
-        out = _SKY_HORIZON * (1 - elev) + _SKY_TOP * elev
+        out = _SKY_HORIZON + (_SKY_TOP - _SKY_HORIZON) * elev
         if len(idx) == 0:
             return out.astype(np.float32)
         cls = np.minimum(labels, NUM_CLASSES - 1).astype(np.int32)
-        lambert = nrm @ self.sun
-        facing = np.einsum("ij,ij->i", nrm, dirs[idx]) > 0
+        lambert = nrm[:, 0] * self.sun[0] + nrm[:, 1] * self.sun[1] + nrm[:, 2] * self.sun[2]
+        facing = rowdot(nrm, dirs[idx]) > 0
         lambert = np.where(facing, -lambert, lambert)
         horizontal = np.abs(nrm[:, 2]) > 0.6
         # planar texture coordinates: ground-like faces use (x, y), walls use (x + y, z)
