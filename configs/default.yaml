@@ -25,6 +25,33 @@ terrain:                         # CMU terrain analysis (shared/terrain.md)
 fusion:
   weight: 0.75                   # w in C = w·Cs + (1 − w)·Cg (the field test's value)
 
+mapping:                         # build-map: association, ICP, global voxel map
+  semantic_cost:                 # Cs per class in [0, 1]; the paper does not publish its table
+    trail: 0.0
+    rough_trail: 0.3
+    root: 0.3
+    grass: 0.5
+    vegetation: 0.9
+    rock: 1.0
+    tree_trunk: 1.0
+    structure: 1.0
+    unknown: 0.6                 # class 255 (unlabelled)
+  association:
+    radius_m: 0.3                # nearest terrain point within this gives Cg; else Cg unknown
+    max_pair_dt_s: 0.1           # RGB-D frame <-> terrain cloud nearest in time
+    unmatched: drop              # voxels that never got a Cg: drop | fill
+  registration:                  # point-to-point ICP of the LiDAR terrain cloud
+    enabled: true
+    voxel_size_m: 0.2
+    target_radius_m: 20.0        # global map near the robot used as the target
+    max_correspondence_m: 0.5
+    max_iterations: 30
+    min_fitness: 0.3             # below: odometry kept
+    max_correction_m: 0.5        # ICP step beyond the odometry guess; above: odometry kept
+    max_correction_deg: 5.0
+    min_improvement: 0.0         # > 0: keep odometry unless ICP lowers the error this much
+  voxel_size_m: 0.1              # global map voxels (running means of x, y, z, Cs, Cg)
+
 planner:                         # traversability-biased RRT*
   step_m: 2.0
   traversability_weight: 1.0     # W in the edge cost

@@ -585,6 +585,103 @@ def plan(
         raise GoalUnreachableError(unreachable_message(outcome))
 
 
+@app.command("build-map")
+@user_errors
+def build_map(
+    logs: Annotated[
+        list[Path], typer.Argument(help="log(s) with RGB-D images, LiDAR scans and odometry")
+    ],
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="map folder to write (what `trailmap plan` reads)")
+    ] = Path("out/map"),
+    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    weight: Annotated[
+        float | None,
+        typer.Option(min=0.0, max=1.0, help="semantic weight w stored with the map (default 0.75)"),
+    ] = None,
+    segmenter: Annotated[
+        str | None,
+        typer.Option(help="trailnet | labels (ground-truth label topic) | yolo | onnx"),
+    ] = None,
+    model: Annotated[
+        Path | None, typer.Option(help=f"segmentation model (default {DEFAULT_MODEL.name})")
+    ] = None,
+    lidar_topic: LidarTopic = None,
+    rgb_topic: RgbTopic = None,
+    depth_topic: DepthTopic = None,
+    camera_info_topic: CameraInfoTopic = None,
+    depth_info_topic: DepthInfoTopic = None,
+    odometry_topic: OdometryTopic = None,
+    labels_topic: LabelsTopic = None,
+    recover: Recover = False,
+) -> None:
+    """Fuse semantics and terrain geometry of a log into one global traversability map."""
+    from trailmap.config import load_config
+    from trailmap.mapping.build import TRAVERSABLE_T
+    from trailmap.mapping.build import build_map as run_build
+    from trailmap.perception.segmenter import make_segmenter
+
+    cfg = load_config(config)
+    seg = cfg.segmenter
+    seg = seg.model_copy(update={"backend": segmenter or seg.backend})
+    if model is not None or (seg.backend == "trailnet" and seg.model is None):
+        seg = seg.model_copy(update={"model": model or DEFAULT_MODEL})
+    update: dict[str, object] = {"segmenter": seg}
+    if weight is not None:
+        update["fusion"] = cfg.fusion.model_copy(update={"weight": weight})
+    cfg = cfg.model_copy(update=update)
+    overrides = {
+        **cfg.topics.overrides(),
+        **topic_overrides(
+            lidar=lidar_topic,
+            rgb=rgb_topic,
+            depth=depth_topic,
+            camera_info=camera_info_topic,
+            depth_info=depth_info_topic,
+            odometry=odometry_topic,
+            labels=labels_topic,
+        ),
+    }
+    seg_impl = make_segmenter(cfg.segmenter)  # a missing model fails here, before any reading
+    with progress_bar() as bar:
+        task = bar.add_task("building the map", total=None)
+        report = run_build(
+            logs if len(logs) > 1 else logs[0],
+            cfg,
+            out_dir,
+            overrides=overrides,
+            segmenter_override=seg_impl,
+            progress=lambda n, total: bar.update(task, completed=n, total=total),
+            recover=recover,
+        )
+    icp = report.icp
+    drops = ", ".join(f"{n} {why}" for why, n in report.frames_dropped.items())
+    table = Table(title=f"map of {report.log} (w = {report.weight:g})", show_header=False,
+                  show_edge=False)
+    table.add_column("", style="bold")
+    table.add_column("", justify="right")
+    for name, value in (
+        ("RGB-D frames", f"{report.frames_used} of {report.frames_read} fused"
+         + (f" ({drops} dropped)" if drops else "")),
+        ("LiDAR scans", f"{report.scans_analysed} of {report.scans_read} analysed, "
+         f"{report.scans_fused} fused"),
+        ("map points", f"{report.map_points:,} ({report.voxels_without_geometry:,} voxels "
+         "without geometry left out)"),
+        (f"traversable (T >= {TRAVERSABLE_T:g})", f"{100 * report.traversable_fraction:.1f} %"),
+        ("ICP", f"{icp.accepted} of {icp.runs} accepted, mean fitness {icp.mean_fitness:.3f}, "
+         f"RMSE {icp.mean_rmse:.3f} m"),
+        ("final correction", f"{icp.final_correction_m:.3f} m, {icp.final_correction_deg:.2f} deg"),
+        ("segmenter", report.segmenter),
+        ("time", f"{report.wall_s:.1f} s ("
+         + ", ".join(f"{k} {v:.1f}" for k, v in report.stage_seconds.items()) + ")"),
+    ):
+        table.add_row(name, value)
+    out.print(table)
+    for line in report.notes:
+        console.print(f"[yellow]note:[/] {line}", highlight=False)
+    out.print(f"wrote {report.out_dir}/ ({', '.join(p.name for p in report.outputs)})")
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app()
 

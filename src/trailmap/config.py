@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
+from trailmap.mapping.params import MappingParams
 from trailmap.perception.params import SegmenterParams, SemanticCloudParams, TrainParams
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.terrain.params import TerrainParams
@@ -56,6 +57,7 @@ class PipelineConfig(BaseModel):
     train: TrainParams = TrainParams()
     terrain: TerrainParams = TerrainParams()
     fusion: FusionConfig = FusionConfig()
+    mapping: MappingParams = MappingParams()
     planner: PlannerParams = PlannerParams()
     waypoints: WaypointParams = WaypointParams()
     follower: FollowerParams = FollowerParams()

@@ -1,0 +1,251 @@
+"""The global voxel map: registered fused points integrated into voxels of the ``map`` frame.
+
+Each voxel (edge ``voxel_size_m``, cells ``floor(p / s)`` of the map frame = the odometry
+frame, metres) keeps running sums, hence means, of x, y, z, the semantic cost Cs and the
+geometric cost Cg (Cg over matched points only), the class votes (majority label) and the number
+of fused points it received (observations). Integration is vectorised: the voxel keys of a
+keyframe are packed into int64, grouped with ``np.unique`` and merged into a sorted key index
+with ``np.searchsorted`` / ``np.insert``; per-voxel sums are ``np.bincount``s. Memory grows with
+the number of occupied voxels (the mapped area), not with the log's length.
+
+:class:`VoxelPoints` is the same index with positions only (the ICP registration map).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import ClassVar
+
+import numpy as np
+
+from trailmap.classes import NUM_CLASSES, UNKNOWN
+from trailmap.mapping.fusion import FusedCloud
+from trailmap.mapping.params import MappingParams
+from trailmap.types import TraversabilityMap
+
+__all__ = ["GlobalMap", "VoxelPoints", "build_global_map", "voxel_keys", "voxel_means"]
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)  # voxel indices in [-2^20, 2^20): ±104 km at 0.1 m
+
+# label id -> vote column 0..8 (unknown and unexpected ids -> 8, the last: it loses ties)
+_Fields = dict[str, tuple[tuple[int, ...], type]]  # name -> (trailing shape, dtype)
+
+_VOTE_INDEX = np.full(256, NUM_CLASSES, dtype=np.int64)
+_VOTE_INDEX[:NUM_CLASSES] = np.arange(NUM_CLASSES)
+_VOTE_LABEL = np.array([*range(NUM_CLASSES), UNKNOWN], dtype=np.uint8)
+_NVOTE = NUM_CLASSES + 1
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Packed int64 key of the voxel ``floor(p / voxel_size)`` of each (N, 3) point (m)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    ijk = np.floor(pts / float(voxel_size)).astype(np.int64)
+    if len(ijk) and (ijk.min() < -_OFFSET or ijk.max() >= _OFFSET):
+        raise ValueError(
+            f"points lie beyond ±{_OFFSET * voxel_size:.0f} m of the map origin; "
+            "the map frame is not an odometry frame"
+        )
+    u = ijk + _OFFSET
+    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+def voxel_means(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Voxel-grid downsampling: the mean of the points in each occupied voxel, (M, 3)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return pts.copy()
+    _, inv, cnt = np.unique(voxel_keys(pts, voxel_size), return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    sums = np.stack([np.bincount(inv, weights=pts[:, i]) for i in range(3)], axis=1)
+    return sums / cnt[:, None]
+
+
+class _VoxelStore:
+    """Sorted packed voxel keys -> rows of per-voxel accumulator arrays (rows in first-seen
+    order, capacity doubled as needed)."""
+
+    _FIELDS: ClassVar[_Fields] = {}
+
+    def __init__(self, voxel_size_m: float) -> None:
+        if not voxel_size_m > 0:
+            raise ValueError("voxel_size_m must be positive")
+        self.voxel_size = float(voxel_size_m)
+        self._sorted = np.empty(0, np.int64)  # keys, ascending
+        self._order = np.empty(0, np.int64)  # row of each sorted key
+        self._n = 0
+        self._arrays = {k: np.zeros((64, *shape), dt) for k, (shape, dt) in self._FIELDS.items()}
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _view(self, name: str) -> np.ndarray:
+        return self._arrays[name][: self._n]
+
+    def _reserve(self, n: int) -> None:
+        cap = len(next(iter(self._arrays.values())))
+        if n <= cap:
+            return
+        cap = max(n, 2 * cap)
+        for k, a in self._arrays.items():
+            grown = np.zeros((cap, *a.shape[1:]), a.dtype)
+            grown[: self._n] = a[: self._n]
+            self._arrays[k] = grown
+
+    def _locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows (one per distinct voxel of ``points``, new voxels created) and each point's index
+        into them."""
+        ukeys, inv = np.unique(voxel_keys(points, self.voxel_size), return_inverse=True)
+        pos = np.searchsorted(self._sorted, ukeys)
+        found = pos < len(self._sorted)
+        found[found] = self._sorted[pos[found]] == ukeys[found]
+        rows = np.empty(len(ukeys), np.int64)
+        rows[found] = self._order[pos[found]]
+        new = ~found
+        n_new = int(new.sum())
+        rows[new] = np.arange(self._n, self._n + n_new)
+        if n_new:
+            self._sorted = np.insert(self._sorted, pos[new], ukeys[new])
+            self._order = np.insert(self._order, pos[new], rows[new])
+            self._reserve(self._n + n_new)
+            self._n += n_new
+        return rows, inv.reshape(-1)
+
+
+class VoxelPoints(_VoxelStore):
+    """Voxel means of points (m), e.g. the registered LiDAR points ICP aligns against."""
+
+    _FIELDS: ClassVar[_Fields] = {"xyz": ((3,), np.float64), "count": ((), np.int64)}
+
+    def add(self, points: np.ndarray) -> None:
+        """Integrate (N, 3) points (map frame)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if len(pts) == 0:
+            return
+        rows, inv = self._locate(pts)
+        m = len(rows)
+        self._arrays["count"][rows] += np.bincount(inv, minlength=m)
+        for i in range(3):
+            self._arrays["xyz"][rows, i] += np.bincount(inv, weights=pts[:, i], minlength=m)
+
+    def means(self) -> np.ndarray:
+        """(M, 3) voxel means."""
+        return self._view("xyz") / self._view("count")[:, None]
+
+    def within(self, centre, radius_m: float) -> np.ndarray:
+        """Voxel means within ``radius_m`` (3-D) of ``centre`` (3,)."""
+        pts = self.means()
+        d2 = ((pts - np.asarray(centre, dtype=np.float64)[:3]) ** 2).sum(axis=1)
+        return pts[d2 <= radius_m * radius_m]
+
+
+class GlobalMap(_VoxelStore):
+    """The accumulating traversability map (frame ``map`` = the odometry frame, metres)."""
+
+    _FIELDS: ClassVar[_Fields] = {
+        "xyz": ((3,), np.float64),
+        "cs": ((), np.float64),
+        "cg": ((), np.float64),
+        "n_cg": ((), np.int64),
+        "count": ((), np.int64),
+        "votes": ((_NVOTE,), np.int32),
+    }
+
+    def __init__(self, voxel_size_m: float = 0.1, frame_id: str = "map") -> None:
+        super().__init__(voxel_size_m)
+        self.frame_id = frame_id
+        self.points_integrated = 0
+
+    def integrate(self, cloud: FusedCloud) -> int:
+        """Add a (registered) fused cloud; returns the number of voxels it created.
+
+        Non-finite points are ignored; Cg enters the voxel's mean only where it is finite.
+        """
+        if cloud.frame_id != self.frame_id:
+            raise ValueError(f"fused cloud is in {cloud.frame_id!r}, the map in {self.frame_id!r}")
+        ok = np.isfinite(cloud.points).all(axis=1) & np.isfinite(cloud.semantic_cost)
+        pts = cloud.points[ok]
+        if len(pts) == 0:
+            return 0
+        before = self._n
+        rows, inv = self._locate(pts)
+        m = len(rows)
+        a = self._arrays
+        cg = cloud.geometric_cost[ok]
+        matched = np.isfinite(cg)
+        a["count"][rows] += np.bincount(inv, minlength=m)
+        for i in range(3):
+            a["xyz"][rows, i] += np.bincount(inv, weights=pts[:, i], minlength=m)
+        a["cs"][rows] += np.bincount(inv, weights=cloud.semantic_cost[ok], minlength=m)
+        a["cg"][rows] += np.bincount(inv[matched], weights=cg[matched], minlength=m)
+        a["n_cg"][rows] += np.bincount(inv[matched], minlength=m)
+        vote = _VOTE_INDEX[np.asarray(cloud.labels[ok], dtype=np.int64) & 0xFF]
+        a["votes"][rows] += np.bincount(inv * _NVOTE + vote, minlength=m * _NVOTE).reshape(
+            m, _NVOTE
+        ).astype(np.int32)
+        self.points_integrated += len(pts)
+        return self._n - before
+
+    @property
+    def voxels_without_geometry(self) -> int:
+        """Voxels that have not (yet) received a geometric cost."""
+        return int(np.count_nonzero(self._view("n_cg") == 0))
+
+    def to_map(
+        self,
+        *,
+        weight: float = 0.75,
+        start: np.ndarray | None = None,
+        unmatched: str = "drop",
+        unmatched_geometric_cost: float = 0.5,
+        min_observations: int = 1,
+    ) -> TraversabilityMap:
+        """The map as a :class:`TraversabilityMap`: one point per voxel (its mean position),
+        mean Cs and Cg, majority label, observation count. Voxels with fewer than
+        ``min_observations`` points are left out; voxels without any geometric cost are left
+        out (``unmatched="drop"``) or get ``unmatched_geometric_cost`` (``"fill"``)."""
+        if unmatched not in ("drop", "fill"):
+            raise ValueError(f"unmatched must be 'drop' or 'fill', got {unmatched!r}")
+        count = self._view("count")
+        n_cg = self._view("n_cg")
+        keep = count >= int(min_observations)
+        if unmatched == "drop":
+            keep &= n_cg > 0
+        cnt = count[keep]
+        ncg = n_cg[keep]
+        has = ncg > 0
+        cg = np.full(len(cnt), float(unmatched_geometric_cost))
+        cg[has] = self._view("cg")[keep][has] / ncg[has]
+        votes = self._view("votes")[keep]
+        return TraversabilityMap(
+            points=self._view("xyz")[keep] / cnt[:, None],
+            semantic_cost=np.clip(self._view("cs")[keep] / cnt, 0.0, 1.0),
+            geometric_cost=np.clip(cg, 0.0, 1.0),
+            labels=_VOTE_LABEL[np.argmax(votes, axis=1)] if len(votes) else np.zeros(0, np.uint8),
+            observations=cnt.astype(np.int64),
+            weight=float(weight),
+            frame_id=self.frame_id,
+            start=None if start is None else np.asarray(start, dtype=np.float64),
+        )
+
+
+def build_global_map(
+    clouds: Iterable[FusedCloud],
+    params: MappingParams | None = None,
+    *,
+    weight: float = 0.75,
+    start: np.ndarray | None = None,
+) -> TraversabilityMap:
+    """Integrate registered fused clouds (map frame) into a voxel map and export it."""
+    p = params or MappingParams()
+    gmap = GlobalMap(p.voxel_size_m)
+    for c in clouds:
+        gmap.integrate(c)
+    return gmap.to_map(
+        weight=weight,
+        start=start,
+        unmatched=p.association.unmatched,
+        unmatched_geometric_cost=p.association.unmatched_geometric_cost,
+        min_observations=p.min_observations,
+    )

@@ -1,0 +1,111 @@
+"""Parameters of the mapping stage (config section ``mapping:``): semantic cost per class,
+association of the semantic and terrain clouds, ICP registration and the global voxel map.
+
+Units: metres, seconds, degrees where a name says ``_deg``. Costs lie in [0, 1] (0 = best).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from trailmap.classes import CLASS_NAMES, UNKNOWN
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SemanticCostTable(_Params):
+    """Semantic cost Cs per class, in [0, 1] (0 = best, 1 = not traversable).
+
+    The paper does not publish its table; these defaults are this project's choice: trail is
+    free, rough trail and roots cost a little, grass half, dense vegetation almost all, rocks,
+    tree trunks and structures are not traversable; ``unknown`` (class 255, and any id outside
+    the eight classes) is a cautious 0.6.
+    """
+
+    grass: float = Field(0.5, ge=0.0, le=1.0)
+    rock: float = Field(1.0, ge=0.0, le=1.0)
+    trail: float = Field(0.0, ge=0.0, le=1.0)
+    root: float = Field(0.3, ge=0.0, le=1.0)
+    structure: float = Field(1.0, ge=0.0, le=1.0)
+    tree_trunk: float = Field(1.0, ge=0.0, le=1.0)
+    vegetation: float = Field(0.9, ge=0.0, le=1.0)
+    rough_trail: float = Field(0.3, ge=0.0, le=1.0)
+    unknown: float = Field(0.6, ge=0.0, le=1.0)
+
+    def lut(self) -> np.ndarray:
+        """(256,) float64 lookup table: class id -> Cs (``unknown`` for ids without a class)."""
+        table = np.full(256, self.unknown, dtype=np.float64)
+        for cid, name in enumerate(CLASS_NAMES):
+            table[cid] = getattr(self, name)
+        table[UNKNOWN] = self.unknown
+        return table
+
+
+class AssociationParams(_Params):
+    """Nearest-neighbour association of semantic points with terrain points (both map frame).
+
+    ``radius_m``: a semantic point takes Cg from the nearest terrain point within this 3-D
+    distance; farther → no geometric evidence (Cg = NaN on the fused point, never invented).
+    ``max_pair_dt_s``: an RGB-D frame is fused with the terrain cloud nearest in time, if it is
+    at most this far apart; else the frame is dropped (counted).
+    ``unmatched``: what the exported map does with a voxel that never got a Cg: ``drop`` it
+    (default: no map point without geometric evidence) or ``fill`` it with
+    ``unmatched_geometric_cost``.
+    """
+
+    radius_m: float = Field(0.3, gt=0.0)
+    max_pair_dt_s: float = Field(0.1, ge=0.0)
+    unmatched: Literal["drop", "fill"] = "drop"
+    unmatched_geometric_cost: float = Field(0.5, ge=0.0, le=1.0)
+
+
+class RegistrationParams(_Params):
+    """Point-to-point ICP of each keyframe's LiDAR terrain cloud against the global map.
+
+    The initial guess is odometry: the previous keyframe's correction applied to the current
+    odometry pose. ``voxel_size_m``: the source cloud and the registration map are voxel means
+    at this size; ``target_radius_m``: the target is the registration map within this distance
+    of the sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings.
+    A result is rejected (odometry kept) when its fitness (share of source points with a
+    correspondence) is below ``min_fitness``, when the ICP step beyond the initial guess is
+    larger than ``max_correction_m`` (measured at the sensor) or ``max_correction_deg``, when
+    it lowers the truncated mean squared distance of the source to the target by less than
+    ``min_improvement`` (relative; a deadband: ICP against a map built from the same rolling
+    terrain cloud otherwise random-walks by centimetres where odometry is already
+    consistent), or when source or target have fewer than ``min_points`` points.
+    ``enabled: false`` keeps odometry throughout.
+    """
+
+    enabled: bool = True
+    voxel_size_m: float = Field(0.2, gt=0.0)
+    target_radius_m: float = Field(20.0, gt=0.0)
+    max_correspondence_m: float = Field(0.5, gt=0.0)
+    max_iterations: int = Field(30, ge=1)
+    min_fitness: float = Field(0.3, ge=0.0, le=1.0)
+    max_correction_m: float = Field(0.5, gt=0.0)
+    max_correction_deg: float = Field(5.0, gt=0.0)
+    min_improvement: float = Field(0.0, ge=0.0, lt=1.0)
+    min_points: int = Field(50, ge=3)
+
+
+class MappingParams(_Params):
+    """The mapping stage: costs, association, registration and the global voxel map.
+
+    ``voxel_size_m``: edge of the global map's voxels; each voxel keeps running means of x, y,
+    z, Cs and Cg, its majority label and observation count. ``min_observations``: voxels with
+    fewer fused points are left out of the exported map.
+    """
+
+    semantic_cost: SemanticCostTable = SemanticCostTable()
+    association: AssociationParams = AssociationParams()
+    registration: RegistrationParams = RegistrationParams()
+    voxel_size_m: float = Field(0.1, gt=0.0, le=5.0)
+    min_observations: int = Field(1, ge=1)
+
+
+__all__ = ["AssociationParams", "MappingParams", "RegistrationParams", "SemanticCostTable"]

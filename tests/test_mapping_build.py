@@ -1,0 +1,206 @@
+"""`trailmap build-map` end to end on the small sample recording, checked against its ground
+truth, planned on with `trailmap plan`, and its one-line errors for unusable inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from typer.testing import CliRunner
+
+from trailmap.classes import TrailClass
+from trailmap.cli import app
+from trailmap.config import PipelineConfig
+from trailmap.io import load_trajectory, open_log, roles_for
+from trailmap.mapping.build import (
+    BUILD_JSON,
+    CLASS_PNG,
+    TRAVERSABILITY_PNG,
+    build_map,
+    pair_keyframes,
+)
+from trailmap.mapping.params import MappingParams, RegistrationParams
+from trailmap.mapping.store import load_map
+from trailmap.perception.params import SegmenterParams
+from trailmap.perception.stage import PerceptionResult
+from trailmap.sim.truth import OBSTACLE_CLASSES, load_ground_truth
+from trailmap.terrain.stage import TerrainResult
+from trailmap.types import SemanticCloud, TerrainCloud
+
+runner = CliRunner()
+SMALL = Path(__file__).resolve().parents[1] / "data" / "samples" / "small" / "trail_small.mcap"
+RGB_TOPIC = "/zed2i/zed_node/rgb/image_rect_color"
+LIDAR_TOPIC = "/velodyne_points"
+LABELS_TOPIC = "/zed2i/zed_node/semantic/labels"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """The small sample's map, built once through the CLI with the ground-truth labels."""
+    out = tmp_path_factory.mktemp("build") / "map"
+    result = runner.invoke(app, ["build-map", str(SMALL), "--segmenter", "labels",
+                                 "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    with open_log(SMALL) as reader:
+        return load_trajectory(reader, roles_for(reader))[0]
+
+
+def test_build_map_writes_a_map_folder(built, trajectory):
+    out, output = built
+    tmap = load_map(out)
+    assert len(tmap) > 3000 and tmap.frame_id == "map" and tmap.weight == 0.75
+    np.testing.assert_allclose(tmap.start, trajectory.transforms_at([trajectory.start_ns])[0])
+    for name in ("map.npz", "map.ply", "map.mcap", "meta.json", CLASS_PNG, TRAVERSABILITY_PNG,
+                 BUILD_JSON):
+        assert (out / name).is_file(), name
+    report = json.loads((out / BUILD_JSON).read_text())
+    assert report["frames_used"] == report["frames_read"] == 20
+    assert report["map_points"] == len(tmap)
+    assert len(report["keyframes"]) == 20
+    icp = report["icp"]
+    assert icp["runs"] == icp["accepted"] >= 15 and icp["mean_fitness"] > 0.8
+    # the correction stays small: the simulator's odometry drifts by millimetres per metre
+    assert icp["final_correction_m"] < 0.2
+    assert set(report["stage_seconds"]) >= {"read", "perception", "terrain", "registration",
+                                             "fusion", "map", "write"}
+    # Cs and Cg kept apart: T at another w is not a rescaling of T at the built w
+    assert not np.allclose(tmap.semantic_cost, tmap.geometric_cost)
+    for word in ("map points", "ICP", "traversable", "map.png"):
+        assert word in output
+
+
+def test_map_agrees_with_the_ground_truth(built):
+    tmap = load_map(built[0])
+    r = load_ground_truth(SMALL).raster
+    i, j, inside = r.lookup(tmap.points[:, :2])
+    top, ground = r.top_class[i, j], r.ground_class[i, j]
+    rise = tmap.points[:, 2] - r.ground_height[i, j]
+    cost = 1.0 - tmap.traversability()
+    bare = inside & (top == ground) & (rise < 0.1)
+    trail = bare & np.isin(ground, [TrailClass.TRAIL, TrailClass.ROUGH_TRAIL])
+    grass = bare & (ground == TrailClass.GRASS)
+    assert trail.sum() > 300 and grass.sum() > 300
+    assert np.mean(cost[trail] < np.median(cost[grass])) > 0.9
+    obstacle = inside & np.isin(top, OBSTACLE_CLASSES) & (rise > 0.15)
+    assert obstacle.sum() > 50
+    assert np.mean(tmap.traversability()[obstacle] < 0.25) > 0.8
+    assert np.mean(tmap.labels[inside] == top[inside]) > 0.85
+
+
+def test_plan_works_on_the_built_map(built, trajectory, tmp_path):
+    out, _ = built
+    tmap = load_map(out)
+    ahead = trajectory.positions[-1] - trajectory.positions[0]
+    ahead /= np.linalg.norm(ahead)
+    ok = np.flatnonzero(tmap.traversability() >= 0.5)
+    goal = tmap.points[ok[np.argmax((tmap.points[ok] - trajectory.positions[0]) @ ahead)]]
+    result = runner.invoke(app, ["plan", "--map", str(out), "--goal", *map(str, goal),
+                                 "--iterations", "3000", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert plan["reached"] and plan["length_m"] > 5.0 and plan["on_trail_fraction"] > 0.5
+
+
+def test_weight_and_odometry_only(tmp_path):
+    cfg = PipelineConfig(
+        segmenter=SegmenterParams(backend="labels"),
+        fusion={"weight": 0.5},
+        mapping=MappingParams(registration=RegistrationParams(enabled=False)),
+    )
+    report = build_map(SMALL, cfg, tmp_path / "map")
+    tmap = load_map(tmp_path / "map")
+    assert tmap.weight == 0.5 and report.weight == 0.5
+    np.testing.assert_allclose(tmap.traversability(),
+                               1 - (0.5 * tmap.semantic_cost + 0.5 * tmap.geometric_cost))
+    keyframes = json.loads((tmp_path / "map" / BUILD_JSON).read_text())["keyframes"]
+    assert {k["reason"] for k in keyframes} == {"disabled"}
+    assert all(np.array_equal(k["correction"], np.eye(4)) for k in keyframes)
+    assert report.icp.runs == 0 and report.icp.final_correction_m == 0.0
+
+
+def _copy_without(src: Path, dst: Path, drop: set[str]) -> Path:
+    """A copy of an MCAP recording without the topics in ``drop``."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        writer = Writer(g)
+        writer.start(reader.get_header().profile, "test")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, msg in reader.iter_messages():
+            if channel.topic in drop:
+                continue
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding,
+                                                            schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                )
+            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+        writer.finish()
+    return dst
+
+
+@pytest.mark.parametrize(
+    ("drop", "args", "words"),
+    [
+        ({RGB_TOPIC}, ["--segmenter", "labels"], ["no rgb topic", "--rgb-topic"]),
+        ({LIDAR_TOPIC}, ["--segmenter", "labels"], ["no lidar topic", "--lidar-topic"]),
+        ({LABELS_TOPIC}, ["--segmenter", "labels"], ["labels", "--labels-topic"]),
+        (set(), ["--model", "no/trailnet.pt"], ["no/trailnet.pt", "model file not found"]),
+    ],
+)
+def test_unusable_inputs_give_one_line_errors(tmp_path, drop, args, words):
+    log = _copy_without(SMALL, tmp_path / "log.mcap", drop) if drop else SMALL
+    result = runner.invoke(app, ["build-map", str(log), "--out", str(tmp_path / "map"), *args])
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, result.output
+    text = " ".join(result.output.split())
+    for word in words:
+        assert word in text
+    assert not (tmp_path / "map").exists()
+
+
+def _perception(stamp: int) -> PerceptionResult:
+    cloud = SemanticCloud(stamp, "map", np.zeros((0, 3)), np.zeros(0, np.uint8))
+    return PerceptionResult(stamp, np.zeros((1, 1), np.uint8), np.zeros((1, 1)), cloud, np.eye(4))
+
+
+def _terrain(stamp: int) -> TerrainResult:
+    cloud = TerrainCloud(stamp, "map", np.zeros((0, 3)), np.zeros(0))
+    return TerrainResult(stamp, cloud, np.zeros(0), np.eye(4), False, False, 0)
+
+
+def test_pairing_takes_the_terrain_cloud_nearest_in_time():
+    ms = 1_000_000
+    frames = [_perception(s * ms) for s in (0, 100, 140, 450, 520)]
+    clouds = [_terrain(s * ms) for s in (10, 90, 200, 600, 700)]
+    dropped: dict[str, int] = {}
+    pairs = list(pair_keyframes(iter(frames), iter(clouds), 0.1, dropped))
+    assert [(k.stamp_ns // ms, k.terrain.stamp_ns // ms) for k in pairs] == [
+        (0, 10), (100, 90), (140, 90), (520, 600)
+    ]
+    assert dropped == {"no terrain cloud in time": 1}  # 450: 150 ms from the nearest (600)
+
+
+def test_demux_bounds_the_buffer_of_the_kind_not_read():
+    from trailmap.mapping.build import _Demux
+    from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame
+
+    intr = CameraIntrinsics(1, 1, np.eye(3))
+    frame = RGBDFrame(999, np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.float32), intr)
+    scans = [LidarScan(s, "velodyne", np.zeros((0, 3))) for s in range(150)]
+    demux = _Demux(iter([*scans, frame]), limit=100)
+    assert [f.stamp_ns for f in demux.frames()] == [999]  # reads past all 150 scans
+    assert demux.overflow[LidarScan] == 50 and demux.overflow[RGBDFrame] == 0
+    assert [s.stamp_ns for s in demux.scans()] == list(range(50, 150))  # the newest 100 kept

@@ -1,0 +1,104 @@
+"""ICP registration: a known offset is recovered, garbage falls back to odometry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from trailmap.geometry import apply, invert, transform_from_rpy
+from trailmap.mapping.params import RegistrationParams
+from trailmap.mapping.registration import icp_refine, run_registration_stage
+from trailmap.terrain.stage import TerrainResult
+from trailmap.types import TerrainCloud
+
+PARAMS = RegistrationParams(max_correspondence_m=1.0, max_iterations=60, voxel_size_m=0.2)
+
+
+def scene(seed: int, n_ground: int = 5000) -> np.ndarray:
+    """Points sampled at random on a bumpy 16 m x 16 m ground with poles, a wall and a box
+    (centred on the origin, metres); each seed samples the same surfaces differently."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-8, 8, (n_ground, 2))
+    ground = np.c_[xy, 0.2 * np.sin(xy[:, 0] / 2) * np.cos(xy[:, 1] / 3)]
+    parts = [ground]
+    for cx, cy in ((-5, -4), (-2, 5), (3, -6), (6, 2), (0, 0.5), (-6, 3)):
+        a = rng.uniform(0, 2 * math.pi, 250)
+        z = rng.uniform(0, 2, 250)
+        parts.append(np.c_[cx + 0.3 * np.cos(a), cy + 0.3 * np.sin(a), z])
+    wx = rng.uniform(-3, 4, 600)
+    parts.append(np.c_[wx, 0.4 * wx - 3.0, rng.uniform(0, 1.5, 600)])  # a slanted wall
+    u = rng.uniform(0, 1, (400, 2))
+    parts.append(np.c_[4 + 1.5 * u[:, 0], 5 + 0 * u[:, 1], 1.2 * u[:, 1]])  # a box face
+    parts.append(np.c_[4 + 0 * u[:, 0], 5 + 1.0 * u[:, 0], 1.2 * u[:, 1]])
+    return np.concatenate(parts) + rng.normal(0, 0.01, (sum(len(p) for p in parts), 3))
+
+
+def rotation_deg(t: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(t[:3, :3]) - 1) / 2, -1, 1)))
+
+
+def test_icp_recovers_a_known_offset():
+    truth = transform_from_rpy((0.3, -0.1, 0.05), 0.0, 0.0, math.radians(3.0))
+    target = scene(1)
+    source = apply(invert(truth), scene(2))  # the same world, seen displaced, sampled anew
+    reg = icp_refine(source, target, np.eye(4), PARAMS, centre=np.zeros(3))
+    assert reg.accepted and reg.reason == "ok"
+    err = reg.correction @ invert(truth)
+    assert np.linalg.norm(err[:3, 3]) < 0.03
+    assert rotation_deg(err) < 0.3
+    assert reg.fitness > 0.95 and reg.rmse < 0.15
+    assert reg.step_translation_m == pytest.approx(np.linalg.norm([0.3, -0.1, 0.05]), abs=0.03)
+    assert reg.step_rotation_deg == pytest.approx(3.0, abs=0.3)
+
+
+def test_icp_falls_back_to_odometry_on_garbage():
+    target = scene(1)
+    initial = transform_from_rpy((0.1, 0.0, 0.0), 0.0, 0.0, 0.01)
+    garbage = np.random.default_rng(5).uniform([-8, -8, 4], [8, 8, 14], (3000, 3))
+    reg = icp_refine(garbage, target, initial, PARAMS)
+    assert not reg.accepted and reg.reason == "low fitness"
+    np.testing.assert_array_equal(reg.correction, initial)
+    assert reg.fitness < PARAMS.min_fitness
+
+    # the right scene, but 3 m off: ICP may find it, the step is implausible for odometry
+    far = transform_from_rpy((3.0, 0.0, 0.0), 0.0, 0.0, 0.0)
+    wide = PARAMS.model_copy(update={"max_correspondence_m": 5.0})
+    reg = icp_refine(apply(invert(far), scene(2)), target, initial, wide)
+    assert not reg.accepted and reg.reason == "large correction"
+    np.testing.assert_array_equal(reg.correction, initial)
+
+    few = icp_refine(target[:10], target, initial, PARAMS)
+    assert few.reason == "too few points" and not few.ran_icp
+    np.testing.assert_array_equal(few.correction, initial)
+
+
+def _result(stamp: int, points: np.ndarray, pose: np.ndarray) -> TerrainResult:
+    cloud = TerrainCloud(stamp, "map", points, np.zeros(len(points)))
+    return TerrainResult(stamp, cloud, np.zeros(len(points)), pose, False, False, len(points))
+
+
+def test_stage_corrects_odometry_drift_and_reuses_shared_clouds():
+    drift = transform_from_rpy((0.2, 0.1, 0.0), 0.0, 0.0, math.radians(2.0))
+    sensor = np.eye(4)
+    sensor[2, 3] = 0.75
+    clouds = [
+        _result(1, scene(1), sensor),
+        _result(2, apply(drift, scene(2)), drift @ sensor),  # odometry has drifted by `drift`
+        _result(2, apply(drift, scene(2)), drift @ sensor),  # shared by a second keyframe
+    ]
+    regs = list(run_registration_stage(clouds, PARAMS))
+    assert [r.reason for r in regs] == ["first", "ok", "ok"]
+    assert [r.reused for r in regs] == [False, False, True]
+    np.testing.assert_array_equal(regs[0].correction, np.eye(4))
+    err = regs[1].correction @ drift
+    assert np.linalg.norm(err[:3, 3]) < 0.05 and rotation_deg(err) < 0.3
+    np.testing.assert_array_equal(regs[2].correction, regs[1].correction)
+    at = (drift @ sensor)[:3, 3]  # sizes are measured at the (odometry-placed) sensor
+    moved = np.linalg.norm(apply(invert(drift), at[None])[0] - at)
+    assert regs[1].correction_translation_m == pytest.approx(moved, abs=0.03)
+
+    off = list(run_registration_stage(clouds, RegistrationParams(enabled=False)))
+    assert {r.reason for r in off} == {"disabled"}
+    assert all(np.array_equal(r.correction, np.eye(4)) for r in off)
