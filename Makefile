@@ -11,11 +11,12 @@ SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/t
 	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup samples demo test lint bench small-sample model clean-samples clean help
+.PHONY: setup setup-yolo samples demo test lint bench small-sample model clean-samples clean help
 
 help:
 	@echo "make demo     run trailmap on the shipped sample recording"
 	@echo "make test     run the test suite (generates the standard samples first)"
+	@echo "make setup-yolo  the Ultralytics environment of the yolo backend (~6 GB, cached)"
 	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
 	@echo "make lint     ruff"
@@ -30,8 +31,14 @@ $(VENV)/.installed: pyproject.toml
 		$(SUDO) apt-get install -y -qq libusb-1.0-0 libgomp1; }
 	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,onnx]'
 	@touch $@
+
+# The yolo backend's own environment (ultralytics on torch 2.14.1 + torchvision 0.29.1), built
+# once per envs/yolo/requirements.txt in ~/.cache/trailmap and linked as .venv-yolo; `make test`
+# runs its end-to-end test whenever it exists.
+setup-yolo:
+	PYTHON=$(PYTHON) envs/yolo/setup.sh
 
 # -- sample recordings (deterministic from fixed seeds; git-ignored, reused when up to date) ---
 samples: $(SAMPLES)/.standard
@@ -71,9 +78,11 @@ clean-samples:
 demo: $(VENV)/.installed
 	$(TRAILMAP) info $(SMALL)
 	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap
+	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --out out/demo/map
+	$(TRAILMAP) plan --map out/demo/map --goal -35.0 -37.6 2.0 --out out/demo/plan
 	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
-	$(TRAILMAP) simulate --route path2 --seed 5 --duration 3 --out out/demo/sim_p2.mcap
-	@echo "demo outputs in out/demo/: terrain.mcap (open in Foxglove), sim_p2.mcap"
+	@echo "demo outputs in out/demo/: terrain.mcap, map/ (map.mcap, map.ply, map.png),"
+	@echo "plan/ (plan.mcap, plan.png); open the .mcap files in Foxglove"
 
 test: $(VENV)/.installed $(SAMPLES)/.standard
 	$(BIN)/pytest -q

@@ -9,6 +9,7 @@ Expected values marked "measured" in terrain.md §12 are asserted with tolerance
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import pytest
@@ -442,7 +443,7 @@ def test_drive_and_return_roll_over():
     xs = np.concatenate([np.arange(0, 301), np.arange(299, -1, -1)]) * 0.1  # 1 m/s, 10 Hz
     out = None
     for f, x in enumerate(xs):
-        out = an.process(ground(rng, 30.0, 6.0, center=(x, 0.0)), pose(x), f * DT_NS)
+        out = an.process(ground(rng, 20.0, 6.0, center=(x, 0.0)), pose(x), f * DT_NS)
         d = out.points[:, :2] - (x, 0.0)
         assert np.all(np.abs(d) < 5.1)
         if f % 5 == 0:
@@ -597,3 +598,130 @@ def test_time_reversal_and_pose_jump_reset_state():
     stored, t_obs = an.stored_points()
     assert np.all(np.abs(stored[:, 0] - 50.0) < 12.0) and np.all(t_obs == 0.0)
     assert np.allclose(an.origin, [50.0, 0.0, 1.0])
+
+
+# ---------------------------------------------------- literal per-bucket reference transcription
+def _cidx(d, s, h):
+    """terrain.md §2 index convention, scalar: trunc((d + s/2)/s) + h, minus 1 if d + s/2 < 0."""
+    q = (d + s / 2) / s
+    return int(q) + h - (1 if d + s / 2 < 0 else 0)
+
+
+class _Reference:
+    """terrain.md §4-§6 transcribed literally (lists per bucket, loops), launch defaults."""
+
+    def __init__(self, p: TerrainParams, origin) -> None:
+        self.p, self.o = p, [float(c) for c in origin]
+        self.b = [[[] for _ in range(21)] for _ in range(21)]
+        self.cnt = [[0] * 21 for _ in range(21)]
+        self.last = [[0.0] * 21 for _ in range(21)]
+        self.sx = self.sy = 0
+        self.t0 = None
+
+    def process(self, pts, vpos, stamp):
+        p, o = self.p, self.o
+        lo, hi = p.min_rel_z, p.max_rel_z
+        v = [float(vpos[a]) - o[a] for a in range(3)]
+        self.t0 = stamp if self.t0 is None else self.t0
+        t = (stamp - self.t0) * 1e-9
+        scan = []
+        for x, y, z in (np.asarray(pts, float) - np.asarray(o)).tolist():
+            r = math.hypot(x - v[0], y - v[1])
+            if r < 11 and lo - 0.2 * r < z - v[2] < hi + 0.2 * r:
+                scan.append((x, y, z, t))
+        while v[0] - self.sx < -1:
+            self.b = [[[] for _ in range(21)], *self.b[:-1]]
+            self.sx -= 1
+        while v[0] - self.sx > 1:
+            self.b = [*self.b[1:], [[] for _ in range(21)]]
+            self.sx += 1
+        while v[1] - self.sy < -1:
+            self.b = [[[], *row[:-1]] for row in self.b]
+            self.sy -= 1
+        while v[1] - self.sy > 1:
+            self.b = [[*row[1:], []] for row in self.b]
+            self.sy += 1
+        for q in scan:
+            i, j = _cidx(q[0] - v[0], 1.0, 10), _cidx(q[1] - v[1], 1.0, 10)
+            if 0 <= i < 21 and 0 <= j < 21:
+                self.b[i][j].append(q)
+                self.cnt[i][j] += 1
+        for i in range(21):
+            for j in range(21):
+                if self.cnt[i][j] < 100 and t - self.last[i][j] < 2.0:
+                    continue
+                leaves = {}
+                for q in self.b[i][j]:
+                    key = tuple(math.floor((q[a] + o[a]) * 20.0) for a in range(3))
+                    leaves.setdefault(key, []).append(q)
+                kept = []
+                for group in leaves.values():
+                    q = tuple(sum(c) / len(group) for c in zip(*group, strict=True))
+                    r = math.hypot(q[0] - v[0], q[1] - v[1])
+                    if (lo - 0.2 * r < q[2] - v[2] < hi + 0.2 * r) and (t - q[3] < 2.0 or r < 4.0):
+                        kept.append(q)
+                self.b[i][j] = kept
+                self.cnt[i][j] = 0
+                self.last[i][j] = t
+        work = [q for i in range(5, 16) for j in range(5, 16) for q in self.b[i][j]]
+        samples = [[[] for _ in range(51)] for _ in range(51)]
+        dyn = [[0] * 51 for _ in range(51)]
+        for q in work:
+            k, ll = _cidx(q[0] - v[0], 0.2, 25), _cidx(q[1] - v[1], 0.2, 25)
+            dx, dy, dz = q[0] - v[0], q[1] - v[1], q[2] - v[2]
+            if lo < dz < hi:
+                for a in (-1, 0, 1):
+                    for c in (-1, 0, 1):
+                        if 0 <= k + a < 51 and 0 <= ll + c < 51:
+                            samples[k + a][ll + c].append(q[2])
+            if 0 <= k < 51 and 0 <= ll < 51:
+                r = math.hypot(dx, dy)
+                if r > 0.3:
+                    if math.degrees(math.atan2(dz + 0.5, r)) > 0.0:
+                        beta = math.degrees(math.atan2(dz, r))  # identity attitude
+                        if -16 < beta < 16 or abs(dz) < 0.2:
+                            dyn[k][ll] += 1
+                else:
+                    dyn[k][ll] += 1
+        for q in scan:
+            k, ll = _cidx(q[0] - v[0], 0.2, 25), _cidx(q[1] - v[1], 0.2, 25)
+            r = math.hypot(q[0] - v[0], q[1] - v[1])
+            if 0 <= k < 51 and 0 <= ll < 51 and math.atan2(q[2] - v[2] + 0.5, r) > 0:
+                dyn[k][ll] = 0
+        out = []
+        for q in work:
+            k, ll = _cidx(q[0] - v[0], 0.2, 25), _cidx(q[1] - v[1], 0.2, 25)
+            if not (lo < q[2] - v[2] < hi and 0 <= k < 51 and 0 <= ll < 51):
+                continue
+            if dyn[k][ll] >= 1 or len(samples[k][ll]) < 10:
+                continue
+            h = abs(q[2] - min(samples[k][ll]))
+            if 0 <= h < 1.5:
+                out.append((q[0] + o[0], q[1] + o[1], q[2] + o[2], h))
+        return np.array(out).reshape(-1, 4)
+
+
+def test_matches_literal_reference_transcription():
+    # A sparse moving scene (buckets both count- and time-maintained, grid roll-over, a
+    # disappearing obstacle for the dynamic-obstacle passes) through both implementations.
+    rng = np.random.default_rng(31)
+    an = TerrainAnalyzer(LAUNCH)
+    ref = None
+    tallest = []
+    for f in range(24):  # t = 0 .. 2.3 s: count-, then time-triggered maintenance
+        x, y = 0.07 * f, -0.05 * f  # rolls the grid in +x and -y
+        pts = ground(rng, 8.0, 7.5, center=(x, y), height=lambda u, w: 0.1 * np.sin(u) + 0.04 * w)
+        if f < 12:
+            pts = np.concatenate([pts, box(rng, (2.1, 0.3, 0.0), (2.5, 0.8, 0.9), density=100.0)])
+        vp = (x, y, SENSOR_Z + 0.1 * np.sin(x) + 0.04 * y)
+        out = an.process(pts, pose(*vp), f * DT_NS)
+        ref = ref or _Reference(LAUNCH, an.origin)
+        expect = ref.process(pts, vp, f * DT_NS)
+        assert len(out) == len(expect)
+        if len(expect):
+            dist, idx = cKDTree(out.points).query(expect[:, :3])
+            assert dist.max() < 1e-9
+            assert np.allclose(out.height[idx], expect[:, 3], atol=1e-9)
+        tallest.append(out.height.max(initial=0.0))
+    assert len(out) > 300 and an.grid_shift == (1, -1)
+    assert min(tallest[3:12]) > 0.5 and max(tallest[14:]) < 0.5  # box seen, then cleared

@@ -157,6 +157,8 @@ def no_data_edges(unsupported: np.ndarray, skip_num: int) -> np.ndarray:
 
 def _as_pose(sensor_pose) -> np.ndarray:
     p = np.asarray(sensor_pose, dtype=np.float64)
+    if not np.isfinite(p).all():
+        raise ValueError("sensor_pose must be finite")
     if p.shape == (4, 4):
         return p
     if p.shape == (6,):
@@ -346,12 +348,16 @@ class TerrainAnalyzer:
         t = (stamp_ns - self._init_stamp) * 1e-9
         t_store = float(np.float32(t)) if p.cmu_compat else t
 
-        # §4 crop: offsets from the sensor, horizontal distance r, relative height dz.
-        d = np.subtract(pts.T, pos[:, None], out=np.empty((3, len(pts))))
+        # §4 crop. Local coordinates = map - origin (exact for whole-metre origins at map
+        # scale); offsets from the sensor d = local - v give r and dz.
+        loc = np.subtract(pts.T, origin[:, None], out=np.empty((3, len(pts))))
+        d = loc - v[:, None]
         r = np.sqrt(d[0] * d[0] + d[1] * d[1])
         keep = (r < p.crop_radius) & (d[2] > p.min_rel_z - p.dis_ratio_z * r)
         keep &= d[2] < p.max_rel_z + p.dis_ratio_z * r
+        scan = np.compress(keep, loc, axis=1)
         scan_d = np.compress(keep, d, axis=1)
+        del loc, d, r, keep
 
         # §5.1 roll the bucket array (contents move, counters/timers stay with the slots).
         W, hw = self._W, self._hw
@@ -368,9 +374,9 @@ class TerrainAnalyzer:
         ok = (cij[0] >= 0) & (cij[0] < W) & (cij[1] >= 0) & (cij[1] < W)
         new = np.empty((4, int(ok.sum())))
         if ok.all():
-            np.add(scan_d, v[:, None], out=new[:3])
+            new[:3] = scan
         else:
-            np.add(scan_d[:, ok], v[:, None], out=new[:3])
+            np.compress(ok, scan, axis=1, out=new[:3])
             cij = cij[:, ok]
         new[3] = t_store
         ci, cj = cij
