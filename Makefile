@@ -50,6 +50,9 @@ $(SAMPLES)/.standard: $(VENV)/.installed $(SIM_SOURCES)
 		--out $(SAMPLES)/formats/trail_p1_short.mcap \
 		--out $(SAMPLES)/formats/trail_p1_short.bag \
 		--out $(SAMPLES)/formats/trail_p1_short
+	rm -rf $(SAMPLES)/heldout
+	$(TRAILMAP) simulate --route path1 --seed 201 --duration 60 --dataset $(SAMPLES)/heldout
+	$(TRAILMAP) simulate --route path2 --seed 202 --duration 60 --dataset $(SAMPLES)/heldout
 	@touch $@
 
 # The small committed recording (regenerate rarely: each regeneration grows the history).
@@ -61,14 +64,12 @@ small-sample: $(VENV)/.installed
 # (seeds distinct from the sample recordings'), evaluated on held-out simulated frames.
 DATASETS := data/datasets
 MODEL := $(SAMPLES)/models/trailnet.pt
-model: $(VENV)/.installed
-	rm -rf $(DATASETS)/sim_train $(DATASETS)/sim_heldout
+model: $(VENV)/.installed $(SAMPLES)/.standard
+	rm -rf $(DATASETS)/sim_train
 	$(TRAILMAP) simulate --route path1 --seed 101 --dataset $(DATASETS)/sim_train
 	$(TRAILMAP) simulate --route path2 --seed 102 --dataset $(DATASETS)/sim_train
-	$(TRAILMAP) simulate --route path1 --seed 201 --duration 60 --dataset $(DATASETS)/sim_heldout
-	$(TRAILMAP) simulate --route path2 --seed 202 --duration 60 --dataset $(DATASETS)/sim_heldout
 	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml --out $(MODEL)
-	$(TRAILMAP) eval-seg $(DATASETS)/sim_heldout --split all --model $(MODEL) \
+	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(MODEL) \
 		--json $(SAMPLES)/models/trailnet.heldout.json
 
 clean-samples:

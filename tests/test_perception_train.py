@@ -273,9 +273,7 @@ def test_channel_order_and_min_confidence(tmp_path, saved_model):
 
 
 def test_backend_registry_and_labels_backend():
-    for name in ("yolo", "onnx"):
-        with pytest.raises(InputError, match=f"'{name}' is not available in this install"):
-            make_segmenter(SegmenterParams(backend=name))
+    # the yolo and onnx backends: tests/test_perception_yolo.py
     with pytest.raises(InputError, match=r"segmenter\.model is not set"):
         make_segmenter(SegmenterParams())
     seg = make_segmenter(SegmenterParams(backend="labels"))

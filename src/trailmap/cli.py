@@ -369,7 +369,7 @@ def train_seg(
                     total=ev.epochs * ev.steps,
                 )
             elif ev.phase == "epoch" and ev.metrics is not None:
-                bar.console.print(f"epoch {ev.epoch + 1}: val mIoU {ev.metrics.miou:.3f}")
+                bar.console.print(f"epoch {ev.epoch}: val mIoU {ev.metrics.miou:.3f}")
 
         report = train_segmenter(dataset, out_model, params, tick)
     for name, metrics in (("valid", report.valid), ("test", report.test)):
@@ -387,7 +387,9 @@ def eval_seg(
             help="a YOLO segmentation dataset folder, or a recording with a labels topic"
         ),
     ],
-    model: Annotated[Path, typer.Option(help="trailnet checkpoint")] = DEFAULT_MODEL,
+    model: Annotated[
+        Path, typer.Option(help="model: trailnet .pt, YOLO .pt or .onnx")
+    ] = DEFAULT_MODEL,
     backend: Annotated[str, typer.Option(help="trailnet | labels | yolo | onnx")] = "trailnet",
     split: Annotated[str, typer.Option(help="dataset split: train | val | test | all")] = "test",
     every: Annotated[int, typer.Option(min=1, help="recordings: every n-th RGB frame")] = 5,
@@ -656,24 +658,40 @@ def build_map(
         )
     icp = report.icp
     drops = ", ".join(f"{n} {why}" for why, n in report.frames_dropped.items())
-    table = Table(title=f"map of {report.log} (w = {report.weight:g})", show_header=False,
-                  show_edge=False)
+    table = Table(
+        title=f"map of {report.log} (w = {report.weight:g})", show_header=False, show_edge=False
+    )
     table.add_column("", style="bold")
     table.add_column("", justify="right")
     for name, value in (
-        ("RGB-D frames", f"{report.frames_used} of {report.frames_read} fused"
-         + (f" ({drops} dropped)" if drops else "")),
-        ("LiDAR scans", f"{report.scans_analysed} of {report.scans_read} analysed, "
-         f"{report.scans_fused} fused"),
-        ("map points", f"{report.map_points:,} ({report.voxels_without_geometry:,} voxels "
-         "without geometry left out)"),
+        (
+            "RGB-D frames",
+            f"{report.frames_used} of {report.frames_read} fused"
+            + (f" ({drops} dropped)" if drops else ""),
+        ),
+        (
+            "LiDAR scans",
+            f"{report.scans_analysed} of {report.scans_read} analysed, {report.scans_fused} fused",
+        ),
+        (
+            "map points",
+            f"{report.map_points:,} ({report.voxels_without_geometry:,} voxels "
+            "without geometry left out)",
+        ),
         (f"traversable (T >= {TRAVERSABLE_T:g})", f"{100 * report.traversable_fraction:.1f} %"),
-        ("ICP", f"{icp.accepted} of {icp.runs} accepted, mean fitness {icp.mean_fitness:.3f}, "
-         f"RMSE {icp.mean_rmse:.3f} m"),
+        (
+            "ICP",
+            f"{icp.accepted} of {icp.runs} accepted, mean fitness {icp.mean_fitness:.3f}, "
+            f"RMSE {icp.mean_rmse:.3f} m",
+        ),
         ("final correction", f"{icp.final_correction_m:.3f} m, {icp.final_correction_deg:.2f} deg"),
         ("segmenter", report.segmenter),
-        ("time", f"{report.wall_s:.1f} s ("
-         + ", ".join(f"{k} {v:.1f}" for k, v in report.stage_seconds.items()) + ")"),
+        (
+            "time",
+            f"{report.wall_s:.1f} s ("
+            + ", ".join(f"{k} {v:.1f}" for k, v in report.stage_seconds.items())
+            + ")",
+        ),
     ):
         table.add_row(name, value)
     out.print(table)

@@ -1,4 +1,4 @@
-"""perception: segmenters (trailnet, labels; yolo/onnx reserved), training, metrics and the
+"""perception: segmenters (trailnet, labels, yolo, onnx), training, metrics and the
 semantic point cloud of each RGB-D frame (DESIGN.md §1).
 
 Heavy modules (torch) load on first use of the names that need them.

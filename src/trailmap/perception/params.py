@@ -22,9 +22,15 @@ class SegmenterParams(_Params):
 
     ``backend``: ``trailnet`` (this project's network, default), ``labels`` (the ground-truth
     label image carried on each RGBDFrame, to study fusion without segmentation error),
-    ``yolo`` / ``onnx`` (reserved: not available in this install yet).
-    ``min_confidence``: pixels whose top softmax probability is below it become 255 (unknown).
-    ``input_size``: (width, height) the network runs at; None = the size it was trained at.
+    ``yolo`` (an Ultralytics YOLOv8/YOLO11-seg ``.pt``; needs the ``make setup-yolo``
+    environment), ``onnx`` (a YOLOv8/YOLO11-seg ONNX export run with onnxruntime).
+    ``min_confidence``: pixels whose confidence (top softmax probability; for yolo/onnx the
+    painted instance's) is below it become 255 (unknown).
+    ``input_size``: (width, height) the network runs at; None = the size it was trained at
+    (yolo: the training imgsz; onnx: the export's input shape).
+    ``detection_confidence`` / ``nms_iou``: yolo/onnx instance score threshold and class-wise
+    NMS IoU (ultralytics' predict defaults). ``class_map``: yolo/onnx model class name ->
+    trailmap class name or id (255 / "unknown" = ignore); other names use the synonym table.
     """
 
     backend: BackendName = "trailnet"
@@ -33,6 +39,9 @@ class SegmenterParams(_Params):
     min_confidence: float = Field(0.0, ge=0.0, le=1.0)
     input_size: tuple[int, int] | None = None
     num_threads: int | None = Field(None, ge=1)
+    detection_confidence: float = Field(0.25, ge=0.0, le=1.0)
+    nms_iou: float = Field(0.7, gt=0.0, le=1.0)
+    class_map: dict[str, str | int] = Field(default_factory=dict)
 
     @field_validator("input_size")
     @classmethod

@@ -3,13 +3,16 @@
 Every backend takes (H, W, 3) uint8 images in RGB order and returns a :class:`Segmentation`:
 class ids per pixel (trailmap ids, 255 = unknown) and a confidence in 0..1. Backends:
 ``trailnet`` (this project's network), ``labels`` (the ground-truth label image carried on an
-RGBDFrame). ``yolo`` and ``onnx`` are reserved names; a later release registers them with
+RGBDFrame), and, in modules of their own imported on first use, ``yolo`` (Ultralytics, in the
+``make setup-yolo`` environment: :mod:`trailmap.perception.yolo`) and ``onnx`` (a YOLO-seg ONNX
+export on onnxruntime: :mod:`trailmap.perception.onnx_backend`). More can be added with
 :func:`register_backend`.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -202,9 +205,17 @@ def register_backend(name: str, factory: SegmenterFactory) -> None:
     _BACKENDS[name] = factory
 
 
+# backend -> (module registering it on import, the optional package it needs)
+_LAZY_BACKENDS = {
+    "yolo": ("trailmap.perception.yolo", "ultralytics"),
+    "onnx": ("trailmap.perception.onnx_backend", "onnxruntime"),
+}
+
+
 def available_backends() -> tuple[str, ...]:
     """Names of the backends usable in this install."""
-    return tuple(sorted(_BACKENDS))
+    lazy = {n for n, (_, pkg) in _LAZY_BACKENDS.items() if importlib.util.find_spec(pkg)}
+    return tuple(sorted(set(_BACKENDS) | lazy))
 
 
 def _make_trailnet(params: SegmenterParams) -> Segmenter:
@@ -225,6 +236,8 @@ register_backend("labels", lambda params: LabelsSegmenter())
 def make_segmenter(params: SegmenterParams | None = None) -> Segmenter:
     """The segmenter named by ``params.backend`` (InputError when it is not installed)."""
     params = params or SegmenterParams()
+    if params.backend not in _BACKENDS and params.backend in _LAZY_BACKENDS:
+        importlib.import_module(_LAZY_BACKENDS[params.backend][0])  # registers it
     factory = _BACKENDS.get(params.backend)
     if factory is None:
         raise InputError(
