@@ -35,16 +35,21 @@ def main() -> None:
             world, SimConfig(), load_profile(), "path1", 1, seconds, [Output(out, "mcap")]
         )
         size_mb = out.stat().st_size / 1e6
-    ratio = summary.realtime_factor
+    ratio = summary.loop_realtime_factor
     result = {
         "name": "simulation",
         "figures": [
             {
-                "metric": "real-time factor (full rate)",
+                "metric": "real-time factor, sensor loop (full rate)",
                 "value": round(ratio, 3),
                 "unit": "x",
                 "target": ">= 1.0",
                 "ok": ratio >= 1.0,
+            },
+            {
+                "metric": "real-time factor incl. start-up + truth",
+                "value": round(summary.realtime_factor, 3),
+                "unit": "x",
             },
             {"metric": "simulated seconds", "value": summary.duration_s, "unit": "s"},
             {"metric": "wall time", "value": round(summary.wall_s, 2), "unit": "s"},

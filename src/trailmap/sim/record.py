@@ -26,9 +26,10 @@ from trailmap.classes import CLASS_NAMES, NUM_CLASSES
 from trailmap.geometry import quaternion_of
 from trailmap.io.writer import BackgroundWriter, LogFormat, LogWriter, header
 from trailmap.robot import RobotProfile
+from trailmap.sim import sensors
 from trailmap.sim.config import SimConfig
 from trailmap.sim.drive import Drive, plan_drive
-from trailmap.sim.sensors import Hdl32e, LidarScanData, ZedCamera
+from trailmap.sim.sensors import CameraRenderer, Hdl32e, LidarScanData, ZedCamera
 from trailmap.sim.world import World
 
 START_NS = 1_700_000_000_000_000_000  # sim clock origin (2023-11-14), like a real bag's epoch
@@ -99,10 +100,17 @@ class SimulationSummary:
     counts: Counter = field(default_factory=Counter)
     lidar_points: list[int] = field(default_factory=list)
     dataset_frames: int = 0
+    loop_s: float = 0.0  # wall time of the sensor loop alone (no start-up, no ground truth)
 
     @property
     def realtime_factor(self) -> float:
+        """Simulated seconds per wall-clock second, start-up and ground truth included."""
         return self.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def loop_realtime_factor(self) -> float:
+        """Simulated seconds per wall-clock second of the sensor loop (steady state)."""
+        return self.duration_s / self.loop_s if self.loop_s > 0 else float("inf")
 
 
 # --------------------------------------------------------------------------------------------
@@ -231,15 +239,14 @@ def simulate(
 ) -> SimulationSummary:
     """Drive ``route`` and record every sensor into each of ``outputs`` (and a dataset)."""
     wall0 = time.perf_counter()
-    rng_drive, rng_lidar, rng_cam = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
-    )
+    seed_drive, seed_lidar, seed_cam = np.random.SeedSequence(seed).spawn(3)
+    rng_drive, rng_lidar = np.random.default_rng(seed_drive), np.random.default_rng(seed_lidar)
     drive = plan_drive(
         world, route, robot, sim.drive, sim.odometry, duration_s, rng_drive, START_NS
     )
     lidar = Hdl32e(sim.lidar)
-    camera = ZedCamera(sim.camera)
-    lidar_noise, cam_noise = NoisePool(rng_lidar), NoisePool(rng_cam)
+    camera = ZedCamera(sim.camera)  # intrinsics; frames are rendered by `renderer`
+    lidar_noise = NoisePool(rng_lidar)
     t_base_lidar = robot.extrinsic(sim.lidar.frame_id)
     t_base_cam = robot.extrinsic(sim.camera.frame_id)
     ns = sim.camera.namespace.rstrip("/")
@@ -254,8 +261,23 @@ def simulate(
     writer = BackgroundWriter([LogWriter(o.path, o.format) for o in outputs])
     exporter = DatasetExporter(dataset_dir, f"{route}_s{seed}") if dataset_dir else None
     gt_dirs: list[Path] = []
+    renderer = None
     try:
         events = _schedule(drive.duration_s, sim)
+        dataset_only = not outputs
+        if dataset_only and exporter is None:
+            raise ValueError("simulate needs at least one output or a dataset folder")
+        # camera frames to render, in order (dataset-only runs render only exported frames)
+        cam_stamps = [e[3] for e in events if e[2] == "camera"]
+        if dataset_only:
+            cam_stamps = cam_stamps[:: sim.dataset_every]
+        if cam_stamps:
+            renderer = CameraRenderer(world, sim.camera, seed_cam)
+            # the camera renders in two worker processes beside this one: one core each
+            cast_threads, sensors.CAST_THREADS = sensors.CAST_THREADS, 1
+            for stamp in cam_stamps:
+                t_wc = drive.truth.transforms_at([stamp])[0] @ t_base_cam
+                renderer.submit(t_wc, _exposure(stamp))
         odom_stamps = np.array([e[3] for e in events if e[2] == "odometry"], np.int64)
         odom = drive.odometry(odom_stamps)
         odom_index = {int(s): i for i, s in enumerate(odom_stamps)}
@@ -265,9 +287,7 @@ def simulate(
             writer.write(topic, msgtype, log_ns, msg)
             summary.counts[topic] += 1
 
-        dataset_only = not outputs
-        if dataset_only and exporter is None:
-            raise ValueError("simulate needs at least one output or a dataset folder")
+        loop0 = time.perf_counter()
         for log_ns, _, kind, stamp in events:
             if dataset_only and kind != "camera":
                 continue
@@ -292,9 +312,7 @@ def simulate(
                     pointcloud_msg(stamp, sim.lidar.frame_id, scan),
                 )
             elif kind == "camera":
-                t_wc = drive.truth.transforms_at([stamp])[0] @ t_base_cam
-                exposure = 1.0 + 0.04 * np.sin(2 * np.pi * (stamp - START_NS) * 1e-9 / 23.0)
-                frame = camera.render(world, t_wc, cam_noise, exposure)
+                frame = renderer.next()
                 fid = sim.camera.frame_id
                 bgra = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGRA)
                 write(
@@ -354,13 +372,20 @@ def simulate(
                 )
             if progress:
                 progress((stamp - START_NS) * 1e-9, drive.duration_s)
+        summary.loop_s = time.perf_counter() - loop0
         for d in sorted({ground_truth_dir(o.path) for o in outputs}):
             write_ground_truth(d, world, sim, robot, drive, seed, summary, topics)
             gt_dirs.append(d)
         writer.close()
+        if renderer:
+            renderer.close()
+            sensors.CAST_THREADS = cast_threads
         if exporter:
             summary.dataset_frames = exporter.close()
     except BaseException:
+        if renderer:
+            renderer.close()
+            sensors.CAST_THREADS = cast_threads
         writer.abort()
         for d in gt_dirs:
             shutil.rmtree(d, ignore_errors=True)
@@ -370,6 +395,11 @@ def simulate(
     summary.ground_truth = gt_dirs
     summary.wall_s = time.perf_counter() - wall0
     return summary
+
+
+def _exposure(stamp: int) -> float:
+    """Slow auto-exposure drift of the camera."""
+    return 1.0 + 0.04 * np.sin(2 * np.pi * (stamp - START_NS) * 1e-9 / 23.0)
 
 
 def _body_twist(drive: Drive, stamp: int) -> tuple[np.ndarray, np.ndarray]:

@@ -34,9 +34,9 @@ def classify_hits(world: World, geometry_ids: np.ndarray, points: np.ndarray) ->
 
 
 def rotate(vectors: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 vectors rotated by a 3x3 matrix, without BLAS (fast on small inner dims)."""
-    r = rot.astype(np.float32)
-    return (vectors[:, 0:1] * r[:, 0] + vectors[:, 1:2] * r[:, 1]) + vectors[:, 2:3] * r[:, 2]
+    """(N, 3) float32 vectors rotated by a 3x3 matrix (OpenCV's SIMD transform, no BLAS)."""
+    out = cv2.transform(vectors.reshape(-1, 1, 3), rot.astype(np.float32))
+    return out.reshape(-1, 3)
 
 
 def rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -44,9 +44,14 @@ def rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
+CAST_THREADS = 0  # Open3D's default (all cores); the camera renderer process sets 1
+
+
 def _cast(world: World, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
-    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-    out = world.scene.cast_rays(o3d.core.Tensor(rays))
+    rays = np.empty((len(dirs), 6), np.float32)
+    rays[:, :3] = origins
+    rays[:, 3:] = dirs
+    out = world.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=CAST_THREADS)
     return {
         "t": out["t_hit"].numpy(),
         "gid": out["geometry_ids"].numpy(),
@@ -117,9 +122,10 @@ class Hdl32e:
         r_noisy = (r[valid] + rng.normal(0.0, cfg.range_noise, int(valid.sum()))).astype(np.float32)
         d_local = self.directions[valid]
         points = (d_local * r_noisy[:, None]).astype(np.float32)
-        world_pts = origins[valid] + dirs_w.reshape(-1, 3)[valid] * r[valid, None]
+        dirs_flat = dirs_w.reshape(-1, 3)
+        world_pts = origins[valid] + dirs_flat[valid] * r[valid, None]
         labels = classify_hits(world, hit["gid"][valid], world_pts)
-        cos_inc = np.abs(rowdot(hit["normal"][valid], dirs_w.reshape(-1, 3)[valid]))
+        cos_inc = np.abs(rowdot(hit["normal"], dirs_flat))[valid]
         refl = REFLECTIVITY[np.minimum(labels, NUM_CLASSES - 1)]
         intensity = np.clip(
             255 * refl * (0.3 + 0.7 * cos_inc) * np.exp(-r[valid] / 150)
@@ -227,12 +233,13 @@ class ZedCamera:
         """Render depth, labels and colour from the camera pose ``t_world_cam`` (4x4)."""
         cfg = self.cfg
         dirs = rotate(self.rays_optical, t_world_cam[:3, :3])
-        origin = np.broadcast_to(t_world_cam[:3, 3].astype(np.float32), dirs.shape)
+        origin = t_world_cam[:3, 3].astype(np.float32)
         hit = _cast(world, origin, dirs)
         t = hit["t"]
         valid = np.isfinite(t)
         idx = np.flatnonzero(valid)
-        pts = origin[idx] + dirs[idx] * t[idx, None]
+        pts = dirs[idx] * t[idx, None]
+        pts += origin
         labels = np.full(len(t), UNKNOWN, np.uint8)
         labels[idx] = classify_hits(world, hit["gid"][idx], pts)
 
@@ -245,9 +252,8 @@ class ZedCamera:
         z[idx[keep]] = zv[keep]
 
         rgb = self._shade(world, pts, dirs, hit["normal"][idx], t[idx], labels[idx], idx)
-        noise = rng.normal(0.0, cfg.pixel_noise / 255.0, rgb.shape)
         img = np.multiply(rgb, np.float32(255.0 * exposure), out=rgb)
-        img += noise * np.float32(255.0)
+        img += rng.normal(0.0, cfg.pixel_noise, rgb.shape)
         np.clip(img, 0, 255, out=img)
         shape = (cfg.height, cfg.width)
         img = cv2.GaussianBlur(img.astype(np.uint8).reshape(*shape, 3), (3, 3), 0.6)
@@ -255,14 +261,17 @@ class ZedCamera:
 
     def _shade(self, world: World, pts, dirs, nrm, t, labels, idx) -> np.ndarray:
         """Colour (N, 3) float32 in [0, 1]: sky gradient, or textured, lit surface with haze."""
-        elev = np.clip(dirs[:, 2], 0, 1)[:, None]
-        out = _SKY_HORIZON + (_SKY_TOP - _SKY_HORIZON) * elev
+        out = np.empty((len(dirs), 3), np.float32)
+        sky = np.ones(len(dirs), bool)
+        sky[idx] = False
+        elev = np.clip(dirs[sky, 2], 0, 1)[:, None]
+        out[sky] = _SKY_HORIZON + (_SKY_TOP - _SKY_HORIZON) * elev
         if len(idx) == 0:
-            return out.astype(np.float32)
+            return out
         cls = np.minimum(labels, NUM_CLASSES - 1).astype(np.int32)
+        # rays hit the outside of closed meshes and the top of the terrain: the primitive
+        # normal already faces the camera
         lambert = nrm[:, 0] * self.sun[0] + nrm[:, 1] * self.sun[1] + nrm[:, 2] * self.sun[2]
-        facing = rowdot(nrm, dirs[idx]) > 0
-        lambert = np.where(facing, -lambert, lambert)
         horizontal = np.abs(nrm[:, 2]) > 0.6
         # planar texture coordinates: ground-like faces use (x, y), walls use (x + y, z)
         a = np.where(horizontal, pts[:, 0], pts[:, 0] + pts[:, 1])
@@ -288,12 +297,114 @@ class ZedCamera:
             )
         ]
         colour = _COLOUR_LUT[(cls * _LEVELS + fine) * _LEVELS + grain]
-        light = (0.5 + 0.6 * np.clip(lambert, 0, 1)) * np.exp(-t / 90.0)
-        haze = 1.0 - np.exp(-t / 90.0)
-        out[idx] = colour * light[:, None] + _SKY_HORIZON * haze[:, None]
-        return out.astype(np.float32)
+        clear = np.exp(t * np.float32(-1.0 / 90.0))  # atmospheric transmission
+        colour *= ((0.5 + 0.6 * np.clip(lambert, 0, 1)) * clear)[:, None]
+        colour += _SKY_HORIZON * (1.0 - clear)[:, None]
+        out[idx] = colour
+        return out
 
 
 def camera_poses(truth: Trajectory, t_base_cam: np.ndarray, stamps_ns) -> np.ndarray:
     """World <- camera optical frame transforms at ``stamps_ns``."""
     return truth.transforms_at(stamps_ns) @ t_base_cam
+
+
+def _camera_worker(
+    world: World, cfg: CameraConfig, seed: np.random.SeedSequence, requests, results, threads: int
+) -> None:
+    """Renderer process: frames are rendered strictly in request order (deterministic noise)."""
+    from trailmap.sim.record import NoisePool
+
+    global CAST_THREADS
+    CAST_THREADS = threads
+    camera = ZedCamera(cfg)
+    noise = NoisePool(np.random.default_rng(seed))
+    while True:
+        item = requests.get()
+        if item is None:
+            return
+        index, t_world_cam, exposure = item
+        try:
+            frame = camera.render(world, t_world_cam, noise, exposure)
+            results.put((index, frame, None))
+        except BaseException as exc:  # reported in the caller's process
+            results.put((index, None, f"{type(exc).__name__}: {exc}"))
+            return
+
+
+class CameraRenderer:
+    """Renders camera frames ahead of time in ``workers`` separate processes (Open3D's ray
+    casting holds the GIL, so threads cannot overlap it with the LiDAR). Frame i goes to
+    worker i mod workers, each with its own noise stream, so the output depends only on the
+    seed; frames come back in submission order."""
+
+    def __init__(
+        self,
+        world: World,
+        cfg: CameraConfig,
+        seed: np.random.SeedSequence,
+        workers: int = 2,
+        lookahead: int = 4,
+        threads: int = 1,
+    ) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._workers = []
+        for k, child_seed in enumerate(seed.spawn(workers)):
+            requests, results = ctx.Queue(), ctx.Queue(maxsize=lookahead + 1)
+            process = ctx.Process(
+                target=_camera_worker,
+                name=f"trailmap-camera-{k}",
+                args=(world, cfg, child_seed, requests, results, threads),
+                daemon=True,
+            )
+            process.start()
+            self._workers.append((process, requests, results))
+        self._pending: list[tuple[int, np.ndarray, float]] = []
+        self._submitted = 0
+        self._sent = 0
+        self._received = 0
+        self.lookahead = lookahead * workers
+
+    def submit(self, t_world_cam: np.ndarray, exposure: float) -> None:
+        """Queue a frame (rendering starts once fewer than ``lookahead`` are in flight)."""
+        self._pending.append((self._submitted, t_world_cam, exposure))
+        self._submitted += 1
+        self._pump()
+
+    def _pump(self) -> None:
+        while self._pending and self._sent - self._received < self.lookahead:
+            item = self._pending.pop(0)
+            self._workers[item[0] % len(self._workers)][1].put(item)
+            self._sent += 1
+
+    def next(self) -> CameraFrameData:
+        """The next frame in submission order."""
+        self._pump()
+        process, _, results = self._workers[self._received % len(self._workers)]
+        while True:
+            try:
+                index, frame, error = results.get(timeout=5.0)
+                break
+            except Exception:
+                if not process.is_alive():
+                    raise RuntimeError("a camera renderer process died") from None
+        if error is not None:
+            raise RuntimeError(f"camera renderer: {error}")
+        if index != self._received:
+            raise RuntimeError("camera frames out of order")
+        self._received += 1
+        self._pump()
+        return frame
+
+    def close(self) -> None:
+        """Stop the renderer processes."""
+        for process, requests, _ in self._workers:
+            if process.is_alive():
+                requests.put(None)
+        for process, _, _ in self._workers:
+            process.join(timeout=5.0)
+            if process.is_alive():
+                process.terminate()
+                process.join()

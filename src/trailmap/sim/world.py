@@ -164,6 +164,24 @@ class HeightField:
         return verts, tris
 
 
+def _sample(image: np.ndarray, fx: np.ndarray, fy: np.ndarray, interpolation: int) -> np.ndarray:
+    """``image`` at fractional pixel positions (OpenCV remap: SIMD, borders clamped)."""
+    n = len(fx)
+    width = 1024
+    rows = -(-n // width) or 1
+    mx = np.zeros(rows * width, np.float32)
+    my = np.zeros(rows * width, np.float32)
+    mx[:n], my[:n] = fx, fy
+    out = cv2.remap(
+        image,
+        mx.reshape(rows, width),
+        my.reshape(rows, width),
+        interpolation,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return out.ravel()[:n]
+
+
 @dataclass(frozen=True)
 class GroundTruthRaster:
     """Top-down ground truth on cells of ``resolution`` m; cell (i, j) centre is
@@ -182,26 +200,14 @@ class GroundTruthRaster:
 
     def ground_class_at(self, x, y) -> np.ndarray:
         """Bare-ground class at world positions, with sub-cell trail edges (bilinear SDF)."""
-        fx = np.clip(
-            (np.asarray(x, np.float64) - self.x0) / self.resolution - 0.5,
-            0,
-            self.trail_sdf.shape[1] - 1.000001,
-        )
-        fy = np.clip(
-            (np.asarray(y, np.float64) - self.y0) / self.resolution - 0.5,
-            0,
-            self.trail_sdf.shape[0] - 1.000001,
-        )
-        ix, iy = fx.astype(np.int64), fy.astype(np.int64)
-        ax, ay = (fx - ix).astype(np.float32), (fy - iy).astype(np.float32)
-        f = self.trail_sdf
-        sdf = (f[iy, ix] * (1 - ax) + f[iy, ix + 1] * ax) * (1 - ay) + (
-            f[iy + 1, ix] * (1 - ax) + f[iy + 1, ix + 1] * ax
-        ) * ay
-        rough = self.rough[np.rint(fy).astype(np.int64), np.rint(fx).astype(np.int64)]
+        fx = ((np.asarray(x, np.float64) - self.x0) / self.resolution - 0.5).astype(np.float32)
+        fy = ((np.asarray(y, np.float64) - self.y0) / self.resolution - 0.5).astype(np.float32)
+        sdf = _sample(self.trail_sdf, fx, fy, cv2.INTER_LINEAR)
+        rough = _sample(self.rough.view(np.uint8), fx, fy, cv2.INTER_NEAREST)
         out = np.full(sdf.shape, TrailClass.GRASS, np.uint8)
-        out[sdf < 0] = TrailClass.TRAIL
-        out[(sdf < 0) & rough] = TrailClass.ROUGH_TRAIL
+        on_trail = sdf < 0
+        out[on_trail] = TrailClass.TRAIL
+        out[on_trail & (rough > 0)] = TrailClass.ROUGH_TRAIL
         return out
 
     def cell(self, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -230,6 +236,13 @@ class World:
     textures: np.ndarray  # (C, 256, 256) float32 tileable noise in [0, 1]
     _scene: object = field(default=None, repr=False)
     geometry_class: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    def __getstate__(self) -> dict:
+        """Picklable (for a renderer process): the Open3D scene is rebuilt on first use."""
+        state = dict(self.__dict__)
+        state["_scene"] = None
+        state.pop("texture_levels", None)
+        return state
 
     @cached_property
     def texture_levels(self) -> np.ndarray:
