@@ -78,10 +78,10 @@ clean-samples:
 # -- the two commands of the README -----------------------------------------------------------
 demo: $(VENV)/.installed
 	$(TRAILMAP) info $(SMALL)
+	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
 	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap
 	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --out out/demo/map
 	$(TRAILMAP) plan --map out/demo/map --goal -35.0 -37.6 2.0 --out out/demo/plan
-	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
 	@echo "demo outputs in out/demo/: terrain.mcap, map/ (map.mcap, map.ply, map.png),"
 	@echo "plan/ (plan.mcap, plan.png); open the .mcap files in Foxglove"
 
