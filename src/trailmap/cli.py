@@ -172,7 +172,8 @@ def simulate(
     table.add_column("messages", justify="right")
     for topic, n in sorted(summary.counts.items()):
         table.add_row(topic, str(n))
-    out.print(table)
+    if summary.outputs:
+        out.print(table)
     pts = summary.lidar_points
     lidar = f"; {sum(pts) / len(pts):.0f} LiDAR points per turn" if pts else ""
     out.print(
