@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trailmap.runtime import tune_allocator
 from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.params import TerrainParams
 
@@ -198,6 +199,7 @@ def _loadavg() -> float | None:
 
 
 def main() -> None:
+    tune_allocator()  # as the trailmap command line does
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a 20 s drive instead of 10 minutes")
     ap.add_argument("--minutes", type=float, default=10.0, help="drive duration (default 10)")

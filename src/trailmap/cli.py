@@ -44,6 +44,9 @@ def _root(
     version: Annotated[bool, typer.Option("--version", help="print the version and exit")] = False,
 ) -> None:
     """trailmap: offline traversability mapping and waypoint planning for trail robots."""
+    from trailmap.runtime import tune_allocator
+
+    tune_allocator()
     if version:
         from trailmap import __version__
 
