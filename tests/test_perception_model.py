@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from trailmap.classes import TrailClass
-from trailmap.cli import DEFAULT_MODEL, _all_splits
-from trailmap.perception.metrics import evaluate_segmenter
+from trailmap.cli import DEFAULT_MODEL
+from trailmap.perception.metrics import evaluate_dataset
 from trailmap.perception.params import SegmenterParams
 from trailmap.perception.segmenter import make_segmenter
 
@@ -24,8 +24,7 @@ def test_shipped_model_is_small_and_loads_with_weights_only():
 def test_shipped_model_meets_the_accuracy_targets():
     segmenter = make_segmenter(SegmenterParams(model=DEFAULT_MODEL))
     # `make samples` exports 60 s of each route with seeds 201/202; training used 101/102
-    frames = _all_splits(standard_sample("heldout"))
-    metrics = evaluate_segmenter(segmenter, frames)
+    metrics = evaluate_dataset(segmenter, standard_sample("heldout"), "all")
     print(metrics.as_dict())
     assert metrics.num_images >= 300
     assert metrics.miou >= 0.80

@@ -414,10 +414,7 @@ def eval_seg(
             bar.update(task, advance=1)
 
         if (data / "data.yaml").exists():
-            if split == "all":
-                metrics = evaluate_segmenter(segmenter, _all_splits(data), progress=tick)
-            else:
-                metrics = evaluate_dataset(segmenter, data, split, progress=tick)
+            metrics = evaluate_dataset(segmenter, data, split, progress=tick)
             title = f"{data} [{split}]"
         else:
             metrics = evaluate_segmenter(
@@ -443,37 +440,16 @@ def eval_seg(
         out.print(f"metrics written to {json_out}")
 
 
-def _all_splits(dataset: Path):
-    """(rgb, labels) of every split of a dataset export."""
-    from trailmap.perception.dataset import SegDataset, read_data_yaml
-
-    spec = read_data_yaml(dataset / "data.yaml")
-    for split in ("train", "val", "test"):
-        folder = spec.splits.get(split)
-        if folder is not None and folder.is_dir() and any(folder.iterdir()):
-            yield from SegDataset.from_export(dataset, split)
-
-
 def _labelled_frames(log: Path, every: int, overrides: dict[str, str]):
-    """(rgb, labels) of every n-th frame of a recording that has a labels topic."""
-    from trailmap.io import decode_labels, decode_rgb, open_log, roles_for
+    """(rgb, labels) of every n-th RGB-D frame of a recording that has a labels topic."""
+    from trailmap.io import iter_rgbd_frames, open_log, roles_for
 
     with open_log(log) as reader:
         roles = roles_for(reader, overrides)
-        rgb_topic = roles.require("rgb")
-        labels_topic = roles.require("labels", "eval-seg needs ground-truth label images")
-        pending: dict[int, object] = {}
-        count = 0
-        for m in reader.messages([rgb_topic, labels_topic]):
-            stamp = m.msg.header.stamp.sec * 1_000_000_000 + m.msg.header.stamp.nanosec
-            other = pending.pop(stamp, None)
-            if other is None:
-                pending[stamp] = m
-                continue
-            rgb_msg, lab_msg = (m, other) if m.topic == rgb_topic else (other, m)
-            if count % every == 0:
-                yield decode_rgb(rgb_msg.msg), decode_labels(lab_msg.msg)
-            count += 1
+        roles.require("labels", "eval-seg needs ground-truth label images")
+        for i, frame in enumerate(iter_rgbd_frames(reader, roles)):
+            if i % every == 0 and frame.labels is not None:
+                yield frame.rgb, frame.labels
 
 
 @app.command()

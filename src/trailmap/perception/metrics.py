@@ -22,8 +22,9 @@ if TYPE_CHECKING:
     from trailmap.perception.segmenter import Segmenter
 
 
-def confusion_matrix(labels: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES
-                     ) -> np.ndarray:
+def confusion_matrix(
+    labels: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES
+) -> np.ndarray:
     """(C, C + 1) int64 counts: [true class, predicted class]; last column = predicted unknown.
 
     Ground-truth pixels outside 0..C-1 (255 unknown) are ignored; predictions outside 0..C-1
@@ -76,14 +77,17 @@ class SegMetrics:
             "pixel_accuracy": self.pixel_accuracy,
             "num_pixels": self.num_pixels,
             "num_images": self.num_images,
-            "iou": {n: (None if np.isnan(v) else float(v))
-                    for n, v in zip(self.class_names, self.iou, strict=True)},
+            "iou": {
+                n: (None if np.isnan(v) else float(v))
+                for n, v in zip(self.class_names, self.iou, strict=True)
+            },
             "support": {n: int(s) for n, s in zip(self.class_names, self.support, strict=True)},
         }
 
 
-def metrics_from_confusion(confusion: np.ndarray, class_names: tuple[str, ...] = CLASS_NAMES,
-                           num_images: int = 0) -> SegMetrics:
+def metrics_from_confusion(
+    confusion: np.ndarray, class_names: tuple[str, ...] = CLASS_NAMES, num_images: int = 0
+) -> SegMetrics:
     """IoU_c = TP / (TP + FP + FN) per class, mIoU over present classes, pixel accuracy."""
     conf = np.asarray(confusion, dtype=np.int64)
     c = conf.shape[0]
@@ -110,9 +114,13 @@ def metrics_from_confusion(confusion: np.ndarray, class_names: tuple[str, ...] =
     )
 
 
-def evaluate_segmenter(segmenter: Segmenter, samples: Iterable[tuple[np.ndarray, np.ndarray]],
-                       num_classes: int = NUM_CLASSES, class_names: tuple[str, ...] = CLASS_NAMES,
-                       progress=None) -> SegMetrics:
+def evaluate_segmenter(
+    segmenter: Segmenter,
+    samples: Iterable[tuple[np.ndarray, np.ndarray]],
+    num_classes: int = NUM_CLASSES,
+    class_names: tuple[str, ...] = CLASS_NAMES,
+    progress=None,
+) -> SegMetrics:
     """Run ``segmenter.segment(rgb)`` over (rgb (H, W, 3) uint8 RGB, labels (H, W)) pairs.
 
     The prediction is compared at the label image's size (resized nearest-neighbour if the
@@ -134,13 +142,30 @@ def evaluate_segmenter(segmenter: Segmenter, samples: Iterable[tuple[np.ndarray,
     return metrics_from_confusion(total, class_names, num_images=n)
 
 
-def evaluate_dataset(segmenter: Segmenter, dataset_dir, split: str = "test",
-                     class_map: dict[str, str | int] | None = None, progress=None) -> SegMetrics:
-    """Evaluate on one split of a Roboflow / YOLO segmentation export (see ``dataset``)."""
-    from trailmap.perception.dataset import SegDataset
+def evaluate_dataset(
+    segmenter: Segmenter,
+    dataset_dir,
+    split: str = "test",
+    class_map: dict[str, str | int] | None = None,
+    progress=None,
+) -> SegMetrics:
+    """Evaluate on one split of a Roboflow / YOLO segmentation export (see ``dataset``), or
+    on every split that holds images with ``split="all"``."""
+    from pathlib import Path
 
-    ds = SegDataset.from_export(dataset_dir, split, class_map=class_map)
-    return evaluate_segmenter(segmenter, ds, progress=progress)
+    from trailmap.perception.dataset import SegDataset, read_data_yaml
+
+    if split != "all":
+        ds = SegDataset.from_export(dataset_dir, split, class_map=class_map)
+        return evaluate_segmenter(segmenter, ds, progress=progress)
+    spec = read_data_yaml(Path(dataset_dir) / "data.yaml", class_map)
+    splits = [
+        s
+        for s in ("train", "val", "test")
+        if (d := spec.splits.get(s)) is not None and d.is_dir() and any(d.iterdir())
+    ]
+    samples = (x for s in splits for x in SegDataset.from_export(dataset_dir, s, class_map))
+    return evaluate_segmenter(segmenter, samples, progress=progress)
 
 
 def metrics_table(metrics: SegMetrics, title: str = "segmentation") -> Table:

@@ -29,8 +29,9 @@ from trailmap.robot import RobotProfile
 from trailmap.sim import sensors
 from trailmap.sim.config import SimConfig
 from trailmap.sim.drive import Drive, plan_drive
-from trailmap.sim.sensors import CameraRenderer, Hdl32e, LidarScanData, ZedCamera
+from trailmap.sim.sensors import CameraRenderer, Hdl32e, LidarScanData, NoisePool, intrinsics_for
 from trailmap.sim.world import World
+from trailmap.types import CameraIntrinsics
 
 START_NS = 1_700_000_000_000_000_000  # sim clock origin (2023-11-14), like a real bag's epoch
 LIDAR_LATENCY_NS = 5_000_000  # after the end of the turn
@@ -54,31 +55,6 @@ POINT_DTYPE = np.dtype(
         "itemsize": 22,
     }
 )
-
-
-class NoisePool:
-    """Fast reproducible noise: slices of one pre-drawn buffer at random offsets."""
-
-    def __init__(self, rng: np.random.Generator, size: int = 1 << 22) -> None:
-        self.rng = rng
-        self._normal = rng.standard_normal(size, dtype=np.float32)
-        self._uniform = rng.random(size, dtype=np.float32)
-
-    def _slice(self, buf: np.ndarray, n: int) -> np.ndarray:
-        if n > len(buf):
-            raise ValueError("noise request larger than the pool")
-        start = int(self.rng.integers(0, len(buf) - n + 1))
-        return buf[start : start + n]
-
-    def normal(self, loc=0.0, scale=1.0, size=None):
-        n = int(np.prod(size)) if size is not None else 1
-        return (loc + scale * self._slice(self._normal, n)).reshape(
-            size if size is not None else ()
-        )
-
-    def random(self, size=None):
-        n = int(np.prod(size)) if size is not None else 1
-        return self._slice(self._uniform, n).reshape(size if size is not None else ())
 
 
 @dataclass(frozen=True)
@@ -173,8 +149,7 @@ def depth_msg(stamp_ns: int, frame_id: str, depth: np.ndarray, encoding: str) ->
     return image_msg(stamp_ns, frame_id, depth.astype("<f4"), "32FC1")
 
 
-def camera_info_msg(stamp_ns: int, camera: ZedCamera) -> dict:
-    k = camera.intrinsics
+def camera_info_msg(stamp_ns: int, k: CameraIntrinsics) -> dict:
     p = np.zeros((3, 4))
     p[:, :3] = k.k
     return {
@@ -245,7 +220,7 @@ def simulate(
         world, route, robot, sim.drive, sim.odometry, duration_s, rng_drive, START_NS
     )
     lidar = Hdl32e(sim.lidar)
-    camera = ZedCamera(sim.camera)  # intrinsics; frames are rendered by `renderer`
+    intrinsics = intrinsics_for(sim.camera)  # frames are rendered by `renderer`
     lidar_noise = NoisePool(rng_lidar)
     t_base_lidar = robot.extrinsic(sim.lidar.frame_id)
     t_base_cam = robot.extrinsic(sim.camera.frame_id)
@@ -325,7 +300,7 @@ def simulate(
                     topics["rgb_info"],
                     "sensor_msgs/msg/CameraInfo",
                     log_ns,
-                    camera_info_msg(stamp, camera),
+                    camera_info_msg(stamp, intrinsics),
                 )
                 write(
                     topics["depth"],
@@ -337,7 +312,7 @@ def simulate(
                     topics["depth_info"],
                     "sensor_msgs/msg/CameraInfo",
                     log_ns,
-                    camera_info_msg(stamp, camera),
+                    camera_info_msg(stamp, intrinsics),
                 )
                 write(
                     topics["labels"],

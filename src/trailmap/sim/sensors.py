@@ -19,6 +19,32 @@ from trailmap.sim.config import CameraConfig, LidarConfig
 from trailmap.sim.world import World
 from trailmap.types import CameraIntrinsics, Trajectory
 
+
+class NoisePool:
+    """Fast reproducible noise: slices of one pre-drawn buffer at random offsets."""
+
+    def __init__(self, rng: np.random.Generator, size: int = 1 << 22) -> None:
+        self.rng = rng
+        self._normal = rng.standard_normal(size, dtype=np.float32)
+        self._uniform = rng.random(size, dtype=np.float32)
+
+    def _slice(self, buf: np.ndarray, n: int) -> np.ndarray:
+        if n > len(buf):
+            raise ValueError("noise request larger than the pool")
+        start = int(self.rng.integers(0, len(buf) - n + 1))
+        return buf[start : start + n]
+
+    def normal(self, loc=0.0, scale=1.0, size=None):
+        n = int(np.prod(size)) if size is not None else 1
+        return (loc + scale * self._slice(self._normal, n)).reshape(
+            size if size is not None else ()
+        )
+
+    def random(self, size=None):
+        n = int(np.prod(size)) if size is not None else 1
+        return self._slice(self._uniform, n).reshape(size if size is not None else ())
+
+
 # LiDAR reflectivity per class (0..1) for the intensity channel.
 REFLECTIVITY = np.array([0.35, 0.55, 0.25, 0.2, 0.7, 0.3, 0.4, 0.3], np.float32)
 
@@ -313,8 +339,6 @@ def _camera_worker(
     world: World, cfg: CameraConfig, seed: np.random.SeedSequence, requests, results, threads: int
 ) -> None:
     """Renderer process: frames are rendered strictly in request order (deterministic noise)."""
-    from trailmap.sim.record import NoisePool
-
     global CAST_THREADS
     CAST_THREADS = threads
     camera = ZedCamera(cfg)
