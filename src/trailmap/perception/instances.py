@@ -21,8 +21,26 @@ from trailmap.perception.segmenter import Segmentation, _apply_min_confidence
 MAX_DETECTIONS = 300  # instances kept per image after NMS (as ultralytics)
 
 
-def model_class_lut(names: Sequence[str], class_map: Mapping[str, str | int] | None,
-                    where: str) -> np.ndarray:
+def make_instance_segmenter(cls, params, what: str):
+    """Build a YOLO-style instance segmenter backend ``cls`` from SegmenterParams; ``what``
+    names the model file it needs (for the error when ``segmenter.model`` is unset)."""
+    if params.model is None:
+        raise InputError(f"segmenter.model is not set; give the path of {what}")
+    return cls(
+        params.model,
+        device=params.device,
+        min_confidence=params.min_confidence,
+        input_size=params.input_size,
+        num_threads=params.num_threads,
+        detection_confidence=params.detection_confidence,
+        nms_iou=params.nms_iou,
+        class_map=params.class_map,
+    )
+
+
+def model_class_lut(
+    names: Sequence[str], class_map: Mapping[str, str | int] | None, where: str
+) -> np.ndarray:
     """(nc,) uint8 table: model class index -> trailmap id (255 for classes it has no match for).
 
     Names are matched like dataset exports (``class_map`` first, then the synonym table); a
@@ -35,9 +53,12 @@ def model_class_lut(names: Sequence[str], class_map: Mapping[str, str | int] | N
             f"class; map them with segmenter.class_map (model name -> trailmap class)"
         )
     if unmatched:
-        warnings.warn(f"{where}: model classes {', '.join(unmatched)} match no trailmap class; "
-                      f"their pixels become unknown (map them with segmenter.class_map)",
-                      DatasetWarning, stacklevel=3)
+        warnings.warn(
+            f"{where}: model classes {', '.join(unmatched)} match no trailmap class; "
+            f"their pixels become unknown (map them with segmenter.class_map)",
+            DatasetWarning,
+            stacklevel=3,
+        )
     return lut
 
 
@@ -53,12 +74,13 @@ class InstanceCanvas:
         self.labels = np.full((height, width), UNKNOWN, np.uint8)
         self.confidence = np.zeros((height, width), np.float32)
 
-    def paint(self, mask: np.ndarray, class_id: int, score: float,
-              top: int = 0, left: int = 0) -> None:
+    def paint(
+        self, mask: np.ndarray, class_id: int, score: float, top: int = 0, left: int = 0
+    ) -> None:
         """Paint boolean ``mask`` (placed with its corner at row ``top``, column ``left``)."""
         h, w = mask.shape
-        lab = self.labels[top:top + h, left:left + w]
-        conf = self.confidence[top:top + h, left:left + w]
+        lab = self.labels[top : top + h, left : left + w]
+        conf = self.confidence[top : top + h, left : left + w]
         lab[mask] = class_id
         conf[mask] = 0.0 if class_id == UNKNOWN else score
 

@@ -32,6 +32,7 @@ from trailmap.errors import InputError
 from trailmap.perception.instances import (
     MAX_DETECTIONS,
     InstanceCanvas,
+    make_instance_segmenter,
     model_class_lut,
     paint_order,
 )
@@ -65,8 +66,9 @@ class Letterbox:
         return self.resized[1] / self.image_size[1]
 
     @classmethod
-    def fit(cls, image_size: tuple[int, int], target: tuple[int, int],
-            stride: int | None = None) -> Letterbox:
+    def fit(
+        cls, image_size: tuple[int, int], target: tuple[int, int], stride: int | None = None
+    ) -> Letterbox:
         """Fit an image of ``image_size`` (w, h) into ``target`` (w, h), as ultralytics'
         LetterBox: with ``stride``, shrink the input to the image's aspect (padding each side
         only to a multiple of ``stride``, for dynamic-shape models)."""
@@ -78,8 +80,13 @@ class Letterbox:
         if stride:
             dw, dh = dw % stride, dh % stride
         left, top = round(dw / 2 - 0.1), round(dh / 2 - 0.1)
-        return cls(image_size=(w, h), input_size=(nw + dw, nh + dh), resized=(nw, nh),
-                   pad_x=left, pad_y=top)
+        return cls(
+            image_size=(w, h),
+            input_size=(nw + dw, nh + dh),
+            resized=(nw, nh),
+            pad_x=left,
+            pad_y=top,
+        )
 
     def apply(self, image: np.ndarray) -> np.ndarray:
         """The (in_h, in_w, 3) letterboxed copy of ``image`` (bilinear resize, grey border)."""
@@ -87,14 +94,24 @@ class Letterbox:
             image = cv2.resize(image, self.resized, interpolation=cv2.INTER_LINEAR)
         iw, ih = self.input_size
         nw, nh = self.resized
-        return cv2.copyMakeBorder(image, self.pad_y, ih - nh - self.pad_y, self.pad_x,
-                                  iw - nw - self.pad_x, cv2.BORDER_CONSTANT,
-                                  value=(PAD_VALUE,) * 3)
+        return cv2.copyMakeBorder(
+            image,
+            self.pad_y,
+            ih - nh - self.pad_y,
+            self.pad_x,
+            iw - nw - self.pad_x,
+            cv2.BORDER_CONSTANT,
+            value=(PAD_VALUE,) * 3,
+        )
 
     def boxes_to_image(self, boxes: np.ndarray) -> np.ndarray:
         """(n, 4) x1 y1 x2 y2 from input pixels to image pixels, clipped to the image."""
         out = (boxes - [self.pad_x, self.pad_y, self.pad_x, self.pad_y]) / [
-            self.scale_x, self.scale_y, self.scale_x, self.scale_y]
+            self.scale_x,
+            self.scale_y,
+            self.scale_x,
+            self.scale_y,
+        ]
         w, h = self.image_size
         return np.clip(out, 0, [w, h, w, h]).astype(np.float32)
 
@@ -129,8 +146,9 @@ def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
-        classes: np.ndarray | None = None) -> np.ndarray:
+def nms(
+    boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, classes: np.ndarray | None = None
+) -> np.ndarray:
     """Greedy non-maximum suppression: indices of kept boxes, highest score first.
 
     A box is dropped when its IoU with a kept, higher-scoring box exceeds ``iou_threshold``;
@@ -149,11 +167,16 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
     return np.asarray(keep, np.int64)
 
 
-def decode_predictions(pred: np.ndarray, num_classes: int, conf_threshold: float,
-                       iou_threshold: float, max_det: int = MAX_DETECTIONS) -> Detections:
+def decode_predictions(
+    pred: np.ndarray,
+    num_classes: int,
+    conf_threshold: float,
+    iou_threshold: float,
+    max_det: int = MAX_DETECTIONS,
+) -> Detections:
     """Detections of one image's ``output0`` (4 + nc + nm, anchors), boxes in input pixels."""
     pred = np.asarray(pred, np.float32)
-    scores_all = pred[4:4 + num_classes]
+    scores_all = pred[4 : 4 + num_classes]
     cls = scores_all.argmax(axis=0)
     score = np.take_along_axis(scores_all, cls[None], axis=0)[0]
     cand = np.flatnonzero(score > conf_threshold)
@@ -162,18 +185,27 @@ def decode_predictions(pred: np.ndarray, num_classes: int, conf_threshold: float
     boxes = xywh_to_xyxy(pred[:4, cand].T)
     keep = nms(boxes, score[cand], iou_threshold, cls[cand])[:max_det]
     sel = cand[keep]
-    return Detections(boxes=boxes[keep], scores=score[sel], classes=cls[sel],
-                      coeffs=pred[4 + num_classes:, sel].T)
+    return Detections(
+        boxes=boxes[keep],
+        scores=score[sel],
+        classes=cls[sel],
+        coeffs=pred[4 + num_classes :, sel].T,
+    )
 
 
-def decode_end2end(pred: np.ndarray, conf_threshold: float,
-                   max_det: int = MAX_DETECTIONS) -> Detections:
+def decode_end2end(
+    pred: np.ndarray, conf_threshold: float, max_det: int = MAX_DETECTIONS
+) -> Detections:
     """Detections of one image's end-to-end ``output0`` (max_det, 6 + nm), input pixels."""
     pred = np.asarray(pred, np.float32)
     rows = pred[pred[:, 4] > conf_threshold][:max_det]
     rows = rows[np.argsort(-rows[:, 4], kind="stable")]
-    return Detections(boxes=rows[:, :4], scores=rows[:, 4], classes=rows[:, 5].astype(np.int64),
-                      coeffs=rows[:, 6:])
+    return Detections(
+        boxes=rows[:, :4],
+        scores=rows[:, 4],
+        classes=rows[:, 5].astype(np.int64),
+        coeffs=rows[:, 6:],
+    )
 
 
 def instance_masks(
@@ -203,14 +235,23 @@ def instance_masks(
         if x1 <= x0 or y1 <= y0:
             continue
         warp = np.array([[ax, 0.0, ax * (x0 + 0.5) + bx], [0.0, ay, ay * (y0 + 0.5) + by]])
-        crop = cv2.warpAffine(logits[i], warp, (x1 - x0, y1 - y0),
-                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_REPLICATE)
+        crop = cv2.warpAffine(
+            logits[i],
+            warp,
+            (x1 - x0, y1 - y0),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         yield int(i), y0, x0, crop > 0
 
 
-def paint_instances(det: Detections, protos: np.ndarray, box: Letterbox, lut: np.ndarray,
-                    min_confidence: float = 0.0) -> Segmentation:
+def paint_instances(
+    det: Detections,
+    protos: np.ndarray,
+    box: Letterbox,
+    lut: np.ndarray,
+    min_confidence: float = 0.0,
+) -> Segmentation:
     """Paint ``det``'s masks (:func:`instance_masks`) in ascending confidence; class ids via
     ``lut`` (model class -> trailmap id)."""
     w, h = box.image_size
@@ -240,10 +281,17 @@ class OnnxSegmenter(Segmenter):
 
     name = "onnx"
 
-    def __init__(self, model: str | Path, device: str = "cpu", min_confidence: float = 0.0,
-                 input_size: tuple[int, int] | None = None, num_threads: int | None = None,
-                 detection_confidence: float = 0.25, nms_iou: float = 0.7,
-                 class_map: dict[str, str | int] | None = None) -> None:
+    def __init__(
+        self,
+        model: str | Path,
+        device: str = "cpu",
+        min_confidence: float = 0.0,
+        input_size: tuple[int, int] | None = None,
+        num_threads: int | None = None,
+        detection_confidence: float = 0.25,
+        nms_iou: float = 0.7,
+        class_map: dict[str, str | int] | None = None,
+    ) -> None:
         try:
             import onnxruntime as ort
         except ImportError as e:
@@ -364,13 +412,16 @@ class OnnxSegmenter(Segmenter):
                     h.update(chunk)
             self._digest = h.hexdigest()[:16]
         w, ht = self.input_size
-        return (f"onnx:{self._digest}:{w}x{ht}:conf{self.detection_confidence:g}:"
-                f"iou{self.nms_iou:g}:min{self.min_confidence:g}")
+        return (
+            f"onnx:{self._digest}:{w}x{ht}:conf{self.detection_confidence:g}:"
+            f"iou{self.nms_iou:g}:min{self.min_confidence:g}"
+        )
 
     def letterbox(self, rgb: np.ndarray) -> Letterbox:
         """The letterbox this model's input uses for an image like ``rgb``."""
-        return Letterbox.fit((rgb.shape[1], rgb.shape[0]), self.input_size,
-                             self.stride if self.dynamic else None)
+        return Letterbox.fit(
+            (rgb.shape[1], rgb.shape[0]), self.input_size, self.stride if self.dynamic else None
+        )
 
     def detect(self, rgb: np.ndarray) -> tuple[Detections, np.ndarray, Letterbox]:
         """Run the model: detections (boxes in image pixels), prototypes, letterbox."""
@@ -388,10 +439,15 @@ class OnnxSegmenter(Segmenter):
         if self.end2end:
             det = decode_end2end(pred[0], self.detection_confidence)
         else:
-            det = decode_predictions(pred[0], self.num_classes, self.detection_confidence,
-                                     self.nms_iou)
-        det = Detections(boxes=box.boxes_to_image(det.boxes), scores=det.scores,
-                         classes=det.classes, coeffs=det.coeffs)
+            det = decode_predictions(
+                pred[0], self.num_classes, self.detection_confidence, self.nms_iou
+            )
+        det = Detections(
+            boxes=box.boxes_to_image(det.boxes),
+            scores=det.scores,
+            classes=det.classes,
+            coeffs=det.coeffs,
+        )
         return det, protos[0], box
 
     def segment(self, rgb: np.ndarray) -> Segmentation:
@@ -400,15 +456,9 @@ class OnnxSegmenter(Segmenter):
 
 
 def _make_onnx(params: SegmenterParams) -> Segmenter:
-    if params.model is None:
-        raise InputError(
-            "segmenter.model is not set; give the path of a YOLOv8/YOLO11-seg ONNX export "
-            "(.onnx) for the 'onnx' backend"
-        )
-    return OnnxSegmenter(params.model, device=params.device, min_confidence=params.min_confidence,
-                         input_size=params.input_size, num_threads=params.num_threads,
-                         detection_confidence=params.detection_confidence,
-                         nms_iou=params.nms_iou, class_map=params.class_map)
+    return make_instance_segmenter(
+        OnnxSegmenter, params, "a YOLOv8/YOLO11-seg ONNX export (.onnx) for the 'onnx' backend"
+    )
 
 
 register_backend("onnx", _make_onnx)

@@ -28,6 +28,7 @@ from trailmap.errors import InputError
 from trailmap.perception.instances import (
     MAX_DETECTIONS,
     InstanceCanvas,
+    make_instance_segmenter,
     model_class_lut,
     paint_order,
 )
@@ -102,10 +103,17 @@ class YoloSegmenter(Segmenter):
 
     name = "yolo"
 
-    def __init__(self, model: str | Path, device: str = "cpu", min_confidence: float = 0.0,
-                 input_size: tuple[int, int] | None = None, num_threads: int | None = None,
-                 detection_confidence: float = 0.25, nms_iou: float = 0.7,
-                 class_map: dict[str, str | int] | None = None) -> None:
+    def __init__(
+        self,
+        model: str | Path,
+        device: str = "cpu",
+        min_confidence: float = 0.0,
+        input_size: tuple[int, int] | None = None,
+        num_threads: int | None = None,
+        detection_confidence: float = 0.25,
+        nms_iou: float = 0.7,
+        class_map: dict[str, str | int] | None = None,
+    ) -> None:
         ultralytics = import_ultralytics()
         path = Path(model).expanduser().resolve()  # absolute: a bare name would be downloaded
         if not path.is_file():
@@ -157,16 +165,25 @@ class YoloSegmenter(Segmenter):
                     h.update(chunk)
             self._digest = h.hexdigest()[:16]
         size = f"{self.imgsz[1]}x{self.imgsz[0]}" if self.imgsz else "trained"
-        return (f"yolo:{self._digest}:{size}:conf{self.detection_confidence:g}:"
-                f"iou{self.nms_iou:g}:min{self.min_confidence:g}")
+        return (
+            f"yolo:{self._digest}:{size}:conf{self.detection_confidence:g}:"
+            f"iou{self.nms_iou:g}:min{self.min_confidence:g}"
+        )
 
     def predict(self, images: Sequence[np.ndarray]) -> list[Any]:
         """Ultralytics ``Results`` of RGB ``images`` (full-resolution masks)."""
         bgr = [np.ascontiguousarray(_check_rgb(im)[:, :, ::-1]) for im in images]
         kwargs: dict[str, Any] = {"imgsz": self.imgsz} if self.imgsz else {}
-        return self.model.predict(bgr, conf=self.detection_confidence, iou=self.nms_iou,
-                                  device=self.device, retina_masks=True, verbose=False,
-                                  max_det=MAX_DETECTIONS, **kwargs)
+        return self.model.predict(
+            bgr,
+            conf=self.detection_confidence,
+            iou=self.nms_iou,
+            device=self.device,
+            retina_masks=True,
+            verbose=False,
+            max_det=MAX_DETECTIONS,
+            **kwargs,
+        )
 
     def to_segmentation(self, result: Any) -> Segmentation:
         """Paint one ``Results``' instance masks in ascending confidence."""
@@ -190,15 +207,11 @@ class YoloSegmenter(Segmenter):
 
 def _make_yolo(params: SegmenterParams) -> Segmenter:
     import_ultralytics()  # first: without it, no model file would help
-    if params.model is None:
-        raise InputError(
-            "segmenter.model is not set; give the path of an Ultralytics YOLOv8/YOLO11-seg "
-            "checkpoint (.pt) for the 'yolo' backend"
-        )
-    return YoloSegmenter(params.model, device=params.device, min_confidence=params.min_confidence,
-                         input_size=params.input_size, num_threads=params.num_threads,
-                         detection_confidence=params.detection_confidence,
-                         nms_iou=params.nms_iou, class_map=params.class_map)
+    return make_instance_segmenter(
+        YoloSegmenter,
+        params,
+        "an Ultralytics YOLOv8/YOLO11-seg checkpoint (.pt) for the 'yolo' backend",
+    )
 
 
 register_backend("yolo", _make_yolo)
