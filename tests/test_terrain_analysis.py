@@ -121,6 +121,10 @@ def test_params_presets_and_overrides():
         TerrainParams(planar_voxel_width=50)
     with pytest.raises(ValidationError):
         TerrainParams(cost={"mode": "quadratic"})
+    # Leaf keys hold 2**14 leaves per axis and bucket: absurdly small leaves are refused.
+    with pytest.raises(ValidationError, match="scan_voxel_size"):
+        TerrainParams(scan_voxel_size=0.001)
+    assert TerrainParams(scan_voxel_size=0.004).scan_voxel_size == 0.004
 
 
 def test_cell_index_cxx_convention():

@@ -6,10 +6,14 @@ of its stored, 5 cm down-sampled points with their height above the locally esti
 (metres, the ROS node's ``intensity``). Frames: REP-103 (x forward, y left, z up); all grids are
 aligned with the map axes; all "relative z" values are relative to the sensor origin.
 
-State is held in flat (4, M) arrays (x, y, z in a local frame, observation time) with each
-point's bucket slot (i * 21 + j): one array for raw points of buckets not yet maintained since
-they arrived, one for down-sampled points. The 21 x 21 bucket array itself is only the per-slot
-counters/timers and the integer grid shift; there are no per-bucket or per-point Python loops.
+State is held in flat (4, M) arrays (x, y, z in a local frame, observation time): one for raw
+points of buckets not yet maintained since they arrived, with each point's bucket slot
+(i * 21 + j), and one for down-sampled points, sorted by their leaf key (slot, then 5 cm leaf).
+The 21 x 21 bucket array itself is only the per-slot counters/timers and the integer grid
+shift; there are no per-bucket or per-point Python loops. Maintenance is incremental: a stored
+point is its own leaf's mean, so only the leaves that receive raw points are averaged again
+(found by binary search in the sorted keys); the rest are only checked against the crop band,
+the decay and clearing.
 
 Decisions on the subtleties of terrain.md §11 (and a few more):
 
@@ -25,11 +29,13 @@ Decisions on the subtleties of terrain.md §11 (and a few more):
    origin and is rolled to the first pose as the C++ node does (then the grid edge beyond
    ~3.5 m depends on the absolute position, as in the original).
 3. Down-sampling (PCL ``VoxelGrid`` semantics) averages x, y, z *and* the observation time per
-   5 cm leaf; it is applied per bucket, leaves are ordered (z, y, x) as in PCL; decay, crop band
-   and clearing are evaluated only at bucket maintenance; the insert counters and maintenance
-   timers belong to array *slots* and do not move with the shifted contents. Leaf indices are
+   5 cm leaf; it is applied per bucket (the stored point and the raw points of a leaf each
+   count once, as when PCL filters the bucket cloud); decay, crop band and clearing are
+   evaluated only at bucket maintenance; the insert counters and maintenance timers belong to
+   array *slots* and do not move with the shifted contents. Leaf indices are
    ``floor(map coordinate / leaf)`` (world-aligned, as in PCL), computed from the local
-   coordinates plus the origin.
+   coordinates plus the origin; a mean keeps its leaf's key (PCL would recompute the leaf from
+   the mean, which differs only where rounding puts a mean exactly on a leaf border).
 4. Precision: everything is float64 around a local origin = the first pose's x, y, z rounded to
    whole metres (UTM-sized coordinates are fine), and the ground is a true minimum. With
    ``cmu_compat`` the float32 *storage* effects are reproduced: points and pose quantised to
@@ -67,6 +73,9 @@ from trailmap.terrain.params import TerrainParams
 from trailmap.types import TerrainCloud
 
 _SENTINEL_Z = 1000.0  # min-ground search start value of the C++ node (cmu_compat)
+_LEAF_BITS = 14  # bits per axis of a leaf index in a leaf key (kept modulo 2**14)
+_LEAF_MASK = (1 << _LEAF_BITS) - 1
+_SLOT_SHIFT = 3 * _LEAF_BITS  # leaf key = slot << 42 | leaf z, y, x
 
 
 @dataclass(frozen=True)
@@ -219,12 +228,12 @@ class TerrainAnalyzer:
         n = self._W * self._W
         self._origin: np.ndarray | None = None
         self._shift = np.zeros(2, dtype=np.int64)
-        # Raw points of buckets not maintained since they arrived (arrival order) and
-        # down-sampled points (sorted by slot and leaf in runs), each with its bucket slot.
+        # Raw points of buckets not maintained since they arrived (arrival order) with their
+        # bucket slot, and down-sampled points sorted by their leaf key (slot, then leaf).
         self._R = np.empty((4, 0))
         self._Rslot = np.empty(0, dtype=np.int64)
         self._D = np.empty((4, 0))
-        self._Dslot = np.empty(0, dtype=np.int64)
+        self._Dkey = np.empty(0, dtype=np.int64)
         self._insert_count = np.zeros(n, dtype=np.int64)
         self._last_maint = np.zeros(n)
         self._init_stamp: int | None = None
@@ -357,6 +366,12 @@ class TerrainAnalyzer:
         keep &= d[2] < p.max_rel_z + p.dis_ratio_z * r
         scan = np.compress(keep, loc, axis=1)
         scan_d = np.compress(keep, d, axis=1)
+        # Pass B of the dynamic-obstacle check (§6) needs only the scan's elevated points.
+        scan_high = None
+        if p.clear_dy_obs:
+            tan_a = np.tan(np.radians(p.min_dy_obs_angle))
+            rk = np.compress(keep, r)
+            scan_high = scan_d[:, scan_d[2] - p.min_dy_obs_rel_z > rk * tan_a]
         del loc, d, r, keep
 
         # §5.1 roll the bucket array (contents move, counters/timers stay with the slots).
@@ -366,7 +381,7 @@ class TerrainAnalyzer:
         self._shift = new_shift
         if delta.any():
             self._R, self._Rslot = _shift_slots(self._R, self._Rslot, delta, W)
-            self._D, self._Dslot = _shift_slots(self._D, self._Dslot, delta, W)
+            self._D, self._Dkey = _shift_keys(self._D, self._Dkey, delta, W)
 
         # §5.2 insert the cropped scan, binned relative to the exact vehicle position.
         vs = p.terrain_voxel_size
@@ -397,12 +412,12 @@ class TerrainAnalyzer:
         work = np.concatenate(
             [
                 np.compress(self._central[self._Rslot], self._R[:3], axis=1),
-                np.compress(self._central[self._Dslot], self._D[:3], axis=1),
+                np.compress(self._central[self._Dkey >> _SLOT_SHIFT], self._D[:3], axis=1),
             ],
             axis=1,
         )
 
-        out_xyz, out_h = self._planar(work, v, rot, scan_d, origin)
+        out_xyz, out_h = self._planar(work, v, rot, scan_high, origin)
         self._clearing_pending = False
         return TerrainCloud(stamp_ns=stamp_ns, frame_id=self.frame_id, points=out_xyz, height=out_h)
 
@@ -410,51 +425,94 @@ class TerrainAnalyzer:
     def _maintain(
         self, new: np.ndarray, new_slot: np.ndarray, t: float, v: np.ndarray, maint: np.ndarray
     ) -> None:
-        """Insert the scan; down-sample, crop, decay and clear the maintained buckets (§5.3)."""
+        """Insert the scan; down-sample, crop, decay and clear the maintained buckets (§5.3).
+
+        Down-sampling (PCL ``VoxelGrid`` per bucket) is incremental: the stored points are
+        already one per (slot, leaf), so only the leaves that receive raw points are averaged
+        (the stored point first, then the raw points, each with weight one, as PCL averages
+        the bucket cloud); every other stored point is its own leaf's mean and stays as it is.
+        """
         p = self.params
         mr = maint[self._Rslot]
-        md = maint[self._Dslot]
         mn = maint[new_slot]
-        srcs = ((self._D, self._Dslot, md), (self._R, self._Rslot, mr), (new, new_slot, mn))
-        sizes = [int(m.sum()) for _, _, m in srcs]
-        n_pre = sizes[0]
-        a = np.empty((4, sum(sizes)))
-        a_slot = np.empty(sum(sizes), dtype=np.int64)
-        pos = 0
-        for (arr, slot, m), k in zip(srcs, sizes, strict=True):
-            if k:
-                np.compress(m, arr, axis=1, out=a[:, pos : pos + k])
-                np.compress(m, slot, out=a_slot[pos : pos + k])
-            pos += k
-        # Unmaintained buckets keep their raw points (old ones first, then the new ones).
+        # Raw points of the maintained buckets; the others keep theirs (old first, then new).
+        raw = np.concatenate([_keep_masked(self._R, mr), _keep_masked(new, mn)], axis=1)
+        raw_slot = np.concatenate([self._Rslot[mr], new_slot[mn]])
         self._R = np.concatenate([_keep_unmasked(self._R, mr), _keep_unmasked(new, mn)], axis=1)
         self._Rslot = np.concatenate([self._Rslot[~mr], new_slot[~mn]])
-        # The old down-sampled array is released early (lower peak memory, fewer page faults).
-        self._D, self._Dslot = _keep_unmasked(self._D, md), self._Dslot[~md]
-        del srcs
-        if a.shape[1] == 0:
-            return
-        ds, ds_slot = _voxel_downsample(
-            a, a_slot, self._inv_leaf, n_pre, self._origin, p.cmu_compat
-        )
-        del a, a_slot
-        r = ds[0] - v[0]
+        D, Dkey = self._D, self._Dkey
+
+        # Leaves of the raw points, grouped; a group's stored point (if any) by binary search.
+        n_raw = raw.shape[1]
+        if n_raw:
+            rkey = _leaf_keys(raw, raw_slot, self._inv_leaf, self._origin, p.cmu_compat)
+            order = np.argsort(rkey)
+            sk = rkey[order]
+            first = np.empty(n_raw, dtype=bool)
+            first[0] = True
+            np.not_equal(sk[1:], sk[:-1], out=first[1:])
+            starts = np.flatnonzero(first)
+            ukey = sk[starts]
+            gid = np.cumsum(first, dtype=np.int64)
+            gid -= 1
+            del sk, first
+            g = len(ukey)
+            pos = np.searchsorted(Dkey, ukey)
+            if len(Dkey):
+                hit = Dkey[np.minimum(pos, len(Dkey) - 1)] == ukey
+            else:
+                hit = np.zeros(g, dtype=bool)
+            hit_group = np.flatnonzero(hit)
+            hit_pos = pos[hit_group]
+            # Means per leaf: stored point first, then the raw points; sums in index order.
+            members = np.concatenate([np.take(D, hit_pos, axis=1), np.take(raw, order, axis=1)], 1)
+            member_gid = np.concatenate([hit_group, gid])
+            del order, gid
+            cnt = np.diff(np.append(starts, n_raw)).astype(np.float64)
+            cnt[hit_group] += 1.0
+            means = np.empty((4, g))
+            for row in range(4):
+                means[row] = np.bincount(member_gid, weights=members[row], minlength=g)
+            means /= cnt
+            del members, member_gid
+            if len(hit_group):
+                D[:, hit_pos] = means[:, hit_group]
+            fresh = np.flatnonzero(~hit)
+            new_pts = np.take(means, fresh, axis=1)
+            new_key = ukey[fresh]
+            new_pos = pos[fresh]
+        else:
+            new_pts = np.empty((4, 0))
+            new_key = np.empty(0, dtype=np.int64)
+            new_pos = np.empty(0, dtype=np.int64)
+
+        # Crop band, decay and clearing of the maintained stored points and the new leaves.
+        drop = maint[Dkey >> _SLOT_SHIFT]
+        drop &= ~self._kept(D, t, v)
+        keep_new = self._kept(new_pts, t, v)
+        if not keep_new.all():
+            new_pts, new_key, new_pos = new_pts[:, keep_new], new_key[keep_new], new_pos[keep_new]
+        if drop.any() or len(new_key):
+            D, Dkey = _merge_sorted(D, Dkey, ~drop, new_pts, new_key, new_pos)
+        self._D, self._Dkey = D, Dkey
+
+    def _kept(self, a: np.ndarray, t: float, v: np.ndarray) -> np.ndarray:
+        """Stored points (4, n) that survive the crop band, the decay and a pending clearing."""
+        p = self.params
+        r = a[0] - v[0]
         r *= r
-        dy = ds[1] - v[1]
+        dy = a[1] - v[1]
         dy *= dy
         r += dy
         np.sqrt(r, out=r)
-        dz = ds[2] - v[2]
+        dz = a[2] - v[2]
         keep = dz > p.min_rel_z - p.dis_ratio_z * r
         keep &= dz < p.max_rel_z + p.dis_ratio_z * r
-        keep &= (t - ds[3] < p.decay_time) | (r < p.no_decay_dis)
+        dt = np.subtract(t, a[3], out=dy)
+        keep &= (dt < p.decay_time) | (r < p.no_decay_dis)
         if self._clearing_pending:
             keep &= r >= self._clearing_dis
-        if not keep.all():
-            ds = np.compress(keep, ds, axis=1)
-            ds_slot = ds_slot[keep]
-        self._D = np.concatenate([self._D, ds], axis=1)
-        self._Dslot = np.concatenate([self._Dslot, ds_slot])
+        return keep
 
     # ------------------------------------------------------------------- planar analysis
     def _planar(
@@ -462,13 +520,13 @@ class TerrainAnalyzer:
         work: np.ndarray,
         v: np.ndarray,
         rot: np.ndarray,
-        scan_d: np.ndarray,
+        scan_high: np.ndarray | None,
         origin: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Planar samples, dynamic obstacles, ground, output and no-data points (§5.5-§5.9).
 
-        ``work``: (3, n) gathered points (local frame); ``scan_d``: (3, m) cropped scan as
-        offsets from the sensor.
+        ``work``: (3, n) gathered points (local frame); ``scan_high``: (3, m) offsets from the
+        sensor of the cropped scan's points above the dynamic-obstacle angle (None: no check).
         """
         p = self.params
         PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
@@ -501,8 +559,7 @@ class TerrainAnalyzer:
         # §5.6 dynamic-obstacle counters.
         dyn = np.zeros(n_cells)
         if p.clear_dy_obs:
-            gi = np.flatnonzero(ingrid)
-            dyn = self._dyn_counters(d[:, gi], cell[gi], rot, scan_d)
+            dyn = self._dyn_counters(d, ingrid, cell, rot, scan_high)
 
         # §5.8 output.
         om = inband & ingrid
@@ -565,39 +622,48 @@ class TerrainAnalyzer:
         return ground.reshape(PW, PW)
 
     def _dyn_counters(
-        self, d: np.ndarray, cell: np.ndarray, rot: np.ndarray, scan_d: np.ndarray
+        self,
+        d: np.ndarray,
+        ingrid: np.ndarray,
+        cell: np.ndarray,
+        rot: np.ndarray,
+        scan_high: np.ndarray | None,
     ) -> np.ndarray:
         """Dynamic-obstacle counters per planar cell (terrain.md §6, passes A and B).
 
-        ``d``: (3, n) offsets from the sensor (map axes) of the gathered points in the grid.
+        ``d``: (3, n) offsets from the sensor (map axes) of the gathered points, ``ingrid`` /
+        ``cell`` their planar cell (valid where ``ingrid``); ``scan_high``: offsets of the
+        current scan's points above the angle min_dy_obs_angle (pass B).
         The angle tests ``atan2(y, x) > theta`` (x >= 0, |theta| < 90 deg) are evaluated as
         ``y > x * tan(theta)``.
         """
         p = self.params
         PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
+        n_cells = PW * PW
         tan_a = np.tan(np.radians(p.min_dy_obs_angle))
         tan_lo = np.tan(np.radians(p.min_dy_obs_vfov))
         tan_hi = np.tan(np.radians(p.max_dy_obs_vfov))
         r = np.sqrt(d[0] * d[0] + d[1] * d[1])
-        incr = np.zeros(d.shape[1])
         far = r > p.min_dy_obs_dis
         # alpha > min_dy_obs_angle: elevation seen from min_dy_obs_rel_z below the sensor.
-        cand = np.flatnonzero(far & (d[2] - p.min_dy_obs_rel_z > r * tan_a))
+        cand = far & (d[2] - p.min_dy_obs_rel_z > r * tan_a)
+        cand &= ingrid
+        cand = np.flatnonzero(cand)
         # Sensor-frame z and horizontal norm of R^T v (undo yaw, then pitch, then roll).
         dc = d[:, cand]
         zs = rot[0, 2] * dc[0] + rot[1, 2] * dc[1] + rot[2, 2] * dc[2]
         hs = np.sqrt(np.maximum(np.einsum("ij,ij->j", dc, dc) - zs * zs, 0.0))
         inview = ((zs > hs * tan_lo) & (zs < hs * tan_hi)) | (np.abs(zs) < p.abs_dy_obs_rel_z_thre)
+        incr = np.zeros(d.shape[1])
         incr[cand] = inview
         incr[~far] = p.min_dy_obs_point_num
-        dyn = np.bincount(cell, weights=incr, minlength=PW * PW)
+        bins = np.where(ingrid, cell, n_cells)  # points outside the grid count nowhere
+        dyn = np.bincount(bins, weights=incr, minlength=n_cells + 1)[:n_cells]
         # Pass B: cells in which the current scan sees something above min_dy_obs_rel_z.
-        if scan_d.shape[1]:
-            k, ll = cell_index(scan_d[:2], ps, ph)
+        if scan_high is not None and scan_high.shape[1]:
+            k, ll = cell_index(scan_high[:2], ps, ph)
             ing = (k >= 0) & (k < PW) & (ll >= 0) & (ll < PW)
-            rs = np.sqrt(scan_d[0] * scan_d[0] + scan_d[1] * scan_d[1])
-            sel = ing & (scan_d[2] - p.min_dy_obs_rel_z > rs * tan_a)
-            dyn[k[sel] * PW + ll[sel]] = 0.0
+            dyn[k[ing] * PW + ll[ing]] = 0.0
         return dyn
 
 
@@ -620,74 +686,76 @@ def _shift_slots(
     return np.compress(inside, a, axis=1), (si * w + sj)[inside]
 
 
-def _voxel_downsample(
+def _keep_masked(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Columns of ``a`` where ``mask`` is True."""
+    return a if mask.all() else np.compress(mask, a, axis=1)
+
+
+def _shift_keys(
+    a: np.ndarray, key: np.ndarray, delta: np.ndarray, w: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Grid shift for leaf-keyed points: slots move by a constant, so the key order holds."""
+    if len(key) == 0:
+        return a, key
+    slot = key >> _SLOT_SHIFT
+    si = slot // w - delta[0]
+    sj = slot % w - delta[1]
+    inside = np.flatnonzero((si >= 0) & (si < w) & (sj >= 0) & (sj < w))
+    moved = key[inside]
+    moved -= (int(delta[0]) * w + int(delta[1])) << _SLOT_SHIFT
+    return np.take(a, inside, axis=1), moved
+
+
+def _leaf_keys(
     a: np.ndarray,
     slot: np.ndarray,
     inv_leaf: float,
-    n_presorted: int = 0,
     origin: np.ndarray | None = None,
     float32: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """PCL VoxelGrid per bucket on (4, K) rows x, y, z (local), t: means per (slot, leaf).
+) -> np.ndarray:
+    """Leaf key ``slot << 42 | leaf z, y, x (14 bits each)`` of (4, K) local points.
 
     Leaf index ``floor(map_coord * inv_leaf)`` per axis with map_coord = local + ``origin``
-    (world-aligned leaves; in float32 when ``float32``, like PCL); output ordered by slot,
-    then leaf z, y, x.
-    The first ``n_presorted`` columns are mostly in that order already (a few sorted runs from
-    earlier maintenance); the rest are sorted separately, then timsort merges the runs.
+    (world-aligned leaves; in float32 when ``float32``, like PCL), kept modulo 2**14: unique
+    within a bucket, whose points span a few metres (the parameters are checked for it).
+    Within a slot, keys order leaves by z, y, x as PCL does (up to the modulo wrap).
     """
-    n = a.shape[1]
     f = a[:3] + (0.0 if origin is None else origin[:, None])
     if float32:
         f = (f.astype(np.float32) * np.float32(inv_leaf)).astype(np.float64)
     else:
         f *= inv_leaf
     np.floor(f, out=f)
-    lo = f.min(axis=1)
-    dims = f.max(axis=1) - lo + 1.0
-    c1 = float(dims[0])
-    c2 = c1 * float(dims[1])
-    c3 = c2 * float(dims[2])
-    if c3 * (float(slot.max()) + 1.0) >= 2.0**52:
-        raise ValueError("stored points span an absurd extent")  # pragma: no cover
-    # Integer-valued float64 key (exact below 2**53): slot, then leaf z, y, x.
-    key = np.multiply(slot, c3, dtype=np.float64)
-    f -= lo[:, None]
-    f[2] *= c2
-    f[1] *= c1
-    key += f[2]
-    key += f[1]
-    key += f[0]
-    del f
-    if 0 < n_presorted < n:
-        tail = np.argsort(key[n_presorted:])
-        tail += n_presorted
-        k2 = np.concatenate([key[:n_presorted], key[tail]])
-        del key
-        o2 = np.argsort(k2, kind="stable")
-        order = np.concatenate([np.arange(n_presorted), tail])[o2]
-        del tail
-        sk = k2[o2]
-        del k2, o2
-    else:
-        order = np.argsort(key, kind="stable")
-        sk = key[order]
-        del key
-    first = np.empty(n, dtype=bool)
-    first[0] = True
-    np.not_equal(sk[1:], sk[:-1], out=first[1:])
-    del sk
-    starts = np.flatnonzero(first)
-    g = len(starts)
-    out_slot = slot[order[starts]]
-    if g == n:  # every leaf holds one point
-        return np.take(a, order, axis=1), out_slot
-    gid = np.empty(n, dtype=np.int64)
-    gid[order] = np.cumsum(first, dtype=np.int32) - 1
-    del order, first
-    cnt = np.diff(np.append(starts, n)).astype(np.float64)
-    out = np.empty((4, g))
-    for row in range(4):  # sums in index order; a single point's mean is itself, exactly
-        out[row] = np.bincount(gid, weights=a[row], minlength=g)
-    out /= cnt
-    return out, out_slot
+    leaf = f.astype(np.int64)
+    leaf &= _LEAF_MASK
+    key = slot << _SLOT_SHIFT
+    key |= leaf[2] << (2 * _LEAF_BITS)
+    key |= leaf[1] << _LEAF_BITS
+    key |= leaf[0]
+    return key
+
+
+def _merge_sorted(
+    a: np.ndarray,
+    key: np.ndarray,
+    keep: np.ndarray,
+    b: np.ndarray,
+    bkey: np.ndarray,
+    pos: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Columns of ``a`` where ``keep``, with columns ``b`` inserted before positions ``pos``.
+
+    ``key``/``bkey`` are the columns' sort keys (``bkey`` ascending, ``pos`` from a
+    searchsorted in ``key``), so the result stays sorted.
+    """
+    kept = np.flatnonzero(keep)
+    m, k = len(kept), len(bkey)
+    dst_b = np.searchsorted(kept, pos)
+    dst_b += np.arange(k)
+    is_a = np.ones(m + k, dtype=bool)
+    is_a[dst_b] = False
+    src = np.empty(m + k, dtype=np.int64)
+    src[is_a] = kept
+    src[dst_b] = np.arange(len(key), len(key) + k)
+    both = np.concatenate([a, b], axis=1) if k else a
+    return np.take(both, src, axis=1), np.concatenate([key, bkey])[src]
