@@ -274,6 +274,10 @@ def test_goal_off_map_is_an_error():
     with pytest.raises(GoalOffMapError, match="off the map") as ei:
         plan_path(pts, t, (2.0, 2.0), (60.0, 10.0), params())
     assert "\n" not in str(ei.value)
+    # Mapped at this (x, y), but the given z is 3 m too high: the message names the map's z.
+    with pytest.raises(GoalOffMapError, match=r"lies at z = 0\.00 m \(-3\.00 m\)") as ei:
+        plan_path(pts, t, (2.0, 2.0), (10.0, 2.0, 3.0), params())
+    assert "\n" not in str(ei.value)
 
 
 def test_start_in_obstacle_and_off_map_are_errors():

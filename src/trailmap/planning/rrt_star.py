@@ -454,6 +454,14 @@ def _snap(pmap: PlanningMap, query, tol: float, what: str) -> tuple[int, float]:
     if len(near) == 0:
         err = GoalOffMapError if what == "goal" else StartOffMapError
         d, _ = tree.query(q)
+        below = pmap.kd_xy.query_ball_point(q[:2], tol) if len(q) == 3 else []
+        if len(below):  # mapped there, only at another height: say which z to give
+            z = float(np.median(pmap.points[below, 2]))
+            raise err(
+                f"{what} {where} is off the map: no map point within {tol} m, but the map "
+                f"surface at this (x, y) lies at z = {z:.2f} m ({z - q[2]:+.2f} m); give "
+                f"that z"
+            )
         raise err(
             f"{what} {where} is off the map: the nearest map point is {d:.2f} m away "
             f"(snap tolerance {tol} m); pick a {what} on the mapped area"
