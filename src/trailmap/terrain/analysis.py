@@ -216,6 +216,9 @@ class TerrainAnalyzer:
         g = p.gather_half_width
         self._central = (np.abs(si - self._hw) <= g) & (np.abs(sj - self._hw) <= g)
         self._clearing_dis = p.clearing_dis
+        # Dynamic-obstacle angle tests as slopes (§6): elevation, vertical field of view.
+        self._tan_dy_obs = np.tan(np.radians(p.min_dy_obs_angle))
+        self._tan_vfov = np.tan(np.radians([p.min_dy_obs_vfov, p.max_dy_obs_vfov]))
         self.n_resets = 0
         self.last_reset = False
         self.last_reset_reason: str | None = None
@@ -369,9 +372,8 @@ class TerrainAnalyzer:
         # Pass B of the dynamic-obstacle check (§6) needs only the scan's elevated points.
         scan_high = None
         if p.clear_dy_obs:
-            tan_a = np.tan(np.radians(p.min_dy_obs_angle))
             rk = np.compress(keep, r)
-            scan_high = scan_d[:, scan_d[2] - p.min_dy_obs_rel_z > rk * tan_a]
+            scan_high = scan_d[:, scan_d[2] - p.min_dy_obs_rel_z > rk * self._tan_dy_obs]
         del loc, d, r, keep
 
         # §5.1 roll the bucket array (contents move, counters/timers stay with the slots).
@@ -380,8 +382,8 @@ class TerrainAnalyzer:
         delta = new_shift - self._shift
         self._shift = new_shift
         if delta.any():
-            self._R, self._Rslot = _shift_slots(self._R, self._Rslot, delta, W)
-            self._D, self._Dkey = _shift_keys(self._D, self._Dkey, delta, W)
+            self._R, self._Rslot = _shift(self._R, self._Rslot, delta, W)
+            self._D, self._Dkey = _shift(self._D, self._Dkey, delta, W, _SLOT_SHIFT)
 
         # §5.2 insert the cropped scan, binned relative to the exact vehicle position.
         vs = p.terrain_voxel_size
@@ -436,10 +438,11 @@ class TerrainAnalyzer:
         mr = maint[self._Rslot]
         mn = maint[new_slot]
         # Raw points of the maintained buckets; the others keep theirs (old first, then new).
-        raw = np.concatenate([_keep_masked(self._R, mr), _keep_masked(new, mn)], axis=1)
+        raw = np.concatenate([_columns(self._R, mr), _columns(new, mn)], axis=1)
         raw_slot = np.concatenate([self._Rslot[mr], new_slot[mn]])
-        self._R = np.concatenate([_keep_unmasked(self._R, mr), _keep_unmasked(new, mn)], axis=1)
-        self._Rslot = np.concatenate([self._Rslot[~mr], new_slot[~mn]])
+        stay_r, stay_n = ~mr, ~mn
+        self._R = np.concatenate([_columns(self._R, stay_r), _columns(new, stay_n)], axis=1)
+        self._Rslot = np.concatenate([self._Rslot[stay_r], new_slot[stay_n]])
         D, Dkey = self._D, self._Dkey
 
         # Leaves of the raw points, grouped; a group's stored point (if any) by binary search.
@@ -640,9 +643,8 @@ class TerrainAnalyzer:
         p = self.params
         PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
         n_cells = PW * PW
-        tan_a = np.tan(np.radians(p.min_dy_obs_angle))
-        tan_lo = np.tan(np.radians(p.min_dy_obs_vfov))
-        tan_hi = np.tan(np.radians(p.max_dy_obs_vfov))
+        tan_a = self._tan_dy_obs
+        tan_lo, tan_hi = self._tan_vfov
         r = np.sqrt(d[0] * d[0] + d[1] * d[1])
         far = r > p.min_dy_obs_dis
         # alpha > min_dy_obs_angle: elevation seen from min_dy_obs_rel_z below the sensor.
@@ -667,42 +669,28 @@ class TerrainAnalyzer:
         return dyn
 
 
-def _keep_unmasked(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Columns of ``a`` where ``mask`` is False."""
-    if not mask.any():
-        return a
-    return np.compress(~mask, a, axis=1)
-
-
-def _shift_slots(
-    a: np.ndarray, slot: np.ndarray, delta: np.ndarray, w: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Move contents by the grid shift ``delta``; drop rows/columns that leave the array."""
-    if len(slot) == 0:
-        return a, slot
-    si = slot // w - delta[0]
-    sj = slot % w - delta[1]
-    inside = (si >= 0) & (si < w) & (sj >= 0) & (sj < w)
-    return np.compress(inside, a, axis=1), (si * w + sj)[inside]
-
-
-def _keep_masked(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Columns of ``a`` where ``mask`` is True."""
+def _columns(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Columns of ``a`` where ``mask`` is True (``a`` itself when all are)."""
     return a if mask.all() else np.compress(mask, a, axis=1)
 
 
-def _shift_keys(
-    a: np.ndarray, key: np.ndarray, delta: np.ndarray, w: int
+def _shift(
+    a: np.ndarray, ids: np.ndarray, delta: np.ndarray, w: int, slot_shift: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Grid shift for leaf-keyed points: slots move by a constant, so the key order holds."""
-    if len(key) == 0:
-        return a, key
-    slot = key >> _SLOT_SHIFT
+    """Move contents by the grid shift ``delta``; drop those that leave the array.
+
+    ``ids``: each column's slot (``slot_shift`` 0) or leaf key (slot in the bits above
+    ``slot_shift``). Slots that stay inside all move by the same offset, so sorted ids stay
+    sorted.
+    """
+    if len(ids) == 0:
+        return a, ids
+    slot = ids >> slot_shift
     si = slot // w - delta[0]
     sj = slot % w - delta[1]
     inside = np.flatnonzero((si >= 0) & (si < w) & (sj >= 0) & (sj < w))
-    moved = key[inside]
-    moved -= (int(delta[0]) * w + int(delta[1])) << _SLOT_SHIFT
+    moved = ids[inside]
+    moved -= (int(delta[0]) * w + int(delta[1])) << slot_shift
     return np.take(a, inside, axis=1), moved
 
 
