@@ -226,7 +226,7 @@ def info(
         odometry=odometry_topic,
         labels=labels_topic,
     )
-    fallback = {name: e.matrix() for name, e in profile.sensors.items()}
+    fallback = profile.extrinsics()
     print_info(
         logs if len(logs) > 1 else logs[0],
         out,
@@ -268,9 +268,7 @@ def terrain(
     cfg = load_config(config)
     profile = load_profile(cfg.robot)
     log = logs if len(logs) > 1 else logs[0]
-    first = Path(logs[0])
-    stem = first.name[: -len(first.suffix)] if first.suffix else first.name
-    out_path = out_path or Path("out") / stem / "terrain.mcap"
+    out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
     overrides = {
         **cfg.topics.overrides(),
         **topic_overrides(lidar=lidar_topic, odometry=odometry_topic),
@@ -278,10 +276,10 @@ def terrain(
     check = None
     if truth:
         from trailmap.evaluation.terrain_truth import TerrainTruthCheck
-        from trailmap.sim.truth import find_ground_truth, load_ground_truth
+        from trailmap.sim.truth import load_ground_truth
 
         try:
-            gt = load_ground_truth(find_ground_truth(first))
+            gt = load_ground_truth(logs[0])
             check = TerrainTruthCheck(gt, threshold=cfg.terrain.cost.threshold)
         except TrailmapError:
             check = None

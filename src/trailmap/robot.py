@@ -65,6 +65,10 @@ class RobotProfile(BaseModel):
                 f"(it has: {known}); add it under sensors: in the profile"
             ) from None
 
+    def extrinsics(self) -> dict[str, np.ndarray]:
+        """base_link <- sensor frame of every sensor in the profile (the TF fallback)."""
+        return {name: e.matrix() for name, e in self.sensors.items()}
+
 
 def load_profile(name_or_path: str | Path = DEFAULT_PROFILE) -> RobotProfile:
     """Load a profile by name (from configs/robots/) or by path."""

@@ -343,7 +343,7 @@ def build_map(
     sc_params = cfg.semantic_cloud
     if "robot_height" not in sc_params.model_fields_set:
         sc_params = sc_params.model_copy(update={"robot_height": profile.height})
-    fallback = {name: e.matrix() for name, e in profile.sensors.items()}
+    fallback = profile.extrinsics()
 
     reader = open_log(log, recover=recover)
     with reader:

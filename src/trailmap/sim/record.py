@@ -30,6 +30,7 @@ from trailmap.sim import sensors
 from trailmap.sim.config import SimConfig
 from trailmap.sim.drive import Drive, plan_drive
 from trailmap.sim.sensors import CameraRenderer, Hdl32e, LidarScanData, NoisePool, intrinsics_for
+from trailmap.sim.truth import ground_truth_dir
 from trailmap.sim.world import World
 from trailmap.types import CameraIntrinsics
 
@@ -386,12 +387,6 @@ def _body_twist(drive: Drive, stamp: int) -> tuple[np.ndarray, np.ndarray]:
     rel = r.T @ t[1, :3, :3]
     ang = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]]) / (2 * dt)
     return lin, ang
-
-
-def ground_truth_dir(output: Path) -> Path:
-    """Where a recording's ground truth lives: ``<name>.groundtruth/`` beside it."""
-    stem = output.name[: -len(output.suffix)] if output.suffix else output.name
-    return output.parent / f"{stem}.groundtruth"
 
 
 def write_ground_truth(

@@ -48,11 +48,16 @@ class GroundTruth:
     meta: dict
 
 
+def ground_truth_dir(log: Path) -> Path:
+    """Where a recording's ground truth lives: ``<name>.groundtruth/`` beside it."""
+    log = Path(log)
+    return log.parent / f"{log.stem}.groundtruth"
+
+
 def find_ground_truth(log: Path) -> Path:
     """The ground-truth folder beside a recording, or an InputError saying how to get one."""
     log = Path(log)
-    stem = log.name[: -len(log.suffix)] if log.suffix else log.name
-    gt = log.parent / f"{stem}.groundtruth"
+    gt = ground_truth_dir(log)
     if not gt.is_dir():
         raise InputError(
             f"{log}: no ground truth beside it ({gt.name}/); only recordings made by "

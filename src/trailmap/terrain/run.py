@@ -112,7 +112,7 @@ def iter_terrain(
         tf = load_tf(reader, roles, dynamic=False)
         first = reader.first_message(lidar_topic)
         sensor_frame = first.msg.header.frame_id.lstrip("/") if first else "velodyne"
-        fallback = {name: e.matrix() for name, e in robot.sensors.items()}
+        fallback = robot.extrinsics()
         extrinsic = resolve_extrinsic(tf, robot.base_frame, sensor_frame, fallback, role="lidar")
     except BaseException:
         reader.close()
