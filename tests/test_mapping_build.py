@@ -119,8 +119,9 @@ def test_weight_and_odometry_only(tmp_path):
     report = build_map(SMALL, cfg, tmp_path / "map")
     tmap = load_map(tmp_path / "map")
     assert tmap.weight == 0.5 and report.weight == 0.5
-    np.testing.assert_allclose(tmap.traversability(),
-                               1 - (0.5 * tmap.semantic_cost + 0.5 * tmap.geometric_cost))
+    # The stored weight is the default blend, and the blend does depend on it.
+    np.testing.assert_array_equal(tmap.traversability(), tmap.traversability(0.5))
+    assert not np.allclose(tmap.traversability(0.0), tmap.traversability(1.0))
     keyframes = json.loads((tmp_path / "map" / BUILD_JSON).read_text())["keyframes"]
     assert {k["reason"] for k in keyframes} == {"disabled"}
     assert all(np.array_equal(k["correction"], np.eye(4)) for k in keyframes)

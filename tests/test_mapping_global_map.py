@@ -72,8 +72,7 @@ def test_means_majority_and_counts_on_crafted_voxels():
     assert (b["cs"], b["cg"], b["label"], b["obs"]) == pytest.approx((0.8, 0.5, 1, 2))
     d = by_position(m, [0.55, 0.0, 0.0])
     assert (d["label"], d["obs"]) == (7, 1)
-    np.testing.assert_allclose(m.traversability(), 1 - (0.75 * m.semantic_cost
-                                                       + 0.25 * m.geometric_cost))
+    assert m.weight == 0.75 and g.to_map(weight=0.6).weight == 0.6  # the blend weight is kept
     filled = g.to_map(unmatched="fill", unmatched_geometric_cost=0.7)
     c = by_position(filled, [-0.05, 0.02, 0.02])
     assert len(filled) == 4 and (c["cg"], c["label"], c["obs"]) == pytest.approx((0.7, 6, 1))

@@ -74,6 +74,18 @@ def test_icp_falls_back_to_odometry_on_garbage():
     np.testing.assert_array_equal(few.correction, initial)
 
 
+def test_icp_without_enough_improvement_keeps_odometry():
+    # Aligned already: ICP cannot halve the alignment error, so the deadband keeps odometry.
+    strict = PARAMS.model_copy(update={"min_improvement": 0.5})
+    reg = icp_refine(scene(2), scene(1), np.eye(4), strict)
+    assert reg.ran_icp and not reg.accepted and reg.reason == "no improvement"
+    np.testing.assert_array_equal(reg.correction, np.eye(4))
+    # A real offset: ICP removes most of the error and passes the same deadband.
+    truth = transform_from_rpy((0.3, -0.1, 0.05), 0.0, 0.0, math.radians(3.0))
+    moved = icp_refine(apply(invert(truth), scene(2)), scene(1), np.eye(4), strict)
+    assert moved.accepted and moved.reason == "ok"
+
+
 def _result(stamp: int, points: np.ndarray, pose: np.ndarray) -> TerrainResult:
     cloud = TerrainCloud(stamp, "map", points, np.zeros(len(points)))
     return TerrainResult(stamp, cloud, np.zeros(len(points)), pose, False, False, len(points))

@@ -182,8 +182,7 @@ def test_small_box():
     assert np.all(np.abs(h[top] - 0.30) <= 0.01)
     assert np.all((h[side] >= 0.0) & (h[side] <= 0.3 + 1e-6))
     assert np.all(np.abs(h[far_ground]) < 1e-5)
-    # Planner / paper rules (§9, §12.16): the box blocks (> 0.15) and is non-traversable (> 0.1).
-    assert (h > 0.15).sum() >= 1 and (h > 0.1).sum() >= 1
+    # Planner / paper rules (§9, §12.16): the box cells block (> 0.15), plain ground does not.
     frac = fraction_above_per_cell(p, h, 0.15, 0.2, (0.0, 0.0))
     assert frac[(12, 0)] > 0.5 and frac[(13, 0)] > 0.5  # cells of the box (x = 2.4, 2.6)
     box_cells = {(a, b) for a in range(11, 15) for b in range(-2, 3)}

@@ -51,7 +51,7 @@ from trailmap.io import (
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe
 from trailmap.mapping.global_map import GlobalMap
 from trailmap.mapping.registration import Registration, run_registration_stage
-from trailmap.mapping.store import save_map
+from trailmap.mapping.store import MCAP_NAME, META_NAME, NPZ_NAME, PLY_NAME, save_map
 from trailmap.perception.segmenter import Segmenter, make_segmenter
 from trailmap.perception.stage import PerceptionResult, run_perception_stage, with_poses
 from trailmap.robot import load_profile
@@ -374,12 +374,7 @@ def build_map(
         )
         demux = _Demux(clock.wrap(stream, "read"))
         terrain_run = run_terrain_stage(demux.scans(), trajectory, lidar_ext.transform, cfg.terrain)
-        frames_seen = [0]
-
-        def tick(n: int) -> None:
-            frames_seen[0] = n
-            if progress is not None:
-                progress(n, rgb_total)
+        tick = (lambda n: progress(n, rgb_total)) if progress is not None else None
 
         perception = run_perception_stage(
             with_poses(demux.frames(), trajectory), segmenter, cam_ext.transform, sc_params, tick
@@ -430,13 +425,7 @@ def build_map(
         )
     start = trajectory.transforms_at([trajectory.start_ns])[0]
     with clock.stage("map"):
-        tmap = gmap.to_map(
-            weight=cfg.fusion.weight,
-            start=start,
-            unmatched=mp.association.unmatched,
-            unmatched_geometric_cost=mp.association.unmatched_geometric_cost,
-            min_observations=mp.min_observations,
-        )
+        tmap = gmap.export(mp, weight=cfg.fusion.weight, start=start)
     if len(tmap) == 0:
         raise InputError(
             f"{reader.name}: the map is empty: {fused_points} fused points, {unmatched} without "
@@ -498,7 +487,7 @@ def build_map(
             "icp_mean_fitness": icp.mean_fitness,
         }
         folder = save_map(tmap, out_dir, stamp_ns=last_stamp, meta=meta)
-        outputs.extend(folder / n for n in ("map.npz", "map.ply", "map.mcap", "meta.json"))
+        outputs.extend(folder / n for n in (NPZ_NAME, PLY_NAME, MCAP_NAME, META_NAME))
         outputs.extend(_render(folder, tmap))
         outputs.append(folder / BUILD_JSON)
     report = BuildReport(

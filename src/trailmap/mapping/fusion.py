@@ -149,7 +149,6 @@ def fuse_keyframe(
     cg = np.full(len(sem), np.nan)
     hit = idx >= 0
     cg[hit] = cg_terrain[near[idx[hit]]]
-    dist = np.where(np.isfinite(cg), dist, np.inf)
     labels = np.asarray(semantic.labels, dtype=np.uint8)
     return FusedCloud(
         stamp_ns=int(semantic.stamp_ns),

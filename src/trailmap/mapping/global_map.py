@@ -192,6 +192,18 @@ class GlobalMap(_VoxelStore):
         """Voxels that have not (yet) received a geometric cost."""
         return int(np.count_nonzero(self._view("n_cg") == 0))
 
+    def export(
+        self, params: MappingParams, *, weight: float, start: np.ndarray | None = None
+    ) -> TraversabilityMap:
+        """:meth:`to_map` with the unmatched-point rule and minimum count of ``params``."""
+        return self.to_map(
+            weight=weight,
+            start=start,
+            unmatched=params.association.unmatched,
+            unmatched_geometric_cost=params.association.unmatched_geometric_cost,
+            min_observations=params.min_observations,
+        )
+
     def to_map(
         self,
         *,
@@ -242,10 +254,4 @@ def build_global_map(
     gmap = GlobalMap(p.voxel_size_m)
     for c in clouds:
         gmap.integrate(c)
-    return gmap.to_map(
-        weight=weight,
-        start=start,
-        unmatched=p.association.unmatched,
-        unmatched_geometric_cost=p.association.unmatched_geometric_cost,
-        min_observations=p.min_observations,
-    )
+    return gmap.export(p, weight=weight, start=start)

@@ -291,6 +291,7 @@ def simulate(
                 frame = renderer.next()
                 fid = sim.camera.frame_id
                 bgra = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGRA)
+                info = camera_info_msg(stamp, intrinsics)
                 write(
                     topics["rgb"],
                     "sensor_msgs/msg/Image",
@@ -301,7 +302,7 @@ def simulate(
                     topics["rgb_info"],
                     "sensor_msgs/msg/CameraInfo",
                     log_ns,
-                    camera_info_msg(stamp, intrinsics),
+                    info,
                 )
                 write(
                     topics["depth"],
@@ -313,7 +314,7 @@ def simulate(
                     topics["depth_info"],
                     "sensor_msgs/msg/CameraInfo",
                     log_ns,
-                    camera_info_msg(stamp, intrinsics),
+                    info,
                 )
                 write(
                     topics["labels"],

@@ -330,11 +330,6 @@ class ZedCamera:
         return out
 
 
-def camera_poses(truth: Trajectory, t_base_cam: np.ndarray, stamps_ns) -> np.ndarray:
-    """World <- camera optical frame transforms at ``stamps_ns``."""
-    return truth.transforms_at(stamps_ns) @ t_base_cam
-
-
 def _camera_worker(
     world: World, cfg: CameraConfig, seed: np.random.SeedSequence, requests, results, threads: int
 ) -> None:

@@ -32,8 +32,8 @@ def fraction_above_per_cell(
     """Fraction of terrain points with height > ``threshold`` per horizontal cell.
 
     Cells are ``cell_size`` squares (m) of the map frame whose centres lie at
-    ``origin_xy + k * cell_size``; returns {(kx, ky): fraction}. Used for the planner's
-    (0.15 m) and the paper's (0.1 m) rules (terrain.md §12 item 16).
+    ``origin_xy + k * cell_size``; returns {(kx, ky): fraction}. The per-cell check of
+    terrain.md §12 item 16 (CMU planner's 0.15 m rule vs the paper's 0.1 m).
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     h = np.asarray(height, dtype=np.float64).reshape(-1)

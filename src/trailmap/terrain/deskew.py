@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from trailmap.geometry import apply
 from trailmap.types import Trajectory
 
 
@@ -33,8 +34,7 @@ def transform_scan(
 ) -> np.ndarray:
     """Points (N, 3) sensor frame -> map frame with the one sensor pose at ``stamp_ns``."""
     pts = np.asarray(points_sensor, dtype=np.float64).reshape(-1, 3)
-    t = sensor_pose_at(trajectory, stamp_ns, T_base_sensor)
-    return pts @ t[:3, :3].T + t[:3, 3]
+    return apply(sensor_pose_at(trajectory, stamp_ns, T_base_sensor), pts)
 
 
 def deskew_scan(

@@ -4,7 +4,7 @@ ground in metres, as CMU's node publishes it), for inspection in Foxglove."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,65 +93,6 @@ def _odom_msgs(trajectory: Trajectory, stamp: int) -> tuple[dict, dict]:
     )
 
 
-def iter_terrain(
-    log: Path | list[Path],
-    params: TerrainParams,
-    robot: RobotProfile,
-    overrides: Mapping[str, str] | None = None,
-    *,
-    deskew: bool | None = None,
-    recover: bool = False,
-    progress: Callable[[int, int], None] | None = None,
-) -> tuple[Iterator[TerrainResult], TerrainRunSummary, Trajectory]:
-    """Open ``log`` and return the lazy stream of terrain results with its (live) summary."""
-    reader = open_log(log, recover=recover)
-    try:
-        roles = roles_for(reader, overrides)
-        lidar_topic = roles.require("lidar")
-        trajectory, pose_report = load_trajectory(reader, roles)
-        tf = load_tf(reader, roles, dynamic=False)
-        first = reader.first_message(lidar_topic)
-        sensor_frame = first.msg.header.frame_id.lstrip("/") if first else "velodyne"
-        fallback = robot.extrinsics()
-        extrinsic = resolve_extrinsic(tf, robot.base_frame, sensor_frame, fallback, role="lidar")
-    except BaseException:
-        reader.close()
-        raise
-    scan_report = ScanReport()
-    total = reader.topics[lidar_topic].count if lidar_topic in reader.topics else 0
-    summary = TerrainRunSummary(
-        Path(log if not isinstance(log, list) else log[0]),
-        None,
-        lidar_topic,
-        extrinsic.source,
-        scan_report,
-        StageReport(),
-        threshold=params.cost.threshold,
-    )
-    summary.lines.extend(pose_report.lines() if hasattr(pose_report, "lines") else [])
-    scans = iter_lidar_scans(reader, roles, trajectory=trajectory, report=scan_report)
-    done = [0]
-
-    def tick(n: int) -> None:
-        done[0] = n
-        if progress:
-            progress(n, total)
-
-    stage = run_terrain_stage(scans, trajectory, extrinsic.transform, params, deskew, tick)
-    summary.stage = stage.report
-
-    def results() -> Iterator[TerrainResult]:
-        with reader:
-            for r in stage:
-                summary.points += len(r.cloud)
-                summary.above_threshold += int(
-                    np.count_nonzero(r.cloud.height > params.cost.threshold)
-                )
-                yield r
-
-    return results(), summary, trajectory
-
-
 def run_terrain(
     log: Path | list[Path],
     out: Path | None,
@@ -166,41 +107,68 @@ def run_terrain(
 ) -> TerrainRunSummary:
     """Run the stage over a log; write the terrain clouds to ``out`` (MCAP) when given and hand
     each result to ``on_result``. Memory stays bounded whatever the log's length."""
-    stream, summary, trajectory = iter_terrain(
-        log, params, robot, overrides, deskew=deskew, recover=recover, progress=progress
-    )
     writer = LogWriter(out) if out is not None else None
     try:
-        if writer:
-            writer.write(
-                "/tf_static",
-                "tf2_msgs/msg/TFMessage",
-                trajectory.start_ns,
-                {
-                    "transforms": [
-                        {
-                            "header": header(trajectory.start_ns, "map"),
-                            "child_frame_id": "odom",
-                            "transform": {"rotation": {"w": 1.0}},
-                        }
-                    ]
-                },
+        with open_log(log, recover=recover) as reader:
+            roles = roles_for(reader, overrides)
+            lidar_topic = roles.require("lidar")
+            trajectory, pose_report = load_trajectory(reader, roles)
+            tf = load_tf(reader, roles, dynamic=False)
+            first = reader.first_message(lidar_topic)
+            sensor_frame = first.msg.header.frame_id.lstrip("/") if first else "velodyne"
+            extrinsic = resolve_extrinsic(
+                tf, robot.base_frame, sensor_frame, robot.extrinsics(), role="lidar"
             )
-        for result in stream:
+            scan_report = ScanReport()
+            total = reader.topics[lidar_topic].count if lidar_topic in reader.topics else 0
+            summary = TerrainRunSummary(
+                Path(log if not isinstance(log, list) else log[0]),
+                None,
+                lidar_topic,
+                extrinsic.source,
+                scan_report,
+                StageReport(),
+                threshold=params.cost.threshold,
+            )
+            summary.lines.extend(pose_report.lines())
+            scans = iter_lidar_scans(reader, roles, trajectory=trajectory, report=scan_report)
+            tick = (lambda n: progress(n, total)) if progress else None
+            stage = run_terrain_stage(scans, trajectory, extrinsic.transform, params, deskew, tick)
+            summary.stage = stage.report
             if writer:
                 writer.write(
-                    TERRAIN_TOPIC,
-                    "sensor_msgs/msg/PointCloud2",
-                    result.stamp_ns,
-                    terrain_cloud_msg(result),
+                    "/tf_static",
+                    "tf2_msgs/msg/TFMessage",
+                    trajectory.start_ns,
+                    {
+                        "transforms": [
+                            {
+                                "header": header(trajectory.start_ns, "map"),
+                                "child_frame_id": "odom",
+                                "transform": {"rotation": {"w": 1.0}},
+                            }
+                        ]
+                    },
                 )
-                pose, tf_msg = _odom_msgs(trajectory, result.stamp_ns)
-                writer.write(
-                    "/trailmap/robot", "geometry_msgs/msg/PoseStamped", result.stamp_ns, pose
+            for result in stage:
+                summary.points += len(result.cloud)
+                summary.above_threshold += int(
+                    np.count_nonzero(result.cloud.height > params.cost.threshold)
                 )
-                writer.write("/tf", "tf2_msgs/msg/TFMessage", result.stamp_ns, tf_msg)
-            if on_result:
-                on_result(result)
+                if writer:
+                    writer.write(
+                        TERRAIN_TOPIC,
+                        "sensor_msgs/msg/PointCloud2",
+                        result.stamp_ns,
+                        terrain_cloud_msg(result),
+                    )
+                    pose, tf_msg = _odom_msgs(trajectory, result.stamp_ns)
+                    writer.write(
+                        "/trailmap/robot", "geometry_msgs/msg/PoseStamped", result.stamp_ns, pose
+                    )
+                    writer.write("/tf", "tf2_msgs/msg/TFMessage", result.stamp_ns, tf_msg)
+                if on_result:
+                    on_result(result)
         if writer:
             summary.out = writer.close()
     except BaseException:

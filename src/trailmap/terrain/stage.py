@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trailmap.errors import InputError
+from trailmap.geometry import apply
 from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.cost import geometric_cost
-from trailmap.terrain.deskew import deskew_scan, sensor_pose_at, transform_scan
+from trailmap.terrain.deskew import deskew_scan, sensor_pose_at
 from trailmap.terrain.params import TerrainParams
 from trailmap.types import LidarScan, TerrainCloud, Trajectory
 
@@ -140,6 +141,7 @@ def _run(
             if n_bad:
                 report.non_finite_points += n_bad
                 pts = pts[finite]
+            pose = sensor_pose_at(trajectory, stamp, t_bs)
             use_time = deskew is not False and scan.time is not None
             if deskew is not False and scan.time is None:
                 report.not_deskewed += 1
@@ -164,8 +166,7 @@ def _run(
                 pts_map = deskew_scan(pts, tt, stamp, trajectory, t_bs)
                 report.deskewed += 1
             else:
-                pts_map = transform_scan(pts, stamp, trajectory, t_bs)
-            pose = sensor_pose_at(trajectory, stamp, t_bs)
+                pts_map = apply(pose, pts)
             cloud = analyzer.process(pts_map, pose, stamp)
             if analyzer.last_reset:
                 report.resets += 1
