@@ -16,9 +16,11 @@ from typer.testing import CliRunner
 
 from trailmap.cli import app
 from trailmap.mapping.store import load_map, save_map
-from trailmap.planning.params import PlannerParams
+from trailmap.planning.follower import follow_path
+from trailmap.planning.params import FollowerParams, PlannerParams
 from trailmap.planning.pipeline import on_trail_fraction, run_plan
 from trailmap.planning.render import render_plan
+from trailmap.planning.rrt_star import EmptyMapError
 from trailmap.types import TraversabilityMap
 
 runner = CliRunner()
@@ -161,7 +163,10 @@ def test_plan_writes_outputs_and_prints_a_summary(planned):
     for label in ("path length", "on trail", "estimated time", "cost", "iterations",
                   "first solution", "stop reason"):  # fmt: skip
         assert label in result.output
-    summary = json.loads((out / "plan.json").read_text())
+    text = (out / "plan.json").read_text()
+    summary = json.loads(text)
+    assert text == json.dumps(summary, indent=1) + "\n"
+    assert not list(out.glob(".*.tmp"))  # the atomic writes left no temporary files
     assert summary["reached"] and summary["stop_reason"] == "iterations"
     assert summary["iterations"] == ITERATIONS and summary["weight"] == 0.75
     assert summary["start_query"] == [1.0, 0.0, 0.0]  # the map's start pose
@@ -368,11 +373,61 @@ def test_errors_are_one_line(tmp_path, map_dir, case, message):
     assert not (out / "plan.mcap").exists()
 
 
+def test_empty_map_raises_empty_map_error():
+    e = np.zeros(0)
+    empty = TraversabilityMap(np.zeros((0, 3)), e, e, e.astype(np.uint8), e.astype(np.int32))
+    with pytest.raises(EmptyMapError, match="no points"):
+        run_plan(empty, (1.0, 0.0, 0.0), start=(0.0, 0.0, 0.0))
+
+
 def test_bad_options_are_refused():
     result = runner.invoke(app, ["plan", "--goal", "1", "2", "--weight", "0.5"])
-    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "Invalid value for '--goal'" in result.output  # "--weight" is no number
     result = runner.invoke(app, ["plan", "--goal", "1", "2", "3", "--weight", "1.5"])
     assert result.exit_code != 0 and "Invalid value for '--weight'" in result.output
+
+
+def test_config_sections_apply_and_options_win(tmp_path):
+    folder = save_map(trail_map(), tmp_path / "map", stamp_ns=STAMP)
+    cfg = tmp_path / "plan.yaml"
+    cfg.write_text(
+        "planner:\n  max_iterations: 300\n  time_budget_s: null\n  seed: 5\n"
+        "follower:\n  max_speed_mps: 0.5\n"
+    )
+    base = ["plan", "--map", str(folder), "--goal", "10", "0", "0", "--config", str(cfg)]
+    result = runner.invoke(app, [*base, "--out", str(tmp_path / "cfg")])
+    assert result.exit_code == 0, result.output
+    from_cfg = json.loads((tmp_path / "cfg" / "plan.json").read_text())
+    assert (from_cfg["iterations"], from_cfg["seed"]) == (300, 5)
+    assert from_cfg["stop_reason"] == "iterations"
+    # explicit options override the config's planner section; its follower section stays
+    result = runner.invoke(
+        app, [*base, "--out", str(tmp_path / "opt"), "--iterations", "400", "--seed", "9"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "seed 9" in result.output
+    from_opt = json.loads((tmp_path / "opt" / "plan.json").read_text())
+    assert (from_opt["iterations"], from_opt["seed"]) == (400, 9)
+    slow = FollowerParams(max_speed_mps=0.5)
+    direct = run_plan(
+        load_map(folder),
+        (10.0, 0.0, 0.0),
+        planner=PlannerParams(max_iterations=400, time_budget_s=None, seed=9),
+        follower=slow,
+        stamp_ns=STAMP,
+    )
+    expected = direct.summary()
+    for key in ("waypoints", "send_times_s", "estimated_time_s", "length_m", "cost"):
+        assert from_opt[key] == expected[key], key
+    fast = follow_path(direct.plan.path, direct.plan.path_traversability).total_time_s
+    assert from_opt["estimated_time_s"] > 1.5 * fast  # half the top speed
+    # a bad config value is one error line, before any planning
+    cfg.write_text("planner:\n  max_iterations: 0\n")
+    result = runner.invoke(app, [*base, "--out", str(tmp_path / "bad")])
+    assert result.exit_code == 2, result.output
+    assert "max_iterations" in one_error_line(result)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_on_trail_fraction_by_length():

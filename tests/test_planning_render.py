@@ -79,13 +79,15 @@ def test_render_labels_colours_and_errors(tmp_path):
         None, pts, labels=labels, colour_by="labels", resolution_m=0.1, margin_m=1.0
     )
     lut = color_lut_rgb()[:, ::-1]
+    # size: map extent plus 1 m margins at 0.1 m / px, then the scale-bar footer
+    assert abs(img.shape[1] - (19.9 + 2) / 0.1) <= 3
+    map_rows = round((9.9 + 2) / 0.1) + 1
+    assert map_rows < img.shape[0] <= map_rows + 60
     # trail pixel at (5, 5) and grass at (5, 1)
-    h = img.shape[0]
     r = int((1.0 + 9.9 - 5.0) / 0.1)
     np.testing.assert_array_equal(img[r, int((1.0 + 5.0) / 0.1)], lut[2])
     r = int((1.0 + 9.9 - 1.0) / 0.1)
     np.testing.assert_array_equal(img[r, int((1.0 + 5.0) / 0.1)], lut[0])
-    assert h > 0
     with pytest.raises(ValueError, match="labels"):
         render_plan_png(None, pts, traversability=t, colour_by="labels")
     with pytest.raises(ValueError, match="resolution"):

@@ -473,7 +473,10 @@ def plan(
         float | None,
         typer.Option(min=0.0, max=1.0, help="semantic weight w (default: the map's w)"),
     ] = None,
-    seed: Annotated[int, typer.Option(help="seed of the RRT* sampler")] = 0,
+    seed: Annotated[
+        int | None,
+        typer.Option(help="seed of the RRT* sampler (default: the config's, 0)"),
+    ] = None,
     out_dir: Annotated[
         Path | None, typer.Option("--out", help="output folder (default: the map folder)")
     ] = None,
@@ -482,20 +485,25 @@ def plan(
         typer.Option(
             "--time-budget",
             min=0.001,
-            help="search time limit in s (default 10; none when only --iterations is given)",
+            help="search time limit in s (default: the config's, 10; none when only "
+            "--iterations is given)",
         ),
     ] = None,
     iterations: Annotated[
         int | None,
-        typer.Option(min=1, help="sample limit (default 100000); alone it gives a repeatable plan"),
+        typer.Option(
+            min=1,
+            help="sample limit (default: the config's, 100000); alone it gives a repeatable plan",
+        ),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="pipeline config YAML (planner, waypoints and follower sections)"),
     ] = None,
 ) -> None:
     """Plan waypoints from the start to a goal on a traversability map (RRT*), with MCAP + PNG."""
-    from pydantic import ValidationError
-
-    from trailmap.configfile import validation_message
+    from trailmap.config import load_config
     from trailmap.mapping.store import load_map, load_map_meta
-    from trailmap.planning.params import PlannerParams
     from trailmap.planning.pipeline import (
         GoalUnreachableError,
         run_plan,
@@ -503,16 +511,17 @@ def plan(
         write_plan_outputs,
     )
 
-    limits: dict[str, object] = {"seed": seed}
+    cfg = load_config(config)
+    # the options the user gave override the config's planner section
+    limits: dict[str, object] = {}
+    if seed is not None:
+        limits["seed"] = seed
     if iterations is not None:
         limits["max_iterations"] = iterations
         limits["time_budget_s"] = time_budget
     elif time_budget is not None:
         limits["time_budget_s"] = time_budget
-    try:
-        params = PlannerParams(**limits)
-    except ValidationError as exc:
-        raise TrailmapError(validation_message("options", exc)) from None
+    params = cfg.planner.model_copy(update=limits)
     with console.status(f"loading the map {map_dir}") as status:
         tmap = load_map(map_dir)
         stamp_ns = int(load_map_meta(map_dir).get("stamp_ns", 0) or 0)
@@ -522,6 +531,8 @@ def plan(
             start,
             weight,
             planner=params,
+            waypoints=cfg.waypoints,
+            follower=cfg.follower,
             stamp_ns=stamp_ns,
             progress=lambda msg: status.update(msg),
         )
@@ -538,7 +549,7 @@ def plan(
 
     verdict = "goal reached" if p.reached else "goal NOT reached"
     table = Table(
-        title=f"plan ({verdict}, w = {outcome.weight:g}, seed {seed})",
+        title=f"plan ({verdict}, w = {outcome.weight:g}, seed {params.seed})",
         show_edge=False,
         show_header=False,
     )

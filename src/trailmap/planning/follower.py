@@ -16,7 +16,7 @@ import numpy as np
 
 from trailmap.planning.params import FollowerParams
 
-__all__ = ["FollowerResult", "follow_path", "resample_path"]
+__all__ = ["FollowerResult", "arc_lengths", "follow_path", "resample_path", "segment_offsets"]
 
 
 @dataclass(frozen=True)
@@ -31,21 +31,39 @@ class FollowerResult:
     yaw_rad: np.ndarray
     total_time_s: float
     length_m: float
-    frame_id: str = "map"
 
     def time_at(self, arc_m) -> np.ndarray:
         """Time (s) at which the robot passes arc length ``arc_m`` (m), clamped to the path."""
         return np.interp(arc_m, self.arc_m, self.times_s)
-
-    def arc_at(self, t_s) -> np.ndarray:
-        """Arc length (m) the robot has covered at time ``t_s`` (s)."""
-        return np.interp(t_s, self.times_s, self.arc_m)
 
     def position_at(self, t_s) -> np.ndarray:
         """Robot position(s) (map frame, m) at time(s) ``t_s``; shape (3,) or (n, 3)."""
         t = np.asarray(t_s, dtype=np.float64)
         pos = np.stack([np.interp(t, self.times_s, self.positions[:, i]) for i in range(3)], -1)
         return pos
+
+
+def arc_lengths(path: np.ndarray) -> np.ndarray:
+    """Arc length (m) at each vertex of the polyline ``path`` (K, 3): (K,), 0 at the first."""
+    p = np.asarray(path, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1) if len(p) > 1 else np.zeros(0)
+    return np.r_[0.0, np.cumsum(seg)]
+
+
+def segment_offsets(
+    points_xy: np.ndarray, segments_xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Horizontal projection of points onto segments that all start at the origin.
+
+    ``points_xy`` (w, 2) and ``segments_xy`` (m, 2) (each segment from (0, 0) to its row) are
+    relative to the common start (m). Returns ``t`` (m, w), where along each segment (0..1,
+    clamped) each point projects, and ``ex``, ``ey`` (m, w), the point minus its projection (m).
+    """
+    len2 = np.maximum(np.einsum("ij,ij->i", segments_xy, segments_xy), 1e-12)
+    t = np.clip((segments_xy @ points_xy.T) / len2[:, None], 0.0, 1.0)
+    ex = points_xy[None, :, 0] - t * segments_xy[:, 0:1]
+    ey = points_xy[None, :, 1] - t * segments_xy[:, 1:2]
+    return t, ex, ey
 
 
 def resample_path(path: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
@@ -79,8 +97,7 @@ def follow_path(
         t_v = np.clip(np.asarray(traversability, dtype=np.float64), 0.0, 1.0)
         if t_v.shape != (len(p),):
             raise ValueError("traversability must have one value per path vertex")
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1) if len(p) > 1 else np.zeros(0)
-    s_v = np.r_[0.0, np.cumsum(seg)]
+    s_v = arc_lengths(p)
     arc, pts = resample_path(p, params.ds_m)
     if len(arc) < 2:
         zero = np.zeros(1)

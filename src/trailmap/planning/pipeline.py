@@ -30,10 +30,8 @@ schedules them receding-horizon with the Husky follower model
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,10 +42,12 @@ from scipy.spatial import cKDTree
 
 from trailmap.classes import TrailClass
 from trailmap.errors import InputError
-from trailmap.planning.follower import resample_path
+from trailmap.fileio import write_json
+from trailmap.io.writer import LogWriter, header
+from trailmap.planning.follower import arc_lengths, resample_path
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.planning.render import render_plan
-from trailmap.planning.rrt_star import PlanningError, PlanResult, plan_path
+from trailmap.planning.rrt_star import EmptyMapError, PlanningError, PlanResult, plan_path
 from trailmap.planning.waypoints import WaypointSchedule, plan_waypoints
 from trailmap.types import TraversabilityMap
 
@@ -97,7 +97,7 @@ class PlanOutcome:
 
     ``plan`` is the RRT* result (on the voxel-downsampled planning map), ``schedule`` the
     waypoints with their send times and the follower's drive, ``weight`` the semantic weight w
-    and ``traversability`` (N,) T(w) on the full map. ``start_query`` / ``goal_query`` are what
+    and ``planner`` the RRT* settings used. ``start_query`` / ``goal_query`` are what
     was asked for (before snapping; ``plan.start`` / ``plan.goal`` are the snapped points).
     ``on_trail_fraction`` is the share of the path length whose nearest map point is trail or
     rough trail. ``stamp_ns`` is the plan's start time: send times are relative to it.
@@ -106,20 +106,12 @@ class PlanOutcome:
     plan: PlanResult
     schedule: WaypointSchedule
     weight: float
-    traversability: np.ndarray
     start_query: np.ndarray
     goal_query: np.ndarray
     on_trail_fraction: float
     stamp_ns: int
     planner: PlannerParams
-    waypoint_params: WaypointParams
-    follower_params: FollowerParams
-    wall_s: float
     frame_id: str = "map"
-
-    @property
-    def reached(self) -> bool:
-        return self.plan.reached
 
     @property
     def length_m(self) -> float:
@@ -174,21 +166,17 @@ class PlanOutcome:
         }
 
 
-def on_trail_fraction(
-    path: np.ndarray,
-    map_points: np.ndarray,
-    labels: np.ndarray,
-    *,
-    kd: cKDTree | None = None,
-    ds_m: float = 0.1,
-) -> float:
+_ON_TRAIL_DS_M = 0.1  # resampling step of the path for on_trail_fraction (m)
+
+
+def on_trail_fraction(path: np.ndarray, map_points: np.ndarray, labels: np.ndarray) -> float:
     """Share (0..1) of the length of ``path`` (K, 3) whose nearest map point is labelled trail
-    or rough trail; the path is resampled every ``ds_m`` metres and each piece judged at its
-    middle. A path of zero length counts by its one point."""
-    tree = kd if kd is not None else cKDTree(np.asarray(map_points, dtype=np.float64))
+    or rough trail; the path is resampled every 0.1 m and each piece judged at its middle. A
+    path of zero length counts by its one point."""
+    tree = cKDTree(np.asarray(map_points, dtype=np.float64))
     on_trail = np.isin(np.asarray(labels), ON_TRAIL_CLASSES)
     path = np.asarray(path, dtype=np.float64)
-    arc, pts = resample_path(path, ds_m)
+    arc, pts = resample_path(path, _ON_TRAIL_DS_M)
     if len(arc) < 2:
         _, i = tree.query(pts[0])
         return float(on_trail[int(i)])
@@ -207,7 +195,6 @@ def run_plan(
     planner: PlannerParams | None = None,
     waypoints: WaypointParams | None = None,
     follower: FollowerParams | None = None,
-    seed: int | None = None,
     stamp_ns: int = 0,
     progress: Callable[[str], None] | None = None,
 ) -> PlanOutcome:
@@ -215,24 +202,21 @@ def run_plan(
 
     ``start`` defaults to the translation of the map's ``start`` pose (the recording's first
     pose); both snap to the nearest traversable map point within the planner's tolerance.
-    ``weight`` overrides the map's w (T(w) is recomputed from Cs and Cg; nothing is rebuilt);
-    ``seed`` overrides ``planner.seed``. ``stamp_ns`` is the plan's start time for the outputs.
+    ``weight`` overrides the map's w (T(w) is recomputed from Cs and Cg; nothing is rebuilt).
+    ``stamp_ns`` is the plan's start time for the outputs.
     An unreachable goal is not an error here: the outcome then holds the best partial path with
-    ``reached`` False. Raises a one-line :class:`PlanningError` for an empty map, a start or
+    ``plan.reached`` False. Raises a one-line :class:`PlanningError` for an empty map, a start or
     goal off the map or in an obstacle, or a bad weight.
     """
-    t_begin = time.perf_counter()
     say = progress or (lambda _msg: None)
     planner = planner or PlannerParams()
-    if seed is not None:
-        planner = planner.model_copy(update={"seed": int(seed)})
     waypoints = waypoints or WaypointParams()
     follower = follower or FollowerParams()
     w = tmap.weight if weight is None else float(weight)
     if not (math.isfinite(w) and 0.0 <= w <= 1.0):
         raise PlanningError(f"weight w must lie in [0, 1], got {w}")
     if len(tmap) == 0:
-        raise PlanningError("the map has no points: nothing to plan on; rebuild the map")
+        raise EmptyMapError("the map has no points: nothing to plan on; rebuild the map")
     if start is None:
         if tmap.start is None:
             raise InputError("the map has no start pose: give the start with --start X Y Z")
@@ -249,15 +233,11 @@ def run_plan(
         plan=plan,
         schedule=schedule,
         weight=w,
-        traversability=t,
         start_query=start_q,
         goal_query=goal_q,
         on_trail_fraction=share,
         stamp_ns=int(stamp_ns),
         planner=planner,
-        waypoint_params=waypoints,
-        follower_params=follower,
-        wall_s=time.perf_counter() - t_begin,
         frame_id=tmap.frame_id,
     )
 
@@ -319,8 +299,6 @@ def _headings(points: np.ndarray, origin: np.ndarray | None = None) -> np.ndarra
 
 
 def _pose_stamped(stamp_ns: int, frame: str, p: np.ndarray, q: np.ndarray) -> dict:
-    from trailmap.io.writer import header
-
     return {
         "header": header(int(stamp_ns), frame),
         "pose": {
@@ -331,8 +309,6 @@ def _pose_stamped(stamp_ns: int, frame: str, p: np.ndarray, q: np.ndarray) -> di
 
 
 def _path_msg(stamp_ns: int, frame: str, pts, stamps_ns, yaw) -> dict:
-    from trailmap.io.writer import header
-
     quats = _yaw_quat(yaw)
     poses = [
         _pose_stamped(s, frame, p, q)
@@ -358,8 +334,6 @@ def _marker(
     position=(0.0, 0.0, 0.0),
     text: str = "",
 ) -> dict:
-    from trailmap.io.writer import header
-
     return {
         "header": header(stamp_ns, frame),
         "ns": ns,
@@ -407,7 +381,6 @@ def _markers(store, outcome: PlanOutcome, stamp_ns: int, frame: str) -> dict:
 
 
 def _write_mcap(path: Path, outcome: PlanOutcome, tmap: TraversabilityMap) -> Path:
-    from trailmap.io.writer import LogWriter, header
     from trailmap.mapping.store import MAP_TOPIC, TF_STATIC_TOPIC, map_cloud_msg, static_tf_msg
 
     frame = outcome.frame_id
@@ -422,9 +395,7 @@ def _write_mcap(path: Path, outcome: PlanOutcome, tmap: TraversabilityMap) -> Pa
         wps = sched.points
         w.write(WAYPOINTS_TOPIC, "nav_msgs/msg/Path", t0,
                 _path_msg(t0, frame, wps, send_ns, _headings(wps, plan.start)))  # fmt: skip
-        seg = np.linalg.norm(np.diff(plan.path, axis=0), axis=1)
-        arc = np.r_[0.0, np.cumsum(seg)]
-        path_ns = t0 + np.round(fol.time_at(arc) * 1e9).astype(np.int64)
+        path_ns = t0 + np.round(fol.time_at(arc_lengths(plan.path)) * 1e9).astype(np.int64)
         w.write(PATH_TOPIC, "nav_msgs/msg/Path", t0,
                 _path_msg(t0, frame, plan.path, path_ns, _headings(plan.path)))  # fmt: skip
         w.write(TREE_TOPIC, "visualization_msgs/msg/MarkerArray", t0,
@@ -458,8 +429,5 @@ def write_plan_outputs(
     mcap = _write_mcap(out / PLAN_MCAP, outcome, tmap)
     png = out / PLAN_PNG
     render_plan(png, outcome.plan, outcome.schedule, colour_by="traversability")
-    js = out / PLAN_JSON
-    tmp = js.with_name(f".{js.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(outcome.summary(), indent=1) + "\n")
-    os.replace(tmp, js)
+    js = write_json(out / PLAN_JSON, outcome.summary())
     return [mcap, png, js]

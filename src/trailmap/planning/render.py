@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from trailmap.classes import color_lut_rgb
+from trailmap.fileio import atomic_write_bytes
 
 __all__ = ["render_plan", "render_plan_png", "traversability_lut_bgr"]
 
@@ -213,9 +214,7 @@ def _write_png(path: Path, img: np.ndarray) -> None:
     if not ok:
         raise OSError(f"could not encode a PNG for {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def render_plan(

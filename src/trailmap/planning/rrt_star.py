@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from trailmap.errors import TrailmapError
+from trailmap.planning.follower import segment_offsets
 from trailmap.planning.params import PlannerParams
 
 __all__ = [
@@ -127,7 +128,6 @@ class PlanResult:
     distance_to_goal_m: float
     stop_reason: str
     timing: PlanTiming
-    frame_id: str = "map"
 
     @property
     def path_length_m(self) -> float:
@@ -378,11 +378,7 @@ class EdgeChecker:
             return np.zeros(len(seg), dtype=bool)
         idx = np.asarray(cand, dtype=np.intp)
         rel = self.pmap.obstacle_xy[idx] - a[:2]
-        dxy = seg[:, :2]
-        len2 = np.maximum(np.einsum("ij,ij->i", dxy, dxy), 1e-12)
-        t = np.clip((dxy @ rel.T) / len2[:, None], 0.0, 1.0)
-        ex = rel[None, :, 0] - t * dxy[:, 0:1]
-        ey = rel[None, :, 1] - t * dxy[:, 1:2]
+        t, ex, ey = segment_offsets(rel, seg[:, :2])
         dz = (self.pmap.obstacle_z[idx] - a[2])[None, :] - t * seg[:, 2:3]
         hit = (ex * ex + ey * ey <= self.hw * self.hw) & (dz >= -self.below) & (dz <= self.above)
         return hit.any(axis=1)

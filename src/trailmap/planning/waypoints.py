@@ -13,7 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trailmap.planning.follower import FollowerResult, follow_path, resample_path
+from trailmap.planning.follower import (
+    FollowerResult,
+    follow_path,
+    resample_path,
+    segment_offsets,
+)
 from trailmap.planning.params import FollowerParams, WaypointParams
 
 __all__ = [
@@ -27,13 +32,12 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Waypoints:
-    """Waypoints (K, 3) in ``frame_id`` (metres) after the start, the goal last; ``arc_m`` (K,)
-    is each one's arc length along the path it was cut from."""
+    """Waypoints (K, 3) in the ``map`` frame (metres) after the start, the goal last; ``arc_m``
+    (K,) is each one's arc length along the path it was cut from."""
 
     points: np.ndarray
     arc_m: np.ndarray
     path_length_m: float
-    frame_id: str = "map"
 
     def __len__(self) -> int:
         return len(self.points)
@@ -72,10 +76,7 @@ def _chord_deviation(pts: np.ndarray, i: int, cand: np.ndarray) -> np.ndarray:
     j_max = int(cand[-1])
     mid = pts[i : j_max + 1, :2] - pts[i, :2]  # (w, 2)
     chord = pts[cand, :2] - pts[i, :2]  # (m, 2)
-    len2 = np.maximum(np.einsum("ij,ij->i", chord, chord), 1e-12)
-    t = np.clip((chord @ mid.T) / len2[:, None], 0.0, 1.0)  # (m, w)
-    ex = mid[None, :, 0] - t * chord[:, 0:1]
-    ey = mid[None, :, 1] - t * chord[:, 1:2]
+    _, ex, ey = segment_offsets(mid, chord)  # (m, w)
     d = np.hypot(ex, ey)
     upto = np.arange(i, j_max + 1)[None, :] <= cand[:, None]
     return np.where(upto, d, 0.0).max(axis=1)
@@ -104,7 +105,7 @@ def select_waypoints(path: np.ndarray, params: WaypointParams | None = None) -> 
     arc, pts = resample_path(path, params.resample_m)
     length = float(arc[-1])
     if length <= 0.0:
-        return Waypoints(pts[-1:].copy(), np.zeros(1), 0.0, params.frame_id)
+        return Waypoints(pts[-1:].copy(), np.zeros(1), 0.0)
     corners = _corners(arc, pts, params.corner_angle_rad)
     chosen: list[int] = []
     i = 0
@@ -130,7 +131,7 @@ def select_waypoints(path: np.ndarray, params: WaypointParams | None = None) -> 
         chosen.append(j)
         i = j
     idx = np.asarray(chosen, dtype=np.intp)
-    return Waypoints(pts[idx].copy(), arc[idx].copy(), length, params.frame_id)
+    return Waypoints(pts[idx].copy(), arc[idx].copy(), length)
 
 
 def schedule_waypoints(
