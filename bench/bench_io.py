@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +48,17 @@ RESULTS = ROOT / "bench" / "results" / "io.json"
 TARGET_RATIO = 3.0
 N_POINTS = 32 * 2188  # ~70 000 points per turn
 W, H = 640, 360
+# topic role -> its trailmap decoder; the roles timed by both readers
+DECODERS: dict[str, Callable[[Any], object]] = {
+    "lidar": decode_pointcloud2,
+    "rgb": decode_rgb,
+    "depth": decode_depth,
+    "camera_info": decode_camera_info,
+    "depth_info": decode_camera_info,
+    "odometry": decode_odometry,
+    "tf": decode_tf,
+    "tf_static": decode_tf,
+}
 
 
 def write_synthetic(path: Path, seconds: float) -> Path:
@@ -220,21 +232,11 @@ def decoded(path: Path) -> tuple[float, int, dict[str, float], dict[str, int]]:
     with open_log(path) as r:
         roles = roles_for(r)
         by_topic = {t: role for role, t in roles.topics.items()}
-        decoders = {
-            "lidar": decode_pointcloud2,
-            "rgb": decode_rgb,
-            "depth": decode_depth,
-            "camera_info": decode_camera_info,
-            "depth_info": decode_camera_info,
-            "odometry": decode_odometry,
-            "tf": decode_tf,
-            "tf_static": decode_tf,
-        }
-        topics = [t for t, role in by_topic.items() if role in decoders]
+        topics = [t for t, role in by_topic.items() if role in DECODERS]
         for m in r.messages(topics):
             role = by_topic[m.topic]
             t1 = time.perf_counter()
-            decoders[role](m.msg)
+            DECODERS[role](m.msg)
             per_role[role] = per_role.get(role, 0.0) + time.perf_counter() - t1
             counts[role] = counts.get(role, 0) + 1
             n += 1
@@ -279,17 +281,7 @@ def main() -> None:
     try:
         with open_log(path) as r:
             roles = roles_for(r)
-            keep = {
-                "lidar",
-                "rgb",
-                "depth",
-                "camera_info",
-                "depth_info",
-                "odometry",
-                "tf",
-                "tf_static",
-            }
-            topics = sorted({t for role, t in roles.topics.items() if role in keep})
+            topics = sorted({t for role, t in roles.topics.items() if role in DECODERS})
             duration = r.duration_s
         bare(path, topics)  # warm the page cache
         runs_bare = [bare(path, topics) for _ in range(args.repeat)]

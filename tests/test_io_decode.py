@@ -60,6 +60,8 @@ def test_velodyne_layout_with_padding_and_nan(msgs: Msgs) -> None:
     assert scan.ring.dtype == np.uint16
     np.testing.assert_allclose(scan.time, pts["time"][valid], rtol=1e-6)
     assert scan.points.dtype == np.float32
+    # a given stamp (log time for a header without stamp) becomes the scan stamp
+    assert decode_pointcloud2(msg, stamp=T0 + 7).stamp_ns == T0 + 7
 
 
 def test_big_endian_float64_and_count_fields(msgs: Msgs) -> None:
@@ -187,12 +189,20 @@ def test_colour_encodings_come_out_rgb(msgs: Msgs, encoding: str, pad: int) -> N
 def test_mono_encodings(msgs: Msgs) -> None:
     g8 = (np.arange(18 * 32).reshape(18, 32) % 256).astype(np.uint8)
     np.testing.assert_array_equal(decode_image(msgs.image(T0, "c", g8, "mono8", pad=3)), g8)
-    assert decode_rgb(msgs.image(T0, "c", g8, "mono8")).shape == (18, 32, 3)
+    grey = decode_rgb(msgs.image(T0, "c", g8, "mono8"))
+    assert grey.shape == (18, 32, 3) and grey.dtype == np.uint8
+    np.testing.assert_array_equal(grey, np.dstack([g8, g8, g8]))
     g16 = (np.arange(18 * 32).reshape(18, 32) * 97).astype(np.uint16)
     for big in (False, True):
-        out = decode_image(msgs.image(T0, "c", g16, "mono16", pad=2, bigendian=big))
+        msg16 = msgs.image(T0, "c", g16, "mono16", pad=2, bigendian=big)
+        out = decode_image(msg16)
         assert out.dtype == np.uint16
         np.testing.assert_array_equal(out, g16)
+        with pytest.raises(UnsupportedMessage, match="8-bit"):
+            decode_rgb(msg16)  # "uint8 RGB": 16-bit grey is not a colour image
+    png16 = cv2.imencode(".png", g16)[1].tobytes()
+    with pytest.raises(UnsupportedMessage, match="8-bit"):
+        decode_rgb(msgs.compressed(T0, "c", png16, "mono16; png compressed"))
 
 
 def test_depth_32fc1_and_16uc1(msgs: Msgs) -> None:

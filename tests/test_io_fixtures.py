@@ -14,22 +14,20 @@ from typing import Any
 
 import cv2
 import numpy as np
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys import Stores, get_typestore
+
+from trailmap.io.reader import add_tf_types
 
 T0 = 1_700_000_000_000_000_000  # wall-clock-like start (ns)
 LOG_DELAY = 30_000_000  # log time = header stamp + 30 ms
 W, H = 32, 18  # camera image size
 N_POINTS = 400  # LiDAR points per scan
 
-TF_MSG = "geometry_msgs/TransformStamped[] transforms\n"
-
 
 def store(ros1: bool) -> Any:
-    """A typestore (Noetic or latest ROS2) with tf2_msgs/TFMessage (and ROS1 tf/tfMessage)."""
+    """A typestore (Noetic or latest ROS2) with tf2_msgs/TFMessage and ROS1 tf/tfMessage."""
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.LATEST)
-    ts.register(get_types_from_msg(TF_MSG, "tf2_msgs/msg/TFMessage"))
-    if ros1:
-        ts.register(get_types_from_msg(TF_MSG, "tf/msg/tfMessage"))
+    add_tf_types(ts)
     return ts
 
 

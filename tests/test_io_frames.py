@@ -37,7 +37,7 @@ from trailmap.io import (
     resolve_extrinsic,
     roles_for,
 )
-from trailmap.io.tf import TfBuffer
+from trailmap.io.tf import TfBuffer, sensor_frame
 from trailmap.types import CameraIntrinsics
 
 
@@ -178,6 +178,33 @@ def test_lidar_scans_in_stamp_order_with_coverage(tmp_path: Path) -> None:
     assert rep.without_time == 0 and rep.outside_pose == 0
 
 
+def test_scan_without_header_stamp_gets_point_times_relative_to_log_time(tmp_path: Path) -> None:
+    """Header stamp 0, absolute per-point times (float64 s): the log time is the scan stamp and
+    the point times come out relative to it, not absolute."""
+    ts = store(False)
+    m = Msgs(ts, False)
+    n = 64
+    offsets = np.linspace(-0.1, 0.0, n)  # a 0.1 s turn ending at the log time
+    items = []
+    for k in range(3):
+        log_time = T0 + k * 100_000_000
+        a = np.zeros(n, {"names": list("xyzt"), "formats": ["<f4"] * 3 + ["<f8"]})
+        a["x"] = 1.0 + k
+        a["t"] = log_time * 1e-9 + offsets
+        fields = [m.field("x", 0, 7), m.field("y", 4, 7), m.field("z", 8, 7), m.field("t", 12, 8)]
+        cloud = m.cloud(0, "velodyne", a.tobytes(), fields, width=n, point_step=20)
+        items.append(Item(LIDAR, "sensor_msgs/msg/PointCloud2", log_time, cloud))
+    path = write_mcap(tmp_path / "nostamp.mcap", ts, items)
+    with open_log(path) as r:
+        rep = ScanReport()
+        scans = list(iter_lidar_scans(r, roles_for(r), report=rep))
+    assert rep.stamps_from_log_time == len(scans) == 3
+    for k, scan in enumerate(scans):
+        assert scan.stamp_ns == T0 + k * 100_000_000
+        assert scan.time is not None and np.abs(scan.time).max() < 0.2
+        np.testing.assert_allclose(scan.time, offsets, atol=1e-5)
+
+
 def test_labels_topic_without_match_is_counted(tmp_path: Path) -> None:
     ts, items = scenario(False)
     items = [
@@ -233,17 +260,57 @@ def test_tf_buffer_constant_dynamic_edges_count_as_fixed() -> None:
     np.testing.assert_allclose(buf.lookup("velodyne", "base_link")[0, 3], -2.0)
 
 
-def test_sensor_frames_in_one_pass_match_separate_passes(log) -> None:
+def test_sensor_frames_in_one_pass_match_separate_passes(log, monkeypatch) -> None:
     with open_log(log) as r:
         roles = roles_for(r)
         rgbd, scans = RGBDReport(), ScanReport()
+        passes = []
+        messages = r.messages
+
+        def counted(topics=None):
+            passes.append(topics)
+            return messages(topics)
+
+        monkeypatch.setattr(r, "messages", counted)
         items = list(iter_sensor_frames(r, roles, rgbd_report=rgbd, scan_report=scans))
+        assert len(passes) == 1  # one pass over the log for both kinds
+        monkeypatch.undo()
         separate = list(iter_lidar_scans(r, roles)) + list(iter_rgbd_frames(r, roles))
     kinds = [type(i).__name__ for i in items]
     assert kinds.count("LidarScan") == scans.scans == 10
     assert kinds.count("RGBDFrame") == rgbd.frames == 5
+    for kind in ("LidarScan", "RGBDFrame"):
+        stamps = [i.stamp_ns for i in items if type(i).__name__ == kind]
+        assert stamps == sorted(stamps)
     got = sorted((type(i).__name__, i.stamp_ns) for i in items)
     assert got == sorted((type(i).__name__, i.stamp_ns) for i in separate)
+
+
+def test_sensor_frame_of_first_message_or_default(tmp_path: Path) -> None:
+    ts = store(True)
+    m = Msgs(ts, True)
+    fields = [m.field("x", 0, 7), m.field("y", 4, 7), m.field("z", 8, 7)]
+
+    def cloud(frame: str) -> object:
+        return m.cloud(T0, frame, np.zeros(12, np.uint8).tobytes(), fields, width=1, point_step=12)
+
+    pc = "sensor_msgs/msg/PointCloud2"
+    items = [
+        Item(LIDAR, pc, T0, cloud("/velodyne")),
+        Item("/blank", pc, T0 + 1, cloud("")),
+        Item(LIDAR, pc, T0 + 2, cloud("/later")),
+    ]
+    path = write_ros1_bag(tmp_path / "frames.bag", ts, items)
+    from rosbags.rosbag1 import Writer
+
+    empty = tmp_path / "empty.bag"
+    with Writer(empty) as w:
+        w.add_connection("/none", pc, typestore=ts)
+    with open_log(path) as r:
+        assert sensor_frame(r, LIDAR, "x") == "velodyne"  # first message, slash stripped
+        assert sensor_frame(r, "/blank", "fallback") == "fallback"
+    with open_log(empty) as r:
+        assert sensor_frame(r, "/none", "velodyne") == "velodyne"
 
 
 @pytest.mark.parametrize("kind", ["ros1_jpeg_compressed_depth", "ros2_rgb8_16uc1"])

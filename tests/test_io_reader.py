@@ -73,10 +73,12 @@ def test_every_format_opens_with_same_content(logs, kind) -> None:
 
 def test_all_messages_in_log_time_order(logs) -> None:
     with open_log(logs["mcap_ros2"]) as r:
-        times = [m.log_time_ns for m in r.messages()]
+        msgs = list(r.messages())
+        times = [m.log_time_ns for m in msgs]
         assert len(times) == r.message_count
         assert times == sorted(times)
-        assert r.first_message("/tf_static").topic == "/tf_static"
+        first_static = next(m for m in msgs if m.topic == "/tf_static")
+        assert r.first_message("/tf_static").log_time_ns == first_static.log_time_ns
 
 
 def test_detect_format_and_bad_paths(tmp_path: Path, logs) -> None:
@@ -253,6 +255,38 @@ def test_unknown_vendor_type_is_listed_undecodable(tmp_path: Path, ros2_items) -
             list(r.messages(["/nope"]))
 
 
+def test_topic_on_several_channels_is_decodable_only_if_all_are(tmp_path: Path, ros2_items) -> None:
+    """An MCAP topic recorded on a decodable and an undecodable channel is undecodable."""
+    from mcap.writer import Writer
+
+    ts, items = ros2_items
+    lidar = [it for it in items if it.topic == LIDAR]
+    path = tmp_path / "two.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2")
+        text = ts.generate_msgdef("sensor_msgs/msg/PointCloud2", ros_version=2)[0].encode()
+        good = w.register_channel(
+            LIDAR, "cdr", w.register_schema("sensor_msgs/msg/PointCloud2", "ros2msg", text)
+        )
+        bad = w.register_channel(LIDAR, "cdr", w.register_schema("zed_msgs/msg/Cloud", "x", b""))
+        for it in lidar:
+            w.add_message(good, it.log_time, bytes(ts.serialize_cdr(it.msg, it.msgtype)), 0)
+        w.add_message(bad, lidar[-1].log_time + 1, b"\x00\x01\x00\x00", 0)
+        w.finish()
+    with open_log(path) as r:
+        info = r.topics[LIDAR]
+        assert info.count == len(lidar) + 1 and info.msgtype == "sensor_msgs/msg/PointCloud2"
+        assert not info.decodable and info.reason
+        with pytest.raises(InputError, match="cannot be decoded"):
+            list(r.messages([LIDAR]))
+    good = write_mcap(tmp_path / "good.mcap", ts, lidar)
+    with open_log([good, path]) as merged:  # the same rule across logs
+        assert isinstance(merged, MergedLogReader)
+        assert merged.topics[LIDAR].count == 2 * len(lidar) + 1
+        assert not merged.topics[LIDAR].decodable
+
+
 def test_schema_differing_from_store_is_used_as_written(tmp_path: Path) -> None:
     """A file's own definition wins over rosbags' store when they differ (vendor forks)."""
     from mcap.writer import Writer
@@ -306,8 +340,9 @@ def test_mcap_without_summary_is_read_linearly(tmp_path: Path, ros2_items) -> No
         w.finish()
     with open_log(path) as r:
         assert r.message_count == len(items)
-        assert len(list(r.messages([LIDAR]))) == 10
-        assert r.topic_span(LIDAR) is not None
+        lidar = list(r.messages([LIDAR]))
+        assert len(lidar) == 10
+        assert r.topic_span(LIDAR) == (lidar[0].log_time_ns, lidar[-1].log_time_ns)
         assert r.report.ok
 
 

@@ -30,7 +30,7 @@ from trailmap.io.frames import (
 from trailmap.io.info import LogInfo, describe, info_renderables, inspect_log, print_info
 from trailmap.io.reader import LogReader, Message, ReadReport, TopicInfo, detect_format, open_log
 from trailmap.io.roles import ROLE_FLAGS, ROLES, RoleAssignment, detect_roles, roles_for
-from trailmap.io.tf import Extrinsic, TfBuffer, load_tf, resolve_extrinsic
+from trailmap.io.tf import Extrinsic, TfBuffer, load_tf, resolve_extrinsic, sensor_frame
 
 __all__ = [
     "ROLES",
@@ -72,4 +72,5 @@ __all__ = [
     "print_info",
     "resolve_extrinsic",
     "roles_for",
+    "sensor_frame",
 ]

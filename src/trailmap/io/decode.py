@@ -127,12 +127,16 @@ def pointcloud2_fields(msg: Any) -> list[str]:
     return [f.name for f in msg.fields]
 
 
+def _first(v: np.ndarray) -> np.ndarray:
+    """A field's per-point values (the first element of a field with count > 1)."""
+    return v[:, 0] if v.ndim > 1 else v
+
+
 def _field(arr: np.ndarray, names: tuple[str, ...]) -> np.ndarray | None:
     have = arr.dtype.names or ()
     for n in names:
         if n in have:
-            v = arr[n]
-            return v[:, 0] if v.ndim > 1 else v
+            return _first(arr[n])
     return None
 
 
@@ -161,11 +165,12 @@ def relative_point_time(values: np.ndarray, stamp: int) -> np.ndarray:
     return (values * 1e-9).astype(np.float32)
 
 
-def decode_pointcloud2(msg: Any) -> LidarScan:
+def decode_pointcloud2(msg: Any, stamp: int | None = None) -> LidarScan:
     """PointCloud2 -> :class:`LidarScan` (sensor frame, float32 metres), NaN points dropped.
 
-    Intensity, ring and per-point time (relative to the header stamp, s) are picked up under
-    their common names; any of them may be None.
+    Intensity, ring and per-point time (s, relative to the scan stamp) are picked up under
+    their common names; any of them may be None. The scan stamp (ns) is ``stamp`` when given
+    (e.g. the log time of a message without header stamp), else the header stamp.
     """
     arr = pointcloud2_array(msg)
     have = arr.dtype.names or ()
@@ -173,11 +178,11 @@ def decode_pointcloud2(msg: Any) -> LidarScan:
         raise UnsupportedMessage(
             f"PointCloud2 without x/y/z fields (it has {', '.join(have) or 'none'})"
         )
-    stamp = stamp_ns(msg.header)
+    if stamp is None:
+        stamp = stamp_ns(msg.header)
     pts = np.empty((len(arr), 3), dtype=np.float32)
-    for i, axis in enumerate("xyz"):
-        v = arr[axis]
-        pts[:, i] = v[:, 0] if v.ndim > 1 else v
+    for i, axis in enumerate("xyz"):  # three columns, vectorised over points
+        pts[:, i] = _first(arr[axis])
     valid = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # NaN/inf in any axis
     keep = None if valid.all() else valid
 
@@ -241,11 +246,11 @@ def image_array(msg: Any) -> np.ndarray:
 
 
 def _to_rgb(arr: np.ndarray, bgr: bool) -> np.ndarray:
-    """(H, W[, C]) uint8 -> (H, W, 3) uint8 RGB."""
-    if arr.ndim == 2:
-        return np.repeat(arr[:, :, None], 3, axis=2)
+    """(H, W[, C]) uint8 -> (H, W, 3) uint8 RGB (grey replicated); other types are refused."""
     if arr.dtype != np.uint8:
         raise UnsupportedMessage(f"colour image of type {arr.dtype} (expected 8-bit)")
+    if arr.ndim == 2:
+        return np.repeat(arr[:, :, None], 3, axis=2)
     if arr.shape[2] == 4:
         code = cv2.COLOR_BGRA2RGB if bgr else cv2.COLOR_RGBA2RGB
         return cv2.cvtColor(np.ascontiguousarray(arr), code)
@@ -262,9 +267,14 @@ def decode_image(msg: Any) -> np.ndarray:
     return arr
 
 
+def _try_imdecode(raw: np.ndarray) -> np.ndarray | None:
+    """A jpeg/png payload (uint8 bytes) decoded as stored, or None when it is not an image."""
+    return cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
+
+
 def _imdecode(data: Any, what: str) -> np.ndarray:
     raw = _bytes(data)
-    img = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
+    img = _try_imdecode(raw)
     if img is None:
         raise CorruptMessage(f"{what}: payload of {raw.size} bytes is not a decodable image")
     return img
@@ -334,12 +344,12 @@ def _is_compressed(msg: Any) -> bool:
 
 
 def decode_rgb(msg: Any) -> np.ndarray:
-    """Image or CompressedImage -> (H, W, 3) uint8 RGB (grey images are replicated)."""
-    if _is_compressed(msg):
-        img = decode_compressed_image(msg)
-        return _to_rgb(img, bgr=False) if img.ndim == 2 else img
-    arr = image_array(msg)
-    return _to_rgb(arr, str(msg.encoding).lower() in _BGR_ORDER)
+    """Image or CompressedImage -> (H, W, 3) uint8 RGB (8-bit grey images are replicated).
+
+    Images that are not 8-bit (mono16, 32FC1, 16-bit PNG) raise :class:`UnsupportedMessage`.
+    """
+    img = decode_compressed_image(msg) if _is_compressed(msg) else decode_image(msg)
+    return _to_rgb(img, bgr=False) if img.ndim == 2 else img
 
 
 def decode_depth(msg: Any) -> np.ndarray:
@@ -368,7 +378,7 @@ def image_size(msg: Any) -> tuple[int, int] | None:
     raw = _bytes(msg.data)
     if "compresseddepth" in str(msg.format).lower():
         raw = raw[12:]
-    img = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
+    img = _try_imdecode(raw)
     return None if img is None else (int(img.shape[1]), int(img.shape[0]))
 
 

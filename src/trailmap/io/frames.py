@@ -12,7 +12,7 @@ import bisect
 import heapq
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from itertools import count
 from typing import Any
 
@@ -31,7 +31,7 @@ from trailmap.io.decode import (
     stamp_ns,
 )
 from trailmap.io.reader import LogReader, Message
-from trailmap.io.roles import RoleAssignment
+from trailmap.io.roles import RoleAssignment, roles_for
 from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame, Trajectory
 
 
@@ -88,8 +88,6 @@ def load_trajectory(
     are the messages' ``frame_id`` / ``child_frame_id`` (LIO-SAM: ``odom`` / ``odom_mapping``).
     """
     if topic is None:
-        from trailmap.io.roles import roles_for
-
         topic = (roles or roles_for(reader)).require("odometry")
     report = PoseReport(topic=topic)
     before = reader.report.corrupt[topic]
@@ -172,11 +170,23 @@ class _PoseGate:
             return True
         return int(st[i] - st[i - 1]) <= self.max_gap_ns
 
+    def admit(self, stamp: int, last: float, report: RGBDReport | ScanReport) -> bool:
+        """Whether a frame stamped ``stamp`` (ns) is kept: it must come after the ``last``
+        yielded stamp and lie in pose coverage; a drop is counted in the report's ``late`` or
+        ``outside_pose``."""
+        if stamp <= last:
+            report.late += 1
+            return False
+        if not self.ok(stamp):
+            report.outside_pose += 1
+            return False
+        return True
 
-def _decode(func: Any, msg: Any, topic: str | None, reader: LogReader) -> Any:
-    """``func(msg)``; an :class:`UnsupportedMessage` is re-raised naming topic and log."""
+
+def _decode(func: Any, msg: Any, topic: str | None, reader: LogReader, **kwargs: Any) -> Any:
+    """``func(msg, **kwargs)``; an :class:`UnsupportedMessage` is re-raised naming topic and log."""
     try:
-        return func(msg)
+        return func(msg, **kwargs)
     except UnsupportedMessage as exc:
         raise UnsupportedMessage(f"{topic} in {reader.name}: {exc}") from None
 
@@ -305,11 +315,7 @@ class _RGBDPairer:
             if dmsg is None:
                 rep.unpaired_rgb += 1
                 continue
-            if stamp <= self.last:
-                rep.late += 1
-                continue
-            if not self.gate.ok(stamp):
-                rep.outside_pose += 1
+            if not self.gate.admit(stamp, self.last, rep):
                 continue
             k_depth = (self.known.get(self.dinfo) if self.dinfo else None) or self.fallback
             k_rgb = (self.known.get(self.info) if self.info else None) or self.fallback or k_depth
@@ -359,16 +365,15 @@ def iter_rgbd_frames(
     ``trajectory``, frames outside its span or inside a pose gap over ``max_pose_gap_s`` are
     dropped. Counts land in ``report``. Missing roles raise :class:`InputError` right away.
     """
-    pairer = _RGBDPairer(
+    return _one_pass(
         reader,
         roles,
         _PoseGate(trajectory, max_pose_gap_s),
-        tolerance_s,
         reorder_window_s,
-        intrinsics,
-        report if report is not None else RGBDReport(),
+        rgbd=report if report is not None else RGBDReport(),
+        tolerance_s=tolerance_s,
+        intrinsics=intrinsics,
     )
-    return _run(reader, [pairer])
 
 
 @dataclass
@@ -436,21 +441,13 @@ class _ScanOrderer:
         rep = self.rep
         while self.heap and self.heap[0][0] <= limit:
             stamp, _, msg = heapq.heappop(self.heap)
-            if stamp <= self.last:
-                rep.late += 1
+            if not self.gate.admit(stamp, self.last, rep):
                 continue
-            if not self.gate.ok(stamp):
-                rep.outside_pose += 1
-                continue
-            try:
-                scan = _decode(decode_pointcloud2, msg, self.topic, self.reader)
+            try:  # the stamp may be the log time: point times are relative to it
+                scan = _decode(decode_pointcloud2, msg, self.topic, self.reader, stamp=stamp)
             except CorruptMessage:
                 rep.corrupt += 1
                 continue
-            if scan.stamp_ns != stamp:
-                scan = LidarScan(
-                    stamp, scan.frame_id, scan.points, scan.intensity, scan.ring, scan.time
-                )
             rep.without_time += scan.time is None
             rep.without_ring += scan.ring is None
             self.last = stamp
@@ -471,14 +468,13 @@ def iter_lidar_scans(
 
     With a ``trajectory``, scans outside its span or inside a pose gap are dropped and counted.
     """
-    orderer = _ScanOrderer(
+    return _one_pass(
         reader,
         roles,
         _PoseGate(trajectory, max_pose_gap_s),
         reorder_window_s,
-        report if report is not None else ScanReport(),
+        scans=report if report is not None else ScanReport(),
     )
-    return _run(reader, [orderer])
 
 
 def iter_sensor_frames(
@@ -498,25 +494,40 @@ def iter_sensor_frames(
     Same options as :func:`iter_rgbd_frames` and :func:`iter_lidar_scans`; a standalone MCAP
     interleaves all topics in its chunks, so one pass reads (and decompresses) it once.
     """
-    gate = _PoseGate(trajectory, max_pose_gap_s)
-    procs: list[Any] = [
-        _RGBDPairer(
-            reader,
-            roles,
-            gate,
-            tolerance_s,
-            reorder_window_s,
-            intrinsics,
-            rgbd_report if rgbd_report is not None else RGBDReport(),
-        ),
-        _ScanOrderer(
-            reader,
-            roles,
-            gate,
-            reorder_window_s,
-            scan_report if scan_report is not None else ScanReport(),
-        ),
-    ]
+    return _one_pass(
+        reader,
+        roles,
+        _PoseGate(trajectory, max_pose_gap_s),
+        reorder_window_s,
+        rgbd=rgbd_report if rgbd_report is not None else RGBDReport(),
+        scans=scan_report if scan_report is not None else ScanReport(),
+        tolerance_s=tolerance_s,
+        intrinsics=intrinsics,
+    )
+
+
+def _one_pass(
+    reader: LogReader,
+    roles: RoleAssignment,
+    gate: _PoseGate,
+    reorder_window_s: float,
+    *,
+    rgbd: RGBDReport | None = None,
+    scans: ScanReport | None = None,
+    tolerance_s: float = 0.02,
+    intrinsics: CameraIntrinsics | None = None,
+) -> Iterator[Any]:
+    """RGB-D pairing (when ``rgbd`` is given) and scan ordering (when ``scans`` is) in one pass.
+
+    The processors are built here, before iteration, so missing roles raise right away.
+    """
+    procs: list[Any] = []
+    if rgbd is not None:
+        procs.append(
+            _RGBDPairer(reader, roles, gate, tolerance_s, reorder_window_s, intrinsics, rgbd)
+        )
+    if scans is not None:
+        procs.append(_ScanOrderer(reader, roles, gate, reorder_window_s, scans))
     return _run(reader, procs)
 
 
@@ -529,8 +540,3 @@ def _run(reader: LogReader, procs: list[Any]) -> Iterator[Any]:
                 yield from p.feed(m)
     for p in procs:
         yield from p.finish()
-
-
-def report_dict(report: Any) -> dict[str, Any]:
-    """A report dataclass as a plain dict (for JSON run summaries)."""
-    return {f.name: getattr(report, f.name) for f in fields(report)}

@@ -17,7 +17,7 @@ import heapq
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, Literal
 
@@ -83,6 +83,17 @@ class ReadReport:
         for topic, n in sorted(self.corrupt.items()):
             out.append(f"{n} corrupt message(s) skipped on {topic} ({self.first_error[topic]})")
         return out
+
+
+def add_tf_types(store: Any) -> None:
+    """Register tf2_msgs/msg/TFMessage and ROS1 tf/msg/tfMessage in ``store`` where absent
+    (rosbags' Noetic store lacks both; its ROS2 stores have the first)."""
+    from rosbags.typesys import get_types_from_msg
+
+    text = "geometry_msgs/TransformStamped[] transforms\n"
+    for name in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
+        if name not in store.fielddefs:
+            store.register(get_types_from_msg(text, name))
 
 
 def normalize_msgtype(name: str) -> str:
@@ -202,7 +213,7 @@ class _TypeResolver:
             "cdr": get_typestore(Stores.LATEST),
             "ros1": get_typestore(Stores.ROS1_NOETIC),
         }
-        _add_tf_types(self._stores["ros1"])
+        add_tf_types(self._stores["ros1"])
         self._private: dict[tuple[str, str, bytes], Any] = {}
 
     def channel(self, topic: str, encoding: str, schema: Any | None) -> _Channel:
@@ -242,16 +253,6 @@ class _TypeResolver:
                 private.register(types)
                 self._private[key] = private
             return self._private[key]
-
-
-def _add_tf_types(store: Any) -> None:
-    """tf2_msgs/TFMessage and tf/tfMessage, absent from rosbags' Noetic store."""
-    from rosbags.typesys import get_types_from_msg
-
-    text = "geometry_msgs/TransformStamped[] transforms\n"
-    for name in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
-        if name not in store.fielddefs:
-            store.register(get_types_from_msg(text, name))
 
 
 def _parse_schema(encoding: str, text: str, name: str) -> dict | None:
@@ -436,18 +437,26 @@ class McapLogReader(LogReader):
         self._file.close()
 
 
+def _merge_info(prev: TopicInfo | None, info: TopicInfo) -> TopicInfo:
+    """One topic seen twice (several channels or logs): counts add up, the first type and
+    encoding stay, and it is decodable only when both are."""
+    if prev is None:
+        return info
+    return replace(
+        prev,
+        count=prev.count + info.count,
+        decodable=prev.decodable and info.decodable,
+        reason=prev.reason or info.reason,
+    )
+
+
 def _topic_table(channels: dict[int, _Channel], counts: Counter[int]) -> dict[str, TopicInfo]:
     topics: dict[str, TopicInfo] = {}
     for cid, ch in sorted(channels.items()):
-        n = counts.get(cid, 0)
-        if ch.topic in topics:
-            prev = topics[ch.topic]
-            topics[ch.topic] = TopicInfo(
-                ch.topic, prev.msgtype, prev.count + n, prev.encoding, prev.decodable, prev.reason
-            )
-        else:
-            decodable = ch.decode is not None
-            topics[ch.topic] = TopicInfo(ch.topic, ch.msgtype, n, ch.encoding, decodable, ch.reason)
+        info = TopicInfo(
+            ch.topic, ch.msgtype, counts.get(cid, 0), ch.encoding, ch.decode is not None, ch.reason
+        )
+        topics[ch.topic] = _merge_info(topics.get(ch.topic), info)
     return topics
 
 
@@ -467,7 +476,7 @@ class BagLogReader(LogReader):
         self.format = fmt
         default = get_typestore(Stores.ROS1_NOETIC if fmt == "ros1" else Stores.LATEST)
         if fmt == "ros1":
-            _add_tf_types(default)
+            add_tf_types(default)
         try:
             self._reader = AnyReader(list(paths), default_typestore=default)
             self._reader.open()
@@ -539,14 +548,16 @@ def _borrow_type(store: Any, default: Any, msgtype: str) -> None:
 
 
 def _nested_types(fields: Iterable[tuple[str, Any]]) -> list[str]:
+    """Message type names a typestore field list nests (directly or as array elements)."""
+    from rosbags.typesys.base import Nodetype
+
     out = []
-    for _name, desc in fields:
-        node, arg = desc
-        if node == 2:  # Nodetype.NAME
+    for _name, (node, arg) in fields:
+        if node == Nodetype.NAME:
             out.append(arg)
-        elif node in (3, 4):  # ARRAY, SEQUENCE
+        elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE):
             (sub_node, sub_arg), _n = arg
-            if sub_node == 2:
+            if sub_node == Nodetype.NAME:
                 out.append(sub_arg)
     return out
 
@@ -575,17 +586,7 @@ class MergedLogReader(LogReader):
         topics: dict[str, TopicInfo] = {}
         for r in readers:
             for name, info in r.topics.items():
-                if name in topics:
-                    prev = topics[name]
-                    info = TopicInfo(
-                        name,
-                        prev.msgtype,
-                        prev.count + info.count,
-                        prev.encoding,
-                        prev.decodable and info.decodable,
-                        prev.reason or info.reason,
-                    )
-                topics[name] = info
+                topics[name] = _merge_info(topics.get(name), info)
         self.topics = topics
         starts = [r.start_ns for r in readers if r.start_ns is not None]
         ends = [r.end_ns for r in readers if r.end_ns is not None]

@@ -21,8 +21,7 @@ from trailmap.io.decode import Pose, decode_tf, frame_id
 from trailmap.io.reader import LogReader
 from trailmap.io.roles import RoleAssignment
 
-_SAME_M = 1e-6
-_SAME_Q = 1e-6
+_SAME = 1e-6  # transforms equal within this (m for translation, unitless for rotation)
 
 
 @dataclass
@@ -54,7 +53,7 @@ class TfBuffer:
             return
         if edge.static and not static:
             return
-        if not np.allclose(edge.transform, transform, atol=max(_SAME_M, _SAME_Q)):
+        if not np.allclose(edge.transform, transform, atol=_SAME):
             if static:
                 edge.transform = np.asarray(transform, dtype=np.float64)  # latest static wins
             else:
@@ -116,6 +115,16 @@ def load_tf(reader: LogReader, roles: RoleAssignment, *, dynamic: bool = True) -
             continue
         buf.add_poses(poses, static=m.topic == static_topic)
     return buf
+
+
+def sensor_frame(reader: LogReader, topic: str, default: str) -> str:
+    """Frame id (leading ``/`` stripped) in the header of the first message on ``topic``;
+    ``default`` when the topic has no readable message or its frame id is empty. A topic not in
+    the log raises :class:`InputError`, as :meth:`LogReader.first_message` does."""
+    m = reader.first_message(topic)
+    header = getattr(m.msg, "header", None) if m is not None else None
+    name = frame_id(str(header.frame_id)) if header is not None else ""
+    return name or default
 
 
 def extrinsic_from_profile(value: Any) -> np.ndarray:

@@ -18,16 +18,16 @@ import tempfile
 import threading
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from trailmap import __version__
 from trailmap.errors import InputError
-
-LogFormat = Literal["mcap", "ros1", "ros2"]
+from trailmap.io.reader import LogFormat, add_tf_types
 
 # Durability for latched topics, as ROS 2 records it in offered_qos_profiles.
 _LATCHED_QOS = (
@@ -39,15 +39,12 @@ _LATCHED_QOS = (
 )
 LATCHED_TOPICS = frozenset({"/tf_static"})
 
-_TF_MSGDEF = "geometry_msgs/TransformStamped[] transforms\n"
-
 
 def typestore_for(ros_version: int) -> Typestore:
     """The typestore used for writing ROS1 (Noetic) or ROS2 (Humble) messages."""
     if ros_version == 1:
         store = get_typestore(Stores.ROS1_NOETIC)
-        if "tf2_msgs/msg/TFMessage" not in store.types:
-            store.register(get_types_from_msg(_TF_MSGDEF, "tf2_msgs/msg/TFMessage"))
+        add_tf_types(store)
         return store
     return get_typestore(Stores.ROS2_HUMBLE)
 
@@ -62,33 +59,6 @@ def format_from_path(path: Path) -> LogFormat:
     if suffix == "":
         return "ros2"
     raise InputError(f"{path}: unknown output format; use .mcap, .bag or a folder name")
-
-
-def _default(store: Typestore, node: tuple) -> Any:
-    kind, spec = node
-    kind = int(kind)
-    if kind == 1:  # base type
-        base = spec[0]
-        if base == "string":
-            return ""
-        if base == "bool":
-            return False
-        if base in ("float32", "float64"):
-            return 0.0
-        return 0
-    if kind == 2:  # nested message
-        return build_message(store, spec, {})
-    if kind == 3:  # fixed array
-        sub, length = spec
-        if int(sub[0]) == 1 and sub[1][0] != "string":
-            return np.zeros(length, dtype=_numpy_base(sub[1][0]))
-        return [_default(store, sub) for _ in range(length)]
-    if kind == 4:  # sequence
-        sub, _ = spec
-        if int(sub[0]) == 1 and sub[1][0] != "string":
-            return np.zeros(0, dtype=_numpy_base(sub[1][0]))
-        return []
-    raise TypeError(f"unsupported field node {node!r}")
 
 
 _NUMPY_BASE = {
@@ -108,19 +78,50 @@ _NUMPY_BASE = {
 }
 
 
-def _numpy_base(name: str):
-    return _NUMPY_BASE[name]
+def _numeric_dtype(sub: tuple) -> Any | None:
+    """The numpy type of an array's element node when it is a numeric (non-string) base type."""
+    kind, spec = sub
+    if int(kind) == Nodetype.BASE and spec[0] != "string":
+        return _NUMPY_BASE[spec[0]]
+    return None
+
+
+def _default(store: Typestore, node: tuple) -> Any:
+    kind, spec = node
+    kind = int(kind)
+    if kind == Nodetype.BASE:
+        base = spec[0]
+        if base == "string":
+            return ""
+        if base == "bool":
+            return False
+        if base in ("float32", "float64"):
+            return 0.0
+        return 0
+    if kind == Nodetype.NAME:  # nested message
+        return build_message(store, spec, {})
+    if kind == Nodetype.ARRAY:  # fixed length
+        sub, length = spec
+        dtype = _numeric_dtype(sub)
+        if dtype is not None:
+            return np.zeros(length, dtype=dtype)
+        return [_default(store, sub) for _ in range(length)]
+    if kind == Nodetype.SEQUENCE:
+        dtype = _numeric_dtype(spec[0])
+        return np.zeros(0, dtype=dtype) if dtype is not None else []
+    raise TypeError(f"unsupported field node {node!r}")
 
 
 def _convert(store: Typestore, node: tuple, value: Any) -> Any:
     kind, spec = node
     kind = int(kind)
-    if kind == 2:
+    if kind == Nodetype.NAME:
         return build_message(store, spec, value) if isinstance(value, Mapping) else value
-    if kind in (3, 4):
+    if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
         sub = spec[0]
-        if int(sub[0]) == 1 and sub[1][0] != "string":
-            return np.ascontiguousarray(value, dtype=_numpy_base(sub[1][0])).ravel()
+        dtype = _numeric_dtype(sub)
+        if dtype is not None:
+            return np.ascontiguousarray(value, dtype=dtype).ravel()
         return [_convert(store, sub, v) for v in value]
     return value
 
