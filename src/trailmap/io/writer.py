@@ -27,6 +27,7 @@ from rosbags.typesys.store import Typestore
 
 from trailmap import __version__
 from trailmap.errors import InputError
+from trailmap.geometry import quaternion_of
 from trailmap.io.reader import LogFormat, add_tf_types
 
 # Durability for latched topics, as ROS 2 records it in offered_qos_profiles.
@@ -156,6 +157,57 @@ def stamp(ns: int) -> dict[str, int]:
 def header(ns: int, frame_id: str) -> dict[str, Any]:
     """std_msgs/Header as a dict (``seq`` is filled with 0 for ROS1)."""
     return {"stamp": stamp(ns), "frame_id": frame_id}
+
+
+#: sensor_msgs/PointField datatype of each little-endian numpy field type.
+_POINTFIELD_DATATYPE = {
+    "|i1": 1, "|u1": 2, "<i2": 3, "<u2": 4, "<i4": 5, "<u4": 6, "<f4": 7, "<f8": 8,
+}  # fmt: skip
+
+
+def pointcloud2_msg(stamp_ns: int, frame_id: str, points: np.ndarray) -> dict[str, Any]:
+    """sensor_msgs/PointCloud2 dict of a structured array: one PointField per dtype field (its
+    offset and type; little-endian scalar fields only), one row, ``is_dense``."""
+    dt = points.dtype
+    fields = [
+        {
+            "name": name,
+            "offset": dt.fields[name][1],
+            "datatype": _POINTFIELD_DATATYPE[dt.fields[name][0].str],
+            "count": 1,
+        }
+        for name in dt.names
+    ]
+    return {
+        "header": header(stamp_ns, frame_id),
+        "height": 1,
+        "width": len(points),
+        "fields": fields,
+        "is_bigendian": False,
+        "point_step": dt.itemsize,
+        "row_step": dt.itemsize * len(points),
+        "data": points.view(np.uint8).reshape(-1),
+        "is_dense": True,
+    }
+
+
+def transform_msg(stamp_ns: int, parent: str, child: str, t: np.ndarray) -> dict[str, Any]:
+    """geometry_msgs/TransformStamped dict: ``parent`` <- ``child`` as the 4x4 transform ``t``."""
+    q = quaternion_of(t)
+    return {
+        "header": header(stamp_ns, parent),
+        "child_frame_id": child,
+        "transform": {
+            "translation": {"x": float(t[0, 3]), "y": float(t[1, 3]), "z": float(t[2, 3])},
+            "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
+        },
+    }
+
+
+def static_tf_msg(stamp_ns: int, parent: str = "map", child: str = "odom") -> dict[str, Any]:
+    """tf2_msgs/TFMessage dict with one identity transform ``parent`` -> ``child``, so that a
+    viewer can display map-frame data in either frame (REP-105)."""
+    return {"transforms": [transform_msg(stamp_ns, parent, child, np.eye(4))]}
 
 
 class LogWriter:

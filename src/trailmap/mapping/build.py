@@ -23,8 +23,6 @@ Memory stays bounded by the map's area: clouds are streamed, only the voxel maps
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections import defaultdict, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -38,6 +36,7 @@ import numpy as np
 
 from trailmap.config import PipelineConfig
 from trailmap.errors import InputError
+from trailmap.fileio import write_json
 from trailmap.io import (
     RGBDReport,
     ScanReport,
@@ -47,6 +46,7 @@ from trailmap.io import (
     open_log,
     resolve_extrinsic,
     roles_for,
+    sensor_frame,
 )
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe
 from trailmap.mapping.global_map import GlobalMap
@@ -311,12 +311,6 @@ def _render(folder: Path, tmap: TraversabilityMap) -> list[Path]:
     return outputs
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=float) + "\n")
-    os.replace(tmp, path)
-
-
 def build_map(
     log: Path | list[Path],
     cfg: PipelineConfig,
@@ -357,14 +351,11 @@ def build_map(
                 )
             trajectory, pose_report = load_trajectory(reader, roles)
             tf = load_tf(reader, roles, dynamic=False)
-        frame_of = {}
-        for role, default in (("lidar", "velodyne"), ("depth", "zed2i_left_camera_optical_frame")):
-            first = reader.first_message(roles[role])
-            frame = first.msg.header.frame_id.lstrip("/") if first else ""
-            frame_of[role] = frame or default
         base = profile.base_frame
-        lidar_ext = resolve_extrinsic(tf, base, frame_of["lidar"], fallback, role="lidar")
-        cam_ext = resolve_extrinsic(tf, base, frame_of["depth"], fallback, role="camera")
+        lidar_frame = sensor_frame(reader, roles["lidar"], "velodyne")
+        depth_frame = sensor_frame(reader, roles["depth"], "zed2i_left_camera_optical_frame")
+        lidar_ext = resolve_extrinsic(tf, base, lidar_frame, fallback, role="lidar")
+        cam_ext = resolve_extrinsic(tf, base, depth_frame, fallback, role="camera")
         rgb_total = reader.topics[roles["rgb"]].count if roles["rgb"] in reader.topics else None
 
         rgbd_report, scan_report = RGBDReport(), ScanReport()
@@ -498,5 +489,5 @@ def build_map(
     )
     data = report.as_dict()
     data["keyframes"] = [asdict(r) for r in records]
-    _write_json(folder / BUILD_JSON, data)
+    write_json(folder / BUILD_JSON, data)
     return report

@@ -46,7 +46,6 @@ __all__ = [
     "load_map_meta",
     "map_cloud_msg",
     "save_map",
-    "static_tf_msg",
     "write_ply",
 ]
 
@@ -74,7 +73,6 @@ _CLOUD_DTYPE = np.dtype(
         "itemsize": 36,
     }
 )  # fmt: skip
-_CLOUD_DATATYPE = {"<f4": 7, "<u4": 6, "|u1": 2}
 
 _PLY_DTYPE = np.dtype(
     [
@@ -167,10 +165,9 @@ def map_cloud_msg(tmap: TraversabilityMap, stamp_ns: int, weight: float | None =
     Fields: x, y, z, semantic_cost, geometric_cost, traversability (T at ``weight``, default
     the map's w), rgb (class colour, packed float), observations (uint32), label (uint8).
     """
-    from trailmap.io.writer import header
+    from trailmap.io.writer import pointcloud2_msg
 
-    n = len(tmap)
-    arr = np.zeros(n, _CLOUD_DTYPE)
+    arr = np.zeros(len(tmap), _CLOUD_DTYPE)
     pts = np.asarray(tmap.points)
     arr["x"], arr["y"], arr["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     arr["semantic_cost"] = tmap.semantic_cost
@@ -179,45 +176,7 @@ def map_cloud_msg(tmap: TraversabilityMap, stamp_ns: int, weight: float | None =
     arr["rgb"] = _rgb_float(tmap.labels)
     arr["observations"] = np.clip(tmap.observations, 0, np.iinfo(np.uint32).max)
     arr["label"] = tmap.labels
-    fields = [
-        {
-            "name": name,
-            "offset": _CLOUD_DTYPE.fields[name][1],
-            "datatype": _CLOUD_DATATYPE[_CLOUD_DTYPE.fields[name][0].str],
-            "count": 1,
-        }
-        for name in _CLOUD_DTYPE.names
-    ]
-    return {
-        "header": header(stamp_ns, tmap.frame_id),
-        "height": 1,
-        "width": n,
-        "fields": fields,
-        "is_bigendian": False,
-        "point_step": _CLOUD_DTYPE.itemsize,
-        "row_step": _CLOUD_DTYPE.itemsize * n,
-        "data": arr.view(np.uint8).reshape(-1),
-        "is_dense": True,
-    }
-
-
-def static_tf_msg(stamp_ns: int, parent: str = "map", child: str = "odom") -> dict:
-    """tf2_msgs/TFMessage dict with one identity transform ``parent`` -> ``child``, so that a
-    viewer can display map-frame data in either frame (REP-105)."""
-    from trailmap.io.writer import header
-
-    return {
-        "transforms": [
-            {
-                "header": header(stamp_ns, parent),
-                "child_frame_id": child,
-                "transform": {
-                    "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-                    "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-                },
-            }
-        ]
-    }
+    return pointcloud2_msg(stamp_ns, tmap.frame_id, arr)
 
 
 def write_ply(path: str | os.PathLike, tmap: TraversabilityMap) -> Path:
@@ -268,7 +227,7 @@ def _write_npz(path: Path, tmap: TraversabilityMap) -> None:
 
 
 def _write_mcap(path: Path, tmap: TraversabilityMap, stamp_ns: int) -> None:
-    from trailmap.io.writer import LogWriter
+    from trailmap.io.writer import LogWriter, static_tf_msg
 
     with LogWriter(path, "mcap") as w:
         w.write(TF_STATIC_TOPIC, "tf2_msgs/msg/TFMessage", stamp_ns, static_tf_msg(stamp_ns))

@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 from trailmap.classes import TrailClass
 from trailmap.errors import InputError
 from trailmap.fileio import write_json
-from trailmap.io.writer import LogWriter, header
+from trailmap.io.writer import LogWriter, header, static_tf_msg
 from trailmap.planning.follower import arc_lengths, resample_path
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.planning.render import render_plan
@@ -381,7 +381,7 @@ def _markers(store, outcome: PlanOutcome, stamp_ns: int, frame: str) -> dict:
 
 
 def _write_mcap(path: Path, outcome: PlanOutcome, tmap: TraversabilityMap) -> Path:
-    from trailmap.mapping.store import MAP_TOPIC, TF_STATIC_TOPIC, map_cloud_msg, static_tf_msg
+    from trailmap.mapping.store import MAP_TOPIC, TF_STATIC_TOPIC, map_cloud_msg
 
     frame = outcome.frame_id
     t0 = int(outcome.stamp_ns)

@@ -23,8 +23,14 @@ import yaml
 
 from trailmap import __version__
 from trailmap.classes import CLASS_NAMES, NUM_CLASSES
-from trailmap.geometry import quaternion_of
-from trailmap.io.writer import BackgroundWriter, LogFormat, LogWriter, header
+from trailmap.io.writer import (
+    BackgroundWriter,
+    LogFormat,
+    LogWriter,
+    header,
+    pointcloud2_msg,
+    transform_msg,
+)
 from trailmap.robot import RobotProfile
 from trailmap.sim import sensors
 from trailmap.sim.config import SimConfig
@@ -40,14 +46,6 @@ CAMERA_LATENCY_NS = 40_000_000
 ODOM_LATENCY_NS = 15_000_000
 GROUND_TRUTH_MARGIN = 30.0  # m of world kept around the driven path in the saved raster
 
-POINTCLOUD_FIELDS = (
-    ("x", 0, 7),
-    ("y", 4, 7),
-    ("z", 8, 7),
-    ("intensity", 12, 7),
-    ("ring", 16, 4),
-    ("time", 18, 7),
-)  # name, offset, PointField datatype
 POINT_DTYPE = np.dtype(
     {
         "names": ["x", "y", "z", "intensity", "ring", "time"],
@@ -102,31 +100,12 @@ def _quat(q) -> dict:
     return {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])}
 
 
-def transform_msg(stamp_ns: int, parent: str, child: str, t: np.ndarray) -> dict:
-    return {
-        "header": header(stamp_ns, parent),
-        "child_frame_id": child,
-        "transform": {"translation": _vec(t[:3, 3]), "rotation": _quat(quaternion_of(t))},
-    }
-
-
 def pointcloud_msg(stamp_ns: int, frame_id: str, scan: LidarScanData) -> dict:
+    """Velodyne-layout PointCloud2 dict (x, y, z, intensity, ring, time) of one simulated turn."""
     arr = np.empty(len(scan.points), POINT_DTYPE)
     arr["x"], arr["y"], arr["z"] = scan.points.T
     arr["intensity"], arr["ring"], arr["time"] = scan.intensity, scan.ring, scan.time
-    return {
-        "header": header(stamp_ns, frame_id),
-        "height": 1,
-        "width": len(arr),
-        "fields": [
-            {"name": n, "offset": o, "datatype": d, "count": 1} for n, o, d in POINTCLOUD_FIELDS
-        ],
-        "is_bigendian": False,
-        "point_step": POINT_DTYPE.itemsize,
-        "row_step": POINT_DTYPE.itemsize * len(arr),
-        "data": arr.view(np.uint8).reshape(-1),
-        "is_dense": True,
-    }
+    return pointcloud2_msg(stamp_ns, frame_id, arr)
 
 
 def image_msg(stamp_ns: int, frame_id: str, data: np.ndarray, encoding: str) -> dict:

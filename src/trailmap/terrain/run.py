@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-from trailmap.geometry import quaternion_of
 from trailmap.io import (
     iter_lidar_scans,
     load_tf,
@@ -18,19 +17,17 @@ from trailmap.io import (
     open_log,
     resolve_extrinsic,
     roles_for,
+    sensor_frame,
 )
 from trailmap.io.frames import ScanReport
-from trailmap.io.writer import LogWriter, header
+from trailmap.io.writer import LogWriter, pointcloud2_msg, static_tf_msg, transform_msg
 from trailmap.robot import RobotProfile
 from trailmap.terrain.params import TerrainParams
 from trailmap.terrain.stage import StageReport, TerrainResult, run_terrain_stage
 from trailmap.types import Trajectory
 
 TERRAIN_TOPIC = "/terrain_map"
-_FIELDS = [
-    {"name": n, "offset": 4 * i, "datatype": 7, "count": 1}
-    for i, n in enumerate(("x", "y", "z", "intensity"))
-]
+_CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
 
 
 @dataclass
@@ -56,41 +53,18 @@ class TerrainRunSummary:
 def terrain_cloud_msg(result: TerrainResult) -> dict:
     """PointCloud2 dict (x, y, z, intensity = height above ground) in the map frame."""
     c = result.cloud
-    data = np.empty((len(c), 4), "<f4")
-    data[:, :3] = c.points
-    data[:, 3] = c.height
-    return {
-        "header": header(result.stamp_ns, c.frame_id),
-        "height": 1,
-        "width": len(c),
-        "fields": _FIELDS,
-        "is_bigendian": False,
-        "point_step": 16,
-        "row_step": 16 * len(c),
-        "data": data.view(np.uint8).reshape(-1),
-        "is_dense": True,
-    }
+    arr = np.empty(len(c), _CLOUD_DTYPE)
+    arr["x"], arr["y"], arr["z"] = np.asarray(c.points).T
+    arr["intensity"] = c.height
+    return pointcloud2_msg(result.stamp_ns, c.frame_id, arr)
 
 
 def _odom_msgs(trajectory: Trajectory, stamp: int) -> tuple[dict, dict]:
-    t = trajectory.transforms_at([stamp])[0]
-    q = quaternion_of(t)
-    pose = {
-        "position": {"x": t[0, 3], "y": t[1, 3], "z": t[2, 3]},
-        "orientation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
-    }
-    return (
-        {"header": header(stamp, "map"), "pose": pose},
-        {
-            "transforms": [
-                {
-                    "header": header(stamp, "map"),
-                    "child_frame_id": "base_link",
-                    "transform": {"translation": pose["position"], "rotation": pose["orientation"]},
-                }
-            ]
-        },
-    )
+    """The robot pose (PoseStamped, map frame) and its TF map -> base_link at ``stamp``."""
+    tf = transform_msg(stamp, "map", "base_link", trajectory.transforms_at([stamp])[0])
+    t = tf["transform"]
+    pose = {"position": t["translation"], "orientation": t["rotation"]}
+    return {"header": tf["header"], "pose": pose}, {"transforms": [tf]}
 
 
 def run_terrain(
@@ -114,10 +88,9 @@ def run_terrain(
             lidar_topic = roles.require("lidar")
             trajectory, pose_report = load_trajectory(reader, roles)
             tf = load_tf(reader, roles, dynamic=False)
-            first = reader.first_message(lidar_topic)
-            sensor_frame = first.msg.header.frame_id.lstrip("/") if first else "velodyne"
+            frame = sensor_frame(reader, lidar_topic, "velodyne")
             extrinsic = resolve_extrinsic(
-                tf, robot.base_frame, sensor_frame, robot.extrinsics(), role="lidar"
+                tf, robot.base_frame, frame, robot.extrinsics(), role="lidar"
             )
             scan_report = ScanReport()
             total = reader.topics[lidar_topic].count if lidar_topic in reader.topics else 0
@@ -136,20 +109,8 @@ def run_terrain(
             stage = run_terrain_stage(scans, trajectory, extrinsic.transform, params, deskew, tick)
             summary.stage = stage.report
             if writer:
-                writer.write(
-                    "/tf_static",
-                    "tf2_msgs/msg/TFMessage",
-                    trajectory.start_ns,
-                    {
-                        "transforms": [
-                            {
-                                "header": header(trajectory.start_ns, "map"),
-                                "child_frame_id": "odom",
-                                "transform": {"rotation": {"w": 1.0}},
-                            }
-                        ]
-                    },
-                )
+                start = trajectory.start_ns
+                writer.write("/tf_static", "tf2_msgs/msg/TFMessage", start, static_tf_msg(start))
             for result in stage:
                 summary.points += len(result.cloud)
                 summary.above_threshold += int(
