@@ -503,7 +503,7 @@ def plan(
 ) -> None:
     """Plan waypoints from the start to a goal on a traversability map (RRT*), with MCAP + PNG."""
     from trailmap.config import load_config
-    from trailmap.mapping.store import load_map, load_map_meta
+    from trailmap.mapping.store import load_map, load_map_meta, map_folder
     from trailmap.planning.pipeline import (
         GoalUnreachableError,
         run_plan,
@@ -537,9 +537,7 @@ def plan(
             progress=lambda msg: status.update(msg),
         )
         status.update("writing outputs")
-        target = (
-            out_dir if out_dir is not None else (map_dir if map_dir.is_dir() else map_dir.parent)
-        )
+        target = out_dir if out_dir is not None else map_folder(map_dir)
         paths = write_plan_outputs(outcome, tmap, target)
     p = outcome.plan
     first = p.timing.first_solution_s

@@ -45,6 +45,7 @@ __all__ = [
     "load_map",
     "load_map_meta",
     "map_cloud_msg",
+    "map_folder",
     "save_map",
     "write_ply",
 ]
@@ -407,10 +408,15 @@ def load_map(folder_or_npz: str | os.PathLike) -> TraversabilityMap:
     )
 
 
+def map_folder(folder_or_npz: str | os.PathLike) -> Path:
+    """The map folder of a map folder or of a file in it (its ``map.npz``)."""
+    p = Path(folder_or_npz)
+    return p if p.is_dir() else p.parent
+
+
 def load_map_meta(folder_or_npz: str | os.PathLike) -> dict[str, Any]:
     """meta.json of a map folder ({} when absent or unreadable: it is informative only)."""
-    p = Path(folder_or_npz)
-    meta = (p if p.is_dir() else p.parent) / META_NAME
+    meta = map_folder(folder_or_npz) / META_NAME
     try:
         data = json.loads(meta.read_text())
     except (OSError, ValueError):
