@@ -19,7 +19,8 @@ def test_train_then_eval_on_dataset_and_recording(tiny_recording, tmp_path):
                                  "--epochs", "1", "--batch-size", "4"])
     assert result.exit_code == 0, result.output
     ckpt = torch.load(model, weights_only=True)
-    assert "state_dict" in ckpt or any("weight" in k for k in ckpt)
+    assert ckpt["format"] == "trailmap.segmentation-model" and ckpt["format_version"] == 1
+    assert ckpt["architecture"] == "trailnet" and ckpt["metadata"]["epochs"] == 1
     metrics = tmp_path / "m.json"
     result = runner.invoke(app, ["eval-seg", str(root / "dataset"), "--model", str(model),
                                  "--split", "all", "--json", str(metrics)])

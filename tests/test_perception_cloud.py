@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from trailmap.geometry import apply, invert, transform_from_rpy
@@ -190,9 +191,33 @@ def test_sor_two_sided_removes_far_outlier_and_too_tight_cluster():
     assert removed.tolist() == list(range(144, 156))  # the outlier and all tight-cluster points
     assert mean_k[144] > mu + 2 * sigma
     assert np.all(mean_k[145:] < mu - 2 * sigma)
-    assert keep[:144].all()
-    # a one-sided rule (Open3D / PCL style) would have kept the tight cluster
-    assert np.all(mean_k[145:] <= mu + 2 * sigma)
+    # a one-sided rule (Open3D / PCL style) drops only the far outlier and keeps the tight
+    # cluster; the two-sided rule is that rule plus the lower bound
+    one_sided = _open3d_sor(pts, 10, 2.0)
+    assert np.flatnonzero(~one_sided).tolist() == [144]
+    assert np.array_equal(keep, one_sided & (mean_k >= mu - 2 * sigma))
+
+
+def _open3d_sor(points, k, alpha):
+    """Open3D's keep mask; its k nearest neighbours include the point itself, hence k + 1."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, kept = cloud.remove_statistical_outlier(nb_neighbors=k + 1, std_ratio=alpha)
+    mask = np.zeros(len(points), bool)
+    mask[np.asarray(kept, np.int64)] = True
+    return mask
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sor_matches_open3d_where_no_point_is_too_tight(seed):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(400, 3)) * rng.uniform(0.5, 2.0, 3)
+    pts[:6] += rng.normal(0.0, 8.0, (6, 3))  # a few far outliers
+    k, alpha = 8, 1.5
+    _, mean_k, mu, sigma = _sor_reference(pts, k, alpha)
+    assert not np.any(mean_k < mu - alpha * sigma)  # the lower bound removes nothing here
+    keep = statistical_outlier_mask(pts, k=k, alpha=alpha)
+    assert 6 <= np.count_nonzero(~keep) < 100
+    assert np.array_equal(keep, _open3d_sor(pts, k, alpha))
 
 
 def test_sor_runs_in_pipeline_on_voxel_centroids():

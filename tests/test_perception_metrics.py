@@ -85,3 +85,40 @@ def test_evaluate_segmenter_and_dataset(tmp_path):
         {"names": ["Grass", "Trail"], "nc": 2, "test": "../test/images"}))
     md = evaluate_dataset(ColourSegmenter(), tmp_path, "test")
     assert md.num_images == 1 and md.pixel_accuracy == 1.0 and md.miou == 1.0
+
+
+@pytest.mark.parametrize("yaml_name", ["data.yaml", "data.yml"])
+@pytest.mark.parametrize("as_file", [False, True])
+def test_evaluate_all_splits_finds_the_yaml_like_one_split(tmp_path, yaml_name, as_file):
+    import warnings
+
+    import cv2
+
+    from trailmap.perception.dataset import DatasetWarning
+
+    rgb = np.zeros((4, 6, 3), np.uint8)
+    rgb[:, :3] = (20, 200, 20)
+    rgb[:, 3:] = (150, 100, 60)
+    label = "0 0 0 0.5 0 0.5 1 0 1\n1 0.5 0 1 0 1 1 0.5 1\n"
+    for folder, n in (("train", 2), ("test", 1)):
+        (tmp_path / folder / "images").mkdir(parents=True)
+        (tmp_path / folder / "labels").mkdir(parents=True)
+        for i in range(n):
+            cv2.imwrite(str(tmp_path / folder / "images" / f"{i}.png"),
+                        cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            (tmp_path / folder / "labels" / f"{i}.txt").write_text(label)
+    (tmp_path / "valid" / "images").mkdir(parents=True)  # a split without images: skipped
+    (tmp_path / "valid" / "images" / "notes.txt").write_text("no images here")
+    (tmp_path / yaml_name).write_text(yaml.safe_dump(
+        {"names": ["Grass", "Trail", "Sky"], "nc": 3, "train": "../train/images",
+         "val": "../valid/images", "test": "../test/images"}))
+    target = tmp_path / yaml_name if as_file else tmp_path
+    with pytest.warns(DatasetWarning, match="Sky"):
+        one = evaluate_dataset(ColourSegmenter(), target, "test")
+    assert one.num_images == 1 and one.miou == 1.0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        every = evaluate_dataset(ColourSegmenter(), target, "all")
+    assert len(caught) == 1 and caught[0].category is DatasetWarning  # data.yaml read once
+    assert every.num_images == 3 and every.miou == 1.0
+    np.testing.assert_array_equal(every.confusion, 3 * one.confusion)

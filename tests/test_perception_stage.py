@@ -41,10 +41,17 @@ def test_stage_with_trajectory_poses():
     r = results[0]
     np.testing.assert_allclose(r.T_map_base[:3, 3], [1.0, 0, 0])
     assert np.array_equal(r.labels, frames[1].labels)
-    expected = build_semantic_cloud(frames[1].depth, frames[1].labels, r.confidence, INTR, T_BC,
-                                    r.T_map_base, 2_000, params)
+    truth = LabelsSegmenter.from_labels(frames[1].labels)  # independent of the stage's output
+    assert np.array_equal(r.confidence, truth.confidence) and r.confidence.dtype == np.float32
+    t_mb = np.eye(4)
+    t_mb[0, 3] = 1.0  # halfway between the two trajectory poses
+    expected = build_semantic_cloud(frames[1].depth, truth.labels, truth.confidence, INTR, T_BC,
+                                    t_mb, 2_000, params)
     np.testing.assert_allclose(r.cloud.points, expected.points)
     assert np.array_equal(r.cloud.labels, expected.labels)
+    assert r.cloud.confidence is not None and expected.confidence is not None
+    np.testing.assert_allclose(r.cloud.confidence, expected.confidence)
+    assert r.cloud.stamp_ns == 2_000
     assert r.cloud.frame_id == "map" and len(r.cloud) > 50
     assert (r.cloud.points[:, 2] <= 0.8 + 1e-9).all()  # flat robot: map z == base z
 

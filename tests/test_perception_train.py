@@ -96,6 +96,17 @@ def test_training_lowers_loss_and_writes_weights_only_checkpoint(trained):
     assert sum(p == "train" for p in phases) == 8 * 3  # 12 images, batch 4
     loads = [e for e in events if e.phase == "load"]
     assert [e.step for e in loads] == list(range(1, 17)) and loads[-1].steps == 16
+    assert {e.epoch for e in loads} == {0}
+    # epochs count from 1; batches done so far = (epoch - 1) * steps + step
+    trains = [e for e in events if e.phase == "train"]
+    assert [(e.epoch, e.step, e.steps) for e in trains] == [
+        (k, b, 3) for k in range(1, 9) for b in range(1, 4)]
+    assert [e.epoch for e in events if e.phase == "epoch"] == list(range(1, 9))
+    vals = [e for e in events if e.phase == "val"]
+    assert [e.epoch for e in vals] == list(range(1, 9))
+    assert all(e.metrics is not None for e in vals)  # only "val" and "eval" carry metrics
+    assert all(e.metrics is None for e in events if e.phase in ("load", "train", "epoch"))
+    assert [(e.epoch, e.metrics is not None) for e in events if e.phase == "eval"] == [(8, True)]
 
     raw = torch.load(out, weights_only=True)
     assert raw["architecture"] == "trailnet"

@@ -48,6 +48,18 @@ CLASS_COLORS_RGB: dict[int, tuple[int, int, int]] = {
     255: (128, 128, 128),  # unknown: grey
 }
 
+# Majority votes over labels (voxel and map-cell labelling): one vote slot per class, then one
+# shared by unknown (255) and every unexpected id; being last, it loses ties (argmax).
+NUM_VOTES = NUM_CLASSES + 1
+"""Vote slots: the eight classes, then unknown."""
+VOTE_INDEX = np.full(256, NUM_CLASSES, dtype=np.int64)
+"""(256,) int64: label id (uint8) -> vote slot 0..NUM_VOTES - 1 (unknown / other ids -> last)."""
+VOTE_INDEX[:NUM_CLASSES] = np.arange(NUM_CLASSES)
+VOTE_INDEX.setflags(write=False)
+VOTE_LABEL = np.array([*range(NUM_CLASSES), UNKNOWN], dtype=np.uint8)
+"""(NUM_VOTES,) uint8: vote slot -> label id (the last slot -> 255)."""
+VOTE_LABEL.setflags(write=False)
+
 
 def color_lut_rgb() -> np.ndarray:
     """A (256, 3) uint8 lookup table: class id -> RGB display colour (grey for unknown ids)."""

@@ -371,8 +371,11 @@ class SegDataset(Sequence):
             yield self[i]
 
 
-def iter_samples(dataset_dir: str | Path, split: str = "test",
-                 class_map: Mapping[str, str | int] | None = None
-                 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """(rgb, labels) pairs of one split of an export."""
-    yield from SegDataset.from_export(dataset_dir, split, class_map)
+def optional_split(dataset_dir: str | Path, spec: DatasetSpec, split: str) -> SegDataset | None:
+    """A split of the export if data.yaml lists an existing folder (or list file) for it that
+    holds images, else None (no InputError for a missing or empty split)."""
+    if not split or spec.splits.get(split_key(split)) is None:
+        return None
+    if not list_images(spec.split_dir(split)):
+        return None
+    return SegDataset.from_export(dataset_dir, split, spec=spec)

@@ -61,11 +61,6 @@ class SegMetrics:
     num_images: int = 0
 
     @property
-    def present(self) -> np.ndarray:
-        """Classes that occur in the ground truth or the prediction."""
-        return ~np.isnan(self.iou)
-
-    @property
     def support(self) -> np.ndarray:
         """Labelled ground-truth pixels per class."""
         return self.confusion.sum(axis=1)
@@ -151,20 +146,14 @@ def evaluate_dataset(
 ) -> SegMetrics:
     """Evaluate on one split of a Roboflow / YOLO segmentation export (see ``dataset``), or
     on every split that holds images with ``split="all"``."""
-    from pathlib import Path
-
-    from trailmap.perception.dataset import SegDataset, read_data_yaml
+    from trailmap.perception.dataset import SegDataset, optional_split, read_data_yaml
 
     if split != "all":
         ds = SegDataset.from_export(dataset_dir, split, class_map=class_map)
         return evaluate_segmenter(segmenter, ds, progress=progress)
-    spec = read_data_yaml(Path(dataset_dir) / "data.yaml", class_map)
-    splits = [
-        s
-        for s in ("train", "val", "test")
-        if (d := spec.splits.get(s)) is not None and d.is_dir() and any(d.iterdir())
-    ]
-    samples = (x for s in splits for x in SegDataset.from_export(dataset_dir, s, class_map))
+    spec = read_data_yaml(dataset_dir, class_map)
+    parts = [optional_split(dataset_dir, spec, s) for s in ("train", "val", "test")]
+    samples = (x for ds in parts if ds is not None for x in ds)
     return evaluate_segmenter(segmenter, samples, progress=progress)
 
 

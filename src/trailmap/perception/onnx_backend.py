@@ -18,9 +18,9 @@ Class names come from the export's ``names`` metadata and are mapped onto trailm
 from __future__ import annotations
 
 import ast
-import hashlib
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,13 @@ from trailmap.perception.instances import (
     paint_order,
 )
 from trailmap.perception.params import SegmenterParams
-from trailmap.perception.segmenter import Segmentation, Segmenter, _check_rgb, register_backend
+from trailmap.perception.segmenter import (
+    Segmentation,
+    Segmenter,
+    _check_rgb,
+    file_digest,
+    register_backend,
+)
 
 PAD_VALUE = 114  # letterbox grey, as ultralytics
 MAX_NMS = 30000  # candidates entering NMS, highest scores first (as ultralytics)
@@ -330,7 +336,6 @@ class OnnxSegmenter(Segmenter):
         meta = dict(self.session.get_modelmeta().custom_metadata_map)
         self._inspect(meta, input_size)
         self.lut = model_class_lut(self.names, class_map, str(self.path))
-        self._digest: str | None = None
 
     def _inspect(self, meta: dict[str, str], input_size: tuple[int, int] | None) -> None:
         """Check inputs/outputs; set input name, size, stride, class/mask counts, layout."""
@@ -403,14 +408,12 @@ class OnnxSegmenter(Segmenter):
                 self.input_size = (640, 640)
             self.dynamic = True
 
+    @cached_property
+    def _digest(self) -> str:
+        return file_digest(self.path)
+
     def fingerprint(self) -> str:
         """``onnx:<sha256 of the model, 16 hex>:<input WxH>:conf..:iou..:min..``."""
-        if self._digest is None:
-            h = hashlib.sha256()
-            with open(self.path, "rb") as fh:
-                for chunk in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(chunk)
-            self._digest = h.hexdigest()[:16]
         w, ht = self.input_size
         return (
             f"onnx:{self._digest}:{w}x{ht}:conf{self.detection_confidence:g}:"
@@ -442,13 +445,7 @@ class OnnxSegmenter(Segmenter):
             det = decode_predictions(
                 pred[0], self.num_classes, self.detection_confidence, self.nms_iou
             )
-        det = Detections(
-            boxes=box.boxes_to_image(det.boxes),
-            scores=det.scores,
-            classes=det.classes,
-            coeffs=det.coeffs,
-        )
-        return det, protos[0], box
+        return replace(det, boxes=box.boxes_to_image(det.boxes)), protos[0], box
 
     def segment(self, rgb: np.ndarray) -> Segmentation:
         det, protos, box = self.detect(rgb)

@@ -6,11 +6,21 @@ Units: metres, degrees where a name says ``_deg``, pixels for image sizes (width
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 BackendName = Literal["trailnet", "labels", "yolo", "onnx"]
+
+
+def _check_size(v: tuple[int, int]) -> tuple[int, int]:
+    if v[0] < 16 or v[1] < 16:
+        raise ValueError("input_size must be at least 16 x 16 pixels (width, height)")
+    return v
+
+
+# a network input size (width, height) in pixels, at least 16 x 16
+InputSize = Annotated[tuple[int, int], AfterValidator(_check_size)]
 
 
 class _Params(BaseModel):
@@ -37,18 +47,11 @@ class SegmenterParams(_Params):
     model: Path | None = None
     device: str = "cpu"
     min_confidence: float = Field(0.0, ge=0.0, le=1.0)
-    input_size: tuple[int, int] | None = None
+    input_size: InputSize | None = None
     num_threads: int | None = Field(None, ge=1)
     detection_confidence: float = Field(0.25, ge=0.0, le=1.0)
     nms_iou: float = Field(0.7, gt=0.0, le=1.0)
     class_map: dict[str, str | int] = Field(default_factory=dict)
-
-    @field_validator("input_size")
-    @classmethod
-    def _check_size(cls, v: tuple[int, int] | None) -> tuple[int, int] | None:
-        if v is not None and (v[0] < 16 or v[1] < 16):
-            raise ValueError("input_size must be at least 16 x 16 pixels (width, height)")
-        return v
 
 
 class SemanticCloudParams(_Params):
@@ -99,7 +102,7 @@ class TrainParams(_Params):
     weight_decay: float = Field(1e-4, ge=0.0)
     schedule: Literal["onecycle", "cosine"] = "onecycle"
     warmup_fraction: float = Field(0.1, gt=0.0, lt=1.0)
-    input_size: tuple[int, int] = (384, 224)
+    input_size: InputSize = (384, 224)
     seed: int = 0
     rotation_deg: float = Field(13.0, ge=0.0)
     shear_deg: float = Field(4.0, ge=0.0)
@@ -119,13 +122,6 @@ class TrainParams(_Params):
     resume: bool = False
     state_path: Path | None = None
 
-    @field_validator("input_size")
-    @classmethod
-    def _check_size(cls, v: tuple[int, int]) -> tuple[int, int]:
-        if v[0] < 16 or v[1] < 16:
-            raise ValueError("input_size must be at least 16 x 16 pixels (width, height)")
-        return v
-
     @field_validator("class_weights")
     @classmethod
     def _check_weights(cls, v):
@@ -134,4 +130,4 @@ class TrainParams(_Params):
         return v
 
 
-__all__ = ["BackendName", "SegmenterParams", "SemanticCloudParams", "TrainParams"]
+__all__ = ["BackendName", "InputSize", "SegmenterParams", "SemanticCloudParams", "TrainParams"]

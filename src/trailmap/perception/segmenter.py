@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -60,6 +62,27 @@ class Segmenter(ABC):
     def fingerprint(self) -> str:
         """A short string identifying this segmenter's output (for stage-cache keys)."""
         return self.name
+
+
+def file_digest(path: str | os.PathLike, n: int = 16) -> str:
+    """The first ``n`` hex digits of the sha256 of a file's bytes (read in 1 MiB chunks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:n]
+
+
+def resize_to_input(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``rgb`` resized to a network input ``size`` (width, height); as is if already that size.
+
+    INTER_AREA when both sides shrink, else INTER_LINEAR (training and inference alike).
+    """
+    w, h = size
+    if rgb.shape[1] == w and rgb.shape[0] == h:
+        return rgb
+    interp = cv2.INTER_AREA if rgb.shape[1] > w and rgb.shape[0] > h else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (w, h), interpolation=interp)
 
 
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
@@ -142,26 +165,19 @@ class TrailnetSegmenter(Segmenter):
         self._offset = (-mean / std).astype(np.float32)
         self._lut = torch.tensor(ckpt.class_ids, dtype=torch.uint8)  # output channel -> id
         self._identity = list(ckpt.class_ids) == list(range(len(ckpt.class_ids)))
-        self._digest: str | None = None
+
+    @cached_property
+    def _digest(self) -> str:
+        return file_digest(self.checkpoint.path)
 
     def fingerprint(self) -> str:
         """``trailnet:<sha256 of the checkpoint file, 16 hex>:<input WxH>:min<confidence>``."""
-        if self._digest is None:
-            h = hashlib.sha256()
-            with open(Path(self.checkpoint.path), "rb") as fh:
-                for chunk in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(chunk)
-            self._digest = h.hexdigest()[:16]
         w, ht = self.input_size
         return f"trailnet:{self._digest}:{w}x{ht}:min{self.min_confidence:g}"
 
     def _prepare(self, rgb: np.ndarray) -> np.ndarray:
         """(h, w, 3) float32 normalised network input in the checkpoint's channel order."""
-        w, h = self.input_size
-        if rgb.shape[1] != w or rgb.shape[0] != h:
-            shrink = rgb.shape[1] > w and rgb.shape[0] > h
-            interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-            rgb = cv2.resize(rgb, (w, h), interpolation=interp)
+        rgb = resize_to_input(rgb, self.input_size)
         if self.bgr:
             rgb = rgb[:, :, ::-1]
         return rgb.astype(np.float32) * self._scale + self._offset

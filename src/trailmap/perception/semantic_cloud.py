@@ -13,15 +13,10 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from trailmap.classes import NUM_CLASSES, UNKNOWN
+from trailmap.classes import NUM_VOTES, UNKNOWN, VOTE_INDEX, VOTE_LABEL
 from trailmap.perception.params import SemanticCloudParams
 from trailmap.types import CameraIntrinsics, SemanticCloud
 
-# label id -> compact vote index 0..8 (unknown and unexpected ids -> 8, the last: loses ties)
-_VOTE_INDEX = np.full(256, NUM_CLASSES, dtype=np.int64)
-_VOTE_INDEX[:NUM_CLASSES] = np.arange(NUM_CLASSES)
-_VOTE_LABEL = np.array([*range(NUM_CLASSES), UNKNOWN], dtype=np.uint8)
-_NVOTE = NUM_CLASSES + 1
 _DENSE_CELLS = 1 << 22  # voxel-key tables up to this size replace np.unique's sort
 
 
@@ -142,13 +137,13 @@ def _voxel_cols(cols: np.ndarray, labels: np.ndarray, voxel_size: float,
     centroids = np.empty((m, 3), dtype=np.float64)
     for i in range(3):
         centroids[:, i] = np.bincount(inv, weights=cols[i], minlength=m) / count
-    pair = inv * _NVOTE + np.take(_VOTE_INDEX, np.asarray(labels, dtype=np.uint8))
-    votes = np.bincount(pair, minlength=m * _NVOTE).reshape(m, _NVOTE)
+    pair = inv * NUM_VOTES + np.take(VOTE_INDEX, np.asarray(labels, dtype=np.uint8))
+    votes = np.bincount(pair, minlength=m * NUM_VOTES).reshape(m, NUM_VOTES)
     win = votes.argmax(axis=1)
-    out_labels = _VOTE_LABEL[win]
+    out_labels = VOTE_LABEL[win]
     out_conf = None
     if confidence is not None:
-        csum = np.bincount(pair, weights=confidence, minlength=m * _NVOTE).reshape(m, _NVOTE)
+        csum = np.bincount(pair, weights=confidence, minlength=m * NUM_VOTES).reshape(m, NUM_VOTES)
         rows = np.arange(m)
         out_conf = (csum[rows, win] / votes[rows, win]).astype(np.float32)
     return centroids, out_labels, out_conf, count

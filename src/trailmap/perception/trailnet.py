@@ -105,15 +105,13 @@ class LiteASPP(nn.Module):
 class TrailNet(nn.Module):
     """Compact DS-conv encoder, light ASPP, skip decoder at 1/4 (see the module docstring)."""
 
-    def __init__(self, num_classes: int = 8, stem: int = 24, widths: list[int] | None = None,
-                 depths: list[int] | None = None, dilations: list[int] | None = None,
-                 aspp: int = 128, aspp_dilations: list[int] | None = None, skip: int = 48,
-                 decoder: int = 96, dropout: float = 0.1) -> None:
+    def __init__(self, num_classes: int, stem: int, widths: list[int], depths: list[int],
+                 dilations: list[int], aspp: int, aspp_dilations: list[int], skip: int,
+                 decoder: int, dropout: float) -> None:
+        """All hyper-parameters explicit; :func:`build_model` fills in the defaults."""
         super().__init__()
-        widths = list(widths or DEFAULT_HPARAMS["widths"])
-        depths = list(depths or DEFAULT_HPARAMS["depths"])
-        dilations = list(dilations or DEFAULT_HPARAMS["dilations"])
-        aspp_dilations = list(aspp_dilations or DEFAULT_HPARAMS["aspp_dilations"])
+        widths, depths, dilations = list(widths), list(depths), list(dilations)
+        aspp_dilations = list(aspp_dilations)
         if not (len(widths) == len(depths) == len(dilations) == 3):
             raise ValueError("trailnet needs exactly three stages (1/4, 1/8, 1/16)")
         self.stem = ConvBNReLU(3, stem, 3, 2)
@@ -158,12 +156,24 @@ class TrailNet(nn.Module):
         return F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
 
 
+def full_hparams(hparams: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``DEFAULT_HPARAMS`` updated with ``hparams``: what a checkpoint records."""
+    return {**DEFAULT_HPARAMS, **(hparams or {})}
+
+
 def build_model(architecture: str = ARCHITECTURE, hparams: dict[str, Any] | None = None
                 ) -> TrailNet:
-    """Build a network by architecture name and hyper-parameters (defaults filled in)."""
+    """Build a network by architecture name and hyper-parameters.
+
+    Defaults are filled in here, not in :class:`TrailNet`: missing keys from
+    ``DEFAULT_HPARAMS`` (:func:`full_hparams`, as checkpoints record them), and a stage list
+    given as None or empty means its default.
+    """
     if architecture != ARCHITECTURE:
         raise ValueError(f"unknown architecture {architecture!r}")
-    hp = {**DEFAULT_HPARAMS, **(hparams or {})}
+    hp = full_hparams(hparams)
+    for key in ("widths", "depths", "dilations", "aspp_dilations"):
+        hp[key] = list(hp[key] or DEFAULT_HPARAMS[key])
     return TrailNet(**hp)
 
 
@@ -199,13 +209,14 @@ def make_checkpoint(model: TrailNet, hparams: dict[str, Any], *, input_size: tup
                     class_ids: tuple[int, ...] | None = None, channel_order: str = "RGB",
                     mean: tuple[float, ...] = DEFAULT_MEAN, std: tuple[float, ...] = DEFAULT_STD,
                     metadata: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The checkpoint dict (only tensors and plain Python values: weights_only-loadable)."""
+    """The checkpoint dict (only tensors and plain Python values: weights_only-loadable);
+    ``hparams`` are recorded with the defaults filled in (:func:`full_hparams`)."""
     ids = tuple(range(len(class_names))) if class_ids is None else tuple(class_ids)
     return {
         "format": CHECKPOINT_FORMAT,
         "format_version": CHECKPOINT_VERSION,
         "architecture": ARCHITECTURE,
-        "hparams": _plain({**DEFAULT_HPARAMS, **hparams}),
+        "hparams": _plain(full_hparams(hparams)),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "class_names": [str(n) for n in class_names],
         "class_ids": [int(i) for i in ids],
@@ -286,7 +297,7 @@ def load_checkpoint(path: str | os.PathLike, device: str = "cpu") -> TrailnetChe
             f"{path}: architecture {arch!r} is not supported by the trailnet backend "
             f"(expected {ARCHITECTURE!r}); {fix}"
         )
-    hparams = {**DEFAULT_HPARAMS, **dict(raw.get("hparams") or {})}
+    hparams = full_hparams(dict(raw.get("hparams") or {}))
     try:
         model = build_model(ARCHITECTURE, hparams)
         model.load_state_dict(raw["state_dict"], strict=True)

@@ -29,10 +29,9 @@ from trailmap.errors import ConfigError, InputError
 from trailmap.perception.dataset import (
     DatasetSpec,
     SegDataset,
-    list_images,
+    optional_split,
     read_data_yaml,
     read_rgb,
-    split_key,
 )
 from trailmap.perception.metrics import (
     SegMetrics,
@@ -41,9 +40,9 @@ from trailmap.perception.metrics import (
     metrics_from_confusion,
 )
 from trailmap.perception.params import TrainParams
+from trailmap.perception.segmenter import TrailnetSegmenter, resize_to_input
 from trailmap.perception.trailnet import (
     ARCHITECTURE,
-    DEFAULT_HPARAMS,
     DEFAULT_MEAN,
     DEFAULT_STD,
     atomic_torch_save,
@@ -62,9 +61,24 @@ _RUNTIME_FIELDS = {"resume", "state_path", "num_threads", "device", "eval_every"
 
 @dataclass(frozen=True)
 class TrainProgress:
-    """Progress event: ``phase`` "load" (images read: step of steps), "train" (after each
-    batch), "val" (after validation), "epoch" (epoch done, state saved), "eval" (final
-    native-size evaluation, with its metrics), "done"."""
+    """Progress event of :func:`train_segmenter`, by ``phase``:
+
+    - "load": an image read (training images, then validation ones); ``step`` of ``steps``
+      counts from 1; ``epoch`` is 0 (no epoch started yet);
+    - "train": after each batch; ``step`` = batch 1..``steps`` of the epoch, ``loss`` the
+      epoch's running mean, ``lr`` the current learning rate;
+    - "val": after a validation (every ``eval_every`` epochs and after the last); ``loss`` the
+      validation loss, ``metrics`` at the input size;
+    - "epoch": the epoch is done and the state saved; ``loss`` its mean training loss, ``lr``
+      the last; no ``metrics`` (they come with "val");
+    - "eval": the final native-size evaluation of the val, then the test split, with its
+      ``metrics``; ``epoch`` = ``epochs``, ``step`` = ``steps`` = 0;
+    - "done": last, as "eval" without metrics.
+
+    In "train", "val" and "epoch" events ``epoch`` counts from 1: it is k = 1..``epochs``
+    during and at the end of the k-th epoch (a resumed run starts at the first epoch not yet
+    done), so ``(epoch - 1) * steps + step`` of ``epochs * steps`` batches are done.
+    """
 
     phase: str
     epoch: int
@@ -176,9 +190,7 @@ def _load_resized(ds: SegDataset, size: tuple[int, int], report: Callable[[int],
     imgs = np.empty((len(ds), h, w, 3), np.uint8)
     labs = np.empty((len(ds), h, w), np.uint8)
     for i in range(len(ds)):
-        rgb = read_rgb(ds.images[i])
-        interp = cv2.INTER_AREA if rgb.shape[1] > w and rgb.shape[0] > h else cv2.INTER_LINEAR
-        imgs[i] = cv2.resize(rgb, (w, h), interpolation=interp)
+        imgs[i] = resize_to_input(read_rgb(ds.images[i]), size)
         labs[i] = ds.labels_for(i, w, h)  # polygons rasterised straight at the input size
         if report is not None:
             report(i + 1)
@@ -306,15 +318,6 @@ def _load_state(state_path: Path, p: TrainParams) -> dict[str, Any]:
     return state
 
 
-def _optional_split(dataset_dir, spec: DatasetSpec, split: str) -> SegDataset | None:
-    """A val / test split if data.yaml lists an existing, non-empty folder for it."""
-    if not split or spec.splits.get(split_key(split)) is None:
-        return None
-    if not list_images(spec.split_dir(split)):
-        return None
-    return SegDataset.from_export(dataset_dir, split, spec=spec)
-
-
 def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
                     params: TrainParams | None = None, progress: ProgressFn | None = None
                     ) -> TrainReport:
@@ -332,8 +335,8 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
     device = torch.device(p.device)
     spec: DatasetSpec = read_data_yaml(dataset_dir, p.class_map)
     train_ds = SegDataset.from_export(dataset_dir, p.train_split, spec=spec)
-    val_ds = _optional_split(dataset_dir, spec, p.val_split)
-    test_ds = _optional_split(dataset_dir, spec, p.test_split)
+    val_ds = optional_split(dataset_dir, spec, p.val_split)
+    test_ds = optional_split(dataset_dir, spec, p.test_split)
 
     n_load = len(train_ds) + (len(val_ds) if val_ds is not None else 0)
 
@@ -357,7 +360,6 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
         model = build_model(ARCHITECTURE, dict(p.hparams)).to(device)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"train.hparams: {exc}; see trailnet.DEFAULT_HPARAMS") from None
-    hparams = {**DEFAULT_HPARAMS, **dict(p.hparams)}
     opt = torch.optim.AdamW(_param_groups(model, p.weight_decay), lr=p.lr)
     n = len(imgs)
     n_batches = max(1, math.ceil(n / p.batch_size))
@@ -449,12 +451,10 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
         "params": _params_dict(p),
         "history": [asdict(h) for h in history],
     }
-    ckpt = make_checkpoint(model.cpu(), hparams, input_size=p.input_size,
+    ckpt = make_checkpoint(model, dict(p.hparams), input_size=p.input_size,
                            class_names=CLASS_NAMES, channel_order="RGB", mean=DEFAULT_MEAN,
                            std=DEFAULT_STD, metadata=metadata)
     save_checkpoint(ckpt, out_path)
-
-    from trailmap.perception.segmenter import TrailnetSegmenter
 
     seg = TrailnetSegmenter(out_path, device=p.device)
     valid_m = test_m = None

@@ -13,12 +13,12 @@ masks at full image resolution (``retina_masks``) are painted in ascending confi
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
 import sys
 from collections.abc import Sequence
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,13 @@ from trailmap.perception.instances import (
     paint_order,
 )
 from trailmap.perception.params import SegmenterParams
-from trailmap.perception.segmenter import Segmentation, Segmenter, _check_rgb, register_backend
+from trailmap.perception.segmenter import (
+    Segmentation,
+    Segmenter,
+    _check_rgb,
+    file_digest,
+    register_backend,
+)
 
 SETUP_HINT = "run `make setup-yolo` and use `.venv-yolo/bin/trailmap`"
 
@@ -154,16 +160,13 @@ class YoloSegmenter(Segmenter):
         ordered = [names[k] for k in sorted(names)] if isinstance(names, dict) else list(names)
         self.names = tuple(str(n) for n in ordered)
         self.lut = model_class_lut(self.names, class_map, str(path))
-        self._digest: str | None = None
+
+    @cached_property
+    def _digest(self) -> str:
+        return file_digest(self.path)
 
     def fingerprint(self) -> str:
         """``yolo:<sha256 of the checkpoint, 16 hex>:<imgsz>:conf..:iou..:min..``."""
-        if self._digest is None:
-            h = hashlib.sha256()
-            with open(self.path, "rb") as fh:
-                for chunk in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(chunk)
-            self._digest = h.hexdigest()[:16]
         size = f"{self.imgsz[1]}x{self.imgsz[0]}" if self.imgsz else "trained"
         return (
             f"yolo:{self._digest}:{size}:conf{self.detection_confidence:g}:"
