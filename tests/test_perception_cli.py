@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import torch
 from typer.testing import CliRunner
@@ -18,6 +19,7 @@ def test_train_then_eval_on_dataset_and_recording(tiny_recording, tmp_path):
     result = runner.invoke(app, ["train-seg", str(root / "dataset"), "--out", str(model),
                                  "--epochs", "1", "--batch-size", "4"])
     assert result.exit_code == 0, result.output
+    assert "epoch 1/1" in result.output  # epochs are counted from 1
     ckpt = torch.load(model, weights_only=True)
     assert ckpt["format"] == "trailmap.segmentation-model" and ckpt["format_version"] == 1
     assert ckpt["architecture"] == "trailnet" and ckpt["metadata"]["epochs"] == 1
@@ -27,6 +29,14 @@ def test_train_then_eval_on_dataset_and_recording(tiny_recording, tmp_path):
     assert result.exit_code == 0, result.output
     data = json.loads(metrics.read_text())
     assert 0.0 <= data["miou"] <= 1.0 and data["num_images"] > 0
+    # An export whose yaml is named data.yml is a dataset too, not a recording.
+    yml = tmp_path / "export"
+    shutil.copytree(root / "dataset", yml)
+    (yml / "data.yaml").rename(yml / "data.yml")
+    result = runner.invoke(app, ["eval-seg", str(yml), "--model", str(model), "--split", "all",
+                                 "--json", str(metrics)])
+    assert result.exit_code == 0, result.output
+    assert json.loads(metrics.read_text())["num_images"] == data["num_images"]
     result = runner.invoke(app, ["eval-seg", str(root / "tiny.mcap"), "--model", str(model),
                                  "--every", "3"])
     assert result.exit_code == 0, result.output

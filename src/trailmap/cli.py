@@ -366,11 +366,11 @@ def train_seg(
                 loss = f" loss {ev.loss:.3f}" if ev.loss is not None else ""
                 bar.update(
                     task,
-                    description=f"epoch {ev.epoch + 1}/{ev.epochs}{loss}",
-                    completed=ev.epoch * ev.steps + ev.step,
+                    description=f"epoch {ev.epoch}/{ev.epochs}{loss}",
+                    completed=(ev.epoch - 1) * ev.steps + ev.step,
                     total=ev.epochs * ev.steps,
                 )
-            elif ev.phase == "epoch" and ev.metrics is not None:
+            elif ev.phase == "val" and ev.metrics is not None:
                 bar.console.print(f"epoch {ev.epoch}: val mIoU {ev.metrics.miou:.3f}")
 
         report = train_segmenter(dataset, out_model, params, tick)
@@ -400,6 +400,7 @@ def eval_seg(
     json_out: Annotated[Path | None, typer.Option("--json", help="also write metrics")] = None,
 ) -> None:
     """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data."""
+    from trailmap.perception.dataset import is_export
     from trailmap.perception.metrics import evaluate_dataset, evaluate_segmenter, metrics_table
     from trailmap.perception.params import SegmenterParams
     from trailmap.perception.segmenter import make_segmenter
@@ -411,7 +412,7 @@ def eval_seg(
         def tick(*args) -> None:
             bar.update(task, advance=1)
 
-        if (data / "data.yaml").exists():
+        if is_export(data):
             metrics = evaluate_dataset(segmenter, data, split, progress=tick)
             title = f"{data} [{split}]"
         else:

@@ -18,7 +18,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from trailmap.classes import NUM_CLASSES, UNKNOWN
+from trailmap.classes import NUM_VOTES, VOTE_INDEX, VOTE_LABEL
 from trailmap.mapping.fusion import FusedCloud
 from trailmap.mapping.params import MappingParams
 from trailmap.types import TraversabilityMap
@@ -28,13 +28,8 @@ __all__ = ["GlobalMap", "VoxelPoints", "build_global_map", "voxel_keys", "voxel_
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)  # voxel indices in [-2^20, 2^20): ±104 km at 0.1 m
 
-# label id -> vote column 0..8 (unknown and unexpected ids -> 8, the last: it loses ties)
 _Fields = dict[str, tuple[tuple[int, ...], type]]  # name -> (trailing shape, dtype)
 
-_VOTE_INDEX = np.full(256, NUM_CLASSES, dtype=np.int64)
-_VOTE_INDEX[:NUM_CLASSES] = np.arange(NUM_CLASSES)
-_VOTE_LABEL = np.array([*range(NUM_CLASSES), UNKNOWN], dtype=np.uint8)
-_NVOTE = NUM_CLASSES + 1
 
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -149,7 +144,7 @@ class GlobalMap(_VoxelStore):
         "cg": ((), np.float64),
         "n_cg": ((), np.int64),
         "count": ((), np.int64),
-        "votes": ((_NVOTE,), np.int32),
+        "votes": ((NUM_VOTES,), np.int32),
     }
 
     def __init__(self, voxel_size_m: float = 0.1, frame_id: str = "map") -> None:
@@ -180,9 +175,9 @@ class GlobalMap(_VoxelStore):
         a["cs"][rows] += np.bincount(inv, weights=cloud.semantic_cost[ok], minlength=m)
         a["cg"][rows] += np.bincount(inv[matched], weights=cg[matched], minlength=m)
         a["n_cg"][rows] += np.bincount(inv[matched], minlength=m)
-        vote = _VOTE_INDEX[np.asarray(cloud.labels[ok], dtype=np.int64) & 0xFF]
-        a["votes"][rows] += np.bincount(inv * _NVOTE + vote, minlength=m * _NVOTE).reshape(
-            m, _NVOTE
+        vote = VOTE_INDEX[np.asarray(cloud.labels[ok], dtype=np.int64) & 0xFF]
+        a["votes"][rows] += np.bincount(inv * NUM_VOTES + vote, minlength=m * NUM_VOTES).reshape(
+            m, NUM_VOTES
         ).astype(np.int32)
         self.points_integrated += len(pts)
         return self._n - before
@@ -234,7 +229,7 @@ class GlobalMap(_VoxelStore):
             points=self._view("xyz")[keep] / cnt[:, None],
             semantic_cost=np.clip(self._view("cs")[keep] / cnt, 0.0, 1.0),
             geometric_cost=np.clip(cg, 0.0, 1.0),
-            labels=_VOTE_LABEL[np.argmax(votes, axis=1)] if len(votes) else np.zeros(0, np.uint8),
+            labels=VOTE_LABEL[np.argmax(votes, axis=1)] if len(votes) else np.zeros(0, np.uint8),
             observations=cnt.astype(np.int64),
             weight=float(weight),
             frame_id=self.frame_id,

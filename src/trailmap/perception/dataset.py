@@ -134,12 +134,23 @@ def split_key(split: str) -> str:
     return {"valid": "val", "validation": "val"}.get(s, s)
 
 
+_DATA_YAML_NAMES = ("data.yaml", "data.yml")
+
+
+def is_export(path: str | Path) -> bool:
+    """Whether ``path`` is a segmentation export: its data.yaml / data.yml or a folder with one."""
+    path = Path(path)
+    if path.is_file():
+        return path.suffix in (".yaml", ".yml")
+    return any((path / name).is_file() for name in _DATA_YAML_NAMES)
+
+
 def find_data_yaml(path: str | Path) -> Path:
     """The data.yaml of an export folder (or the yaml file itself)."""
     path = Path(path)
     if path.is_file():
         return path
-    for name in ("data.yaml", "data.yml"):
+    for name in _DATA_YAML_NAMES:
         if (path / name).is_file():
             return path / name
     what = "folder not found" if not path.exists() else "no data.yaml in it"
