@@ -164,7 +164,6 @@ class WaypointParams(_Frozen):
         ),
     )
     resample_m: float = Field(0.1, gt=0, description="Path resampling step for the search (m).")
-    frame_id: str = Field("map", description="Frame of the waypoints.")
 
     @model_validator(mode="after")
     def _check(self) -> WaypointParams:
