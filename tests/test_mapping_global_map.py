@@ -7,6 +7,7 @@ from collections import Counter, defaultdict
 import numpy as np
 import pytest
 
+from trailmap.io.mapfile import load_map, save_map
 from trailmap.mapping.fusion import FusedCloud
 from trailmap.mapping.global_map import (
     GlobalMap,
@@ -16,7 +17,6 @@ from trailmap.mapping.global_map import (
     voxel_means,
 )
 from trailmap.mapping.params import AssociationParams, MappingParams
-from trailmap.mapping.store import load_map, save_map
 
 NAN = np.nan
 
@@ -73,10 +73,10 @@ def test_means_majority_and_counts_on_crafted_voxels():
     d = by_position(m, [0.55, 0.0, 0.0])
     assert (d["label"], d["obs"]) == (7, 1)
     assert m.weight == 0.75 and g.to_map(weight=0.6).weight == 0.6  # the blend weight is kept
-    filled = g.to_map(unmatched="fill", unmatched_geometric_cost=0.7)
+    filled = g.to_map(weight=0.75, unmatched="fill", unmatched_geometric_cost=0.7)
     c = by_position(filled, [-0.05, 0.02, 0.02])
     assert len(filled) == 4 and (c["cg"], c["label"], c["obs"]) == pytest.approx((0.7, 6, 1))
-    assert len(g.to_map(min_observations=2)) == 2
+    assert len(g.to_map(weight=0.75, min_observations=2)) == 2
 
 
 def test_floor_voxels_for_negative_coordinates():
@@ -99,7 +99,7 @@ def test_matches_a_dict_reference_over_many_integrations():
         g.integrate(fused(pts, lab, cs, cg, step))
         for p, lb, s, c in zip(pts, lab, cs, cg, strict=True):
             ref[tuple(np.floor(p / 0.25).astype(int))].append((p, lb, s, c))
-    m = g.to_map(unmatched="fill", unmatched_geometric_cost=0.5)
+    m = g.to_map(weight=0.75, unmatched="fill", unmatched_geometric_cost=0.5)
     assert len(m) == len(ref)
     keys = [tuple(k) for k in np.floor(m.points / 0.25).astype(int)]
     assert set(keys) == set(ref)
@@ -127,7 +127,7 @@ def test_memory_is_bounded_by_the_area():
     for _ in range(30):
         g.integrate(cloud)
     assert len(g) == n
-    assert int(g.to_map().observations.sum()) == 31 * 3000
+    assert int(g.to_map(weight=0.75).observations.sum()) == 31 * 3000
 
 
 def test_exported_map_round_trips_through_the_store(tmp_path):

@@ -15,7 +15,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from trailmap.classes import color_lut_rgb
 from trailmap.errors import InputError
-from trailmap.mapping.store import (
+from trailmap.io.mapfile import (
     MAP_TOPIC,
     load_map,
     load_map_meta,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from trailmap.classes import TrailClass
-from trailmap.cli import DEFAULT_MODEL
+from trailmap.config import DEFAULT_MODEL
 from trailmap.perception.metrics import evaluate_dataset
 from trailmap.perception.params import SegmenterParams
 from trailmap.perception.segmenter import make_segmenter

@@ -15,12 +15,12 @@ from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
 from trailmap.cli import app
-from trailmap.mapping.store import load_map, save_map
+from trailmap.io.mapfile import load_map, save_map
 from trailmap.planning.follower import follow_path
 from trailmap.planning.params import FollowerParams, PlannerParams
-from trailmap.planning.pipeline import on_trail_fraction, run_plan
 from trailmap.planning.render import render_plan
 from trailmap.planning.rrt_star import EmptyMapError
+from trailmap.planning.stage import on_trail_fraction, run_plan
 from trailmap.types import TraversabilityMap
 
 runner = CliRunner()
@@ -285,14 +285,27 @@ def test_same_seed_same_messages_other_seed_other_tree(planned, map_dir):
     assert tree_a != tree_b
 
 
-def test_out_defaults_to_the_map_folder(tmp_path):
+def test_out_defaults_to_a_plan_folder_beside_the_map(tmp_path):
     folder = save_map(trail_map(), tmp_path / "map")
     result = runner.invoke(
         app, ["plan", "--map", str(folder), "--goal", "10", "0", "0", "--iterations", "400"]
     )
     assert result.exit_code == 0, result.output
-    assert (folder / "plan.mcap").is_file() and (folder / "plan.png").is_file()
+    plan = tmp_path / "plan"
+    assert (plan / "plan.mcap").is_file() and (plan / "plan.png").is_file()
+    assert f"wrote {plan / 'plan.json'}" in " ".join(result.output.split())
+    assert not (folder / "plan.json").exists()  # a rebuilt map folder loses no plan
     assert len(load_map(folder)) == len(trail_map())  # the map is untouched
+
+
+def test_plan_refuses_an_output_folder_that_is_not_a_plan(tmp_path):
+    folder = save_map(trail_map(), tmp_path / "map")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("keep me")
+    result = runner.invoke(app, ["plan", "--map", str(folder), "--goal", "10", "0", "0",
+                                 "--iterations", "400", "--out", str(tmp_path / "mine")])
+    assert result.exit_code == 2 and "is not a trailmap plan folder" in result.output
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "keep me"
 
 
 def test_weight_changes_the_route(tmp_path):

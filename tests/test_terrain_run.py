@@ -8,11 +8,11 @@ from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
 from trailmap.cli import app
+from trailmap.config import PipelineConfig
 from trailmap.evaluation.terrain_truth import TerrainTruthCheck
-from trailmap.robot import load_profile
+from trailmap.pipeline import Pipeline
 from trailmap.sim.truth import load_ground_truth
 from trailmap.terrain.params import TerrainParams
-from trailmap.terrain.run import run_terrain
 
 from .conftest import SAMPLES, standard_sample
 
@@ -42,7 +42,9 @@ def _figures(log, params=None):
     truth = load_ground_truth(log)
     params = params or TerrainParams()
     check = TerrainTruthCheck(truth, threshold=params.cost.threshold)
-    run_terrain(log, None, params, load_profile(), on_result=check.add)
+    with Pipeline(PipelineConfig(terrain=params)) as pipe:
+        run = pipe.terrain(log, None, on_result=check.add)
+    assert run.truth_lines == check.report().lines()  # the pipeline's own check agrees
     return check.report()
 
 

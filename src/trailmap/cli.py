@@ -1,6 +1,6 @@
-"""trailmap command line: a thin typer layer over the pipeline stages.
+"""trailmap command line: a thin typer layer over :mod:`trailmap.pipeline`.
 
-Each command parses its options, loads the config, calls one stage function and prints a
+Each command parses its options, loads the config, calls one pipeline method and prints a
 summary. User mistakes (TrailmapError) become one ``error:`` line and a non-zero exit code.
 """
 
@@ -11,7 +11,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import typer
 from rich.console import Console
@@ -19,6 +19,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from trailmap.errors import TrailmapError
+from trailmap.robot import DEFAULT_PROFILE
 
 # torch's OpenMP threads spin while idle by default; on a shared few-core machine that slows
 # everything else (and torch itself) down. Set before torch is imported.
@@ -36,7 +37,6 @@ out = Console()
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_WORLD = REPO_ROOT / "configs" / "worlds" / "trail_park.yaml"
-DEFAULT_MODEL = REPO_ROOT / "data" / "samples" / "models" / "trailnet.pt"
 
 
 @app.callback()
@@ -134,7 +134,7 @@ def simulate(
         Path | None,
         typer.Option("--sim-config", help="YAML with sensor/drive settings (see configs/sim/)"),
     ] = None,
-    robot: Annotated[str, typer.Option(help="robot profile name or YAML")] = "husky_hdl32e_zed2i",
+    robot: Annotated[str, typer.Option(help="robot profile name or YAML")] = DEFAULT_PROFILE,
     dataset: Annotated[
         Path | None,
         typer.Option(help="also export RGB frames + labels as a YOLO segmentation dataset here"),
@@ -208,9 +208,7 @@ def info(
     odometry_topic: OdometryTopic = None,
     labels_topic: LabelsTopic = None,
     recover: Recover = False,
-    robot: Annotated[str, typer.Option(help="robot profile for missing TF")] = (
-        "husky_hdl32e_zed2i"
-    ),
+    robot: Annotated[str, typer.Option(help="robot profile for missing TF")] = DEFAULT_PROFILE,
 ) -> None:
     """Topics, rates, detected roles, encodings, pose coverage and warnings of a log."""
     from trailmap.io import print_info
@@ -235,80 +233,6 @@ def info(
         base_frame=profile.base_frame,
         fallback_extrinsics=fallback,
     )
-
-
-@app.command()
-@user_errors
-def terrain(
-    logs: Annotated[list[Path], typer.Argument(help="log(s) with LiDAR scans and odometry")],
-    out_path: Annotated[
-        Path | None,
-        typer.Option("--out", "-o", help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
-    ] = None,
-    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
-    deskew: Annotated[
-        bool | None,
-        typer.Option("--deskew/--no-deskew", help="default: deskew when scans have a time field"),
-    ] = None,
-    truth: Annotated[
-        bool,
-        typer.Option(
-            "--truth/--no-truth", help="compare with the simulator's ground truth if present"
-        ),
-    ] = True,
-    lidar_topic: LidarTopic = None,
-    odometry_topic: OdometryTopic = None,
-    recover: Recover = False,
-) -> None:
-    """CMU terrain analysis of the LiDAR scans only: terrain clouds (height above ground)."""
-    from trailmap.config import load_config
-    from trailmap.robot import load_profile
-    from trailmap.terrain.run import run_terrain
-
-    cfg = load_config(config)
-    profile = load_profile(cfg.robot)
-    log = logs if len(logs) > 1 else logs[0]
-    out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
-    overrides = {
-        **cfg.topics.overrides(),
-        **topic_overrides(lidar=lidar_topic, odometry=odometry_topic),
-    }
-    check = None
-    if truth:
-        from trailmap.evaluation.terrain_truth import TerrainTruthCheck
-        from trailmap.sim.truth import load_ground_truth
-
-        try:
-            gt = load_ground_truth(logs[0])
-            check = TerrainTruthCheck(gt, threshold=cfg.terrain.cost.threshold)
-        except TrailmapError:
-            check = None
-    with progress_bar() as bar:
-        task = bar.add_task("terrain analysis", total=None)
-        summary = run_terrain(
-            log,
-            out_path,
-            cfg.terrain,
-            profile,
-            overrides,
-            deskew=deskew,
-            recover=recover,
-            progress=lambda n, total: bar.update(task, completed=n, total=total or None),
-            on_result=check.add if check else None,
-        )
-    stage = summary.stage
-    out.print(
-        f"{stage.processed} of {stage.scans} scans analysed "
-        f"(lidar {summary.lidar_topic}, extrinsic from {summary.extrinsic_source}); "
-        f"{summary.points:,} terrain points, {100 * summary.fraction_above:.1f} % "
-        f"above {summary.threshold} m"
-    )
-    for line in [*summary.scans.lines(), *stage.notices, *summary.lines]:
-        console.print(f"[yellow]note:[/] {line}")
-    if check is not None:
-        for line in check.report().lines():
-            out.print(f"ground truth: {line}")
-    out.print(f"wrote {summary.out}")
 
 
 @app.command("train-seg")
@@ -390,8 +314,9 @@ def eval_seg(
         ),
     ],
     model: Annotated[
-        Path, typer.Option(help="model: trailnet .pt, YOLO .pt or .onnx")
-    ] = DEFAULT_MODEL,
+        Path | None,
+        typer.Option(help="model: trailnet .pt, YOLO .pt or .onnx (default: the shipped trailnet)"),
+    ] = None,
     backend: Annotated[str, typer.Option(help="trailnet | labels | yolo | onnx")] = "trailnet",
     split: Annotated[str, typer.Option(help="dataset split: train | val | test | all")] = "test",
     every: Annotated[int, typer.Option(min=1, help="recordings: every n-th RGB frame")] = 5,
@@ -400,12 +325,19 @@ def eval_seg(
     json_out: Annotated[Path | None, typer.Option("--json", help="also write metrics")] = None,
 ) -> None:
     """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data."""
+    from trailmap.config import load_config
     from trailmap.perception.dataset import is_export
-    from trailmap.perception.metrics import evaluate_dataset, evaluate_segmenter, metrics_table
-    from trailmap.perception.params import SegmenterParams
+    from trailmap.perception.metrics import (
+        evaluate_dataset,
+        evaluate_segmenter,
+        labelled_frames,
+        metrics_table,
+    )
     from trailmap.perception.segmenter import make_segmenter
 
-    segmenter = make_segmenter(SegmenterParams(backend=backend, model=model))
+    cfg = load_config().with_options(segmenter__backend=backend, segmenter__model=model)
+    model = cfg.segmenter.model
+    segmenter = make_segmenter(cfg.segmenter)
     with progress_bar() as bar:
         task = bar.add_task("segmenting", total=None)
 
@@ -418,7 +350,7 @@ def eval_seg(
         else:
             metrics = evaluate_segmenter(
                 segmenter,
-                _labelled_frames(data, every, topic_overrides(rgb=rgb_topic, labels=labels_topic)),
+                labelled_frames(data, every, topic_overrides(rgb=rgb_topic, labels=labels_topic)),
                 progress=tick,
             )
             title = str(data)
@@ -439,16 +371,158 @@ def eval_seg(
         out.print(f"metrics written to {json_out}")
 
 
-def _labelled_frames(log: Path, every: int, overrides: dict[str, str]):
-    """(rgb, labels) of every n-th RGB-D frame of a recording that has a labels topic."""
-    from trailmap.io import iter_rgbd_frames, open_log, roles_for
 
-    with open_log(log) as reader:
-        roles = roles_for(reader, overrides)
-        roles.require("labels", "eval-seg needs ground-truth label images")
-        for i, frame in enumerate(iter_rgbd_frames(reader, roles)):
-            if i % every == 0 and frame.labels is not None:
-                yield frame.rgb, frame.labels
+# -- the pipeline commands ---------------------------------------------------------------------
+CacheDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--cache-dir",
+        help="stage cache folder (default: $TRAILMAP_CACHE_DIR, else .trailmap-cache/ beside "
+        "the output)",
+    ),
+]
+NoCache = Annotated[bool, typer.Option("--no-cache", help="keep no stage cache for this run")]
+Force = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--force",
+        help="recompute this stage and everything after it (perception, terrain, fusion, "
+        "registration, map); repeatable",
+    ),
+]
+
+
+class _Progress:
+    """One progress line per stage (rich bars on a terminal, periodic plain lines otherwise)."""
+
+    def __init__(self) -> None:
+        from rich.progress import MofNCompleteColumn
+
+        self.live = console.is_terminal
+        self.bar = Progress(
+            TextColumn("[bold]{task.description:<13}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[unit]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            transient=False,
+        )
+        self.tasks: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.last_line: dict[str, float] = {}
+
+    def __enter__(self):
+        if self.live:
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.live:
+            self.bar.stop()
+
+    def _plain(self, stage: str, force: bool = False) -> None:
+        import time
+
+        now = time.monotonic()
+        if force or now - self.last_line.get(stage, 0.0) >= 10.0:
+            self.last_line[stage] = now
+            task = self.bar.tasks[self.tasks[stage]]
+            total = "?" if task.total is None else int(task.total)
+            console.print(f"{stage}: {int(task.completed)}/{total} {task.fields['unit']}",
+                          highlight=False)
+
+    def start(self, stage: str, total, unit: str) -> None:
+        self.tasks[stage] = self.bar.add_task(stage, total=total, unit=unit)
+        if not self.live:
+            self._plain(stage, force=True)
+
+    def advance(self, stage: str, n: int = 1) -> None:
+        task = self.tasks.get(stage)
+        if task is not None:
+            self.bar.advance(task, n)
+            if not self.live:
+                self._plain(stage)
+
+    def cached(self, stage: str, items: int, unit: str) -> None:
+        console.print(f"{stage}: {items} {unit} from cache", highlight=False)
+
+    printed: ClassVar[set[str]] = set()  # notes shown live are not repeated in the summary
+
+    def note(self, text: str) -> None:
+        self.printed.add(text)
+        console.print(f"[yellow]note:[/] {text}", highlight=False, soft_wrap=True)
+
+    def done(self, stage: str) -> None:
+        task = self.tasks.get(stage)
+        if task is not None:
+            t = self.bar.tasks[task]
+            self.bar.update(task, total=t.completed)
+            if not self.live:
+                self._plain(stage, force=True)
+
+
+def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, force, progress):
+    from trailmap.pipeline import Pipeline, StageCache
+
+    root = None if no_cache else (cache_dir or StageCache.default_root(output))
+    return Pipeline(cfg, cache=root, force=force or (), progress=progress)
+
+
+def _config(path: Path | None, **options):
+    from trailmap.config import load_config
+
+    return load_config(path).with_options(**options)
+
+
+@app.command()
+@user_errors
+def terrain(
+    logs: Annotated[list[Path], typer.Argument(help="log(s) with LiDAR scans and odometry")],
+    out_path: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
+    ] = None,
+    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    deskew: Annotated[
+        bool | None,
+        typer.Option("--deskew/--no-deskew", help="default: deskew when scans have a time field"),
+    ] = None,
+    truth: Annotated[
+        bool,
+        typer.Option(
+            "--truth/--no-truth", help="compare with the simulator's ground truth if present"
+        ),
+    ] = True,
+    lidar_topic: LidarTopic = None,
+    odometry_topic: OdometryTopic = None,
+    recover: Recover = False,
+    cache_dir: CacheDir = None,
+    no_cache: NoCache = False,
+    force: Force = None,
+) -> None:
+    """CMU terrain analysis of the LiDAR scans only: terrain clouds (height above ground)."""
+    cfg = _config(config)
+    out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
+    overrides = topic_overrides(lidar=lidar_topic, odometry=odometry_topic)
+    with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
+                                            progress) as pipe:
+        run = pipe.terrain(logs if len(logs) > 1 else logs[0], out_path, overrides=overrides,
+                           deskew=deskew, recover=recover, truth=truth)
+    stage = run.stage
+    out.print(
+        f"{stage['processed']} of {stage['scans']} scans analysed "
+        f"(lidar {run.lidar_topic}, extrinsic from {run.extrinsic_source}); "
+        f"{run.points:,} terrain points, {100 * run.fraction_above:.1f} % "
+        f"above {run.threshold} m"
+    )
+    for line in run.notes:
+        if line not in _Progress.printed:
+            console.print(f"[yellow]note:[/] {line}", highlight=False)
+    for line in run.truth_lines:
+        out.print(f"ground truth: {line}")
+    out.print(f"wrote {run.out}")
 
 
 @app.command()
@@ -474,27 +548,23 @@ def plan(
         float | None,
         typer.Option(min=0.0, max=1.0, help="semantic weight w (default: the map's w)"),
     ] = None,
-    seed: Annotated[
-        int | None,
-        typer.Option(help="seed of the RRT* sampler (default: the config's, 0)"),
-    ] = None,
+    seed: Annotated[int | None, typer.Option(help="seed of the RRT* sampler (config: 0)")] = None,
     out_dir: Annotated[
-        Path | None, typer.Option("--out", help="output folder (default: the map folder)")
+        Path | None,
+        typer.Option("--out", help="plan folder to write (default: plan/ beside the map folder)"),
     ] = None,
     time_budget: Annotated[
         float | None,
         typer.Option(
             "--time-budget",
             min=0.001,
-            help="search time limit in s (default: the config's, 10; none when only "
-            "--iterations is given)",
+            help="search time limit in s (config: 10; none when only --iterations is given)",
         ),
     ] = None,
     iterations: Annotated[
         int | None,
         typer.Option(
-            min=1,
-            help="sample limit (default: the config's, 100000); alone it gives a repeatable plan",
+            min=1, help="sample limit (config: 100000); alone it gives a repeatable plan"
         ),
     ] = None,
     config: Annotated[
@@ -503,43 +573,22 @@ def plan(
     ] = None,
 ) -> None:
     """Plan waypoints from the start to a goal on a traversability map (RRT*), with MCAP + PNG."""
-    from trailmap.config import load_config
-    from trailmap.mapping.store import load_map, load_map_meta, map_folder
-    from trailmap.planning.pipeline import (
-        GoalUnreachableError,
-        run_plan,
-        unreachable_message,
-        write_plan_outputs,
-    )
+    from trailmap.planning.stage import GoalUnreachableError, unreachable_message
 
-    cfg = load_config(config)
-    # the options the user gave override the config's planner section
-    limits: dict[str, object] = {}
-    if seed is not None:
-        limits["seed"] = seed
+    limits: dict[str, object] = {"planner__seed": seed}
     if iterations is not None:
-        limits["max_iterations"] = iterations
-        limits["time_budget_s"] = time_budget
+        limits["planner__max_iterations"] = iterations
+    cfg = _config(config, **limits)
+    if iterations is not None:  # an iteration limit alone has no time limit
+        cfg = cfg.model_copy(update={"planner": cfg.planner.model_copy(
+            update={"time_budget_s": time_budget})})
     elif time_budget is not None:
-        limits["time_budget_s"] = time_budget
-    params = cfg.planner.model_copy(update=limits)
-    with console.status(f"loading the map {map_dir}") as status:
-        tmap = load_map(map_dir)
-        stamp_ns = int(load_map_meta(map_dir).get("stamp_ns", 0) or 0)
-        outcome = run_plan(
-            tmap,
-            goal,
-            start,
-            weight,
-            planner=params,
-            waypoints=cfg.waypoints,
-            follower=cfg.follower,
-            stamp_ns=stamp_ns,
-            progress=lambda msg: status.update(msg),
-        )
-        status.update("writing outputs")
-        target = out_dir if out_dir is not None else map_folder(map_dir)
-        paths = write_plan_outputs(outcome, tmap, target)
+        cfg = cfg.with_options(planner__time_budget_s=time_budget)
+    from trailmap.pipeline import Pipeline
+
+    with console.status(f"loading the map {map_dir}") as status, Pipeline(cfg) as pipe:
+        outcome, paths = pipe.plan(map_dir, goal, start, weight, out_dir,
+                                   progress_text=status.update)
     p = outcome.plan
     first = p.timing.first_solution_s
 
@@ -548,7 +597,7 @@ def plan(
 
     verdict = "goal reached" if p.reached else "goal NOT reached"
     table = Table(
-        title=f"plan ({verdict}, w = {outcome.weight:g}, seed {params.seed})",
+        title=f"plan ({verdict}, w = {outcome.weight:g}, seed {cfg.planner.seed})",
         show_edge=False,
         show_header=False,
     )
@@ -587,14 +636,14 @@ def build_map(
     config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
     weight: Annotated[
         float | None,
-        typer.Option(min=0.0, max=1.0, help="semantic weight w stored with the map (default 0.75)"),
+        typer.Option(min=0.0, max=1.0, help="semantic weight w stored with the map (config: 0.75)"),
     ] = None,
     segmenter: Annotated[
         str | None,
         typer.Option(help="trailnet | labels (ground-truth label topic) | yolo | onnx"),
     ] = None,
     model: Annotated[
-        Path | None, typer.Option(help=f"segmentation model (default {DEFAULT_MODEL.name})")
+        Path | None, typer.Option(help="segmentation model (default: the shipped trailnet.pt)")
     ] = None,
     lidar_topic: LidarTopic = None,
     rgb_topic: RgbTopic = None,
@@ -604,88 +653,124 @@ def build_map(
     odometry_topic: OdometryTopic = None,
     labels_topic: LabelsTopic = None,
     recover: Recover = False,
+    cache_dir: CacheDir = None,
+    no_cache: NoCache = False,
+    force: Force = None,
 ) -> None:
     """Fuse semantics and terrain geometry of a log into one global traversability map."""
-    from trailmap.config import load_config
-    from trailmap.mapping.build import TRAVERSABLE_T
-    from trailmap.mapping.build import build_map as run_build
-    from trailmap.perception.segmenter import make_segmenter
-
-    cfg = load_config(config)
-    seg = cfg.segmenter
-    seg = seg.model_copy(update={"backend": segmenter or seg.backend})
-    if model is not None or (seg.backend == "trailnet" and seg.model is None):
-        seg = seg.model_copy(update={"model": model or DEFAULT_MODEL})
-    update: dict[str, object] = {"segmenter": seg}
-    if weight is not None:
-        update["fusion"] = cfg.fusion.model_copy(update={"weight": weight})
-    cfg = cfg.model_copy(update=update)
-    overrides = {
-        **cfg.topics.overrides(),
-        **topic_overrides(
-            lidar=lidar_topic,
-            rgb=rgb_topic,
-            depth=depth_topic,
-            camera_info=camera_info_topic,
-            depth_info=depth_info_topic,
-            odometry=odometry_topic,
-            labels=labels_topic,
-        ),
-    }
-    seg_impl = make_segmenter(cfg.segmenter)  # a missing model fails here, before any reading
-    with progress_bar() as bar:
-        task = bar.add_task("building the map", total=None)
-        report = run_build(
-            logs if len(logs) > 1 else logs[0],
-            cfg,
-            out_dir,
-            overrides=overrides,
-            segmenter_override=seg_impl,
-            progress=lambda n, total: bar.update(task, completed=n, total=total),
-            recover=recover,
-        )
-    icp = report.icp
-    drops = ", ".join(f"{n} {why}" for why, n in report.frames_dropped.items())
-    table = Table(
-        title=f"map of {report.log} (w = {report.weight:g})", show_header=False, show_edge=False
+    cfg = _config(config, fusion__weight=weight, segmenter__backend=segmenter,
+                  segmenter__model=model)
+    overrides = topic_overrides(
+        lidar=lidar_topic,
+        rgb=rgb_topic,
+        depth=depth_topic,
+        camera_info=camera_info_topic,
+        depth_info=depth_info_topic,
+        odometry=odometry_topic,
+        labels=labels_topic,
     )
+    with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, force,
+                                            progress) as pipe:
+        result = pipe.build_map(logs if len(logs) > 1 else logs[0], out_dir,
+                                overrides=overrides, recover=recover)
+    _print_build(result)
+
+
+def _print_build(result) -> None:
+    r = result.report
+    icp = r["icp"]
+    drops = ", ".join(f"{n} {why}" for why, n in r["frames_dropped"].items())
+    if not icp["enabled"]:
+        icp_line = "disabled (odometry only)"
+    else:
+        fit = "-" if icp["mean_fitness"] is None else f"{icp['mean_fitness']:.3f}"
+        rmse = "-" if icp["mean_rmse"] is None else f"{icp['mean_rmse']:.3f}"
+        icp_line = f"{icp['accepted']} of {icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m"
+    cached = [f"{s} {c.cached}" for s, c in result.counters.items() if c.cached]
+    table = Table(title=f"map of {r['log']} (w = {r['weight']:g})", show_header=False,
+                  show_edge=False)
     table.add_column("", style="bold")
     table.add_column("", justify="right")
     for name, value in (
-        (
-            "RGB-D frames",
-            f"{report.frames_used} of {report.frames_read} fused"
-            + (f" ({drops} dropped)" if drops else ""),
-        ),
-        (
-            "LiDAR scans",
-            f"{report.scans_analysed} of {report.scans_read} analysed, {report.scans_fused} fused",
-        ),
-        (
-            "map points",
-            f"{report.map_points:,} ({report.voxels_without_geometry:,} voxels "
-            "without geometry left out)",
-        ),
-        (f"traversable (T >= {TRAVERSABLE_T:g})", f"{100 * report.traversable_fraction:.1f} %"),
-        (
-            "ICP",
-            f"{icp.accepted} of {icp.runs} accepted, mean fitness {icp.mean_fitness:.3f}, "
-            f"RMSE {icp.mean_rmse:.3f} m",
-        ),
-        ("final correction", f"{icp.final_correction_m:.3f} m, {icp.final_correction_deg:.2f} deg"),
-        ("segmenter", report.segmenter),
-        (
-            "time",
-            f"{report.wall_s:.1f} s ("
-            + ", ".join(f"{k} {v:.1f}" for k, v in report.stage_seconds.items())
-            + ")",
-        ),
-    ):
+        ("RGB-D frames", f"{r['frames_used']} of {r['frames_read']} fused"
+         + (f" ({drops} dropped)" if drops else "")),
+        ("LiDAR scans", f"{r['scans_analysed']} of {r['scans_read']} analysed, "
+         f"{r['scans_fused']} fused"),
+        ("map points", f"{r['map_points']:,} ({r['voxels_without_geometry']:,} voxels "
+         "without geometry left out)"),
+        (f"traversable (T >= {r['traversable_threshold']:g})",
+         f"{100 * r['traversable_fraction']:.1f} %"),
+        ("ICP", icp_line),
+        ("final correction", f"{icp['final_correction_m']:.3f} m, "
+         f"{icp['final_correction_deg']:.2f} deg"),
+        ("segmenter", r["segmenter"]),
+        ("from cache", ", ".join(cached) if cached else "nothing"),
+        ("time", f"{r['wall_s']:.1f} s ("
+         + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_seconds"].items()) + ")"),
+    ):  # fmt: skip
         table.add_row(name, value)
     out.print(table)
-    for line in report.notes:
-        console.print(f"[yellow]note:[/] {line}", highlight=False)
-    out.print(f"wrote {report.out_dir}/ ({', '.join(p.name for p in report.outputs)})")
+    for line in result.notes:
+        if line not in _Progress.printed:
+            console.print(f"[yellow]note:[/] {line}", highlight=False)
+    names = ", ".join(p.name for p in result.outputs)
+    out.print(f"wrote {result.out_dir}/ ({names})")
+
+
+@app.command("cache")
+@user_errors
+def cache_cmd(
+    cache_dir: Annotated[
+        Path | None,
+        typer.Option("--cache-dir", help="cache folder (default: $TRAILMAP_CACHE_DIR, else "
+                     "./.trailmap-cache)"),
+    ] = None,
+    prune: Annotated[bool, typer.Option("--prune", help="remove the matching entries")] = False,
+    older_than: Annotated[
+        float | None, typer.Option("--older-than", help="only entries older than this (days)")
+    ] = None,
+    stage: Annotated[str | None, typer.Option(help="only this stage's entries")] = None,
+    incomplete: Annotated[
+        bool, typer.Option("--incomplete", help="only unfinished entries (interrupted runs)")
+    ] = False,
+) -> None:
+    """List the stage cache's entries (stage, log, items, size, age) or prune them."""
+    from trailmap.pipeline import STAGES, StageCache
+
+    if stage is not None and stage not in STAGES:
+        raise TrailmapError(f"--stage {stage}: use one of {', '.join(STAGES)}")
+    root = cache_dir or StageCache.default_root(Path.cwd() / "x")
+    cache = StageCache(root)
+    if prune:
+        n, size = cache.prune(older_than_s=None if older_than is None else older_than * 86400,
+                              stage=stage, incomplete_only=incomplete)
+        out.print(f"removed {n} entries ({size / 1e6:.1f} MB) from {root}")
+        return
+    cols = ("stage", "key", "log", "items", "state", "size", "age")
+    rows = []
+    total = 0
+    for e in cache.entries():
+        i = e.info()
+        if (stage and i.stage != stage) or (incomplete and i.complete):
+            continue
+        total += i.size_bytes
+        age = i.age_s
+        rows.append((i.stage, i.key[:12], i.log, str(i.items),
+                     "complete" if i.complete else f"partial ({i.chunks} chunks)",
+                     f"{i.size_bytes / 1e6:.1f} MB",
+                     f"{age / 86400:.1f} d" if age > 86400 else f"{age / 3600:.1f} h"))
+    if out.is_terminal:
+        table = Table(title=f"stage cache {root}", show_edge=False)
+        for col in cols:
+            table.add_column(col, justify="right" if col in ("items", "size", "age") else "left")
+        for row in rows:
+            table.add_row(*row)
+        out.print(table)
+    else:  # piped or redirected: tab-separated, nothing cut
+        print("\t".join(cols))
+        for row in rows:
+            print("\t".join(row))
+    out.print(f"{total / 1e6:.1f} MB in {root}")
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "write_json"]
+__all__ = ["atomic_write_bytes", "swap_folder_into_place", "write_json"]
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -25,3 +25,42 @@ def write_json(path: str | os.PathLike, data: Any) -> Path:
     floats) to ``path`` atomically; returns the path."""
     text = json.dumps(data, indent=1, default=float) + "\n"
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux renameat2 RENAME_EXCHANGE); False when the
+    system cannot (then the caller falls back to two renames)."""
+    import ctypes
+
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+def swap_folder_into_place(staged: str | os.PathLike, target: str | os.PathLike) -> None:
+    """Move the finished folder ``staged`` to ``target`` (a sibling), replacing an existing
+    ``target`` folder: with an atomic exchange where the system has one, so a reader (or an
+    interruption) sees the old folder or the new one, never neither; the old one is removed
+    afterwards."""
+    import shutil
+    import tempfile
+
+    staged, target = Path(staged), Path(target)
+    if not target.exists():
+        os.rename(staged, target)
+        return
+    if _exchange(staged, target):
+        shutil.rmtree(staged, ignore_errors=True)  # now holds the old folder
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=target.parent))
+    old.rmdir()
+    os.rename(target, old)
+    try:
+        os.rename(staged, target)
+    except BaseException:
+        os.rename(old, target)
+        raise
+    shutil.rmtree(old, ignore_errors=True)

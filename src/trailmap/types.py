@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+DEFAULT_WEIGHT = 0.75
+"""The paper's field-test fusion weight w in C = w·Cs + (1 − w)·Cg (the config's default)."""
+
 
 @dataclass(frozen=True)
 class Trajectory:
@@ -178,7 +181,7 @@ class TraversabilityMap:
     geometric_cost: np.ndarray
     labels: np.ndarray
     observations: np.ndarray
-    weight: float = 0.75
+    weight: float = DEFAULT_WEIGHT
     frame_id: str = "map"
     start: np.ndarray | None = None
 

@@ -49,7 +49,7 @@ class TerrainTruthReport:
 class TerrainTruthCheck:
     """Accumulates the two figures over terrain results (map frame = the odometry frame)."""
 
-    def __init__(self, truth: GroundTruth, *, threshold: float = 0.1,
+    def __init__(self, truth: GroundTruth, *, threshold: float,
                  ground_radius: float = 3.5, obstacle_radius: float = 5.0,
                  min_object_height: float = 0.2, surface_tol: float = 0.08,
                  min_rise: float = 0.15) -> None:

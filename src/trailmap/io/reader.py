@@ -177,8 +177,17 @@ class LogReader(ABC):
                 f"({info.reason}): record it with its message definition or use another topic"
             )
 
+    def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log time ns, serialised bytes) of every message on ``topics`` (log order),
+        without deserialising: what the stage cache digests to identify a log's content."""
+        wanted = set(topics) & set(self.topics)
+        return self._iter_raw(wanted) if wanted else iter(())
+
     @abstractmethod
     def _iter(self, topics: set[str]) -> Iterator[Message]: ...
+
+    @abstractmethod
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]: ...
 
     @abstractmethod
     def close(self) -> None: ...
@@ -425,6 +434,25 @@ class McapLogReader(LogReader):
                     if msg is not None:
                         yield msg
 
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        from mcap.records import Message as McapMessage
+
+        if self._indexed:
+            try:
+                for _schema, channel, rec in self._reader.iter_messages(topics=topics):
+                    yield channel.topic, rec.log_time, rec.data
+            except Exception as exc:
+                raise InputError(
+                    f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}): pass "
+                    "recover=True (CLI --recover) to skip damaged chunks"
+                ) from None
+            return
+        for rec in self._linear_records():
+            if isinstance(rec, McapMessage):
+                ch = self._channels.get(rec.channel_id)
+                if ch is not None and ch.topic in topics:
+                    yield ch.topic, rec.log_time, rec.data
+
     def _decode(self, ch: _Channel, log_time: int, data: bytes) -> Message | None:
         assert ch.decode is not None
         try:
@@ -512,6 +540,14 @@ class BagLogReader(LogReader):
                     self.report.add_corrupt(conn.topic, exc)
         except InputError:
             raise
+        except Exception as exc:
+            raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        conns = [c for t in sorted(topics) for c in self._connections[t]]
+        try:
+            for conn, log_time, raw in self._reader.messages(connections=conns):
+                yield conn.topic, log_time, bytes(raw)
         except Exception as exc:
             raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
 
@@ -609,6 +645,11 @@ class MergedLogReader(LogReader):
     def _iter(self, topics: set[str]) -> Iterator[Message]:
         gens = [r._iter(topics & set(r.topics)) for r in self._readers if topics & set(r.topics)]
         yield from heapq.merge(*gens, key=lambda m: m.log_time_ns)
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        gens = [r._iter_raw(topics & set(r.topics)) for r in self._readers
+                if topics & set(r.topics)]
+        yield from heapq.merge(*gens, key=lambda m: m[1])
 
     def close(self) -> None:
         for r in self._readers:

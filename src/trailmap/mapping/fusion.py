@@ -12,7 +12,10 @@ formed on demand (:func:`blend_cost`), never stored in place of Cs and Cg.
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -21,7 +24,14 @@ from trailmap.geometry import apply
 from trailmap.mapping.params import AssociationParams, SemanticCostTable
 from trailmap.types import SemanticCloud, TerrainCloud
 
-__all__ = ["FusedCloud", "associate", "blend_cost", "fuse_keyframe", "semantic_cost"]
+__all__ = [
+    "FusedCloud",
+    "associate",
+    "blend_cost",
+    "fuse_keyframe",
+    "pair_keyframes",
+    "semantic_cost",
+]
 
 
 @dataclass(frozen=True)
@@ -160,3 +170,43 @@ def fuse_keyframe(
         geometric_cost=cg,
         match_distance=dist,
     )
+
+
+class _Stamped(Protocol):
+    @property
+    def stamp_ns(self) -> int: ...
+
+
+A = TypeVar("A", bound=_Stamped)
+B = TypeVar("B", bound=_Stamped)
+
+
+def pair_keyframes(
+    frames: Iterable[A],
+    clouds: Iterable[B],
+    max_dt_s: float,
+    dropped: dict[str, int] | None = None,
+) -> Iterator[tuple[A, B]]:
+    """Pair each frame (e.g. a semantic cloud) with the cloud (e.g. a terrain result) nearest
+    in time; both streams in stamp order (``stamp_ns``). Frames without one within ``max_dt_s``
+    are dropped and counted in ``dropped["no terrain cloud in time"]``. Holds at most two
+    clouds."""
+    max_dt = int(round(max_dt_s * 1e9))
+    window: deque[B] = deque()
+    c_iter = iter(clouds)
+    exhausted = False
+    for f in frames:
+        while not exhausted and (not window or window[-1].stamp_ns < f.stamp_ns):
+            try:
+                window.append(next(c_iter))
+            except StopIteration:
+                exhausted = True
+        while len(window) >= 2 and window[1].stamp_ns <= f.stamp_ns:
+            window.popleft()
+        best = min(window, key=lambda r: abs(r.stamp_ns - f.stamp_ns), default=None)
+        if best is None or abs(best.stamp_ns - f.stamp_ns) > max_dt:
+            if dropped is not None:
+                key = "no terrain cloud in time"
+                dropped[key] = dropped.get(key, 0) + 1
+            continue
+        yield f, best

@@ -202,7 +202,7 @@ class GlobalMap(_VoxelStore):
     def to_map(
         self,
         *,
-        weight: float = 0.75,
+        weight: float,
         start: np.ndarray | None = None,
         unmatched: str = "drop",
         unmatched_geometric_cost: float = 0.5,
@@ -241,7 +241,7 @@ def build_global_map(
     clouds: Iterable[FusedCloud],
     params: MappingParams | None = None,
     *,
-    weight: float = 0.75,
+    weight: float,
     start: np.ndarray | None = None,
 ) -> TraversabilityMap:
     """Integrate registered fused clouds (map frame) into a voxel map and export it."""

@@ -187,3 +187,15 @@ __all__ = [
     "metrics_from_confusion",
     "metrics_table",
 ]
+
+
+def labelled_frames(log, every: int, overrides: dict[str, str] | None = None):
+    """(rgb, labels) of every ``every``-th RGB-D frame of a recording with a labels topic."""
+    from trailmap.io import iter_rgbd_frames, open_log, roles_for
+
+    with open_log(log) as reader:
+        roles = roles_for(reader, overrides)
+        roles.require("labels", "eval-seg needs ground-truth label images")
+        for i, frame in enumerate(iter_rgbd_frames(reader, roles)):
+            if i % every == 0 and frame.labels is not None:
+                yield frame.rgb, frame.labels

@@ -54,26 +54,33 @@ def with_poses(frames: Iterable[RGBDFrame], poses: PoseSource
                 yield frame, np.asarray(t, dtype=np.float64)
 
 
+def perceive_frame(frame: RGBDFrame, T_map_base: np.ndarray, segmenter: Segmenter,
+                   T_base_camera: np.ndarray, params: SemanticCloudParams | None = None
+                   ) -> PerceptionResult:
+    """Segment one RGB-D frame and build its semantic cloud in the map frame.
+
+    ``T_map_base``: 4x4 base_link -> map at the frame's stamp; ``T_base_camera``: 4x4 depth
+    camera optical frame -> base_link (static extrinsic). The label image is taken at the RGB
+    size and resized (nearest) to the depth size for the cloud, so RGB and depth must be
+    registered (same optical centre and field of view).
+    """
+    params = params or SemanticCloudParams()
+    t_mb = np.asarray(T_map_base, dtype=np.float64)
+    seg = segmenter.segment_frame(frame)
+    cloud = build_semantic_cloud(frame.depth, seg.labels, seg.confidence, frame.intrinsics,
+                                 np.asarray(T_base_camera, dtype=np.float64), t_mb,
+                                 frame.stamp_ns, params)
+    return PerceptionResult(stamp_ns=int(frame.stamp_ns), labels=seg.labels,
+                            confidence=seg.confidence, cloud=cloud, T_map_base=t_mb)
+
+
 def run_perception_stage(frames: Iterable[tuple[RGBDFrame, np.ndarray]], segmenter: Segmenter,
                          T_base_camera: np.ndarray, params: SemanticCloudParams | None = None,
                          progress: Callable[[int], None] | None = None
                          ) -> Iterator[PerceptionResult]:
-    """Segment each frame and build its semantic cloud (lazy: one result per input pair).
-
-    ``frames``: (RGBDFrame, T_map_base 4x4) pairs, e.g. from :func:`with_poses`;
-    ``T_base_camera``: 4x4 depth-camera optical frame -> base_link (static extrinsic);
-    ``progress(n)``: called after each frame with the number of frames done.
-    The label image is taken at the RGB size and resized (nearest) to the depth size for the
-    cloud, so RGB and depth must be registered (same optical centre and field of view).
-    """
-    params = params or SemanticCloudParams()
-    t_bc = np.asarray(T_base_camera, dtype=np.float64)
+    """:func:`perceive_frame` over (RGBDFrame, T_map_base) pairs, e.g. from :func:`with_poses`
+    (lazy: one result per input pair); ``progress(n)`` is called after each frame."""
     for n, (frame, t_mb) in enumerate(frames, start=1):
-        seg = segmenter.segment_frame(frame)
-        cloud = build_semantic_cloud(frame.depth, seg.labels, seg.confidence, frame.intrinsics,
-                                     t_bc, t_mb, frame.stamp_ns, params)
-        yield PerceptionResult(stamp_ns=int(frame.stamp_ns), labels=seg.labels,
-                               confidence=seg.confidence, cloud=cloud,
-                               T_map_base=np.asarray(t_mb, dtype=np.float64))
+        yield perceive_frame(frame, t_mb, segmenter, T_base_camera, params)
         if progress is not None:
             progress(n)

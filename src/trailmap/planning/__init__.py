@@ -1,5 +1,5 @@
 """planning: traversability-biased RRT*, waypoints for FALCO, the Husky follower model, plan
-pictures, and the plan stage end to end (:func:`run_plan`, :func:`write_plan_outputs`)."""
+pictures, and the plan stage end to end (:func:`run_plan`)."""
 
 from __future__ import annotations
 
@@ -26,25 +26,25 @@ from trailmap.planning.waypoints import (
 )
 
 if TYPE_CHECKING:
-    from trailmap.planning.pipeline import (
+    from trailmap.planning.stage import (
         GoalUnreachableError,
         PlanOutcome,
         on_trail_fraction,
         run_plan,
-        write_plan_outputs,
+        unreachable_message,
     )
 
-# the end-to-end stage pulls in cv2 and the MCAP writer: imported on first use
+# the end-to-end stage is imported on first use
 _PIPELINE = frozenset(
-    {"GoalUnreachableError", "PlanOutcome", "on_trail_fraction", "run_plan", "write_plan_outputs"}
+    {"GoalUnreachableError", "PlanOutcome", "on_trail_fraction", "run_plan", "unreachable_message"}
 )
 
 
 def __getattr__(name: str):
     if name in _PIPELINE:
-        from trailmap.planning import pipeline
+        from trailmap.planning import stage
 
-        return getattr(pipeline, name)
+        return getattr(stage, name)
     raise AttributeError(f"module 'trailmap.planning' has no attribute {name!r}")
 
 
@@ -71,5 +71,5 @@ __all__ = [
     "run_plan",
     "schedule_waypoints",
     "select_waypoints",
-    "write_plan_outputs",
+    "unreachable_message",
 ]

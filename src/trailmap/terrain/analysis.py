@@ -246,6 +246,40 @@ class TerrainAnalyzer:
         self._nd_state = 0
         self._nd_xy = np.zeros(2)
 
+    _STATE_ARRAYS = ("_shift", "_R", "_Rslot", "_D", "_Dkey", "_insert_count", "_last_maint",
+                     "_nd_xy")  # fmt: skip
+    _STATE_OPTIONAL = ("_origin", "_last_pos", "_init_stamp", "_last_stamp")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Everything :meth:`process` carries from one scan to the next, as numpy arrays:
+        :meth:`restore` on a fresh analyser with the same params continues bit-identically."""
+        out = {k: np.array(getattr(self, k), copy=True) for k in self._STATE_ARRAYS}
+        for k in self._STATE_OPTIONAL:
+            v = getattr(self, k)
+            out[k] = np.array([] if v is None else v, dtype=np.float64 if k in (
+                "_origin", "_last_pos") else np.int64)
+        out["_scalars"] = np.array([float(self._clearing_dis), float(self._clearing_pending),
+                                    float(self._nd_state), float(self.n_resets)])
+        return out
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Continue from a :meth:`state` snapshot."""
+        for k in self._STATE_ARRAYS:
+            setattr(self, k, np.array(state[k], copy=True))
+        for k in self._STATE_OPTIONAL:
+            v = np.asarray(state[k])
+            if v.size == 0:
+                setattr(self, k, None)
+            elif k in ("_init_stamp", "_last_stamp"):
+                setattr(self, k, int(v.reshape(-1)[0]) if v.ndim else int(v))
+            else:
+                setattr(self, k, v.astype(np.float64).copy())
+        dis, pending, nd, resets = (float(x) for x in state["_scalars"])
+        self._clearing_dis = dis
+        self._clearing_pending = bool(pending)
+        self._nd_state = int(nd)
+        self.n_resets = int(resets)
+
     @property
     def origin(self) -> np.ndarray | None:
         """Local origin (map, m): the first pose rounded to whole metres."""

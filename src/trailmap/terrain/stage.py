@@ -79,6 +79,98 @@ class StageReport:
         )
 
 
+class TerrainStage:
+    """The terrain stage one scan at a time: :meth:`process` each scan in time order.
+
+    ``trajectory``: base_link in the map/odom frame; ``T_base_sensor``: base_link <- sensor
+    (4x4). ``deskew``: None (auto) or True = de-skew every scan that has per-point times and
+    count/notice those that have none (they use the pose at the stamp); False = never de-skew.
+    :attr:`report` holds the counts. :meth:`state` / :meth:`restore` carry the analyser's
+    state across processes (the stage cache resumes from them).
+    """
+
+    def __init__(
+        self,
+        trajectory: Trajectory,
+        T_base_sensor: np.ndarray,
+        params: TerrainParams | None = None,
+        deskew: bool | None = None,
+    ) -> None:
+        self.params = params or TerrainParams()
+        self.trajectory = trajectory
+        self.t_bs = np.asarray(T_base_sensor, dtype=np.float64)
+        if self.t_bs.shape != (4, 4):
+            raise ValueError("T_base_sensor must be a 4x4 transform")
+        self.deskew = deskew
+        self.report = StageReport()
+        self.analyzer = TerrainAnalyzer(self.params, frame_id="map")
+
+    def state(self) -> dict[str, np.ndarray]:
+        return self.analyzer.state()
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.analyzer.restore(state)
+
+    def process(self, scan: LidarScan) -> TerrainResult | None:
+        """The terrain result of one scan (sensor frame), or None when it has no pose."""
+        report, trajectory, t_bs, analyzer = self.report, self.trajectory, self.t_bs, self.analyzer
+        deskew, params = self.deskew, self.params
+        report.scans += 1
+        stamp = int(scan.stamp_ns)
+        if not bool(trajectory.covers([stamp])[0]):
+            report.no_pose += 1
+            report.notice("scans outside the trajectory's time span were skipped")
+            return None
+        pts = np.asarray(scan.points, dtype=np.float64).reshape(-1, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        n_bad = int(len(pts) - finite.sum())
+        if n_bad:
+            report.non_finite_points += n_bad
+            pts = pts[finite]
+        pose = sensor_pose_at(trajectory, stamp, t_bs)
+        use_time = deskew is not False and scan.time is not None
+        if deskew is not False and scan.time is None:
+            report.not_deskewed += 1
+            report.notice("scans without a per-point time field were not deskewed")
+        if use_time and len(pts):
+            tt = np.asarray(scan.time, dtype=np.float64).reshape(-1)
+            if len(tt) != len(finite):
+                raise InputError(
+                    f"LiDAR scan at {stamp} has {len(tt)} point times for {len(finite)} points"
+                )
+            if n_bad:
+                tt = tt[finite]
+            fin = tt[np.isfinite(tt)]
+            if (
+                len(fin)
+                and not trajectory.covers(
+                    [stamp + int(fin.min() * 1e9), stamp + int(fin.max() * 1e9)]
+                ).all()
+            ):
+                report.time_clamped += 1
+                report.notice("point times beyond the trajectory span used its end poses")
+            pts_map = deskew_scan(pts, tt, stamp, trajectory, t_bs)
+            report.deskewed += 1
+        else:
+            pts_map = apply(pose, pts)
+        cloud = analyzer.process(pts_map, pose, stamp)
+        if analyzer.last_reset:
+            report.resets += 1
+            report.notice(f"terrain state reset ({analyzer.last_reset_reason}) at stamp {stamp}")
+        if len(pts) == 0:
+            report.empty += 1
+        report.processed += 1
+        return TerrainResult(
+            stamp_ns=stamp,
+            cloud=cloud,
+            cost=geometric_cost(cloud.height, params.cost),
+            sensor_pose=pose,
+            deskewed=bool(use_time and len(pts)),
+            reset=analyzer.last_reset,
+            n_points=len(pts),
+        )
+
+
 class TerrainStageRun(Iterator[TerrainResult]):
     """Iterator over :class:`TerrainResult`; :attr:`report` is updated as it goes."""
 
@@ -101,91 +193,22 @@ def run_terrain_stage(
     deskew: bool | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> TerrainStageRun:
-    """Run the terrain analysis over ``scans`` (time order) and yield one result per usable scan.
-
-    ``trajectory``: base_link in the map/odom frame; ``T_base_sensor``: base_link <- sensor
-    (4x4). ``deskew``: None (auto) or True = de-skew every scan that has per-point times and
-    count/notice those that have none (they use the pose at the stamp); False = never de-skew
-    (nothing reported). ``progress`` is called with the number of scans consumed so far. The
-    returned iterator's ``report`` holds the counts; a summary is logged at the end.
-    """
-    p = params or TerrainParams()
-    report = StageReport()
-    t_bs = np.asarray(T_base_sensor, dtype=np.float64)
-    if t_bs.shape != (4, 4):
-        raise ValueError("T_base_sensor must be a 4x4 transform")
-    return TerrainStageRun(_run(scans, trajectory, t_bs, p, deskew, progress, report), report)
+    """Run the terrain analysis over ``scans`` (time order) and yield one result per usable scan
+    (a :class:`TerrainStage` over an iterable). ``progress`` is called with the number of scans
+    consumed so far. The returned iterator's ``report`` holds the counts."""
+    stage = TerrainStage(trajectory, T_base_sensor, params, deskew)
+    return TerrainStageRun(_run(scans, stage, progress), stage.report)
 
 
 def _run(
-    scans: Iterable[LidarScan],
-    trajectory: Trajectory,
-    t_bs: np.ndarray,
-    params: TerrainParams,
-    deskew: bool | None,
-    progress: Callable[[int], None] | None,
-    report: StageReport,
+    scans: Iterable[LidarScan], stage: TerrainStage, progress: Callable[[int], None] | None
 ) -> Iterator[TerrainResult]:
-    analyzer = TerrainAnalyzer(params, frame_id="map")
     for scan in scans:
-        report.scans += 1
         try:
-            stamp = int(scan.stamp_ns)
-            if not bool(trajectory.covers([stamp])[0]):
-                report.no_pose += 1
-                report.notice("scans outside the trajectory's time span were skipped")
-                continue
-            pts = np.asarray(scan.points, dtype=np.float64).reshape(-1, 3)
-            finite = np.isfinite(pts).all(axis=1)
-            n_bad = int(len(pts) - finite.sum())
-            if n_bad:
-                report.non_finite_points += n_bad
-                pts = pts[finite]
-            pose = sensor_pose_at(trajectory, stamp, t_bs)
-            use_time = deskew is not False and scan.time is not None
-            if deskew is not False and scan.time is None:
-                report.not_deskewed += 1
-                report.notice("scans without a per-point time field were not deskewed")
-            if use_time and len(pts):
-                tt = np.asarray(scan.time, dtype=np.float64).reshape(-1)
-                if len(tt) != len(finite):
-                    raise InputError(
-                        f"LiDAR scan at {stamp} has {len(tt)} point times for {len(finite)} points"
-                    )
-                if n_bad:
-                    tt = tt[finite]
-                fin = tt[np.isfinite(tt)]
-                if (
-                    len(fin)
-                    and not trajectory.covers(
-                        [stamp + int(fin.min() * 1e9), stamp + int(fin.max() * 1e9)]
-                    ).all()
-                ):
-                    report.time_clamped += 1
-                    report.notice("point times beyond the trajectory span used its end poses")
-                pts_map = deskew_scan(pts, tt, stamp, trajectory, t_bs)
-                report.deskewed += 1
-            else:
-                pts_map = apply(pose, pts)
-            cloud = analyzer.process(pts_map, pose, stamp)
-            if analyzer.last_reset:
-                report.resets += 1
-                report.notice(
-                    f"terrain state reset ({analyzer.last_reset_reason}) at stamp {stamp}"
-                )
-            if len(pts) == 0:
-                report.empty += 1
-            report.processed += 1
-            yield TerrainResult(
-                stamp_ns=stamp,
-                cloud=cloud,
-                cost=geometric_cost(cloud.height, params.cost),
-                sensor_pose=pose,
-                deskewed=bool(use_time and len(pts)),
-                reset=analyzer.last_reset,
-                n_points=len(pts),
-            )
+            result = stage.process(scan)
+            if result is not None:
+                yield result
         finally:
             if progress is not None:
-                progress(report.scans)
-    log.info(report.summary())
+                progress(stage.report.scans)
+    log.info(stage.report.summary())

@@ -31,7 +31,8 @@ import numpy as np
 from trailmap import __version__
 from trailmap.classes import CLASS_NAMES, color_lut_rgb
 from trailmap.errors import InputError
-from trailmap.types import TraversabilityMap
+from trailmap.fileio import swap_folder_into_place
+from trailmap.types import DEFAULT_WEIGHT, TraversabilityMap
 
 __all__ = [
     "MAP_FORMAT",
@@ -42,11 +43,15 @@ __all__ = [
     "NPZ_NAME",
     "PLY_NAME",
     "TF_STATIC_TOPIC",
+    "check_map_problem",
+    "is_map_folder",
     "load_map",
     "load_map_meta",
     "map_cloud_msg",
     "map_folder",
     "save_map",
+    "staging_folder",
+    "write_map_files",
     "write_ply",
 ]
 
@@ -263,11 +268,54 @@ def _meta(tmap: TraversabilityMap, stamp_ns: int, meta: dict | None) -> dict[str
 # save / load
 
 
-def _is_replaceable(folder: Path) -> bool:
-    """An existing path may be replaced if it is an empty folder or a map folder."""
+def is_map_folder(folder: Path) -> bool:
+    """An existing path that a new map may replace: an empty folder or a map folder."""
     if not folder.is_dir() or folder.is_symlink():
         return False
     return (folder / NPZ_NAME).is_file() or not any(folder.iterdir())
+
+
+def check_map_problem(tmap: TraversabilityMap) -> None:
+    """ValueError naming the first reason ``tmap``'s arrays do not make a map."""
+    problem = _problem(
+        tmap.points,
+        tmap.semantic_cost,
+        tmap.geometric_cost,
+        tmap.labels,
+        tmap.observations,
+        tmap.weight,
+        tmap.frame_id,
+        tmap.start,
+    )
+    if problem:
+        raise ValueError(f"cannot save the map: {problem}")
+
+
+def write_map_files(
+    tmap: TraversabilityMap, folder: Path, *, stamp_ns: int = 0, meta: dict | None = None
+) -> list[Path]:
+    """Write map.npz, map.ply, map.mcap and meta.json into the existing folder ``folder`` (a
+    staging folder: see :func:`save_map`); returns their paths."""
+    check_map_problem(tmap)
+    _write_npz(folder / NPZ_NAME, tmap)
+    write_ply(folder / PLY_NAME, tmap)
+    _write_mcap(folder / MCAP_NAME, tmap, stamp_ns)
+    text = json.dumps(_meta(tmap, stamp_ns, meta), indent=1)
+    (folder / META_NAME).write_text(text + "\n")
+    return [folder / n for n in (NPZ_NAME, PLY_NAME, MCAP_NAME, META_NAME)]
+
+
+def staging_folder(folder: Path) -> Path:
+    """A new empty sibling of ``folder`` to build an output in before it is swapped into place
+    (InputError when the parent cannot be written)."""
+    parent = folder.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".partial", dir=parent))
+        tmp.chmod(0o755)  # mkdtemp makes it private; an output folder is an ordinary folder
+    except OSError as exc:
+        raise InputError(f"{parent}: cannot write here ({exc.strerror})") from None
+    return tmp
 
 
 def save_map(
@@ -281,62 +329,24 @@ def save_map(
 
     ``stamp_ns`` is the header.stamp of the map cloud (e.g. the recording's last stamp);
     ``meta`` (JSON-serialisable) is merged into meta.json. An existing map folder at ``folder``
-    is replaced as a whole (files left in it by earlier runs, such as plans, go with it); any
-    other existing non-empty path is refused. On any failure nothing is left behind and an
-    older map stays in place. Raises ValueError for arrays that do not make a map, InputError
-    for an unusable output path. Returns ``folder``.
+    is replaced as a whole; any other existing non-empty path is refused. On any failure
+    nothing is left behind and an older map stays in place. Raises ValueError for arrays that
+    do not make a map, InputError for an unusable output path. Returns ``folder``.
     """
     folder = Path(folder)
-    problem = _problem(
-        tmap.points,
-        tmap.semantic_cost,
-        tmap.geometric_cost,
-        tmap.labels,
-        tmap.observations,
-        tmap.weight,
-        tmap.frame_id,
-        tmap.start,
-    )
-    if problem:
-        raise ValueError(f"cannot save the map: {problem}")
-    if folder.exists() and not _is_replaceable(folder):
+    check_map_problem(tmap)
+    if folder.exists() and not is_map_folder(folder):
         raise InputError(
             f"{folder}: exists and is not a trailmap map folder; choose another output"
         )
-    parent = folder.parent
+    tmp = staging_folder(folder)
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".partial", dir=parent))
-        tmp.chmod(0o755)  # mkdtemp makes it private; a map folder is an ordinary folder
-    except OSError as exc:
-        raise InputError(f"{parent}: cannot write the map here ({exc.strerror})") from None
-    try:
-        _write_npz(tmp / NPZ_NAME, tmap)
-        write_ply(tmp / PLY_NAME, tmap)
-        _write_mcap(tmp / MCAP_NAME, tmap, stamp_ns)
-        text = json.dumps(_meta(tmap, stamp_ns, meta), indent=1)
-        (tmp / META_NAME).write_text(text + "\n")
-        _swap_into_place(tmp, folder)
+        write_map_files(tmap, tmp, stamp_ns=stamp_ns, meta=meta)
+        swap_folder_into_place(tmp, folder)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
-
-
-def _swap_into_place(tmp: Path, folder: Path) -> None:
-    """Rename ``tmp`` to ``folder``, replacing an existing folder (old one removed last)."""
-    if not folder.exists():
-        os.rename(tmp, folder)
-        return
-    old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".old", dir=folder.parent))
-    old.rmdir()
-    os.rename(folder, old)
-    try:
-        os.rename(tmp, folder)
-    except BaseException:
-        os.rename(old, folder)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _npz_path(folder_or_npz: str | os.PathLike) -> Path:
@@ -378,7 +388,7 @@ def load_map(folder_or_npz: str | os.PathLike) -> TraversabilityMap:
     missing = [k for k in _REQUIRED if k not in arrays]
     if missing:
         raise InputError(f"{npz}: map lacks the array(s) {', '.join(missing)}")
-    weight = arrays.get("weight", np.array(0.75))
+    weight = arrays.get("weight", np.array(DEFAULT_WEIGHT))
     frame = arrays.get("frame_id", np.array("map"))
     start = arrays.get("start", np.zeros((0, 4)))
     if weight.shape != () or frame.shape != () or not np.issubdtype(weight.dtype, np.number):

@@ -16,17 +16,12 @@ from trailmap.classes import TrailClass
 from trailmap.cli import app
 from trailmap.config import PipelineConfig
 from trailmap.io import load_trajectory, open_log, roles_for
-from trailmap.mapping.build import (
-    BUILD_JSON,
-    CLASS_PNG,
-    TRAVERSABILITY_PNG,
-    build_map,
-    pair_keyframes,
-)
+from trailmap.io.mapfile import load_map
+from trailmap.mapping.fusion import pair_keyframes
 from trailmap.mapping.params import MappingParams, RegistrationParams
-from trailmap.mapping.store import load_map
 from trailmap.perception.params import SegmenterParams
-from trailmap.perception.stage import PerceptionResult
+from trailmap.pipeline import Pipeline
+from trailmap.pipeline.outputs import BUILD_JSON, CLASS_PNG, CONFIG_YAML, TRAVERSABILITY_PNG
 from trailmap.sim.truth import OBSTACLE_CLASSES, load_ground_truth
 from trailmap.terrain.stage import TerrainResult
 from trailmap.types import SemanticCloud, TerrainCloud
@@ -60,7 +55,7 @@ def test_build_map_writes_a_map_folder(built, trajectory):
     assert len(tmap) > 3000 and tmap.frame_id == "map" and tmap.weight == 0.75
     np.testing.assert_allclose(tmap.start, trajectory.transforms_at([trajectory.start_ns])[0])
     for name in ("map.npz", "map.ply", "map.mcap", "meta.json", CLASS_PNG, TRAVERSABILITY_PNG,
-                 BUILD_JSON):
+                 BUILD_JSON, CONFIG_YAML):
         assert (out / name).is_file(), name
     report = json.loads((out / BUILD_JSON).read_text())
     assert report["frames_used"] == report["frames_read"] == 20
@@ -70,8 +65,9 @@ def test_build_map_writes_a_map_folder(built, trajectory):
     assert icp["runs"] == icp["accepted"] >= 15 and icp["mean_fitness"] > 0.8
     # the correction stays small: the simulator's odometry drifts by millimetres per metre
     assert icp["final_correction_m"] < 0.2
+    # build.json is written by the write stage itself: its time is in the summary only
     assert set(report["stage_seconds"]) >= {"read", "perception", "terrain", "registration",
-                                             "fusion", "map", "write"}
+                                             "fusion", "map"}
     # Cs and Cg kept apart: T at another w is not a rescaling of T at the built w
     assert not np.allclose(tmap.semantic_cost, tmap.geometric_cost)
     for word in ("map points", "ICP", "traversable", "map.png"):
@@ -116,16 +112,18 @@ def test_weight_and_odometry_only(tmp_path):
         fusion={"weight": 0.5},
         mapping=MappingParams(registration=RegistrationParams(enabled=False)),
     )
-    report = build_map(SMALL, cfg, tmp_path / "map")
+    with Pipeline(cfg) as pipe:
+        report = pipe.build_map(SMALL, tmp_path / "map").report
     tmap = load_map(tmp_path / "map")
-    assert tmap.weight == 0.5 and report.weight == 0.5
+    assert tmap.weight == 0.5 and report["weight"] == 0.5
     # The stored weight is the default blend, and the blend does depend on it.
     np.testing.assert_array_equal(tmap.traversability(), tmap.traversability(0.5))
     assert not np.allclose(tmap.traversability(0.0), tmap.traversability(1.0))
     keyframes = json.loads((tmp_path / "map" / BUILD_JSON).read_text())["keyframes"]
     assert {k["reason"] for k in keyframes} == {"disabled"}
     assert all(np.array_equal(k["correction"], np.eye(4)) for k in keyframes)
-    assert report.icp.runs == 0 and report.icp.final_correction_m == 0.0
+    assert report["icp"]["runs"] == 0 and report["icp"]["final_correction_m"] == 0.0
+    assert report["icp"]["enabled"] is False and report["icp"]["mean_fitness"] is None
 
 
 def _copy_without(src: Path, dst: Path, drop: set[str]) -> Path:
@@ -172,9 +170,8 @@ def test_unusable_inputs_give_one_line_errors(tmp_path, drop, args, words):
     assert not (tmp_path / "map").exists()
 
 
-def _perception(stamp: int) -> PerceptionResult:
-    cloud = SemanticCloud(stamp, "map", np.zeros((0, 3)), np.zeros(0, np.uint8))
-    return PerceptionResult(stamp, np.zeros((1, 1), np.uint8), np.zeros((1, 1)), cloud, np.eye(4))
+def _semantic(stamp: int) -> SemanticCloud:
+    return SemanticCloud(stamp, "map", np.zeros((0, 3)), np.zeros(0, np.uint8))
 
 
 def _terrain(stamp: int) -> TerrainResult:
@@ -184,24 +181,11 @@ def _terrain(stamp: int) -> TerrainResult:
 
 def test_pairing_takes_the_terrain_cloud_nearest_in_time():
     ms = 1_000_000
-    frames = [_perception(s * ms) for s in (0, 100, 140, 450, 520)]
+    frames = [_semantic(s * ms) for s in (0, 100, 140, 450, 520)]
     clouds = [_terrain(s * ms) for s in (10, 90, 200, 600, 700)]
     dropped: dict[str, int] = {}
     pairs = list(pair_keyframes(iter(frames), iter(clouds), 0.1, dropped))
-    assert [(k.stamp_ns // ms, k.terrain.stamp_ns // ms) for k in pairs] == [
+    assert [(f.stamp_ns // ms, t.stamp_ns // ms) for f, t in pairs] == [
         (0, 10), (100, 90), (140, 90), (520, 600)
     ]
     assert dropped == {"no terrain cloud in time": 1}  # 450: 150 ms from the nearest (600)
-
-
-def test_demux_bounds_the_buffer_of_the_kind_not_read():
-    from trailmap.mapping.build import _Demux
-    from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame
-
-    intr = CameraIntrinsics(1, 1, np.eye(3))
-    frame = RGBDFrame(999, np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.float32), intr)
-    scans = [LidarScan(s, "velodyne", np.zeros((0, 3))) for s in range(150)]
-    demux = _Demux(iter([*scans, frame]), limit=100)
-    assert [f.stamp_ns for f in demux.frames()] == [999]  # reads past all 150 scans
-    assert demux.overflow[LidarScan] == 50 and demux.overflow[RGBDFrame] == 0
-    assert [s.stamp_ns for s in demux.scans()] == list(range(50, 150))  # the newest 100 kept

@@ -1,0 +1,362 @@
+"""The content-keyed stage cache: each stage's output per log, stored in checksummed chunks.
+
+Layout (one folder per entry, ``<root>/<stage>/<key>/``)::
+
+    info.json                    stage, log, inputs; written when the entry is started
+    chunk-00000.<digest>.npz     items 0 .. n-1 of the stage's output (numpy arrays, no pickle)
+    chunk-00001.<digest>.npz     ...
+    state-00001.<digest>.npz     a stateful stage's state after chunk 1 (resume point; only the
+                                 newest is kept, removed when the entry completes)
+    manifest.json                written last: the entry is complete (chunk list, item count,
+                                 the stage's report), with a checksum of its own content
+
+``key`` is a BLAKE2b digest (hashlib, 128 bits) of everything the stage's output depends on:
+the log's identity (digests of the topics the stage reads), the exact config section, the
+model's fingerprint and a per-stage code version (see :mod:`trailmap.pipeline.keys`).
+``digest`` is the BLAKE2b-64 of the chunk file's bytes: a flipped byte or a truncated file is
+detected when the chunk is read, reported, and the stage recomputed from the last good chunk.
+Every file is written to a temporary name and renamed into place, so a killed process leaves
+whole chunks only; a rerun continues after the last complete chunk.
+
+The format is deliberately small (numpy's ``.npz`` for arrays, JSON for metadata, ``hashlib``
+for digests): no pickle is ever loaded, entries can be inspected with numpy alone, and the
+whole store is plain files that ``trailmap cache`` lists and prunes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "CACHE_ENV",
+    "CacheCorruption",
+    "CacheEntry",
+    "EntryInfo",
+    "StageCache",
+    "digest_bytes",
+]
+
+CACHE_ENV = "TRAILMAP_CACHE_DIR"
+CACHE_DIR_NAME = ".trailmap-cache"
+_CHUNK_RE = re.compile(r"^chunk-(\d{5})\.([0-9a-f]{16})\.npz$")
+_STATE_RE = re.compile(r"^state-(\d{5})\.([0-9a-f]{16})\.npz$")
+_MANIFEST = "manifest.json"
+_INFO = "info.json"
+
+
+class CacheCorruption(Exception):
+    """A cache file whose content does not match its checksum (or cannot be parsed)."""
+
+    def __init__(self, path: Path, why: str) -> None:
+        super().__init__(f"{path}: {why}")
+        self.path = path
+        self.why = why
+
+
+def digest_bytes(data: bytes, size: int = 8) -> str:
+    """Hex BLAKE2b digest of ``data`` (``size`` bytes)."""
+    return hashlib.blake2b(data, digest_size=size).hexdigest()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    return buf.getvalue()
+
+
+def _read_npz(path: Path, digest: str) -> dict[str, np.ndarray]:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CacheCorruption(path, f"unreadable ({exc.strerror})") from None
+    if digest_bytes(data) != digest:
+        raise CacheCorruption(path, "checksum mismatch")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as exc:  # a matching digest with unparsable content: written broken
+        raise CacheCorruption(path, f"not a readable chunk ({type(exc).__name__})") from None
+
+
+def _json_checksum(body: Mapping[str, Any]) -> str:
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return digest_bytes(text.encode())
+
+
+@dataclass(frozen=True)
+class EntryInfo:
+    """One cache entry as ``trailmap cache`` lists it."""
+
+    stage: str
+    key: str
+    log: str
+    complete: bool
+    items: int
+    chunks: int
+    size_bytes: int
+    created: float
+    path: Path
+
+    @property
+    def age_s(self) -> float:
+        return max(0.0, time.time() - self.created)
+
+
+class CacheEntry:
+    """The stored output of one stage for one key; see the module docstring for the files."""
+
+    def __init__(self, path: Path, stage: str, key: str) -> None:
+        self.path = path
+        self.stage = stage
+        self.key = key
+        self._manifest: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------------- reading
+    @property
+    def manifest(self) -> dict[str, Any] | None:
+        """The manifest of a complete entry (None while incomplete or when it is damaged)."""
+        if self._manifest is None:
+            p = self.path / _MANIFEST
+            try:
+                body = json.loads(p.read_text())
+            except (OSError, ValueError):
+                return None
+            if not isinstance(body, dict) or body.pop("checksum", None) != _json_checksum(body):
+                return None
+            self._manifest = body
+        return self._manifest
+
+    @property
+    def complete(self) -> bool:
+        return self.manifest is not None
+
+    @property
+    def manifest_damaged(self) -> bool:
+        """A manifest file exists but does not verify."""
+        return (self.path / _MANIFEST).exists() and self.manifest is None
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The stage's report stored with a complete entry ({} while incomplete)."""
+        m = self.manifest
+        return dict(m.get("summary", {})) if m else {}
+
+    def info_json(self) -> dict[str, Any]:
+        """info.json as written by :meth:`start` ({} when absent or unreadable)."""
+        try:
+            data = json.loads((self.path / _INFO).read_text())
+        except (OSError, ValueError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+    def chunk_files(self) -> list[tuple[int, Path, str]]:
+        """(index, path, digest) of the chunk files present, by index."""
+        out = []
+        if self.path.is_dir():
+            for p in self.path.iterdir():
+                m = _CHUNK_RE.match(p.name)
+                if m:
+                    out.append((int(m.group(1)), p, m.group(2)))
+        return sorted(out)
+
+    def good_prefix(self) -> tuple[int, list[tuple[Path, str]], CacheCorruption | None]:
+        """How many leading chunks are present and verify: (count, their files, the first
+        problem found or None). Reads and hashes every chunk of that prefix."""
+        files = self.chunk_files()
+        good: list[tuple[Path, str]] = []
+        for expect, (i, p, d) in enumerate(files):
+            if i != expect:
+                break
+            try:
+                data = p.read_bytes()
+            except OSError as exc:
+                return len(good), good, CacheCorruption(p, f"unreadable ({exc.strerror})")
+            if digest_bytes(data) != d:
+                return len(good), good, CacheCorruption(p, "checksum mismatch")
+            good.append((p, d))
+        return len(good), good, None
+
+    def load_chunk(self, path: Path, digest: str) -> dict[str, np.ndarray]:
+        return _read_npz(path, digest)
+
+    def iter_chunks(self) -> Iterator[dict[str, np.ndarray]]:
+        """The chunks of a complete entry in order, each verified as it is read."""
+        m = self.manifest
+        if m is None:
+            raise CacheCorruption(self.path / _MANIFEST, "entry is not complete")
+        for name in m["chunks"]:
+            mm = _CHUNK_RE.match(name)
+            if mm is None:
+                raise CacheCorruption(self.path / name, "bad chunk name in the manifest")
+            yield _read_npz(self.path / name, mm.group(2))
+
+    def latest_state(self) -> tuple[int, dict[str, np.ndarray]] | None:
+        """(chunk index, arrays) of the newest verified state snapshot, or None."""
+        states = []
+        if self.path.is_dir():
+            for p in self.path.iterdir():
+                m = _STATE_RE.match(p.name)
+                if m:
+                    states.append((int(m.group(1)), p, m.group(2)))
+        for i, p, d in sorted(states, reverse=True):
+            try:
+                return i, _read_npz(p, d)
+            except CacheCorruption:
+                continue
+        return None
+
+    # ------------------------------------------------------------------------- writing
+    def start(self, info: Mapping[str, Any]) -> None:
+        """Create the entry folder and its info.json (kept if it exists: a resumed entry)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        p = self.path / _INFO
+        if not p.exists():
+            body = {"stage": self.stage, "key": self.key, "created": time.time(), **info}
+            _atomic_write(p, (json.dumps(body, indent=1, default=str) + "\n").encode())
+
+    def write_chunk(self, index: int, arrays: Mapping[str, np.ndarray]) -> str:
+        """Write chunk ``index`` atomically; returns its file name."""
+        data = _npz_bytes(arrays)
+        name = f"chunk-{index:05d}.{digest_bytes(data)}.npz"
+        for i, p, _d in self.chunk_files():  # a recomputed chunk replaces a damaged one
+            if i == index and p.name != name:
+                p.unlink(missing_ok=True)
+        _atomic_write(self.path / name, data)
+        return name
+
+    def write_state(self, index: int, arrays: Mapping[str, np.ndarray]) -> None:
+        """Snapshot a stateful stage after chunk ``index``; older snapshots are removed."""
+        data = _npz_bytes(arrays)
+        name = f"state-{index:05d}.{digest_bytes(data)}.npz"
+        _atomic_write(self.path / name, data)
+        for p in self.path.iterdir():
+            if _STATE_RE.match(p.name) and p.name != name:
+                p.unlink(missing_ok=True)
+
+    def truncate(self, count: int) -> None:
+        """Drop chunks from index ``count`` on (and snapshots past them, and the manifest)."""
+        (self.path / _MANIFEST).unlink(missing_ok=True)
+        self._manifest = None
+        for i, p, _d in self.chunk_files():
+            if i >= count:
+                p.unlink(missing_ok=True)
+        if self.path.is_dir():
+            for p in self.path.iterdir():
+                m = _STATE_RE.match(p.name)
+                if m and int(m.group(1)) >= count:
+                    p.unlink(missing_ok=True)
+
+    def finish(self, chunks: list[str], items: int, summary: Mapping[str, Any]) -> None:
+        """Mark the entry complete: write the manifest, remove state snapshots."""
+        body = {
+            "stage": self.stage,
+            "key": self.key,
+            "items": int(items),
+            "chunks": list(chunks),
+            "summary": dict(summary),
+            "finished": time.time(),
+        }
+        body["checksum"] = _json_checksum(body)
+        _atomic_write(self.path / _MANIFEST, (json.dumps(body, indent=1) + "\n").encode())
+        self._manifest = None
+        for p in self.path.iterdir():
+            if _STATE_RE.match(p.name):
+                p.unlink(missing_ok=True)
+
+    def clear(self) -> None:
+        shutil.rmtree(self.path, ignore_errors=True)
+        self._manifest = None
+
+    def info(self) -> EntryInfo:
+        meta = self.info_json()
+        files = [p for p in self.path.rglob("*") if p.is_file()] if self.path.is_dir() else []
+        m = self.manifest
+        created = meta.get("created")
+        if not isinstance(created, int | float):
+            created = min((p.stat().st_mtime for p in files), default=time.time())
+        return EntryInfo(
+            stage=self.stage,
+            key=self.key,
+            log=str(meta.get("log", "?")),
+            complete=m is not None,
+            items=int(m["items"]) if m else 0,
+            chunks=len(self.chunk_files()),
+            size_bytes=sum(p.stat().st_size for p in files),
+            created=float(created),
+            path=self.path,
+        )
+
+
+class StageCache:
+    """A folder of stage entries. ``root=None`` makes a throwaway cache in a temporary folder
+    (``--no-cache``): the same code path, nothing kept after :meth:`close`."""
+
+    def __init__(self, root: str | os.PathLike | None) -> None:
+        self.ephemeral = root is None
+        self.root = Path(tempfile.mkdtemp(prefix="trailmap-nocache-")) if root is None else Path(
+            root
+        )
+
+    @staticmethod
+    def default_root(output: str | os.PathLike | None = None) -> Path:
+        """``$TRAILMAP_CACHE_DIR`` if set, else ``.trailmap-cache/`` beside ``output`` (the
+        command's output path), else in the current folder."""
+        env = os.environ.get(CACHE_ENV)
+        if env:
+            return Path(env)
+        base = Path(output).resolve().parent if output is not None else Path.cwd()
+        return base / CACHE_DIR_NAME
+
+    def entry(self, stage: str, key: str) -> CacheEntry:
+        return CacheEntry(self.root / stage / key, stage, key)
+
+    def entries(self) -> list[CacheEntry]:
+        out = []
+        if self.root.is_dir():
+            for stage_dir in sorted(p for p in self.root.iterdir() if p.is_dir()):
+                for d in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
+                    out.append(CacheEntry(d, stage_dir.name, d.name))
+        return out
+
+    def prune(
+        self, *, older_than_s: float | None = None, stage: str | None = None,
+        incomplete_only: bool = False,
+    ) -> tuple[int, int]:
+        """Remove the entries that match every given filter; returns (entries, bytes)."""
+        n = size = 0
+        for e in self.entries():
+            info = e.info()
+            if stage is not None and info.stage != stage:
+                continue
+            if older_than_s is not None and info.age_s < older_than_s:
+                continue
+            if incomplete_only and info.complete:
+                continue
+            e.clear()
+            n += 1
+            size += info.size_bytes
+        return n, size
+
+    def close(self) -> None:
+        if self.ephemeral:
+            shutil.rmtree(self.root, ignore_errors=True)

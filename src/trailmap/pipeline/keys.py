@@ -1,0 +1,97 @@
+"""Cache keys: what a stage's output depends on, reduced to one digest.
+
+- The log's identity is a BLAKE2b digest per topic of the messages' log times and serialised
+  bytes (:func:`topic_digests`), so a stage's key changes when a topic it reads changes, and
+  not when another topic, the file's name or its modification time does. Computing them reads
+  the log once without decoding; the result is memoised under the cache root by each file's
+  (path, size, mtime, inode), so repeated runs on an unchanged file do not read it again.
+- A config section enters as its canonical JSON (:func:`stage_key` of a pydantic model dump).
+- Each stage has a code version (``STAGE_VERSIONS`` in :mod:`trailmap.pipeline.stages`): a
+  change in what a stage computes bumps it and invalidates that stage and everything after it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from trailmap.fileio import write_json
+from trailmap.io import LogReader
+
+__all__ = ["stage_key", "topic_digests"]
+
+
+def _canonical(value: Any) -> Any:
+    if hasattr(value, "model_dump"):
+        return _canonical(value.model_dump(mode="json"))
+    if isinstance(value, Mapping):
+        return {str(k): _canonical(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(value, list | tuple):
+        return [_canonical(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return value
+
+
+def stage_key(stage: str, version: int, **parts: Any) -> str:
+    """Digest (32 hex) of a stage's name, code version and inputs (``parts``: config models,
+    topic digests, upstream keys, plain values)."""
+    body = json.dumps(
+        {"stage": stage, "version": version, **_canonical(parts)},
+        sort_keys=True, separators=(",", ":"), default=str,
+    )
+    return hashlib.blake2b(body.encode(), digest_size=16).hexdigest()
+
+
+def _stat_id(paths: Iterable[Path], recover: bool) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(b"recover" if recover else b"strict")
+    for p in paths:
+        files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+        for f in files:
+            st = f.stat()
+            h.update(f"{f.resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_ino}\n".encode())
+    return h.hexdigest()
+
+
+def topic_digests(
+    reader: LogReader, topics: Iterable[str], memo_dir: Path | None, *, recover: bool = False
+) -> dict[str, str]:
+    """BLAKE2b digest (32 hex) of each topic's messages (log time + bytes) in ``reader``.
+
+    Topics are hashed in one pass; the digests are memoised in ``memo_dir`` (None: not) by the
+    log files' stat, and only missing topics are read.
+    """
+    wanted = sorted(set(topics))
+    memo_path = None
+    known: dict[str, str] = {}
+    if memo_dir is not None:
+        memo_path = memo_dir / "logs" / f"{_stat_id(reader.paths, recover)}.json"
+        try:
+            data = json.loads(memo_path.read_text())
+            if isinstance(data, dict):
+                known = {k: v for k, v in data.items() if isinstance(v, str)}
+        except (OSError, ValueError):
+            known = {}
+    missing = [t for t in wanted if t not in known]
+    if missing:
+        hashes = {t: hashlib.blake2b(t.encode(), digest_size=16) for t in missing}
+        for topic, log_time, data in reader.raw_messages(missing):
+            h = hashes[topic]
+            h.update(int(log_time).to_bytes(8, "little", signed=True))
+            h.update(len(data).to_bytes(8, "little"))
+            h.update(data)
+        known.update({t: h.hexdigest() for t, h in hashes.items()})
+        if memo_path is not None:
+            try:
+                memo_path.parent.mkdir(parents=True, exist_ok=True)
+                write_json(memo_path, {**known, "_paths": [os.fspath(p) for p in reader.paths]})
+            except OSError:
+                pass  # the memo is an optimisation only
+    return {t: known[t] for t in wanted}

@@ -1,0 +1,968 @@
+"""The pipeline: runs the stages of a command through the stage cache and writes its outputs.
+
+:class:`Pipeline` holds a :class:`~trailmap.config.PipelineConfig` and a
+:class:`~trailmap.pipeline.cache.StageCache`; one method per command's job:
+
+- :meth:`Pipeline.build_map` — log -> global traversability map folder (``trailmap build-map``);
+- :meth:`Pipeline.terrain` — log -> terrain clouds MCAP (``trailmap terrain``);
+- :meth:`Pipeline.plan` — map folder + goal -> plan folder (``trailmap plan``).
+
+Each stage's output is stored under a key of what it depends on (:mod:`~trailmap.pipeline.keys`)
+and reused when the key matches; :attr:`Pipeline.counters` says, per stage, how many items were
+computed and how many came from the cache. The sensor stages (perception, terrain) run in one
+pass over the log and write their output in chunks as they go; an interrupted run (Ctrl-C,
+SIGKILL) resumes after the last complete chunk, the terrain stage from a snapshot of its
+analyser, and produces the same arrays as an uninterrupted run. Fusion resumes per chunk;
+registration (stateful, and cheap next to the sensor stages) restarts when it was interrupted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trailmap.config import PipelineConfig
+from trailmap.errors import InputError
+from trailmap.io import (
+    LogReader,
+    RGBDReport,
+    ScanReport,
+    iter_lidar_scans,
+    iter_rgbd_frames,
+    iter_sensor_frames,
+    load_tf,
+    load_trajectory,
+    open_log,
+    resolve_extrinsic,
+    roles_for,
+    sensor_frame,
+)
+from trailmap.io.mapfile import load_map, load_map_meta, map_folder
+from trailmap.mapping.fusion import FusedCloud, fuse_keyframe, pair_keyframes, semantic_cost
+from trailmap.mapping.global_map import GlobalMap
+from trailmap.mapping.registration import Registration, run_registration_stage
+from trailmap.pipeline import outputs
+from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache
+from trailmap.pipeline.keys import stage_key, topic_digests
+from trailmap.pipeline.progress import StageProgress
+from trailmap.pipeline.stages import (
+    CHUNK_ITEMS,
+    DOWNSTREAM,
+    ITEM_UNITS,
+    STAGE_VERSIONS,
+    STAGES,
+    FusedKeyframe,
+    decode_fusion,
+    decode_map,
+    decode_perception,
+    decode_registrations,
+    decode_terrain,
+    encode_fusion,
+    encode_map,
+    encode_perception,
+    encode_registrations,
+    encode_terrain,
+)
+from trailmap.robot import RobotProfile, load_profile
+from trailmap.terrain.stage import StageReport, TerrainResult, TerrainStage
+from trailmap.types import LidarScan, RGBDFrame, SemanticCloud, Trajectory, TraversabilityMap
+
+__all__ = ["BuildResult", "IcpStats", "Pipeline", "StageCounter", "TerrainRun"]
+
+TRAVERSABLE_T = 0.5  # the summary's "traversable" share counts points with T >= this
+PERCEPTION_TOPICS = ("rgb", "depth", "camera_info", "depth_info", "labels", "odometry", "tf",
+                     "tf_static")  # fmt: skip
+TERRAIN_TOPICS = ("lidar", "odometry", "tf", "tf_static")
+CHUNK_ENV = "TRAILMAP_CHUNK_ITEMS"
+
+
+@dataclass
+class StageCounter:
+    """Work of one stage in one run: items computed, items taken from the cache, damaged cache
+    chunks found (and recomputed)."""
+
+    computed: int = 0
+    cached: int = 0
+    damaged: int = 0
+
+
+@dataclass(frozen=True)
+class IcpStats:
+    """ICP over the distinct registered clouds: runs, accepted, rejections by reason, mean
+    fitness and RMSE (m) of the accepted runs (None when none), largest accepted step (m, deg)
+    and the final correction's size against pure odometry (m, deg)."""
+
+    enabled: bool
+    registrations: int
+    runs: int
+    accepted: int
+    rejected: dict[str, int]
+    mean_fitness: float | None
+    mean_rmse: float | None
+    max_step_m: float
+    max_step_deg: float
+    final_correction_m: float
+    final_correction_deg: float
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """What a build-map run read, used, dropped (by reason), computed and wrote.
+
+    ``report`` is what build.json holds (without the per-keyframe list); ``map`` the global
+    map at the run's w; ``counters`` the stage counters; ``outputs`` the files written.
+    """
+
+    report: dict[str, Any]
+    map: TraversabilityMap
+    counters: dict[str, StageCounter]
+    outputs: list[Path]
+    notes: list[str]
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.report["out_dir"])
+
+
+@dataclass
+class TerrainRun:
+    """What a terrain run read and wrote."""
+
+    log: str
+    out: Path | None
+    lidar_topic: str
+    extrinsic_source: str
+    scans: dict[str, Any]
+    stage: dict[str, Any]
+    points: int = 0
+    above_threshold: int = 0
+    threshold: float = 0.1
+    notes: list[str] = field(default_factory=list)
+    truth_lines: list[str] = field(default_factory=list)
+
+    @property
+    def fraction_above(self) -> float:
+        return self.above_threshold / self.points if self.points else 0.0
+
+
+class _Clock:
+    """Exclusive wall time per stage."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t0
+
+
+@dataclass
+class _Log:
+    """A log opened for one run: reader, roles, what the keys need, and (loaded on first use)
+    the trajectory and the extrinsics."""
+
+    reader: LogReader
+    roles: Any
+    profile: RobotProfile
+    digests: dict[str, str]
+    recover: bool
+    _trajectory: tuple[Trajectory, Any] | None = None
+    _tf: Any = None
+
+    def topics_of(self, roles: Iterable[str]) -> dict[str, str]:
+        return {r: self.digests[t] for r in roles if (t := self.roles.get(r))}
+
+    @property
+    def trajectory(self) -> Trajectory:
+        if self._trajectory is None:
+            self._trajectory = load_trajectory(self.reader, self.roles)
+        return self._trajectory[0]
+
+    @property
+    def pose_lines(self) -> list[str]:
+        _ = self.trajectory
+        assert self._trajectory is not None
+        return self._trajectory[1].lines()
+
+    def extrinsic(self, role: str, default_frame: str):
+        if self._tf is None:
+            self._tf = load_tf(self.reader, self.roles, dynamic=False)
+        topic = self.roles[role if role != "camera" else "depth"]
+        frame = sensor_frame(self.reader, topic, default_frame)
+        return resolve_extrinsic(self._tf, self.profile.base_frame, frame,
+                                 self.profile.extrinsics(), role=role)
+
+
+class Pipeline:
+    """Runs trailmap's stages with a stage cache.
+
+    ``config``: the pipeline config (default: ``configs/default.yaml``); ``cache``: a
+    :class:`StageCache`, a folder, or None for a throwaway cache (nothing kept);
+    ``force``: stages to recompute (with everything downstream) even when cached;
+    ``progress``: a :class:`StageProgress` sink; ``chunk_items``: items per cache chunk for
+    the chunked stages (default: per stage, see ``CHUNK_ITEMS``; ``$TRAILMAP_CHUNK_ITEMS``);
+    a resumed entry keeps the chunk size it was started with.
+
+    Example (the Python API)::
+
+        from trailmap.pipeline import Pipeline
+        result = Pipeline(cache=".trailmap-cache").build_map("run.mcap", "out/map")
+        print(result.report["map_points"], result.counters["perception"])
+    """
+
+    def __init__(
+        self,
+        config: PipelineConfig | None = None,
+        *,
+        cache: StageCache | str | Path | None = None,
+        force: Iterable[str] = (),
+        progress: StageProgress | None = None,
+        chunk_items: int | None = None,
+    ) -> None:
+        from trailmap.config import load_config
+
+        self.config = config if config is not None else load_config()
+        self.cache = cache if isinstance(cache, StageCache) else StageCache(cache)
+        unknown = sorted(set(force) - set(STAGES))
+        if unknown:
+            raise InputError(f"--force {unknown[0]}: not a stage; use one of {', '.join(STAGES)}")
+        self.force = {s for f in force for s in DOWNSTREAM[f]}
+        self.progress = progress or StageProgress()
+        self.counters: dict[str, StageCounter] = {s: StageCounter() for s in STAGES}
+        self.notes: list[str] = []
+        self._clock = _Clock()
+        env = os.environ.get(CHUNK_ENV)
+        self.chunk_items = chunk_items or (int(env) if env and env.isdigit() else None)
+
+    def close(self) -> None:
+        """Remove a throwaway cache."""
+        self.cache.close()
+
+    def __enter__(self) -> Pipeline:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -------------------------------------------------------------------------- the log
+    def _open(self, log, overrides: Mapping[str, str] | None, recover: bool,
+              required: Iterable[str], topic_roles: Iterable[str]) -> _Log:
+        cfg = self.config
+        reader = open_log(log, recover=recover)
+        try:
+            roles = roles_for(reader, {**cfg.topics.overrides(), **(overrides or {})})
+            for role in required:
+                roles.require(role)
+            if "rgb" in required and cfg.segmenter.backend == "labels":
+                roles.require(
+                    "labels", "or use --segmenter trailnet ('labels' reads ground-truth images)"
+                )
+            profile = load_profile(cfg.robot)
+            topics = [t for r in topic_roles if (t := roles.get(r))]
+            digests = topic_digests(
+                reader, topics, None if self.cache.ephemeral else self.cache.root,
+                recover=recover,
+            )
+        except BaseException:
+            reader.close()
+            raise
+        return _Log(reader, roles, profile, digests, recover)
+
+    # ------------------------------------------------------------------------ the keys
+    def _perception_key(self, lg: _Log) -> str:
+        from trailmap.perception.segmenter import file_digest
+
+        seg = self.config.segmenter
+        model = seg.model
+        if model is not None and not Path(model).is_file():
+            raise InputError(f"{model}: model file not found; pass --model PATH")
+        model_digest = file_digest(model) if model is not None else None
+        return stage_key(
+            "perception", STAGE_VERSIONS["perception"],
+            topics=lg.topics_of(PERCEPTION_TOPICS), roles=dict(lg.roles.topics),
+            segmenter=seg.model_dump(mode="json", exclude={"model"}), model=model_digest,
+            semantic_cloud=self._semantic_cloud_params(lg.profile), profile=lg.profile,
+            recover=lg.recover,
+        )
+
+    def _terrain_key(self, lg: _Log, deskew: bool | None) -> str:
+        return stage_key(
+            "terrain", STAGE_VERSIONS["terrain"], topics=lg.topics_of(TERRAIN_TOPICS),
+            roles=dict(lg.roles.topics), terrain=self.config.terrain, deskew=deskew,
+            profile=lg.profile, recover=lg.recover,
+        )
+
+    def _fusion_key(self, keys: dict[str, str]) -> str:
+        return stage_key("fusion", STAGE_VERSIONS["fusion"], perception=keys["perception"],
+                         terrain=keys["terrain"], association=self.config.mapping.association)
+
+    def _registration_key(self, keys: dict[str, str], terrain_stamps: list[int]) -> str:
+        return stage_key("registration", STAGE_VERSIONS["registration"], terrain=keys["terrain"],
+                         registration=self.config.mapping.registration, stamps=terrain_stamps)
+
+    def _map_key(self, keys: dict[str, str]) -> str:
+        mp = self.config.mapping
+        return stage_key(
+            "map", STAGE_VERSIONS["map"], fusion=keys["fusion"],
+            registration=keys["registration"], semantic_cost=mp.semantic_cost,
+            voxel_size_m=mp.voxel_size_m, min_observations=mp.min_observations,
+            unmatched=mp.association.unmatched,
+            unmatched_geometric_cost=mp.association.unmatched_geometric_cost,
+        )
+
+    def _semantic_cloud_params(self, profile: RobotProfile):
+        sc = self.config.semantic_cloud
+        if "robot_height" not in sc.model_fields_set:
+            sc = sc.model_copy(update={"robot_height": profile.height})
+        return sc
+
+    # -------------------------------------------------------------------- entry helpers
+    def _entry(self, stage: str, key: str, log_name: str) -> tuple[CacheEntry, int, list[str]]:
+        """The entry of ``stage``/``key``: reset when forced; else its verified chunk prefix.
+        Returns (entry, chunks to keep, their file names)."""
+        entry = self.cache.entry(stage, key)
+        if stage in self.force:
+            entry.clear()
+        if entry.manifest_damaged:
+            self._damaged(stage, entry.path / "manifest.json", "checksum mismatch")
+            entry.truncate(0)
+        count, good, problem = entry.good_prefix()
+        if problem is not None:
+            self._damaged(stage, problem.path, problem.why)
+            entry.truncate(count)
+        size = self.chunk_items or CHUNK_ITEMS[stage]
+        entry.start({"log": log_name, "chunk_items": size})
+        return entry, count, [p.name for p, _d in good]
+
+    def _done(self, stage: str, key: str) -> CacheEntry | None:
+        entry = self.cache.entry(stage, key)
+        return entry if stage not in self.force and entry.complete else None
+
+    def _verify(self, stage: str, key: str) -> None:
+        """Check every chunk of a complete entry that this run will read; a damaged one is
+        reported and the entry cut back to its good chunks (so the stage recomputes)."""
+        entry = self._done(stage, key)
+        if entry is None:
+            return
+        chunks = len(entry.manifest["chunks"])
+        count, _good, problem = entry.good_prefix()
+        if problem is not None or count != chunks:
+            path, why = (problem.path, problem.why) if problem else (entry.path, "chunk missing")
+            self._damaged(stage, path, why)
+            entry.truncate(count)
+
+    def _verify_reads(self, keys: dict[str, str]) -> None:
+        """Verify the upstream entries that the downstream stages of this build will read."""
+        fusion = self._done("fusion", self._fusion_key(keys))
+        if fusion is None:
+            self._verify("perception", keys["perception"])
+            self._verify("terrain", keys["terrain"])
+            return
+        reg_key = self._registration_key(keys, fusion.summary["terrain_stamps"])
+        if self._done("registration", reg_key) is None:
+            self._verify("terrain", keys["terrain"])
+
+    def _damaged(self, stage: str, path: Path, why: str) -> None:
+        self.counters[stage].damaged += 1
+        line = f"cache: {stage} entry damaged ({path.name}: {why}); recomputing it"
+        self.notes.append(line)
+        self.progress.note(line)
+
+    def _read_entry(self, stage: str, entry: CacheEntry, decode: Callable[[dict], list]
+                    ) -> Iterator[Any]:
+        for arrays in entry.iter_chunks():
+            yield from decode(arrays)
+
+    # ------------------------------------------------------------------- sensor stages
+    def _run_sensor_stages(self, lg: _Log, keys: dict[str, str], want: Iterable[str],
+                           deskew: bool | None) -> dict[str, dict[str, Any]]:
+        """Run perception and/or terrain (those in ``want`` whose entries are incomplete) in
+        one pass over the log; returns each stage's summary (its report)."""
+        summaries: dict[str, dict[str, Any]] = {}
+        todo: dict[str, tuple[CacheEntry, int, list[str]]] = {}
+        for stage in want:
+            entry = self.cache.entry(stage, keys[stage])
+            if stage not in self.force and entry.complete:
+                summaries[stage] = entry.summary
+                n = int(entry.manifest["items"])
+                self.counters[stage].cached += n
+                self.progress.cached(stage, n, ITEM_UNITS[stage])
+                continue
+            todo[stage] = self._entry(stage, keys[stage], lg.reader.name)
+        if not todo:
+            return summaries
+        trajectory = lg.trajectory
+        runs: dict[str, _ChunkedRun] = {}
+        if "perception" in todo:
+            runs["perception"] = self._perception_run(lg, *todo["perception"])
+        if "terrain" in todo:
+            runs["terrain"] = self._terrain_run(lg, *todo["terrain"], deskew=deskew)
+        rgbd_report, scan_report = RGBDReport(), ScanReport()
+        if len(runs) == 2:
+            stream: Iterator = iter_sensor_frames(
+                lg.reader, lg.roles, trajectory=trajectory, rgbd_report=rgbd_report,
+                scan_report=scan_report,
+            )
+        elif "perception" in runs:
+            stream = iter_rgbd_frames(lg.reader, lg.roles, trajectory=trajectory,
+                                      report=rgbd_report)
+        else:
+            stream = iter_lidar_scans(lg.reader, lg.roles, trajectory=trajectory,
+                                      report=scan_report)
+        for stage, run in runs.items():
+            topic = lg.roles["rgb" if stage == "perception" else "lidar"]
+            info = lg.reader.topics.get(topic)
+            self.progress.start(stage, info.count if info else None, ITEM_UNITS[stage])
+            if run.skip:
+                self.counters[stage].cached += run.skip
+                self.progress.cached(stage, run.skip, ITEM_UNITS[stage] + " resumed")
+        t_read = time.perf_counter()
+        busy = 0.0
+        for item in stream:
+            stage = "terrain" if isinstance(item, LidarScan) else "perception"
+            t0 = time.perf_counter()
+            runs[stage].feed(item)
+            dt = time.perf_counter() - t0
+            busy += dt
+            self._clock.seconds[stage] += dt
+            self.progress.advance(stage)
+        self._clock.seconds["read"] += time.perf_counter() - t_read - busy
+        extra = {"pose_lines": lg.pose_lines,
+                 "start_pose": trajectory.transforms_at([trajectory.start_ns])[0].tolist(),
+                 "start_ns": trajectory.start_ns}
+        if "perception" in runs:
+            extra_p = {**extra, "rgbd": dataclasses.asdict(rgbd_report)}
+            summaries["perception"] = runs["perception"].finish(extra_p)
+        if "terrain" in runs:
+            extra_t = {**extra, "scans": dataclasses.asdict(scan_report)}
+            summaries["terrain"] = runs["terrain"].finish(extra_t)
+        for stage in runs:
+            self.progress.done(stage)
+        return summaries
+
+    def _perception_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str]
+                        ) -> _ChunkedRun:
+        from trailmap.perception.segmenter import make_segmenter
+        from trailmap.perception.stage import perceive_frame
+
+        cfg = self.config
+        trajectory = lg.trajectory
+        cam = lg.extrinsic("camera", "zed2i_left_camera_optical_frame")
+        sc = self._semantic_cloud_params(lg.profile)
+        segmenter = make_segmenter(cfg.segmenter)  # a bad model fails before any reading
+        counter = self.counters["perception"]
+
+        def compute(frame: RGBDFrame) -> SemanticCloud | None:
+            if not bool(trajectory.covers([frame.stamp_ns])[0]):
+                return None
+            t_mb = trajectory.transforms_at([frame.stamp_ns])[0]
+            counter.computed += 1
+            return perceive_frame(frame, t_mb, segmenter, cam.transform, sc).cloud
+
+        def covered(frame: RGBDFrame) -> bool:
+            return bool(trajectory.covers([frame.stamp_ns])[0])
+
+        return _ChunkedRun(entry, "perception", chunks, names, compute, covered,
+                           encode_perception,
+                           summary={"extrinsic": cam.source, "segmenter": segmenter.fingerprint()})
+
+    def _terrain_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str], *,
+                     deskew: bool | None) -> _ChunkedRun:
+        trajectory = lg.trajectory
+        ext = lg.extrinsic("lidar", "velodyne")
+        stage = TerrainStage(trajectory, ext.transform, self.config.terrain, deskew)
+        counter = self.counters["terrain"]
+        snapshot = entry.latest_state() if chunks else None
+        if snapshot is not None and snapshot[0] >= chunks:
+            snapshot = None
+        if chunks and snapshot is None:
+            entry.truncate(0)  # no snapshot to continue from: start over
+            chunks, names = 0, []
+        elif snapshot is not None:
+            if snapshot[0] < chunks - 1:  # killed between a chunk and its snapshot
+                chunks = snapshot[0] + 1
+                names = names[:chunks]
+                entry.truncate(chunks)
+            arrays = snapshot[1]
+            stage.restore({k: v for k, v in arrays.items() if k != "_report"})
+            stage.report = StageReport(**json.loads(str(arrays["_report"])))
+
+        def compute(scan: LidarScan) -> TerrainResult | None:
+            result = stage.process(scan)
+            counter.computed += result is not None
+            return result
+
+        def covered(scan: LidarScan) -> bool:
+            return bool(trajectory.covers([int(scan.stamp_ns)])[0])
+
+        def snapshot_state() -> dict[str, np.ndarray]:
+            return {**stage.state(),
+                    "_report": np.array(json.dumps(dataclasses.asdict(stage.report)))}
+
+        return _ChunkedRun(entry, "terrain", chunks, names, compute, covered, encode_terrain,
+                           state=snapshot_state,
+                           summary={"extrinsic": ext.source, "lidar_topic": lg.roles["lidar"],
+                                    "report": lambda: dataclasses.asdict(stage.report)})
+
+    # -------------------------------------------------------------------- build the map
+    def build_map(
+        self,
+        log: str | Path | list[Path],
+        out_dir: str | Path | None = None,
+        *,
+        overrides: Mapping[str, str] | None = None,
+        recover: bool = False,
+    ) -> BuildResult:
+        """Build the global traversability map of ``log`` into the map folder ``out_dir``
+        (None: compute and return it without writing). Needs the camera (rgb, depth), the
+        LiDAR and odometry; a log without one raises a one-line InputError naming the role."""
+        t_start = time.perf_counter()
+        cfg = self.config
+        mp = cfg.mapping
+        if out_dir is not None:
+            outputs.check_output_folder(out_dir, "map")
+        lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar", "odometry"),
+                        PERCEPTION_TOPICS + TERRAIN_TOPICS)
+        with lg.reader:
+            keys = {"perception": self._perception_key(lg), "terrain": self._terrain_key(lg, None)}
+            self._verify_reads(keys)
+            sensor = self._run_sensor_stages(lg, keys, ("perception", "terrain"), None)
+        p_entry = self.cache.entry("perception", keys["perception"])
+        t_entry = self.cache.entry("terrain", keys["terrain"])
+
+        # fusion: pair each RGB-D frame with the terrain cloud nearest in time, associate
+        keys["fusion"] = self._fusion_key(keys)
+        fusion = self._fusion(keys["fusion"], p_entry, t_entry, lg.reader.name)
+        kf_terrain = fusion["terrain_stamps"]
+
+        # registration of the keyframes' terrain clouds
+        keys["registration"] = self._registration_key(keys, kf_terrain)
+        regs = self._registration(keys["registration"], t_entry, kf_terrain, lg.reader.name)
+
+        # the global map (Cs from the labels and the cost table)
+        keys["map"] = self._map_key(keys)
+        tmap, stats = self._map(keys["map"], keys["fusion"], regs, sensor, lg.reader.name)
+
+        # the report and the outputs at the run's w
+        report, keyframes = self._build_report(lg, sensor, fusion, regs, tmap, stats)
+        report["cache"] = {"root": None if self.cache.ephemeral else str(self.cache.root),
+                           "keys": keys}
+        written: list[Path] = []
+        if out_dir is not None:
+            report["out_dir"] = str(out_dir)
+            with self._clock.stage("write"):
+                self.progress.start("write", None, "files")
+                meta = {"log": lg.reader.name, "segmenter": report["segmenter"],
+                        "mapping": mp.model_dump(mode="json"),
+                        "frames_used": report["frames_used"]}
+                full = {**report, "stage_seconds": self._stage_seconds(),
+                        "wall_s": time.perf_counter() - t_start, "keyframes": keyframes}
+                written = outputs.write_map_folder(
+                    out_dir, tmap, stamp_ns=int(stats["last_stamp_ns"]), meta=meta,
+                    report=_strict(full), config=cfg.model_dump(mode="json"),
+                )
+                self.progress.done("write")
+        report["outputs"] = [str(p) for p in written]
+        report["stage_seconds"] = self._stage_seconds()
+        report["wall_s"] = time.perf_counter() - t_start
+        return BuildResult(report, tmap, dict(self.counters), written, list(report["notes"]))
+
+    def _stage_seconds(self) -> dict[str, float]:
+        return {k: round(v, 3) for k, v in self._clock.seconds.items()}
+
+    def _fusion(self, key: str, p_entry: CacheEntry, t_entry: CacheEntry, log_name: str
+                ) -> dict[str, Any]:
+        mp = self.config.mapping
+        entry = self.cache.entry("fusion", key)
+        if "fusion" not in self.force and entry.complete:
+            n = int(entry.manifest["items"])
+            self.counters["fusion"].cached += n
+            self.progress.cached("fusion", n, ITEM_UNITS["fusion"])
+            return entry.summary
+        entry, chunks, names = self._entry("fusion", key, log_name)
+        cost = self.config.terrain.cost
+        dropped: dict[str, int] = {}
+        perception = self._read_entry("perception", p_entry, decode_perception)
+        terrain = self._read_entry("terrain", t_entry, lambda a: decode_terrain(a, cost))
+        pairs = pair_keyframes(perception, terrain, mp.association.max_pair_dt_s, dropped)
+        counter = self.counters["fusion"]
+        self.progress.start("fusion", int(p_entry.manifest["items"]), ITEM_UNITS["fusion"])
+        records: list[dict[str, Any]] = []
+
+        def compute(pair) -> FusedKeyframe:
+            semantic, terrain_result = pair
+            counter.computed += 1
+            with self._clock.stage("fusion"):
+                fused = fuse_keyframe(semantic, terrain_result.cloud, terrain_result.cost,
+                                      mp.association)
+            return FusedKeyframe(fused.stamp_ns, fused.terrain_stamp_ns, fused.points,
+                                 fused.labels, fused.geometric_cost, fused.match_distance)
+
+        def tap(pairs_iter):
+            for semantic, terrain_result in pairs_iter:
+                records.append({"stamp_ns": int(semantic.stamp_ns),
+                                "terrain_stamp_ns": int(terrain_result.stamp_ns),
+                                "semantic_points": len(semantic)})
+                self.progress.advance("fusion")
+                yield semantic, terrain_result
+
+        run = _ChunkedRun(entry, "fusion", chunks, names, compute, lambda _p: True, encode_fusion)
+        if run.skip:
+            counter.cached += run.skip
+            self.progress.cached("fusion", run.skip, "keyframes resumed")
+        for pair in tap(pairs):
+            run.feed(pair)
+        stamps = sorted({r["terrain_stamp_ns"] for r in records})
+        summary = run.finish({"keyframes": records, "dropped": dropped,
+                              "terrain_stamps": stamps})
+        self.progress.done("fusion")
+        return summary
+
+    def _registration(self, key: str, t_entry: CacheEntry, stamps: list[int], log_name: str
+                      ) -> dict[int, Registration]:
+        entry = self.cache.entry("registration", key)
+        if "registration" not in self.force and entry.complete:
+            regs = list(self._read_entry("registration", entry, decode_registrations))
+            self.counters["registration"].cached += len(regs)
+            self.progress.cached("registration", len(regs), ITEM_UNITS["registration"])
+            return {r.stamp_ns: r for r in regs}
+        entry, chunks, _names = self._entry("registration", key, log_name)
+        if chunks:  # stateful without snapshots: an interrupted registration starts over
+            entry.truncate(0)
+        wanted = set(stamps)
+        cost = self.config.terrain.cost
+        clouds = (r for r in self._read_entry("terrain", t_entry, lambda a: decode_terrain(a, cost))
+                  if r.stamp_ns in wanted)
+        self.progress.start("registration", len(stamps), ITEM_UNITS["registration"])
+        run = _ChunkedRun(entry, "registration", 0, [], lambda r: r, lambda _r: True,
+                          encode_registrations)
+        counter = self.counters["registration"]
+        gen = run_registration_stage(clouds, self.config.mapping.registration)
+        while True:
+            with self._clock.stage("registration"):
+                reg = next(gen, None)
+            if reg is None:
+                break
+            counter.computed += 1
+            run.feed(reg)
+            self.progress.advance("registration")
+        run.finish({})
+        self.progress.done("registration")
+        return {r.stamp_ns: r for r in self._read_entry("registration", entry,
+                                                         decode_registrations)}
+
+    def _map(self, key: str, fusion_key: str, regs: dict[int, Registration],
+             sensor: dict[str, dict[str, Any]], log_name: str
+             ) -> tuple[TraversabilityMap, dict[str, Any]]:
+        mp = self.config.mapping
+        w = self.config.fusion.weight
+        entry = self.cache.entry("map", key)
+        if "map" not in self.force and entry.complete:
+            try:
+                arrays = next(entry.iter_chunks())
+                self.counters["map"].cached += 1
+                self.progress.cached("map", 1, ITEM_UNITS["map"])
+                return decode_map(arrays, w)
+            except CacheCorruption as exc:
+                self._damaged("map", exc.path, exc.why)
+        entry, _chunks, _names = self._entry("map", key, log_name)
+        entry.truncate(0)
+        f_entry = self.cache.entry("fusion", fusion_key)
+        self.progress.start("map", int(f_entry.manifest["items"]), ITEM_UNITS["fusion"])
+        gmap = GlobalMap(mp.voxel_size_m)
+        fused_points = unmatched = 0
+        last = int(sensor["perception"]["start_ns"])
+        with self._clock.stage("map"):
+            for kf in self._read_entry("fusion", f_entry, decode_fusion):
+                cloud = FusedCloud(kf.stamp_ns, kf.terrain_stamp_ns, "map", kf.points,
+                                   kf.labels, semantic_cost(kf.labels, mp.semantic_cost),
+                                   kf.geometric_cost, kf.match_distance)
+                gmap.integrate(cloud.transformed(regs[kf.terrain_stamp_ns].correction))
+                fused_points += len(kf)
+                unmatched += int(np.count_nonzero(~np.isfinite(kf.geometric_cost)))
+                last = max(last, kf.stamp_ns)
+                self.progress.advance("map")
+            start = np.asarray(sensor["perception"]["start_pose"], dtype=np.float64)
+            tmap = gmap.export(mp, weight=w, start=start)
+        self.counters["map"].computed += 1
+        stats = {"voxels": len(gmap), "voxels_without_geometry": gmap.voxels_without_geometry,
+                 "fused_points": fused_points, "unmatched_points": unmatched,
+                 "last_stamp_ns": last}
+        name = entry.write_chunk(0, encode_map(tmap, stats))
+        entry.finish([name], 1, {})
+        self.progress.done("map")
+        return tmap, stats
+
+    def _build_report(self, lg: _Log, sensor, fusion, regs: dict[int, Registration],
+                      tmap: TraversabilityMap, stats) -> tuple[dict[str, Any], list[dict]]:
+        cfg = self.config
+        mp = cfg.mapping
+        p_sum, t_sum = sensor["perception"], sensor["terrain"]
+        rgbd, scans, treport = p_sum["rgbd"], t_sum["scans"], t_sum["report"]
+        records = fusion["keyframes"]
+        if not records:
+            raise InputError(
+                f"{lg.reader.name}: no RGB-D frame could be fused: {rgbd['frames']} frames, "
+                f"{treport['processed']} terrain clouds, none within "
+                f"{mp.association.max_pair_dt_s} s of each other"
+            )
+        if len(tmap) == 0:
+            raise InputError(
+                f"{lg.reader.name}: the map is empty: {stats['fused_points']} fused points, "
+                f"{stats['unmatched_points']} without a terrain point within "
+                f"{mp.association.radius_m} m"
+            )
+        ordered = [regs[s] for s in fusion["terrain_stamps"]]
+        icp = _icp_stats(ordered, mp.registration.enabled)
+        frames_dropped = {
+            "RGB without depth": rgbd["unpaired_rgb"], "outside pose coverage":
+            rgbd["outside_pose"], "before camera_info": rgbd["no_camera_info"],
+            "late": rgbd["late"], "corrupt": rgbd["corrupt"], **fusion["dropped"],
+        }  # fmt: skip
+        scans_dropped = {
+            "outside pose coverage": scans["outside_pose"] + treport["no_pose"],
+            "corrupt": scans["corrupt"], "late": scans["late"],
+        }  # fmt: skip
+        notes = [*p_sum["pose_lines"], *_report_lines(RGBDReport, rgbd),
+                 *_report_lines(ScanReport, scans), *treport["notices"], *self.notes]
+        if icp.rejected:
+            notes.append("ICP rejected (odometry kept): " + ", ".join(
+                f"{n} {k}" for k, n in icp.rejected.items()))
+        keyframes = []
+        for r in records:
+            reg = regs[r["terrain_stamp_ns"]]
+            keyframes.append({**r, "fitness": reg.fitness, "rmse": reg.rmse,
+                              "accepted": reg.accepted, "reason": reg.reason,
+                              "correction": np.asarray(reg.correction).tolist()})
+        t = tmap.traversability()
+        report = {
+            "log": lg.reader.name,
+            "topics": dict(lg.roles.topics),
+            "extrinsics": {"lidar": t_sum["extrinsic"], "camera": p_sum["extrinsic"]},
+            "segmenter": p_sum["segmenter"],
+            "weight": float(cfg.fusion.weight),
+            "frames_read": rgbd["rgb"],
+            "frames_used": len(records),
+            "frames_dropped": {k: int(v) for k, v in frames_dropped.items() if v},
+            "scans_read": scans["messages"],
+            "scans_analysed": treport["processed"],
+            "scans_fused": len(fusion["terrain_stamps"]),
+            "scans_dropped": {k: int(v) for k, v in scans_dropped.items() if v},
+            "fused_points": stats["fused_points"],
+            "unmatched_points": stats["unmatched_points"],
+            "voxels": stats["voxels"],
+            "map_points": len(tmap),
+            "voxels_without_geometry": stats["voxels_without_geometry"],
+            "traversable_fraction": float(np.mean(t >= TRAVERSABLE_T)),
+            "traversable_threshold": TRAVERSABLE_T,
+            "icp": dataclasses.asdict(icp),
+            "counters": {k: dataclasses.asdict(v) for k, v in self.counters.items()},
+            "notes": notes,
+        }
+        return report, keyframes
+
+    # -------------------------------------------------------------------------- terrain
+    def terrain(
+        self,
+        log: str | Path | list[Path],
+        out: str | Path | None = None,
+        *,
+        overrides: Mapping[str, str] | None = None,
+        deskew: bool | None = None,
+        recover: bool = False,
+        truth: bool = True,
+        on_result: Callable[[TerrainResult], None] | None = None,
+    ) -> TerrainRun:
+        """The terrain stage alone; the terrain clouds written to ``out`` (MCAP) when given.
+        With ``truth`` and a simulator recording, the figures against its ground truth."""
+        cfg = self.config
+        lg = self._open(log, overrides, recover, ("lidar", "odometry"), TERRAIN_TOPICS)
+        with lg.reader:
+            key = self._terrain_key(lg, deskew)
+            self._verify("terrain", key)
+            summary = self._run_sensor_stages(lg, {"terrain": key}, ("terrain",), deskew)["terrain"]
+            trajectory = lg.trajectory
+        entry = self.cache.entry("terrain", key)
+        check = None
+        if truth:
+            from trailmap.evaluation.terrain_truth import TerrainTruthCheck
+            from trailmap.sim.truth import load_ground_truth
+
+            first = log[0] if isinstance(log, list) else log
+            try:
+                check = TerrainTruthCheck(load_ground_truth(Path(first)),
+                                          threshold=cfg.terrain.cost.threshold)
+            except InputError:
+                check = None
+        threshold = cfg.terrain.cost.threshold
+        run = TerrainRun(lg.reader.name, None, summary["lidar_topic"], summary["extrinsic"],
+                         summary["scans"], summary["report"], threshold=threshold)
+        run.notes = [*summary["pose_lines"], *_report_lines(ScanReport, summary["scans"]),
+                     *summary["report"]["notices"], *self.notes]
+
+        def each(result: TerrainResult) -> None:
+            run.points += len(result.cloud)
+            run.above_threshold += int(np.count_nonzero(result.cloud.height > threshold))
+            if check is not None:
+                check.add(result)
+            if on_result is not None:
+                on_result(result)
+
+        results = self._read_entry("terrain", entry,
+                                   lambda a: decode_terrain(a, cfg.terrain.cost))
+        if out is not None:
+            with self._clock.stage("write"):
+                run.out = outputs.write_terrain_mcap(out, results, trajectory, each)
+        else:
+            for r in results:
+                each(r)
+        if check is not None:
+            run.truth_lines = check.report().lines()
+        return run
+
+    # ----------------------------------------------------------------------------- plan
+    def plan(
+        self,
+        map_dir: str | Path,
+        goal,
+        start=None,
+        weight: float | None = None,
+        out_dir: str | Path | None = None,
+        *,
+        progress_text: Callable[[str], None] | None = None,
+    ):
+        """Plan on a map folder with the config's planner, waypoint and follower settings;
+        writes the plan folder (default: ``plan/`` beside the map folder). Returns
+        (:class:`~trailmap.planning.stage.PlanOutcome`, the files written)."""
+        from trailmap.planning.stage import run_plan
+
+        cfg = self.config
+        target = Path(out_dir) if out_dir is not None else map_folder(map_dir).parent / "plan"
+        outputs.check_output_folder(target, "plan")
+        tmap = load_map(map_dir)
+        stamp_ns = int(load_map_meta(map_dir).get("stamp_ns", 0) or 0)
+        outcome = run_plan(tmap, goal, start, weight, planner=cfg.planner,
+                           waypoints=cfg.waypoints, follower=cfg.follower, stamp_ns=stamp_ns,
+                           progress=progress_text)
+        if progress_text is not None:
+            progress_text("writing outputs")
+        paths = outputs.write_plan_folder(outcome, tmap, target)
+        return outcome, paths
+
+
+class _ChunkedRun:
+    """Feeds items to a stage's ``compute`` and stores its outputs in chunks of the entry.
+
+    The first ``skip`` items that ``counts`` (a cheap test of whether ``compute`` would return
+    a result) are already in the cache: they are passed over without computing. ``state``
+    (stateful stages) is snapshotted after each chunk so that a resumed run can continue.
+    ``summary`` values may be callables, evaluated at :meth:`finish`.
+    """
+
+    def __init__(self, entry: CacheEntry, stage: str, chunks: int, names: list[str],
+                 compute: Callable[[Any], Any], counts: Callable[[Any], bool],
+                 encode: Callable[[list], dict], *,
+                 state: Callable[[], dict[str, np.ndarray]] | None = None,
+                 summary: dict[str, Any] | None = None) -> None:
+        self.entry, self.stage = entry, stage
+        self.size = int(entry.info_json().get("chunk_items") or CHUNK_ITEMS[stage])
+        self.skip = chunks * self.size
+        self.names = list(names)
+        self.items = self.skip
+        self.compute, self.counts, self.encode, self.state = compute, counts, encode, state
+        self.summary = dict(summary or {})
+        self.buf: list[Any] = []
+
+    def feed(self, item: Any) -> None:
+        if self.skip:
+            if self.counts(item):
+                self.skip -= 1
+            return
+        out = self.compute(item)
+        if out is None:
+            return
+        self.buf.append(out)
+        self.items += 1
+        if len(self.buf) >= self.size:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.buf:
+            return
+        index = len(self.names)
+        self.names.append(self.entry.write_chunk(index, self.encode(self.buf)))
+        self.buf = []
+        if self.state is not None:
+            self.entry.write_state(index, self.state())
+
+    def finish(self, extra: dict[str, Any]) -> dict[str, Any]:
+        if self.skip:
+            raise InputError(
+                f"the {self.stage} cache entry holds more items than this log gives; "
+                "rerun with --force " + self.stage
+            )
+        if self.buf:
+            index = len(self.names)
+            self.names.append(self.entry.write_chunk(index, self.encode(self.buf)))
+            self.buf = []
+        summary = {k: (v() if callable(v) else v) for k, v in self.summary.items()}
+        summary.update(extra)
+        self.entry.finish(self.names, self.items, summary)
+        return self.entry.summary
+
+
+def _icp_stats(regs: list[Registration], enabled: bool) -> IcpStats:
+    runs = [r for r in regs if r.ran_icp]
+    ok = [r for r in regs if r.accepted]
+    rejected: dict[str, int] = {}
+    for r in regs:
+        if r.reason not in ("ok", "first", "disabled"):
+            rejected[r.reason] = rejected.get(r.reason, 0) + 1
+    last = regs[-1] if regs else None
+    return IcpStats(
+        enabled=enabled,
+        registrations=len(regs),
+        runs=len(runs),
+        accepted=len(ok),
+        rejected=rejected,
+        mean_fitness=float(np.mean([r.fitness for r in ok])) if ok else None,
+        mean_rmse=float(np.mean([r.rmse for r in ok])) if ok else None,
+        max_step_m=max((r.step_translation_m for r in ok), default=0.0),
+        max_step_deg=max((r.step_rotation_deg for r in ok), default=0.0),
+        final_correction_m=last.correction_translation_m if last else 0.0,
+        final_correction_deg=last.correction_rotation_deg if last else 0.0,
+    )
+
+
+def _report_lines(cls, data: Mapping[str, Any]) -> list[str]:
+    """The ``lines()`` of an io report dataclass rebuilt from its stored dict."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in data.items() if k in names}).lines()
+
+
+def _strict(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict(v) for v in value]
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if np.isfinite(f) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
