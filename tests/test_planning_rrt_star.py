@@ -167,7 +167,7 @@ def test_paper_literal_node_check_jumps_the_gap():
 def test_unmapped_gap_longer_than_max_gap_not_crossed_shorter_one_is():
     p = params(max_iterations=3000)
     wide_pts, wide_t = gap_map(1.2, unmapped=True)
-    assert 1.2 > p.max_gap_m
+    assert 1.2 > prepare_map(wide_pts, wide_t, p).max_gap_m == 0.8  # derived, dense map
     res = plan_path(wide_pts, wide_t, (2.0, 0.0), (28.0, 0.0), p)
     assert not res.reached and np.all(res.tree_vertices[:, 0] < 15.0)
     narrow_pts, narrow_t = gap_map(0.35, unmapped=True)
@@ -254,18 +254,26 @@ def obstacle_disk_map():
     return pts, t
 
 
-def test_goal_inside_obstacle_is_an_error():
+def test_goal_on_obstacle_is_an_error_not_a_snap():
     pts, t = obstacle_disk_map()
-    with pytest.raises(GoalInObstacleError, match="inside an obstacle") as ei:
-        plan_path(pts, t, (2.0, 2.0), (10.0, 10.0), params())
-    assert "\n" not in str(ei.value) and isinstance(ei.value, TrailmapError)
+    for goal in ((10.0, 10.0), (10.0, 7.3)):  # the centre, and 0.3 m inside the rim
+        with pytest.raises(GoalInObstacleError, match=r"on an obstacle \(T = 0\)") as ei:
+            plan_path(pts, t, (2.0, 2.0), goal, params())
+        assert "\n" not in str(ei.value) and isinstance(ei.value, TrailmapError)
 
 
-def test_goal_near_obstacle_edge_snaps_out():
+def test_goal_beside_obstacle_without_clearance_snaps_out():
     pts, t = obstacle_disk_map()
-    res = plan_path(pts, t, (2.0, 2.0), (10.0, 7.3), params(max_iterations=2000))
-    assert res.goal_snap_m <= 1.0
-    assert np.hypot(res.goal[0] - 10, res.goal[1] - 10) >= 3.0
+    p = params(max_iterations=2000)
+    pm = prepare_map(pts, t, p)
+    # a traversable planning point too close to the disk for the robot
+    tight = np.flatnonzero(~pm.usable & (pm.traversability > 0))
+    r = np.hypot(pm.points[tight, 0] - 10, pm.points[tight, 1] - 10)
+    goal = pm.points[tight[np.argmin(np.abs(r - 3.1))], :2]
+    res = plan_path(pts, t, (2.0, 2.0), goal, p)
+    assert 0 < res.goal_snap_m <= p.snap_tolerance_m
+    assert pm.usable[res.goal_index]
+    assert np.hypot(res.goal[0] - 10, res.goal[1] - 10) >= 3.0 + pm.clearance_m - 0.2
     assert res.reached
 
 
@@ -359,7 +367,7 @@ def test_start_equals_goal_is_trivial():
 
 
 def reference_edge_valid(pts, t, p, a, b):
-    """Brute-force segment check: obstacle points of the full map within the half-width (and
+    """Brute-force segment check: obstacle points of the full map within the clearance (and
     the vertical corridor), and samples every max_gap / 4 farther than max_gap / 2 from all
     points of the planning map."""
     pm = prepare_map(pts, t, p)
@@ -369,14 +377,12 @@ def reference_edge_valid(pts, t, p, a, b):
     s = np.clip(rel @ d[:2] / max(d[:2] @ d[:2], 1e-12), 0, 1)
     dist = np.linalg.norm(rel - s[:, None] * d[:2], axis=1)
     dz = obst[:, 2] - (a[2] + s * d[2])
-    if np.any(
-        (dist <= p.robot_half_width_m) & (dz >= -p.corridor_below_m) & (dz <= p.corridor_above_m)
-    ):
+    if np.any((dist <= pm.clearance_m) & (dz >= -p.corridor_below_m) & (dz <= p.corridor_above_m)):
         return False
-    ns = max(1, int(np.ceil(np.linalg.norm(d) / (p.max_gap_m / 4))))
+    ns = max(1, int(np.ceil(np.linalg.norm(d) / (pm.max_gap_m / 4))))
     samples = a + np.linspace(0, 1, ns + 1)[:, None] * d
     nearest = np.linalg.norm(samples[:, None, :] - pm.points[None, :, :], axis=-1).min(axis=1)
-    return bool(np.all(nearest <= p.max_gap_m / 2))
+    return bool(np.all(nearest <= pm.max_gap_m / 2))
 
 
 def test_edge_checker_fast_path_matches_brute_force():

@@ -51,12 +51,21 @@ class PlannerParams(_Frozen):
     edge_check: Literal["segment", "nodes"] = Field(
         "segment",
         description=(
-            "'segment': no obstacle within robot_half_width_m of the edge and no unmapped gap "
+            "'segment': no obstacle within the clearance of the edge and no unmapped gap "
             "longer than max_gap_m along it; 'nodes' (paper-literal): only the end nodes."
         ),
     )
     robot_half_width_m: float = Field(
         0.35, gt=0, description="Half the robot's width (Husky A200: 0.67 m wide)."
+    )
+    clearance_m: float | None = Field(
+        None,
+        gt=0,
+        description=(
+            "Horizontal distance an edge keeps from every obstacle point (m). None: derived "
+            "from the map, max(robot_half_width_m, 0.75 x the measured point spacing), so that "
+            "an edge cannot slip between two neighbouring obstacle points of a coarse map."
+        ),
     )
     corridor_below_m: float = Field(
         0.5, ge=0, description="Obstacle points down to this far below an edge count."
@@ -64,12 +73,14 @@ class PlannerParams(_Frozen):
     corridor_above_m: float = Field(
         1.0, ge=0, description="Obstacle points up to this far above an edge count (robot height)."
     )
-    max_gap_m: float = Field(
-        0.8,
+    max_gap_m: float | None = Field(
+        None,
         gt=0,
         description=(
             "Longest unmapped stretch allowed along an edge: a point of the edge farther than "
-            "max_gap_m / 2 from every map point marks a gap."
+            "max_gap_m / 2 from every map point marks a gap. None: derived from the map, "
+            "max(0.8, 2 x voxel_size_m, 2.5 x the measured point spacing); a value below about "
+            "1.5 x the spacing makes edges fail between the map's own points."
         ),
     )
     voxel_size_m: float = Field(
@@ -77,7 +88,9 @@ class PlannerParams(_Frozen):
         ge=0,
         description=(
             "Plan on a voxel-downsampled copy of the map (cell edge, m; 0 = use the map as is). "
-            "A voxel keeps the centroid and the minimum T of its points (obstacles survive)."
+            "A voxel keeps the centroid and the minimum T of its points (obstacles survive). "
+            "It sets only the sample set's density: the RRT* radius comes from the measured "
+            "area of that set, not from this value."
         ),
     )
     snap_tolerance_m: float = Field(
@@ -87,21 +100,41 @@ class PlannerParams(_Frozen):
         100_000, ge=1, description="Stop after this many samples (None: no limit)."
     )
     time_budget_s: float | None = Field(
-        10.0, gt=0, description="Stop after this much search time (None: no limit)."
+        10.0,
+        gt=0,
+        description=(
+            "Stop after this much time, map preparation included (None: no limit); the "
+            "clock is read every iteration, so the budget holds to a few milliseconds."
+        ),
     )
     convergence_window: int | None = Field(
-        5000,
+        20_000,
         ge=1,
         description=(
-            "Stop once a path exists and its cost fell by less than convergence_rel_tol over "
-            "this many iterations (None: never stop on convergence)."
+            "Stop once a path exists and its cost has not fallen by convergence_rel_tol "
+            "for max(convergence_window, convergence_ratio x the iteration of the last such "
+            "fall) iterations (None: never stop on convergence). The window grows with the "
+            "search: RRT* improves roughly like n^(-1/d), so a plateau that lasts as long as "
+            "the whole search before it is a sign of convergence, a short one is not."
         ),
+    )
+    convergence_ratio: float = Field(
+        1.0, ge=0, description="Window growth with the search (see convergence_window)."
     )
     convergence_rel_tol: float = Field(1e-3, ge=0, description="Relative cost change (see above).")
     stall_iterations: int | None = Field(
         20_000,
         ge=1,
         description="Stop when no vertex was added for this many iterations (tree saturated).",
+    )
+    informed: bool = Field(
+        True,
+        description=(
+            "Once a path of cost c exists, draw samples (still with probability proportional "
+            "to T) only from map points x with |x - start| + |x - goal| <= c: no point outside "
+            "that ellipsoid can be on a cheaper path, as every edge costs at least its length "
+            "(informed RRT*, Gammell et al. 2014)."
+        ),
     )
     rewire_factor: float = Field(
         1.1, gt=0, description="Multiplies the RRT* gamma computed from the free-space measure."
@@ -111,7 +144,7 @@ class PlannerParams(_Frozen):
     )
     rrt_dimension: int = Field(
         2,
-        ge=1,
+        ge=2,
         le=3,
         description=(
             "d in the RRT* radius gamma * (log n / n)^(1/d): the map is a terrain surface, so 2."
@@ -122,7 +155,11 @@ class PlannerParams(_Frozen):
 
     @model_validator(mode="after")
     def _check(self) -> PlannerParams:
-        if self.voxel_size_m > 0 and self.max_gap_m < 2.0 * self.voxel_size_m:
+        if (
+            self.max_gap_m is not None
+            and self.voxel_size_m > 0
+            and self.max_gap_m < 2.0 * self.voxel_size_m
+        ):
             raise ValueError(
                 f"max_gap_m ({self.max_gap_m}) must be at least twice voxel_size_m "
                 f"({self.voxel_size_m}), or every edge would see gaps between voxels"

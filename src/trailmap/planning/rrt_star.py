@@ -9,16 +9,35 @@ never vertices. Edge cost (paper form)::
 
 Two fixed departures from a literal reading (both switchable in :class:`PlannerParams`): far
 samples are steered towards instead of discarded, and edges are checked along their length
-(obstacles within the robot's half-width, unmapped gaps) instead of at their nodes only.
+(obstacles within the clearance, unmapped gaps) instead of at their nodes only.
+
+Use: :func:`prepare_map` once per map and settings (a :class:`PreparedMap`, which serialises to
+a dict of numpy arrays for a cache), then :func:`plan_on_map` per start / goal / seed, with an
+``on_improve(cost, path, t)`` callback for the anytime cost and an optional edge validator
+(:class:`EdgeValidator`); :func:`plan_path` does both in one call, preparation inside the time
+budget.
+
+The RRT* neighbourhood. A new vertex looks for parents and rewires within
+``r(n) = min(gamma * (log n / n)^(1/d), step_m)`` with ``gamma = rewire_factor * (2 (1 + 1/d)
+mu_free / zeta_d)^(1/d)`` (Karaman & Frazzoli 2011, d = 2 for a terrain surface). ``mu_free`` is
+the *measured* measure of the set the search samples: the area the planning points cover
+(occupied cells of twice the measured point spacing) times the usable share of those points.
+It therefore does not depend on how the map was voxelised: a 1 m survey grid and a 0.25 m voxel
+map of the same ground give the same radius. Once a path exists the samples come from the
+informed ellipsoid only (still proportional to T there), see :attr:`PlannerParams.informed`.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from trailmap.errors import TrailmapError
@@ -27,13 +46,17 @@ from trailmap.planning.params import PlannerParams
 
 __all__ = [
     "EdgeChecker",
+    "EdgeValidator",
     "EmptyMapError",
     "GoalInObstacleError",
     "GoalOffMapError",
+    "ImproveCallback",
+    "NoValidEdgeError",
     "PlanResult",
     "PlanTiming",
     "PlanningError",
     "PlanningMap",
+    "PreparedMap",
     "StartInObstacleError",
     "StartOffMapError",
     "edge_costs",
@@ -44,11 +67,15 @@ __all__ = [
     "voxel_downsample",
 ]
 
-_ZETA = {1: 2.0, 2: math.pi, 3: 4.0 * math.pi / 3.0}  # volume of the unit d-ball
+_ZETA = {2: math.pi, 3: 4.0 * math.pi / 3.0}  # volume of the unit d-ball
 _KD_REBUILD_MIN = 256
 _RASTER_MAX_CELLS = 4_000_000  # edge-check raster size cap (coarser cells beyond)
 _LAZY_MIN = 6  # neighbourhoods up to this size are checked in one batch
 _LAZY_FIRST = 4  # otherwise: the cheapest parents first, plus possible rewires
+_SPACING_SAMPLE = 20_000  # points used to measure the point spacing
+_INFORMED_REBUILD = 0.02  # rebuild the informed sample set after a 2 % cost fall
+_START_PROBE = 256  # edges out of the start tried before the search (clear error if none)
+_KD = {"balanced_tree": False, "compact_nodes": False}  # 2x faster builds, same answers
 
 
 # --------------------------------------------------------------------------------------------
@@ -68,7 +95,7 @@ class StartOffMapError(PlanningError):
 
 
 class StartInObstacleError(PlanningError):
-    """The start lies in an obstacle: no usable map point within the snap tolerance."""
+    """The start lies on an obstacle (T = 0) or has no usable map point within the tolerance."""
 
 
 class GoalOffMapError(PlanningError):
@@ -76,7 +103,11 @@ class GoalOffMapError(PlanningError):
 
 
 class GoalInObstacleError(PlanningError):
-    """The goal lies in an obstacle: no usable map point within the snap tolerance."""
+    """The goal lies on an obstacle (T = 0) or has no usable map point within the tolerance."""
+
+
+class NoValidEdgeError(PlanningError):
+    """No edge out of the start passes the edge check: the tree could never grow."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -85,7 +116,8 @@ class GoalInObstacleError(PlanningError):
 
 @dataclass(frozen=True)
 class PlanTiming:
-    """Wall-clock seconds spent preparing the map (downsampling, k-d trees) and searching."""
+    """Wall-clock seconds spent preparing (map preparation when :func:`plan_path` did it, start
+    and goal snapping) and searching; ``total_s`` is what the time budget bounds."""
 
     prepare_s: float
     search_s: float
@@ -102,8 +134,8 @@ class PlanResult:
     the planning map (``map_points``, the voxel-downsampled copy the search ran on). The tree is
     ``tree_vertices`` (M, 3) with ``tree_parents`` (M,) (-1 at the root, vertex 0 = start) and
     ``tree_indices`` (M,) into the planning map, ``tree_costs`` (M,) the cost-to-come of each
-    vertex. ``cost_history`` lists (seconds since the search
-    began, iteration, best cost) at every improvement of the cost to the goal.
+    vertex. ``cost_history`` lists (seconds since the search began, iteration, best cost) at
+    every improvement of the cost to the goal. ``radius_gamma_m`` is the RRT* gamma used.
     """
 
     path: np.ndarray
@@ -128,6 +160,7 @@ class PlanResult:
     distance_to_goal_m: float
     stop_reason: str
     timing: PlanTiming
+    radius_gamma_m: float = math.nan
 
     @property
     def path_length_m(self) -> float:
@@ -153,30 +186,159 @@ class PlanResult:
 # map preparation
 
 
-@dataclass(frozen=True)
-class PlanningMap:
-    """The map the search runs on (map frame, metres) with its k-d trees.
+def _prep_key(params: PlannerParams) -> dict:
+    """The settings a :class:`PreparedMap` depends on (a prepared map serves only these)."""
+    return {
+        "voxel_size_m": params.voxel_size_m,
+        "obstacle_threshold": params.obstacle_threshold,
+        "edge_check": params.edge_check,
+        "robot_half_width_m": params.robot_half_width_m,
+        "clearance_m": params.clearance_m,
+        "corridor_below_m": params.corridor_below_m,
+        "corridor_above_m": params.corridor_above_m,
+        "max_gap_m": params.max_gap_m,
+        "rrt_dimension": params.rrt_dimension,
+    }
 
-    ``usable`` marks points that may be vertices: T above the obstacle threshold and, with the
-    segment check, no obstacle point within the robot's half-width (in the vertical corridor).
-    The obstacle points (T <= threshold) are those of the full-resolution input map, indexed
-    horizontally by ``obstacle_kd``; ``kd`` indexes the points in 3-D, ``kd_xy`` horizontally.
-    ``free_measure`` is the usable area (m^2, or volume for d = 3) for the RRT* radius.
+
+@dataclass(frozen=True, eq=False)
+class EdgeRaster:
+    """Horizontal raster (map frame) that lets most edge samples skip the k-d trees.
+
+    Cell (row iy, column ix) covers ``origin + h * [ix, ix + 1) x [iy, iy + 1)``. ``clear_lb``
+    (ny * nx,) is a lower bound (m) on the horizontal distance from any point of the cell to
+    the nearest obstacle point (any height; ``None`` without obstacles); heights in
+    ``[cov_lo, cov_hi]`` are certainly within ``max_gap_m / 2`` of a planning point.
+    """
+
+    origin: np.ndarray
+    h: float
+    shape: tuple[int, int]
+    clear_lb: np.ndarray | None
+    cov_lo: np.ndarray
+    cov_hi: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedMap:
+    """The map the search runs on (map frame, metres), its k-d trees and edge-check raster.
+
+    ``points`` (M, 3), ``traversability`` (M,), ``labels`` (M,) or None: the planning points
+    (the voxel copy of the input when ``voxel_size_m`` > 0). ``usable`` (M,) marks points that
+    may be vertices: T above the obstacle threshold and, with the segment check, no obstacle
+    point within ``clearance_m`` (in the vertical corridor). The obstacle points (T <= threshold)
+    are those of the full-resolution input, ``obstacle_xy`` (K, 2) and ``obstacle_z`` (K,).
+    ``spacing_m``: median horizontal nearest-neighbour distance of the planning points;
+    ``area_m2``: the area they cover; ``free_measure``: ``area_m2`` times the usable share
+    (times the usable points' height range for d = 3), the RRT* free-space measure.
+    ``max_gap_m`` and ``clearance_m`` are the thresholds in force (given or derived).
+    ``settings`` records the :class:`PlannerParams` fields the preparation depends on.
+
+    :meth:`to_arrays` / :meth:`from_arrays` turn it into a dict of numpy arrays and back (for a
+    content-keyed cache, e.g. ``np.savez``); the k-d trees are rebuilt on loading.
     """
 
     points: np.ndarray
     traversability: np.ndarray
     labels: np.ndarray | None
     usable: np.ndarray
-    kd: cKDTree
-    kd_xy: cKDTree
     obstacle_xy: np.ndarray
     obstacle_z: np.ndarray
-    obstacle_kd: cKDTree | None
+    spacing_m: float
+    area_m2: float
     free_measure: float
+    max_gap_m: float
+    clearance_m: float
+    settings: dict
+    raster: EdgeRaster | None
+    prepare_s: float = 0.0
+    kd: cKDTree | None = field(default=None, repr=False)
+    kd_xy: cKDTree | None = field(default=None, repr=False)
+    obstacle_kd: cKDTree | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:  # the k-d trees, unless given already built
+        if self.kd is None:
+            object.__setattr__(self, "kd", cKDTree(self.points, **_KD))
+        if self.kd_xy is None:
+            object.__setattr__(self, "kd_xy", cKDTree(self.points[:, :2], **_KD))
+        if self.obstacle_kd is None and len(self.obstacle_xy):
+            object.__setattr__(self, "obstacle_kd", cKDTree(self.obstacle_xy, **_KD))
 
     def __len__(self) -> int:
         return len(self.points)
+
+    def matches(self, params: PlannerParams) -> bool:
+        """Whether this map was prepared with ``params``' preparation settings."""
+        return self.settings == _prep_key(params)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain numpy arrays (no object arrays: ``np.savez`` / ``np.load`` without pickle)."""
+        out = {
+            "points": self.points,
+            "traversability": self.traversability,
+            "usable": self.usable,
+            "obstacle_xy": self.obstacle_xy,
+            "obstacle_z": self.obstacle_z,
+            "scalars": np.array(
+                [
+                    self.spacing_m,
+                    self.area_m2,
+                    self.free_measure,
+                    self.max_gap_m,
+                    self.clearance_m,
+                    self.prepare_s,
+                ]
+            ),
+            "settings": np.array(json.dumps(self.settings, sort_keys=True)),
+        }
+        if self.labels is not None:
+            out["labels"] = self.labels
+        r = self.raster
+        if r is not None:
+            out["raster_origin"] = r.origin
+            out["raster_h_shape"] = np.array([r.h, r.shape[0], r.shape[1]])
+            out["raster_cov_lo"] = r.cov_lo
+            out["raster_cov_hi"] = r.cov_hi
+            if r.clear_lb is not None:
+                out["raster_clear_lb"] = r.clear_lb
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays) -> PreparedMap:
+        """Inverse of :meth:`to_arrays` (any mapping of the same keys, e.g. an ``NpzFile``)."""
+        raster = None
+        if "raster_origin" in arrays:
+            hs = np.asarray(arrays["raster_h_shape"])
+            raster = EdgeRaster(
+                origin=np.asarray(arrays["raster_origin"], dtype=np.float64),
+                h=float(hs[0]),
+                shape=(int(hs[1]), int(hs[2])),
+                clear_lb=(
+                    np.asarray(arrays["raster_clear_lb"]) if "raster_clear_lb" in arrays else None
+                ),
+                cov_lo=np.asarray(arrays["raster_cov_lo"]),
+                cov_hi=np.asarray(arrays["raster_cov_hi"]),
+            )
+        sc = np.asarray(arrays["scalars"], dtype=np.float64)
+        return cls(
+            points=np.asarray(arrays["points"], dtype=np.float64),
+            traversability=np.asarray(arrays["traversability"], dtype=np.float64),
+            labels=np.asarray(arrays["labels"]) if "labels" in arrays else None,
+            usable=np.asarray(arrays["usable"], dtype=bool),
+            obstacle_xy=np.asarray(arrays["obstacle_xy"], dtype=np.float64),
+            obstacle_z=np.asarray(arrays["obstacle_z"], dtype=np.float64),
+            spacing_m=float(sc[0]),
+            area_m2=float(sc[1]),
+            free_measure=float(sc[2]),
+            max_gap_m=float(sc[3]),
+            clearance_m=float(sc[4]),
+            prepare_s=float(sc[5]),
+            settings=json.loads(str(np.asarray(arrays["settings"]))),
+            raster=raster,
+        )
+
+
+PlanningMap = PreparedMap  # the former name
 
 
 def voxel_downsample(
@@ -192,16 +354,18 @@ def voxel_downsample(
     keys = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
     dims = keys.max(axis=0) + 1
     flat = keys[:, 0] + dims[0] * (keys[:, 1] + dims[1] * keys[:, 2])
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    m = len(counts)
+    order = np.lexsort((traversability, flat))  # by voxel, then ascending T
+    fs = flat[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = fs[1:] != fs[:-1]
+    inverse = np.empty(len(order), dtype=np.intp)
+    inverse[order] = np.cumsum(first) - 1
+    m = int(first.sum())
+    counts = np.bincount(inverse, minlength=m)
     centroid = np.stack(
         [np.bincount(inverse, weights=points[:, i], minlength=m) for i in range(3)], axis=1
     )
     centroid /= counts[:, None]
-    order = np.lexsort((traversability, inverse))  # by voxel, then ascending T
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = inverse[order][1:] != inverse[order][:-1]
     rep = order[first]  # the min-T point of each voxel, voxels in ascending order
     t_min = traversability[rep].astype(np.float64)
     lab = None if labels is None else labels[rep]
@@ -236,13 +400,66 @@ def _check_inputs(points, traversability, labels) -> tuple[np.ndarray, np.ndarra
     return pts, t, lab
 
 
+def measure_spacing(xy: np.ndarray, kd_xy: cKDTree | None = None) -> float:
+    """Median horizontal nearest-neighbour distance (m) of the points ``xy`` (N, 2).
+
+    Measured on up to 20 000 evenly strided points; coincident points are ignored.
+    """
+    n = len(xy)
+    if n < 2:
+        return 1.0
+    kd_xy = kd_xy if kd_xy is not None else cKDTree(xy, **_KD)
+    sub = xy[np.linspace(0, n - 1, min(n, _SPACING_SAMPLE)).astype(np.intp)]
+    d, _ = kd_xy.query(sub, k=min(n, 4))
+    d = d[:, 1:]
+    d = np.where(d > 1e-9, d, np.inf).min(axis=1)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if len(d) else 1.0
+
+
+def covered_area(xy: np.ndarray, spacing: float) -> float:
+    """Area (m^2) covered by the points ``xy`` (N, 2): occupied cells of edge 2 x ``spacing``.
+
+    Cells twice the spacing wide are almost all occupied inside the mapped area, so the count
+    does not depend on the density (a 1 m grid and a 0.25 m grid of the same ground agree to a
+    few per cent, the rim of cells at the border).
+    """
+    c = 2.0 * spacing
+    g = np.floor((xy - xy.min(axis=0)) / c).astype(np.int64)
+    flat = g[:, 0] * (int(g[:, 1].max()) + 1) + g[:, 1]
+    return float(len(np.unique(flat)) * c * c)
+
+
+def rrt_radius_gamma(free_measure: float, dim: int, rewire_factor: float) -> float:
+    """RRT* gamma (m): rewire_factor * (2 (1 + 1/d))^(1/d) * (mu_free / zeta_d)^(1/d)."""
+    return rewire_factor * (2.0 * (1.0 + 1.0 / dim) * free_measure / _ZETA[dim]) ** (1.0 / dim)
+
+
+def derived_max_gap(spacing: float, voxel_size_m: float) -> float:
+    """Default ``max_gap_m`` (m) for a map of point spacing ``spacing`` (m)."""
+    return max(0.8, 2.0 * voxel_size_m, 2.5 * spacing)
+
+
+def derived_clearance(spacing: float, half_width: float) -> float:
+    """Default clearance (m): the robot's half-width, or 0.75 x the spacing if that is more."""
+    return max(half_width, 0.75 * spacing)
+
+
 def prepare_map(
     points: np.ndarray,
     traversability: np.ndarray,
-    params: PlannerParams,
+    params: PlannerParams | None = None,
     labels: np.ndarray | None = None,
-) -> PlanningMap:
-    """Validate, voxel-downsample and index the map for planning (map frame, metres)."""
+) -> PreparedMap:
+    """Validate, voxel-downsample, measure and index the map for planning (map frame, metres).
+
+    Measures the point spacing, derives the gap and clearance thresholds not given in
+    ``params``, marks the usable points, computes the free-space measure and builds the k-d
+    trees and the edge-check raster. Vectorised throughout (numpy, scipy k-d trees and
+    distance transforms).
+    """
+    params = params or PlannerParams()
+    t0 = time.perf_counter()
     pts, t, lab = _check_inputs(points, traversability, labels)
     # obstacle points keep their full resolution: edges are checked against the real ones
     full_obstacle = t <= params.obstacle_threshold
@@ -256,39 +473,112 @@ def prepare_map(
             f"no map point is traversable (all T <= {params.obstacle_threshold}): "
             "check the cost maps and the weight w"
         )
-    kd = cKDTree(pts)
-    obst_kd = cKDTree(obst_xy) if len(obst_xy) else None
-    if params.edge_check == "segment" and obst_kd is not None:
-        k = min(16, len(obst_xy))
-        d, j = obst_kd.query(pts[:, :2], k=k, distance_upper_bound=params.robot_half_width_m)
-        d = d.reshape(len(pts), k)
-        j = j.reshape(len(pts), k)
-        found = np.isfinite(d)
-        zpad = np.append(obst_z, np.nan)
-        dz = zpad[j] - pts[:, 2:3]
-        near = found & (dz >= -params.corridor_below_m) & (dz <= params.corridor_above_m)
-        usable &= ~near.any(axis=1)
-    cell = params.voxel_size_m if params.voxel_size_m > 0 else 0.25
-    dim = params.rrt_dimension
-    cells = np.floor(pts[usable, :dim] / cell).astype(np.int64)
-    measure = len(np.unique(cells, axis=0)) * cell**dim
-    return PlanningMap(
+    kd_xy = cKDTree(pts[:, :2], **_KD)
+    spacing = measure_spacing(pts[:, :2], kd_xy)
+    max_gap = params.max_gap_m or derived_max_gap(spacing, params.voxel_size_m)
+    clearance = params.clearance_m or derived_clearance(spacing, params.robot_half_width_m)
+    raster = None
+    okd = cKDTree(obst_xy, **_KD) if len(obst_xy) else None
+    if params.edge_check == "segment":
+        raster = _build_raster(pts, obst_xy, max_gap, clearance)
+        if okd is not None:
+            usable &= ~_near_obstacle(pts, okd, obst_z, raster, clearance, params)
+    area = covered_area(pts[:, :2], spacing)
+    n_use = int(usable.sum())
+    measure = area * n_use / len(pts)
+    if params.rrt_dimension == 3:
+        zu = pts[usable, 2]
+        measure *= max(float(zu.max() - zu.min()), spacing)
+    out = PreparedMap(
         points=pts,
         traversability=t,
         labels=lab,
         usable=usable,
-        kd=kd,
-        kd_xy=cKDTree(pts[:, :2]),
         obstacle_xy=obst_xy,
         obstacle_z=obst_z,
-        obstacle_kd=obst_kd,
+        spacing_m=spacing,
+        area_m2=area,
         free_measure=float(measure),
+        max_gap_m=float(max_gap),
+        clearance_m=float(clearance),
+        settings=_prep_key(params),
+        raster=raster,
+        kd_xy=kd_xy,
+        obstacle_kd=okd,
     )
+    object.__setattr__(out, "prepare_s", time.perf_counter() - t0)
+    return out
 
 
-def rrt_radius_gamma(free_measure: float, dim: int, rewire_factor: float) -> float:
-    """RRT* gamma (m): rewire_factor * (2 (1 + 1/d))^(1/d) * (mu_free / zeta_d)^(1/d)."""
-    return rewire_factor * (2.0 * (1.0 + 1.0 / dim) * free_measure / _ZETA[dim]) ** (1.0 / dim)
+def _build_raster(pts: np.ndarray, obst_xy: np.ndarray, max_gap: float, clearance: float):
+    """The :class:`EdgeRaster` of the planning points and obstacle points (distance maps)."""
+    gap_radius = 0.5 * max_gap
+    allxy = pts[:, :2] if not len(obst_xy) else np.vstack([pts[:, :2], obst_xy])
+    lo_xy = allxy.min(axis=0)
+    extent = allxy.max(axis=0) - lo_xy
+    h = 0.5 * min(gap_radius, clearance)
+    h = max(h, math.sqrt(float(extent[0] + 1) * float(extent[1] + 1) / _RASTER_MAX_CELLS))
+    nx, ny = (np.floor(extent / h).astype(int) + 1).tolist()
+    diag = h * math.sqrt(2.0)
+
+    def cells(xy):
+        g = np.floor((xy - lo_xy) / h).astype(np.intp)
+        np.clip(g[:, 0], 0, nx - 1, out=g[:, 0])
+        np.clip(g[:, 1], 0, ny - 1, out=g[:, 1])
+        return g[:, 1] * nx + g[:, 0]
+
+    clear_lb = None
+    if len(obst_xy):
+        occ = np.ones(ny * nx, dtype=bool)
+        occ[cells(obst_xy)] = False
+        # cell-centre distance to the nearest obstacle cell; any two points of the two cells
+        # are at least that minus one cell diagonal apart
+        d = ndimage.distance_transform_edt(occ.reshape(ny, nx)).ravel()
+        clear_lb = (d * h - diag).astype(np.float32) - np.float32(1e-4)
+    # heights certainly within gap_radius of a planning point: the nearest occupied cell's
+    # point is at most (centre distance + one diagonal) away horizontally from the whole cell
+    pc = cells(pts[:, :2])
+    zc = np.zeros(ny * nx)
+    zc[pc] = pts[:, 2]
+    empty = np.ones(ny * nx, dtype=bool)
+    empty[pc] = False
+    d, idx = ndimage.distance_transform_edt(empty.reshape(ny, nx), return_indices=True)
+    r_xy = d.ravel() * h + diag
+    near = (idx[0] * nx + idx[1]).ravel()
+    hz = np.sqrt(np.maximum(gap_radius**2 - r_xy**2, 0.0))
+    ok = r_xy < gap_radius
+    z = zc[near]
+    cov_lo = np.where(ok, z - hz, np.inf)
+    cov_hi = np.where(ok, z + hz, -np.inf)
+    return EdgeRaster(lo_xy, float(h), (ny, nx), clear_lb, cov_lo, cov_hi)
+
+
+def _near_obstacle(pts, okd: cKDTree, obst_z, raster: EdgeRaster, clearance: float, params):
+    """(M,) points with an obstacle point within ``clearance`` horizontally, in the corridor."""
+    out = np.zeros(len(pts), dtype=bool)
+    g = np.floor((pts[:, :2] - raster.origin) / raster.h).astype(np.intp)
+    ny, nx = raster.shape
+    np.clip(g[:, 0], 0, nx - 1, out=g[:, 0])
+    np.clip(g[:, 1], 0, ny - 1, out=g[:, 1])
+    maybe = np.flatnonzero(raster.clear_lb[g[:, 1] * nx + g[:, 0]] < clearance)
+    if not len(maybe):
+        return out
+    zpad = np.append(obst_z, np.nan)
+    for kk in (16, 256):
+        k = min(kk, okd.n)
+        d, j = okd.query(pts[maybe, :2], k=k, distance_upper_bound=clearance)
+        d = d.reshape(len(maybe), k)
+        found = np.isfinite(d)
+        dz = zpad[j.reshape(len(maybe), k)] - pts[maybe, 2:3]
+        near = found & (dz >= -params.corridor_below_m) & (dz <= params.corridor_above_m)
+        near = near.any(axis=1)
+        out[maybe] = near
+        # all k found and none in the corridor: more may hide beyond k; ask again with more
+        maybe = maybe[~near & found[:, -1]]
+        if not len(maybe) or k == okd.n:
+            return out
+    out[maybe] = True  # > 256 obstacle points within the clearance: counted as near
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -317,59 +607,45 @@ def edge_costs(
     raise ValueError(f"unknown cost form {form!r}")
 
 
-class EdgeChecker:
-    """Vectorised edge validity on a :class:`PlanningMap` (map frame, metres).
+class EdgeValidator(Protocol):
+    """Anything that says which edges are valid: ``check_from(a, b)`` takes a point ``a`` (3,)
+    and end points ``b`` (k, 3) (map frame, m) and returns (k,) bools. Both end points are
+    usable planning points. Pass one to :func:`plan_on_map` to replace the default
+    :class:`EdgeChecker`; to add a rule to it, call the default's ``check_from`` inside."""
 
-    'segment': an edge is valid when no obstacle point lies within the robot's half-width of it
+    def check_from(self, a: np.ndarray, b: np.ndarray) -> np.ndarray: ...
+
+
+class EdgeChecker:
+    """Vectorised edge validity on a :class:`PreparedMap` (map frame, metres).
+
+    'segment': an edge is valid when no obstacle point lies within ``pmap.clearance_m`` of it
     (horizontal distance, inside the vertical corridor around the edge) and every point sampled
     along it every ``max_gap_m / 4`` lies within ``max_gap_m / 2`` of a map point (no unmapped
     gap). 'nodes': always valid (the end nodes are usable map points by construction).
 
-    Exact answers, fast: a horizontal raster holds, per cell, a lower bound on the distance to
-    the nearest obstacle and a height interval that is certainly within reach of a map point.
-    Samples the raster clears need no k-d tree query; only the rest are queried exactly.
+    Exact answers, fast: the map's :class:`EdgeRaster` holds, per cell, a lower bound on the
+    distance to the nearest obstacle and a height interval that is certainly within reach of a
+    map point. Samples the raster clears need no k-d tree query; only the rest are queried.
     """
 
-    def __init__(self, pmap: PlanningMap, params: PlannerParams) -> None:
+    def __init__(self, pmap: PreparedMap, params: PlannerParams | None = None) -> None:
         self.pmap = pmap
-        self.segment = params.edge_check == "segment"
-        self.hw = params.robot_half_width_m
-        self.below = params.corridor_below_m
-        self.above = params.corridor_above_m
-        self.gap_radius = 0.5 * params.max_gap_m
-        self.step = 0.25 * params.max_gap_m
-        if self.segment:
-            self._build_raster(params)
-
-    def _build_raster(self, params: PlannerParams) -> None:
-        pts = self.pmap.points
-        lo_xy = pts[:, :2].min(axis=0)
-        extent = pts[:, :2].max(axis=0) - lo_xy
-        h = 0.5 * min(self.gap_radius, self.hw)
-        h = max(h, math.sqrt(float(extent[0] + 1) * float(extent[1] + 1) / _RASTER_MAX_CELLS))
-        nx, ny = (np.ceil(extent / h).astype(int) + 1).tolist()
-        self.h, self.inv_h, self.origin, self.shape = h, 1.0 / h, lo_xy, (ny, nx)
-        half_diag = h * math.sqrt(0.5)
-        gx = lo_xy[0] + (np.arange(nx) + 0.5) * h
-        gy = lo_xy[1] + (np.arange(ny) + 0.5) * h
-        centres = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
-        # obstacle clearance lower bound (horizontal, any height: conservative)
+        s = pmap.settings
+        self.segment = s["edge_check"] == "segment"
+        self.hw = pmap.clearance_m
+        self.below = s["corridor_below_m"]
+        self.above = s["corridor_above_m"]
+        self.gap_radius = 0.5 * pmap.max_gap_m
+        self.step = 0.25 * pmap.max_gap_m
         self.need_clear = self.hw + 0.5 * self.step
-        if self.pmap.obstacle_kd is not None:
-            d, _ = self.pmap.obstacle_kd.query(
-                centres, distance_upper_bound=self.need_clear + half_diag + 1e-6
-            )
-            self.clear_ok = (d - half_diag) >= self.need_clear  # flat, row-major (ny, nx)
-        else:
-            self.clear_ok = None
-        # heights certainly within gap_radius of a map point
-        d, j = self.pmap.kd_xy.query(centres, distance_upper_bound=self.gap_radius - half_diag)
-        ok = np.isfinite(d)
-        r_xy = np.where(ok, d + half_diag, self.gap_radius)
-        hz = np.sqrt(np.maximum(self.gap_radius**2 - r_xy**2, 0.0))
-        z = np.where(ok, pts[np.minimum(j, len(pts) - 1), 2], 0.0)
-        self.cov_lo = np.where(ok, z - hz, np.inf)
-        self.cov_hi = np.where(ok, z + hz, -np.inf)
+        r = pmap.raster
+        if self.segment:
+            if r is None:
+                raise PlanningError("the prepared map has no edge raster: prepare it again")
+            self.h, self.inv_h, self.origin, self.shape = r.h, 1.0 / r.h, r.origin, r.shape
+            self.clear_ok = None if r.clear_lb is None else r.clear_lb >= self.need_clear
+            self.cov_lo, self.cov_hi = r.cov_lo, r.cov_hi
 
     def _exact_obstacle(self, a: np.ndarray, seg: np.ndarray, l_max: float) -> np.ndarray:
         """Rows of ``seg`` (edges from ``a``) with an obstacle point in the robot corridor."""
@@ -383,11 +659,20 @@ class EdgeChecker:
         hit = (ex * ex + ey * ey <= self.hw * self.hw) & (dz >= -self.below) & (dz <= self.above)
         return hit.any(axis=1)
 
-    def check_from(self, a: np.ndarray, b: np.ndarray, *, on_map: bool = False) -> np.ndarray:
+    def check_from(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        *,
+        on_map: bool = False,
+        obstacles: bool = True,
+        gaps: bool = True,
+    ) -> np.ndarray:
         """Validity (k,) of the k edges from point ``a`` (3,) to each row of ``b`` (k, 3).
 
         ``on_map=True`` promises that all end points lie within the map's horizontal bounds
-        (true for edges between map points), which skips the bounds test.
+        (true for edges between map points), which skips the bounds test. ``obstacles`` /
+        ``gaps`` False leave that half of the check out (for diagnostics).
         """
         k = len(b)
         valid = np.ones(k, dtype=bool)
@@ -410,8 +695,10 @@ class EdgeChecker:
                 np.clip(cell[..., 0], 0, nx - 1, out=cell[..., 0])
                 np.clip(cell[..., 1], 0, ny - 1, out=cell[..., 1])
         g = cell.astype(np.intp)  # truncation = floor for the non-negative cells
+        np.minimum(g[..., 0], nx - 1, out=g[..., 0])
+        np.minimum(g[..., 1], ny - 1, out=g[..., 1])
         flat = g[..., 1] * nx + g[..., 0]
-        if self.clear_ok is not None:
+        if obstacles and self.clear_ok is not None:
             fast = self.clear_ok[flat]
             if inside is not None:
                 fast &= inside
@@ -419,6 +706,8 @@ class EdgeChecker:
             if not fast.all():
                 rows = np.flatnonzero(~fast)
                 valid[rows[self._exact_obstacle(a, seg[rows], l_max)]] = False
+        if not gaps:
+            return valid
         z = samples[..., 2]
         sure = (z >= self.cov_lo[flat]) & (z <= self.cov_hi[flat])
         if inside is not None:
@@ -439,14 +728,18 @@ class EdgeChecker:
 # snapping
 
 
-def _snap(pmap: PlanningMap, query, tol: float, what: str) -> tuple[int, float]:
+def _where(q: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:.2f}" for v in q) + ")"
+
+
+def _snap(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
     q = np.asarray(query, dtype=np.float64).ravel()
     if q.shape not in ((2,), (3,)) or not np.isfinite(q).all():
         raise PlanningError(f"{what} must be finite (x, y) or (x, y, z) in the map frame")
     pts = pmap.points[:, : len(q)]
     tree = pmap.kd if len(q) == 3 else pmap.kd_xy
     near = np.asarray(tree.query_ball_point(q, tol), dtype=np.intp)
-    where = "(" + ", ".join(f"{v:.2f}" for v in q) + ")"
+    where = _where(q)
     if len(near) == 0:
         err = GoalOffMapError if what == "goal" else StartOffMapError
         d, _ = tree.query(q)
@@ -462,16 +755,75 @@ def _snap(pmap: PlanningMap, query, tol: float, what: str) -> tuple[int, float]:
             f"{what} {where} is off the map: the nearest map point is {d:.2f} m away "
             f"(snap tolerance {tol} m); pick a {what} on the mapped area"
         )
+    err = GoalInObstacleError if what == "goal" else StartInObstacleError
+    d_near = np.linalg.norm(pts[near] - q, axis=1)
+    free = pmap.traversability[near] > pmap.settings["obstacle_threshold"]
+    d_free = d_near[free].min() if free.any() else math.inf
+    d_obst = d_near[~free].min() if (~free).any() else math.inf
+    if pmap.obstacle_kd is not None:  # the full-resolution obstacle points
+        r = d_free if math.isfinite(d_free) else tol
+        cand = np.asarray(pmap.obstacle_kd.query_ball_point(q[:2], r), dtype=np.intp)
+        if len(cand):
+            d2 = np.sum((pmap.obstacle_xy[cand] - q[:2]) ** 2, axis=1)
+            if len(q) == 3:
+                d2 = d2 + (pmap.obstacle_z[cand] - q[2]) ** 2
+            d_obst = min(d_obst, float(np.sqrt(d2.min())))
+    if d_obst < d_free:
+        raise err(
+            f"{what} {where} is on an obstacle (T = 0): the nearest map point, {d_obst:.2f} m "
+            f"away, is not traversable; move the {what} off the obstacle"
+        )
     ok = near[pmap.usable[near]]
     if len(ok) == 0:
-        err = GoalInObstacleError if what == "goal" else StartInObstacleError
         raise err(
-            f"{what} {where} is inside an obstacle: no traversable map point with room for the "
-            f"robot within {tol} m; move the {what} or raise snap_tolerance_m"
+            f"{what} {where} is too close to an obstacle: no traversable map point with "
+            f"{pmap.clearance_m:.2f} m clearance within {tol} m; move the {what} or raise "
+            "snap_tolerance_m"
         )
     d = np.linalg.norm(pts[ok] - q, axis=1)
     j = int(np.argmin(d))
     return int(ok[j]), float(d[j])
+
+
+def _probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams) -> None:
+    """Raise :class:`NoValidEdgeError` (saying why) if no edge out of the start is valid."""
+    a = pmap.points[s_idx]
+    nb = np.asarray(pmap.kd.query_ball_point(a, params.step_m), dtype=np.intp)
+    nb = nb[pmap.usable[nb] & (nb != s_idx)]
+    head = "no edge out of the start is valid"
+    if len(nb) == 0:
+        raise NoValidEdgeError(
+            f"{head}: no usable map point within step_m {params.step_m:g} m of the start "
+            f"{_where(a)}; raise step_m or move the start"
+        )
+    if len(nb) > _START_PROBE:
+        nb = nb[np.linspace(0, len(nb) - 1, _START_PROBE).astype(np.intp)]
+    b = pmap.points[nb]
+    if isinstance(validator, EdgeChecker):
+        if validator.check_from(a, b, on_map=True).any():
+            return
+    elif np.asarray(validator.check_from(a, b), dtype=bool).any():
+        return
+    if not isinstance(validator, EdgeChecker):
+        raise NoValidEdgeError(f"{head} under the given edge validator (start {_where(a)})")
+    s = pmap.spacing_m
+    g = pmap.max_gap_m
+    if not validator.check_from(a, b, on_map=True, obstacles=False).any():
+        if g < 1.5 * s:
+            rel = "below" if g < s else "too close to"
+            raise NoValidEdgeError(
+                f"{head}: max_gap_m {g:g} is {rel} the map's point spacing {s:.2g} m (edges "
+                f"need about 1.5 x the spacing); leave max_gap_m unset to derive it "
+                f"({derived_max_gap(s, pmap.settings['voxel_size_m']):.2g} m) or raise it"
+            )
+        raise NoValidEdgeError(
+            f"{head}: every edge crosses an unmapped gap wider than max_gap_m {g:g} m; "
+            "move the start or raise max_gap_m"
+        )
+    raise NoValidEdgeError(
+        f"{head}: every edge within step_m {params.step_m:g} m passes within clearance "
+        f"{pmap.clearance_m:.2f} m of an obstacle point; move the start or raise step_m"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -494,7 +846,7 @@ class _GrowingIndex:
         self.pts[self.n] = p
         self.n += 1
         if self.n - self.n_built >= max(_KD_REBUILD_MIN, self.n_built // 16):
-            self.kd = cKDTree(self.pts[: self.n])
+            self.kd = cKDTree(self.pts[: self.n], **_KD)
             self.n_built = self.n
 
     def nearest(self, q: np.ndarray) -> tuple[int, float]:
@@ -584,16 +936,23 @@ class _Tree:
 
 
 class _Sampler:
-    """Map-point indices drawn with probability proportional to T (usable points only), in
-    vectorised batches; with probability ``goal_bias`` the goal index instead."""
+    """Map-point indices drawn with probability proportional to ``weights`` (T on usable
+    points, 0 elsewhere) from a pool (all points, or the informed set), in vectorised batches;
+    with probability ``goal_bias`` the goal index instead."""
 
     def __init__(self, weights: np.ndarray, goal: int, bias: float, batch: int, rng) -> None:
-        self.cdf = np.cumsum(weights)
-        self.total = float(self.cdf[-1])
+        self.weights = weights
         self.goal = goal
         self.bias = bias
         self.batch = batch
         self.rng = rng
+        self.set_pool(None)
+
+    def set_pool(self, idx: np.ndarray | None) -> None:
+        """Sample from the points ``idx`` only (None: all points); drops the drawn batch."""
+        self.idx = idx
+        self.cdf = np.cumsum(self.weights if idx is None else self.weights[idx])
+        self.total = float(self.cdf[-1])
         self.buf: list[int] = []
         self.pos = 0
 
@@ -602,6 +961,8 @@ class _Sampler:
             u = self.rng.random(self.batch) * self.total
             idx = np.searchsorted(self.cdf, u, side="right")
             np.minimum(idx, len(self.cdf) - 1, out=idx)
+            if self.idx is not None:
+                idx = self.idx[idx]
             if self.bias > 0:
                 idx[self.rng.random(self.batch) < self.bias] = self.goal
             self.buf = idx.tolist()
@@ -611,6 +972,12 @@ class _Sampler:
         return i
 
 
+ImproveCallback = Callable[[float, np.ndarray, float], None]
+"""``on_improve(cost, path, t)``: the new best cost, its path (K, 3) (map frame, m; a copy) and
+the seconds since the planning call began (preparation included when :func:`plan_path` did
+it). Called from inside the search, so its own time counts against the budget."""
+
+
 def plan_path(
     points: np.ndarray,
     traversability: np.ndarray,
@@ -618,6 +985,9 @@ def plan_path(
     goal,
     params: PlannerParams | None = None,
     labels: np.ndarray | None = None,
+    *,
+    on_improve: ImproveCallback | None = None,
+    validator: EdgeValidator | None = None,
 ) -> PlanResult:
     """Plan from ``start`` to ``goal`` with traversability-biased RRT* (map frame, metres).
 
@@ -625,38 +995,54 @@ def plan_path(
     carried along for rendering and statistics. ``start`` and ``goal`` are (x, y) or (x, y, z) and
     snap to the nearest usable map point within ``params.snap_tolerance_m``. Raises a
     :class:`PlanningError` subclass (one-line message) for an empty map, a start or goal off the
-    map or inside an obstacle. An unreachable goal returns the best partial path (tree vertex
-    closest to the goal) with ``reached=False``. Deterministic for a given seed when stopped by
-    iteration count or convergence; a time budget stops wherever the clock says.
+    map or on an obstacle, or no valid edge out of the start. An unreachable goal returns the
+    best partial path (tree vertex closest to the goal) with ``reached=False``. The map
+    preparation counts against ``params.time_budget_s``. Deterministic for a given seed when
+    stopped by iteration count or convergence; a time budget stops wherever the clock says.
     """
     params = params or PlannerParams()
     t_begin = time.perf_counter()
     pmap = prepare_map(points, traversability, params, labels)
-    checker = EdgeChecker(pmap, params)
-    return plan_on_map(pmap, start, goal, params, checker, _t_begin=t_begin)
+    return plan_on_map(
+        pmap, start, goal, params, validator, on_improve=on_improve, _t_begin=t_begin
+    )
 
 
 def plan_on_map(
-    pmap: PlanningMap,
+    pmap: PreparedMap,
     start,
     goal,
-    params: PlannerParams,
-    checker: EdgeChecker | None = None,
+    params: PlannerParams | None = None,
+    validator: EdgeValidator | None = None,
     *,
+    on_improve: ImproveCallback | None = None,
     _t_begin: float | None = None,
 ) -> PlanResult:
     """:func:`plan_path` on an already prepared map (reuse it across seeds or start/goal pairs).
 
-    ``pmap`` must come from :func:`prepare_map` with the same ``params`` (voxel size, obstacle
-    threshold, robot corridor); ``checker`` is built from them when not given.
+    ``pmap`` must come from :func:`prepare_map` (or :meth:`PreparedMap.from_arrays`) with the
+    same preparation settings as ``params`` (voxel size, obstacle threshold, corridor, gap and
+    clearance); the time budget starts with this call. ``validator`` replaces the default
+    :class:`EdgeChecker` (see :class:`EdgeValidator`); ``on_improve`` is called at every fall
+    of the best cost (see :data:`ImproveCallback`).
     """
     t_begin = time.perf_counter() if _t_begin is None else _t_begin
-    if checker is None:
-        checker = EdgeChecker(pmap, params)
+    params = params or PlannerParams()
+    if not pmap.matches(params):
+        have, want = pmap.settings, _prep_key(params)
+        diff = ", ".join(f"{k} {have[k]} -> {want[k]}" for k in want if have.get(k) != want[k])
+        raise PlanningError(
+            f"the prepared map was made with other settings ({diff}): prepare it "
+            "again with these planner settings"
+        )
+    if validator is None:
+        validator = EdgeChecker(pmap)
     s_idx, s_snap = _snap(pmap, start, params.snap_tolerance_m, "start")
     g_idx, g_snap = _snap(pmap, goal, params.snap_tolerance_m, "goal")
+    if s_idx != g_idx:
+        _probe_start(pmap, validator, s_idx, params)
     t_search = time.perf_counter()
-    search = _Search(pmap, checker, params, s_idx, g_idx)
+    search = _Search(pmap, validator, params, s_idx, g_idx, on_improve, t_begin)
     search.run(t_search)
     t_end = time.perf_counter()
     tree = search.tree
@@ -698,6 +1084,7 @@ def plan_on_map(
         distance_to_goal_m=float(np.linalg.norm(path[-1] - pmap.points[g_idx])),
         stop_reason=search.stop_reason,
         timing=timing,
+        radius_gamma_m=search.gamma,
     )
 
 
@@ -706,17 +1093,24 @@ class _Search:
 
     def __init__(
         self,
-        pmap: PlanningMap,
-        checker: EdgeChecker,
+        pmap: PreparedMap,
+        validator: EdgeValidator,
         params: PlannerParams,
         start_index: int,
         goal_index: int,
+        on_improve: ImproveCallback | None,
+        t_begin: float,
     ) -> None:
         self.pmap = pmap
-        self.checker = checker
+        if isinstance(validator, EdgeChecker):
+            self.check = lambda a, b: validator.check_from(a, b, on_map=True)
+        else:
+            self.check = lambda a, b: np.asarray(validator.check_from(a, b), dtype=bool)
         self.p = params
         self.start_index = start_index
         self.goal_index = goal_index
+        self.on_improve = on_improve
+        self.t_begin = t_begin
         cap = min(len(pmap), (params.max_iterations or 100_000) + 2)
         self.tree = _Tree(cap)
         self.index = _GrowingIndex(cap)
@@ -726,10 +1120,9 @@ class _Search:
         self.history: list[tuple[float, int, float]] = []
         self.first_solution_s: float | None = None
         self.stop_reason = ""
-        gamma = params.gamma_m or rrt_radius_gamma(
+        self.gamma = params.gamma_m or rrt_radius_gamma(
             pmap.free_measure, params.rrt_dimension, params.rewire_factor
         )
-        self.gamma = gamma
 
     def _add(self, map_index: int, parent: int, cost: float) -> int:
         t = float(self.pmap.traversability[map_index])
@@ -747,11 +1140,11 @@ class _Search:
         tree = self.tree
         index = self.index
         in_tree = self.in_tree
-        check = self.checker.check_from
+        check = self.check
         weight, form = p.traversability_weight, p.cost_form
         step = p.step_m
         # steer a little short of the step so that snapping rarely lands beyond it
-        reach = step - min(0.5 * (p.voxel_size_m or 0.1), 0.1 * step)
+        reach = step - min(0.5 * self.pmap.spacing_m, 0.1 * step)
         inv_d = 1.0 / p.rrt_dimension
         gamma = self.gamma
         g_idx = self.goal_index
@@ -764,14 +1157,19 @@ class _Search:
             self.first_solution_s = 0.0
             self.history.append((0.0, 0, 0.0))
             self.stop_reason = "trivial"
+            if self.on_improve is not None:
+                self.on_improve(0.0, pts[[g_idx]].copy(), time.perf_counter() - self.t_begin)
             return
 
         rng = np.random.default_rng(p.seed)
         weights = np.where(usable, tmap, 0.0)
         sampler = _Sampler(weights, g_idx, p.goal_bias, p.sample_batch, rng)
+        focal = None  # |x - start| + |x - goal| per map point, for the informed set
+        informed_cost = math.inf
         max_it = p.max_iterations or math.inf
-        deadline = t0 + p.time_budget_s if p.time_budget_s is not None else math.inf
+        deadline = self.t_begin + p.time_budget_s if p.time_budget_s is not None else math.inf
         window = p.convergence_window
+        ratio = p.convergence_ratio
         stall = p.stall_iterations or math.inf
         rel_tol = p.convergence_rel_tol
         ref_cost, ref_iter = math.inf, 0
@@ -786,7 +1184,11 @@ class _Search:
             if now >= deadline:
                 self.stop_reason = "time"
                 break
-            if window is not None and best < math.inf and it - ref_iter >= window:
+            if (
+                window is not None
+                and best < math.inf
+                and (it - ref_iter >= max(window, ratio * ref_iter))
+            ):
                 self.stop_reason = "converged"
                 break
             if it - last_add >= stall:
@@ -844,13 +1246,13 @@ class _Search:
             batch = cand_pts[sel]
             if goal_row:
                 batch = np.vstack([batch, goal_pt])
-            res = check(q, batch, on_map=True)
+            res = check(q, batch)
             valid = np.zeros(k, dtype=bool)
             valid[sel] = res[: len(sel)]
             goal_ok = goal_row and bool(res[-1])
             if len(sel) < k and not valid[first].any():
                 rest = np.setdiff1d(np.arange(k), sel, assume_unique=True)
-                valid[rest] = check(q, cand_pts[rest], on_map=True)
+                valid[rest] = check(q, cand_pts[rest])
             through = np.where(valid, through, np.inf)
             j = int(np.argmin(through))
             if not math.isfinite(through[j]):
@@ -885,4 +1287,15 @@ class _Search:
                     self.history.append((el, it, best))
                     if best < ref_cost * (1.0 - rel_tol):
                         ref_cost, ref_iter = best, it
+                    if p.informed and best < informed_cost * (1.0 - _INFORMED_REBUILD):
+                        if focal is None:
+                            focal = np.linalg.norm(pts - pts[self.start_index], axis=1)
+                            focal += np.linalg.norm(pts - goal_pt, axis=1)
+                        pool = np.flatnonzero((focal <= best) & (weights > 0))
+                        if len(pool):
+                            sampler.set_pool(pool)
+                            informed_cost = best
+                    if self.on_improve is not None:
+                        path = pts[tree.midx[tree.branch(self.goal_vertex)]]
+                        self.on_improve(best, path, time.perf_counter() - self.t_begin)
         self.iterations = it
