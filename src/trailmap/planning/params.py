@@ -136,6 +136,19 @@ class PlannerParams(_Frozen):
             "(informed RRT*, Gammell et al. 2014)."
         ),
     )
+    path_bias: float = Field(
+        0.5,
+        ge=0,
+        lt=1,
+        description=(
+            "Once a path exists, the share of samples drawn from the map points within "
+            "path_tube_m of the best path (with probability proportional to T there as "
+            "well); the rest come from the informed set. 0: off."
+        ),
+    )
+    path_tube_m: float | None = Field(
+        None, gt=0, description="Radius of that tube around the best path (m; None: step_m)."
+    )
     rewire_factor: float = Field(
         1.1, gt=0, description="Multiplies the RRT* gamma computed from the free-space measure."
     )

@@ -938,7 +938,8 @@ class _Tree:
 class _Sampler:
     """Map-point indices drawn with probability proportional to ``weights`` (T on usable
     points, 0 elsewhere) from a pool (all points, or the informed set), in vectorised batches;
-    with probability ``goal_bias`` the goal index instead."""
+    with probability ``tube_bias`` from a second pool (the tube around the best path), again
+    proportional to T; with probability ``goal_bias`` the goal index."""
 
     def __init__(self, weights: np.ndarray, goal: int, bias: float, batch: int, rng) -> None:
         self.weights = weights
@@ -946,23 +947,41 @@ class _Sampler:
         self.bias = bias
         self.batch = batch
         self.rng = rng
+        self.tube_bias = 0.0
+        self.tube_idx = None
         self.set_pool(None)
+
+    @staticmethod
+    def _cdf(weights, idx):
+        return np.cumsum(weights if idx is None else weights[idx])
 
     def set_pool(self, idx: np.ndarray | None) -> None:
         """Sample from the points ``idx`` only (None: all points); drops the drawn batch."""
         self.idx = idx
-        self.cdf = np.cumsum(self.weights if idx is None else self.weights[idx])
-        self.total = float(self.cdf[-1])
+        self.cdf = self._cdf(self.weights, idx)
         self.buf: list[int] = []
         self.pos = 0
 
+    def set_tube(self, idx: np.ndarray, bias: float) -> None:
+        """Draw a share ``bias`` of the samples from the points ``idx``; drops the batch."""
+        self.tube_idx = idx
+        self.tube_cdf = self._cdf(self.weights, idx)
+        self.tube_bias = bias
+        self.buf = []
+        self.pos = 0
+
+    def _draw(self, cdf, idx, n):
+        u = self.rng.random(n) * float(cdf[-1])
+        out = np.searchsorted(cdf, u, side="right")
+        np.minimum(out, len(cdf) - 1, out=out)
+        return out if idx is None else idx[out]
+
     def next(self) -> int:
         if self.pos >= len(self.buf):
-            u = self.rng.random(self.batch) * self.total
-            idx = np.searchsorted(self.cdf, u, side="right")
-            np.minimum(idx, len(self.cdf) - 1, out=idx)
-            if self.idx is not None:
-                idx = self.idx[idx]
+            idx = self._draw(self.cdf, self.idx, self.batch)
+            if self.tube_bias > 0:
+                tube = self.rng.random(self.batch) < self.tube_bias
+                idx[tube] = self._draw(self.tube_cdf, self.tube_idx, int(tube.sum()))
             if self.bias > 0:
                 idx[self.rng.random(self.batch) < self.bias] = self.goal
             self.buf = idx.tolist()
@@ -1124,6 +1143,45 @@ class _Search:
             pmap.free_measure, params.rrt_dimension, params.rewire_factor
         )
 
+    def _tube(self, kd_xy: cKDTree, radius: float, weights: np.ndarray) -> np.ndarray:
+        """Map points within ``radius`` (horizontally) of the best path, with weight > 0."""
+        path = self.pmap.points[self.tree.midx[self.tree.branch(self.goal_vertex)]]
+        seg = np.diff(path, axis=0)
+        n = np.maximum(np.ceil(np.linalg.norm(seg[:, :2], axis=1) / (0.5 * radius)), 1)
+        n = n.astype(np.intp)
+        frac = np.concatenate([np.arange(k) / k for k in n.tolist()])
+        rows = np.repeat(np.arange(len(seg)), n)
+        probe = np.vstack([path[rows, :2] + frac[:, None] * seg[rows, :2], path[-1:, :2]])
+        hits = kd_xy.query_ball_point(probe, radius, return_sorted=False)
+        idx = np.unique(np.concatenate([np.asarray(h, dtype=np.intp) for h in hits]))
+        return idx[weights[idx] > 0]
+
+    def _refine_path(self) -> None:
+        """Rewire along the best path: each path vertex takes the cheapest earlier path vertex
+        within the step as its parent when that edge is valid (a cascade RRT*'s local
+        rewiring misses, as ancestors got cheaper after their descendants were wired)."""
+        tree, p = self.tree, self.p
+        br = tree.branch(self.goal_vertex)
+        pts = self.pmap.points[tree.midx[br]]
+        weight, form = p.traversability_weight, p.cost_form
+        for j in range(2, len(br)):
+            lo = max(0, j - 16)
+            cand = np.arange(lo, j - 1)
+            d = np.linalg.norm(pts[cand] - pts[j], axis=1)
+            cand, d = cand[d <= p.step_m], d[d <= p.step_m]
+            if not len(cand):
+                continue
+            v = int(br[j])
+            c = tree.cost[br[cand]] + edge_costs(d, tree.tval[br[cand]], tree.tval[v], weight, form)
+            better = c < tree.cost[v] - 1e-9
+            if not better.any():
+                continue
+            cand, c = cand[better], c[better]
+            ok = self.check(pts[j], pts[cand])
+            if ok.any():
+                i = int(np.argmin(np.where(ok, c, np.inf)))
+                tree.reparent(v, int(br[cand[i]]), float(c[i]))
+
     def _add(self, map_index: int, parent: int, cost: float) -> int:
         t = float(self.pmap.traversability[map_index])
         v = self.tree.add(map_index, t, parent, cost)
@@ -1166,6 +1224,8 @@ class _Search:
         sampler = _Sampler(weights, g_idx, p.goal_bias, p.sample_batch, rng)
         focal = None  # |x - start| + |x - goal| per map point, for the informed set
         informed_cost = math.inf
+        tube_cost = math.inf
+        tube_r = p.path_tube_m or step
         max_it = p.max_iterations or math.inf
         deadline = self.t_begin + p.time_budget_s if p.time_budget_s is not None else math.inf
         window = p.convergence_window
@@ -1295,6 +1355,13 @@ class _Search:
                         if len(pool):
                             sampler.set_pool(pool)
                             informed_cost = best
+                    if p.path_bias > 0 and best < tube_cost * (1.0 - _INFORMED_REBUILD):
+                        self._refine_path()
+                        best = min(best, float(tree.cost[self.goal_vertex]))
+                        tube = self._tube(self.pmap.kd_xy, tube_r, weights)
+                        if len(tube):
+                            sampler.set_tube(tube, p.path_bias)
+                            tube_cost = best
                     if self.on_improve is not None:
                         path = pts[tree.midx[tree.branch(self.goal_vertex)]]
                         self.on_improve(best, path, time.perf_counter() - self.t_begin)
