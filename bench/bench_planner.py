@@ -51,10 +51,9 @@ from scipy.sparse.csgraph import dijkstra
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from planner_fields import FIELDS, Field, make_field  # noqa: E402
-
-from trailmap.planning.params import PlannerParams  # noqa: E402
-from trailmap.planning.rrt_star import (  # noqa: E402
+from planner_fields import FIELDS, Field, make_field
+from trailmap.planning.params import PlannerParams
+from trailmap.planning.rrt_star import (
     EdgeChecker,
     edge_costs,
     plan_on_map,
@@ -171,9 +170,7 @@ class OmplProblem:
         """One RRT* run for ``horizon`` seconds, its best cost read every 0.1 s."""
         ob = self.ob
         from ompl import geometric as og
-        from ompl import util as ou
 
-        ou.RNG.setSeed(1000 + seed)
         pmap, checker, params = self.pmap, self.checker, self.params
         kd_xy, usable, tmap, pts = pmap.kd_xy, pmap.usable, pmap.traversability, pmap.points
         radius = 0.5 * pmap.max_gap_m
@@ -408,6 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_ERROR)
+        ou.RNG.setSeed(12345)  # once, before any OMPL sampling: runs differ, the bench repeats
         have_ompl = True
     except ImportError as exc:  # reported, not hidden
         print(f"OMPL not importable ({exc}): pip install -e '.[bench]'; trailmap alone")
@@ -535,7 +533,8 @@ def _print_field(name, best, summary, verdict, improved, setting) -> None:
         bound = " (OMPL never got there: bound)" if verdict["time_ratio_is_bound"] else ""
         print(
             f"  time-to-10 % ratio {verdict['time_ratio']:.2f}{bound} (< 0.5: {t}); "
-            f"cost at 5 s <= OMPL's: {c} (OMPL {_setting_key(setting['k_nearest'], setting['rewire'])})"
+            f"cost at 5 s <= OMPL's: {c} "
+            f"(OMPL {_setting_key(setting['k_nearest'], setting['rewire'])})"
         )
 
 

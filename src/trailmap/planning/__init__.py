@@ -1,4 +1,6 @@
-"""planning: traversability-biased RRT*, waypoints for FALCO, the Husky follower model, plan
+"""planning: traversability-biased RRT* (:func:`prepare_map` -> :class:`PreparedMap`, then
+:func:`plan_on_map` with an ``on_improve`` callback and a pluggable :class:`EdgeValidator`; or
+:func:`plan_path` for both), waypoints for FALCO, the Husky follower model, plan
 pictures, and the plan stage end to end (:func:`run_plan`, :func:`write_plan_outputs`)."""
 
 from __future__ import annotations
@@ -8,14 +10,21 @@ from typing import TYPE_CHECKING
 from trailmap.planning.follower import FollowerResult, follow_path
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.planning.rrt_star import (
+    EdgeChecker,
+    EdgeValidator,
     EmptyMapError,
     GoalInObstacleError,
     GoalOffMapError,
+    ImproveCallback,
+    NoValidEdgeError,
     PlanningError,
     PlanResult,
+    PreparedMap,
     StartInObstacleError,
     StartOffMapError,
+    plan_on_map,
     plan_path,
+    prepare_map,
 )
 from trailmap.planning.waypoints import (
     Waypoints,
@@ -49,16 +58,21 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "EdgeChecker",
+    "EdgeValidator",
     "EmptyMapError",
     "FollowerParams",
     "FollowerResult",
     "GoalInObstacleError",
     "GoalOffMapError",
     "GoalUnreachableError",
+    "ImproveCallback",
+    "NoValidEdgeError",
     "PlanOutcome",
     "PlanResult",
     "PlannerParams",
     "PlanningError",
+    "PreparedMap",
     "StartInObstacleError",
     "StartOffMapError",
     "WaypointParams",
@@ -66,8 +80,10 @@ __all__ = [
     "Waypoints",
     "follow_path",
     "on_trail_fraction",
+    "plan_on_map",
     "plan_path",
     "plan_waypoints",
+    "prepare_map",
     "run_plan",
     "schedule_waypoints",
     "select_waypoints",

@@ -228,8 +228,8 @@ class PreparedMap:
     may be vertices: T above the obstacle threshold and, with the segment check, no obstacle
     point within ``clearance_m`` (in the vertical corridor). The obstacle points (T <= threshold)
     are those of the full-resolution input, ``obstacle_xy`` (K, 2) and ``obstacle_z`` (K,).
-    ``spacing_m``: median horizontal nearest-neighbour distance of the planning points;
-    ``area_m2``: the area they cover; ``free_measure``: ``area_m2`` times the usable share
+    ``area_m2``: the area the planning points cover (see :func:`covered_area`); ``spacing_m``:
+    their point spacing, ``sqrt(area_m2 / M)`` (the pitch of a grid with as many points); ``free_measure``: ``area_m2`` times the usable share
     (times the usable points' height range for d = 3), the RRT* free-space measure.
     ``max_gap_m`` and ``clearance_m`` are the thresholds in force (given or derived).
     ``settings`` records the :class:`PlannerParams` fields the preparation depends on.
@@ -474,7 +474,8 @@ def prepare_map(
             "check the cost maps and the weight w"
         )
     kd_xy = cKDTree(pts[:, :2], **_KD)
-    spacing = measure_spacing(pts[:, :2], kd_xy)
+    area = covered_area(pts[:, :2], measure_spacing(pts[:, :2], kd_xy))
+    spacing = math.sqrt(area / len(pts))  # the grid pitch of an (irregular) point set
     max_gap = params.max_gap_m or derived_max_gap(spacing, params.voxel_size_m)
     clearance = params.clearance_m or derived_clearance(spacing, params.robot_half_width_m)
     raster = None
@@ -483,7 +484,6 @@ def prepare_map(
         raster = _build_raster(pts, obst_xy, max_gap, clearance)
         if okd is not None:
             usable &= ~_near_obstacle(pts, okd, obst_z, raster, clearance, params)
-    area = covered_area(pts[:, :2], spacing)
     n_use = int(usable.sum())
     measure = area * n_use / len(pts)
     if params.rrt_dimension == 3:
@@ -799,23 +799,29 @@ def _probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams
     if len(nb) > _START_PROBE:
         nb = nb[np.linspace(0, len(nb) - 1, _START_PROBE).astype(np.intp)]
     b = pmap.points[nb]
-    if isinstance(validator, EdgeChecker):
-        if validator.check_from(a, b, on_map=True).any():
-            return
-    elif np.asarray(validator.check_from(a, b), dtype=bool).any():
-        return
     if not isinstance(validator, EdgeChecker):
+        if np.asarray(validator.check_from(a, b), dtype=bool).any():
+            return
         raise NoValidEdgeError(f"{head} under the given edge validator (start {_where(a)})")
+    ok = validator.check_from(a, b, on_map=True)
     s = pmap.spacing_m
     g = pmap.max_gap_m
-    if not validator.check_from(a, b, on_map=True, obstacles=False).any():
-        if g < 1.5 * s:
-            rel = "below" if g < s else "too close to"
-            raise NoValidEdgeError(
-                f"{head}: max_gap_m {g:g} is {rel} the map's point spacing {s:.2g} m (edges "
-                f"need about 1.5 x the spacing); leave max_gap_m unset to derive it "
-                f"({derived_max_gap(s, pmap.settings['voxel_size_m']):.2g} m) or raise it"
-            )
+    gap_ok = validator.check_from(a, b, on_map=True, obstacles=False)
+    if g < 1.5 * s and gap_ok.mean() < 0.5:
+        # a gap threshold below the map's own spacing: say so even if some edges pass
+        rel = "below" if g < s else "too close to"
+        lead = head if not ok.any() else (
+            f"max_gap_m rejects {len(ok) - int(gap_ok.sum())} of the {len(ok)} edges out of "
+            "the start"
+        )
+        raise NoValidEdgeError(
+            f"{lead}: max_gap_m {g:g} is {rel} the map's point spacing {s:.2f} m (edges "
+            f"need about 1.5 x the spacing); leave max_gap_m unset to derive it "
+            f"({derived_max_gap(s, pmap.settings['voxel_size_m']):.2f} m) or raise it"
+        )
+    if ok.any():
+        return
+    if not gap_ok.any():
         raise NoValidEdgeError(
             f"{head}: every edge crosses an unmapped gap wider than max_gap_m {g:g} m; "
             "move the start or raise max_gap_m"

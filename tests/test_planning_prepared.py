@@ -1,0 +1,217 @@
+"""The prepared planning map, the RRT* radius, derived thresholds, callbacks and validators."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trailmap.planning import (
+    EdgeChecker,
+    NoValidEdgeError,
+    PlannerParams,
+    PlanningError,
+    PreparedMap,
+    StartInObstacleError,
+    plan_on_map,
+    plan_path,
+    prepare_map,
+)
+from trailmap.planning.rrt_star import edge_costs, measure_spacing, rrt_radius_gamma
+
+
+def grid(size, spacing, jitter=0.0, seed=0):
+    """Points (N, 3) every ``spacing`` m on [0, size]^2 (z = gentle slope), optionally jittered."""
+    xs = np.arange(0.0, size + 1e-9, spacing)
+    gx, gy = np.meshgrid(xs, xs)
+    xy = np.c_[gx.ravel(), gy.ravel()]
+    if jitter:
+        xy = xy + np.random.default_rng(seed).uniform(-jitter, jitter, xy.shape) * spacing
+    return np.c_[xy, 0.02 * xy[:, 0]]
+
+
+def field_t(pts):
+    """Grass (0.6), a trail along y = x (1.0) and two rocks (0)."""
+    x, y = pts[:, 0], pts[:, 1]
+    t = np.where(np.abs(x - y) < 2.0, 1.0, 0.6)
+    for cx, cy, r in ((12.0, 28.0, 4.0), (30.0, 14.0, 3.0)):
+        t[np.hypot(x - cx, y - cy) < r] = 0.0
+    return t
+
+
+def params(**kw):
+    base = {"max_iterations": 1500, "time_budget_s": None, "convergence_window": None, "seed": 3}
+    base.update(kw)
+    return PlannerParams(**base)
+
+
+def test_radius_same_on_1m_and_025m_maps_of_the_same_area():
+    gammas = []
+    for spacing, jitter, voxel in ((1.0, 0.3, 0.25), (0.25, 0.3, 0.25), (0.25, 0.0, 0.5)):
+        pts = grid(40.0, spacing, jitter)
+        pm = prepare_map(pts, field_t(pts), params(voxel_size_m=voxel))
+        assert 0.85 * 1600 < pm.area_m2 < 1.15 * 1600  # the 40 m x 40 m it covers
+        gammas.append(rrt_radius_gamma(pm.free_measure, 2, 1.1))
+    assert max(gammas) / min(gammas) < 1.10
+    # and the search uses it
+    pts = grid(40.0, 1.0, 0.3)
+    res = plan_path(pts, field_t(pts), (2, 2), (38, 38), params(max_iterations=50))
+    assert res.radius_gamma_m == pytest.approx(gammas[0])
+
+
+def test_spacing_measured_and_thresholds_derived_from_it():
+    pts = grid(30.0, 1.0)
+    assert measure_spacing(pts[:, :2]) == pytest.approx(1.0)
+    t = field_t(pts)
+    pm = prepare_map(pts, t, params())
+    assert pm.spacing_m == pytest.approx(1.0, rel=0.05)  # sqrt(area per point)
+    assert pm.max_gap_m == pytest.approx(2.5 * pm.spacing_m)
+    assert pm.clearance_m == pytest.approx(0.75 * pm.spacing_m)
+    dense = grid(30.0, 0.1)
+    pd = prepare_map(dense, field_t(dense), params())  # planned on 0.25 m voxels
+    assert pd.max_gap_m == pytest.approx(0.8) and pd.clearance_m == pytest.approx(0.35)
+    # the 1 m map plans with the defaults; a given value wins over the derived one
+    res = plan_path(pts, t, (2, 2), (28, 28), params(max_iterations=3000))
+    assert res.reached
+    assert prepare_map(pts, t, params(max_gap_m=3.0, clearance_m=0.5)).max_gap_m == 3.0
+
+
+def test_every_edge_invalid_says_which_setting():
+    pts = grid(30.0, 1.0, jitter=0.3)  # a 1 m survey grid
+    t = field_t(pts)
+    with pytest.raises(NoValidEdgeError) as ei:
+        plan_path(pts, t, (2, 2), (28, 28), params(max_gap_m=0.8))
+    msg = str(ei.value)
+    assert "max_gap_m 0.8 is below the map's" in msg
+    assert msg.startswith(("no edge out of the start is valid", "max_gap_m rejects"))
+    spacing = prepare_map(pts, t, params()).spacing_m
+    assert f"point spacing {spacing:.2f} m" in msg and "\n" not in msg
+    assert plan_path(pts, t, (2, 2), (28, 28), params()).reached  # the derived gap works
+    # a start walled in by a thin ring of obstacles: the obstacles are named instead
+    pts = grid(30.0, 0.5)
+    r = np.hypot(pts[:, 0] - 15, pts[:, 1] - 15)
+    t2 = np.where((r >= 0.7) & (r < 1.2), 0.0, 0.8)
+    with pytest.raises(NoValidEdgeError, match=r"within clearance 0.60 m of an obstacle point"):
+        plan_path(pts, t2, (15, 15), (28, 28), params(step_m=2.0, clearance_m=0.6))
+
+
+def test_start_or_goal_on_obstacle_is_reported_not_snapped():
+    pts = grid(40.0, 0.5)
+    t = field_t(pts)
+    with pytest.raises(StartInObstacleError, match=r"^start \(12.00, 27.00\) is on an obstacle"):
+        plan_path(pts, t, (12.0, 27.0), (38, 38), params())
+    with pytest.raises(PlanningError, match=r"^goal \(30.00, 15.00\) is on an obstacle \(T = 0\)"):
+        plan_path(pts, t, (2, 2), (30.0, 15.0), params())
+
+
+def test_on_improve_costs_never_increase_and_match_the_paths():
+    pts = grid(40.0, 0.5, 0.3)
+    t = field_t(pts)
+    p = params(max_iterations=3000)
+    seen = []
+    res = plan_path(pts, t, (2, 2), (38, 38), p, on_improve=lambda c, q, s: seen.append((c, q, s)))
+    assert res.reached and len(seen) >= 3
+    costs = np.array([c for c, _, _ in seen])
+    assert np.all(np.diff(costs) < 0)
+    assert np.all(np.diff([s for _, _, s in seen]) >= 0)
+    assert costs[-1] == pytest.approx(res.cost)
+    np.testing.assert_array_equal(seen[-1][1], res.path)
+    pm = prepare_map(pts, t, p)
+    for c, path, _ in seen:  # each reported path has the reported cost
+        _, ti = pm.kd.query(path)
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        expect = edge_costs(seg, t_of(pm, ti[:-1]), t_of(pm, ti[1:]), p.traversability_weight)
+        assert expect.sum() == pytest.approx(c, rel=1e-9)
+        np.testing.assert_allclose(path[0], res.start)
+
+
+def t_of(pm, idx):
+    return pm.traversability[idx]
+
+
+def test_fixed_seed_iteration_stop_identical_also_through_the_arrays(tmp_path):
+    pts = grid(40.0, 0.5, 0.3)
+    t = field_t(pts)
+    p = params(max_iterations=2000)
+    r1 = plan_path(pts, t, (2, 2), (38, 38), p)
+    pm = prepare_map(pts, t, p)
+    np.savez(tmp_path / "map.npz", **pm.to_arrays())
+    with np.load(tmp_path / "map.npz", allow_pickle=False) as z:
+        pm2 = PreparedMap.from_arrays(z)
+    r2 = plan_on_map(pm2, (2, 2), (38, 38), p)
+    assert r1.reached and r1.stop_reason == r2.stop_reason == "iterations"
+    np.testing.assert_array_equal(r1.path, r2.path)
+    np.testing.assert_array_equal(r1.tree_parents, r2.tree_parents)
+    np.testing.assert_array_equal(r1.tree_indices, r2.tree_indices)
+    assert r1.cost == r2.cost and r1.cost_history[-1][1:] == r2.cost_history[-1][1:]
+    assert pm2.spacing_m == pm.spacing_m and pm2.settings == pm.settings
+    np.testing.assert_array_equal(pm2.raster.cov_lo, pm.raster.cov_lo)
+    r3 = plan_on_map(pm2, (2, 2), (38, 38), p.model_copy(update={"seed": 4}))
+    assert not np.array_equal(r1.tree_indices, r3.tree_indices)
+
+
+def test_prepared_map_refuses_other_settings():
+    pts = grid(20.0, 0.5)
+    pm = prepare_map(pts, np.full(len(pts), 0.8), params())
+    with pytest.raises(PlanningError, match=r"other settings \(voxel_size_m 0.25 -> 0.5\)"):
+        plan_on_map(pm, (2, 2), (18, 18), params(voxel_size_m=0.5))
+
+
+class Fence:
+    """The default check plus a fence the map does not show: no edge may cross x = 20.25
+    where y < 25 (map frame)."""
+
+    def __init__(self, pm):
+        self.default = EdgeChecker(pm)
+
+    def check_from(self, a, b):
+        ok = self.default.check_from(a, b)
+        crosses = (a[0] - 20.25) * (b[:, 0] - 20.25) < 0
+        f = (20.25 - a[0]) / np.where(crosses, b[:, 0] - a[0], 1.0)
+        y = a[1] + f * (b[:, 1] - a[1])
+        return ok & ~(crosses & (y < 25.0))
+
+
+def test_pluggable_edge_validator_is_obeyed():
+    pts = grid(40.0, 0.5)
+    t = np.full(len(pts), 0.8)
+    p = params(max_iterations=2500)
+    pm = prepare_map(pts, t, p)
+    free = plan_on_map(pm, (5, 5), (35, 5), p)
+    assert free.reached and free.path[:, 1].max() < 15.0  # straight across without the fence
+    res = plan_on_map(pm, (5, 5), (35, 5), p, Fence(pm))
+    assert res.reached
+    a, b = res.path[:-1], res.path[1:]
+    cross = (a[:, 0] - 20.25) * (b[:, 0] - 20.25) < 0
+    assert cross.any()
+    y = a[cross, 1] + (20.25 - a[cross, 0]) / (b[cross, 0] - a[cross, 0]) * (b - a)[cross, 1]
+    assert np.all(y >= 25.0)
+    tree = res.tree_edges()  # no tree edge crosses the fence either
+    assert Fence(pm).check_from(tree[0, 0], tree[:, 1]).shape == (len(tree),)
+    ta, tb = tree[:, 0], tree[:, 1]
+    tc = (ta[:, 0] - 20.25) * (tb[:, 0] - 20.25) < 0
+    ty = ta[tc, 1] + (20.25 - ta[tc, 0]) / (tb[tc, 0] - ta[tc, 0]) * (tb - ta)[tc, 1]
+    assert np.all(ty >= 25.0)
+
+
+def test_convergence_window_grows_with_the_search():
+    pts = grid(40.0, 0.5)
+    t = field_t(pts)
+    p = params(max_iterations=60_000, convergence_window=300, convergence_rel_tol=1e-3)
+    res = plan_path(pts, t, (2, 2), (38, 38), p)
+    assert res.stop_reason == "converged"
+    ref_cost, ref_iter = np.inf, 0  # replay the rule on the history
+    for _, it, c in res.cost_history:
+        if c < ref_cost * (1 - 1e-3):
+            ref_cost, ref_iter = c, it
+    assert res.iterations == ref_iter + max(300, ref_iter)
+
+
+def test_time_budget_counts_preparation_and_is_used_up():
+    pts = grid(40.0, 0.25)
+    t = field_t(pts)
+    p = PlannerParams(max_iterations=None, convergence_window=None, time_budget_s=0.6)
+    res = plan_path(pts, t, (2, 2), (38, 38), p)
+    assert res.stop_reason == "time"
+    assert res.timing.prepare_s > 0
+    assert res.timing.total_s == pytest.approx(res.timing.prepare_s + res.timing.search_s)
+    assert 0.6 <= res.timing.total_s < 1.6  # not early; the 5 % figure is in the benchmark
