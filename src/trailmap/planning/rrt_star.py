@@ -229,8 +229,9 @@ class PreparedMap:
     point within ``clearance_m`` (in the vertical corridor). The obstacle points (T <= threshold)
     are those of the full-resolution input, ``obstacle_xy`` (K, 2) and ``obstacle_z`` (K,).
     ``area_m2``: the area the planning points cover (see :func:`covered_area`); ``spacing_m``:
-    their point spacing, ``sqrt(area_m2 / M)`` (the pitch of a grid with as many points); ``free_measure``: ``area_m2`` times the usable share
-    (times the usable points' height range for d = 3), the RRT* free-space measure.
+    their point spacing, ``sqrt(area_m2 / M)`` (the pitch of a grid with as many points);
+    ``free_measure``: ``area_m2`` times the usable share (times the usable points' height range
+    for d = 3), the RRT* free-space measure.
     ``max_gap_m`` and ``clearance_m`` are the thresholds in force (given or derived).
     ``settings`` records the :class:`PlannerParams` fields the preparation depends on.
 
@@ -810,9 +811,13 @@ def _probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams
     if g < 1.5 * s and gap_ok.mean() < 0.5:
         # a gap threshold below the map's own spacing: say so even if some edges pass
         rel = "below" if g < s else "too close to"
-        lead = head if not ok.any() else (
-            f"max_gap_m rejects {len(ok) - int(gap_ok.sum())} of the {len(ok)} edges out of "
-            "the start"
+        lead = (
+            head
+            if not ok.any()
+            else (
+                f"max_gap_m rejects {len(ok) - int(gap_ok.sum())} of the {len(ok)} edges out of "
+                "the start"
+            )
         )
         raise NoValidEdgeError(
             f"{lead}: max_gap_m {g:g} is {rel} the map's point spacing {s:.2f} m (edges "
@@ -1346,6 +1351,10 @@ class _Search:
             if self.goal_vertex >= 0:
                 c_now = float(tree.cost[self.goal_vertex])
                 if c_now < best - 1e-12:
+                    retube = p.path_bias > 0 and c_now < tube_cost * (1.0 - _INFORMED_REBUILD)
+                    if retube:  # rewire along the new path before reporting it
+                        self._refine_path()
+                        c_now = float(tree.cost[self.goal_vertex])
                     best = c_now
                     el = time.perf_counter() - t0
                     if self.first_solution_s is None:
@@ -1361,9 +1370,7 @@ class _Search:
                         if len(pool):
                             sampler.set_pool(pool)
                             informed_cost = best
-                    if p.path_bias > 0 and best < tube_cost * (1.0 - _INFORMED_REBUILD):
-                        self._refine_path()
-                        best = min(best, float(tree.cost[self.goal_vertex]))
+                    if retube:
                         tube = self._tube(self.pmap.kd_xy, tube_r, weights)
                         if len(tube):
                             sampler.set_tube(tube, p.path_bias)
