@@ -154,6 +154,24 @@ class Msgs:
             twist=g["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov),
         )
 
+    def pose(self, stamp: int, frame: str, pos, quat, *, covariance: bool = False) -> Any:
+        """geometry_msgs/PoseStamped, or PoseWithCovarianceStamped with ``covariance``."""
+        g = self.T
+        pose = g["geometry_msgs/msg/Pose"](
+            position=g["geometry_msgs/msg/Point"](x=pos[0], y=pos[1], z=pos[2]),
+            orientation=g["geometry_msgs/msg/Quaternion"](
+                x=quat[0], y=quat[1], z=quat[2], w=quat[3]
+            ),
+        )
+        if covariance:
+            return g["geometry_msgs/msg/PoseWithCovarianceStamped"](
+                header=self.header(stamp, frame),
+                pose=g["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=pose, covariance=np.zeros(36, dtype=np.float64)
+                ),
+            )
+        return g["geometry_msgs/msg/PoseStamped"](header=self.header(stamp, frame), pose=pose)
+
     def tf(self, stamp: int, edges: list[tuple[str, str, tuple, tuple]], old: bool = False) -> Any:
         g = self.T
         transforms = [
@@ -378,6 +396,85 @@ def scenario(
             stamp,
             m.tf(stamp, [("odom", "base_link", tuple(pos), tuple(quat))], old=old_tf),
         )
+    items.sort(key=lambda it: it.log_time)
+    return ts, items
+
+
+FOOTPRINT_Z = 0.12  # base_footprint -> base_link height in pose_scenario (m)
+
+
+def pose_scenario(
+    ros1: bool,
+    *,
+    odometry: bool = True,
+    tf: bool = True,
+    poses: bool = True,
+    map_frame: bool = True,
+    seconds: float = 1.0,
+) -> tuple[Any, list[Item]]:
+    """Poses recorded every way robots do, 20 Hz, motion of :func:`pose_at`:
+
+    - ``/odom`` nav_msgs/Odometry odom -> base_footprint (``odometry``);
+    - ``/tf`` odom -> base_footprint and, with ``map_frame``, map -> odom (a constant 2 m
+      offset that changes once: a localisation correction), and ``/tf_static``
+      base_footprint -> base_link (z = FOOTPRINT_Z) and base_link -> velodyne (``tf``);
+    - ``/slam_pose`` PoseStamped and ``/amcl_pose`` PoseWithCovarianceStamped in odom (``poses``);
+    - a LiDAR topic so the log has something to place.
+    """
+    ts = store(ros1)
+    m = Msgs(ts, ros1)
+    items: list[Item] = []
+    n = int(seconds * 20) + 1
+    tf_type = "tf2_msgs/msg/TFMessage"
+    if tf:
+        static = m.tf(
+            T0,
+            [
+                ("base_footprint", "base_link", (0.0, 0.0, FOOTPRINT_Z), (0, 0, 0, 1)),
+                ("base_link", "velodyne", (0.1, 0.0, 0.5), (0, 0, 0, 1)),
+            ],
+        )
+        items.append(Item("/tf_static", tf_type, T0, static))
+    for k in range(n):
+        stamp = T0 + k * 50_000_000
+        pos, quat = pose_at(stamp)
+        log = stamp + LOG_DELAY
+        if odometry:
+            msg = m.odometry(stamp, "odom", "base_footprint", pos, quat)
+            items.append(Item("/odom", "nav_msgs/msg/Odometry", log, msg))
+        if tf:
+            edges = [("odom", "base_footprint", tuple(pos), tuple(quat))]
+            if map_frame:
+                x = 2.0 if k < n // 2 else 2.5
+                edges.append(("map", "odom", (x, 0.0, 0.0), (0, 0, 0, 1)))
+            items.append(Item("/tf", tf_type, log, m.tf(stamp, edges)))
+        if poses:
+            items.append(
+                Item(
+                    "/slam_pose",
+                    "geometry_msgs/msg/PoseStamped",
+                    log,
+                    m.pose(stamp, "odom", pos, quat),
+                )
+            )
+            items.append(
+                Item(
+                    "/amcl_pose",
+                    "geometry_msgs/msg/PoseWithCovarianceStamped",
+                    log,
+                    m.pose(stamp, "odom", pos, quat, covariance=True),
+                )
+            )
+        if k % 2 == 0:
+            cloud = m.cloud(
+                stamp,
+                "velodyne",
+                velodyne_points(k).tobytes(),
+                velodyne_fields(m),
+                width=N_POINTS,
+                point_step=32,
+            )
+            items.append(Item(LIDAR, "sensor_msgs/msg/PointCloud2", log, cloud))
     items.sort(key=lambda it: it.log_time)
     return ts, items
 

@@ -127,7 +127,8 @@ def test_info_without_tf_or_odometry_and_on_empty_bag(tmp_path: Path) -> None:
     path = write_ros1_bag(tmp_path / "bare.bag", ts, items)
     info = inspect_log(path, fallback_extrinsics={"velodyne": np.eye(4)})
     warnings = "\n".join(info.warnings)
-    assert "no odometry topic" in warnings
+    assert "no pose source in bare.bag (no Odometry, PoseStamped or PoseWithCov" in warnings
+    assert "no TF topic)" in warnings
     assert (
         "no TF base_link -> velodyne in the log: robot profile extrinsics will be used" in warnings
     )
@@ -140,3 +141,87 @@ def test_info_without_tf_or_odometry_and_on_empty_bag(tmp_path: Path) -> None:
     info = inspect_log(empty)
     assert info.message_count == 0 and "empty.bag holds no messages" in info.warnings
     assert info.topics[0].count == 0
+
+
+def _lines_of(text: str) -> list[str]:
+    return [line for line in text.splitlines() if line.strip()]
+
+
+def test_info_piped_keeps_every_name_whole(tiny_recording) -> None:
+    """Not a terminal (a pipe, a file): the table is as wide as its content, names stay whole."""
+    import io
+
+    from trailmap.io import render_info
+
+    root, summary = tiny_recording
+    for path in (root / "tiny.mcap", root / "tiny.bag", root / "tiny"):
+        info = inspect_log(path)
+        buf = io.StringIO()
+        console = Console(file=buf)  # not a TTY: 80 columns by default
+        assert not console.is_terminal and console.width == 80
+        render_info(info, console)
+        text = buf.getvalue()
+        assert "…" not in text
+        lines = _lines_of(text)
+        for topic in summary.counts:
+            row = next(line for line in lines if f" {topic} " in line)
+            assert (
+                info.topics[[r.name for r in info.topics].index(topic)].msgtype.replace(
+                    "/msg/", "/"
+                )
+                in row
+            )
+        assert max(len(line) for line in lines) > 80
+        assert console.width == 80  # left as it was
+
+
+def test_info_on_a_narrow_terminal_folds_names(tmp_path: Path) -> None:
+    import io
+
+    path = build("ros1_bag", tmp_path)
+    buf = io.StringIO()
+    console = Console(file=buf, force_terminal=True, width=70, color_system=None)
+    print_info(path, console)
+    text = buf.getvalue()
+    assert "…" not in text
+    assert max(len(line) for line in text.splitlines()) <= 70
+    # /zed2i/zed_node/depth/depth_registered folded onto two lines: both halves are there
+    flat = "".join(line.split("│")[1].strip() for line in text.splitlines() if line.count("│") > 5)
+    assert "/zed2i/zed_node/depth/depth_registered" in flat
+
+
+def test_info_json_validates_against_its_schema(tmp_path: Path, tiny_recording) -> None:
+    import json
+
+    import jsonschema
+
+    from tests.test_io_fixtures import pose_scenario
+    from trailmap.io import info_json, info_schema
+
+    schema = info_schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    validator = jsonschema.Draft202012Validator(schema)
+    root, summary = tiny_recording
+    doc = info_json(root / "tiny.mcap")
+    validator.validate(json.loads(json.dumps(doc)))  # plain JSON types only
+    assert {t["name"]: t["count"] for t in doc["topics"]} == dict(summary.counts)
+    assert doc["roles"]["lidar"] == "/velodyne_points"
+    rgb = next(t for t in doc["topics"] if t["name"] == doc["roles"]["rgb"])
+    assert rgb["encoding"] == "bgra8" and rgb["size"] == [640, 360]
+    assert doc["pose"]["source"]["kind"] == "odometry"
+    assert [s["kind"] for s in doc["pose_sources"]] == ["odometry", "tf"]
+    assert {(e["parent"], e["child"], e["static"]) for e in doc["tf"]} >= {
+        ("odom", "base_link", False),
+        ("base_link", "velodyne", True),
+    }
+    # a TF-only log, an empty one, and a broken document are told apart by the schema
+    ts, items = pose_scenario(True, odometry=False, poses=False)
+    doc = info_json(write_ros1_bag(tmp_path / "tf.bag", ts, items))
+    validator.validate(doc)
+    assert doc["pose"]["source"]["spec"] == "tf:odom:base_link"
+    assert doc["pose"]["poses"] == 21
+    doc["topics"][0]["type"] = None
+    assert not validator.is_valid(doc)
+    del doc["topics"][0]
+    doc["pose"]["poses"] = 1
+    assert not validator.is_valid(doc)

@@ -19,20 +19,45 @@ from trailmap.io.decode import (
     decode_tf,
 )
 from trailmap.io.frames import (
-    PoseReport,
     RGBDReport,
     ScanReport,
     iter_lidar_scans,
     iter_rgbd_frames,
     iter_sensor_frames,
-    load_trajectory,
 )
-from trailmap.io.info import LogInfo, describe, info_renderables, inspect_log, print_info
+from trailmap.io.info import (
+    LogInfo,
+    describe,
+    info_json,
+    info_renderables,
+    info_schema,
+    info_to_dict,
+    inspect_log,
+    print_info,
+    render_info,
+)
+from trailmap.io.poses import (
+    PoseReport,
+    PoseSource,
+    load_trajectory,
+    pose_sources,
+    resolve_pose_source,
+)
 from trailmap.io.reader import LogReader, Message, ReadReport, TopicInfo, detect_format, open_log
-from trailmap.io.roles import ROLE_FLAGS, ROLES, RoleAssignment, detect_roles, roles_for
+from trailmap.io.roles import (
+    POSE_SOURCE_HELP,
+    ROLE_FLAGS,
+    ROLES,
+    PoseSpec,
+    RoleAssignment,
+    detect_roles,
+    parse_pose_source,
+    roles_for,
+)
 from trailmap.io.tf import Extrinsic, TfBuffer, load_tf, resolve_extrinsic, sensor_frame
 
 __all__ = [
+    "POSE_SOURCE_HELP",
     "ROLES",
     "ROLE_FLAGS",
     "CorruptMessage",
@@ -41,6 +66,8 @@ __all__ = [
     "LogReader",
     "Message",
     "PoseReport",
+    "PoseSource",
+    "PoseSpec",
     "RGBDReport",
     "ReadReport",
     "RoleAssignment",
@@ -61,7 +88,10 @@ __all__ = [
     "describe",
     "detect_format",
     "detect_roles",
+    "info_json",
     "info_renderables",
+    "info_schema",
+    "info_to_dict",
     "inspect_log",
     "iter_lidar_scans",
     "iter_rgbd_frames",
@@ -69,8 +99,12 @@ __all__ = [
     "load_tf",
     "load_trajectory",
     "open_log",
+    "parse_pose_source",
+    "pose_sources",
     "print_info",
+    "render_info",
     "resolve_extrinsic",
+    "resolve_pose_source",
     "roles_for",
     "sensor_frame",
 ]

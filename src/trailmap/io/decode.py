@@ -419,15 +419,7 @@ class Pose(NamedTuple):
 
 def decode_odometry(msg: Any) -> Pose:
     """nav_msgs/Odometry -> :class:`Pose` (metres, unit quaternion as recorded)."""
-    p = msg.pose.pose.position
-    q = msg.pose.pose.orientation
-    return Pose(
-        stamp_ns(msg.header),
-        frame_id(msg.header.frame_id),
-        frame_id(msg.child_frame_id),
-        np.array([p.x, p.y, p.z], dtype=np.float64),
-        np.array([q.x, q.y, q.z, q.w], dtype=np.float64),
-    )
+    return _pose_of(msg.header, msg.pose.pose, frame_id(msg.child_frame_id))
 
 
 def decode_tf(msg: Any) -> list[Pose]:
@@ -449,3 +441,24 @@ def decode_tf(msg: Any) -> list[Pose]:
             )
         )
     return out
+
+
+def decode_pose_stamped(msg: Any) -> Pose:
+    """geometry_msgs/PoseStamped -> :class:`Pose` (no child frame: ``child_frame_id`` empty)."""
+    return _pose_of(msg.header, msg.pose, "")
+
+
+def decode_pose_with_covariance(msg: Any) -> Pose:
+    """geometry_msgs/PoseWithCovarianceStamped -> :class:`Pose` (covariance not kept)."""
+    return _pose_of(msg.header, msg.pose.pose, "")
+
+
+def _pose_of(header: Any, pose: Any, child: str) -> Pose:
+    p, q = pose.position, pose.orientation
+    return Pose(
+        stamp_ns(header),
+        frame_id(header.frame_id),
+        child,
+        np.array([p.x, p.y, p.z], dtype=np.float64),
+        np.array([q.x, q.y, q.z, q.w], dtype=np.float64),
+    )

@@ -18,21 +18,30 @@ from typing import Any
 
 import numpy as np
 
-from trailmap.errors import InputError
 from trailmap.io.decode import (
     CorruptMessage,
     UnsupportedMessage,
     decode_camera_info,
     decode_depth,
     decode_labels,
-    decode_odometry,
     decode_pointcloud2,
     decode_rgb,
     stamp_ns,
 )
+from trailmap.io.poses import PoseReport, load_trajectory
 from trailmap.io.reader import LogReader, Message
-from trailmap.io.roles import RoleAssignment, roles_for
+from trailmap.io.roles import RoleAssignment
 from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame, Trajectory
+
+__all__ = [
+    "PoseReport",
+    "RGBDReport",
+    "ScanReport",
+    "iter_lidar_scans",
+    "iter_rgbd_frames",
+    "iter_sensor_frames",
+    "load_trajectory",
+]
 
 
 def _lines(report: Any, labels: dict[str, str]) -> list[str]:
@@ -40,114 +49,9 @@ def _lines(report: Any, labels: dict[str, str]) -> list[str]:
     return out + list(getattr(report, "notes", []))
 
 
-@dataclass
-class PoseReport:
-    """How the odometry was cleaned: counts of messages read, kept and dropped, and why."""
-
-    topic: str = ""
-    messages: int = 0
-    kept: int = 0
-    nan_dropped: int = 0
-    duplicates_dropped: int = 0
-    out_of_order: int = 0
-    corrupt: int = 0
-    stamps_from_log_time: int = 0
-    notes: list[str] = field(default_factory=list)
-
-    def lines(self) -> list[str]:
-        return _lines(
-            self,
-            {
-                "nan_dropped": "odometry poses with NaN/inf or zero quaternion dropped",
-                "duplicates_dropped": "odometry poses with a duplicate stamp dropped",
-                "out_of_order": "odometry messages out of stamp order (sorted)",
-                "corrupt": "corrupt odometry messages skipped",
-                "stamps_from_log_time": "odometry messages without header stamp (log time used)",
-            },
-        )
-
-
 def _header_stamp(msg: Any, log_time_ns: int) -> tuple[int, bool]:
     s = stamp_ns(msg.header)
     return (s, False) if s > 0 else (log_time_ns, True)
-
-
-def load_trajectory(
-    reader: LogReader,
-    roles: RoleAssignment | None = None,
-    *,
-    topic: str | None = None,
-    max_backward_s: float = 1.0,
-) -> tuple[Trajectory, PoseReport]:
-    """The odometry as a :class:`Trajectory` (one pass over the odometry topic only).
-
-    Poses are sorted by header stamp; NaN/inf poses and zero quaternions are dropped, duplicate
-    stamps keep their first pose, quaternions are normalised; all of it is counted in the
-    returned :class:`PoseReport`. A backward jump over ``max_backward_s`` (clock reset, two runs
-    in one log) or fewer than two valid poses raise :class:`InputError`. The trajectory's frames
-    are the messages' ``frame_id`` / ``child_frame_id`` (LIO-SAM: ``odom`` / ``odom_mapping``).
-    """
-    if topic is None:
-        topic = (roles or roles_for(reader)).require("odometry")
-    report = PoseReport(topic=topic)
-    before = reader.report.corrupt[topic]
-    stamps: list[int] = []
-    pos: list[np.ndarray] = []
-    quat: list[np.ndarray] = []
-    frames = ("odom", "base_link")
-    prev = None
-    for m in reader.messages([topic]):
-        report.messages += 1
-        try:
-            pose = decode_odometry(m.msg)
-        except Exception:
-            report.corrupt += 1
-            continue
-        stamp, from_log = _header_stamp(m.msg, m.log_time_ns)
-        report.stamps_from_log_time += from_log
-        if prev is not None and stamp < prev:
-            report.out_of_order += 1
-            if (prev - stamp) * 1e-9 > max_backward_s:
-                raise InputError(
-                    f"odometry {topic} in {reader.name} jumps back {(prev - stamp) * 1e-9:.1f} s "
-                    f"at message {report.messages} (clock reset or two runs in one log?): "
-                    "split the log or pass another --odometry-topic"
-                )
-        prev = stamp if prev is None else max(prev, stamp)
-        if not (np.isfinite(pose.position).all() and np.isfinite(pose.quaternion).all()):
-            report.nan_dropped += 1
-            continue
-        norm = float(np.linalg.norm(pose.quaternion))
-        if norm < 1e-9:
-            report.nan_dropped += 1
-            continue
-        if not stamps:
-            frames = (pose.frame_id or "odom", pose.child_frame_id or "base_link")
-        stamps.append(stamp)
-        pos.append(pose.position)
-        quat.append(pose.quaternion / norm)
-    report.corrupt += reader.report.corrupt[topic] - before
-    if len(stamps) < 2:
-        raise InputError(
-            f"odometry {topic} in {reader.name} has {len(stamps)} valid pose(s) of "
-            f"{report.messages} messages: a trajectory needs at least two"
-        )
-    st = np.asarray(stamps, dtype=np.int64)
-    order = np.argsort(st, kind="stable")
-    st = st[order]
-    keep = np.ones(len(st), dtype=bool)
-    keep[1:] = np.diff(st) > 0
-    report.duplicates_dropped = int((~keep).sum())
-    idx = order[keep]
-    report.kept = len(idx)
-    traj = Trajectory(
-        stamps_ns=st[keep],
-        positions=np.asarray(pos)[idx],
-        quaternions=np.asarray(quat)[idx],
-        frame_id=frames[0],
-        child_frame_id=frames[1],
-    )
-    return traj, report
 
 
 class _PoseGate:

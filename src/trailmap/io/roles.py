@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Literal
 
 from trailmap.errors import InputError
 from trailmap.io.reader import LogReader, TopicInfo
@@ -19,6 +20,9 @@ IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+POSE_COVARIANCE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+POSE_TYPES = frozenset({ODOMETRY, POSE_STAMPED, POSE_COVARIANCE})
 TF_TYPES = frozenset({"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"})
 IMAGE_TYPES = frozenset({IMAGE, COMPRESSED_IMAGE})
 
@@ -39,7 +43,7 @@ ROLE_TYPES: dict[str, frozenset[str]] = {
     "depth": IMAGE_TYPES,
     "camera_info": frozenset({CAMERA_INFO}),
     "depth_info": frozenset({CAMERA_INFO}),
-    "odometry": frozenset({ODOMETRY}),
+    "odometry": POSE_TYPES,  # detected among Odometry only; poses by --pose-source or flag
     "labels": IMAGE_TYPES,
     "tf": TF_TYPES,
     "tf_static": TF_TYPES,
@@ -51,6 +55,44 @@ LIO_SAM_ODOMETRY = "/lio_sam/mapping/odometry"
 _LABEL_WORDS = ("label", "semantic", "ground_truth", "groundtruth", "segmentation", "/gt/")
 _NOT_RGB = ("depth", "disparity", "confidence", "mask", "point_cloud", "normal", *_LABEL_WORDS)
 _TRANSPORTS = ("compressed", "compresseddepth", "theora", "zstd")
+
+
+@dataclass(frozen=True)
+class PoseSpec:
+    """A parsed ``--pose-source``: ``auto`` (detect), ``topic`` (an Odometry, PoseStamped,
+    PoseWithCovarianceStamped or TF topic) or ``tf`` (a TF chain ``parent`` -> ``child``;
+    both empty: the chain is detected)."""
+
+    kind: Literal["auto", "topic", "tf"] = "auto"
+    topic: str = ""
+    parent: str = ""
+    child: str = ""
+
+
+POSE_SOURCE_HELP = (
+    "auto, a pose topic (/odom: Odometry, PoseStamped or PoseWithCovarianceStamped), "
+    "tf (detect the chain) or tf:PARENT:CHILD (e.g. tf:odom:base_link)"
+)
+
+
+def parse_pose_source(spec: str | PoseSpec | None) -> PoseSpec:
+    """``--pose-source`` text -> :class:`PoseSpec`; bad text raises :class:`InputError`."""
+    if isinstance(spec, PoseSpec):
+        return spec
+    text = (spec or "").strip()
+    if text in ("", "auto"):
+        return PoseSpec()
+    if text.startswith("/"):
+        return PoseSpec("topic", text)
+    parts = text.split(":")
+    if parts[0] == "tf" and len(parts) == 1:
+        return PoseSpec("tf")
+    if parts[0] == "tf" and len(parts) == 3 and all(p.strip() for p in parts[1:]):
+        parent, child = (p.strip().lstrip("/") for p in parts[1:])
+        if parent == child:
+            raise InputError(f"--pose-source {text}: parent and child frame are the same")
+        return PoseSpec("tf", parent=parent, child=child)
+    raise InputError(f"--pose-source {text!r}: use {POSE_SOURCE_HELP}")
 
 
 @dataclass(frozen=True)
@@ -68,6 +110,7 @@ class RoleAssignment:
     overridden: frozenset[str] = frozenset()
     empty: bool = False
     compatible: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    pose_source: PoseSpec = PoseSpec()
 
     def get(self, role: str) -> str | None:
         return self.topics.get(role)
@@ -208,14 +251,36 @@ def detect_roles(
     overrides: Mapping[str, str | None] | None = None,
     *,
     log_name: str = "log",
+    pose_source: str | PoseSpec | None = None,
 ) -> RoleAssignment:
     """Assign topics to roles from types and names; ``overrides`` (role -> topic) win.
 
     An override naming a topic that is absent or of the wrong type raises :class:`InputError`.
+    ``pose_source`` (``--pose-source``, see :func:`parse_pose_source`) naming a topic sets the
+    odometry role (Odometry, PoseStamped, PoseWithCovarianceStamped) or the tf role (TF).
     """
     chosen: dict[str, str] = {}
     cands: dict[str, tuple[str, ...]] = {}
     given = {r: t for r, t in (overrides or {}).items() if t}
+    spec = parse_pose_source(pose_source)
+    if spec.kind == "topic":
+        info = topics.get(spec.topic)
+        if info is None:
+            same = sorted(t for t, i in topics.items() if i.msgtype in POSE_TYPES | TF_TYPES)
+            hint = f"; pose topics there: {' '.join(same)}" if same else ""
+            raise InputError(f"--pose-source {spec.topic}: no such topic in {log_name}{hint}")
+        role = "tf" if info.msgtype in TF_TYPES else "odometry"
+        if info.msgtype not in POSE_TYPES | TF_TYPES:
+            raise InputError(
+                f"--pose-source {spec.topic}: it is a {info.msgtype} in {log_name}; a pose "
+                "source is Odometry, PoseStamped, PoseWithCovarianceStamped or TF"
+            )
+        if given.get(role, spec.topic) != spec.topic:
+            raise InputError(
+                f"--pose-source {spec.topic} and {ROLE_FLAGS[role]} {given[role]} disagree: "
+                "pass one of them"
+            )
+        given[role] = spec.topic
     for role, topic in given.items():
         if role not in ROLE_TYPES:
             raise InputError(f"unknown topic role {role!r}: use one of {', '.join(ROLES)}")
@@ -247,7 +312,7 @@ def detect_roles(
             cands[role] = ranked
 
     decide("lidar", of(ROLE_TYPES["lidar"]), _lidar_score)
-    decide("odometry", of(ROLE_TYPES["odometry"]), _odometry_score)
+    decide("odometry", of(frozenset({ODOMETRY})), _odometry_score)
     images = of(IMAGE_TYPES)
     labels = [t for t in images if _has(t.lower(), _LABEL_WORDS)]
     decide("labels", labels, _labels_score)
@@ -291,11 +356,14 @@ def detect_roles(
     decide("tf_static", [t for t in tf if _segments(t)[-1:] == ["tf_static"]], lambda t: -len(t))
     empty = sum(i.count for i in topics.values()) == 0
     compatible = {r: tuple(of(ROLE_TYPES[r])) for r in ROLES if r not in chosen}
-    return RoleAssignment(log_name, chosen, cands, frozenset(given), empty, compatible)
+    return RoleAssignment(log_name, chosen, cands, frozenset(given), empty, compatible, spec)
 
 
 def roles_for(
-    reader: LogReader, overrides: Mapping[str, str | None] | None = None
+    reader: LogReader,
+    overrides: Mapping[str, str | None] | None = None,
+    *,
+    pose_source: str | PoseSpec | None = None,
 ) -> RoleAssignment:
     """:func:`detect_roles` on an open log."""
-    return detect_roles(reader.topics, overrides, log_name=reader.name)
+    return detect_roles(reader.topics, overrides, log_name=reader.name, pose_source=pose_source)

@@ -29,6 +29,19 @@ class _Edge:
     transform: np.ndarray  # T_parent_child
     static: bool
     constant: bool = True
+    count: int = 1
+
+
+@dataclass(frozen=True)
+class TfEdge:
+    """One parent -> child edge seen in the log's TF: from ``/tf_static`` (``static``), and
+    whether its value never changed (``constant``); ``count`` transforms were read."""
+
+    parent: str
+    child: str
+    static: bool
+    constant: bool
+    count: int
 
 
 class TfBuffer:
@@ -44,13 +57,17 @@ class TfBuffer:
     def frames(self) -> set[str]:
         return {f for pair in self._edges for f in pair}
 
-    def add(self, parent: str, child: str, transform: np.ndarray, *, static: bool = True) -> None:
-        """Add T_parent_child; a dynamic edge whose value changes is marked non-constant."""
+    def add(
+        self, parent: str, child: str, transform: np.ndarray, *, static: bool = True, count: int = 1
+    ) -> None:
+        """Add T_parent_child (standing for ``count`` transforms read); a dynamic edge whose
+        value changes is marked non-constant."""
         key = (frame_id(parent), frame_id(child))
         edge = self._edges.get(key)
         if edge is None or (static and not edge.static):
-            self._edges[key] = _Edge(np.asarray(transform, dtype=np.float64), static)
+            self._edges[key] = _Edge(np.asarray(transform, dtype=np.float64), static, count=count)
             return
+        edge.count += count
         if edge.static and not static:
             return
         if not np.allclose(edge.transform, transform, atol=_SAME):
@@ -58,6 +75,13 @@ class TfBuffer:
                 edge.transform = np.asarray(transform, dtype=np.float64)  # latest static wins
             else:
                 edge.constant = False
+
+    def edges(self) -> list[TfEdge]:
+        """Every edge seen, sorted by (parent, child)."""
+        return [
+            TfEdge(p, c, e.static, e.static or e.constant, e.count)
+            for (p, c), e in sorted(self._edges.items())
+        ]
 
     def add_poses(self, poses: Iterable[Pose], *, static: bool) -> None:
         for p in poses:

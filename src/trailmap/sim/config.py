@@ -162,6 +162,14 @@ class OdometryConfig(_Model):
     frame_id: str = "odom"
     child_frame_id: str = "odom_mapping"
     rate_hz: float = Field(10.0, gt=0)
+    message: Literal["odometry", "tf", "pose", "pose_covariance"] = Field(
+        "odometry",
+        description=(
+            "how the poses are recorded: nav_msgs/Odometry on `topic` plus /tf odom -> base_link "
+            "(odometry), /tf alone (tf), or geometry_msgs/PoseStamped (pose) / "
+            "PoseWithCovarianceStamped (pose_covariance) on `topic` without /tf"
+        ),
+    )
     drift_xy: float = Field(0.003, ge=0, description="position random walk, m/sqrt(s)")
     drift_z: float = Field(0.002, ge=0, description="height random walk, m/sqrt(s)")
     drift_yaw: float = Field(0.0005, ge=0, description="yaw random walk, rad/sqrt(s)")

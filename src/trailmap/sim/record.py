@@ -159,6 +159,34 @@ def odometry_msg(stamp_ns: int, cfg, position, quat, linear, angular) -> dict:
     }
 
 
+def pose_stamped_msg(stamp_ns: int, cfg, position, quat) -> dict:
+    """geometry_msgs/PoseStamped dict: base_link's pose in ``cfg.frame_id``."""
+    return {
+        "header": header(stamp_ns, cfg.frame_id),
+        "pose": {"position": _vec(position), "orientation": _quat(quat)},
+    }
+
+
+def pose_covariance_msg(stamp_ns: int, cfg, position, quat) -> dict:
+    """geometry_msgs/PoseWithCovarianceStamped dict (AMCL style): the pose and a covariance."""
+    cov = np.zeros(36)
+    cov[[0, 7, 14]] = 0.01
+    cov[[21, 28, 35]] = 0.001
+    return {
+        "header": header(stamp_ns, cfg.frame_id),
+        "pose": {
+            "pose": {"position": _vec(position), "orientation": _quat(quat)},
+            "covariance": cov,
+        },
+    }
+
+
+POSE_MESSAGES = {
+    "pose": ("geometry_msgs/msg/PoseStamped", pose_stamped_msg),
+    "pose_covariance": ("geometry_msgs/msg/PoseWithCovarianceStamped", pose_covariance_msg),
+}
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -306,26 +334,33 @@ def simulate(
                 cam_index += 1
             else:
                 i = odom_index[int(stamp)]
-                lin, ang = _body_twist(drive, stamp)
-                write(
-                    sim.odometry.topic,
-                    "nav_msgs/msg/Odometry",
-                    log_ns,
-                    odometry_msg(
-                        stamp, sim.odometry, odom.positions[i], odom.quaternions[i], lin, ang
-                    ),
-                )
-                t_ob = odom.transforms_at([stamp])[0]
-                write(
-                    "/tf",
-                    "tf2_msgs/msg/TFMessage",
-                    log_ns,
-                    {
-                        "transforms": [
-                            transform_msg(stamp, sim.odometry.frame_id, robot.base_frame, t_ob)
-                        ]
-                    },
-                )
+                kind_msg = sim.odometry.message
+                pos, quat = odom.positions[i], odom.quaternions[i]
+                if kind_msg == "odometry":
+                    lin, ang = _body_twist(drive, stamp)
+                    write(
+                        sim.odometry.topic,
+                        "nav_msgs/msg/Odometry",
+                        log_ns,
+                        odometry_msg(stamp, sim.odometry, pos, quat, lin, ang),
+                    )
+                elif kind_msg in POSE_MESSAGES:
+                    msgtype, build = POSE_MESSAGES[kind_msg]
+                    write(
+                        sim.odometry.topic, msgtype, log_ns, build(stamp, sim.odometry, pos, quat)
+                    )
+                if kind_msg in ("odometry", "tf"):
+                    t_ob = odom.transforms_at([stamp])[0]
+                    write(
+                        "/tf",
+                        "tf2_msgs/msg/TFMessage",
+                        log_ns,
+                        {
+                            "transforms": [
+                                transform_msg(stamp, sim.odometry.frame_id, robot.base_frame, t_ob)
+                            ]
+                        },
+                    )
             if progress:
                 progress((stamp - START_NS) * 1e-9, drive.duration_s)
         summary.loop_s = time.perf_counter() - loop0
@@ -444,7 +479,16 @@ def write_ground_truth(
             },
             "robot": robot.model_dump(mode="json"),
             "sim": sim.model_dump(mode="json"),
-            "topics": {**topics, "lidar": sim.lidar.topic, "odometry": sim.odometry.topic},
+            "topics": {
+                **topics,
+                "lidar": sim.lidar.topic,
+                "odometry": sim.odometry.topic if sim.odometry.message != "tf" else None,
+            },
+            "pose_source": (
+                f"tf:{sim.odometry.frame_id}:{robot.base_frame}"
+                if sim.odometry.message == "tf"
+                else sim.odometry.topic
+            ),
             "message_counts": dict(summary.counts),
         }
         (tmp / "recording.json").write_text(json.dumps(meta, indent=1))
