@@ -521,18 +521,19 @@ def write_mcap(
     chunk_size: int = 64 * 1024,
     raw: dict[str, bytes] | None = None,
     schema_override: dict[str, tuple[str, str, bytes]] | None = None,
+    compression: str = "zstd",
 ) -> Path:
     """Standalone MCAP with the mcap library's Writer and rosbags-serialised payloads.
 
     ``raw`` replaces the payload of the first message of a topic (corruption tests);
     ``schema_override`` maps a topic to (schema name, encoding, data).
     """
-    from mcap.writer import Writer
+    from mcap.writer import CompressionType, Writer
 
     ros1 = profile == "ros1"
     raw = dict(raw or {})
     with path.open("wb") as f:
-        w = Writer(f, chunk_size=chunk_size)
+        w = Writer(f, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
         w.start(profile=profile, library="trailmap-tests")
         schemas: dict[str, int] = {}
         chans: dict[str, int] = {}

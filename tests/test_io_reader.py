@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from tests.test_io_fixtures import (
     KINDS,
@@ -387,3 +388,82 @@ def test_truncated_ros1_bag_says_reindex(tmp_path: Path, logs) -> None:
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(InputError, match=r"cut\.bag is not indexed.*rosbag reindex"):
         open_log(cut)
+
+
+def test_recover_keeps_whole_messages_of_a_cut_chunk(tmp_path: Path) -> None:
+    """One zstd chunk holds the whole log; cut at 60 %, --recover keeps its readable prefix."""
+    from tests.test_io_fixtures import scenario
+
+    ts, items = scenario(False, seconds=3.0)
+    full = write_mcap(tmp_path / "full.mcap", ts, items, chunk_size=64 * 1024 * 1024)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    with open_log(cut, recover=True) as r:
+        odom = list(r.messages([ODOM]))
+        n_all = sum(it.topic == ODOM for it in items)
+        assert 0.4 * n_all < len(odom) == r.topics[ODOM].count < n_all
+        want = [it.log_time for it in items if it.topic == ODOM][: len(odom)]
+        assert sorted(m.log_time_ns for m in odom) == sorted(want)
+        assert r.report.recovered[ODOM] == len(odom)
+        assert r.report.recovered.total() == r.message_count
+        lines = r.report.lines()
+        assert any(line.startswith("log is truncated: the last ") for line in lines)
+        assert any(f"{ODOM} {len(odom)}" in line for line in lines)
+
+
+def test_recover_damaged_chunk_keeps_its_prefix_and_counts_the_loss(tmp_path: Path) -> None:
+    """A record header broken inside the only chunk: the records before it are kept, the
+    summary (intact) says per topic what was lost."""
+    import struct
+
+    from tests.test_io_fixtures import scenario
+
+    ts, items = scenario(False, seconds=3.0)
+    path = write_mcap(tmp_path / "d.mcap", ts, items, chunk_size=2**26, compression="none")
+    data = bytearray(path.read_bytes())
+    with path.open("rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    records = chunk.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + 0 + 8
+    pos, before = records, 0
+    while pos < chunk.chunk_start_offset + chunk.chunk_length * 2 // 3:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        before += opcode == 0x05  # messages before the broken record
+        pos += 9 + length
+    data[pos] = 0  # no such opcode: the first bad record
+    path.write_bytes(bytes(data))
+    with open_log(path, recover=True) as r:
+        got = list(r.messages())
+        assert r.report.damaged_chunks == 1
+        assert len(got) == before == r.message_count == r.report.recovered.total()
+        assert [m.log_time_ns for m in got] == [it.log_time for it in items[:before]]
+        # the summary's statistics say what is missing, per topic
+        assert r.report.lost.total() == len(items) - before
+        odom_lost = sum(it.topic == ODOM for it in items[before:])
+        assert odom_lost > 0 and r.report.lost[ODOM] == odom_lost
+        assert f"{len(items) - before} message(s) lost (" in "\n".join(r.report.lines())
+
+
+def test_ros1_bag_with_its_index_cut_off_reads_its_chunks(tmp_path: Path) -> None:
+    from tests.test_io_fixtures import scenario
+
+    ts, items = scenario(True, "ros1", seconds=3.0)
+    full = write_ros1_bag(tmp_path / "full.bag", ts, items)
+    data = full.read_bytes()
+    with open_log(full) as r:
+        n_full = r.topics[ODOM].count
+    for frac, lo, cut_chunk in ((0.6, 0.4, True), (0.999, 0.99, False)):
+        cut = tmp_path / "cut.bag"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        with pytest.raises(InputError, match=r"not indexed.*--recover"):
+            open_log(cut)
+        with open_log(cut, recover=True) as r:
+            assert r.format == "ros1"
+            odom = list(r.messages([ODOM]))
+            assert lo * n_full < len(odom) == r.topics[ODOM].count <= n_full
+            assert all(np.isfinite(m.msg.pose.pose.position.x) for m in odom)
+            assert r.report.truncated
+            assert r.report.recovered[ODOM] == (len(odom) if cut_chunk else 0)
+            assert any("index missing or cut" in line for line in r.report.lines())
+            span = r.topic_span(ODOM)
+            assert span is not None and span[0] == min(m.log_time_ns for m in odom)

@@ -64,6 +64,8 @@ class ReadReport:
     bytes_lost: int = 0
     damaged_chunks: int = 0
     notes: list[str] = field(default_factory=list)
+    recovered: Counter[str] = field(default_factory=Counter)
+    lost: Counter[str] = field(default_factory=Counter)
 
     def add_corrupt(self, topic: str, error: object) -> None:
         self.corrupt[topic] += 1
@@ -77,12 +79,29 @@ class ReadReport:
         """One human-readable line per problem."""
         out = list(self.notes)
         if self.truncated:
-            out.append(f"log is truncated: {self.bytes_lost} bytes at its end were unreadable")
+            out.append(
+                f"log is truncated: the last {self.bytes_lost} bytes hold no whole chunk "
+                "(messages there are lost unless recovered below)"
+            )
         if self.damaged_chunks:
-            out.append(f"{self.damaged_chunks} damaged chunk(s) skipped with their messages")
+            out.append(
+                f"{self.damaged_chunks} damaged chunk(s) (CRC or decompression error): whole "
+                "records kept up to the first bad one, their payloads unverified"
+            )
+        if self.recovered:
+            out.append(
+                f"{sum(self.recovered.values())} whole message(s) recovered from cut or damaged "
+                f"chunks ({_per_topic(self.recovered)})"
+            )
+        if self.lost:
+            out.append(f"{sum(self.lost.values())} message(s) lost ({_per_topic(self.lost)})")
         for topic, n in sorted(self.corrupt.items()):
             out.append(f"{n} corrupt message(s) skipped on {topic} ({self.first_error[topic]})")
         return out
+
+
+def _per_topic(counts: Counter[str]) -> str:
+    return ", ".join(f"{t} {n}" for t, n in sorted(counts.items()))
 
 
 def add_tf_types(store: Any) -> None:
@@ -294,6 +313,7 @@ class McapLogReader(LogReader):
         self._channels: dict[int, _Channel] = {}
         self._spans: dict[int, tuple[int, int]] = {}
         self._damaged: set[int] = set()
+        self._passed = False
         try:
             self._reader = make_reader(self._file)
             self.profile = self._reader.get_header().profile
@@ -310,7 +330,7 @@ class McapLogReader(LogReader):
                 f"{path} is truncated or damaged ({problem}): pass recover=True (CLI --recover) "
                 "to read its readable part"
             )
-        if summary is not None and summary.statistics is not None and not problem:
+        if summary is not None and summary.statistics is not None and not (problem or recover):
             counts = Counter(summary.statistics.channel_message_counts)
             for cid, ch in summary.channels.items():
                 schema = summary.schemas.get(ch.schema_id)
@@ -320,6 +340,11 @@ class McapLogReader(LogReader):
             end = stats.message_end_time if stats.message_count else None
         else:
             counts, start, end = self._scan()
+            if summary is not None and summary.statistics is not None:
+                for cid, n in summary.statistics.channel_message_counts.items():
+                    ch = summary.channels.get(cid)
+                    if ch is not None and n > counts.get(cid, 0):
+                        self.report.lost[ch.topic] += n - counts.get(cid, 0)
         self.start_ns, self.end_ns = start, end
         self.topics = _topic_table(self._channels, counts)
 
@@ -360,13 +385,34 @@ class McapLogReader(LogReader):
         return first[2].log_time, last[2].log_time
 
     def _linear_records(self) -> Iterator[Any]:
-        """Records in file order; channels/schemas registered on the way; a damaged chunk is
-        skipped and a truncation ends the pass, both recorded in ``report``."""
+        """Records in file order; channels/schemas registered on the way. A damaged chunk
+        gives the whole records of its readable prefix; a truncation ends the pass after the
+        whole records of the cut chunk. Both are recorded in ``report`` (on the first pass)."""
         from mcap.records import Channel, Chunk, Schema
+        from mcap.records import Message as McapMessage
         from mcap.stream_reader import StreamReader, breakup_chunk
 
         schemas: dict[int, Any] = {}
         damaged: set[int] = self._damaged
+        first_pass = not self._passed
+        self._passed = True
+
+        def unpack(inner: Iterable[Any], salvaged: bool) -> Iterator[Any]:
+            for r in inner:
+                if isinstance(r, Schema):
+                    schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    if r.id not in self._channels:
+                        schema = schemas.get(r.schema_id)
+                        self._channels[r.id] = self._types.channel(
+                            r.topic, r.message_encoding, schema
+                        )
+                else:
+                    if salvaged and first_pass and isinstance(r, McapMessage):
+                        ch = self._channels.get(r.channel_id)
+                        self.report.recovered[ch.topic if ch else f"channel {r.channel_id}"] += 1
+                    yield r
+
         with self.paths[0].open("rb") as f:  # own handle: passes may interleave
             records = StreamReader(f, emit_chunks=True).records
             while True:
@@ -378,27 +424,22 @@ class McapLogReader(LogReader):
                 except Exception:
                     self.report.truncated = True
                     self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
+                    yield from unpack(_cut_chunk_records(self.paths[0], pos), True)
                     return
                 if isinstance(rec, Chunk):
                     try:
                         inner = breakup_chunk(rec, validate_crc=True)
+                        salvaged = False
                     except Exception:
                         damaged.add(pos)
                         self.report.damaged_chunks = len(damaged)
-                        continue
+                        inner = _whole_records(
+                            _decompress_prefix(rec.compression, bytes(rec.data))
+                        )
+                        salvaged = True
                 else:
-                    inner = [rec]
-                for r in inner:
-                    if isinstance(r, Schema):
-                        schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        if r.id not in self._channels:
-                            schema = schemas.get(r.schema_id)
-                            self._channels[r.id] = self._types.channel(
-                                r.topic, r.message_encoding, schema
-                            )
-                    else:
-                        yield r
+                    inner, salvaged = [rec], False
+                yield from unpack(inner, salvaged)
 
     def _iter(self, topics: set[str]) -> Iterator[Message]:
         from mcap.records import Message as McapMessage
@@ -435,6 +476,76 @@ class McapLogReader(LogReader):
 
     def close(self) -> None:
         self._file.close()
+
+
+_PIECE = 64 * 1024
+
+
+def _decompress_prefix(compression: str, data: bytes) -> bytes:
+    """As much of a chunk's records as decompresses, fed piece by piece: a cut or damaged
+    stream gives its readable prefix (nothing after the first error)."""
+    if compression == "":
+        return data
+    if compression == "zstd":
+        import zstandard
+
+        dec: Any = zstandard.ZstdDecompressor().decompressobj()
+    elif compression == "lz4":
+        import lz4.frame
+
+        dec = lz4.frame.LZ4FrameDecompressor()
+    else:
+        return b""
+    out = bytearray()
+    for i in range(0, len(data), _PIECE):
+        try:
+            out += dec.decompress(data[i : i + _PIECE])
+        except Exception:
+            break
+    return bytes(out)
+
+
+def _whole_records(data: bytes) -> list[Any]:
+    """The MCAP records (opcode u8, length u64, body) of ``data`` up to the first incomplete or
+    unparsable one."""
+    import io
+    import struct
+
+    from mcap.stream_reader import StreamReader
+
+    end = 0
+    while end + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, end)
+        if opcode == 0 or end + 9 + length > len(data):
+            break
+        end += 9 + length
+    out: list[Any] = []
+    try:
+        for rec in StreamReader(io.BytesIO(data[:end]), skip_magic=True).records:
+            out.append(rec)
+    except Exception:
+        pass  # a bad record: keep those before it
+    return out
+
+
+def _cut_chunk_records(path: Path, pos: int) -> list[Any]:
+    """Whole records of a Chunk record cut off at the end of the file at byte ``pos``."""
+    import struct
+
+    with path.open("rb") as f:
+        f.seek(pos)
+        data = f.read()
+    # opcode, record length, start/end time, uncompressed size, crc, compression, records
+    if len(data) < 1 + 8 + 8 + 8 + 8 + 4 + 4 or data[0] != 0x06:
+        return []
+    off = 1 + 8 + 8 + 8 + 8 + 4
+    (n,) = struct.unpack_from("<I", data, off)
+    off += 4
+    compression = data[off : off + n].decode(errors="replace")
+    off += n + 8
+    if off > len(data):
+        return []
+    return _whole_records(_decompress_prefix(compression, data[off:]))
 
 
 def _merge_info(prev: TopicInfo | None, info: TopicInfo) -> TopicInfo:
@@ -567,11 +678,201 @@ def _bag_error(paths: Sequence[Path], fmt: LogFormat, exc: Exception) -> str:
     where = paths[0] if len(paths) == 1 else f"{paths[0]} (+{len(paths) - 1} more)"
     if fmt == "ros1" and "index" in text.lower():
         return (
-            f"{where} is not indexed (recording interrupted?): run `rosbag reindex` on it "
-            f"and retry ({text})"
+            f"{where} is not indexed (recording interrupted?): pass recover=True (CLI "
+            f"--recover) to read its chunks, or run `rosbag reindex` on it ({text})"
         )
     kind = "ROS1 bag" if fmt == "ros1" else "ROS2 bag"
     return f"{where} is not a readable {kind} ({text})"
+
+
+@dataclass(frozen=True)
+class _Ros1Schema:
+    name: str
+    data: bytes
+    encoding: str = "ros1msg"
+
+
+def _ros1_header(data: bytes) -> dict[str, bytes]:
+    """Fields of a ROS1 bag record header (u32 length + ``name=value`` each)."""
+    import struct
+
+    out: dict[str, bytes] = {}
+    pos = 0
+    while pos + 4 <= len(data):
+        (size,) = struct.unpack_from("<I", data, pos)
+        pos += 4
+        name, sep, value = data[pos : pos + size].partition(b"=")
+        if not sep or pos + size > len(data):
+            raise ValueError("bad header field")
+        out[name.decode()] = value
+        pos += size
+    return out
+
+
+def _ros1_records(data: bytes) -> Iterator[tuple[dict[str, bytes], bytes]]:
+    """(header, data) of the whole records in ``data``, up to the first incomplete one."""
+    import struct
+
+    pos = 0
+    while pos + 4 <= len(data):
+        (hlen,) = struct.unpack_from("<I", data, pos)
+        if pos + 8 + hlen > len(data):
+            return
+        try:
+            head = _ros1_header(data[pos + 4 : pos + 4 + hlen])
+        except ValueError:
+            return
+        (dlen,) = struct.unpack_from("<I", data, pos + 4 + hlen)
+        end = pos + 8 + hlen + dlen
+        if end > len(data):
+            return
+        yield head, data[pos + 8 + hlen : end]
+        pos = end
+
+
+def _ros1_decompress_prefix(compression: str, data: bytes) -> bytes:
+    if compression == "none":
+        return data
+    if compression == "bz2":
+        import bz2
+
+        dec: Any = bz2.BZ2Decompressor()
+    elif compression == "lz4":
+        return _decompress_prefix("lz4", data)
+    else:
+        return b""
+    out = bytearray()
+    for i in range(0, len(data), _PIECE):
+        try:
+            out += dec.decompress(data[i : i + _PIECE])
+        except Exception:
+            break
+    return bytes(out)
+
+
+class Ros1RecoveryReader(LogReader):
+    """A ROS1 ``.bag`` whose index is missing or cut (recording interrupted), read linearly.
+
+    Chunks are read in file order; a chunk cut by the end of the file gives the whole
+    records of its readable prefix. Connections come from the connection records inside the
+    chunks; message definitions from those records. What was lost lands in ``report``.
+    """
+
+    format: LogFormat = "ros1"
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.paths = (path,)
+        self._size = path.stat().st_size
+        self._types = _TypeResolver()
+        self._conns: dict[int, _Channel] = {}
+        self._passed = False
+        self.report.notes.append(
+            f"{path.name}: index missing or cut, read linearly (`rosbag reindex` rebuilds it)"
+        )
+        counts: Counter[int] = Counter()
+        spans: dict[int, tuple[int, int]] = {}
+        for cid, t, _raw in self._records():
+            counts[cid] += 1
+            lo, hi = spans.get(cid, (t, t))
+            spans[cid] = (min(lo, t), max(hi, t))
+        self._spans = spans
+        self.start_ns = min((lo for lo, _ in spans.values()), default=None)
+        self.end_ns = max((hi for _, hi in spans.values()), default=None)
+        self.topics = _topic_table(self._conns, counts)
+
+    def _connection(self, head: dict[str, bytes], data: bytes) -> None:
+        import struct
+
+        (cid,) = struct.unpack("<I", head["conn"])
+        if cid in self._conns:
+            return
+        topic = head.get("topic", b"").decode()
+        fields = _ros1_header(data)
+        name = fields.get("type", b"?").decode()
+        schema = _Ros1Schema(name, fields.get("message_definition", b""))
+        self._conns[cid] = self._types.channel(topic, "ros1", schema)
+
+    def _records(self) -> Iterator[tuple[int, int, bytes]]:
+        """(connection id, log time ns, raw message) in file order."""
+        import struct
+
+        first = not self._passed
+        self._passed = True
+        with self.paths[0].open("rb") as f:
+            if not f.read(13).startswith(ROSBAG_MAGIC):
+                raise InputError(f"{self.paths[0]} is not a ROS1 bag (bad magic bytes)")
+            while True:
+                pos = f.tell()
+                raw = f.read(4)
+                if not raw:
+                    return
+                cut = len(raw) < 4
+                if not cut:
+                    (hlen,) = struct.unpack("<I", raw)
+                    head_raw = f.read(hlen)
+                    size_raw = f.read(4)
+                    cut = len(head_raw) < hlen or len(size_raw) < 4
+                if cut:
+                    self._lost(pos, first)
+                    return
+                try:
+                    head = _ros1_header(head_raw)
+                except ValueError:
+                    self._lost(pos, first)
+                    return
+                (dlen,) = struct.unpack("<I", size_raw)
+                data = f.read(dlen)
+                op = head.get("op", b"\x00")[0]
+                if op == 0x05:  # chunk
+                    comp = head.get("compression", b"none").decode()
+                    whole = len(data) == dlen
+                    if not whole:
+                        self._lost(pos, first)
+                    inner = _ros1_decompress_prefix(comp, data)
+                    for h, d in _ros1_records(inner):
+                        hop = h.get("op", b"\x00")[0]
+                        if hop == 0x07:
+                            self._connection(h, d)
+                        elif hop == 0x02:
+                            (cid,) = struct.unpack("<I", h["conn"])
+                            sec, nsec = struct.unpack("<II", h["time"])
+                            if first and not whole and cid in self._conns:
+                                self.report.recovered[self._conns[cid].topic] += 1
+                            yield cid, sec * 1_000_000_000 + nsec, d
+                    if not whole:
+                        return
+                elif len(data) < dlen:
+                    self._lost(pos, first)
+                    return
+                elif op == 0x07:
+                    self._connection(head, data)
+                elif op == 0x02:
+                    (cid,) = struct.unpack("<I", head["conn"])
+                    sec, nsec = struct.unpack("<II", head["time"])
+                    yield cid, sec * 1_000_000_000 + nsec, data
+
+    def _lost(self, pos: int, first: bool) -> None:
+        if first:
+            self.report.truncated = True
+            self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
+
+    def topic_span(self, topic: str) -> tuple[int, int] | None:
+        found = [self._spans[c] for c, ch in self._conns.items() if ch.topic == topic]
+        return (min(a for a, _ in found), max(b for _, b in found)) if found else None
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        for cid, t, raw in self._records():
+            ch = self._conns.get(cid)
+            if ch is None or ch.topic not in topics or ch.decode is None:
+                continue
+            try:
+                yield Message(ch.topic, ch.msgtype, t, ch.decode(raw))
+            except Exception as exc:
+                self.report.add_corrupt(ch.topic, exc)
+
+    def close(self) -> None:
+        return
 
 
 class MergedLogReader(LogReader):
@@ -600,6 +901,8 @@ class MergedLogReader(LogReader):
             self.report.bytes_lost += r.report.bytes_lost
             self.report.damaged_chunks += r.report.damaged_chunks
             self.report.notes.extend(r.report.notes)
+            self.report.recovered.update(r.report.recovered)
+            self.report.lost.update(r.report.lost)
             r.report = self.report
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
@@ -665,11 +968,28 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
     )
 
 
+def _ros1_recovering(paths: Sequence[Path]) -> list[LogReader]:
+    """ROS1 bags for ``recover=True``: indexed ones through rosbags, the others linearly."""
+    out: list[LogReader] = []
+    indexed: list[Path] = []
+    for p in paths:
+        try:
+            BagLogReader([p], "ros1").close()
+            indexed.append(p)
+        except InputError:
+            out.append(Ros1RecoveryReader(p))
+    if indexed:
+        out.insert(0, BagLogReader(indexed, "ros1"))
+    return out
+
+
 def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False) -> LogReader:
     """Open one log, or several merged by log time (e.g. split bags, several MCAP files).
 
-    ``recover=True`` reads what is readable of a truncated or damaged MCAP and reports the loss
-    in ``reader.report``. Raises :class:`InputError` for missing or unreadable inputs.
+    ``recover=True`` reads what is readable of a truncated or damaged MCAP (every whole message
+    of a cut or damaged chunk included) and of a ROS1 bag whose index is missing or cut, and
+    reports the loss in ``reader.report``. Raises :class:`InputError` for missing or
+    unreadable inputs.
     """
     items = [paths] if isinstance(paths, str | Path) else list(paths)
     if not items:
@@ -684,6 +1004,8 @@ def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False)
             if fmt == "mcap":
                 for p in found:
                     readers.append(McapLogReader(p, recover=recover))
+            elif fmt == "ros1" and recover:
+                readers.extend(_ros1_recovering(found))
             else:
                 readers.append(BagLogReader(found, fmt))
     except BaseException:
