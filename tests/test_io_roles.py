@@ -171,7 +171,8 @@ def test_missing_role_and_bad_overrides() -> None:
     with pytest.raises(InputError) as err:
         r.require("lidar")
     assert str(err.value) == (
-        "no lidar topic in run.mcap (no PointCloud2 topic fits): pass --lidar-topic TOPIC"
+        "no lidar topic: run.mcap has no PointCloud2 or VelodyneScan topic (it has "
+        "CameraInfo /cam/camera_info, Image /cam/image)"
     )
     with pytest.raises(
         InputError, match=r"no such topic in run\.mcap; rgb candidates there: /cam/image"
@@ -191,3 +192,44 @@ def test_topics_without_messages_or_undecodable_are_not_candidates() -> None:
         "/lidar/points": TopicInfo("/lidar/points", POINTCLOUD2, 5),
     }
     assert detect_roles(t).get("lidar") == "/lidar/points"
+
+
+def test_missing_role_says_what_the_log_has() -> None:
+    t = {
+        "/scan": TopicInfo("/scan", "sensor_msgs/msg/LaserScan", 40),
+        "/cam/image": TopicInfo("/cam/image", IMAGE, 5),
+    }
+    with pytest.raises(InputError) as err:
+        detect_roles(t, log_name="husky.bag").require("lidar")
+    assert str(err.value) == (
+        "no lidar topic: husky.bag has LaserScan /scan (2-D, not usable) and no usable "
+        "PointCloud2 or VelodyneScan topic"
+    )
+    t["/velodyne_packets"] = TopicInfo(
+        "/velodyne_packets",
+        "velodyne_msgs/msg/VelodyneScan",
+        9,
+        decodable=False,
+        reason="no schema",
+    )
+    with pytest.raises(InputError, match=r"VelodyneScan /velodyne_packets \(undecodable: no sch"):
+        detect_roles(t, log_name="husky.bag").require("lidar")
+
+
+def test_labels_topic_is_not_offered_as_rgb() -> None:
+    """--labels-topic on a compressed image: the hint for rgb must not be a label topic."""
+    t = {
+        "/cam/image/compressed": TopicInfo("/cam/image/compressed", COMPRESSED_IMAGE, 5),
+        "/cam/labels": TopicInfo("/cam/labels", IMAGE, 5),
+        "/cam/depth": TopicInfo("/cam/depth", IMAGE, 5),
+    }
+    r = detect_roles(t, {"labels": "/cam/image/compressed"}, log_name="x.mcap")
+    assert r.get("labels") == "/cam/image/compressed" and r.get("rgb") is None
+    with pytest.raises(InputError) as err:
+        r.require("rgb")
+    assert str(err.value) == (
+        "no rgb topic in x.mcap: its CompressedImage or Image topics are used by other roles or "
+        "look like other data (/cam/depth /cam/image/compressed /cam/labels): pass --rgb-topic "
+        "TOPIC if one of them is rgb"
+    )
+    assert "--rgb-topic /cam/labels" not in str(err.value)

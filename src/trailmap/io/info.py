@@ -201,7 +201,10 @@ def describe(
             warn.append(str(exc))
     for role, need in (("lidar", "terrain analysis"), ("rgb", "segmentation"), ("depth", "")):
         if role not in roles.topics and role not in roles.ambiguous() and info.message_count:
-            warn.append(f"no {role} topic: {need or 'semantic cloud'} is not possible")
+            try:
+                roles.require(role)
+            except InputError as exc:
+                warn.append(f"{exc}: {need or 'semantic cloud'} is not possible")
     lidar = by_name.get(roles.get("lidar") or "")
     if lidar is not None and lidar.fields:
         missing = [

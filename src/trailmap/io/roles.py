@@ -16,6 +16,8 @@ from trailmap.errors import InputError
 from trailmap.io.reader import LogReader, TopicInfo
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -38,7 +40,7 @@ ROLES: tuple[str, ...] = (
     "tf_static",
 )
 ROLE_TYPES: dict[str, frozenset[str]] = {
-    "lidar": frozenset({POINTCLOUD2}),
+    "lidar": frozenset({POINTCLOUD2, VELODYNE_SCAN}),
     "rgb": IMAGE_TYPES,
     "depth": IMAGE_TYPES,
     "camera_info": frozenset({CAMERA_INFO}),
@@ -111,6 +113,8 @@ class RoleAssignment:
     empty: bool = False
     compatible: dict[str, tuple[str, ...]] = field(default_factory=dict)
     pose_source: PoseSpec = PoseSpec()
+    near: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    present: tuple[str, ...] = ()
 
     def get(self, role: str) -> str | None:
         return self.topics.get(role)
@@ -135,7 +139,7 @@ class RoleAssignment:
             flags = " ".join(f"{flag} {c}" for c in cands)
             raise InputError(f"no unique {role} topic in {self.log_name}: pass one of {flags}{alt}")
         used = {t for r, t in self.topics.items() if r not in ("camera_info", "depth_info")}
-        others = [c for c in self.compatible.get(role, ()) if c not in used]
+        others = [c for c in self.compatible.get(role, ()) if c not in used and _may_be(role, c)]
         types = " or ".join(sorted(t.rsplit("/", 1)[-1] for t in ROLE_TYPES[role]))
         if others:
             flags = " ".join(f"{flag} {c}" for c in others)
@@ -144,8 +148,23 @@ class RoleAssignment:
                 f"no {role} topic detected in {self.log_name}: pass {one}{flags} if it is "
                 f"there{alt}"
             )
+        fitting = self.compatible.get(role, ())
+        if fitting:
+            raise InputError(
+                f"no {role} topic in {self.log_name}: its {types} topics are used by other "
+                f"roles or look like other data ({' '.join(fitting)}): pass {flag} TOPIC if "
+                f"one of them is {role}{alt}"
+            )
+        near = self.near.get(role, ())
+        if near:
+            raise InputError(
+                f"no {role} topic: {self.log_name} has {', '.join(near)} and no usable {types} "
+                f"topic{alt}"
+            )
+        shown = ", ".join(self.present[:10]) + (", ..." if len(self.present) > 10 else "")
         raise InputError(
-            f"no {role} topic in {self.log_name} (no {types} topic fits): pass {flag} TOPIC{alt}"
+            f"no {role} topic: {self.log_name} has no {types} topic (it has "
+            f"{shown or 'no topics'}){alt}"
         )
 
     def roles_of(self, topic: str) -> list[str]:
@@ -155,6 +174,37 @@ class RoleAssignment:
     def ambiguous(self) -> list[str]:
         """Roles left undecided although several candidates exist."""
         return [r for r, c in self.candidates.items() if len(c) > 1 and r not in self.topics]
+
+
+def _may_be(role: str, topic: str) -> bool:
+    """Whether a topic of a fitting type is worth suggesting for ``role`` (no label images
+    offered as RGB or depth, no depth offered as RGB)."""
+    n = topic.lower()
+    if role == "rgb":
+        return not _has(n, _NOT_RGB)
+    if role == "depth":
+        return not _has(n, _LABEL_WORDS)
+    return True
+
+
+def _near_misses(topics: Mapping[str, TopicInfo]) -> dict[str, tuple[str, ...]]:
+    """Per role, topics that look like it but cannot serve: 2-D scans and old PointCloud for
+    lidar, and topics of the role's types that are undecodable or empty."""
+    near: dict[str, list[str]] = {}
+    for t, i in sorted(topics.items()):
+        short = i.msgtype.rsplit("/", 1)[-1]
+        if i.msgtype == LASER_SCAN:
+            near.setdefault("lidar", []).append(f"{short} {t} (2-D, not usable)")
+        elif i.msgtype == "sensor_msgs/msg/PointCloud":
+            near.setdefault("lidar", []).append(f"{short} {t} (old PointCloud, not supported)")
+        for role, types in ROLE_TYPES.items():
+            if i.msgtype not in types:
+                continue
+            if not i.decodable:
+                near.setdefault(role, []).append(f"{short} {t} (undecodable: {i.reason})")
+            elif i.count == 0:
+                near.setdefault(role, []).append(f"{short} {t} (no messages)")
+    return {r: tuple(v) for r, v in near.items()}
 
 
 def _segments(topic: str) -> list[str]:
@@ -356,7 +406,18 @@ def detect_roles(
     decide("tf_static", [t for t in tf if _segments(t)[-1:] == ["tf_static"]], lambda t: -len(t))
     empty = sum(i.count for i in topics.values()) == 0
     compatible = {r: tuple(of(ROLE_TYPES[r])) for r in ROLES if r not in chosen}
-    return RoleAssignment(log_name, chosen, cands, frozenset(given), empty, compatible, spec)
+    present = tuple(f"{i.msgtype.rsplit('/', 1)[-1]} {t}" for t, i in sorted(topics.items()))
+    return RoleAssignment(
+        log_name,
+        chosen,
+        cands,
+        frozenset(given),
+        empty,
+        compatible,
+        spec,
+        _near_misses(topics),
+        present,
+    )
 
 
 def roles_for(
