@@ -171,7 +171,8 @@ def test_missing_role_and_bad_overrides() -> None:
     with pytest.raises(InputError) as err:
         r.require("lidar")
     assert str(err.value) == (
-        "no lidar topic: run.mcap has no PointCloud2 or VelodyneScan topic (it has "
+        "no lidar topic: run.mcap has no PointCloud2 or VelodyneScan topic for --lidar-topic "
+        "(it has "
         "CameraInfo /cam/camera_info, Image /cam/image)"
     )
     with pytest.raises(
@@ -203,7 +204,7 @@ def test_missing_role_says_what_the_log_has() -> None:
         detect_roles(t, log_name="husky.bag").require("lidar")
     assert str(err.value) == (
         "no lidar topic: husky.bag has LaserScan /scan (2-D, not usable) and no usable "
-        "PointCloud2 or VelodyneScan topic"
+        "PointCloud2 or VelodyneScan topic for --lidar-topic"
     )
     t["/velodyne_packets"] = TopicInfo(
         "/velodyne_packets",

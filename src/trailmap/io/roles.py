@@ -159,11 +159,11 @@ class RoleAssignment:
         if near:
             raise InputError(
                 f"no {role} topic: {self.log_name} has {', '.join(near)} and no usable {types} "
-                f"topic{alt}"
+                f"topic for {flag}{alt}"
             )
         shown = ", ".join(self.present[:10]) + (", ..." if len(self.present) > 10 else "")
         raise InputError(
-            f"no {role} topic: {self.log_name} has no {types} topic (it has "
+            f"no {role} topic: {self.log_name} has no {types} topic for {flag} (it has "
             f"{shown or 'no topics'}){alt}"
         )
 
