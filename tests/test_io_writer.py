@@ -85,3 +85,54 @@ def test_background_writer_propagates_errors(tmp_path):
         bg.close()
     bg.abort()
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("name", ["t.mcap", "t.bag", "t"])
+def test_tf_static_is_latched_and_the_robot_hangs_off_map_odom_base(tmp_path, name):
+    """/tf_static is offered transient-local (rosbag2 metadata, MCAP channel metadata) or
+    latched (ROS1); robot_tf_msg keeps map -> odom -> base_link one chain (REP-105)."""
+    import yaml
+
+    from trailmap.geometry import transform_from_rpy
+    from trailmap.io import open_log, roles_for
+    from trailmap.io.poses import load_trajectory
+    from trailmap.io.writer import robot_tf_msg, static_tf_msg
+
+    t_map_odom = transform_from_rpy((5.0, -2.0, 0.0), 0.0, 0.0, 0.3)
+    poses = [transform_from_rpy((0.5 * k, 0.1 * k, 0.0), 0.0, 0.0, 0.05 * k) for k in range(6)]
+    path = tmp_path / name
+    t0 = 1_700_000_000_000_000_000
+    with LogWriter(path) as w:
+        w.write("/tf_static", "tf2_msgs/msg/TFMessage", t0, static_tf_msg(t0, transform=t_map_odom))
+        for k, t_map_base in enumerate(poses):
+            stamp = t0 + k * 100_000_000
+            w.write(
+                "/tf", "tf2_msgs/msg/TFMessage", stamp, robot_tf_msg(stamp, t_map_base, t_map_odom)
+            )
+    if name == "t":
+        meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        qos = {
+            t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+            for t in meta["topics_with_message_count"]
+        }
+        assert qos["/tf"] in ([], "")
+        assert qos["/tf_static"][0]["durability"] in ("transient_local", 1)
+        assert qos["/tf_static"][0]["reliability"] in ("reliable", 1)
+    elif name == "t.bag":
+        from rosbags.rosbag1 import Reader
+
+        with Reader(path) as r:
+            latch = {c.topic: c.ext.latching for c in r.connections}
+        assert latch == {"/tf_static": 1, "/tf": 0}
+    else:
+        with open(path, "rb") as f:
+            chans = {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
+        assert "durability: 1" in chans["/tf_static"]["offered_qos_profiles"]
+    with open_log(path) as reader:
+        roles = roles_for(reader, pose_source="tf:map:base_link")
+        traj, _ = load_trajectory(reader, roles)
+        np.testing.assert_allclose(traj.transforms_at(traj.stamps_ns), np.array(poses), atol=1e-9)
+        traj, rep = load_trajectory(reader)  # detected: the odom -> base_link edge
+        assert rep.source is not None and rep.source.spec == "tf:odom:base_link"
+        want = np.linalg.inv(t_map_odom) @ np.array(poses)
+        np.testing.assert_allclose(traj.transforms_at(traj.stamps_ns), want, atol=1e-9)

@@ -41,6 +41,32 @@ _LATCHED_QOS = (
 LATCHED_TOPICS = frozenset({"/tf_static"})
 
 
+def latched_qos() -> Any:
+    """The offered QoS of a latched ROS 2 publisher (reliable, transient-local, as ``ros2 bag
+    record`` stores it) for rosbag2 metadata, so ``ros2 bag play`` latches the topic."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    forever = QosTime(2147483647, 4294967295)
+    return Qos(
+        QosHistory.UNKNOWN,
+        0,
+        QosReliability.RELIABLE,
+        QosDurability.TRANSIENT_LOCAL,
+        forever,
+        forever,
+        QosLiveliness.AUTOMATIC,
+        forever,
+        False,
+    )
+
+
 def typestore_for(ros_version: int) -> Typestore:
     """The typestore used for writing ROS1 (Noetic) or ROS2 (Humble) messages."""
     if ros_version == 1:
@@ -204,10 +230,36 @@ def transform_msg(stamp_ns: int, parent: str, child: str, t: np.ndarray) -> dict
     }
 
 
-def static_tf_msg(stamp_ns: int, parent: str = "map", child: str = "odom") -> dict[str, Any]:
-    """tf2_msgs/TFMessage dict with one identity transform ``parent`` -> ``child``, so that a
-    viewer can display map-frame data in either frame (REP-105)."""
-    return {"transforms": [transform_msg(stamp_ns, parent, child, np.eye(4))]}
+def static_tf_msg(
+    stamp_ns: int,
+    parent: str = "map",
+    child: str = "odom",
+    transform: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """tf2_msgs/TFMessage dict with one transform ``parent`` -> ``child`` (identity unless
+    given), e.g. map -> odom on ``/tf_static`` so map-frame data shows in either frame (REP-105).
+    """
+    t = np.eye(4) if transform is None else transform
+    return {"transforms": [transform_msg(stamp_ns, parent, child, t)]}
+
+
+def robot_tf_msg(
+    stamp_ns: int,
+    t_map_base: np.ndarray,
+    t_map_odom: np.ndarray | None = None,
+    *,
+    odom_frame: str = "odom",
+    base_frame: str = "base_link",
+) -> dict[str, Any]:
+    """``/tf`` TFMessage dict of the robot's pose on the REP-105 chain map -> odom -> base_link.
+
+    Given the pose in the map frame (``t_map_base``, 4x4) and the map -> odom transform that
+    ``/tf_static`` (:func:`static_tf_msg`) carries (identity when None), it holds
+    odom -> base_link = inv(T_map_odom) @ T_map_base, so that a TF lookup map -> base_link
+    gives ``t_map_base`` back and no frame has two parents.
+    """
+    t_odom_base = t_map_base if t_map_odom is None else np.linalg.solve(t_map_odom, t_map_base)
+    return {"transforms": [transform_msg(stamp_ns, odom_frame, base_frame, t_odom_base)]}
 
 
 class LogWriter:
@@ -287,7 +339,10 @@ class LogWriter:
             return self._bag.add_connection(
                 topic, msgtype, typestore=self.store, latching=1 if topic in LATCHED_TOPICS else 0
             )
-        return self._bag.add_connection(topic, msgtype, typestore=self.store)
+        qos = (latched_qos(),) if topic in LATCHED_TOPICS else ()
+        return self._bag.add_connection(
+            topic, msgtype, typestore=self.store, offered_qos_profiles=qos
+        )
 
     def write(self, topic: str, msgtype: str, log_time_ns: int, message: Mapping[str, Any]) -> None:
         """Serialise ``message`` (a dict) as ``msgtype`` and append it at ``log_time_ns``."""
