@@ -31,6 +31,7 @@ from trailmap.io.decode import (
 from trailmap.io.poses import PoseReport, load_trajectory
 from trailmap.io.reader import LogReader, Message
 from trailmap.io.roles import RoleAssignment
+from trailmap.io.velodyne import VELODYNE_SCAN, decode_velodyne_scan
 from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame, Trajectory
 
 __all__ = [
@@ -321,6 +322,8 @@ class _ScanOrderer:
     ) -> None:
         self.topic = roles.require("lidar")
         self.topics = {self.topic}
+        self.packets = reader.topics[self.topic].msgtype == VELODYNE_SCAN
+        self.model = roles.lidar_model
         self.reader, self.gate, self.rep = reader, gate, report
         self.window = int(reorder_window_s * 1e9)
         self.heap: list[tuple[int, int, Any]] = []
@@ -348,7 +351,17 @@ class _ScanOrderer:
             if not self.gate.admit(stamp, self.last, rep):
                 continue
             try:  # the stamp may be the log time: point times are relative to it
-                scan = _decode(decode_pointcloud2, msg, self.topic, self.reader, stamp=stamp)
+                if self.packets:
+                    scan = _decode(
+                        decode_velodyne_scan,
+                        msg,
+                        self.topic,
+                        self.reader,
+                        stamp=stamp,
+                        model=self.model,
+                    )
+                else:
+                    scan = _decode(decode_pointcloud2, msg, self.topic, self.reader, stamp=stamp)
             except CorruptMessage:
                 rep.corrupt += 1
                 continue

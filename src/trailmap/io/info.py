@@ -50,6 +50,7 @@ from trailmap.io.roles import (
     roles_for,
 )
 from trailmap.io.tf import TfEdge
+from trailmap.io.velodyne import VELODYNE_SCAN, velodyne_scan_info
 
 
 @dataclass
@@ -137,6 +138,12 @@ def _details(reader: LogReader, topic: str, msgtype: str, row: TopicSummary) -> 
                 if pose.child_frame_id
                 else (f"poses in {pose.frame_id}")
             )
+        if msgtype == VELODYNE_SCAN:
+            model, n = velodyne_scan_info(msg)
+            row.encoding = model
+            row.frame = frame_id(msg.header.frame_id)
+            row.fields = ["x", "y", "z", "intensity", "ring", "time"]
+            return f"{model} packets, {n} per scan"
         if msgtype in TF_TYPES:
             return f"{len(msg.transforms)} transform(s) per message"
     except InputError as exc:

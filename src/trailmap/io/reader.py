@@ -106,13 +106,17 @@ def _per_topic(counts: Counter[str]) -> str:
 
 def add_tf_types(store: Any) -> None:
     """Register tf2_msgs/msg/TFMessage and ROS1 tf/msg/tfMessage in ``store`` where absent
-    (rosbags' Noetic store lacks both; its ROS2 stores have the first)."""
+    (rosbags' Noetic store lacks both; its ROS2 stores have the first), and velodyne_msgs'
+    VelodynePacket / VelodyneScan (in none of them)."""
     from rosbags.typesys import get_types_from_msg
 
     text = "geometry_msgs/TransformStamped[] transforms\n"
     for name in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
         if name not in store.fielddefs:
             store.register(get_types_from_msg(text, name))
+    from trailmap.io.velodyne import add_velodyne_types
+
+    add_velodyne_types(store)
 
 
 def normalize_msgtype(name: str) -> str:
@@ -233,6 +237,7 @@ class _TypeResolver:
             "ros1": get_typestore(Stores.ROS1_NOETIC),
         }
         add_tf_types(self._stores["ros1"])
+        add_tf_types(self._stores["cdr"])
         self._private: dict[tuple[str, str, bytes], Any] = {}
 
     def channel(self, topic: str, encoding: str, schema: Any | None) -> _Channel:
@@ -433,9 +438,7 @@ class McapLogReader(LogReader):
                     except Exception:
                         damaged.add(pos)
                         self.report.damaged_chunks = len(damaged)
-                        inner = _whole_records(
-                            _decompress_prefix(rec.compression, bytes(rec.data))
-                        )
+                        inner = _whole_records(_decompress_prefix(rec.compression, bytes(rec.data)))
                         salvaged = True
                 else:
                     inner, salvaged = [rec], False
@@ -586,8 +589,7 @@ class BagLogReader(LogReader):
         self.paths = tuple(paths)
         self.format = fmt
         default = get_typestore(Stores.ROS1_NOETIC if fmt == "ros1" else Stores.LATEST)
-        if fmt == "ros1":
-            add_tf_types(default)
+        add_tf_types(default)
         try:
             self._reader = AnyReader(list(paths), default_typestore=default)
             self._reader.open()

@@ -115,6 +115,7 @@ class RoleAssignment:
     pose_source: PoseSpec = PoseSpec()
     near: dict[str, tuple[str, ...]] = field(default_factory=dict)
     present: tuple[str, ...] = ()
+    lidar_model: str | None = None
 
     def get(self, role: str) -> str | None:
         return self.topics.get(role)
@@ -302,13 +303,19 @@ def detect_roles(
     *,
     log_name: str = "log",
     pose_source: str | PoseSpec | None = None,
+    lidar_model: str | None = None,
 ) -> RoleAssignment:
     """Assign topics to roles from types and names; ``overrides`` (role -> topic) win.
 
     An override naming a topic that is absent or of the wrong type raises :class:`InputError`.
     ``pose_source`` (``--pose-source``, see :func:`parse_pose_source`) naming a topic sets the
     odometry role (Odometry, PoseStamped, PoseWithCovarianceStamped) or the tf role (TF).
+    ``lidar_model`` (``--lidar-model``, e.g. ``HDL-32E``; None or ``auto``: detected from the
+    packets) is how VelodyneScan packets are decoded.
     """
+    from trailmap.io.velodyne import lidar_model_name
+
+    model = lidar_model_name(lidar_model)
     chosen: dict[str, str] = {}
     cands: dict[str, tuple[str, ...]] = {}
     given = {r: t for r, t in (overrides or {}).items() if t}
@@ -361,7 +368,8 @@ def detect_roles(
         if len(ranked) > 1:
             cands[role] = ranked
 
-    decide("lidar", of(ROLE_TYPES["lidar"]), _lidar_score)
+    clouds = of(frozenset({POINTCLOUD2}))  # a cloud topic beats its raw packets
+    decide("lidar", clouds or of(frozenset({VELODYNE_SCAN})), _lidar_score)
     decide("odometry", of(frozenset({ODOMETRY})), _odometry_score)
     images = of(IMAGE_TYPES)
     labels = [t for t in images if _has(t.lower(), _LABEL_WORDS)]
@@ -417,6 +425,7 @@ def detect_roles(
         spec,
         _near_misses(topics),
         present,
+        model,
     )
 
 
@@ -425,6 +434,13 @@ def roles_for(
     overrides: Mapping[str, str | None] | None = None,
     *,
     pose_source: str | PoseSpec | None = None,
+    lidar_model: str | None = None,
 ) -> RoleAssignment:
     """:func:`detect_roles` on an open log."""
-    return detect_roles(reader.topics, overrides, log_name=reader.name, pose_source=pose_source)
+    return detect_roles(
+        reader.topics,
+        overrides,
+        log_name=reader.name,
+        pose_source=pose_source,
+        lidar_model=lidar_model,
+    )

@@ -69,11 +69,15 @@ def latched_qos() -> Any:
 
 def typestore_for(ros_version: int) -> Typestore:
     """The typestore used for writing ROS1 (Noetic) or ROS2 (Humble) messages."""
+    from trailmap.io.velodyne import add_velodyne_types
+
     if ros_version == 1:
         store = get_typestore(Stores.ROS1_NOETIC)
         add_tf_types(store)
-        return store
-    return get_typestore(Stores.ROS2_HUMBLE)
+    else:
+        store = get_typestore(Stores.ROS2_HUMBLE)
+    add_velodyne_types(store)
+    return store
 
 
 def format_from_path(path: Path) -> LogFormat:

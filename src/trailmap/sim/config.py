@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from trailmap.configfile import load_yaml, validation_message
@@ -133,6 +134,47 @@ class LidarConfig(_Model):
     min_range: float = 1.0
     max_range: float = 100.0
     range_noise: float = Field(0.02, ge=0, description="1-sigma range noise, m")
+    laser_model: Literal["even", "hdl32e"] | None = Field(
+        None,
+        description=(
+            "even: `rings` lasers evenly from min to max elevation, all firing at once per "
+            "column; hdl32e: the HDL-32E's laser table, lasers fired one by one 1.152 us apart "
+            "(what its packets describe). Default: hdl32e with `packets`, else even"
+        ),
+    )
+    packets: bool = Field(
+        False,
+        description=(
+            "record raw HDL-32E packets (velodyne_msgs/VelodyneScan on `packets_topic`, 2 mm "
+            "range, 0.01 deg azimuth) instead of a PointCloud2 on `topic`"
+        ),
+    )
+    packets_topic: str = "/velodyne_packets"
+
+    @model_validator(mode="after")
+    def _check_lasers(self) -> LidarConfig:
+        if self.model() == "hdl32e" and self.rings != 32:
+            raise ValueError("the hdl32e laser model has 32 rings")
+        if self.packets:
+            if self.model() != "hdl32e":
+                raise ValueError("packets are HDL-32E packets: use laser_model hdl32e (or unset)")
+            steps = 360.0 / self.azimuth_step_deg
+            cdeg = self.azimuth_step_deg * 100
+            if abs(cdeg - round(cdeg)) > 1e-9 or abs(steps - round(steps)) > 1e-9:
+                raise ValueError("packets need azimuth_step_deg in 0.01 deg dividing 360")
+        return self
+
+    def model(self) -> str:
+        """The laser model in use (``even`` or ``hdl32e``)."""
+        return self.laser_model or ("hdl32e" if self.packets else "even")
+
+    def elevations(self) -> np.ndarray:
+        """Ring elevations (deg, ascending: ring 0 lowest)."""
+        if self.model() == "hdl32e":
+            from trailmap.io.velodyne import HDL32E_ELEVATIONS_BY_RING_DEG
+
+            return np.asarray(HDL32E_ELEVATIONS_BY_RING_DEG, dtype=np.float64)
+        return np.linspace(self.min_elevation_deg, self.max_elevation_deg, self.rings)
 
 
 class CameraConfig(_Model):

@@ -23,6 +23,12 @@ import yaml
 
 from trailmap import __version__
 from trailmap.classes import CLASS_NAMES, NUM_CLASSES
+from trailmap.io.velodyne import (
+    HDL32E_LASER_OF_RING,
+    VELODYNE_SCAN,
+    encode_hdl32e,
+    velodyne_scan_msg,
+)
 from trailmap.io.writer import (
     BackgroundWriter,
     LogFormat,
@@ -33,7 +39,7 @@ from trailmap.io.writer import (
 )
 from trailmap.robot import RobotProfile
 from trailmap.sim import sensors
-from trailmap.sim.config import SimConfig
+from trailmap.sim.config import LidarConfig, SimConfig
 from trailmap.sim.drive import Drive, plan_drive
 from trailmap.sim.sensors import CameraRenderer, Hdl32e, LidarScanData, NoisePool, intrinsics_for
 from trailmap.sim.truth import ground_truth_dir
@@ -106,6 +112,21 @@ def pointcloud_msg(stamp_ns: int, frame_id: str, scan: LidarScanData) -> dict:
     arr["x"], arr["y"], arr["z"] = scan.points.T
     arr["intensity"], arr["ring"], arr["time"] = scan.intensity, scan.ring, scan.time
     return pointcloud2_msg(stamp_ns, frame_id, arr)
+
+
+def packets_msg(stamp_ns: int, cfg: LidarConfig, lidar: Hdl32e, scan: LidarScanData) -> dict:
+    """velodyne_msgs/VelodyneScan dict of one simulated turn: the HDL-32E packets the driver
+    would publish (header stamp = first firing, like the driver's timestamp_first_packet)."""
+    columns = lidar.columns
+    # a laser fires < 0.8 column after its firing's start (laser_delays): floor finds the column
+    col = np.floor(scan.time.astype(np.float64) * cfg.rate_hz * columns + 0.01).astype(np.int64)
+    laser = HDL32E_LASER_OF_RING[scan.ring]
+    dist = np.linalg.norm(scan.points.astype(np.float64), axis=1)
+    # sim column c looks at pi - c * 2 pi / columns (CCW from +x); Velodyne azimuth is clockwise
+    azimuth = np.arange(columns) * (360.0 / columns) - 180.0
+    times = stamp_ns + np.round(lidar.column_time * 1e9).astype(np.int64)
+    stamps, packets = encode_hdl32e(col, laser, dist, scan.intensity, azimuth, times)
+    return velodyne_scan_msg(stamp_ns, cfg.frame_id, stamps, packets)
 
 
 def image_msg(stamp_ns: int, frame_id: str, data: np.ndarray, encoding: str) -> dict:
@@ -288,12 +309,20 @@ def simulate(
             elif kind == "lidar":
                 scan = lidar.scan(world, drive.truth, t_base_lidar, stamp, lidar_noise)
                 summary.lidar_points.append(len(scan.points))
-                write(
-                    sim.lidar.topic,
-                    "sensor_msgs/msg/PointCloud2",
-                    log_ns,
-                    pointcloud_msg(stamp, sim.lidar.frame_id, scan),
-                )
+                if sim.lidar.packets:
+                    write(
+                        sim.lidar.packets_topic,
+                        VELODYNE_SCAN,
+                        log_ns,
+                        packets_msg(stamp, sim.lidar, lidar, scan),
+                    )
+                else:
+                    write(
+                        sim.lidar.topic,
+                        "sensor_msgs/msg/PointCloud2",
+                        log_ns,
+                        pointcloud_msg(stamp, sim.lidar.frame_id, scan),
+                    )
             elif kind == "camera":
                 frame = renderer.next()
                 fid = sim.camera.frame_id
@@ -481,7 +510,7 @@ def write_ground_truth(
             "sim": sim.model_dump(mode="json"),
             "topics": {
                 **topics,
-                "lidar": sim.lidar.topic,
+                "lidar": sim.lidar.packets_topic if sim.lidar.packets else sim.lidar.topic,
                 "odometry": sim.odometry.topic if sim.odometry.message != "tf" else None,
             },
             "pose_source": (

@@ -96,30 +96,46 @@ class LidarScanData:
     labels: np.ndarray  # ground-truth class per point (not published)
 
 
+def laser_delays(cfg: LidarConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per ring: how much later than its firing's azimuth (rad, clockwise) and time (s) the
+    laser fires in the HDL-32E packet model: laser id j at j * 1.152 us in a 46.08 us firing,
+    its azimuth interpolated from the firing's and quantised to the packet's 0.01 deg (as
+    velodyne-decoder and VeloView decode it)."""
+    from trailmap.io.velodyne import BLOCK_US, HDL32E_LASER_OF_RING, LASER_US
+
+    late_us = HDL32E_LASER_OF_RING.astype(np.float64) * LASER_US
+    step_cdeg = round(cfg.azimuth_step_deg * 100)
+    late_cdeg = np.round(step_cdeg * late_us / BLOCK_US)
+    return np.radians(late_cdeg * 0.01), late_us * 1e-6
+
+
 class Hdl32e:
     """Velodyne HDL-32E: ``rings`` lasers, clockwise rotation, one column per azimuth step."""
 
     def __init__(self, cfg: LidarConfig) -> None:
         self.cfg = cfg
-        self.elevations = np.radians(
-            np.linspace(cfg.min_elevation_deg, cfg.max_elevation_deg, cfg.rings)
-        )
+        self.elevations = np.radians(cfg.elevations())
         self.columns = int(round(360.0 / cfg.azimuth_step_deg))
         # clockwise seen from above (decreasing azimuth), starting behind the robot
         az = np.pi - np.arange(self.columns) * 2 * np.pi / self.columns
         self.column_time = np.arange(self.columns) / self.columns / cfg.rate_hz
+        # the hdl32e model: lasers fire one after the other (1.152 us) while the head turns,
+        # as in the real HDL-32E (its packets carry one azimuth per firing of all 32)
+        hdl = cfg.model() == "hdl32e"
+        az_late, t_late = laser_delays(cfg) if hdl else (np.zeros(cfg.rings),) * 2
+        azl = az[:, None] - az_late[None]
         ce, se = np.cos(self.elevations), np.sin(self.elevations)
         d = np.stack(
             [
-                np.cos(az)[:, None] * ce[None],
-                np.sin(az)[:, None] * ce[None],
+                np.cos(azl) * ce[None],
+                np.sin(azl) * ce[None],
                 np.broadcast_to(se[None], (self.columns, cfg.rings)),
             ],
             axis=-1,
         )
         self.directions = d.reshape(-1, 3).astype(np.float32)  # column-major firing order
         self.ring = np.tile(np.arange(cfg.rings, dtype=np.uint16), self.columns)
-        self.time = np.repeat(self.column_time, cfg.rings).astype(np.float32)
+        self.time = (self.column_time[:, None] + t_late[None]).reshape(-1).astype(np.float32)
 
     @property
     def points_per_turn(self) -> int:
