@@ -10,15 +10,21 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Literal
 
 from trailmap.errors import InputError
 from trailmap.io.reader import LogReader, TopicInfo
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+POSE_COVARIANCE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+POSE_TYPES = frozenset({ODOMETRY, POSE_STAMPED, POSE_COVARIANCE})
 TF_TYPES = frozenset({"tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"})
 IMAGE_TYPES = frozenset({IMAGE, COMPRESSED_IMAGE})
 
@@ -34,12 +40,12 @@ ROLES: tuple[str, ...] = (
     "tf_static",
 )
 ROLE_TYPES: dict[str, frozenset[str]] = {
-    "lidar": frozenset({POINTCLOUD2}),
+    "lidar": frozenset({POINTCLOUD2, VELODYNE_SCAN}),
     "rgb": IMAGE_TYPES,
     "depth": IMAGE_TYPES,
     "camera_info": frozenset({CAMERA_INFO}),
     "depth_info": frozenset({CAMERA_INFO}),
-    "odometry": frozenset({ODOMETRY}),
+    "odometry": POSE_TYPES,  # detected among Odometry only; poses by --pose-source or flag
     "labels": IMAGE_TYPES,
     "tf": TF_TYPES,
     "tf_static": TF_TYPES,
@@ -51,6 +57,44 @@ LIO_SAM_ODOMETRY = "/lio_sam/mapping/odometry"
 _LABEL_WORDS = ("label", "semantic", "ground_truth", "groundtruth", "segmentation", "/gt/")
 _NOT_RGB = ("depth", "disparity", "confidence", "mask", "point_cloud", "normal", *_LABEL_WORDS)
 _TRANSPORTS = ("compressed", "compresseddepth", "theora", "zstd")
+
+
+@dataclass(frozen=True)
+class PoseSpec:
+    """A parsed ``--pose-source``: ``auto`` (detect), ``topic`` (an Odometry, PoseStamped,
+    PoseWithCovarianceStamped or TF topic) or ``tf`` (a TF chain ``parent`` -> ``child``;
+    both empty: the chain is detected)."""
+
+    kind: Literal["auto", "topic", "tf"] = "auto"
+    topic: str = ""
+    parent: str = ""
+    child: str = ""
+
+
+POSE_SOURCE_HELP = (
+    "auto, a pose topic (/odom: Odometry, PoseStamped or PoseWithCovarianceStamped), "
+    "tf (detect the chain) or tf:PARENT:CHILD (e.g. tf:odom:base_link)"
+)
+
+
+def parse_pose_source(spec: str | PoseSpec | None) -> PoseSpec:
+    """``--pose-source`` text -> :class:`PoseSpec`; bad text raises :class:`InputError`."""
+    if isinstance(spec, PoseSpec):
+        return spec
+    text = (spec or "").strip()
+    if text in ("", "auto"):
+        return PoseSpec()
+    if text.startswith("/"):
+        return PoseSpec("topic", text)
+    parts = text.split(":")
+    if parts[0] == "tf" and len(parts) == 1:
+        return PoseSpec("tf")
+    if parts[0] == "tf" and len(parts) == 3 and all(p.strip() for p in parts[1:]):
+        parent, child = (p.strip().lstrip("/") for p in parts[1:])
+        if parent == child:
+            raise InputError(f"--pose-source {text}: parent and child frame are the same")
+        return PoseSpec("tf", parent=parent, child=child)
+    raise InputError(f"--pose-source {text!r}: use {POSE_SOURCE_HELP}")
 
 
 @dataclass(frozen=True)
@@ -68,6 +112,10 @@ class RoleAssignment:
     overridden: frozenset[str] = frozenset()
     empty: bool = False
     compatible: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    pose_source: PoseSpec = PoseSpec()
+    near: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    present: tuple[str, ...] = ()
+    lidar_model: str | None = None
 
     def get(self, role: str) -> str | None:
         return self.topics.get(role)
@@ -92,7 +140,7 @@ class RoleAssignment:
             flags = " ".join(f"{flag} {c}" for c in cands)
             raise InputError(f"no unique {role} topic in {self.log_name}: pass one of {flags}{alt}")
         used = {t for r, t in self.topics.items() if r not in ("camera_info", "depth_info")}
-        others = [c for c in self.compatible.get(role, ()) if c not in used]
+        others = [c for c in self.compatible.get(role, ()) if c not in used and _may_be(role, c)]
         types = " or ".join(sorted(t.rsplit("/", 1)[-1] for t in ROLE_TYPES[role]))
         if others:
             flags = " ".join(f"{flag} {c}" for c in others)
@@ -101,8 +149,23 @@ class RoleAssignment:
                 f"no {role} topic detected in {self.log_name}: pass {one}{flags} if it is "
                 f"there{alt}"
             )
+        fitting = self.compatible.get(role, ())
+        if fitting:
+            raise InputError(
+                f"no {role} topic in {self.log_name}: its {types} topics are used by other "
+                f"roles or look like other data ({' '.join(fitting)}): pass {flag} TOPIC if "
+                f"one of them is {role}{alt}"
+            )
+        near = self.near.get(role, ())
+        if near:
+            raise InputError(
+                f"no {role} topic: {self.log_name} has {', '.join(near)} and no usable {types} "
+                f"topic for {flag}{alt}"
+            )
+        shown = ", ".join(self.present[:10]) + (", ..." if len(self.present) > 10 else "")
         raise InputError(
-            f"no {role} topic in {self.log_name} (no {types} topic fits): pass {flag} TOPIC{alt}"
+            f"no {role} topic: {self.log_name} has no {types} topic for {flag} (it has "
+            f"{shown or 'no topics'}){alt}"
         )
 
     def roles_of(self, topic: str) -> list[str]:
@@ -112,6 +175,37 @@ class RoleAssignment:
     def ambiguous(self) -> list[str]:
         """Roles left undecided although several candidates exist."""
         return [r for r, c in self.candidates.items() if len(c) > 1 and r not in self.topics]
+
+
+def _may_be(role: str, topic: str) -> bool:
+    """Whether a topic of a fitting type is worth suggesting for ``role`` (no label images
+    offered as RGB or depth, no depth offered as RGB)."""
+    n = topic.lower()
+    if role == "rgb":
+        return not _has(n, _NOT_RGB)
+    if role == "depth":
+        return not _has(n, _LABEL_WORDS)
+    return True
+
+
+def _near_misses(topics: Mapping[str, TopicInfo]) -> dict[str, tuple[str, ...]]:
+    """Per role, topics that look like it but cannot serve: 2-D scans and old PointCloud for
+    lidar, and topics of the role's types that are undecodable or empty."""
+    near: dict[str, list[str]] = {}
+    for t, i in sorted(topics.items()):
+        short = i.msgtype.rsplit("/", 1)[-1]
+        if i.msgtype == LASER_SCAN:
+            near.setdefault("lidar", []).append(f"{short} {t} (2-D, not usable)")
+        elif i.msgtype == "sensor_msgs/msg/PointCloud":
+            near.setdefault("lidar", []).append(f"{short} {t} (old PointCloud, not supported)")
+        for role, types in ROLE_TYPES.items():
+            if i.msgtype not in types:
+                continue
+            if not i.decodable:
+                near.setdefault(role, []).append(f"{short} {t} (undecodable: {i.reason})")
+            elif i.count == 0:
+                near.setdefault(role, []).append(f"{short} {t} (no messages)")
+    return {r: tuple(v) for r, v in near.items()}
 
 
 def _segments(topic: str) -> list[str]:
@@ -208,14 +302,42 @@ def detect_roles(
     overrides: Mapping[str, str | None] | None = None,
     *,
     log_name: str = "log",
+    pose_source: str | PoseSpec | None = None,
+    lidar_model: str | None = None,
 ) -> RoleAssignment:
     """Assign topics to roles from types and names; ``overrides`` (role -> topic) win.
 
     An override naming a topic that is absent or of the wrong type raises :class:`InputError`.
+    ``pose_source`` (``--pose-source``, see :func:`parse_pose_source`) naming a topic sets the
+    odometry role (Odometry, PoseStamped, PoseWithCovarianceStamped) or the tf role (TF).
+    ``lidar_model`` (``--lidar-model``, e.g. ``HDL-32E``; None or ``auto``: detected from the
+    packets) is how VelodyneScan packets are decoded.
     """
+    from trailmap.io.velodyne import lidar_model_name
+
+    model = lidar_model_name(lidar_model)
     chosen: dict[str, str] = {}
     cands: dict[str, tuple[str, ...]] = {}
     given = {r: t for r, t in (overrides or {}).items() if t}
+    spec = parse_pose_source(pose_source)
+    if spec.kind == "topic":
+        info = topics.get(spec.topic)
+        if info is None:
+            same = sorted(t for t, i in topics.items() if i.msgtype in POSE_TYPES | TF_TYPES)
+            hint = f"; pose topics there: {' '.join(same)}" if same else ""
+            raise InputError(f"--pose-source {spec.topic}: no such topic in {log_name}{hint}")
+        role = "tf" if info.msgtype in TF_TYPES else "odometry"
+        if info.msgtype not in POSE_TYPES | TF_TYPES:
+            raise InputError(
+                f"--pose-source {spec.topic}: it is a {info.msgtype} in {log_name}; a pose "
+                "source is Odometry, PoseStamped, PoseWithCovarianceStamped or TF"
+            )
+        if given.get(role, spec.topic) != spec.topic:
+            raise InputError(
+                f"--pose-source {spec.topic} and {ROLE_FLAGS[role]} {given[role]} disagree: "
+                "pass one of them"
+            )
+        given[role] = spec.topic
     for role, topic in given.items():
         if role not in ROLE_TYPES:
             raise InputError(f"unknown topic role {role!r}: use one of {', '.join(ROLES)}")
@@ -246,8 +368,9 @@ def detect_roles(
         if len(ranked) > 1:
             cands[role] = ranked
 
-    decide("lidar", of(ROLE_TYPES["lidar"]), _lidar_score)
-    decide("odometry", of(ROLE_TYPES["odometry"]), _odometry_score)
+    clouds = of(frozenset({POINTCLOUD2}))  # a cloud topic beats its raw packets
+    decide("lidar", clouds or of(frozenset({VELODYNE_SCAN})), _lidar_score)
+    decide("odometry", of(frozenset({ODOMETRY})), _odometry_score)
     images = of(IMAGE_TYPES)
     labels = [t for t in images if _has(t.lower(), _LABEL_WORDS)]
     decide("labels", labels, _labels_score)
@@ -291,11 +414,33 @@ def detect_roles(
     decide("tf_static", [t for t in tf if _segments(t)[-1:] == ["tf_static"]], lambda t: -len(t))
     empty = sum(i.count for i in topics.values()) == 0
     compatible = {r: tuple(of(ROLE_TYPES[r])) for r in ROLES if r not in chosen}
-    return RoleAssignment(log_name, chosen, cands, frozenset(given), empty, compatible)
+    present = tuple(f"{i.msgtype.rsplit('/', 1)[-1]} {t}" for t, i in sorted(topics.items()))
+    return RoleAssignment(
+        log_name,
+        chosen,
+        cands,
+        frozenset(given),
+        empty,
+        compatible,
+        spec,
+        _near_misses(topics),
+        present,
+        model,
+    )
 
 
 def roles_for(
-    reader: LogReader, overrides: Mapping[str, str | None] | None = None
+    reader: LogReader,
+    overrides: Mapping[str, str | None] | None = None,
+    *,
+    pose_source: str | PoseSpec | None = None,
+    lidar_model: str | None = None,
 ) -> RoleAssignment:
     """:func:`detect_roles` on an open log."""
-    return detect_roles(reader.topics, overrides, log_name=reader.name)
+    return detect_roles(
+        reader.topics,
+        overrides,
+        log_name=reader.name,
+        pose_source=pose_source,
+        lidar_model=lidar_model,
+    )
