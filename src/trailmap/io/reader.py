@@ -890,6 +890,12 @@ class Ros1RecoveryReader(LogReader):
                     sec, nsec = struct.unpack("<II", head["time"])
                     yield cid, sec * 1_000_000_000 + nsec, data
 
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        for cid, log_time, data in self._records():
+            ch = self._conns.get(cid)
+            if ch is not None and ch.topic in topics:
+                yield ch.topic, log_time, data
+
     def _lost(self, pos: int, first: bool) -> None:
         if first:
             self.report.truncated = True
