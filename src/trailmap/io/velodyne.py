@@ -141,7 +141,6 @@ def detect_model(data: np.ndarray) -> str | None:
         0x22: "VLP16",
         0x24: "PuckHiRes",
         0x28: "VLP32C",
-        0x31: "VelArray",
         0xA1: "VLS128",
     }.get(product)
 
@@ -158,18 +157,19 @@ def decode_velodyne_scan(
     if stamp is None:
         stamp = stamp_ns(msg.header)
     stamps, data = packet_arrays(msg)
-    name = model or detect_model(data)
-    if name is None:
-        raise UnsupportedMessage(
-            f"cannot tell the Velodyne model from the packets (product id "
-            f"0x{int(data[0, -1]):02x}): pass --lidar-model ({', '.join(LIDAR_MODELS)})"
-        )
+    name = model or detect_model(data)  # None: velodyne-decoder's own detection
     vec = vd.PacketVector()
     for t, row in zip(stamps, data, strict=True):
         vec.append(vd.VelodynePacket(t * 1e-9, row.tobytes()))
     try:
         times, pts = vd.ScanDecoder(_config(name)).decode(vec)
     except Exception as exc:
+        if name is None:
+            raise UnsupportedMessage(
+                f"cannot tell the Velodyne model from the packets (product id "
+                f"0x{int(data[0, -1]):02x}; {exc}): pass --lidar-model "
+                f"({', '.join(LIDAR_MODELS)})"
+            ) from None
         raise CorruptMessage(f"Velodyne packets not decodable as {name}: {exc}") from None
     pts = np.asarray(pts, dtype=np.float32).reshape(-1, 8)
     ref = float(times.host)  # point times are relative to it (s)
