@@ -225,3 +225,20 @@ def test_info_json_validates_against_its_schema(tmp_path: Path, tiny_recording) 
     del doc["topics"][0]
     doc["pose"]["poses"] = 1
     assert not validator.is_valid(doc)
+
+
+def test_info_takes_the_pose_source_given(tmp_path: Path) -> None:
+    from tests.test_io_fixtures import pose_scenario
+    from trailmap.io import info_json
+
+    ts, items = pose_scenario(False)
+    path = write_mcap(tmp_path / "p.mcap", ts, items)
+    assert info_json(path)["pose"]["source"]["kind"] == "odometry"
+    doc = info_json(path, pose_source="tf:map:base_link")
+    assert doc["pose"]["source"]["spec"] == "tf:map:base_link"
+    assert [s["spec"] for s in doc["pose_sources"]] == [
+        "/odom",
+        "tf:odom:base_link",
+        "/slam_pose",
+        "/amcl_pose",
+    ]

@@ -157,9 +157,15 @@ def describe(
     *,
     base_frame: str = "base_link",
     fallback_extrinsics: Mapping[str, Any] | None = None,
+    pose_source: str | None = None,
+    lidar_model: str | None = None,
 ) -> LogInfo:
-    """Summarise an open log: topics, roles, pose coverage and downstream warnings."""
-    roles = roles_for(reader, overrides)
+    """Summarise an open log: topics, roles, pose coverage and downstream warnings.
+
+    ``pose_source`` / ``lidar_model`` are ``--pose-source`` / ``--lidar-model`` (see
+    :func:`~trailmap.io.roles.detect_roles`).
+    """
+    roles = roles_for(reader, overrides, pose_source=pose_source, lidar_model=lidar_model)
     warn: list[str] = []
     dur = reader.duration_s
     rows: list[TopicSummary] = []
@@ -374,11 +380,18 @@ def inspect_log(
     recover: bool = False,
     base_frame: str = "base_link",
     fallback_extrinsics: Mapping[str, Any] | None = None,
+    pose_source: str | None = None,
+    lidar_model: str | None = None,
 ) -> LogInfo:
     """Open, :func:`describe` and close a log."""
     with open_log(paths, recover=recover) as reader:
         return describe(
-            reader, overrides, base_frame=base_frame, fallback_extrinsics=fallback_extrinsics
+            reader,
+            overrides,
+            base_frame=base_frame,
+            fallback_extrinsics=fallback_extrinsics,
+            pose_source=pose_source,
+            lidar_model=lidar_model,
         )
 
 
@@ -390,6 +403,8 @@ def print_info(
     recover: bool = False,
     base_frame: str = "base_link",
     fallback_extrinsics: Mapping[str, Any] | None = None,
+    pose_source: str | None = None,
+    lidar_model: str | None = None,
 ) -> LogInfo:
     """``trailmap info``: print the log's summary to ``console`` and return it."""
     info = inspect_log(
@@ -398,6 +413,8 @@ def print_info(
         recover=recover,
         base_frame=base_frame,
         fallback_extrinsics=fallback_extrinsics,
+        pose_source=pose_source,
+        lidar_model=lidar_model,
     )
     render_info(info, console or Console())
     return info
@@ -504,6 +521,8 @@ def info_json(
     recover: bool = False,
     base_frame: str = "base_link",
     fallback_extrinsics: Mapping[str, Any] | None = None,
+    pose_source: str | None = None,
+    lidar_model: str | None = None,
 ) -> dict[str, Any]:
     """``trailmap info LOG --json``: :func:`inspect_log` as :func:`info_to_dict`."""
     return info_to_dict(
@@ -513,5 +532,7 @@ def info_json(
             recover=recover,
             base_frame=base_frame,
             fallback_extrinsics=fallback_extrinsics,
+            pose_source=pose_source,
+            lidar_model=lidar_model,
         )
     )
