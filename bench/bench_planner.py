@@ -458,7 +458,9 @@ def main(argv: list[str] | None = None) -> int:
             verdict = {
                 "time_ratio": a["time_to_10pct_s"] / (t_b if math.isfinite(t_b) else horizon),
                 "time_ratio_is_bound": not math.isfinite(t_b),
-                "time_ok": a["time_to_10pct_s"] < 0.5 * t_b,
+                # OMPL never within 10 %: its time is only known to exceed the horizon, so
+                # the target counts as met only if trailmap took less than half the horizon
+                "time_ok": a["time_to_10pct_s"] < 0.5 * (t_b if math.isfinite(t_b) else horizon),
                 "cost_ok": a["cost_at_5s"] <= b["cost_at_5s"],
             }
         results[f.name] = {

@@ -97,9 +97,11 @@ def test_every_edge_invalid_says_which_setting():
 def test_start_or_goal_on_obstacle_is_reported_not_snapped():
     pts = grid(40.0, 0.5)
     t = field_t(pts)
-    with pytest.raises(StartInObstacleError, match=r"^start \(12.00, 27.00\) is on an obstacle"):
+    with pytest.raises(StartInObstacleError, match=r"^start \(12.00, 27.00\) is inside an obs"):
         plan_path(pts, t, (12.0, 27.0), (38, 38), params())
-    with pytest.raises(PlanningError, match=r"^goal \(30.00, 15.00\) is on an obstacle \(T = 0\)"):
+    with pytest.raises(
+        PlanningError, match=r"^goal \(30.00, 15.00\) is inside an obstacle \(T = 0"
+    ):
         plan_path(pts, t, (2, 2), (30.0, 15.0), params())
 
 

@@ -257,7 +257,7 @@ def obstacle_disk_map():
 def test_goal_on_obstacle_is_an_error_not_a_snap():
     pts, t = obstacle_disk_map()
     for goal in ((10.0, 10.0), (10.0, 7.3)):  # the centre, and 0.3 m inside the rim
-        with pytest.raises(GoalInObstacleError, match=r"on an obstacle \(T = 0\)") as ei:
+        with pytest.raises(GoalInObstacleError, match=r"inside an obstacle \(T = 0\)") as ei:
             plan_path(pts, t, (2.0, 2.0), goal, params())
         assert "\n" not in str(ei.value) and isinstance(ei.value, TrailmapError)
 

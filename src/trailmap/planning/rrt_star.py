@@ -771,8 +771,8 @@ def _snap(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
             d_obst = min(d_obst, float(np.sqrt(d2.min())))
     if d_obst < d_free:
         raise err(
-            f"{what} {where} is on an obstacle (T = 0): the nearest map point, {d_obst:.2f} m "
-            f"away, is not traversable; move the {what} off the obstacle"
+            f"{what} {where} is inside an obstacle (T = 0): the nearest map point, "
+            f"{d_obst:.2f} m away, is not traversable; move the {what} off the obstacle"
         )
     ok = near[pmap.usable[near]]
     if len(ok) == 0:
@@ -1145,6 +1145,7 @@ class _Search:
         self.tree = _Tree(cap)
         self.index = _GrowingIndex(cap)
         self.in_tree = np.zeros(len(pmap), dtype=bool)
+        self.vert_of = np.full(len(pmap), -1, dtype=np.int64)
         self.goal_vertex = -1
         self.iterations = 0
         self.history: list[tuple[float, int, float]] = []
@@ -1193,11 +1194,57 @@ class _Search:
                 i = int(np.argmin(np.where(ok, c, np.inf)))
                 tree.reparent(v, int(br[cand[i]]), float(c[i]))
 
+    def _rewire_at(self, map_index: int, gamma: float, inv_d: float) -> bool:
+        """Re-choose the parent of the vertex at ``map_index`` among its neighbours and rewire
+        the neighbours through it (no cycles: costs grow along every branch, so no
+        descendant is a cheaper parent and no ancestor a cheaper child). True if it changed."""
+        tree, p = self.tree, self.p
+        v = int(self.vert_of[map_index])
+        if v <= 0:
+            return False
+        q = self.pmap.points[map_index]
+        n = tree.n
+        radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, p.step_m)
+        nbrs = self.index.within(q, radius)
+        nbrs = nbrs[nbrs != v]
+        if not len(nbrs):
+            return False
+        cand = self.index.pts[nbrs]
+        diff = cand - q
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        ec = edge_costs(dist, tree.tval[nbrs], tree.tval[v], p.traversability_weight, p.cost_form)
+        c_n = tree.cost[nbrs]
+        through = c_n + ec
+        cv = float(tree.cost[v])
+        lower = through < cv - 1e-9
+        j_best = int(np.argmin(through))
+        # the new cost of v is at least min(through): the neighbours it could then improve
+        rewire = min(cv, float(through[j_best])) + ec < c_n - 1e-9
+        ask = np.flatnonzero(lower | rewire)
+        if not len(ask):
+            return False
+        valid = np.zeros(len(nbrs), dtype=bool)
+        valid[ask] = self.check(q, cand[ask])
+        changed = False
+        t_par = np.where(valid & lower, through, np.inf)
+        j = int(np.argmin(t_par))
+        if math.isfinite(t_par[j]):  # a cheaper valid parent (never a descendant of v)
+            tree.reparent(v, int(nbrs[j]), float(t_par[j]))
+            changed = True
+        new_cost = tree.cost[v] + ec
+        better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
+        for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
+            if c_u < tree.cost[u] - 1e-9:
+                tree.reparent(u, v, c_u)
+                changed = True
+        return changed
+
     def _add(self, map_index: int, parent: int, cost: float) -> int:
         t = float(self.pmap.traversability[map_index])
         v = self.tree.add(map_index, t, parent, cost)
         self.index.add(self.pmap.points[map_index])
         self.in_tree[map_index] = True
+        self.vert_of[map_index] = v
         return v
 
     def run(self, t0: float) -> None:
@@ -1268,86 +1315,90 @@ class _Search:
             it += 1
             q_idx = sampler.next()
             if in_tree[q_idx]:
-                continue
-            q = pts[q_idx]
-            n = tree.n
-            radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, step)
-            nbrs = index.within(q, radius)
-            if len(nbrs) == 0:
-                near_v, near_d = index.nearest(q)
-                if near_d > step:
-                    if p.reject_far_samples:
-                        continue
-                    base = index.pts[near_v]
-                    _, s = kd.query(base + (q - base) * (reach / near_d))
-                    s = int(s)
-                    if not usable[s] or in_tree[s]:
-                        continue
-                    q_idx, q = s, pts[s]
-                    nbrs = index.within(q, radius)
-                    if near_v not in nbrs and math.dist(q, base) <= step:
-                        nbrs = np.append(nbrs, near_v)
-                    if len(nbrs) == 0:  # the snapped point fell beyond the step boundary
-                        continue
-                else:
-                    nbrs = np.array([near_v], dtype=np.intp)
-            k = len(nbrs)
-            cand_pts = index.pts[nbrs]
-            diff = cand_pts - q
-            dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-            t_q = float(tmap[q_idx])
-            ec = edge_costs(dist, tree.tval[nbrs], t_q, weight, form)
-            c_n = tree.cost[nbrs]
-            through = c_n + ec
-            goal_row = False
-            if q_idx != g_idx:
-                gd = math.dist(q, goal_pt)
-                if gd <= step and (self.goal_vertex < 0 or self.goal_vertex not in nbrs):
-                    goal_row = True
-            # Lazy, batched edge checks: the cheapest few parents and every neighbour that
-            # could be rewired through q go in one vectorised call; the rest only if needed.
-            if k <= _LAZY_MIN:
-                sel = np.arange(k)
-                first = sel
+                # once a path exists, a sample on a vertex rewires there (parent and
+                # neighbours): cost falls that RRT*'s rewiring of new vertices alone misses
+                if best == math.inf or not self._rewire_at(q_idx, gamma, inv_d):
+                    continue
             else:
-                order = np.argsort(through)
-                first = order[:_LAZY_FIRST]
-                maybe = np.flatnonzero(through[first[0]] + ec < c_n - 1e-9)
-                sel = np.union1d(first, maybe)
-            batch = cand_pts[sel]
-            if goal_row:
-                batch = np.vstack([batch, goal_pt])
-            res = check(q, batch)
-            valid = np.zeros(k, dtype=bool)
-            valid[sel] = res[: len(sel)]
-            goal_ok = goal_row and bool(res[-1])
-            if len(sel) < k and not valid[first].any():
-                rest = np.setdiff1d(np.arange(k), sel, assume_unique=True)
-                valid[rest] = check(q, cand_pts[rest])
-            through = np.where(valid, through, np.inf)
-            j = int(np.argmin(through))
-            if not math.isfinite(through[j]):
-                continue
-            parent = int(nbrs[j])
-            x = self._add(q_idx, parent, float(through[j]))
-            last_add = it
-            if q_idx == g_idx:
-                self.goal_vertex = x
-            # rewire the neighbourhood through x
-            cx = tree.cost[x]
-            new_cost = cx + ec
-            better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
-            better[j] = False
-            for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
-                if c_u < tree.cost[u] - 1e-9:
-                    tree.reparent(u, x, c_u)
-            # connect to the goal when within the step boundary
-            if goal_ok:
-                c_g = cx + float(edge_costs(gd, t_q, g_t, weight, form))
-                if self.goal_vertex < 0:
-                    self.goal_vertex = self._add(g_idx, x, c_g)
-                elif c_g < tree.cost[self.goal_vertex] - 1e-9:
-                    tree.reparent(self.goal_vertex, x, c_g)
+                q = pts[q_idx]
+                n = tree.n
+                radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, step)
+                nbrs = index.within(q, radius)
+                if len(nbrs) == 0:
+                    near_v, near_d = index.nearest(q)
+                    if near_d > step:
+                        if p.reject_far_samples:
+                            continue
+                        base = index.pts[near_v]
+                        _, s = kd.query(base + (q - base) * (reach / near_d))
+                        s = int(s)
+                        if not usable[s] or in_tree[s]:
+                            continue
+                        q_idx, q = s, pts[s]
+                        nbrs = index.within(q, radius)
+                        if near_v not in nbrs and math.dist(q, base) <= step:
+                            nbrs = np.append(nbrs, near_v)
+                        if len(nbrs) == 0:  # the snapped point fell beyond the step boundary
+                            continue
+                    else:
+                        nbrs = np.array([near_v], dtype=np.intp)
+                k = len(nbrs)
+                cand_pts = index.pts[nbrs]
+                diff = cand_pts - q
+                dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+                t_q = float(tmap[q_idx])
+                ec = edge_costs(dist, tree.tval[nbrs], t_q, weight, form)
+                c_n = tree.cost[nbrs]
+                through = c_n + ec
+                goal_row = False
+                if q_idx != g_idx:
+                    gd = math.dist(q, goal_pt)
+                    if gd <= step and (self.goal_vertex < 0 or self.goal_vertex not in nbrs):
+                        goal_row = True
+                # Lazy, batched edge checks: the cheapest few parents and every neighbour that
+                # could be rewired through q go in one vectorised call; the rest only if needed.
+                if k <= _LAZY_MIN:
+                    sel = np.arange(k)
+                    first = sel
+                else:
+                    order = np.argsort(through)
+                    first = order[:_LAZY_FIRST]
+                    maybe = np.flatnonzero(through[first[0]] + ec < c_n - 1e-9)
+                    sel = np.union1d(first, maybe)
+                batch = cand_pts[sel]
+                if goal_row:
+                    batch = np.vstack([batch, goal_pt])
+                res = check(q, batch)
+                valid = np.zeros(k, dtype=bool)
+                valid[sel] = res[: len(sel)]
+                goal_ok = goal_row and bool(res[-1])
+                if len(sel) < k and not valid[first].any():
+                    rest = np.setdiff1d(np.arange(k), sel, assume_unique=True)
+                    valid[rest] = check(q, cand_pts[rest])
+                through = np.where(valid, through, np.inf)
+                j = int(np.argmin(through))
+                if not math.isfinite(through[j]):
+                    continue
+                parent = int(nbrs[j])
+                x = self._add(q_idx, parent, float(through[j]))
+                last_add = it
+                if q_idx == g_idx:
+                    self.goal_vertex = x
+                # rewire the neighbourhood through x
+                cx = tree.cost[x]
+                new_cost = cx + ec
+                better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
+                better[j] = False
+                for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
+                    if c_u < tree.cost[u] - 1e-9:
+                        tree.reparent(u, x, c_u)
+                # connect to the goal when within the step boundary
+                if goal_ok:
+                    c_g = cx + float(edge_costs(gd, t_q, g_t, weight, form))
+                    if self.goal_vertex < 0:
+                        self.goal_vertex = self._add(g_idx, x, c_g)
+                    elif c_g < tree.cost[self.goal_vertex] - 1e-9:
+                        tree.reparent(self.goal_vertex, x, c_g)
             if self.goal_vertex >= 0:
                 c_now = float(tree.cost[self.goal_vertex])
                 if c_now < best - 1e-12:
