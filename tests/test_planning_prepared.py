@@ -15,6 +15,7 @@ from trailmap.planning import (
     plan_on_map,
     plan_path,
     prepare_map,
+    prepared_map_key,
 )
 from trailmap.planning.rrt_star import edge_costs, measure_spacing, rrt_radius_gamma
 
@@ -217,3 +218,15 @@ def test_time_budget_counts_preparation_and_is_used_up():
     assert res.timing.prepare_s > 0
     assert res.timing.total_s == pytest.approx(res.timing.prepare_s + res.timing.search_s)
     assert 0.6 <= res.timing.total_s < 1.6  # not early; the 5 % figure is in the benchmark
+
+
+def test_prepared_map_key_follows_content_and_preparation_settings():
+    pts = grid(10.0, 0.5)
+    t = np.full(len(pts), 0.8)
+    key = prepared_map_key(pts, t, params())
+    assert key == prepared_map_key(pts.copy(), t.copy(), params(seed=9, step_m=3.0))
+    t2 = t.copy()
+    t2[5] = 0.7  # another weight w gives another T
+    assert key != prepared_map_key(pts, t2, params())
+    assert key != prepared_map_key(pts, t, params(voxel_size_m=0.5))
+    assert key != prepared_map_key(pts, t, params(), labels=np.zeros(len(pts), np.uint8))

@@ -25,6 +25,7 @@ from trailmap.planning.rrt_star import (
     plan_on_map,
     plan_path,
     prepare_map,
+    prepared_map_key,
 )
 from trailmap.planning.waypoints import (
     Waypoints,
@@ -84,6 +85,7 @@ __all__ = [
     "plan_path",
     "plan_waypoints",
     "prepare_map",
+    "prepared_map_key",
     "run_plan",
     "schedule_waypoints",
     "select_waypoints",

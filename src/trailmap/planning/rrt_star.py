@@ -29,6 +29,7 @@ informed ellipsoid only (still proportional to T there), see :attr:`PlannerParam
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -63,6 +64,7 @@ __all__ = [
     "plan_on_map",
     "plan_path",
     "prepare_map",
+    "prepared_map_key",
     "rrt_radius_gamma",
     "voxel_downsample",
 ]
@@ -342,6 +344,28 @@ class PreparedMap:
 PlanningMap = PreparedMap  # the former name
 
 
+def prepared_map_key(
+    points: np.ndarray,
+    traversability: np.ndarray,
+    params: PlannerParams,
+    labels: np.ndarray | None = None,
+) -> str:
+    """Content key (sha256 hex) of what :func:`prepare_map` would make of these inputs: the
+    arrays' bytes and the preparation settings of ``params`` (not seed, step, budget or
+    anything else that only the search reads). For caching :meth:`PreparedMap.to_arrays`."""
+    h = hashlib.sha256()
+    for a in (points, traversability, labels):
+        if a is None:
+            h.update(b"none")
+            continue
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(json.dumps(_prep_key(params), sort_keys=True).encode())
+    h.update(b"prepared-map-v1")
+    return h.hexdigest()
+
+
 def voxel_downsample(
     points: np.ndarray,
     traversability: np.ndarray,
@@ -355,20 +379,27 @@ def voxel_downsample(
     keys = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
     dims = keys.max(axis=0) + 1
     flat = keys[:, 0] + dims[0] * (keys[:, 1] + dims[1] * keys[:, 2])
-    order = np.lexsort((traversability, flat))  # by voxel, then ascending T
+    order = np.argsort(flat, kind="stable")  # by voxel
     fs = flat[order]
     first = np.ones(len(order), dtype=bool)
     first[1:] = fs[1:] != fs[:-1]
+    starts = np.flatnonzero(first)
+    group = np.cumsum(first) - 1  # voxel of each sorted point
     inverse = np.empty(len(order), dtype=np.intp)
-    inverse[order] = np.cumsum(first) - 1
-    m = int(first.sum())
+    inverse[order] = group
+    m = len(starts)
     counts = np.bincount(inverse, minlength=m)
     centroid = np.stack(
         [np.bincount(inverse, weights=points[:, i], minlength=m) for i in range(3)], axis=1
     )
     centroid /= counts[:, None]
-    rep = order[first]  # the min-T point of each voxel, voxels in ascending order
-    t_min = traversability[rep].astype(np.float64)
+    ts = traversability[order]
+    t_min = np.minimum.reduceat(ts, starts).astype(np.float64)
+    # the first point (in input order) of each voxel that has the minimum T
+    at_min = np.flatnonzero(ts == t_min[group])
+    keep = np.ones(len(at_min), dtype=bool)
+    keep[1:] = group[at_min[1:]] != group[at_min[:-1]]
+    rep = order[at_min[keep]]  # voxels in ascending order
     lab = None if labels is None else labels[rep]
     return centroid, t_min, lab
 
@@ -427,8 +458,14 @@ def covered_area(xy: np.ndarray, spacing: float) -> float:
     """
     c = 2.0 * spacing
     g = np.floor((xy - xy.min(axis=0)) / c).astype(np.int64)
-    flat = g[:, 0] * (int(g[:, 1].max()) + 1) + g[:, 1]
-    return float(len(np.unique(flat)) * c * c)
+    ny = int(g[:, 1].max()) + 1
+    flat = g[:, 0] * ny + g[:, 1]
+    cells = (int(g[:, 0].max()) + 1) * ny
+    if cells <= 8 * len(flat):  # dense occupancy table, no sort
+        occupied = np.count_nonzero(np.bincount(flat, minlength=cells))
+    else:
+        occupied = len(np.unique(flat))
+    return float(occupied * c * c)
 
 
 def rrt_radius_gamma(free_measure: float, dim: int, rewire_factor: float) -> float:
@@ -1034,7 +1071,7 @@ def plan_path(
     t_begin = time.perf_counter()
     pmap = prepare_map(points, traversability, params, labels)
     return plan_on_map(
-        pmap, start, goal, params, validator, on_improve=on_improve, _t_begin=t_begin
+        pmap, start, goal, params, validator, on_improve=on_improve, started_at=t_begin
     )
 
 
@@ -1046,17 +1083,19 @@ def plan_on_map(
     validator: EdgeValidator | None = None,
     *,
     on_improve: ImproveCallback | None = None,
-    _t_begin: float | None = None,
+    started_at: float | None = None,
 ) -> PlanResult:
     """:func:`plan_path` on an already prepared map (reuse it across seeds or start/goal pairs).
 
     ``pmap`` must come from :func:`prepare_map` (or :meth:`PreparedMap.from_arrays`) with the
     same preparation settings as ``params`` (voxel size, obstacle threshold, corridor, gap and
-    clearance); the time budget starts with this call. ``validator`` replaces the default
+    clearance); the time budget starts with this call, or at ``started_at`` (a
+    ``time.perf_counter()`` reading, e.g. taken before loading a cached map). ``validator``
+    replaces the default
     :class:`EdgeChecker` (see :class:`EdgeValidator`); ``on_improve`` is called at every fall
     of the best cost (see :data:`ImproveCallback`).
     """
-    t_begin = time.perf_counter() if _t_begin is None else _t_begin
+    t_begin = time.perf_counter() if started_at is None else started_at
     params = params or PlannerParams()
     if not pmap.matches(params):
         have, want = pmap.settings, _prep_key(params)
