@@ -665,6 +665,7 @@ class EdgeChecker:
     Exact answers, fast: the map's :class:`EdgeRaster` holds, per cell, a lower bound on the
     distance to the nearest obstacle and a height interval that is certainly within reach of a
     map point. Samples the raster clears need no k-d tree query; only the rest are queried.
+    All settings come from the prepared map (``params`` is accepted for compatibility only).
     """
 
     def __init__(self, pmap: PreparedMap, params: PlannerParams | None = None) -> None:
