@@ -29,6 +29,7 @@ informed ellipsoid only (still proportional to T there), see :attr:`PlannerParam
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -63,6 +64,7 @@ __all__ = [
     "plan_on_map",
     "plan_path",
     "prepare_map",
+    "prepared_map_key",
     "rrt_radius_gamma",
     "voxel_downsample",
 ]
@@ -342,6 +344,28 @@ class PreparedMap:
 PlanningMap = PreparedMap  # the former name
 
 
+def prepared_map_key(
+    points: np.ndarray,
+    traversability: np.ndarray,
+    params: PlannerParams,
+    labels: np.ndarray | None = None,
+) -> str:
+    """Content key (sha256 hex) of what :func:`prepare_map` would make of these inputs: the
+    arrays' bytes and the preparation settings of ``params`` (not seed, step, budget or
+    anything else that only the search reads). For caching :meth:`PreparedMap.to_arrays`."""
+    h = hashlib.sha256()
+    for a in (points, traversability, labels):
+        if a is None:
+            h.update(b"none")
+            continue
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(json.dumps(_prep_key(params), sort_keys=True).encode())
+    h.update(b"prepared-map-v1")
+    return h.hexdigest()
+
+
 def voxel_downsample(
     points: np.ndarray,
     traversability: np.ndarray,
@@ -355,20 +379,27 @@ def voxel_downsample(
     keys = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
     dims = keys.max(axis=0) + 1
     flat = keys[:, 0] + dims[0] * (keys[:, 1] + dims[1] * keys[:, 2])
-    order = np.lexsort((traversability, flat))  # by voxel, then ascending T
+    order = np.argsort(flat, kind="stable")  # by voxel
     fs = flat[order]
     first = np.ones(len(order), dtype=bool)
     first[1:] = fs[1:] != fs[:-1]
+    starts = np.flatnonzero(first)
+    group = np.cumsum(first) - 1  # voxel of each sorted point
     inverse = np.empty(len(order), dtype=np.intp)
-    inverse[order] = np.cumsum(first) - 1
-    m = int(first.sum())
+    inverse[order] = group
+    m = len(starts)
     counts = np.bincount(inverse, minlength=m)
     centroid = np.stack(
         [np.bincount(inverse, weights=points[:, i], minlength=m) for i in range(3)], axis=1
     )
     centroid /= counts[:, None]
-    rep = order[first]  # the min-T point of each voxel, voxels in ascending order
-    t_min = traversability[rep].astype(np.float64)
+    ts = traversability[order]
+    t_min = np.minimum.reduceat(ts, starts).astype(np.float64)
+    # the first point (in input order) of each voxel that has the minimum T
+    at_min = np.flatnonzero(ts == t_min[group])
+    keep = np.ones(len(at_min), dtype=bool)
+    keep[1:] = group[at_min[1:]] != group[at_min[:-1]]
+    rep = order[at_min[keep]]  # voxels in ascending order
     lab = None if labels is None else labels[rep]
     return centroid, t_min, lab
 
@@ -427,8 +458,14 @@ def covered_area(xy: np.ndarray, spacing: float) -> float:
     """
     c = 2.0 * spacing
     g = np.floor((xy - xy.min(axis=0)) / c).astype(np.int64)
-    flat = g[:, 0] * (int(g[:, 1].max()) + 1) + g[:, 1]
-    return float(len(np.unique(flat)) * c * c)
+    ny = int(g[:, 1].max()) + 1
+    flat = g[:, 0] * ny + g[:, 1]
+    cells = (int(g[:, 0].max()) + 1) * ny
+    if cells <= 8 * len(flat):  # dense occupancy table, no sort
+        occupied = np.count_nonzero(np.bincount(flat, minlength=cells))
+    else:
+        occupied = len(np.unique(flat))
+    return float(occupied * c * c)
 
 
 def rrt_radius_gamma(free_measure: float, dim: int, rewire_factor: float) -> float:
@@ -628,6 +665,7 @@ class EdgeChecker:
     Exact answers, fast: the map's :class:`EdgeRaster` holds, per cell, a lower bound on the
     distance to the nearest obstacle and a height interval that is certainly within reach of a
     map point. Samples the raster clears need no k-d tree query; only the rest are queried.
+    All settings come from the prepared map (``params`` is accepted for compatibility only).
     """
 
     def __init__(self, pmap: PreparedMap, params: PlannerParams | None = None) -> None:
@@ -771,8 +809,8 @@ def _snap(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
             d_obst = min(d_obst, float(np.sqrt(d2.min())))
     if d_obst < d_free:
         raise err(
-            f"{what} {where} is on an obstacle (T = 0): the nearest map point, {d_obst:.2f} m "
-            f"away, is not traversable; move the {what} off the obstacle"
+            f"{what} {where} is inside an obstacle (T = 0): the nearest map point, "
+            f"{d_obst:.2f} m away, is not traversable; move the {what} off the obstacle"
         )
     ok = near[pmap.usable[near]]
     if len(ok) == 0:
@@ -1034,7 +1072,7 @@ def plan_path(
     t_begin = time.perf_counter()
     pmap = prepare_map(points, traversability, params, labels)
     return plan_on_map(
-        pmap, start, goal, params, validator, on_improve=on_improve, _t_begin=t_begin
+        pmap, start, goal, params, validator, on_improve=on_improve, started_at=t_begin
     )
 
 
@@ -1046,17 +1084,19 @@ def plan_on_map(
     validator: EdgeValidator | None = None,
     *,
     on_improve: ImproveCallback | None = None,
-    _t_begin: float | None = None,
+    started_at: float | None = None,
 ) -> PlanResult:
     """:func:`plan_path` on an already prepared map (reuse it across seeds or start/goal pairs).
 
     ``pmap`` must come from :func:`prepare_map` (or :meth:`PreparedMap.from_arrays`) with the
     same preparation settings as ``params`` (voxel size, obstacle threshold, corridor, gap and
-    clearance); the time budget starts with this call. ``validator`` replaces the default
+    clearance); the time budget starts with this call, or at ``started_at`` (a
+    ``time.perf_counter()`` reading, e.g. taken before loading a cached map). ``validator``
+    replaces the default
     :class:`EdgeChecker` (see :class:`EdgeValidator`); ``on_improve`` is called at every fall
     of the best cost (see :data:`ImproveCallback`).
     """
-    t_begin = time.perf_counter() if _t_begin is None else _t_begin
+    t_begin = time.perf_counter() if started_at is None else started_at
     params = params or PlannerParams()
     if not pmap.matches(params):
         have, want = pmap.settings, _prep_key(params)
@@ -1145,6 +1185,7 @@ class _Search:
         self.tree = _Tree(cap)
         self.index = _GrowingIndex(cap)
         self.in_tree = np.zeros(len(pmap), dtype=bool)
+        self.vert_of = np.full(len(pmap), -1, dtype=np.int64)
         self.goal_vertex = -1
         self.iterations = 0
         self.history: list[tuple[float, int, float]] = []
@@ -1193,11 +1234,57 @@ class _Search:
                 i = int(np.argmin(np.where(ok, c, np.inf)))
                 tree.reparent(v, int(br[cand[i]]), float(c[i]))
 
+    def _rewire_at(self, map_index: int, gamma: float, inv_d: float) -> bool:
+        """Re-choose the parent of the vertex at ``map_index`` among its neighbours and rewire
+        the neighbours through it (no cycles: costs grow along every branch, so no
+        descendant is a cheaper parent and no ancestor a cheaper child). True if it changed."""
+        tree, p = self.tree, self.p
+        v = int(self.vert_of[map_index])
+        if v <= 0:
+            return False
+        q = self.pmap.points[map_index]
+        n = tree.n
+        radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, p.step_m)
+        nbrs = self.index.within(q, radius)
+        nbrs = nbrs[nbrs != v]
+        if not len(nbrs):
+            return False
+        cand = self.index.pts[nbrs]
+        diff = cand - q
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        ec = edge_costs(dist, tree.tval[nbrs], tree.tval[v], p.traversability_weight, p.cost_form)
+        c_n = tree.cost[nbrs]
+        through = c_n + ec
+        cv = float(tree.cost[v])
+        lower = through < cv - 1e-9
+        j_best = int(np.argmin(through))
+        # the new cost of v is at least min(through): the neighbours it could then improve
+        rewire = min(cv, float(through[j_best])) + ec < c_n - 1e-9
+        ask = np.flatnonzero(lower | rewire)
+        if not len(ask):
+            return False
+        valid = np.zeros(len(nbrs), dtype=bool)
+        valid[ask] = self.check(q, cand[ask])
+        changed = False
+        t_par = np.where(valid & lower, through, np.inf)
+        j = int(np.argmin(t_par))
+        if math.isfinite(t_par[j]):  # a cheaper valid parent (never a descendant of v)
+            tree.reparent(v, int(nbrs[j]), float(t_par[j]))
+            changed = True
+        new_cost = tree.cost[v] + ec
+        better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
+        for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
+            if c_u < tree.cost[u] - 1e-9:
+                tree.reparent(u, v, c_u)
+                changed = True
+        return changed
+
     def _add(self, map_index: int, parent: int, cost: float) -> int:
         t = float(self.pmap.traversability[map_index])
         v = self.tree.add(map_index, t, parent, cost)
         self.index.add(self.pmap.points[map_index])
         self.in_tree[map_index] = True
+        self.vert_of[map_index] = v
         return v
 
     def run(self, t0: float) -> None:
@@ -1268,86 +1355,90 @@ class _Search:
             it += 1
             q_idx = sampler.next()
             if in_tree[q_idx]:
-                continue
-            q = pts[q_idx]
-            n = tree.n
-            radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, step)
-            nbrs = index.within(q, radius)
-            if len(nbrs) == 0:
-                near_v, near_d = index.nearest(q)
-                if near_d > step:
-                    if p.reject_far_samples:
-                        continue
-                    base = index.pts[near_v]
-                    _, s = kd.query(base + (q - base) * (reach / near_d))
-                    s = int(s)
-                    if not usable[s] or in_tree[s]:
-                        continue
-                    q_idx, q = s, pts[s]
-                    nbrs = index.within(q, radius)
-                    if near_v not in nbrs and math.dist(q, base) <= step:
-                        nbrs = np.append(nbrs, near_v)
-                    if len(nbrs) == 0:  # the snapped point fell beyond the step boundary
-                        continue
-                else:
-                    nbrs = np.array([near_v], dtype=np.intp)
-            k = len(nbrs)
-            cand_pts = index.pts[nbrs]
-            diff = cand_pts - q
-            dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-            t_q = float(tmap[q_idx])
-            ec = edge_costs(dist, tree.tval[nbrs], t_q, weight, form)
-            c_n = tree.cost[nbrs]
-            through = c_n + ec
-            goal_row = False
-            if q_idx != g_idx:
-                gd = math.dist(q, goal_pt)
-                if gd <= step and (self.goal_vertex < 0 or self.goal_vertex not in nbrs):
-                    goal_row = True
-            # Lazy, batched edge checks: the cheapest few parents and every neighbour that
-            # could be rewired through q go in one vectorised call; the rest only if needed.
-            if k <= _LAZY_MIN:
-                sel = np.arange(k)
-                first = sel
+                # once a path exists, a sample on a vertex rewires there (parent and
+                # neighbours): cost falls that RRT*'s rewiring of new vertices alone misses
+                if best == math.inf or not self._rewire_at(q_idx, gamma, inv_d):
+                    continue
             else:
-                order = np.argsort(through)
-                first = order[:_LAZY_FIRST]
-                maybe = np.flatnonzero(through[first[0]] + ec < c_n - 1e-9)
-                sel = np.union1d(first, maybe)
-            batch = cand_pts[sel]
-            if goal_row:
-                batch = np.vstack([batch, goal_pt])
-            res = check(q, batch)
-            valid = np.zeros(k, dtype=bool)
-            valid[sel] = res[: len(sel)]
-            goal_ok = goal_row and bool(res[-1])
-            if len(sel) < k and not valid[first].any():
-                rest = np.setdiff1d(np.arange(k), sel, assume_unique=True)
-                valid[rest] = check(q, cand_pts[rest])
-            through = np.where(valid, through, np.inf)
-            j = int(np.argmin(through))
-            if not math.isfinite(through[j]):
-                continue
-            parent = int(nbrs[j])
-            x = self._add(q_idx, parent, float(through[j]))
-            last_add = it
-            if q_idx == g_idx:
-                self.goal_vertex = x
-            # rewire the neighbourhood through x
-            cx = tree.cost[x]
-            new_cost = cx + ec
-            better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
-            better[j] = False
-            for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
-                if c_u < tree.cost[u] - 1e-9:
-                    tree.reparent(u, x, c_u)
-            # connect to the goal when within the step boundary
-            if goal_ok:
-                c_g = cx + float(edge_costs(gd, t_q, g_t, weight, form))
-                if self.goal_vertex < 0:
-                    self.goal_vertex = self._add(g_idx, x, c_g)
-                elif c_g < tree.cost[self.goal_vertex] - 1e-9:
-                    tree.reparent(self.goal_vertex, x, c_g)
+                q = pts[q_idx]
+                n = tree.n
+                radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, step)
+                nbrs = index.within(q, radius)
+                if len(nbrs) == 0:
+                    near_v, near_d = index.nearest(q)
+                    if near_d > step:
+                        if p.reject_far_samples:
+                            continue
+                        base = index.pts[near_v]
+                        _, s = kd.query(base + (q - base) * (reach / near_d))
+                        s = int(s)
+                        if not usable[s] or in_tree[s]:
+                            continue
+                        q_idx, q = s, pts[s]
+                        nbrs = index.within(q, radius)
+                        if near_v not in nbrs and math.dist(q, base) <= step:
+                            nbrs = np.append(nbrs, near_v)
+                        if len(nbrs) == 0:  # the snapped point fell beyond the step boundary
+                            continue
+                    else:
+                        nbrs = np.array([near_v], dtype=np.intp)
+                k = len(nbrs)
+                cand_pts = index.pts[nbrs]
+                diff = cand_pts - q
+                dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+                t_q = float(tmap[q_idx])
+                ec = edge_costs(dist, tree.tval[nbrs], t_q, weight, form)
+                c_n = tree.cost[nbrs]
+                through = c_n + ec
+                goal_row = False
+                if q_idx != g_idx:
+                    gd = math.dist(q, goal_pt)
+                    if gd <= step and (self.goal_vertex < 0 or self.goal_vertex not in nbrs):
+                        goal_row = True
+                # Lazy, batched edge checks: the cheapest few parents and every neighbour that
+                # could be rewired through q go in one vectorised call; the rest only if needed.
+                if k <= _LAZY_MIN:
+                    sel = np.arange(k)
+                    first = sel
+                else:
+                    order = np.argsort(through)
+                    first = order[:_LAZY_FIRST]
+                    maybe = np.flatnonzero(through[first[0]] + ec < c_n - 1e-9)
+                    sel = np.union1d(first, maybe)
+                batch = cand_pts[sel]
+                if goal_row:
+                    batch = np.vstack([batch, goal_pt])
+                res = check(q, batch)
+                valid = np.zeros(k, dtype=bool)
+                valid[sel] = res[: len(sel)]
+                goal_ok = goal_row and bool(res[-1])
+                if len(sel) < k and not valid[first].any():
+                    rest = np.setdiff1d(np.arange(k), sel, assume_unique=True)
+                    valid[rest] = check(q, cand_pts[rest])
+                through = np.where(valid, through, np.inf)
+                j = int(np.argmin(through))
+                if not math.isfinite(through[j]):
+                    continue
+                parent = int(nbrs[j])
+                x = self._add(q_idx, parent, float(through[j]))
+                last_add = it
+                if q_idx == g_idx:
+                    self.goal_vertex = x
+                # rewire the neighbourhood through x
+                cx = tree.cost[x]
+                new_cost = cx + ec
+                better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
+                better[j] = False
+                for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
+                    if c_u < tree.cost[u] - 1e-9:
+                        tree.reparent(u, x, c_u)
+                # connect to the goal when within the step boundary
+                if goal_ok:
+                    c_g = cx + float(edge_costs(gd, t_q, g_t, weight, form))
+                    if self.goal_vertex < 0:
+                        self.goal_vertex = self._add(g_idx, x, c_g)
+                    elif c_g < tree.cost[self.goal_vertex] - 1e-9:
+                        tree.reparent(self.goal_vertex, x, c_g)
             if self.goal_vertex >= 0:
                 c_now = float(tree.cost[self.goal_vertex])
                 if c_now < best - 1e-12:
