@@ -348,8 +348,8 @@ def test_unreachable_goal_exits_3_with_partial_outputs(tmp_path):
     [
         ("missing map", "map not found"),
         ("goal off map", "off the map"),
-        ("goal in obstacle", "goal (30.00, -6.00, 0.00) is on an obstacle (T = 0)"),
-        ("start in obstacle", "start (30.00, -6.00, 0.00) is on an obstacle (T = 0)"),
+        ("goal in obstacle", "goal (30.00, -6.00, 0.00) is inside an obstacle (T = 0)"),
+        ("start in obstacle", "start (30.00, -6.00, 0.00) is inside an obstacle (T = 0)"),
         ("empty map", "no points"),
         ("no start", "--start"),
         ("impassable map", "no map point is traversable"),
