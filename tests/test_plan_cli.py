@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -449,3 +450,26 @@ def test_on_trail_fraction_by_length():
     path = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     assert on_trail_fraction(path, pts, labels) == pytest.approx(0.5, abs=0.02)
     assert on_trail_fraction(path[:1], pts, labels) == 1.0
+
+
+def test_the_prepared_planning_map_is_cached_and_improvements_are_reported(tmp_path):
+    from trailmap.config import load_config
+    from trailmap.pipeline import Pipeline
+
+    folder = save_map(trail_map(), tmp_path / "map")
+    cfg = load_config().with_options(planner__max_iterations=400)
+    costs: list[float] = []
+    first = Pipeline(cfg, cache=tmp_path / "cache")
+    first.plan(folder, (10, 0, 0), out_dir=tmp_path / "p1",
+               on_improve=lambda cost, path, t: costs.append(cost))
+    assert first.counters["planning"].computed == 1 and first.counters["planning"].cached == 0
+    assert costs and all(b <= a for a, b in pairwise(costs))
+    again = Pipeline(cfg, cache=tmp_path / "cache")
+    again.plan(folder, (10, 0, 0), out_dir=tmp_path / "p2")
+    assert again.counters["planning"].cached == 1 and again.counters["planning"].computed == 0
+    a = json.loads((tmp_path / "p1" / "plan.json").read_text())
+    b = json.loads((tmp_path / "p2" / "plan.json").read_text())
+    assert a["waypoints"] == b["waypoints"]  # same seed and iterations: same plan from cache
+    other_w = Pipeline(cfg, cache=tmp_path / "cache")
+    other_w.plan(folder, (10, 0, 0), weight=0.2, out_dir=tmp_path / "p3")
+    assert other_w.counters["planning"].computed == 1  # T(w) changed: prepared again

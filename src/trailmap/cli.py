@@ -571,6 +571,8 @@ def plan(
         Path | None,
         typer.Option(help="pipeline config YAML (planner, waypoints and follower sections)"),
     ] = None,
+    cache_dir: CacheDir = None,
+    no_cache: NoCache = False,
 ) -> None:
     """Plan waypoints from the start to a goal on a traversability map (RRT*), with MCAP + PNG."""
     from trailmap.planning.stage import GoalUnreachableError, unreachable_message
@@ -584,11 +586,25 @@ def plan(
             update={"time_budget_s": time_budget})})
     elif time_budget is not None:
         cfg = cfg.with_options(planner__time_budget_s=time_budget)
-    from trailmap.pipeline import Pipeline
+    import time
 
-    with console.status(f"loading the map {map_dir}") as status, Pipeline(cfg) as pipe:
+    last = [0.0]
+
+    def improved(cost: float, path, t: float) -> None:
+        now = time.monotonic()
+        if now - last[0] >= (0.25 if console.is_terminal else 1.0):
+            last[0] = now
+            text = f"RRT*: best cost {cost:.2f} after {t:.2f} s"
+            if console.is_terminal:
+                status.update(text)
+            else:
+                console.print(text, highlight=False)
+
+    with console.status(f"loading the map {map_dir}") as status, _pipeline(
+        cfg, map_dir, cache_dir, no_cache, None, None
+    ) as pipe:
         outcome, paths = pipe.plan(map_dir, goal, start, weight, out_dir,
-                                   progress_text=status.update)
+                                   progress_text=status.update, on_improve=improved)
     p = outcome.plan
     first = p.timing.first_solution_s
 

@@ -242,7 +242,8 @@ class Pipeline:
             raise InputError(f"--force {unknown[0]}: not a stage; use one of {', '.join(STAGES)}")
         self.force = {s for f in force for s in DOWNSTREAM[f]}
         self.progress = progress or StageProgress()
-        self.counters: dict[str, StageCounter] = {s: StageCounter() for s in STAGES}
+        self.counters: dict[str, StageCounter] = {s: StageCounter() for s in (*STAGES,
+                                                                               "planning")}
         self.notes: list[str] = []
         self._clock = _Clock()
         env = os.environ.get(CHUNK_ENV)
@@ -844,9 +845,13 @@ class Pipeline:
         out_dir: str | Path | None = None,
         *,
         progress_text: Callable[[str], None] | None = None,
+        on_improve: Callable[[float, np.ndarray, float], None] | None = None,
     ):
         """Plan on a map folder with the config's planner, waypoint and follower settings;
-        writes the plan folder (default: ``plan/`` beside the map folder). Returns
+        writes the plan folder (default: ``plan/`` beside the map folder). The prepared
+        planning map (downsampled map, k-d trees, edge raster) is cached, keyed by the map's
+        content at this w and the preparation settings, so repeated plans pay for it once.
+        ``on_improve(cost, path, t)`` sees every improvement of the best cost. Returns
         (:class:`~trailmap.planning.stage.PlanOutcome`, the files written)."""
         from trailmap.planning.stage import run_plan
 
@@ -857,11 +862,35 @@ class Pipeline:
         stamp_ns = int(load_map_meta(map_dir).get("stamp_ns", 0) or 0)
         outcome = run_plan(tmap, goal, start, weight, planner=cfg.planner,
                            waypoints=cfg.waypoints, follower=cfg.follower, stamp_ns=stamp_ns,
-                           progress=progress_text)
+                           progress=progress_text, on_improve=on_improve,
+                           prepare=self._prepared_map)
         if progress_text is not None:
             progress_text("writing outputs")
         paths = outputs.write_plan_folder(outcome, tmap, target)
         return outcome, paths
+
+
+    def _prepared_map(self, points, traversability, params, labels):
+        """:func:`~trailmap.planning.rrt_star.prepare_map` through the cache (stage
+        ``planning``: one entry per map content, w and preparation settings)."""
+        from trailmap.planning.rrt_star import PreparedMap, prepare_map, prepared_map_key
+
+        key = prepared_map_key(points, traversability, params, labels)
+        entry = self.cache.entry("planning", key)
+        counter = self.counters["planning"]
+        if entry.complete:
+            try:
+                pmap = PreparedMap.from_arrays(next(entry.iter_chunks()))
+                counter.cached += 1
+                return pmap
+            except CacheCorruption as exc:
+                self._damaged("planning", exc.path, exc.why)
+        pmap = prepare_map(points, traversability, params, labels)
+        counter.computed += 1
+        entry.clear()
+        entry.start({"log": "map"})
+        entry.finish([entry.write_chunk(0, pmap.to_arrays())], 1, {})
+        return pmap
 
 
 class _ChunkedRun:

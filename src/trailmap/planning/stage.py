@@ -10,6 +10,7 @@ plan.json) are written by the pipeline (:mod:`trailmap.pipeline.outputs`).
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -21,7 +22,15 @@ from trailmap.classes import TrailClass
 from trailmap.errors import InputError
 from trailmap.planning.follower import resample_path
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
-from trailmap.planning.rrt_star import EmptyMapError, PlanningError, PlanResult, plan_path
+from trailmap.planning.rrt_star import (
+    EmptyMapError,
+    ImproveCallback,
+    PlanningError,
+    PlanResult,
+    PreparedMap,
+    plan_on_map,
+    prepare_map,
+)
 from trailmap.planning.waypoints import WaypointSchedule, plan_waypoints
 from trailmap.types import TraversabilityMap
 
@@ -149,13 +158,18 @@ def run_plan(
     follower: FollowerParams | None = None,
     stamp_ns: int = 0,
     progress: Callable[[str], None] | None = None,
+    on_improve: ImproveCallback | None = None,
+    prepare: Callable[..., PreparedMap] | None = None,
 ) -> PlanOutcome:
     """Plan from ``start`` to ``goal`` ((3,), map frame, metres) on ``tmap``.
 
     ``start`` defaults to the translation of the map's ``start`` pose (the recording's first
     pose); both snap to the nearest traversable map point within the planner's tolerance.
     ``weight`` overrides the map's w (T(w) is recomputed from Cs and Cg; nothing is rebuilt).
-    ``stamp_ns`` is the plan's start time for the outputs.
+    ``stamp_ns`` is the plan's start time for the outputs; ``on_improve(cost, path, t)`` is
+    called at every fall of the best cost; ``prepare(points, traversability, params, labels)``
+    replaces :func:`~trailmap.planning.rrt_star.prepare_map` (e.g. a cached one); its time
+    counts against the planner's time budget.
     An unreachable goal is not an error here: the outcome then holds the best partial path with
     ``plan.reached`` False. Raises a one-line :class:`PlanningError` for an empty map, a start or
     goal off the map or in an obstacle, or a bad weight.
@@ -175,9 +189,13 @@ def run_plan(
         start = np.asarray(tmap.start, dtype=np.float64)[:3, 3]
     start_q = _point3(start, "start")
     goal_q = _point3(goal, "goal")
+    t_begin = time.perf_counter()
     t = tmap.traversability(w)
+    say(f"preparing the planning map (w = {w:g})")
+    pmap = (prepare or prepare_map)(tmap.points, t, planner, tmap.labels)
     say(f"planning (RRT*, w = {w:g})")
-    plan = plan_path(tmap.points, t, start_q, goal_q, planner, tmap.labels)
+    plan = plan_on_map(pmap, start_q, goal_q, planner, on_improve=on_improve,
+                       started_at=t_begin)
     say("waypoints")
     schedule = plan_waypoints(plan.path, plan.path_traversability, waypoints, follower)
     share = on_trail_fraction(plan.path, tmap.points, tmap.labels)
