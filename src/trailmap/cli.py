@@ -85,6 +85,17 @@ OdometryTopic = Annotated[str | None, typer.Option("--odometry-topic", help="nav
 LabelsTopic = Annotated[
     str | None, typer.Option("--labels-topic", help="ground-truth class image topic")
 ]
+PoseSource = Annotated[
+    str | None,
+    typer.Option("--pose-source", help="where the robot poses come from: auto (default; "
+                 "Odometry, then TF, then PoseStamped / PoseWithCovarianceStamped), a topic, "
+                 "tf, or tf:PARENT:CHILD (e.g. tf:odom:base_link)"),
+]
+LidarModel = Annotated[
+    str | None,
+    typer.Option("--lidar-model", help="LiDAR of raw velodyne_msgs/VelodyneScan packets, e.g. "
+                 "HDL-32E, VLP-16, VLP-32C (default: detected from the packets)"),
+]
 Recover = Annotated[
     bool,
     typer.Option("--recover", help="read what is readable from a damaged log and report the loss"),
@@ -139,6 +150,11 @@ def simulate(
         Path | None,
         typer.Option(help="also export RGB frames + labels as a YOLO segmentation dataset here"),
     ] = None,
+    lidar_packets: Annotated[
+        bool,
+        typer.Option("--lidar-packets", help="record the HDL-32E as raw velodyne_msgs/"
+                     "VelodyneScan packets on /velodyne_packets instead of PointCloud2"),
+    ] = False,
 ) -> None:
     """Drive a route of a simulated hiking-trail world and record its sensors to logs."""
     from trailmap.io.writer import format_from_path
@@ -159,6 +175,16 @@ def simulate(
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
     world_cfg = load_world(world)
     sim = load_sim_config(sim_config)
+    if lidar_packets:
+        from pydantic import ValidationError
+
+        from trailmap.configfile import validation_message
+
+        try:
+            sim = type(sim).model_validate(
+                {**sim.model_dump(), "lidar": {**sim.lidar.model_dump(), "packets": True}})
+        except ValidationError as exc:
+            raise TrailmapError(validation_message("--lidar-packets", exc)) from None
     profile = load_profile(robot)
     with console.status("building world"):
         built = build_world(world_cfg)
@@ -209,9 +235,16 @@ def info(
     labels_topic: LabelsTopic = None,
     recover: Recover = False,
     robot: Annotated[str, typer.Option(help="robot profile for missing TF")] = DEFAULT_PROFILE,
+    pose_source: PoseSource = None,
+    lidar_model: LidarModel = None,
+    as_json: Annotated[
+        bool,
+        typer.Option("--json", help="print the whole report as JSON (schema: "
+                     "src/trailmap/data/info.schema.json)"),
+    ] = False,
 ) -> None:
     """Topics, rates, detected roles, encodings, pose coverage and warnings of a log."""
-    from trailmap.io import print_info
+    from trailmap.io import info_json, print_info
     from trailmap.robot import load_profile
 
     profile = load_profile(robot)
@@ -224,15 +257,14 @@ def info(
         odometry=odometry_topic,
         labels=labels_topic,
     )
-    fallback = profile.extrinsics()
-    print_info(
-        logs if len(logs) > 1 else logs[0],
-        out,
-        overrides,
-        recover=recover,
-        base_frame=profile.base_frame,
-        fallback_extrinsics=fallback,
-    )
+    kwargs = dict(recover=recover, base_frame=profile.base_frame,
+                  fallback_extrinsics=profile.extrinsics(), pose_source=pose_source,
+                  lidar_model=lidar_model)
+    log = logs if len(logs) > 1 else logs[0]
+    if as_json:
+        print(json.dumps(info_json(log, overrides, **kwargs), indent=1))
+    else:
+        print_info(log, out, overrides, **kwargs)
 
 
 @app.command("train-seg")
@@ -497,6 +529,8 @@ def terrain(
     ] = True,
     lidar_topic: LidarTopic = None,
     odometry_topic: OdometryTopic = None,
+    pose_source: PoseSource = None,
+    lidar_model: LidarModel = None,
     recover: Recover = False,
     cache_dir: CacheDir = None,
     no_cache: NoCache = False,
@@ -509,7 +543,8 @@ def terrain(
     with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
                                             progress) as pipe:
         run = pipe.terrain(logs if len(logs) > 1 else logs[0], out_path, overrides=overrides,
-                           deskew=deskew, recover=recover, truth=truth)
+                           deskew=deskew, recover=recover, truth=truth,
+                           pose_source=pose_source, lidar_model=lidar_model)
     stage = run.stage
     out.print(
         f"{stage['processed']} of {stage['scans']} scans analysed "
@@ -668,6 +703,8 @@ def build_map(
     depth_info_topic: DepthInfoTopic = None,
     odometry_topic: OdometryTopic = None,
     labels_topic: LabelsTopic = None,
+    pose_source: PoseSource = None,
+    lidar_model: LidarModel = None,
     recover: Recover = False,
     cache_dir: CacheDir = None,
     no_cache: NoCache = False,
@@ -688,7 +725,8 @@ def build_map(
     with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, force,
                                             progress) as pipe:
         result = pipe.build_map(logs if len(logs) > 1 else logs[0], out_dir,
-                                overrides=overrides, recover=recover)
+                                overrides=overrides, recover=recover,
+                                pose_source=pose_source, lidar_model=lidar_model)
     _print_build(result)
 
 

@@ -59,6 +59,7 @@ from trailmap.io.writer import (
     LogWriter,
     header,
     pointcloud2_msg,
+    robot_tf_msg,
     static_tf_msg,
     transform_msg,
 )
@@ -209,11 +210,12 @@ def terrain_cloud_msg(result: TerrainResult) -> dict:
 
 
 def _robot_msgs(trajectory: Trajectory, stamp: int) -> tuple[dict, dict]:
-    """The robot pose (PoseStamped, map frame) and its TF map -> base_link at ``stamp``."""
-    tf = transform_msg(stamp, "map", "base_link", trajectory.transforms_at([stamp])[0])
-    t = tf["transform"]
+    """The robot pose (PoseStamped, map frame) and its TF on the REP-105 chain
+    map -> odom (identity, /tf_static) -> base_link at ``stamp``."""
+    t_map_base = trajectory.transforms_at([stamp])[0]
+    t = transform_msg(stamp, "map", "base_link", t_map_base)["transform"]
     pose = {"position": t["translation"], "orientation": t["rotation"]}
-    return {"header": tf["header"], "pose": pose}, {"transforms": [tf]}
+    return {"header": header(stamp, "map"), "pose": pose}, robot_tf_msg(stamp, t_map_base)
 
 
 def write_terrain_mcap(

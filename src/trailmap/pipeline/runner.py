@@ -83,6 +83,9 @@ TRAVERSABLE_T = 0.5  # the summary's "traversable" share counts points with T >=
 PERCEPTION_TOPICS = ("rgb", "depth", "camera_info", "depth_info", "labels", "odometry", "tf",
                      "tf_static")  # fmt: skip
 TERRAIN_TOPICS = ("lidar", "odometry", "tf", "tf_static")
+# every topic a trajectory may come from (--pose-source): they all enter both sensor keys
+POSE_TYPES = frozenset({"nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
+                        "geometry_msgs/msg/PoseWithCovarianceStamped", "tf2_msgs/msg/TFMessage"})
 CHUNK_ENV = "TRAILMAP_CHUNK_ITEMS"
 
 
@@ -180,16 +183,22 @@ class _Log:
     profile: RobotProfile
     digests: dict[str, str]
     recover: bool
+    source: dict[str, Any]
     _trajectory: tuple[Trajectory, Any] | None = None
     _tf: Any = None
 
     def topics_of(self, roles: Iterable[str]) -> dict[str, str]:
-        return {r: self.digests[t] for r in roles if (t := self.roles.get(r))}
+        """Digests of the topics of ``roles`` and of every possible pose source."""
+        out = {r: self.digests[t] for r in roles if (t := self.roles.get(r))}
+        out.update({f"pose:{t}": d for t, d in self.digests.items()
+                    if self.reader.topics[t].msgtype in POSE_TYPES})
+        return out
 
     @property
     def trajectory(self) -> Trajectory:
         if self._trajectory is None:
-            self._trajectory = load_trajectory(self.reader, self.roles)
+            self._trajectory = load_trajectory(self.reader, self.roles,
+                                               base_frame=self.profile.base_frame)
         return self._trajectory[0]
 
     @property
@@ -261,11 +270,13 @@ class Pipeline:
 
     # -------------------------------------------------------------------------- the log
     def _open(self, log, overrides: Mapping[str, str] | None, recover: bool,
-              required: Iterable[str], topic_roles: Iterable[str]) -> _Log:
+              required: Iterable[str], topic_roles: Iterable[str],
+              pose_source: str | None = None, lidar_model: str | None = None) -> _Log:
         cfg = self.config
         reader = open_log(log, recover=recover)
         try:
-            roles = roles_for(reader, {**cfg.topics.overrides(), **(overrides or {})})
+            roles = roles_for(reader, {**cfg.topics.overrides(), **(overrides or {})},
+                              pose_source=pose_source, lidar_model=lidar_model)
             for role in required:
                 roles.require(role)
             if "rgb" in required and cfg.segmenter.backend == "labels":
@@ -274,6 +285,7 @@ class Pipeline:
                 )
             profile = load_profile(cfg.robot)
             topics = [t for r in topic_roles if (t := roles.get(r))]
+            topics += [t for t, info in reader.topics.items() if info.msgtype in POSE_TYPES]
             digests = topic_digests(
                 reader, topics, None if self.cache.ephemeral else self.cache.root,
                 recover=recover,
@@ -281,7 +293,8 @@ class Pipeline:
         except BaseException:
             reader.close()
             raise
-        return _Log(reader, roles, profile, digests, recover)
+        return _Log(reader, roles, profile, digests, recover,
+                    {"pose_source": pose_source, "lidar_model": lidar_model})
 
     # ------------------------------------------------------------------------ the keys
     def _perception_key(self, lg: _Log) -> str:
@@ -297,14 +310,14 @@ class Pipeline:
             topics=lg.topics_of(PERCEPTION_TOPICS), roles=dict(lg.roles.topics),
             segmenter=seg.model_dump(mode="json", exclude={"model"}), model=model_digest,
             semantic_cloud=self._semantic_cloud_params(lg.profile), profile=lg.profile,
-            recover=lg.recover,
+            recover=lg.recover, source=lg.source,
         )
 
     def _terrain_key(self, lg: _Log, deskew: bool | None) -> str:
         return stage_key(
             "terrain", STAGE_VERSIONS["terrain"], topics=lg.topics_of(TERRAIN_TOPICS),
             roles=dict(lg.roles.topics), terrain=self.config.terrain, deskew=deskew,
-            profile=lg.profile, recover=lg.recover,
+            profile=lg.profile, recover=lg.recover, source=lg.source,
         )
 
     def _fusion_key(self, keys: dict[str, str]) -> str:
@@ -527,17 +540,21 @@ class Pipeline:
         *,
         overrides: Mapping[str, str] | None = None,
         recover: bool = False,
+        pose_source: str | None = None,
+        lidar_model: str | None = None,
     ) -> BuildResult:
         """Build the global traversability map of ``log`` into the map folder ``out_dir``
         (None: compute and return it without writing). Needs the camera (rgb, depth), the
-        LiDAR and odometry; a log without one raises a one-line InputError naming the role."""
+        LiDAR and a pose source (``pose_source``: see ``trailmap.io.POSE_SOURCE_HELP``; default
+        auto); a log without one raises a one-line InputError naming what is missing.
+        ``lidar_model`` names the LiDAR of a packet-only log (default: from the packets)."""
         t_start = time.perf_counter()
         cfg = self.config
         mp = cfg.mapping
         if out_dir is not None:
             outputs.check_output_folder(out_dir, "map")
-        lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar", "odometry"),
-                        PERCEPTION_TOPICS + TERRAIN_TOPICS)
+        lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar"),
+                        PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
         with lg.reader:
             keys = {"perception": self._perception_key(lg), "terrain": self._terrain_key(lg, None)}
             self._verify_reads(keys)
@@ -787,11 +804,14 @@ class Pipeline:
         recover: bool = False,
         truth: bool = True,
         on_result: Callable[[TerrainResult], None] | None = None,
+        pose_source: str | None = None,
+        lidar_model: str | None = None,
     ) -> TerrainRun:
         """The terrain stage alone; the terrain clouds written to ``out`` (MCAP) when given.
         With ``truth`` and a simulator recording, the figures against its ground truth."""
         cfg = self.config
-        lg = self._open(log, overrides, recover, ("lidar", "odometry"), TERRAIN_TOPICS)
+        lg = self._open(log, overrides, recover, ("lidar",), TERRAIN_TOPICS, pose_source,
+                        lidar_model)
         with lg.reader:
             key = self._terrain_key(lg, deskew)
             self._verify("terrain", key)
