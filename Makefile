@@ -11,7 +11,7 @@ SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/t
 	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup setup-yolo samples demo test lint bench small-sample model clean-samples clean help
+.PHONY: setup setup-yolo samples demo test lint bench sweep small-sample model clean-samples clean help
 
 help:
 	@echo "make demo     run trailmap on the shipped sample recording"
@@ -19,6 +19,7 @@ help:
 	@echo "make setup-yolo  the Ultralytics environment of the yolo backend (~6 GB, cached)"
 	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
+	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
 	@echo "make model    retrain the shipped segmentation model (long)"
 
@@ -71,6 +72,19 @@ model: $(VENV)/.installed $(SAMPLES)/.standard
 	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml --out $(MODEL)
 	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(MODEL) \
 		--json $(SAMPLES)/models/trailnet.heldout.json
+
+# The paper's Table I study: survey drives of both routes (simulated once, as the paper
+# teleoperated before planning), their maps (stage cache), 5 weights x 5 runs per route.
+SWEEP := data/sweep
+sweep: $(VENV)/.installed
+	@[ -f $(SWEEP)/survey_path1.mcap ] || $(TRAILMAP) simulate --route path1 --seed 301 \
+		--out $(SWEEP)/survey_path1.mcap
+	@[ -f $(SWEEP)/survey_path2.mcap ] || $(TRAILMAP) simulate --route path2 --seed 302 \
+		--out $(SWEEP)/survey_path2.mcap
+	$(TRAILMAP) sweep-weights $(SWEEP)/survey_path1.mcap --route path1 --runs 5 --jobs 2 \
+		--iterations 20000 --out out/sweep/path1
+	$(TRAILMAP) sweep-weights $(SWEEP)/survey_path2.mcap --route path2 --runs 5 --jobs 2 \
+		--iterations 20000 --out out/sweep/path2
 
 clean-samples:
 	rm -rf $(SAMPLES)/.standard $(SAMPLES)/trail_p1.* $(SAMPLES)/trail_p2.* $(SAMPLES)/formats

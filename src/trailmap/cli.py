@@ -771,6 +771,78 @@ def _print_build(result) -> None:
     out.print(f"wrote {result.out_dir}/ ({names})")
 
 
+@app.command("sweep-weights")
+@user_errors
+def sweep_weights(
+    log_or_map: Annotated[
+        Path, typer.Argument(help="a recording (its map is built or taken from the cache) or a "
+                             "map folder")
+    ],
+    weights: Annotated[
+        str, typer.Option(help="comma-separated fusion weights w in [0, 1]")
+    ] = "0,0.25,0.5,0.75,1",
+    runs: Annotated[int, typer.Option(min=1, help="runs (seeds) per weight")] = 5,
+    route: Annotated[
+        str | None, typer.Option(help="a route of the recording's simulated world (start and "
+                                 "goal: its ends), e.g. path1")
+    ] = None,
+    start: Annotated[
+        tuple[float, float, float] | None,
+        typer.Option("--start", metavar="X Y Z", help="start in the map frame (m)"),
+    ] = None,
+    goal: Annotated[
+        tuple[float, float, float] | None,
+        typer.Option("--goal", metavar="X Y Z", help="goal in the map frame (m)"),
+    ] = None,
+    jobs: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
+    seed: Annotated[int | None, typer.Option(help="seed of the first run (config: 0)")] = None,
+    iterations: Annotated[
+        int, typer.Option(min=100, help="RRT* samples per run (no time limit: repeatable)")
+    ] = 6000,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="sweep folder to write")] = Path(
+        "out/sweep"),
+    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    segmenter: Annotated[
+        str | None, typer.Option(help="segmenter for a recording's map (config: trailnet)")
+    ] = None,
+    cache_dir: CacheDir = None,
+    no_cache: NoCache = False,
+) -> None:
+    """The paper's Table I study: plan and drive at each weight w, several seeds each."""
+    try:
+        ws = [float(w) for w in weights.split(",") if w.strip()]
+    except ValueError:
+        raise TrailmapError(f"--weights {weights!r}: give numbers, e.g. 0,0.5,1") from None
+    cfg = _config(config, segmenter__backend=segmenter)
+    with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, None,
+                                            progress) as pipe:
+        progress.start("sweep", len(ws) * runs, "runs")
+
+        def tick(done: int, total: int) -> None:
+            progress.advance("sweep")
+
+        result = pipe.sweep(log_or_map, out_dir, weights=ws, runs=runs, route=route,
+                            start=start, goal=goal, seed=seed, iterations=iterations,
+                            jobs=jobs, progress=tick)
+        progress.done("sweep")
+    table = Table(title=f"weight sweep ({result.runs[0].truth or 'map labels'})",
+                  show_edge=False)
+    for col in ("route", "w", "time s", "distance m", "on trail %", "failed"):
+        table.add_column(col, justify="right")
+    for s in result.summaries:
+        def pm(m: str, s=s) -> str:
+            return "-" if s.mean[m] is None else f"{s.mean[m]:.1f} ± {s.std[m]:.1f}"
+
+        table.add_row(s.route, f"{s.weight:g}", pm("time_s"), pm("distance_m"),
+                      pm("on_trail_pct"), f"{s.failed}/{s.runs}")
+    out.print(table)
+    for r in result.runs:
+        if r.error:
+            console.print(f"[yellow]note:[/] w = {r.weight:g} run {r.run}: {r.error}",
+                          highlight=False)
+    out.print(f"wrote {out_dir}/ ({', '.join(p.name for p in result.files)})")
+
+
 @app.command("cache")
 @user_errors
 def cache_cmd(

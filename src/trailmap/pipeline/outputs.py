@@ -79,8 +79,10 @@ __all__ = [
     "TERRAIN_TOPIC",
     "TRAVERSABILITY_PNG",
     "check_output_folder",
+    "strict_json",
     "write_map_folder",
     "write_plan_folder",
+    "write_staged",
     "write_terrain_mcap",
 ]
 
@@ -102,7 +104,7 @@ TERRAIN_TOPIC = "/terrain_map"
 _LINE_STRIP, _LINE_LIST, _SPHERE_LIST, _SPHERE, _TEXT = 4, 5, 7, 2, 9
 _ADD = 0
 
-_KIND_MARKER = {"map": NPZ_NAME, "plan": PLAN_JSON}
+_KIND_MARKER = {"map": NPZ_NAME, "plan": PLAN_JSON, "sweep": "sweep.json"}
 
 
 def check_output_folder(folder: str | os.PathLike, kind: str) -> Path:
@@ -130,7 +132,24 @@ def check_output_folder(folder: str | os.PathLike, kind: str) -> Path:
     return folder
 
 
-def _staged(folder: Path, kind: str, write: Callable[[Path], None]) -> Path:
+def strict_json(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (strict JSON: no NaN/Infinity)."""
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if np.isfinite(f) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def write_staged(folder: str | os.PathLike, kind: str, write: Callable[[Path], None]) -> Path:
+    """Build an output folder of ``kind`` by ``write(staging_folder)`` and swap it into place
+    (see :func:`check_output_folder` for what may be replaced)."""
+    folder = Path(folder)
     check_output_folder(folder, kind)
     tmp = staging_folder(folder)
     try:
@@ -190,7 +209,7 @@ def write_map_folder(
         files.append(tmp / CONFIG_YAML)
         names.extend(p.name for p in files)
 
-    _staged(folder, "map", write)
+    write_staged(folder, "map", write)
     return [folder / n for n in names]
 
 
@@ -401,5 +420,5 @@ def write_plan_folder(
         render_plan(tmp / PLAN_PNG, outcome.plan, outcome.schedule, colour_by="traversability")
         write_json(tmp / PLAN_JSON, outcome.summary())
 
-    _staged(folder, "plan", write)
+    write_staged(folder, "plan", write)
     return [folder / n for n in (PLAN_MCAP, PLAN_PNG, PLAN_JSON)]

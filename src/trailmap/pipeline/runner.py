@@ -23,7 +23,7 @@ import json
 import os
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -591,7 +591,7 @@ class Pipeline:
                         "wall_s": time.perf_counter() - t_start, "keyframes": keyframes}
                 written = outputs.write_map_folder(
                     out_dir, tmap, stamp_ns=int(stats["last_stamp_ns"]), meta=meta,
-                    report=_strict(full), config=cfg.model_dump(mode="json"),
+                    report=outputs.strict_json(full), config=cfg.model_dump(mode="json"),
                 )
                 self.progress.done("write")
         report["outputs"] = [str(p) for p in written]
@@ -890,6 +890,61 @@ class Pipeline:
         return outcome, paths
 
 
+    # ---------------------------------------------------------------------------- sweep
+    def sweep(
+        self,
+        log_or_map: str | Path,
+        out_dir: str | Path,
+        *,
+        weights: Sequence[float],
+        runs: int,
+        route: str | None = None,
+        start=None,
+        goal=None,
+        seed: int | None = None,
+        iterations: int = 6000,
+        jobs: int = 1,
+        progress: Callable[[int, int], None] | None = None,
+    ):
+        """The weight study (``trailmap sweep-weights``) on a map folder, or on a log whose map
+        the pipeline builds (from its cache). ``route`` names a route of the recording's
+        simulated world (start and goal its ends), else ``start`` and ``goal`` (map frame, m).
+        With a simulator recording the runs are judged on its ground truth. Returns a
+        :class:`~trailmap.pipeline.sweep.SweepResult`."""
+        from trailmap.pipeline.sweep import SweepSpec, run_sweep, write_sweep_folder
+
+        outputs.check_output_folder(out_dir, "sweep")
+        path = Path(log_or_map)
+        truth = None
+        log_file = None
+        if (path.is_dir() and (path / "map.npz").is_file()) or path.suffix == ".npz":
+            tmap = load_map(path)
+        else:
+            tmap = self.build_map(path, None).map
+            log_file = path
+        if log_file is not None:
+            from trailmap.sim.truth import find_ground_truth, load_ground_truth
+
+            try:
+                truth = load_ground_truth(find_ground_truth(log_file))
+            except InputError:
+                truth = None
+        if route is not None:
+            start, goal = _route_ends(truth, route, tmap)
+        elif start is None or goal is None:
+            raise InputError("give --route NAME, or --start X Y Z and --goal X Y Z")
+        spec = SweepSpec(tuple(float(w) for w in weights), int(runs),
+                         int(self.config.planner.seed if seed is None else seed),
+                         route or "custom", tuple(map(float, start)), tuple(map(float, goal)),
+                         int(iterations))
+        root = None if self.cache.ephemeral else str(self.cache.root)
+        results = run_sweep(tmap, self.config, spec, truth=None if truth is None else
+                            truth.raster, jobs=jobs, cache_root=root, progress=progress)
+        counters = {k: dataclasses.asdict(v) for k, v in self.counters.items()}
+        return write_sweep_folder(Path(out_dir), results, tmap, spec, self.config,
+                                  {"log_or_map": str(path), "counters": counters,
+                                   "jobs": jobs})
+
     def _prepared_map(self, points, traversability, params, labels):
         """:func:`~trailmap.planning.rrt_star.prepare_map` through the cache (stage
         ``planning``: one entry per map content, w and preparation settings)."""
@@ -1003,15 +1058,22 @@ def _report_lines(cls, data: Mapping[str, Any]) -> list[str]:
     return cls(**{k: v for k, v in data.items() if k in names}).lines()
 
 
-def _strict(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by None (strict JSON)."""
-    if isinstance(value, dict):
-        return {k: _strict(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_strict(v) for v in value]
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if np.isfinite(f) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
+def _route_ends(truth, route: str, tmap: TraversabilityMap):
+    """Start and goal (map frame = the simulated world's frame, m) of a route of the world the
+    recording was made in: its first and last points, at the map's height there."""
+    from scipy.spatial import cKDTree
+
+    from trailmap.sim.config import load_world
+    from trailmap.sim.world import build_world
+
+    if truth is None:
+        raise InputError(f"--route {route}: only a simulator recording (with its ground truth "
+                         "folder) names routes; give --start X Y Z and --goal X Y Z")
+    world = build_world(load_world(Path(truth.path) / "world.yaml"))
+    line = world.route(route)
+    tree = cKDTree(np.asarray(tmap.points)[:, :2])
+    ends = []
+    for xy in (line.xy[0], line.xy[-1]):
+        _, i = tree.query(xy)
+        ends.append((float(xy[0]), float(xy[1]), float(tmap.points[i, 2])))
+    return ends[0], ends[1]
