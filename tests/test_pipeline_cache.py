@@ -231,3 +231,8 @@ def test_stage_packages_never_import_config_pipeline_or_cli(package):
                 if any(name == f or name.startswith(f + ".") for f in FORBIDDEN):
                     bad.append(f"{path.relative_to(REPO)}:{node.lineno} imports {name}")
     assert not bad, "\n".join(bad)
+
+
+def test_version_prints_without_a_command():
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.output.startswith("trailmap ")

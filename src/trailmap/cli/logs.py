@@ -1,0 +1,180 @@
+"""`trailmap simulate` and `trailmap info`: recordings made and inspected."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from trailmap.cli.common import (
+    DEFAULT_WORLD,
+    CameraInfoTopic,
+    DepthInfoTopic,
+    DepthTopic,
+    LabelsTopic,
+    LidarModel,
+    LidarTopic,
+    OdometryTopic,
+    PoseSource,
+    Recover,
+    RgbTopic,
+    app,
+    console,
+    out,
+    progress_bar,
+    topic_overrides,
+    user_errors,
+)
+from trailmap.errors import TrailmapError
+from trailmap.robot import DEFAULT_PROFILE
+
+
+@app.command()
+@user_errors
+def simulate(
+    out_paths: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="output log: .mcap, .bag, or a folder for rosbag2; repeat to "
+            "write the same messages in several formats",
+        ),
+    ] = None,
+    world: Annotated[Path, typer.Option(help="world YAML")] = DEFAULT_WORLD,
+    route: Annotated[str, typer.Option(help="route of the world to drive")] = "path1",
+    seed: Annotated[int, typer.Option(help="seed of the sensor noise, wander and drift")] = 0,
+    duration: Annotated[
+        float | None, typer.Option(help="seconds to drive (default: the whole route)", min=0.1)
+    ] = None,
+    fmt: Annotated[
+        str | None,
+        typer.Option("--format", help="mcap | ros1 | ros2 (default: from each --out path)"),
+    ] = None,
+    sim_config: Annotated[
+        Path | None,
+        typer.Option("--sim-config", help="YAML with sensor/drive settings (see configs/sim/)"),
+    ] = None,
+    robot: Annotated[str, typer.Option(help="robot profile name or YAML")] = DEFAULT_PROFILE,
+    dataset: Annotated[
+        Path | None,
+        typer.Option(help="also export RGB frames + labels as a YOLO segmentation dataset here"),
+    ] = None,
+    lidar_packets: Annotated[
+        bool,
+        typer.Option("--lidar-packets", help="record the HDL-32E as raw velodyne_msgs/"
+                     "VelodyneScan packets on /velodyne_packets instead of PointCloud2"),
+    ] = False,
+) -> None:
+    """Drive a route of a simulated hiking-trail world and record its sensors to logs."""
+    from trailmap.io.writer import format_from_path
+    from trailmap.robot import load_profile
+    from trailmap.sim import load_sim_config
+    from trailmap.sim.config import load_world
+    from trailmap.sim.record import Output
+    from trailmap.sim.record import simulate as run_simulation
+    from trailmap.sim.world import build_world
+
+    if fmt is not None and fmt not in ("mcap", "ros1", "ros2"):
+        raise TrailmapError(f"--format {fmt!r}: use mcap, ros1 or ros2")
+    out_paths = out_paths or []
+    if not out_paths and dataset is None:
+        raise TrailmapError("nothing to write: give --out FILE (and/or --dataset DIR)")
+    if fmt is not None and len(out_paths) > 1:
+        raise TrailmapError("--format applies to a single --out; name each output by extension")
+    outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
+    world_cfg = load_world(world)
+    sim = load_sim_config(sim_config)
+    if lidar_packets:
+        from pydantic import ValidationError
+
+        from trailmap.configfile import validation_message
+
+        try:
+            sim = type(sim).model_validate(
+                {**sim.model_dump(), "lidar": {**sim.lidar.model_dump(), "packets": True}})
+        except ValidationError as exc:
+            raise TrailmapError(validation_message("--lidar-packets", exc)) from None
+    profile = load_profile(robot)
+    with console.status("building world"):
+        built = build_world(world_cfg)
+        built.route(route)
+    with progress_bar() as bar:
+        task = bar.add_task(f"simulating {route}", total=1.0)
+
+        def tick(done: float, total: float) -> None:
+            bar.update(task, completed=done / max(total, 1e-9))
+
+        summary = run_simulation(built, sim, profile, route, seed, duration, outputs, dataset, tick)
+    table = Table(title=f"simulated {summary.route} (seed {seed})", show_edge=False)
+    table.add_column("topic")
+    table.add_column("messages", justify="right")
+    for topic, n in sorted(summary.counts.items()):
+        table.add_row(topic, str(n))
+    if summary.outputs:
+        out.print(table)
+    pts = summary.lidar_points
+    lidar = f"; {sum(pts) / len(pts):.0f} LiDAR points per turn" if pts else ""
+    out.print(
+        f"{summary.duration_s:.1f} s driven in {summary.wall_s:.1f} s "
+        f"({summary.realtime_factor:.2f}x real time){lidar}"
+    )
+    for p in summary.outputs:
+        out.print(f"wrote {p}")
+    for p in summary.ground_truth:
+        out.print(f"ground truth in {p}")
+    if dataset:
+        out.print(f"dataset: {summary.dataset_frames} frames added to {dataset}")
+
+
+@app.command()
+@user_errors
+def info(
+    logs: Annotated[
+        list[Path],
+        typer.Argument(
+            help="log(s): .mcap, .bag (or split bags / a folder of them), rosbag2 folder"
+        ),
+    ],
+    lidar_topic: LidarTopic = None,
+    rgb_topic: RgbTopic = None,
+    depth_topic: DepthTopic = None,
+    camera_info_topic: CameraInfoTopic = None,
+    depth_info_topic: DepthInfoTopic = None,
+    odometry_topic: OdometryTopic = None,
+    labels_topic: LabelsTopic = None,
+    recover: Recover = False,
+    robot: Annotated[str, typer.Option(help="robot profile for missing TF")] = DEFAULT_PROFILE,
+    pose_source: PoseSource = None,
+    lidar_model: LidarModel = None,
+    as_json: Annotated[
+        bool,
+        typer.Option("--json", help="print the whole report as JSON (schema: "
+                     "src/trailmap/data/info.schema.json)"),
+    ] = False,
+) -> None:
+    """Topics, rates, detected roles, encodings, pose coverage and warnings of a log."""
+    from trailmap.io import info_json, print_info
+    from trailmap.robot import load_profile
+
+    profile = load_profile(robot)
+    overrides = topic_overrides(
+        lidar=lidar_topic,
+        rgb=rgb_topic,
+        depth=depth_topic,
+        camera_info=camera_info_topic,
+        depth_info=depth_info_topic,
+        odometry=odometry_topic,
+        labels=labels_topic,
+    )
+    kwargs = dict(recover=recover, base_frame=profile.base_frame,
+                  fallback_extrinsics=profile.extrinsics(), pose_source=pose_source,
+                  lidar_model=lidar_model)
+    log = logs if len(logs) > 1 else logs[0]
+    if as_json:
+        print(json.dumps(info_json(log, overrides, **kwargs), indent=1))
+    else:
+        print_info(log, out, overrides, **kwargs)

@@ -1,0 +1,238 @@
+"""`trailmap terrain`, `trailmap build-map` and `trailmap cache`: the map pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from trailmap.cli.common import (
+    CacheDir,
+    CameraInfoTopic,
+    DepthInfoTopic,
+    DepthTopic,
+    Force,
+    LabelsTopic,
+    LidarModel,
+    LidarTopic,
+    NoCache,
+    OdometryTopic,
+    PoseSource,
+    Recover,
+    RgbTopic,
+    _config,
+    _pipeline,
+    _Progress,
+    app,
+    console,
+    out,
+    topic_overrides,
+    user_errors,
+)
+from trailmap.errors import TrailmapError
+
+
+@app.command()
+@user_errors
+def terrain(
+    logs: Annotated[list[Path], typer.Argument(help="log(s) with LiDAR scans and odometry")],
+    out_path: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
+    ] = None,
+    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    deskew: Annotated[
+        bool | None,
+        typer.Option("--deskew/--no-deskew", help="default: deskew when scans have a time field"),
+    ] = None,
+    truth: Annotated[
+        bool,
+        typer.Option(
+            "--truth/--no-truth", help="compare with the simulator's ground truth if present"
+        ),
+    ] = True,
+    lidar_topic: LidarTopic = None,
+    odometry_topic: OdometryTopic = None,
+    pose_source: PoseSource = None,
+    lidar_model: LidarModel = None,
+    recover: Recover = False,
+    cache_dir: CacheDir = None,
+    no_cache: NoCache = False,
+    force: Force = None,
+) -> None:
+    """CMU terrain analysis of the LiDAR scans only: terrain clouds (height above ground)."""
+    cfg = _config(config)
+    out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
+    overrides = topic_overrides(lidar=lidar_topic, odometry=odometry_topic)
+    with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
+                                            progress) as pipe:
+        run = pipe.terrain(logs if len(logs) > 1 else logs[0], out_path, overrides=overrides,
+                           deskew=deskew, recover=recover, truth=truth,
+                           pose_source=pose_source, lidar_model=lidar_model)
+    stage = run.stage
+    out.print(
+        f"{stage['processed']} of {stage['scans']} scans analysed "
+        f"(lidar {run.lidar_topic}, extrinsic from {run.extrinsic_source}); "
+        f"{run.points:,} terrain points, {100 * run.fraction_above:.1f} % "
+        f"above {run.threshold} m"
+    )
+    for line in run.notes:
+        if line not in _Progress.printed:
+            console.print(f"[yellow]note:[/] {line}", highlight=False)
+    for line in run.truth_lines:
+        out.print(f"ground truth: {line}")
+    out.print(f"wrote {run.out}")
+
+
+@app.command("build-map")
+@user_errors
+def build_map(
+    logs: Annotated[
+        list[Path], typer.Argument(help="log(s) with RGB-D images, LiDAR scans and odometry")
+    ],
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="map folder to write (what `trailmap plan` reads)")
+    ] = Path("out/map"),
+    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    weight: Annotated[
+        float | None,
+        typer.Option(min=0.0, max=1.0, help="semantic weight w stored with the map (config: 0.75)"),
+    ] = None,
+    segmenter: Annotated[
+        str | None,
+        typer.Option(help="trailnet | labels (ground-truth label topic) | yolo | onnx"),
+    ] = None,
+    model: Annotated[
+        Path | None, typer.Option(help="segmentation model (default: the shipped trailnet.pt)")
+    ] = None,
+    lidar_topic: LidarTopic = None,
+    rgb_topic: RgbTopic = None,
+    depth_topic: DepthTopic = None,
+    camera_info_topic: CameraInfoTopic = None,
+    depth_info_topic: DepthInfoTopic = None,
+    odometry_topic: OdometryTopic = None,
+    labels_topic: LabelsTopic = None,
+    pose_source: PoseSource = None,
+    lidar_model: LidarModel = None,
+    recover: Recover = False,
+    cache_dir: CacheDir = None,
+    no_cache: NoCache = False,
+    force: Force = None,
+) -> None:
+    """Fuse semantics and terrain geometry of a log into one global traversability map."""
+    cfg = _config(config, fusion__weight=weight, segmenter__backend=segmenter,
+                  segmenter__model=model)
+    overrides = topic_overrides(
+        lidar=lidar_topic,
+        rgb=rgb_topic,
+        depth=depth_topic,
+        camera_info=camera_info_topic,
+        depth_info=depth_info_topic,
+        odometry=odometry_topic,
+        labels=labels_topic,
+    )
+    with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, force,
+                                            progress) as pipe:
+        result = pipe.build_map(logs if len(logs) > 1 else logs[0], out_dir,
+                                overrides=overrides, recover=recover,
+                                pose_source=pose_source, lidar_model=lidar_model)
+    _print_build(result)
+
+
+def _print_build(result) -> None:
+    r = result.report
+    icp = r["icp"]
+    drops = ", ".join(f"{n} {why}" for why, n in r["frames_dropped"].items())
+    if not icp["enabled"]:
+        icp_line = "disabled (odometry only)"
+    else:
+        fit = "-" if icp["mean_fitness"] is None else f"{icp['mean_fitness']:.3f}"
+        rmse = "-" if icp["mean_rmse"] is None else f"{icp['mean_rmse']:.3f}"
+        icp_line = f"{icp['accepted']} of {icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m"
+    cached = [f"{s} {c.cached}" for s, c in result.counters.items() if c.cached]
+    table = Table(title=f"map of {r['log']} (w = {r['weight']:g})", show_header=False,
+                  show_edge=False)
+    table.add_column("", style="bold")
+    table.add_column("", justify="right")
+    for name, value in (
+        ("RGB-D frames", f"{r['frames_used']} of {r['frames_read']} fused"
+         + (f" ({drops} dropped)" if drops else "")),
+        ("LiDAR scans", f"{r['scans_analysed']} of {r['scans_read']} analysed, "
+         f"{r['scans_fused']} fused"),
+        ("map points", f"{r['map_points']:,} ({r['voxels_without_geometry']:,} voxels "
+         "without geometry left out)"),
+        (f"traversable (T >= {r['traversable_threshold']:g})",
+         f"{100 * r['traversable_fraction']:.1f} %"),
+        ("ICP", icp_line),
+        ("final correction", f"{icp['final_correction_m']:.3f} m, "
+         f"{icp['final_correction_deg']:.2f} deg"),
+        ("segmenter", r["segmenter"]),
+        ("from cache", ", ".join(cached) if cached else "nothing"),
+        ("time", f"{r['wall_s']:.1f} s ("
+         + ", ".join(f"{k} {v:.1f}" for k, v in r["stage_seconds"].items()) + ")"),
+    ):  # fmt: skip
+        table.add_row(name, value)
+    out.print(table)
+    for line in result.notes:
+        if line not in _Progress.printed:
+            console.print(f"[yellow]note:[/] {line}", highlight=False)
+    names = ", ".join(p.name for p in result.outputs)
+    out.print(f"wrote {result.out_dir}/ ({names})")
+
+
+@app.command("cache")
+@user_errors
+def cache_cmd(
+    cache_dir: Annotated[
+        Path | None,
+        typer.Option("--cache-dir", help="cache folder (default: $TRAILMAP_CACHE_DIR, else "
+                     "./.trailmap-cache)"),
+    ] = None,
+    prune: Annotated[bool, typer.Option("--prune", help="remove the matching entries")] = False,
+    older_than: Annotated[
+        float | None, typer.Option("--older-than", help="only entries older than this (days)")
+    ] = None,
+    stage: Annotated[str | None, typer.Option(help="only this stage's entries")] = None,
+    incomplete: Annotated[
+        bool, typer.Option("--incomplete", help="only unfinished entries (interrupted runs)")
+    ] = False,
+) -> None:
+    """List the stage cache's entries (stage, log, items, size, age) or prune them."""
+    from trailmap.pipeline import STAGES, StageCache
+
+    if stage is not None and stage not in STAGES:
+        raise TrailmapError(f"--stage {stage}: use one of {', '.join(STAGES)}")
+    root = cache_dir or StageCache.default_root(Path.cwd() / "x")
+    cache = StageCache(root)
+    if prune:
+        n, size = cache.prune(older_than_s=None if older_than is None else older_than * 86400,
+                              stage=stage, incomplete_only=incomplete)
+        out.print(f"removed {n} entries ({size / 1e6:.1f} MB) from {root}")
+        return
+    cols = ("stage", "key", "log", "items", "state", "size", "age")
+    rows = []
+    total = 0
+    for e in cache.entries():
+        i = e.info()
+        if (stage and i.stage != stage) or (incomplete and i.complete):
+            continue
+        total += i.size_bytes
+        age = i.age_s
+        rows.append((i.stage, i.key[:12], i.log, str(i.items),
+                     "complete" if i.complete else f"partial ({i.chunks} chunks)",
+                     f"{i.size_bytes / 1e6:.1f} MB",
+                     f"{age / 86400:.1f} d" if age > 86400 else f"{age / 3600:.1f} h"))
+    if out.is_terminal:
+        table = Table(title=f"stage cache {root}", show_edge=False)
+        for col in cols:
+            table.add_column(col, justify="right" if col in ("items", "size", "age") else "left")
+        for row in rows:
+            table.add_row(*row)
+        out.print(table)
+    else:  # piped or redirected: tab-separated, nothing cut
+        print("\t".join(cols))
+        for row in rows:
+            print("\t".join(row))
+    out.print(f"{total / 1e6:.1f} MB in {root}")
