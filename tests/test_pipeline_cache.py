@@ -147,6 +147,35 @@ def test_damaged_entries_are_detected_reported_and_recomputed(tmp_path):
         np.testing.assert_array_equal(a[k], b[k])
 
 
+def test_an_interrupted_registration_resumes_from_its_snapshot(tmp_path):
+    """A registration entry cut after its third chunk, with the state snapshot a run writes
+    there, continues from it: 12 registrations reused, 8 computed, the same map."""
+    from trailmap.mapping.registration import RegistrationStage
+    from trailmap.pipeline.stages import decode_terrain
+
+    cache = tmp_path / "cache"
+    cfg = PipelineConfig.model_validate(LABELS)
+    Pipeline(cfg, cache=cache, chunk_items=4).build_map(SMALL, tmp_path / "ref")
+    entries = {e.stage: e for e in StageCache(cache).entries()}
+    assert entries["registration"].latest_state() is None  # complete: no snapshot kept
+    entries["registration"].truncate(3)
+    wanted = set(entries["fusion"].summary["terrain_stamps"])
+    stage = RegistrationStage(cfg.mapping.registration)
+    results = [r for arrays in entries["terrain"].iter_chunks()
+               for r in decode_terrain(arrays, cfg.terrain.cost) if r.stamp_ns in wanted]
+    for r in results[:12]:
+        stage.process(r)
+    entries["registration"].write_state(2, stage.state())
+    entries["map"].clear()
+    again = Pipeline(cfg, cache=cache, chunk_items=4)
+    again.build_map(SMALL, tmp_path / "resumed")
+    assert again.counters["registration"].cached == 12
+    assert again.counters["registration"].computed == 20 - 12
+    a, b = _arrays(tmp_path / "ref"), _arrays(tmp_path / "resumed")
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def _config(tmp_path: Path, radius: float) -> Path:
     p = tmp_path / "cfg.yaml"
     p.write_text(f"mapping:\n  association:\n    radius_m: {radius}\n")

@@ -74,6 +74,18 @@ class _VoxelStore:
     def __len__(self) -> int:
         return self._n
 
+    def state(self) -> dict[str, np.ndarray]:
+        """The store as numpy arrays; :meth:`restore` continues bit-identically."""
+        return {"sorted": self._sorted.copy(), "order": self._order.copy(),
+                **{f"a.{k}": self._view(k).copy() for k in self._arrays}}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self._sorted = np.array(state["sorted"], np.int64)
+        self._order = np.array(state["order"], np.int64)
+        self._arrays = {k: np.array(state[f"a.{k}"], a.dtype) for k, a in self._arrays.items()}
+        self._n = len(self._sorted)
+        self._reserve(max(self._n, 64))
+
     def _view(self, name: str) -> np.ndarray:
         return self._arrays[name][: self._n]
 

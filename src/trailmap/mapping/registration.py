@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -29,7 +29,7 @@ from trailmap.mapping.global_map import VoxelPoints, voxel_means
 from trailmap.mapping.params import RegistrationParams
 from trailmap.terrain.stage import TerrainResult
 
-__all__ = ["Registration", "icp_refine", "run_registration_stage"]
+__all__ = ["Registration", "RegistrationStage", "icp_refine", "run_registration_stage"]
 
 
 @dataclass(frozen=True)
@@ -170,34 +170,59 @@ def icp_refine(
     return _odometry(stamp_ns, init, reason, len(src), len(tgt), fitness, rmse, icp, centre)
 
 
-def run_registration_stage(
-    clouds: Iterable[TerrainResult],
-    params: RegistrationParams | None = None,
-) -> Iterator[Registration]:
-    """Register each terrain result (time order, map frame) into a growing LiDAR registration
-    map; one :class:`Registration` per input. An input with the same stamp as the previous
-    one (a terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``).
-    The registration map holds voxel means (``voxel_size_m``) of every registered cloud, so
-    its memory grows with the mapped area only."""
-    p = params or RegistrationParams()
-    reg_map = VoxelPoints(p.voxel_size_m)
-    prev: Registration | None = None
-    for result in clouds:
+class RegistrationStage:
+    """Registration one terrain result at a time (time order, map frame): :meth:`process`
+    returns its :class:`Registration`. The registration map holds voxel means
+    (``voxel_size_m``) of every registered cloud, so its memory grows with the mapped area
+    only. :meth:`state` / :meth:`restore` carry it across processes (the stage cache resumes
+    from them)."""
+
+    def __init__(self, params: RegistrationParams | None = None) -> None:
+        self.params = params or RegistrationParams()
+        self.reg_map = VoxelPoints(self.params.voxel_size_m)
+        self.prev: Registration | None = None
+
+    def process(self, result: TerrainResult) -> Registration:
+        p, prev = self.params, self.prev
         stamp = int(result.stamp_ns)
         if prev is not None and stamp == prev.stamp_ns:
-            yield replace(prev, reused=True)
-            continue
+            return replace(prev, reused=True)
         initial = np.eye(4) if prev is None else prev.correction
         src = voxel_means(result.cloud.points, p.voxel_size_m)
         sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
-        elif len(reg_map) == 0:
+        elif len(self.reg_map) == 0:
             reg = _odometry(stamp, initial, "first", len(src), centre=sensor)
         else:
-            target = reg_map.within(apply(initial, sensor[None])[0], p.target_radius_m)
+            target = self.reg_map.within(apply(initial, sensor[None])[0], p.target_radius_m)
             reg = icp_refine(src, target, initial, p, stamp_ns=stamp, centre=sensor)
         if p.enabled:
-            reg_map.add(apply(reg.correction, src))
-        prev = reg
-        yield reg
+            self.reg_map.add(apply(reg.correction, src))
+        self.prev = reg
+        return reg
+
+    def state(self) -> dict[str, np.ndarray]:
+        out = {f"map.{k}": v for k, v in self.reg_map.state().items()}
+        if self.prev is not None:
+            for f in fields(Registration):
+                out[f"prev.{f.name}"] = np.asarray(getattr(self.prev, f.name))
+        return out
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.reg_map.restore({k[4:]: v for k, v in state.items() if k.startswith("map.")})
+        prev = {k[5:]: v for k, v in state.items() if k.startswith("prev.")}
+        self.prev = None if not prev else Registration(**{
+            k: (v.item() if v.ndim == 0 else np.array(v)) for k, v in prev.items()})
+
+
+def run_registration_stage(
+    clouds: Iterable[TerrainResult],
+    params: RegistrationParams | None = None,
+) -> Iterator[Registration]:
+    """:class:`RegistrationStage` over terrain results (time order, map frame); one
+    :class:`Registration` per input. An input with the same stamp as the previous one (a
+    terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``)."""
+    stage = RegistrationStage(params)
+    for result in clouds:
+        yield stage.process(result)

@@ -11,9 +11,8 @@ Each stage's output is stored under a key of what it depends on (:mod:`~trailmap
 and reused when the key matches; :attr:`Pipeline.counters` says, per stage, how many items were
 computed and how many came from the cache. The sensor stages (perception, terrain) run in one
 pass over the log and write their output in chunks as they go; an interrupted run (Ctrl-C,
-SIGKILL) resumes after the last complete chunk, the terrain stage from a snapshot of its
-analyser, and produces the same arrays as an uninterrupted run. Fusion resumes per chunk;
-registration (stateful, and cheap next to the sensor stages) restarts when it was interrupted.
+SIGKILL) resumes after the last complete chunk — the stateful stages (terrain, registration)
+from a snapshot of their state — and produces the same arrays as an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -50,7 +49,7 @@ from trailmap.io import (
 from trailmap.io.mapfile import load_map, load_map_meta, map_folder
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe, pair_keyframes, semantic_cost
 from trailmap.mapping.global_map import GlobalMap
-from trailmap.mapping.registration import Registration, run_registration_stage
+from trailmap.mapping.registration import Registration, RegistrationStage
 from trailmap.pipeline import outputs
 from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache
 from trailmap.pipeline.keys import stage_key, topic_digests
@@ -500,18 +499,8 @@ class Pipeline:
         ext = lg.extrinsic("lidar", "velodyne")
         stage = TerrainStage(trajectory, ext.transform, self.config.terrain, deskew)
         counter = self.counters["terrain"]
-        snapshot = entry.latest_state() if chunks else None
-        if snapshot is not None and snapshot[0] >= chunks:
-            snapshot = None
-        if chunks and snapshot is None:
-            entry.truncate(0)  # no snapshot to continue from: start over
-            chunks, names = 0, []
-        elif snapshot is not None:
-            if snapshot[0] < chunks - 1:  # killed between a chunk and its snapshot
-                chunks = snapshot[0] + 1
-                names = names[:chunks]
-                entry.truncate(chunks)
-            arrays = snapshot[1]
+        chunks, names, arrays = _resume_point(entry, chunks, names)
+        if arrays is not None:
             stage.restore({k: v for k, v in arrays.items() if k != "_report"})
             stage.report = StageReport(**json.loads(str(arrays["_report"])))
 
@@ -658,25 +647,30 @@ class Pipeline:
             self.counters["registration"].cached += len(regs)
             self.progress.cached("registration", len(regs), ITEM_UNITS["registration"])
             return {r.stamp_ns: r for r in regs}
-        entry, chunks, _names = self._entry("registration", key, log_name)
-        if chunks:  # stateful without snapshots: an interrupted registration starts over
-            entry.truncate(0)
+        entry, chunks, names = self._entry("registration", key, log_name)
+        chunks, names, arrays = _resume_point(entry, chunks, names)
+        stage = RegistrationStage(self.config.mapping.registration)
+        if arrays is not None:
+            stage.restore(arrays)
         wanted = set(stamps)
         cost = self.config.terrain.cost
         clouds = (r for r in self._read_entry("terrain", t_entry, lambda a: decode_terrain(a, cost))
                   if r.stamp_ns in wanted)
         self.progress.start("registration", len(stamps), ITEM_UNITS["registration"])
-        run = _ChunkedRun(entry, "registration", 0, [], lambda r: r, lambda _r: True,
-                          encode_registrations)
         counter = self.counters["registration"]
-        gen = run_registration_stage(clouds, self.config.mapping.registration)
-        while True:
-            with self._clock.stage("registration"):
-                reg = next(gen, None)
-            if reg is None:
-                break
+
+        def compute(result: TerrainResult) -> Registration:
             counter.computed += 1
-            run.feed(reg)
+            with self._clock.stage("registration"):
+                return stage.process(result)
+
+        run = _ChunkedRun(entry, "registration", chunks, names, compute, lambda _r: True,
+                          encode_registrations, state=stage.state)
+        if run.skip:
+            counter.cached += run.skip
+            self.progress.cached("registration", run.skip, "scans resumed")
+        for result in clouds:
+            run.feed(result)
             self.progress.advance("registration")
         run.finish({})
         self.progress.done("registration")
@@ -966,6 +960,23 @@ class Pipeline:
         entry.start({"log": "map"})
         entry.finish([entry.write_chunk(0, pmap.to_arrays())], 1, {})
         return pmap
+
+
+def _resume_point(entry: CacheEntry, chunks: int, names: list[str]
+                  ) -> tuple[int, list[str], dict[str, np.ndarray] | None]:
+    """Where a stateful stage continues: (chunks kept, their names, the state snapshot after
+    the last of them, or None to start over)."""
+    snapshot = entry.latest_state() if chunks else None
+    if snapshot is not None and snapshot[0] >= chunks:
+        snapshot = None
+    if chunks and snapshot is None:
+        entry.truncate(0)  # no snapshot to continue from: start over
+        return 0, [], None
+    if snapshot is not None and snapshot[0] < chunks - 1:  # killed between chunk and snapshot
+        chunks = snapshot[0] + 1
+        names = names[:chunks]
+        entry.truncate(chunks)
+    return chunks, names, None if snapshot is None else snapshot[1]
 
 
 class _ChunkedRun:
