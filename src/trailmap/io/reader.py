@@ -453,15 +453,15 @@ class McapLogReader(LogReader):
                     inner, salvaged = [rec], False
                 yield from unpack(inner, salvaged)
 
-    def _iter(self, topics: set[str]) -> Iterator[Message]:
+    def _records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
+        """(channel, log time, serialised message) of ``topics`` in log order: through the
+        index, or read linearly (``recover``)."""
         from mcap.records import Message as McapMessage
 
         if self._indexed:
             try:
                 for _schema, channel, rec in self._reader.iter_messages(topics=topics):
-                    msg = self._decode(self._channels[channel.id], rec.log_time, rec.data)
-                    if msg is not None:
-                        yield msg
+                    yield self._channels[channel.id], rec.log_time, rec.data
             except InputError:
                 raise
             except Exception as exc:
@@ -474,28 +474,17 @@ class McapLogReader(LogReader):
             if isinstance(rec, McapMessage):
                 ch = self._channels.get(rec.channel_id)
                 if ch is not None and ch.topic in topics:
-                    msg = self._decode(ch, rec.log_time, rec.data)
-                    if msg is not None:
-                        yield msg
+                    yield ch, rec.log_time, rec.data
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        for ch, log_time, data in self._records(topics):
+            msg = self._decode(ch, log_time, data)
+            if msg is not None:
+                yield msg
 
     def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
-        from mcap.records import Message as McapMessage
-
-        if self._indexed:
-            try:
-                for _schema, channel, rec in self._reader.iter_messages(topics=topics):
-                    yield channel.topic, rec.log_time, rec.data
-            except Exception as exc:
-                raise InputError(
-                    f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}): pass "
-                    "recover=True (CLI --recover) to skip damaged chunks"
-                ) from None
-            return
-        for rec in self._linear_records():
-            if isinstance(rec, McapMessage):
-                ch = self._channels.get(rec.channel_id)
-                if ch is not None and ch.topic in topics:
-                    yield ch.topic, rec.log_time, rec.data
+        for ch, log_time, data in self._records(topics):
+            yield ch.topic, log_time, data
 
     def _decode(self, ch: _Channel, log_time: int, data: bytes) -> Message | None:
         assert ch.decode is not None
