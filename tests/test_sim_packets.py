@@ -155,3 +155,26 @@ def test_packet_config_is_checked() -> None:
     with pytest.raises(ValueError, match=r"0\.01 deg dividing 360"):
         LidarConfig(packets=True, azimuth_step_deg=0.165)
     assert LidarConfig().model() == "even" and LidarConfig(packets=True).model() == "hdl32e"
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "mcap"])
+def test_points_and_packets_give_the_same_terrain_clouds(recordings, fmt: str) -> None:
+    """Through the terrain stage: point counts within 1 %, positions to within the packet
+    resolution (median nearest-neighbour 2 mm; the 5 cm leaf means move where a point crosses
+    a leaf border, so p99 3 cm) and heights above ground within 1 cm for 99 % of the points."""
+    from trailmap.config import PipelineConfig
+    from trailmap.pipeline import Pipeline
+
+    def clouds(path):
+        out = []
+        with Pipeline(PipelineConfig()) as pipe:
+            pipe.terrain(path, None, truth=False, on_result=out.append)
+        return out
+
+    points, packets = clouds(recordings / "pts.mcap"), clouds(recordings / FORMATS[fmt])
+    assert len(points) == len(packets) >= 2
+    for a, b in zip(points, packets, strict=True):
+        assert abs(len(a.cloud) - len(b.cloud)) <= 0.01 * len(a.cloud)
+        d, i = cKDTree(a.cloud.points).query(b.cloud.points)
+        assert np.median(d) < 0.002 and np.percentile(d, 99) < 0.03
+        assert np.mean(np.abs(b.cloud.height - a.cloud.height[i]) < 0.01) > 0.99
