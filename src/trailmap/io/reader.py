@@ -14,6 +14,7 @@ recorder's receive time, geometry uses the header stamp carried inside each mess
 from __future__ import annotations
 
 import heapq
+import os
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -983,8 +984,10 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
         mcaps = sorted(p.glob("*.mcap"))
         if mcaps:
             return "mcap", mcaps
+        if any(p.glob("*.db3")):  # rosbag2 sqlite storage without its metadata.yaml
+            return "ros2", [p]
         raise InputError(
-            f"{p} is a folder without metadata.yaml, .bag or .mcap files: pass a log file "
+            f"{p} is a folder without metadata.yaml, .bag, .mcap or .db3 files: pass a log file "
             "or a ROS2 bag folder"
         )
     if p.name == "metadata.yaml":
@@ -1006,6 +1009,129 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
     )
 
 
+class Ros2SqliteRecoveryReader(LogReader):
+    """A rosbag2 sqlite3 storage file (``*.db3``) read with the standard library's sqlite3, for
+    ``recover=True``: its metadata.yaml is not needed, and the rows are read in stored order up
+    to the first damaged page (a file cut by an interrupted recording); what was lost lands in
+    ``report``. Types come from rosbags' default (ROS2) typestore."""
+
+    format: LogFormat = "ros2"
+
+    def __init__(self, path: Path) -> None:
+        import sqlite3
+
+        super().__init__()
+        self.paths = (path,)
+        self._types = _TypeResolver()
+        self._copy: Path | None = None
+        try:
+            self._db = sqlite3.connect(f"file:{path}?mode=ro&immutable=1", uri=True)
+            rows = self._topics()
+        except sqlite3.DatabaseError:
+            rows = self._open_cut_copy(path)
+        self._conns = {int(tid): self._types.channel(name, "cdr" if ser == "cdr" else ser,
+                                                     _Ros1Schema(type_, b"", "ros2msg"))
+                       for tid, name, type_, ser in rows}
+        counts: Counter[int] = Counter()
+        lo = hi = None
+        for tid, t, _ in self._rows("SELECT topic_id, timestamp, NULL FROM messages", True):
+            counts[tid] += 1
+            lo = t if lo is None else min(lo, t)
+            hi = t if hi is None else max(hi, t)
+        self.start_ns, self.end_ns = lo, hi
+        self.topics = _topic_table(self._conns, counts)
+
+    def _topics(self) -> list[tuple]:
+        return self._db.execute(
+            "SELECT id, name, type, serialization_format FROM topics").fetchall()
+
+    def _open_cut_copy(self, path: Path) -> list[tuple]:
+        """A file cut short (its header still counts the pages it had) is read from a copy
+        trimmed to whole pages with the page count in its header set to what is there."""
+        import shutil
+        import sqlite3
+        import struct
+        import tempfile
+
+        self._db.close()
+        size = path.stat().st_size
+        with path.open("rb") as f:
+            head = f.read(100)
+        if len(head) < 100 or not head.startswith(SQLITE_MAGIC):
+            raise InputError(f"{path} is not a readable rosbag2 sqlite file (bad header)")
+        page = struct.unpack(">H", head[16:18])[0]
+        page = 65536 if page == 1 else page
+        pages = size // page
+        fd, name = tempfile.mkstemp(prefix="trailmap-recover-", suffix=".db3")
+        os.close(fd)
+        self._copy = Path(name)
+        shutil.copyfile(path, self._copy)
+        with self._copy.open("r+b") as f:
+            f.truncate(pages * page)
+            f.seek(28)
+            f.write(struct.pack(">I", pages))
+        try:
+            self._db = sqlite3.connect(f"file:{self._copy}?mode=ro&immutable=1", uri=True)
+            rows = self._topics()
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise InputError(f"{path} is not a readable rosbag2 sqlite file ({exc})") from None
+        self.report.truncated = True
+        self.report.bytes_lost = max(0, struct.unpack(">I", head[28:32])[0] * page - size)
+        self.report.notes.append(
+            f"{path.name}: sqlite storage cut at {size} bytes; read what its pages hold")
+        return rows
+
+    def _rows(self, query: str, first: bool = False) -> Iterator[tuple[int, int, bytes]]:
+        import sqlite3
+
+        try:
+            for tid, t, data in self._db.execute(query):
+                yield int(tid), int(t), data
+        except sqlite3.DatabaseError as exc:
+            if first:
+                self.report.truncated = True
+                self.report.notes.append(
+                    f"{self.paths[0].name}: sqlite storage damaged ({exc}); the rows before the "
+                    "damage were read")
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        for tid, t, data in self._rows("SELECT topic_id, timestamp, data FROM messages"):
+            ch = self._conns.get(tid)
+            if ch is not None and ch.topic in topics:
+                yield ch.topic, t, bytes(data)
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        for tid, t, data in self._rows("SELECT topic_id, timestamp, data FROM messages"):
+            ch = self._conns.get(tid)
+            if ch is None or ch.topic not in topics or ch.decode is None:
+                continue
+            try:
+                yield Message(ch.topic, ch.msgtype, t, ch.decode(bytes(data)))
+            except Exception as exc:
+                self.report.add_corrupt(ch.topic, exc)
+
+    def close(self) -> None:
+        self._db.close()
+        if self._copy is not None:
+            self._copy.unlink(missing_ok=True)
+
+
+def _ros2_recovering(folders: Sequence[Path]) -> list[LogReader]:
+    """rosbag2 folders for ``recover=True``: their storage files read directly (MCAP with
+    :class:`McapLogReader`'s recovery, sqlite3 with :class:`Ros2SqliteRecoveryReader`), so a
+    missing or damaged metadata.yaml or a cut storage file loses only what is unreadable."""
+    out: list[LogReader] = []
+    for folder in folders:
+        files = sorted(folder.glob("*.mcap")) + sorted(folder.glob("*.db3"))
+        if not files:
+            raise InputError(f"{folder}: no .mcap or .db3 storage file in this rosbag2 folder")
+        for f in files:
+            out.append(McapLogReader(f, recover=True) if f.suffix == ".mcap"
+                       else Ros2SqliteRecoveryReader(f))
+    return out
+
+
 def _ros1_recovering(paths: Sequence[Path]) -> list[LogReader]:
     """ROS1 bags for ``recover=True``: indexed ones through rosbags, the others linearly."""
     out: list[LogReader] = []
@@ -1025,8 +1151,9 @@ def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False)
     """Open one log, or several merged by log time (e.g. split bags, several MCAP files).
 
     ``recover=True`` reads what is readable of a truncated or damaged MCAP (every whole message
-    of a cut or damaged chunk included) and of a ROS1 bag whose index is missing or cut, and
-    reports the loss in ``reader.report``. Raises :class:`InputError` for missing or
+    of a cut or damaged chunk included), of a ROS1 bag whose index is missing or cut and of a
+    rosbag2 folder (its MCAP or sqlite3 storage read directly), and reports the loss in
+    ``reader.report``. Raises :class:`InputError` for missing or
     unreadable inputs.
     """
     items = [paths] if isinstance(paths, str | Path) else list(paths)
@@ -1044,6 +1171,8 @@ def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False)
                     readers.append(McapLogReader(p, recover=recover))
             elif fmt == "ros1" and recover:
                 readers.extend(_ros1_recovering(found))
+            elif fmt == "ros2" and recover:
+                readers.extend(_ros2_recovering(found))
             else:
                 readers.append(BagLogReader(found, fmt))
     except BaseException:
