@@ -64,3 +64,22 @@ def test_a_pose_source_that_is_not_there_is_one_error_line(packet_tf_log, tmp_pa
     assert result.exit_code == 2, result.output
     assert len([ln for ln in result.output.splitlines() if ln.startswith("error:")]) == 1
     assert "Traceback" not in result.output and not (tmp_path / "map").exists()
+
+
+def test_recover_reports_what_was_lost_in_the_build_and_terrain_summaries(tmp_path):
+    from .conftest import SAMPLES
+
+    src = SAMPLES / "small" / "trail_small.mcap"
+    cut = tmp_path / "cut.mcap"
+    data = src.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    plain = runner.invoke(app, ["terrain", str(cut), "--out", str(tmp_path / "t0.mcap")])
+    assert plain.exit_code == 2 and "--recover" in plain.output
+    for args in (["terrain", str(cut), "--out", str(tmp_path / "t.mcap")],
+                 ["build-map", str(cut), "--segmenter", "labels", "--out", str(tmp_path / "m")]):
+        result = runner.invoke(app, [*args, "--recover", "--cache-dir", str(tmp_path / "c")])
+        assert result.exit_code == 0, result.output
+        text = " ".join(result.output.split())
+        assert "truncated" in text, text
+    notes = json.loads((tmp_path / "m" / "build.json").read_text())["notes"]
+    assert any("truncated" in n for n in notes)

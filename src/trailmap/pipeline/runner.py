@@ -454,7 +454,7 @@ class Pipeline:
             self._clock.seconds[stage] += dt
             self.progress.advance(stage)
         self._clock.seconds["read"] += time.perf_counter() - t_read - busy
-        extra = {"pose_lines": lg.pose_lines,
+        extra = {"pose_lines": lg.pose_lines, "read_lines": lg.reader.report.lines(),
                  "start_pose": trajectory.transforms_at([trajectory.start_ns])[0].tolist(),
                  "start_ns": trajectory.start_ns}
         if "perception" in runs:
@@ -749,7 +749,8 @@ class Pipeline:
             "outside pose coverage": scans["outside_pose"] + treport["no_pose"],
             "corrupt": scans["corrupt"], "late": scans["late"],
         }  # fmt: skip
-        notes = [*p_sum["pose_lines"], *_report_lines(RGBDReport, rgbd),
+        read = dict.fromkeys([*p_sum.get("read_lines", []), *t_sum.get("read_lines", [])])
+        notes = [*read, *p_sum["pose_lines"], *_report_lines(RGBDReport, rgbd),
                  *_report_lines(ScanReport, scans), *treport["notices"], *self.notes]
         if icp.rejected:
             notes.append("ICP rejected (odometry kept): " + ", ".join(
@@ -826,7 +827,8 @@ class Pipeline:
         threshold = cfg.terrain.cost.threshold
         run = TerrainRun(lg.reader.name, None, summary["lidar_topic"], summary["extrinsic"],
                          summary["scans"], summary["report"], threshold=threshold)
-        run.notes = [*summary["pose_lines"], *_report_lines(ScanReport, summary["scans"]),
+        run.notes = [*summary.get("read_lines", []), *summary["pose_lines"],
+                     *_report_lines(ScanReport, summary["scans"]),
                      *summary["report"]["notices"], *self.notes]
 
         def each(result: TerrainResult) -> None:
