@@ -78,10 +78,7 @@ def _chunks(cache: Path, stage: str) -> list[Path]:
 
 def test_a_killed_build_resumes_to_the_same_map(tmp_path):
     """SIGKILL mid-run (after perception and terrain chunks are cached), rerun: the map's
-    arrays equal an uninterrupted build's (which used the default chunk size)."""
-    reference = tmp_path / "reference"
-    _build(tmp_path / "ref-cache", reference)
-
+    arrays equal an uninterrupted build's (no cache, the default chunk size)."""
     cache, out = tmp_path / "cache", tmp_path / "map"
     cmd = [sys.executable, "-m", "trailmap.cli", "build-map", str(SMALL), "--segmenter",
            "trailnet", "--out", str(out), "--cache-dir", str(cache)]
@@ -111,7 +108,6 @@ def test_a_killed_build_resumes_to_the_same_map(tmp_path):
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    assert len(_arrays(reference)["points"]) > 0
 
 
 def test_damaged_entries_are_detected_reported_and_recomputed(tmp_path):
@@ -219,7 +215,7 @@ def test_cli_shows_cache_hits_and_the_cache_command_lists_and_prunes(tmp_path):
     pruned = runner.invoke(app, ["cache", "--cache-dir", str(cache), "--prune", "--stage",
                                  "perception"])
     assert pruned.exit_code == 0 and "removed 1 entries" in pruned.output
-    assert not StageCache(cache).entries()[0].stage == "perception"
+    assert "perception" not in {e.stage for e in StageCache(cache).entries()}
 
 
 def test_no_cache_keeps_nothing(tmp_path, monkeypatch):

@@ -504,13 +504,18 @@ _PIECE = 64 * 1024
 
 def _decompress_prefix(compression: str, data: bytes) -> bytes:
     """As much of a chunk's records as decompresses, fed piece by piece: a cut or damaged
-    stream gives its readable prefix (nothing after the first error)."""
-    if compression == "":
+    stream gives its readable prefix (nothing after the first error). ``compression`` as MCAP
+    ("", zstd, lz4) or ROS1 bags (none, bz2, lz4) name it."""
+    if compression in ("", "none"):
         return data
-    if compression == "zstd":
+    if compression == "bz2":
+        import bz2
+
+        dec: Any = bz2.BZ2Decompressor()
+    elif compression == "zstd":
         import zstandard
 
-        dec: Any = zstandard.ZstdDecompressor().decompressobj()
+        dec = zstandard.ZstdDecompressor().decompressobj()
     elif compression == "lz4":
         import lz4.frame
 
@@ -758,26 +763,6 @@ def _ros1_records(data: bytes) -> Iterator[tuple[dict[str, bytes], bytes]]:
         pos = end
 
 
-def _ros1_decompress_prefix(compression: str, data: bytes) -> bytes:
-    if compression == "none":
-        return data
-    if compression == "bz2":
-        import bz2
-
-        dec: Any = bz2.BZ2Decompressor()
-    elif compression == "lz4":
-        return _decompress_prefix("lz4", data)
-    else:
-        return b""
-    out = bytearray()
-    for i in range(0, len(data), _PIECE):
-        try:
-            out += dec.decompress(data[i : i + _PIECE])
-        except Exception:
-            break
-    return bytes(out)
-
-
 class Ros1RecoveryReader(LogReader):
     """A ROS1 ``.bag`` whose index is missing or cut (recording interrupted), read linearly.
 
@@ -857,7 +842,7 @@ class Ros1RecoveryReader(LogReader):
                     whole = len(data) == dlen
                     if not whole:
                         self._lost(pos, first)
-                    inner = _ros1_decompress_prefix(comp, data)
+                    inner = _decompress_prefix(comp, data)
                     for h, d in _ros1_records(inner):
                         hop = h.get("op", b"\x00")[0]
                         if hop == 0x07:

@@ -395,8 +395,7 @@ class Pipeline:
         self.notes.append(line)
         self.progress.note(line)
 
-    def _read_entry(self, stage: str, entry: CacheEntry, decode: Callable[[dict], list]
-                    ) -> Iterator[Any]:
+    def _read_entry(self, entry: CacheEntry, decode: Callable[[dict], list]) -> Iterator[Any]:
         for arrays in entry.iter_chunks():
             yield from decode(arrays)
 
@@ -603,8 +602,8 @@ class Pipeline:
         entry, chunks, names = self._entry("fusion", key, log_name)
         cost = self.config.terrain.cost
         dropped: dict[str, int] = {}
-        perception = self._read_entry("perception", p_entry, decode_perception)
-        terrain = self._read_entry("terrain", t_entry, lambda a: decode_terrain(a, cost))
+        perception = self._read_entry(p_entry, decode_perception)
+        terrain = self._read_entry(t_entry, lambda a: decode_terrain(a, cost))
         pairs = pair_keyframes(perception, terrain, mp.association.max_pair_dt_s, dropped)
         counter = self.counters["fusion"]
         self.progress.start("fusion", int(p_entry.manifest["items"]), ITEM_UNITS["fusion"])
@@ -643,7 +642,7 @@ class Pipeline:
                       ) -> dict[int, Registration]:
         entry = self.cache.entry("registration", key)
         if "registration" not in self.force and entry.complete:
-            regs = list(self._read_entry("registration", entry, decode_registrations))
+            regs = list(self._read_entry(entry, decode_registrations))
             self.counters["registration"].cached += len(regs)
             self.progress.cached("registration", len(regs), ITEM_UNITS["registration"])
             return {r.stamp_ns: r for r in regs}
@@ -654,7 +653,7 @@ class Pipeline:
             stage.restore(arrays)
         wanted = set(stamps)
         cost = self.config.terrain.cost
-        clouds = (r for r in self._read_entry("terrain", t_entry, lambda a: decode_terrain(a, cost))
+        clouds = (r for r in self._read_entry(t_entry, lambda a: decode_terrain(a, cost))
                   if r.stamp_ns in wanted)
         self.progress.start("registration", len(stamps), ITEM_UNITS["registration"])
         counter = self.counters["registration"]
@@ -674,7 +673,7 @@ class Pipeline:
             self.progress.advance("registration")
         run.finish({})
         self.progress.done("registration")
-        return {r.stamp_ns: r for r in self._read_entry("registration", entry,
+        return {r.stamp_ns: r for r in self._read_entry(entry,
                                                          decode_registrations)}
 
     def _map(self, key: str, fusion_key: str, regs: dict[int, Registration],
@@ -699,7 +698,7 @@ class Pipeline:
         fused_points = unmatched = 0
         last = int(sensor["perception"]["start_ns"])
         with self._clock.stage("map"):
-            for kf in self._read_entry("fusion", f_entry, decode_fusion):
+            for kf in self._read_entry(f_entry, decode_fusion):
                 cloud = FusedCloud(kf.stamp_ns, kf.terrain_stamp_ns, "map", kf.points,
                                    kf.labels, semantic_cost(kf.labels, mp.semantic_cost),
                                    kf.geometric_cost, kf.match_distance)
@@ -839,7 +838,7 @@ class Pipeline:
             if on_result is not None:
                 on_result(result)
 
-        results = self._read_entry("terrain", entry,
+        results = self._read_entry(entry,
                                    lambda a: decode_terrain(a, cfg.terrain.cost))
         if out is not None:
             with self._clock.stage("write"):

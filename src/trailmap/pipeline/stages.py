@@ -119,12 +119,6 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     ], ragged=("points", "height"))  # fmt: skip
 
 
-def canonical_terrain(result: TerrainResult, cost: CostParams) -> TerrainResult:
-    """``result`` as it reads back from the cache (float32 points and heights, Cg recomputed):
-    what every downstream stage sees, cached or not."""
-    return decode_terrain(encode_terrain([result]), cost, result.cloud.frame_id)[0]
-
-
 def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: str = "map"
                    ) -> list[TerrainResult]:
     out = []
