@@ -45,9 +45,11 @@ setup-yolo:
 samples: $(SAMPLES)/.standard
 
 $(SAMPLES)/.standard: $(VENV)/.installed $(SIM_SOURCES)
-	$(TRAILMAP) simulate --route path1 --seed 1 --duration 25 --out $(SAMPLES)/trail_p1.mcap
-	$(TRAILMAP) simulate --route path2 --seed 2 --duration 25 --out $(SAMPLES)/trail_p2.mcap
-	$(TRAILMAP) simulate --route path1 --seed 3 --duration 4 \
+	$(TRAILMAP) simulate --route path1 --seed 1 --duration 25 --overwrite \
+		--out $(SAMPLES)/trail_p1.mcap
+	$(TRAILMAP) simulate --route path2 --seed 2 --duration 25 --overwrite \
+		--out $(SAMPLES)/trail_p2.mcap
+	$(TRAILMAP) simulate --route path1 --seed 3 --duration 4 --overwrite \
 		--out $(SAMPLES)/formats/trail_p1_short.mcap \
 		--out $(SAMPLES)/formats/trail_p1_short.bag \
 		--out $(SAMPLES)/formats/trail_p1_short
@@ -59,7 +61,7 @@ $(SAMPLES)/.standard: $(VENV)/.installed $(SIM_SOURCES)
 # The small committed recording (regenerate rarely: each regeneration grows the history).
 small-sample: $(VENV)/.installed
 	$(TRAILMAP) simulate --route path1 --seed 11 --duration 5 \
-		--sim-config configs/sim/small.yaml --out $(SMALL)
+		--sim-config configs/sim/small.yaml --out $(SMALL) --overwrite
 
 # The shipped segmentation model: trained by train-seg on datasets exported by the simulator
 # (seeds distinct from the sample recordings'), evaluated on held-out simulated frames.
@@ -69,9 +71,10 @@ model: $(VENV)/.installed $(SAMPLES)/.standard
 	rm -rf $(DATASETS)/sim_train
 	$(TRAILMAP) simulate --route path1 --seed 101 --dataset $(DATASETS)/sim_train
 	$(TRAILMAP) simulate --route path2 --seed 102 --dataset $(DATASETS)/sim_train
-	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml --out $(MODEL)
+	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml \
+		--out $(MODEL) --overwrite
 	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(MODEL) \
-		--json $(SAMPLES)/models/trailnet.heldout.json
+		--json $(SAMPLES)/models/trailnet.heldout.json --overwrite
 
 # The paper's Table I study: survey drives of both routes (simulated once, as the paper
 # teleoperated before planning), their maps (stage cache), 5 weights x 5 runs per route.
@@ -82,9 +85,9 @@ sweep: $(VENV)/.installed
 	@[ -f $(SWEEP)/survey_path2.mcap ] || $(TRAILMAP) simulate --route path2 --seed 302 \
 		--out $(SWEEP)/survey_path2.mcap
 	$(TRAILMAP) sweep-weights $(SWEEP)/survey_path1.mcap --route path1 --runs 5 --jobs 2 \
-		--iterations 20000 --out out/sweep/path1
+		--iterations 20000 --out out/sweep/path1 --overwrite
 	$(TRAILMAP) sweep-weights $(SWEEP)/survey_path2.mcap --route path2 --runs 5 --jobs 2 \
-		--iterations 20000 --out out/sweep/path2
+		--iterations 20000 --out out/sweep/path2 --overwrite
 
 clean-samples:
 	rm -rf $(SAMPLES)/.standard $(SAMPLES)/trail_p1.* $(SAMPLES)/trail_p2.* $(SAMPLES)/formats
@@ -93,9 +96,9 @@ clean-samples:
 demo: $(VENV)/.installed
 	$(TRAILMAP) info $(SMALL)
 	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
-	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap
-	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --out out/demo/map
-	$(TRAILMAP) plan --map out/demo/map --goal -35.0 -37.6 2.0 --out out/demo/plan
+	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap --overwrite
+	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --out out/demo/map --overwrite
+	$(TRAILMAP) plan --map out/demo/map --goal -35.0 -37.6 2.0 --out out/demo/plan --overwrite
 	@echo "demo outputs in out/demo/: terrain.mcap, map/ (map.mcap, map.ply, map.png),"
 	@echo "plan/ (plan.mcap, plan.png); open the .mcap files in Foxglove"
 

@@ -42,7 +42,7 @@ def _recording(seconds: float) -> Path:
 
 def _build(log: Path, cache: Path, out: Path, **options) -> tuple[float, Pipeline]:
     cfg = load_config().with_options(**options)
-    pipe = Pipeline(cfg, cache=cache)
+    pipe = Pipeline(cfg, cache=cache, overwrite=True)  # the bench's own scratch map folders
     t0 = time.perf_counter()
     pipe.build_map(log, out)
     return time.perf_counter() - t0, pipe

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -50,9 +52,12 @@ def test_unknown_type_and_format():
 @pytest.mark.parametrize("name", ["a.mcap", "a.bag", "a"])
 def test_round_trip_and_replace(tmp_path, name):
     path = tmp_path / name
-    for value in (1.0, 2.0):  # the second write replaces the first atomically
-        with LogWriter(path) as w:
-            w.write("/info", "sensor_msgs/msg/CameraInfo", 7, {**INFO, "k": np.full(9, value)})
+    with LogWriter(path) as w:
+        w.write("/info", "sensor_msgs/msg/CameraInfo", 7, {**INFO, "k": np.full(9, 1.0)})
+    with pytest.raises(InputError, match="--overwrite"):  # never replaced unasked
+        LogWriter(path)
+    with LogWriter(path, overwrite=True) as w:  # replaced atomically when asked
+        w.write("/info", "sensor_msgs/msg/CameraInfo", 7, {**INFO, "k": np.full(9, 2.0)})
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
         (conn,) = reader.connections
         msgs = [reader.deserialize(raw, conn.msgtype) for _, _, raw in reader.messages()]
@@ -68,6 +73,27 @@ def test_round_trip_and_replace(tmp_path, name):
                 ).iter_decoded_messages()
             ]
         assert decoded[0].k[0] == 2.0
+
+
+@pytest.mark.parametrize("name", ["a.mcap", "a.bag", "a"])
+def test_what_is_not_a_log_of_that_format_is_never_replaced(tmp_path, name):
+    """A user's file or folder at the output path survives, --overwrite or not."""
+    path = tmp_path / name
+    if name == "a":  # a folder of the user's files, not a rosbag2
+        path.mkdir()
+        (path / "thesis.tex").write_text("chapter 1")
+        (path / "metadata.yaml").write_text("not: a bag")
+    else:
+        path.write_text("my notes")
+    for overwrite in (False, True):
+        with pytest.raises(InputError, match="not a trailmap"):
+            LogWriter(path, overwrite=overwrite)
+    if name == "a":
+        assert (path / "thesis.tex").read_text() == "chapter 1"
+    else:
+        assert path.read_text() == "my notes"
+    with pytest.raises(InputError, match="not a trailmap"):  # the working directory itself
+        LogWriter(Path("."), "ros2", overwrite=True)
 
 
 def test_abort_leaves_nothing(tmp_path):

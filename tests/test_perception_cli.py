@@ -35,6 +35,9 @@ def test_train_then_eval_on_dataset_and_recording(tiny_recording, tmp_path):
     (yml / "data.yaml").rename(yml / "data.yml")
     result = runner.invoke(app, ["eval-seg", str(yml), "--model", str(model), "--split", "all",
                                  "--json", str(metrics)])
+    assert result.exit_code == 2 and "--overwrite" in result.output  # never replaced unasked
+    result = runner.invoke(app, ["eval-seg", str(yml), "--model", str(model), "--split", "all",
+                                 "--json", str(metrics), "--overwrite"])
     assert result.exit_code == 0, result.output
     assert json.loads(metrics.read_text())["num_images"] == data["num_images"]
     result = runner.invoke(app, ["eval-seg", str(root / "tiny.mcap"), "--model", str(model),

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from trailmap.classes import color_lut_rgb
+from trailmap.classes import CLASS_NAMES, color_lut_rgb
 from trailmap.planning.params import PlannerParams
 from trailmap.planning.render import render_plan, render_plan_png, traversability_lut_bgr
 from trailmap.planning.rrt_star import plan_path
@@ -56,8 +56,14 @@ def test_render_plan_png_writes_map_path_and_scale(tmp_path):
     # size: map extent plus margins at 0.05 m / px
     assert abs(img.shape[1] - (19.9 + 4) / 0.05) <= 3
     map_rows = round((9.9 + 4) / 0.05) + 1
-    assert map_rows < img.shape[0] <= map_rows + 60  # plus the scale-bar footer
+    assert map_rows < img.shape[0] <= map_rows + 200  # plus the footer (scale, axes, legend)
     assert np.all(img[-2, -50:] == 255)
+    footer = img[map_rows:]
+    # the legend explains the picture: the colour bar runs from T = 0 to T = 1, and the path's
+    # and the tree's colours are in it
+    lut = traversability_lut_bgr()
+    for colour in (lut[0], lut[255], (200, 60, 0), (150, 150, 150)):
+        assert np.all(footer == np.asarray(colour, np.uint8), axis=-1).any(), colour
     lut = traversability_lut_bgr()
     # the rock centre shows the T = 0 colour, a grass corner the T = 0.5 colour
     margin = 2.0
@@ -82,7 +88,12 @@ def test_render_labels_colours_and_errors(tmp_path):
     # size: map extent plus 1 m margins at 0.1 m / px, then the scale-bar footer
     assert abs(img.shape[1] - (19.9 + 2) / 0.1) <= 3
     map_rows = round((9.9 + 2) / 0.1) + 1
-    assert map_rows < img.shape[0] <= map_rows + 60
+    assert map_rows < img.shape[0] <= map_rows + 200
+    # the class legend shows the colour of each class on the map, and no other class
+    footer = img[map_rows:]
+    for cid in range(len(CLASS_NAMES)):
+        shown = np.all(footer == lut[cid], axis=-1).any()
+        assert shown == (cid in set(np.unique(labels).tolist())), cid
     # trail pixel at (5, 5) and grass at (5, 1)
     r = int((1.0 + 9.9 - 5.0) / 0.1)
     np.testing.assert_array_equal(img[r, int((1.0 + 5.0) / 0.1)], lut[2])
@@ -92,6 +103,14 @@ def test_render_labels_colours_and_errors(tmp_path):
         render_plan_png(None, pts, traversability=t, colour_by="labels")
     with pytest.raises(ValueError, match="resolution"):
         render_plan_png(None, pts, traversability=t, resolution_m=0)
+
+
+def test_the_picture_is_sized_to_the_map():
+    """Without a resolution the longer side has about 1200 px, whatever the map's extent."""
+    pts, t, _ = small_map()
+    for factor in (1.0, 3.0, 20.0):  # 20 m to 400 m across
+        img = render_plan_png(None, pts * factor, traversability=t, margin_m=0.0)
+        assert 1150 <= img.shape[1] <= 1250, (factor, img.shape)
 
 
 def test_render_caps_image_size():

@@ -37,3 +37,16 @@ def tune_allocator() -> bool:
     ok &= bool(mallopt(_M_TOP_PAD, 64 * 1024 * 1024))
     _tuned = ok
     return ok
+
+
+def die_with_parent() -> bool:
+    """Make this (worker) process end when its parent does, even when the parent is killed
+    with SIGKILL and cannot stop it (Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; a no-op
+    elsewhere). Returns whether it was set."""
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0  # PR_SET_PDEATHSIG = 1
+    except (AttributeError, OSError):
+        return False

@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 from pathlib import Path
-from typing import Annotated, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer's own click
+from typer.core import TyperGroup
 
 from trailmap.errors import TrailmapError
 
@@ -19,8 +22,46 @@ from trailmap.errors import TrailmapError
 # everything else (and torch itself) down. Set before torch is imported.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+
+class _Group(TyperGroup):
+    """The command group with the CLI's one error path for usage mistakes: click's usage errors
+    (unknown option, bad value, missing argument) become one ``error:`` line naming the
+    command's ``--help``, exit code 2, instead of a boxed panel. A ``--help`` with no command
+    prints the help."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
+             **extra: Any) -> Any:
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except NoArgsIsHelpError as exc:
+            typer.echo(exc.ctx.get_help() if exc.ctx else "", err=True)
+            code = 2
+        except ClickException as exc:  # UsageError, BadParameter, FileError ...
+            _error_line(_usage_line(exc))
+            code = exc.exit_code if exc.exit_code else 2
+        except typer.Abort:
+            console.print("[yellow]interrupted[/]", highlight=False)
+            code = 130
+        else:
+            if not standalone_mode:
+                return rv
+            code = rv if isinstance(rv, int) else 0
+        if not standalone_mode:
+            raise SystemExit(code)
+        sys.exit(code)
+
+
+def _usage_line(exc: ClickException) -> str:
+    """``<what> (see `trailmap CMD --help`)`` for a click error, on one line."""
+    what = " ".join(exc.format_message().split()).rstrip(".")
+    ctx = getattr(exc, "ctx", None)
+    where = ctx.command_path if ctx is not None else "trailmap"
+    return f"{what} (see `{where} --help`)"
+
+
 app = typer.Typer(
     name="trailmap",
+    cls=_Group,
     help="Traversability maps and safe waypoints from recorded hiking-trail robot logs.",
     no_args_is_help=True,
     add_completion=False,
@@ -56,50 +97,76 @@ def _root(
 
 
 def user_errors(fn):
-    """Turn TrailmapError and Ctrl-C into one line on stderr and an exit code."""
+    """The error path of every command: a user mistake (TrailmapError, a pydantic validation
+    error of a value, an OS error naming a file) becomes one ``error:`` line on stderr and exit
+    code 2; Ctrl-C exits 130 after the unfinished outputs were discarded. Anything else is a bug
+    and keeps its traceback (exit 1)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from pydantic import ValidationError
+
         try:
             return fn(*args, **kwargs)
         except TrailmapError as exc:
-            console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            _error_line(str(exc))
             raise typer.Exit(exc.exit_code) from None
+        except ValidationError as exc:
+            from trailmap.configfile import validation_message
+
+            _error_line(validation_message("options", exc))
+            raise typer.Exit(2) from None
+        except OSError as exc:
+            if exc.filename is None:
+                raise
+            what = exc.strerror or type(exc).__name__
+            _error_line(f"{exc.filename}: {what} (check the path and its permissions)")
+            raise typer.Exit(2) from None
         except KeyboardInterrupt:
-            console.print("[yellow]interrupted[/]: partial outputs were removed")
+            console.print("[yellow]interrupted[/]: unfinished outputs were discarded",
+                          highlight=False)
             raise typer.Exit(130) from None
 
     return wrapper
 
 
+def _error_line(text: str) -> None:
+    console.print(f"[bold red]error:[/] {' '.join(text.split())}", highlight=False,
+                  soft_wrap=True)
+
+
+# Help panels: every command groups its options the same way.
+INPUTS, TOPICS, SETTINGS, OUTPUTS, CACHE = "Inputs", "Topics", "Stage settings", "Outputs", "Cache"
+
 # Topic-role overrides shared by every command that reads a log (see trailmap.io.roles).
-LidarTopic = Annotated[str | None, typer.Option("--lidar-topic", help="PointCloud2 topic")]
-RgbTopic = Annotated[str | None, typer.Option("--rgb-topic", help="RGB image topic")]
-DepthTopic = Annotated[str | None, typer.Option("--depth-topic", help="depth image topic")]
-CameraInfoTopic = Annotated[
-    str | None, typer.Option("--camera-info-topic", help="CameraInfo of the RGB image")
-]
-DepthInfoTopic = Annotated[
-    str | None, typer.Option("--depth-info-topic", help="CameraInfo of the depth image")
-]
-OdometryTopic = Annotated[str | None, typer.Option("--odometry-topic", help="nav_msgs/Odometry")]
-LabelsTopic = Annotated[
-    str | None, typer.Option("--labels-topic", help="ground-truth class image topic")
-]
+def _topic(flag: str, what: str) -> typer.models.OptionInfo:
+    return typer.Option(flag, rich_help_panel=TOPICS, help=f"{what} (default: detected)")
+
+
+LidarTopic = Annotated[str | None, _topic("--lidar-topic", "PointCloud2 topic")]
+RgbTopic = Annotated[str | None, _topic("--rgb-topic", "RGB image topic")]
+DepthTopic = Annotated[str | None, _topic("--depth-topic", "depth image topic")]
+CameraInfoTopic = Annotated[str | None, _topic("--camera-info-topic", "RGB CameraInfo topic")]
+DepthInfoTopic = Annotated[str | None, _topic("--depth-info-topic", "depth CameraInfo topic")]
+OdometryTopic = Annotated[str | None, _topic("--odometry-topic", "nav_msgs/Odometry topic")]
+LabelsTopic = Annotated[str | None, _topic("--labels-topic", "ground-truth class image topic")]
 PoseSource = Annotated[
     str | None,
-    typer.Option("--pose-source", help="where the robot poses come from: auto (default; "
-                 "Odometry, then TF, then PoseStamped / PoseWithCovarianceStamped), a topic, "
-                 "tf, or tf:PARENT:CHILD (e.g. tf:odom:base_link)"),
+    typer.Option("--pose-source", rich_help_panel=INPUTS,
+                 help="where the robot poses come from: auto (default; Odometry, then TF, then "
+                 "PoseStamped / PoseWithCovarianceStamped), a topic, tf, or tf:PARENT:CHILD "
+                 "(e.g. tf:odom:base_link)"),
 ]
 LidarModel = Annotated[
     str | None,
-    typer.Option("--lidar-model", help="LiDAR of raw velodyne_msgs/VelodyneScan packets, e.g. "
-                 "HDL-32E, VLP-16, VLP-32C (default: detected from the packets)"),
+    typer.Option("--lidar-model", rich_help_panel=INPUTS,
+                 help="LiDAR of raw velodyne_msgs/VelodyneScan packets, e.g. HDL-32E, VLP-16, "
+                 "VLP-32C (default: detected from the packets)"),
 ]
 Recover = Annotated[
     bool,
-    typer.Option("--recover", help="read what is readable from a damaged log and report the loss"),
+    typer.Option("--recover", rich_help_panel=INPUTS,
+                 help="read what is readable from a damaged log and report the loss"),
 ]
 
 
@@ -108,8 +175,65 @@ def topic_overrides(**roles: str | None) -> dict[str, str]:
     return {role: topic for role, topic in roles.items() if topic}
 
 
+class _LineProgress(Progress):
+    """A rich progress bar that, when stderr is not a terminal (a file, nohup, CI), prints a
+    plain line per task every 10 s instead (description, done/total, elapsed, rate)."""
+
+    PERIOD_S = 10.0
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._printed_at: dict[int, float] = {}
+
+    def _line(self, task_id, force: bool = False) -> None:
+        import time
+
+        if self.console.is_terminal:
+            return
+        now = time.monotonic()
+        if not force and now - self._printed_at.get(task_id, 0.0) < self.PERIOD_S:
+            return
+        self._printed_at[task_id] = now
+        task = self._tasks[task_id]
+        elapsed = task.elapsed or 0.0
+        if task.total is None:
+            done = f"{task.completed:g}"
+        elif task.total <= 1.0:
+            done = f"{100 * task.completed / max(task.total, 1e-12):.0f} %"
+        else:
+            done = f"{task.completed:g}/{task.total:g}"
+        rate = (f", {task.completed / elapsed:.2f}/s"
+                if elapsed > 0 and task.completed and task.total and task.total > 1 else "")
+        self.console.print(f"{task.description}: {done} ({elapsed:.0f} s{rate})",
+                           highlight=False)
+
+    def add_task(self, *args, **kwargs):
+        import time
+
+        task_id = super().add_task(*args, **kwargs)
+        self._printed_at[task_id] = time.monotonic()  # the first line after PERIOD_S
+        return task_id
+
+    def update(self, task_id, **kwargs) -> None:
+        super().update(task_id, **kwargs)
+        self._line(task_id)
+
+    def advance(self, task_id, advance: float = 1) -> None:
+        super().advance(task_id, advance)
+        self._line(task_id)
+
+    def stop(self) -> None:
+        import sys
+
+        if sys.exc_info()[0] is None:  # the last state, unless an error ends the work
+            for task_id in self._tasks:
+                self._line(task_id, force=True)
+        super().stop()
+
+
 def progress_bar() -> Progress:
-    return Progress(
+    """The progress bar of the commands outside the pipeline (simulate, train-seg, eval-seg)."""
+    return _LineProgress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         TextColumn("{task.percentage:>5.1f}%"),
@@ -117,6 +241,9 @@ def progress_bar() -> Progress:
         TimeRemainingColumn(),
         console=console,
         transient=False,
+        redirect_stdout=False,
+        redirect_stderr=False,
+        disable=not console.is_terminal,  # plain lines instead (see _LineProgress)
     )
 
 
@@ -124,16 +251,24 @@ def progress_bar() -> Progress:
 CacheDir = Annotated[
     Path | None,
     typer.Option(
-        "--cache-dir",
+        "--cache-dir", rich_help_panel=CACHE,
         help="stage cache folder (default: $TRAILMAP_CACHE_DIR, else .trailmap-cache/ beside "
         "the output)",
     ),
 ]
-NoCache = Annotated[bool, typer.Option("--no-cache", help="keep no stage cache for this run")]
+NoCache = Annotated[
+    bool, typer.Option("--no-cache", rich_help_panel=CACHE, help="keep no stage cache for this run")
+]
+Overwrite = Annotated[
+    bool,
+    typer.Option("--overwrite", rich_help_panel=OUTPUTS,
+                 help="replace an existing output of the same kind (anything else at --out is "
+                 "never replaced)"),
+]
 Force = Annotated[
     list[str] | None,
     typer.Option(
-        "--force",
+        "--force", rich_help_panel=CACHE,
         help="recompute this stage and everything after it (perception, terrain, fusion, "
         "registration, map); repeatable",
     ),
@@ -178,13 +313,16 @@ class _Progress:
             self.last_line[stage] = now
             task = self.bar.tasks[self.tasks[stage]]
             total = "?" if task.total is None else int(task.total)
-            console.print(f"{stage}: {int(task.completed)}/{total} {task.fields['unit']}",
-                          highlight=False)
+            elapsed = task.elapsed or 0.0
+            rate = f", {task.completed / elapsed:.1f}/s" if elapsed > 0 and task.completed else ""
+            console.print(f"{stage}: {int(task.completed)}/{total} {task.fields['unit']} "
+                          f"({elapsed:.0f} s{rate})", highlight=False)
 
     def start(self, stage: str, total, unit: str) -> None:
+        import time
+
         self.tasks[stage] = self.bar.add_task(stage, total=total, unit=unit)
-        if not self.live:
-            self._plain(stage, force=True)
+        self.last_line[stage] = time.monotonic()  # plain lines: the first after 10 s
 
     def advance(self, stage: str, n: int = 1) -> None:
         task = self.tasks.get(stage)
@@ -211,11 +349,12 @@ class _Progress:
                 self._plain(stage, force=True)
 
 
-def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, force, progress):
+def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, force, progress,
+              overwrite: bool = False):
     from trailmap.pipeline import Pipeline, StageCache
 
     root = None if no_cache else (cache_dir or StageCache.default_root(output))
-    return Pipeline(cfg, cache=root, force=force or (), progress=progress)
+    return Pipeline(cfg, cache=root, force=force or (), progress=progress, overwrite=overwrite)
 
 
 def _config(path: Path | None, **options):

@@ -11,6 +11,9 @@ from rich.table import Table
 
 from trailmap.cli.common import (
     DEFAULT_WORLD,
+    INPUTS,
+    OUTPUTS,
+    SETTINGS,
     CameraInfoTopic,
     DepthInfoTopic,
     DepthTopic,
@@ -18,6 +21,7 @@ from trailmap.cli.common import (
     LidarModel,
     LidarTopic,
     OdometryTopic,
+    Overwrite,
     PoseSource,
     Recover,
     RgbTopic,
@@ -32,41 +36,49 @@ from trailmap.errors import TrailmapError
 from trailmap.robot import DEFAULT_PROFILE
 
 
-@app.command()
+@app.command(epilog="Example: trailmap simulate --route path1 --seed 1 --duration 25 "
+             "--out data/run.mcap")
 @user_errors
 def simulate(
     out_paths: Annotated[
         list[Path] | None,
-        typer.Option(
-            "--out",
-            "-o",
-            help="output log: .mcap, .bag, or a folder for rosbag2; repeat to "
-            "write the same messages in several formats",
-        ),
+        typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
+                     help="output log: .mcap, .bag, or a folder for rosbag2; repeat to write the "
+                     "same messages in several formats"),
     ] = None,
-    world: Annotated[Path, typer.Option(help="world YAML")] = DEFAULT_WORLD,
-    route: Annotated[str, typer.Option(help="route of the world to drive")] = "path1",
-    seed: Annotated[int, typer.Option(help="seed of the sensor noise, wander and drift")] = 0,
+    overwrite: Overwrite = False,
+    dataset: Annotated[
+        Path | None,
+        typer.Option(rich_help_panel=OUTPUTS, help="also export RGB frames + labels as a YOLO "
+                     "segmentation dataset here (a new folder or an earlier export)"),
+    ] = None,
+    world: Annotated[Path, typer.Option(rich_help_panel=INPUTS, help="world YAML")] = (
+        DEFAULT_WORLD),
+    route: Annotated[str, typer.Option(rich_help_panel=INPUTS,
+                                       help="route of the world to drive")] = "path1",
+    robot: Annotated[str, typer.Option(rich_help_panel=INPUTS,
+                                       help="robot profile name or YAML")] = DEFAULT_PROFILE,
+    sim_config: Annotated[
+        Path | None,
+        typer.Option("--sim-config", rich_help_panel=INPUTS,
+                     help="YAML with sensor/drive settings (default: configs/sim/default.yaml)"),
+    ] = None,
+    seed: Annotated[int, typer.Option(rich_help_panel=SETTINGS,
+                                      help="seed of the sensor noise, wander and drift")] = 0,
     duration: Annotated[
-        float | None, typer.Option(help="seconds to drive (default: the whole route)", min=0.1)
+        float | None, typer.Option(rich_help_panel=SETTINGS, min=0.1,
+                                   help="seconds to drive (default: the whole route)")
     ] = None,
     fmt: Annotated[
         str | None,
-        typer.Option("--format", help="mcap | ros1 | ros2 (default: from each --out path)"),
-    ] = None,
-    sim_config: Annotated[
-        Path | None,
-        typer.Option("--sim-config", help="YAML with sensor/drive settings (see configs/sim/)"),
-    ] = None,
-    robot: Annotated[str, typer.Option(help="robot profile name or YAML")] = DEFAULT_PROFILE,
-    dataset: Annotated[
-        Path | None,
-        typer.Option(help="also export RGB frames + labels as a YOLO segmentation dataset here"),
+        typer.Option("--format", rich_help_panel=OUTPUTS,
+                     help="mcap | ros1 | ros2 (default: from each --out path)"),
     ] = None,
     lidar_packets: Annotated[
         bool,
-        typer.Option("--lidar-packets", help="record the HDL-32E as raw velodyne_msgs/"
-                     "VelodyneScan packets on /velodyne_packets instead of PointCloud2"),
+        typer.Option("--lidar-packets", rich_help_panel=SETTINGS,
+                     help="record the HDL-32E as raw velodyne_msgs/VelodyneScan packets on "
+                     "/velodyne_packets instead of PointCloud2"),
     ] = False,
 ) -> None:
     """Drive a route of a simulated hiking-trail world and record its sensors to logs."""
@@ -74,7 +86,7 @@ def simulate(
     from trailmap.robot import load_profile
     from trailmap.sim import load_sim_config
     from trailmap.sim.config import load_world
-    from trailmap.sim.record import Output
+    from trailmap.sim.record import Output, check_simulation_outputs
     from trailmap.sim.record import simulate as run_simulation
     from trailmap.sim.world import build_world
 
@@ -86,6 +98,7 @@ def simulate(
     if fmt is not None and len(out_paths) > 1:
         raise TrailmapError("--format applies to a single --out; name each output by extension")
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
+    check_simulation_outputs(outputs, dataset, overwrite=overwrite)
     world_cfg = load_world(world)
     sim = load_sim_config(sim_config)
     if lidar_packets:
@@ -108,7 +121,8 @@ def simulate(
         def tick(done: float, total: float) -> None:
             bar.update(task, completed=done / max(total, 1e-9))
 
-        summary = run_simulation(built, sim, profile, route, seed, duration, outputs, dataset, tick)
+        summary = run_simulation(built, sim, profile, route, seed, duration, outputs, dataset,
+                                 tick, overwrite=overwrite)
     table = Table(title=f"simulated {summary.route} (seed {seed})", show_edge=False)
     table.add_column("topic")
     table.add_column("messages", justify="right")
@@ -130,7 +144,7 @@ def simulate(
         out.print(f"dataset: {summary.dataset_frames} frames added to {dataset}")
 
 
-@app.command()
+@app.command(epilog="Example: trailmap info run.mcap (or --json for the whole report)")
 @user_errors
 def info(
     logs: Annotated[
@@ -147,16 +161,18 @@ def info(
     odometry_topic: OdometryTopic = None,
     labels_topic: LabelsTopic = None,
     recover: Recover = False,
-    robot: Annotated[str, typer.Option(help="robot profile for missing TF")] = DEFAULT_PROFILE,
+    robot: Annotated[str, typer.Option(rich_help_panel=INPUTS,
+                                       help="robot profile for missing TF")] = DEFAULT_PROFILE,
     pose_source: PoseSource = None,
     lidar_model: LidarModel = None,
     as_json: Annotated[
         bool,
-        typer.Option("--json", help="print the whole report as JSON (schema: "
-                     "src/trailmap/data/info.schema.json)"),
+        typer.Option("--json", rich_help_panel=OUTPUTS, help="print the whole report as JSON "
+                     "(schema: src/trailmap/data/info.schema.json)"),
     ] = False,
 ) -> None:
     """Topics, rates, detected roles, encodings, pose coverage and warnings of a log."""
+    from trailmap.fileio import strict_json
     from trailmap.io import info_json, print_info
     from trailmap.robot import load_profile
 
@@ -175,6 +191,7 @@ def info(
                   lidar_model=lidar_model)
     log = logs if len(logs) > 1 else logs[0]
     if as_json:
-        print(json.dumps(info_json(log, overrides, **kwargs), indent=1))
+        print(json.dumps(strict_json(info_json(log, overrides, **kwargs)), indent=1,
+                         allow_nan=False))
     else:
         print_info(log, out, overrides, **kwargs)

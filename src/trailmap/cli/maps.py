@@ -9,6 +9,9 @@ import typer
 from rich.table import Table
 
 from trailmap.cli.common import (
+    CACHE,
+    OUTPUTS,
+    SETTINGS,
     CacheDir,
     CameraInfoTopic,
     DepthInfoTopic,
@@ -19,6 +22,7 @@ from trailmap.cli.common import (
     LidarTopic,
     NoCache,
     OdometryTopic,
+    Overwrite,
     PoseSource,
     Recover,
     RgbTopic,
@@ -32,26 +36,32 @@ from trailmap.cli.common import (
     user_errors,
 )
 from trailmap.errors import TrailmapError
+from trailmap.types import DEFAULT_WEIGHT
 
 
-@app.command()
+@app.command(epilog="Example: trailmap terrain run.mcap --out out/run/terrain.mcap")
 @user_errors
 def terrain(
     logs: Annotated[list[Path], typer.Argument(help="log(s) with LiDAR scans and odometry")],
     out_path: Annotated[
         Path | None,
-        typer.Option("--out", "-o", help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
+        typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
+                     help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
     ] = None,
-    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    overwrite: Overwrite = False,
+    config: Annotated[
+        Path | None, typer.Option(rich_help_panel=SETTINGS,
+                                  help="pipeline config YAML (default: configs/default.yaml)"),
+    ] = None,
     deskew: Annotated[
         bool | None,
-        typer.Option("--deskew/--no-deskew", help="default: deskew when scans have a time field"),
+        typer.Option("--deskew/--no-deskew", rich_help_panel=SETTINGS,
+                     help="default: deskew when scans have a time field"),
     ] = None,
     truth: Annotated[
         bool,
-        typer.Option(
-            "--truth/--no-truth", help="compare with the simulator's ground truth if present"
-        ),
+        typer.Option("--truth/--no-truth", rich_help_panel=OUTPUTS,
+                     help="compare with the simulator's ground truth if present"),
     ] = True,
     lidar_topic: LidarTopic = None,
     odometry_topic: OdometryTopic = None,
@@ -67,7 +77,7 @@ def terrain(
     out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
     overrides = topic_overrides(lidar=lidar_topic, odometry=odometry_topic)
     with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
-                                            progress) as pipe:
+                                            progress, overwrite) as pipe:
         run = pipe.terrain(logs if len(logs) > 1 else logs[0], out_path, overrides=overrides,
                            deskew=deskew, recover=recover, truth=truth,
                            pose_source=pose_source, lidar_model=lidar_model)
@@ -86,26 +96,35 @@ def terrain(
     out.print(f"wrote {run.out}")
 
 
-@app.command("build-map")
+@app.command("build-map", epilog="Example: trailmap build-map run.mcap --out out/map "
+             "(then: trailmap plan --map out/map --goal X Y Z)")
 @user_errors
 def build_map(
     logs: Annotated[
         list[Path], typer.Argument(help="log(s) with RGB-D images, LiDAR scans and odometry")
     ],
     out_dir: Annotated[
-        Path, typer.Option("--out", "-o", help="map folder to write (what `trailmap plan` reads)")
+        Path, typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
+                           help="map folder to write (what `trailmap plan` reads)")
     ] = Path("out/map"),
-    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    overwrite: Overwrite = False,
+    config: Annotated[
+        Path | None, typer.Option(rich_help_panel=SETTINGS,
+                                  help="pipeline config YAML (default: configs/default.yaml)"),
+    ] = None,
     weight: Annotated[
         float | None,
-        typer.Option(min=0.0, max=1.0, help="semantic weight w stored with the map (config: 0.75)"),
+        typer.Option(min=0.0, max=1.0, rich_help_panel=SETTINGS,
+                     help=f"semantic weight w stored with the map (default: {DEFAULT_WEIGHT:g})"),
     ] = None,
     segmenter: Annotated[
         str | None,
-        typer.Option(help="trailnet | labels (ground-truth label topic) | yolo | onnx"),
+        typer.Option(rich_help_panel=SETTINGS, help="trailnet | labels (ground-truth label "
+                     "topic) | yolo | onnx (default: trailnet)"),
     ] = None,
     model: Annotated[
-        Path | None, typer.Option(help="segmentation model (default: the shipped trailnet.pt)")
+        Path | None, typer.Option(rich_help_panel=SETTINGS,
+                                  help="segmentation model (default: the shipped trailnet.pt)")
     ] = None,
     lidar_topic: LidarTopic = None,
     rgb_topic: RgbTopic = None,
@@ -134,7 +153,7 @@ def build_map(
         labels=labels_topic,
     )
     with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, force,
-                                            progress) as pipe:
+                                            progress, overwrite) as pipe:
         result = pipe.build_map(logs if len(logs) > 1 else logs[0], out_dir,
                                 overrides=overrides, recover=recover,
                                 pose_source=pose_source, lidar_model=lidar_model)
@@ -182,13 +201,13 @@ def _print_build(result) -> None:
     out.print(f"wrote {result.out_dir}/ ({names})")
 
 
-@app.command("cache")
+@app.command("cache", epilog="Example: trailmap cache --prune --older-than 30")
 @user_errors
 def cache_cmd(
     cache_dir: Annotated[
         Path | None,
-        typer.Option("--cache-dir", help="cache folder (default: $TRAILMAP_CACHE_DIR, else "
-                     "./.trailmap-cache)"),
+        typer.Option("--cache-dir", rich_help_panel=CACHE,
+                     help="cache folder (default: $TRAILMAP_CACHE_DIR, else ./.trailmap-cache)"),
     ] = None,
     prune: Annotated[bool, typer.Option("--prune", help="remove the matching entries")] = False,
     older_than: Annotated[

@@ -9,8 +9,13 @@ import typer
 from rich.table import Table
 
 from trailmap.cli.common import (
+    INPUTS,
+    OUTPUTS,
+    SETTINGS,
     CacheDir,
     NoCache,
+    Overwrite,
+    Recover,
     _config,
     _pipeline,
     _Progress,
@@ -22,51 +27,54 @@ from trailmap.cli.common import (
 from trailmap.errors import TrailmapError
 
 
-@app.command()
+@app.command(epilog="Example: trailmap plan --map out/map --goal -35.0 -37.6 2.0")
 @user_errors
 def plan(
     goal: Annotated[
         tuple[float, float, float],
-        typer.Option(
-            "--goal", metavar="X Y Z", help="goal in the map frame (m)", show_default=False
-        ),
+        typer.Option("--goal", metavar="X Y Z", rich_help_panel=INPUTS,
+                     help="goal in the map frame (m)", show_default=False),
     ],
     map_dir: Annotated[
         Path,
-        typer.Option("--map", help="map folder written by `trailmap build-map` (or its map.npz)"),
+        typer.Option("--map", rich_help_panel=INPUTS,
+                     help="map folder written by `trailmap build-map` (or its map.npz)"),
     ] = Path("out/map"),
     start: Annotated[
         tuple[float, float, float] | None,
-        typer.Option(
-            "--start", metavar="X Y Z", help="start in the map frame (m); default: the map's start"
-        ),
+        typer.Option("--start", metavar="X Y Z", rich_help_panel=INPUTS,
+                     help="start in the map frame (m); default: the map's start"),
     ] = None,
     weight: Annotated[
         float | None,
-        typer.Option(min=0.0, max=1.0, help="semantic weight w (default: the map's w)"),
+        typer.Option(min=0.0, max=1.0, rich_help_panel=SETTINGS,
+                     help="semantic weight w (default: the map's w)"),
     ] = None,
-    seed: Annotated[int | None, typer.Option(help="seed of the RRT* sampler (config: 0)")] = None,
+    seed: Annotated[
+        int | None, typer.Option(rich_help_panel=SETTINGS,
+                                 help="seed of the RRT* sampler (default: 0, from the config)")
+    ] = None,
     out_dir: Annotated[
         Path | None,
-        typer.Option("--out", help="plan folder to write (default: plan/ beside the map folder)"),
+        typer.Option("--out", rich_help_panel=OUTPUTS,
+                     help="plan folder to write (default: plan/ beside the map folder)"),
     ] = None,
+    overwrite: Overwrite = False,
     time_budget: Annotated[
         float | None,
-        typer.Option(
-            "--time-budget",
-            min=0.001,
-            help="search time limit in s (config: 10; none when only --iterations is given)",
-        ),
+        typer.Option("--time-budget", min=0.001, rich_help_panel=SETTINGS,
+                     help="search time limit in s (default: 10, from the config; none when only "
+                     "--iterations is given)"),
     ] = None,
     iterations: Annotated[
         int | None,
-        typer.Option(
-            min=1, help="sample limit (config: 100000); alone it gives a repeatable plan"
-        ),
+        typer.Option(min=1, rich_help_panel=SETTINGS, help="sample limit (default: 100000, "
+                     "from the config); alone it gives a repeatable plan"),
     ] = None,
     config: Annotated[
         Path | None,
-        typer.Option(help="pipeline config YAML (planner, waypoints and follower sections)"),
+        typer.Option(rich_help_panel=SETTINGS, help="pipeline config YAML (planner, waypoints "
+                     "and follower sections; default: configs/default.yaml)"),
     ] = None,
     cache_dir: CacheDir = None,
     no_cache: NoCache = False,
@@ -98,7 +106,7 @@ def plan(
                 console.print(text, highlight=False)
 
     with console.status(f"loading the map {map_dir}") as status, _pipeline(
-        cfg, map_dir, cache_dir, no_cache, None, None
+        cfg, map_dir, cache_dir, no_cache, None, None, overwrite
     ) as pipe:
         outcome, paths = pipe.plan(map_dir, goal, start, weight, out_dir,
                                    progress_text=status.update, on_improve=improved)
@@ -137,7 +145,8 @@ def plan(
         raise GoalUnreachableError(unreachable_message(outcome))
 
 
-@app.command("sweep-weights")
+@app.command("sweep-weights", epilog="Example: trailmap sweep-weights "
+             "data/samples/trail_p1.mcap --route path1 --weights 0,0.5,1 --runs 3 --jobs 2")
 @user_errors
 def sweep_weights(
     log_or_map: Annotated[
@@ -145,32 +154,44 @@ def sweep_weights(
                              "map folder")
     ],
     weights: Annotated[
-        str, typer.Option(help="comma-separated fusion weights w in [0, 1]")
+        str, typer.Option(rich_help_panel=SETTINGS,
+                          help="comma-separated fusion weights w in [0, 1]")
     ] = "0,0.25,0.5,0.75,1",
-    runs: Annotated[int, typer.Option(min=1, help="runs (seeds) per weight")] = 5,
+    runs: Annotated[int, typer.Option(min=1, rich_help_panel=SETTINGS,
+                                      help="runs (seeds) per weight")] = 5,
     route: Annotated[
-        str | None, typer.Option(help="a route of the recording's simulated world (start and "
-                                 "goal: its ends), e.g. path1")
+        str | None, typer.Option(rich_help_panel=INPUTS, help="a route of the recording's "
+                                 "simulated world (start and goal: its ends), e.g. path1")
     ] = None,
     start: Annotated[
         tuple[float, float, float] | None,
-        typer.Option("--start", metavar="X Y Z", help="start in the map frame (m)"),
+        typer.Option("--start", metavar="X Y Z", rich_help_panel=INPUTS,
+                     help="start in the map frame (m)"),
     ] = None,
     goal: Annotated[
         tuple[float, float, float] | None,
-        typer.Option("--goal", metavar="X Y Z", help="goal in the map frame (m)"),
+        typer.Option("--goal", metavar="X Y Z", rich_help_panel=INPUTS,
+                     help="goal in the map frame (m)"),
     ] = None,
-    jobs: Annotated[int, typer.Option(min=1, help="local worker processes")] = 1,
-    seed: Annotated[int | None, typer.Option(help="seed of the first run (config: 0)")] = None,
+    jobs: Annotated[int, typer.Option(min=1, rich_help_panel=SETTINGS,
+                                      help="local worker processes")] = 1,
+    seed: Annotated[int | None, typer.Option(rich_help_panel=SETTINGS, help="seed of the first "
+                                             "run (default: 0, from the config)")] = None,
     iterations: Annotated[
-        int, typer.Option(min=100, help="RRT* samples per run (no time limit: repeatable)")
+        int, typer.Option(min=100, rich_help_panel=SETTINGS,
+                          help="RRT* samples per run (no time limit: repeatable)")
     ] = 6000,
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="sweep folder to write")] = Path(
-        "out/sweep"),
-    config: Annotated[Path | None, typer.Option(help="pipeline config YAML")] = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
+                                          help="sweep folder to write")] = Path("out/sweep"),
+    overwrite: Overwrite = False,
+    config: Annotated[Path | None, typer.Option(rich_help_panel=SETTINGS, help="pipeline "
+                                                "config YAML (default: configs/default.yaml)")
+                      ] = None,
     segmenter: Annotated[
-        str | None, typer.Option(help="segmenter for a recording's map (config: trailnet)")
+        str | None, typer.Option(rich_help_panel=SETTINGS, help="segmenter for a recording's "
+                                 "map (default: trailnet)")
     ] = None,
+    recover: Recover = False,
     cache_dir: CacheDir = None,
     no_cache: NoCache = False,
 ) -> None:
@@ -181,15 +202,15 @@ def sweep_weights(
         raise TrailmapError(f"--weights {weights!r}: give numbers, e.g. 0,0.5,1") from None
     cfg = _config(config, segmenter__backend=segmenter)
     with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, None,
-                                            progress) as pipe:
-        progress.start("sweep", len(ws) * runs, "runs")
-
-        def tick(done: int, total: int) -> None:
+                                            progress, overwrite) as pipe:
+        def tick(done: int, total: int) -> None:  # the bar starts with the first run
+            if "sweep" not in progress.tasks:
+                progress.start("sweep", total, "runs")
             progress.advance("sweep")
 
         result = pipe.sweep(log_or_map, out_dir, weights=ws, runs=runs, route=route,
                             start=start, goal=goal, seed=seed, iterations=iterations,
-                            jobs=jobs, progress=tick)
+                            jobs=jobs, progress=tick, recover=recover)
         progress.done("sweep")
     table = Table(title=f"weight sweep ({result.runs[0].truth or 'map labels'})",
                   show_edge=False)

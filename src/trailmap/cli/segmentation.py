@@ -9,9 +9,15 @@ from typing import Annotated
 import typer
 
 from trailmap.cli.common import (
+    INPUTS,
+    OUTPUTS,
+    SETTINGS,
     LabelsTopic,
+    Overwrite,
+    Recover,
     RgbTopic,
     app,
+    console,
     out,
     progress_bar,
     topic_overrides,
@@ -20,33 +26,49 @@ from trailmap.cli.common import (
 from trailmap.errors import TrailmapError
 
 
-@app.command("train-seg")
+@app.command("train-seg", epilog="Example: trailmap train-seg data/datasets/sim_train "
+             "--config configs/train/trailnet.yaml --out trailnet.pt")
 @user_errors
 def train_seg(
     dataset: Annotated[
         Path, typer.Argument(help="Roboflow / YOLO segmentation export (data.yaml)")
     ],
-    out_model: Annotated[Path, typer.Option("--out", "-o", help="model checkpoint to write")] = (
+    out_model: Annotated[Path, typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
+                                            help="model checkpoint to write")] = (
         Path("trailnet.pt")
     ),
-    epochs: Annotated[int | None, typer.Option(min=1, help="training epochs")] = None,
-    batch_size: Annotated[int | None, typer.Option(min=1)] = None,
-    seed: Annotated[int | None, typer.Option()] = None,
-    resume: Annotated[bool, typer.Option(help="continue from <out>.state.pt")] = False,
+    overwrite: Overwrite = False,
+    epochs: Annotated[int | None, typer.Option(min=1, rich_help_panel=SETTINGS,
+                                               help="training epochs (default: 12)")] = None,
+    batch_size: Annotated[int | None, typer.Option(min=1, rich_help_panel=SETTINGS,
+                                                   help="images per step (default: 8)")] = None,
+    seed: Annotated[int | None, typer.Option(rich_help_panel=SETTINGS,
+                                             help="seed (default: 0)")] = None,
+    resume: Annotated[bool, typer.Option(rich_help_panel=SETTINGS,
+                                         help="continue from <out>.state.pt")] = False,
     config: Annotated[
         Path | None,
-        typer.Option(
-            help="YAML with training settings (the `train:` keys of configs/default.yaml)"
-        ),
+        typer.Option(rich_help_panel=SETTINGS,
+                     help="YAML with training settings (the `train:` keys of "
+                     "configs/default.yaml)"),
     ] = None,
 ) -> None:
     """Train the trailnet segmentation network on a YOLO segmentation dataset."""
     from pydantic import ValidationError
 
     from trailmap.configfile import load_yaml, validation_message
+    from trailmap.fileio import check_output
+    from trailmap.perception.dataset import find_data_yaml
     from trailmap.perception.metrics import metrics_table
     from trailmap.perception.params import TrainParams
     from trailmap.perception.train import train_segmenter
+
+    if not Path(dataset).exists():
+        raise TrailmapError(f"{dataset}: dataset not found (give a YOLO segmentation export "
+                            "folder with data.yaml)")
+    find_data_yaml(dataset)
+    check_output(out_model, "model checkpoint", folder=False, overwrite=overwrite,
+                 same_kind=_is_checkpoint)
 
     values = load_yaml(config).get("train", {}) if config else {}
     values.update(
@@ -89,7 +111,15 @@ def train_seg(
     out.print(f"{report.num_params:,} parameters; model written to {report.model_path}")
 
 
-@app.command("eval-seg")
+def _is_checkpoint(path: Path) -> bool:
+    """A torch checkpoint file (zip archive) — what train-seg may replace with --overwrite."""
+    import zipfile
+
+    return zipfile.is_zipfile(path)
+
+
+@app.command("eval-seg", epilog="Example: trailmap eval-seg data/samples/heldout --split all "
+             "--json metrics.json")
 @user_errors
 def eval_seg(
     data: Annotated[
@@ -100,16 +130,35 @@ def eval_seg(
     ],
     model: Annotated[
         Path | None,
-        typer.Option(help="model: trailnet .pt, YOLO .pt or .onnx (default: the shipped trailnet)"),
+        typer.Option(rich_help_panel=SETTINGS, help="model: trailnet .pt, YOLO .pt or .onnx "
+                     "(default: the shipped trailnet)"),
     ] = None,
-    backend: Annotated[str, typer.Option(help="trailnet | labels | yolo | onnx")] = "trailnet",
-    split: Annotated[str, typer.Option(help="dataset split: train | val | test | all")] = "test",
-    every: Annotated[int, typer.Option(min=1, help="recordings: every n-th RGB frame")] = 5,
+    backend: Annotated[str, typer.Option(rich_help_panel=SETTINGS,
+                                         help="trailnet | labels | yolo | onnx")] = "trailnet",
+    split: Annotated[str, typer.Option(rich_help_panel=INPUTS,
+                                       help="dataset split: train | val | test | all")] = "test",
+    every: Annotated[int, typer.Option(min=1, rich_help_panel=INPUTS,
+                                       help="recordings: every n-th RGB frame")] = 5,
+    recover: Recover = False,
     rgb_topic: RgbTopic = None,
     labels_topic: LabelsTopic = None,
-    json_out: Annotated[Path | None, typer.Option("--json", help="also write metrics")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", rich_help_panel=OUTPUTS,
+                                                  help="also write the metrics as JSON")] = None,
+    overwrite: Overwrite = False,
 ) -> None:
     """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data."""
+    from trailmap.fileio import check_output, write_json
+    from trailmap.io import open_log
+
+    if not data.exists():
+        raise TrailmapError(f"{data}: not found (give a YOLO segmentation export folder or a "
+                            "recording with a labels topic)")
+    if backend == "labels":
+        raise TrailmapError("--backend labels: eval-seg would compare the label images with "
+                            "themselves; evaluate trailnet, yolo or onnx")
+    if json_out is not None:
+        check_output(json_out, "metrics file", folder=False, overwrite=overwrite,
+                     same_kind=_is_metrics_json, option="--json")
     from trailmap.config import load_config
     from trailmap.perception.dataset import is_export
     from trailmap.perception.metrics import (
@@ -122,6 +171,7 @@ def eval_seg(
 
     cfg = load_config().with_options(segmenter__backend=backend, segmenter__model=model)
     model = cfg.segmenter.model
+    reader = None if is_export(data) else open_log(data, recover=recover)
     segmenter = make_segmenter(cfg.segmenter)
     with progress_bar() as bar:
         task = bar.add_task("segmenting", total=None)
@@ -133,24 +183,27 @@ def eval_seg(
             metrics = evaluate_dataset(segmenter, data, split, progress=tick)
             title = f"{data} [{split}]"
         else:
-            metrics = evaluate_segmenter(
-                segmenter,
-                labelled_frames(data, every, topic_overrides(rgb=rgb_topic, labels=labels_topic)),
-                progress=tick,
-            )
+            with reader:
+                metrics = evaluate_segmenter(
+                    segmenter,
+                    labelled_frames(reader, every,
+                                    topic_overrides(rgb=rgb_topic, labels=labels_topic)),
+                    progress=tick,
+                )
             title = str(data)
     out.print(metrics_table(metrics, title=title))
+    for line in reader.report.lines() if reader is not None else ():
+        console.print(f"[yellow]note:[/] {line}", highlight=False)
     if json_out:
-        json_out.write_text(
-            json.dumps(
-                {
-                    "data": str(data),
-                    "split": split,
-                    "model": str(model),
-                    "backend": backend,
-                    **metrics.as_dict(),
-                },
-                indent=1,
-            )
-        )
+        write_json(json_out, {"data": str(data), "split": split, "model": str(model),
+                              "backend": backend, **metrics.as_dict()})
         out.print(f"metrics written to {json_out}")
+
+
+def _is_metrics_json(path: Path) -> bool:
+    """An eval-seg metrics file (JSON with mIoU) — what --overwrite may replace."""
+
+    try:
+        return "miou" in json.loads(path.read_text())
+    except (OSError, ValueError, TypeError):
+        return False

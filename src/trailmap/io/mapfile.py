@@ -31,7 +31,7 @@ import numpy as np
 from trailmap import __version__
 from trailmap.classes import CLASS_NAMES, color_lut_rgb
 from trailmap.errors import InputError
-from trailmap.fileio import swap_folder_into_place
+from trailmap.fileio import strict_json, swap_folder_into_place
 from trailmap.types import DEFAULT_WEIGHT, TraversabilityMap
 
 __all__ = [
@@ -300,7 +300,7 @@ def write_map_files(
     _write_npz(folder / NPZ_NAME, tmap)
     write_ply(folder / PLY_NAME, tmap)
     _write_mcap(folder / MCAP_NAME, tmap, stamp_ns)
-    text = json.dumps(_meta(tmap, stamp_ns, meta), indent=1)
+    text = json.dumps(strict_json(_meta(tmap, stamp_ns, meta)), indent=1, allow_nan=False)
     (folder / META_NAME).write_text(text + "\n")
     return [folder / n for n in (NPZ_NAME, PLY_NAME, MCAP_NAME, META_NAME)]
 
@@ -375,7 +375,10 @@ def load_map(folder_or_npz: str | os.PathLike) -> TraversabilityMap:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputError(f"{npz}: not a readable trailmap map ({reason})") from None
+        if "pickle" in reason or not zipfile.is_zipfile(npz):
+            reason = "not an .npz archive of arrays"  # numpy's own advice would be to unpickle
+        raise InputError(f"{npz}: not a readable trailmap map ({reason}); give a map folder "
+                         "written by `trailmap build-map`") from None
     fmt = arrays.get("format")
     if fmt is None or fmt.shape != () or str(fmt) != MAP_FORMAT:
         raise InputError(f"{npz}: not a trailmap map (no '{MAP_FORMAT}' format tag)")

@@ -336,14 +336,18 @@ class McapLogReader(LogReader):
             self._file.close()
             if isinstance(exc, InvalidMagic):
                 raise InputError(f"{path} is not an MCAP file (bad magic bytes)") from None
-            raise InputError(f"{path} is not a readable MCAP file ({exc})") from None
+            why = str(exc).strip() or type(exc).__name__
+            if path.stat().st_size < 64:
+                why = f"only {path.stat().st_size} bytes: cut before its header ended"
+            raise InputError(f"{path} is not a readable MCAP file ({why}); check that the "
+                             "file was copied completely") from None
         summary, problem = self._read_summary()
         self._indexed = bool(summary is not None and summary.chunk_indexes and not recover)
         if problem and not recover:
             self._file.close()
             raise InputError(
-                f"{path} is truncated or damaged ({problem}): pass recover=True (CLI --recover) "
-                "to read its readable part"
+                f"{path} is truncated or damaged ({problem}); run again with --recover to read "
+                "its readable part"
             )
         if summary is not None and summary.statistics is not None and not (problem or recover):
             counts = Counter(summary.statistics.channel_message_counts)
@@ -467,8 +471,8 @@ class McapLogReader(LogReader):
                 raise
             except Exception as exc:
                 raise InputError(
-                    f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}): pass "
-                    "recover=True (CLI --recover) to skip damaged chunks"
+                    f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}); run again with "
+                    "--recover to skip damaged chunks"
                 ) from None
             return
         for rec in self._linear_records():
@@ -711,8 +715,8 @@ def _bag_error(paths: Sequence[Path], fmt: LogFormat, exc: Exception) -> str:
     where = paths[0] if len(paths) == 1 else f"{paths[0]} (+{len(paths) - 1} more)"
     if fmt == "ros1" and "index" in text.lower():
         return (
-            f"{where} is not indexed (recording interrupted?): pass recover=True (CLI "
-            f"--recover) to read its chunks, or run `rosbag reindex` on it ({text})"
+            f"{where} is not indexed (recording interrupted?); run again with --recover to "
+            f"read its chunks, or run `rosbag reindex` on it ({text})"
         )
     kind = "ROS1 bag" if fmt == "ros1" else "ROS2 bag"
     return f"{where} is not a readable {kind} ({text})"

@@ -27,6 +27,7 @@ from rosbags.typesys.store import Typestore
 
 from trailmap import __version__
 from trailmap.errors import InputError
+from trailmap.fileio import check_output, swap_folder_into_place
 from trailmap.geometry import quaternion_of
 from trailmap.io.reader import LogFormat, add_tf_types
 
@@ -90,6 +91,36 @@ def format_from_path(path: Path) -> LogFormat:
     if suffix == "":
         return "ros2"
     raise InputError(f"{path}: unknown output format; use .mcap, .bag or a folder name")
+
+
+_MAGIC = {"mcap": b"\x89MCAP0\r\n", "ros1": b"#ROSBAG V2.0"}
+_ROS2_FILES = (".yaml", ".db3", ".mcap", ".db3-shm", ".db3-wal", ".zstd")
+
+
+def is_log_output(path: Path, fmt: LogFormat) -> bool:
+    """Whether ``path`` holds a log of format ``fmt`` (what ``--overwrite`` may replace): an
+    MCAP or ROS1 bag file by its magic bytes, a rosbag2 folder by its metadata.yaml with
+    nothing in it but storage files."""
+    if fmt == "ros2":
+        return (path / "metadata.yaml").is_file() and all(
+            p.is_file() and p.name.endswith(_ROS2_FILES) for p in path.iterdir())
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(_MAGIC[fmt])) == _MAGIC[fmt]
+    except OSError:
+        return False
+
+
+def check_output_log(path: str | os.PathLike, fmt: LogFormat | None = None, *,
+                     overwrite: bool = False) -> Path:
+    """Refuse (InputError) a log output that may not be written, before any work: an existing
+    path that is not a log of the same format, or one without ``overwrite``; an unwritable or
+    file parent (:func:`trailmap.fileio.check_output`)."""
+    path = Path(path)
+    fmt = fmt or format_from_path(path)
+    names = {"mcap": "MCAP file", "ros1": "ROS1 bag", "ros2": "rosbag2 folder"}
+    return check_output(path, names[fmt], folder=fmt == "ros2",
+                        same_kind=lambda p: is_log_output(p, fmt), overwrite=overwrite)
 
 
 _NUMPY_BASE = {
@@ -271,12 +302,16 @@ class LogWriter:
 
     Use as a context manager; on an exception the partial output is removed. ``write`` takes the
     topic, its message type (e.g. ``sensor_msgs/msg/Image``), the log time in ns and the message
-    as a dict (see :func:`build_message`).
+    as a dict (see :func:`build_message`). An existing ``path`` is replaced only when it is a
+    log of the same format and ``overwrite`` is set (:func:`check_output_log`), and only when
+    the new one is complete (one rename or folder exchange).
     """
 
-    def __init__(self, path: str | os.PathLike, fmt: LogFormat | None = None) -> None:
+    def __init__(self, path: str | os.PathLike, fmt: LogFormat | None = None, *,
+                 overwrite: bool = False) -> None:
         self.path = Path(path)
         self.format: LogFormat = fmt or format_from_path(self.path)
+        check_output_log(self.path, self.format, overwrite=overwrite)
         self.ros_version = 1 if self.format == "ros1" else 2
         self.store = typestore_for(self.ros_version)
         parent = self.path.parent
@@ -376,17 +411,17 @@ class LogWriter:
 
     # -- finishing -------------------------------------------------------------------------
     def close(self) -> Path:
-        """Finish the file and move it into place (replacing an older one); returns the path."""
+        """Finish the log and move it into place (replacing an older one, see the class);
+        returns the path."""
         if self.format == "mcap":
             self._mcap.finish()
             self._stream.close()
         else:
             self._bag.close()
-        if self.path.is_dir() and not self.path.is_symlink():
-            shutil.rmtree(self.path)
-        elif self.path.exists():
-            self.path.unlink()
-        os.replace(self._target, self.path)
+        if self.format == "ros2":
+            swap_folder_into_place(self._target, self.path)
+        else:
+            os.replace(self._target, self.path)
         shutil.rmtree(self._tmp, ignore_errors=True)
         return self.path
 

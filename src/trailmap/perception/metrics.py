@@ -190,10 +190,13 @@ __all__ = [
 
 
 def labelled_frames(log, every: int, overrides: dict[str, str] | None = None):
-    """(rgb, labels) of every ``every``-th RGB-D frame of a recording with a labels topic."""
-    from trailmap.io import iter_rgbd_frames, open_log, roles_for
+    """(rgb, labels) of every ``every``-th RGB-D frame of a recording with a labels topic;
+    ``log`` is a path or an open :class:`~trailmap.io.LogReader` (left open)."""
+    from contextlib import nullcontext
 
-    with open_log(log) as reader:
+    from trailmap.io import LogReader, iter_rgbd_frames, open_log, roles_for
+
+    with nullcontext(log) if isinstance(log, LogReader) else open_log(log) as reader:
         roles = roles_for(reader, overrides)
         roles.require("labels", "eval-seg needs ground-truth label images")
         for i, frame in enumerate(iter_rgbd_frames(reader, roles)):

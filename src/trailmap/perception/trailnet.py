@@ -269,6 +269,13 @@ def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> Path:
     return atomic_torch_save(ckpt, path)
 
 
+def _looks_like_torch_file(path: Path) -> bool:
+    """A torch zip archive or a pickle (protocol >= 2, torch's legacy format), by its bytes."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
+
+
 def load_checkpoint(path: str | os.PathLike, device: str = "cpu") -> TrailnetCheckpoint:
     """Load a trailnet checkpoint (``weights_only=True``) and rebuild its network in eval mode.
 
@@ -279,12 +286,16 @@ def load_checkpoint(path: str | os.PathLike, device: str = "cpu") -> TrailnetChe
     fix = "train one with `trailmap train-seg` or point segmenter.model at a trailnet checkpoint"
     if not path.is_file():
         raise InputError(f"{path}: model file not found; {fix}")
+    if not _looks_like_torch_file(path):
+        raise InputError(f"{path}: not a torch checkpoint (neither a zip archive nor a pickle: "
+                         f"a damaged file or another kind of file); {fix}")
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt zip, pickle refused, truncated file ...
         text = str(exc)
         if "weights only" in text.lower() or "weights_only" in text.lower():
-            msg = "it holds Python objects that safe loading (weights_only=True) refuses"
+            msg = ("it names code or objects beyond plain weights, which safe loading "
+                   "(weights_only=True) refused: nothing in it was run")
         else:
             first = text.strip().splitlines()[0][:100] if text.strip() else ""
             msg = f"{type(exc).__name__}: {first}" if first else type(exc).__name__

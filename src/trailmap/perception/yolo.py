@@ -55,6 +55,8 @@ def prepare_ultralytics() -> Path:
     """Set ultralytics up to run offline; call before importing it. Returns its config folder.
 
     YOLO_OFFLINE=1 (no online checks, telemetry or hub), YOLO_AUTOINSTALL=0 (no pip installs),
+    ULTRALYTICS_SAFE_LOAD=1 (checkpoints unpickled with ``weights_only=True`` against
+    ultralytics' allow-list of its own model classes, so a model file cannot run code),
     YOLO_CONFIG_DIR with Arial.ttf in place in its ``Ultralytics`` subfolder (matplotlib's
     DejaVuSans, so that dataset checks and plots never download a font).
     """
@@ -62,6 +64,7 @@ def prepare_ultralytics() -> Path:
     os.environ["YOLO_CONFIG_DIR"] = str(folder)
     os.environ["YOLO_OFFLINE"] = "1"
     os.environ["YOLO_AUTOINSTALL"] = "0"
+    os.environ["ULTRALYTICS_SAFE_LOAD"] = "1"
     fonts = folder / "Ultralytics"  # ultralytics' USER_CONFIG_DIR
     fonts.mkdir(parents=True, exist_ok=True)
     for name in ("Arial.ttf", "Arial.Unicode.ttf"):
@@ -82,6 +85,7 @@ def _reason(exc: BaseException, path: Path | None = None) -> str:
     if path is not None:
         text = text.replace(str(path), "the file")
     text = re.sub(r"^\W*ERROR\W*", "", text).strip()
+    text = text.split(". Use an official")[0]  # ultralytics' advice to fetch its own model
     return text if len(text) <= 160 else text[:157] + "..."
 
 
@@ -97,6 +101,22 @@ def import_ultralytics() -> Any:
             f"({_reason(e)}); {SETUP_HINT} (or export the model to ONNX and use backend 'onnx')"
         ) from None
     return ultralytics
+
+
+def require_safe_load() -> None:
+    """Put ultralytics' checkpoint loading in its safe mode (``weights_only=True`` with its
+    allow-list) even when it was imported before :func:`prepare_ultralytics`; InputError when
+    this ultralytics has no safe mode (a model file could then run code on load)."""
+    try:
+        from ultralytics.nn import tasks
+    except Exception as e:
+        raise InputError(f"ultralytics' model loader does not import ({_reason(e)}); "
+                         f"{SETUP_HINT}") from None
+    safe = getattr(tasks, "_SafeLoad", None)
+    if safe is None or not getattr(safe, "SUPPORTED", False) or not hasattr(tasks, "SAFE_LOAD"):
+        raise InputError("this ultralytics cannot load checkpoints safely (weights_only); "
+                         f"{SETUP_HINT} (its pinned ultralytics has the safe mode)")
+    tasks.SAFE_LOAD = True
 
 
 class YoloSegmenter(Segmenter):
@@ -137,6 +157,7 @@ class YoloSegmenter(Segmenter):
 
         if num_threads:
             torch.set_num_threads(int(num_threads))
+        require_safe_load()
         try:
             self.model = ultralytics.YOLO(str(path), task="segment")
             task = getattr(self.model, "task", None)

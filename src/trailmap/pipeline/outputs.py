@@ -45,8 +45,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from trailmap.errors import InputError
-from trailmap.fileio import swap_folder_into_place, write_json
+from trailmap.fileio import check_output, strict_json, swap_folder_into_place, write_json
 from trailmap.io.mapfile import (
     MAP_TOPIC,
     NPZ_NAME,
@@ -107,50 +106,21 @@ _ADD = 0
 _KIND_MARKER = {"map": NPZ_NAME, "plan": PLAN_JSON, "sweep": "sweep.json"}
 
 
-def check_output_folder(folder: str | os.PathLike, kind: str) -> Path:
+def check_output_folder(folder: str | os.PathLike, kind: str, overwrite: bool = False) -> Path:
     """Refuse (InputError) an output folder that exists and is neither empty nor a trailmap
-    ``kind`` ("map", "plan") output, and one whose parent cannot be created or written; checked
-    before any work starts."""
-    folder = Path(folder)
+    ``kind`` ("map", "plan", "sweep") output, a ``kind`` output without ``overwrite``, and one
+    whose parent cannot be created or written; checked before any work starts."""
     marker = _KIND_MARKER[kind]
-    if folder.exists():
-        if not folder.is_dir() or folder.is_symlink():
-            raise InputError(f"{folder}: exists and is not a folder; choose another --out")
-        if any(folder.iterdir()) and not (folder / marker).is_file():
-            raise InputError(
-                f"{folder}: exists and is not a trailmap {kind} folder (no {marker}); "
-                "choose another --out"
-            )
-    parent = folder.parent
-    probe = parent
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise InputError(f"{folder}: {probe} is a file, not a folder; choose another --out")
-    if not os.access(probe, os.W_OK):
-        raise InputError(f"{folder}: {probe} is not writable; choose another --out")
-    return folder
+    return check_output(folder, f"{kind} folder", folder=True,
+                        same_kind=lambda p: (p / marker).is_file(), overwrite=overwrite)
 
 
-def strict_json(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by None (strict JSON: no NaN/Infinity)."""
-    if isinstance(value, dict):
-        return {k: strict_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [strict_json(v) for v in value]
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        return f if np.isfinite(f) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
-def write_staged(folder: str | os.PathLike, kind: str, write: Callable[[Path], None]) -> Path:
+def write_staged(folder: str | os.PathLike, kind: str, write: Callable[[Path], None],
+                 overwrite: bool = False) -> Path:
     """Build an output folder of ``kind`` by ``write(staging_folder)`` and swap it into place
     (see :func:`check_output_folder` for what may be replaced)."""
     folder = Path(folder)
-    check_output_folder(folder, kind)
+    check_output_folder(folder, kind, overwrite)
     tmp = staging_folder(folder)
     try:
         write(tmp)
@@ -166,10 +136,9 @@ def write_staged(folder: str | os.PathLike, kind: str, write: Callable[[Path], N
 
 
 def _render_map(folder: Path, tmap: TraversabilityMap) -> list[Path]:
-    """Top-down PNGs of the map: class colours and T at the map's w, with the start."""
+    """Top-down PNGs of the map, each with its legend, axes and scale: class colours, and T at
+    the map's w with its colour bar; the start marked."""
     start = None if tmap.start is None else tmap.start[:3, 3]
-    extent = float(np.ptp(tmap.points[:, :2], axis=0).max()) if len(tmap) else 0.0
-    resolution = min(0.1, max(0.02, extent / 800.0))  # small maps get finer pixels
     outputs = []
     for name, colour_by in ((CLASS_PNG, "labels"), (TRAVERSABILITY_PNG, "traversability")):
         render_plan_png(
@@ -179,7 +148,7 @@ def _render_map(folder: Path, tmap: TraversabilityMap) -> list[Path]:
             labels=tmap.labels,
             colour_by=colour_by,
             start=start,
-            resolution_m=resolution,
+            weight=tmap.weight,
         )
         outputs.append(folder / name)
     return outputs
@@ -193,6 +162,7 @@ def write_map_folder(
     meta: dict[str, Any],
     report: dict[str, Any],
     config: dict[str, Any],
+    overwrite: bool = False,
 ) -> list[Path]:
     """Write the whole map folder in one atomic swap; returns the paths of its files."""
     folder = Path(folder)
@@ -209,7 +179,7 @@ def write_map_folder(
         files.append(tmp / CONFIG_YAML)
         names.extend(p.name for p in files)
 
-    write_staged(folder, "map", write)
+    write_staged(folder, "map", write, overwrite)
     return [folder / n for n in names]
 
 
@@ -239,11 +209,12 @@ def _robot_msgs(trajectory: Trajectory, stamp: int) -> tuple[dict, dict]:
 
 def write_terrain_mcap(
     path: str | os.PathLike, results: Iterable[TerrainResult], trajectory: Trajectory,
-    on_result: Callable[[TerrainResult], None] | None = None,
+    on_result: Callable[[TerrainResult], None] | None = None, overwrite: bool = False,
 ) -> Path:
     """The terrain clouds (``/terrain_map``, intensity = height above ground, m), the robot
-    pose and TF as one MCAP, written atomically; each result is also handed to ``on_result``."""
-    writer = LogWriter(Path(path))
+    pose and TF as one MCAP, written atomically; each result is also handed to ``on_result``.
+    An existing MCAP file is replaced only with ``overwrite``."""
+    writer = LogWriter(Path(path), "mcap", overwrite=overwrite)
     try:
         start = trajectory.start_ns
         writer.write(TF_STATIC_TOPIC, "tf2_msgs/msg/TFMessage", start, static_tf_msg(start))
@@ -409,7 +380,8 @@ def _write_plan_mcap(path: Path, outcome: PlanOutcome, tmap: TraversabilityMap) 
 
 
 def write_plan_folder(
-    outcome: PlanOutcome, tmap: TraversabilityMap, out_dir: str | os.PathLike
+    outcome: PlanOutcome, tmap: TraversabilityMap, out_dir: str | os.PathLike,
+    overwrite: bool = False,
 ) -> list[Path]:
     """Write plan.mcap, plan.png and plan.json as one folder, swapped into place atomically;
     returns their paths. A partial plan (goal not reached) is written the same way."""
@@ -417,8 +389,9 @@ def write_plan_folder(
 
     def write(tmp: Path) -> None:
         _write_plan_mcap(tmp / PLAN_MCAP, outcome, tmap)
-        render_plan(tmp / PLAN_PNG, outcome.plan, outcome.schedule, colour_by="traversability")
+        render_plan(tmp / PLAN_PNG, outcome.plan, outcome.schedule, colour_by="traversability",
+                    weight=outcome.weight)
         write_json(tmp / PLAN_JSON, outcome.summary())
 
-    write_staged(folder, "plan", write)
+    write_staged(folder, "plan", write, overwrite)
     return [folder / n for n in (PLAN_MCAP, PLAN_PNG, PLAN_JSON)]

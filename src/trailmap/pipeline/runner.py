@@ -47,6 +47,7 @@ from trailmap.io import (
     sensor_frame,
 )
 from trailmap.io.mapfile import load_map, load_map_meta, map_folder
+from trailmap.io.writer import check_output_log
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe, pair_keyframes, semantic_cost
 from trailmap.mapping.global_map import GlobalMap
 from trailmap.mapping.registration import Registration, RegistrationStage
@@ -223,7 +224,9 @@ class Pipeline:
     ``force``: stages to recompute (with everything downstream) even when cached;
     ``progress``: a :class:`StageProgress` sink; ``chunk_items``: items per cache chunk for
     the chunked stages (default: per stage, see ``CHUNK_ITEMS``; ``$TRAILMAP_CHUNK_ITEMS``);
-    a resumed entry keeps the chunk size it was started with.
+    a resumed entry keeps the chunk size it was started with. ``overwrite``: replace an
+    existing output of the same kind (without it, an existing non-empty output is refused
+    before any work; something that is not a trailmap output is always refused).
 
     Example (the Python API)::
 
@@ -240,6 +243,7 @@ class Pipeline:
         force: Iterable[str] = (),
         progress: StageProgress | None = None,
         chunk_items: int | None = None,
+        overwrite: bool = False,
     ) -> None:
         from trailmap.config import load_config
 
@@ -253,6 +257,8 @@ class Pipeline:
         self.counters: dict[str, StageCounter] = {s: StageCounter() for s in (*STAGES,
                                                                                "planning")}
         self.notes: list[str] = []
+        self.overwrite = overwrite
+        self._segmenter = None
         self._clock = _Clock()
         env = os.environ.get(CHUNK_ENV)
         self.chunk_items = chunk_items or (int(env) if env and env.isdigit() else None)
@@ -475,7 +481,7 @@ class Pipeline:
         trajectory = lg.trajectory
         cam = lg.extrinsic("camera", "zed2i_left_camera_optical_frame")
         sc = self._semantic_cloud_params(lg.profile)
-        segmenter = make_segmenter(cfg.segmenter)  # a bad model fails before any reading
+        segmenter = self._segmenter or make_segmenter(cfg.segmenter)
         counter = self.counters["perception"]
 
         def compute(frame: RGBDFrame) -> SemanticCloud | None:
@@ -540,7 +546,13 @@ class Pipeline:
         cfg = self.config
         mp = cfg.mapping
         if out_dir is not None:
-            outputs.check_output_folder(out_dir, "map")
+            outputs.check_output_folder(out_dir, "map", self.overwrite)
+        from trailmap.io.reader import detect_format
+        from trailmap.perception.segmenter import make_segmenter
+
+        for path in log if isinstance(log, list | tuple) else [log]:
+            detect_format(path)  # a missing log is said before the model is loaded
+        self._segmenter = make_segmenter(cfg.segmenter)  # a bad model fails before any reading
         lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar"),
                         PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
         with lg.reader:
@@ -580,6 +592,7 @@ class Pipeline:
                 written = outputs.write_map_folder(
                     out_dir, tmap, stamp_ns=int(stats["last_stamp_ns"]), meta=meta,
                     report=outputs.strict_json(full), config=cfg.model_dump(mode="json"),
+                    overwrite=self.overwrite,
                 )
                 self.progress.done("write")
         report["outputs"] = [str(p) for p in written]
@@ -804,6 +817,8 @@ class Pipeline:
         """The terrain stage alone; the terrain clouds written to ``out`` (MCAP) when given.
         With ``truth`` and a simulator recording, the figures against its ground truth."""
         cfg = self.config
+        if out is not None:
+            check_output_log(out, "mcap", overwrite=self.overwrite)
         lg = self._open(log, overrides, recover, ("lidar",), TERRAIN_TOPICS, pose_source,
                         lidar_model)
         with lg.reader:
@@ -842,7 +857,8 @@ class Pipeline:
                                    lambda a: decode_terrain(a, cfg.terrain.cost))
         if out is not None:
             with self._clock.stage("write"):
-                run.out = outputs.write_terrain_mcap(out, results, trajectory, each)
+                run.out = outputs.write_terrain_mcap(out, results, trajectory, each,
+                                                     overwrite=self.overwrite)
         else:
             for r in results:
                 each(r)
@@ -872,7 +888,7 @@ class Pipeline:
 
         cfg = self.config
         target = Path(out_dir) if out_dir is not None else map_folder(map_dir).parent / "plan"
-        outputs.check_output_folder(target, "plan")
+        outputs.check_output_folder(target, "plan", self.overwrite)
         tmap = load_map(map_dir)
         stamp_ns = int(load_map_meta(map_dir).get("stamp_ns", 0) or 0)
         outcome = run_plan(tmap, goal, start, weight, planner=cfg.planner,
@@ -881,7 +897,7 @@ class Pipeline:
                            prepare=self._prepared_map)
         if progress_text is not None:
             progress_text("writing outputs")
-        paths = outputs.write_plan_folder(outcome, tmap, target)
+        paths = outputs.write_plan_folder(outcome, tmap, target, self.overwrite)
         return outcome, paths
 
 
@@ -900,6 +916,7 @@ class Pipeline:
         iterations: int = 6000,
         jobs: int = 1,
         progress: Callable[[int, int], None] | None = None,
+        recover: bool = False,
     ):
         """The weight study (``trailmap sweep-weights``) on a map folder, or on a log whose map
         the pipeline builds (from its cache). ``route`` names a route of the recording's
@@ -908,14 +925,20 @@ class Pipeline:
         :class:`~trailmap.pipeline.sweep.SweepResult`."""
         from trailmap.pipeline.sweep import SweepSpec, run_sweep, write_sweep_folder
 
-        outputs.check_output_folder(out_dir, "sweep")
+        outputs.check_output_folder(out_dir, "sweep", self.overwrite)
+        bad = [w for w in weights if not 0.0 <= float(w) <= 1.0]
+        if bad or not weights:
+            raise InputError(f"--weights {bad[0]:g}: every weight must lie in [0, 1]" if bad
+                             else "--weights: give at least one weight, e.g. 0,0.5,1")
         path = Path(log_or_map)
+        if not path.exists():
+            raise InputError(f"{path}: not found (give a recording or a map folder)")
         truth = None
         log_file = None
         if (path.is_dir() and (path / "map.npz").is_file()) or path.suffix == ".npz":
             tmap = load_map(path)
         else:
-            tmap = self.build_map(path, None).map
+            tmap = self.build_map(path, None, recover=recover).map
             log_file = path
         if log_file is not None:
             from trailmap.sim.truth import find_ground_truth, load_ground_truth
@@ -938,7 +961,7 @@ class Pipeline:
         counters = {k: dataclasses.asdict(v) for k, v in self.counters.items()}
         return write_sweep_folder(Path(out_dir), results, tmap, spec, self.config,
                                   {"log_or_map": str(path), "counters": counters,
-                                   "jobs": jobs})
+                                   "jobs": jobs}, self.overwrite)
 
     def _prepared_map(self, points, traversability, params, labels):
         """:func:`~trailmap.planning.rrt_star.prepare_map` through the cache (stage

@@ -79,6 +79,14 @@ class SweepResult:
 _STATE: dict[str, Any] = {}
 
 
+def _init_pool_worker(*args) -> None:
+    """A worker process of ``--jobs N``: ends with the sweep, then :func:`_init_worker`."""
+    from trailmap.runtime import die_with_parent
+
+    die_with_parent()
+    _init_worker(*args)
+
+
 def _init_worker(tmap: TraversabilityMap, config, truth, cache_root: str | None) -> None:
     from trailmap.pipeline.runner import Pipeline
 
@@ -143,7 +151,7 @@ def run_sweep(
             if progress:
                 progress(i, len(tasks))
         return out
-    with ProcessPoolExecutor(jobs, initializer=_init_worker,
+    with ProcessPoolExecutor(jobs, initializer=_init_pool_worker,
                              initargs=(tmap, cfg, truth, cache_root)) as ex:
         for i, r in enumerate(ex.map(_one_run, tasks), 1):
             out.append(r)
@@ -277,7 +285,7 @@ def _paths_png(path: Path, tmap: TraversabilityMap, runs: Sequence[SweepRun],
 
 
 def write_sweep_folder(out_dir: Path, runs: list[SweepRun], tmap: TraversabilityMap, spec,
-                       config, extra: dict[str, Any]) -> SweepResult:
+                       config, extra: dict[str, Any], overwrite: bool = False) -> SweepResult:
     """Write the sweep folder (see the module docstring) in one atomic swap."""
     from trailmap.fileio import write_json
     from trailmap.pipeline import outputs
@@ -301,7 +309,7 @@ def write_sweep_folder(out_dir: Path, runs: list[SweepRun], tmap: Traversability
         _metrics_png(tmp / "metrics.png", summaries, spec.route)
         _paths_png(tmp / "paths.png", tmap, runs, spec)
 
-    outputs.write_staged(out_dir, "sweep", write)
+    outputs.write_staged(out_dir, "sweep", write, overwrite)
     return SweepResult(runs, summaries, table, [out_dir / n for n in names])
 
 

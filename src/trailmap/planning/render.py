@@ -1,7 +1,10 @@
 """Top-down PNG of a plan: the map (traversability or class colours), the RRT* tree, the path,
-numbered waypoints, start, goal and a metres scale bar. cv2 only (Hershey fonts).
+numbered waypoints, start, goal, and a white footer that explains the picture: a metres scale
+bar, the map frame's axes and extent, and a legend (class colours, or the traversability colour
+bar; the plan's path, tree, waypoints, start and goal). cv2 only (Hershey fonts).
 
-Image axes: x (map frame, east) to the right, y (north) up; one pixel is ``resolution_m`` metres.
+Image axes: x (map frame, east) to the right, y (north) up; one pixel is ``resolution_m`` metres
+(default: :func:`auto_resolution`, about 1200 px along the longer side).
 """
 
 from __future__ import annotations
@@ -14,10 +17,10 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from trailmap.classes import color_lut_rgb
+from trailmap.classes import CLASS_NAMES, color_lut_rgb
 from trailmap.fileio import atomic_write_bytes
 
-__all__ = ["render_plan", "render_plan_png", "traversability_lut_bgr"]
+__all__ = ["auto_resolution", "render_plan", "render_plan_png", "traversability_lut_bgr"]
 
 _BACKGROUND = (235, 235, 235)
 _TREE = (150, 150, 150)
@@ -35,6 +38,12 @@ def traversability_lut_bgr() -> np.ndarray:
     stops_rgb = np.array([[90, 20, 20], [215, 48, 39], [250, 210, 60], [30, 150, 60]], float)
     rgb = np.stack([np.interp(t, stops_t, stops_rgb[:, i]) for i in range(3)], axis=1)
     return np.round(rgb[:, ::-1]).astype(np.uint8)
+
+
+def auto_resolution(extent_m: float, side_px: int = 1200) -> float:
+    """Metres per pixel that give about ``side_px`` pixels along the longer side of a map
+    ``extent_m`` across (never finer than 1 cm)."""
+    return max(0.01, float(extent_m) / side_px)
 
 
 def _nice_length(target_m: float) -> float:
@@ -60,9 +69,10 @@ def render_plan_png(
     waypoints: np.ndarray | None = None,
     start: np.ndarray | None = None,
     goal: np.ndarray | None = None,
-    resolution_m: float = 0.1,
+    resolution_m: float | None = None,
     margin_m: float = 2.0,
     max_side_px: int = 4000,
+    weight: float | None = None,
 ) -> np.ndarray:
     """Draw the plan top-down and write it to ``out_path`` (PNG, atomically; None: don't write).
 
@@ -70,8 +80,10 @@ def render_plan_png(
     per pixel) or by class ``labels`` (N,) (top-most point per pixel). The tree is
     ``tree_vertices`` (M, 3) with ``tree_parents`` (M,) (-1 at the root), drawn in thin grey;
     ``path`` (K, 3) thick; ``waypoints`` (W, 3) numbered from 1. ``resolution_m`` is metres per
-    pixel, coarsened if the image would exceed ``max_side_px``; a white footer below the map
-    holds the scale bar. Returns the BGR image (map rows first, then the footer).
+    pixel (None: :func:`auto_resolution` of the extent), coarsened if the image would exceed
+    ``max_side_px``; a white footer below the map holds the scale bar, the axes and the legend
+    (``weight``: the w the traversability colours are at, named in the colour bar's title).
+    Returns the BGR image (map rows first, then the footer).
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     extras = [pts[:, :2]]
@@ -83,7 +95,7 @@ def render_plan_png(
         raise ValueError("nothing to render: no points")
     lo = allxy.min(axis=0) - margin_m
     hi = allxy.max(axis=0) + margin_m
-    res = float(resolution_m)
+    res = auto_resolution(float((hi - lo).max())) if resolution_m is None else float(resolution_m)
     if res <= 0:
         raise ValueError("resolution_m must be positive")
     res = max(res, float((hi - lo).max()) / max_side_px)
@@ -126,9 +138,19 @@ def render_plan_png(
         size, _ = cv2.getTextSize(tag, _FONT, 0.5 * scale, max(1, scale))
         org = (c[0] - size[0] // 2, c[1] + size[1] // 2)
         cv2.putText(img, tag, org, _FONT, 0.5 * scale, (255, 255, 255), max(1, scale), cv2.LINE_AA)
-    footer = np.full((28 * scale, w, 3), 255, dtype=np.uint8)  # scale bar below the map
+    items: list[tuple[str, tuple[int, int, int], str]] = []
+    if tree_vertices is not None and tree_parents is not None and len(tree_vertices) > 1:
+        items.append(("thin", _TREE, "RRT* tree"))
+    if path is not None and len(path) > 1:
+        items.append(("line", _PATH, "path"))
+    if waypoints is not None and len(waypoints):
+        items.append(("dot", (255, 255, 255), "waypoints (numbered)"))
+    if start is not None:
+        items.append(("disc", _START, "start S"))
+    if goal is not None:
+        items.append(("disc", _GOAL, "goal G"))
+    footer = _footer(w, res, scale, lo, hi, colour_by, labels, items, weight)
     img = np.vstack([img, footer])
-    _draw_scale_bar(img, res, scale)
     if out_path is not None:
         _write_png(Path(out_path), img)
     return img
@@ -195,12 +217,75 @@ def _draw_waypoints(img: np.ndarray, q: np.ndarray, scale: int) -> None:
         cv2.putText(img, str(i), org, _FONT, 0.4 * scale, (0, 0, 0), scale, cv2.LINE_AA)
 
 
-def _draw_scale_bar(img: np.ndarray, res: float, scale: int) -> None:
-    """A black bar of a round number of metres with its label, bottom left (in the footer)."""
+def _footer(w: int, res: float, scale: int, lo: np.ndarray, hi: np.ndarray, colour_by: str,
+            labels: np.ndarray | None, items: list, weight: float | None) -> np.ndarray:
+    """The white strip below the map: scale bar and axes, the map's colour key, the plan's
+    elements; items flow into as many rows as the width needs."""
+    row = 22 * scale
+    fs, th = 0.42 * scale, max(1, scale)
+    entries: list[tuple[str, object, str]] = []
+    if colour_by == "labels":
+        lut = color_lut_rgb()[:, ::-1]
+        present = (set(np.unique(np.asarray(labels, dtype=np.int64) & 0xFF).tolist())
+                   if labels is not None else set(range(len(CLASS_NAMES))))
+        entries += [("box", tuple(int(c) for c in lut[i]), name)
+                    for i, name in enumerate(CLASS_NAMES) if i in present]
+    else:
+        at = "" if weight is None else f" at w = {weight:g}"
+        entries.append(("bar", None, f"traversability T{at}: 0 (impassable) .. 1"))
+    entries += items
+    rows: list[list[tuple[str, object, str, int]]] = [[]]
+    x = 12 * scale
+    for kind, colour, text in entries:
+        swatch = (120 if kind == "bar" else 26) * scale
+        width = swatch + 6 * scale + cv2.getTextSize(text, _FONT, fs, th)[0][0] + 18 * scale
+        if rows[-1] and x + width > w:
+            rows.append([])
+            x = 12 * scale
+        rows[-1].append((kind, colour, text, x))
+        x += width
+    footer = np.full((row * (len(rows) + 2) + 6 * scale, w, 3), 255, dtype=np.uint8)
+    _draw_scale_bar(footer, res, scale, y0=row - 6 * scale)
+    axes = (f"map frame (ENU): x east ->, y north ^; x {lo[0]:.1f} .. {hi[0]:.1f} m, "
+            f"y {lo[1]:.1f} .. {hi[1]:.1f} m")
+    cv2.putText(footer, axes, (12 * scale, 2 * row - 6 * scale), _FONT, fs, (60, 60, 60), th,
+                cv2.LINE_AA)
+    for r, entries_in_row in enumerate(rows):
+        yc = (r + 2) * row + 4 * scale
+        for kind, colour, text, x0 in entries_in_row:
+            sw = (120 if kind == "bar" else 26) * scale
+            _swatch(footer, kind, colour, x0, yc, sw, scale)
+            cv2.putText(footer, text, (x0 + sw + 6 * scale, yc + 5 * scale), _FONT, fs,
+                        (0, 0, 0), th, cv2.LINE_AA)
+    return footer
+
+
+def _swatch(img: np.ndarray, kind: str, colour, x0: int, yc: int, sw: int, scale: int) -> None:
+    half = 7 * scale
+    if kind == "box":
+        cv2.rectangle(img, (x0, yc - half), (x0 + sw, yc + half), colour, -1)
+        cv2.rectangle(img, (x0, yc - half), (x0 + sw, yc + half), (0, 0, 0), 1)
+    elif kind == "bar":
+        lut = traversability_lut_bgr()
+        cols = lut[np.round(np.linspace(0, 255, sw)).astype(np.int64)]
+        img[yc - half:yc + half, x0:x0 + sw] = cols[None, :, :]
+        cv2.rectangle(img, (x0 - 1, yc - half - 1), (x0 + sw, yc + half), (0, 0, 0), 1)
+    elif kind in ("line", "thin"):
+        cv2.line(img, (x0, yc), (x0 + sw, yc), colour, (3 if kind == "line" else 1) * scale,
+                 cv2.LINE_AA)
+    elif kind in ("disc", "dot"):
+        c = (x0 + sw // 2, yc)
+        cv2.circle(img, c, (7 if kind == "disc" else 4) * scale, colour, -1, cv2.LINE_AA)
+        cv2.circle(img, c, (7 if kind == "disc" else 4) * scale, (0, 0, 0), 1, cv2.LINE_AA)
+
+
+def _draw_scale_bar(img: np.ndarray, res: float, scale: int, y0: int | None = None) -> None:
+    """A black bar of a round number of metres with its label, at the left of row ``y0``
+    (default: the bottom of ``img``)."""
     h, w = img.shape[:2]
     length_m = _nice_length(0.2 * w * res)
     n_px = max(1, round(length_m / res))
-    x0, y0 = 12 * scale, h - 10 * scale
+    x0, y0 = 12 * scale, (h - 10 * scale) if y0 is None else y0
     cv2.line(img, (x0, y0), (x0 + n_px, y0), (0, 0, 0), 2 * scale)
     for xe in (x0, x0 + n_px):
         cv2.line(img, (xe, y0 - 5 * scale), (xe, y0 + 3 * scale), (0, 0, 0), max(1, scale))
@@ -224,7 +309,8 @@ def render_plan(
     *,
     colour_by: Literal["traversability", "labels"] = "traversability",
     draw_tree: bool = True,
-    resolution_m: float = 0.1,
+    resolution_m: float | None = None,
+    weight: float | None = None,
 ) -> np.ndarray:
     """:func:`render_plan_png` of a :class:`~trailmap.planning.rrt_star.PlanResult` (its
     planning map, tree, path, start and goal) and, if given, a
@@ -242,4 +328,5 @@ def render_plan(
         start=plan.start,
         goal=plan.goal,
         resolution_m=resolution_m,
+        weight=weight,
     )

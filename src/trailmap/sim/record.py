@@ -23,6 +23,7 @@ import yaml
 
 from trailmap import __version__
 from trailmap.classes import CLASS_NAMES, NUM_CLASSES
+from trailmap.fileio import check_output, strict_json, swap_folder_into_place
 from trailmap.io.velodyne import (
     HDL32E_LASER_OF_RING,
     VELODYNE_SCAN,
@@ -33,6 +34,7 @@ from trailmap.io.writer import (
     BackgroundWriter,
     LogFormat,
     LogWriter,
+    check_output_log,
     header,
     pointcloud2_msg,
     transform_msg,
@@ -240,8 +242,13 @@ def simulate(
     outputs: Sequence[Output],
     dataset_dir: Path | None = None,
     progress: Callable[[float, float], None] | None = None,
+    *,
+    overwrite: bool = False,
 ) -> SimulationSummary:
-    """Drive ``route`` and record every sensor into each of ``outputs`` (and a dataset)."""
+    """Drive ``route`` and record every sensor into each of ``outputs`` (and a dataset). An
+    existing output (log or its ground-truth folder) is replaced only with ``overwrite`` and
+    only when it is a log of that format / a ground-truth folder; checked before any work."""
+    check_simulation_outputs(outputs, dataset_dir, overwrite=overwrite)
     wall0 = time.perf_counter()
     seed_drive, seed_lidar, seed_cam = np.random.SeedSequence(seed).spawn(3)
     rng_drive, rng_lidar = np.random.default_rng(seed_drive), np.random.default_rng(seed_lidar)
@@ -262,7 +269,8 @@ def simulate(
         "labels": sim.camera.labels_topic,
     }
     summary = SimulationSummary(route, seed, drive.duration_s, 0.0, [o.path for o in outputs], [])
-    writer = BackgroundWriter([LogWriter(o.path, o.format) for o in outputs])
+    writer = BackgroundWriter([LogWriter(o.path, o.format, overwrite=overwrite)
+                               for o in outputs])
     exporter = DatasetExporter(dataset_dir, f"{route}_s{seed}") if dataset_dir else None
     gt_dirs: list[Path] = []
     renderer = None
@@ -463,8 +471,9 @@ def write_ground_truth(
                 "polygon": np.vstack([c + n, (c - n)[::-1]]).round(3).tolist(),
             }
         routes = {name: r.xy[::5].round(3).tolist() for name, r in world.routes.items()}
-        (tmp / "trails.json").write_text(json.dumps({"trails": trails, "routes": routes}))
-        (tmp / "objects.json").write_text(json.dumps([o.as_dict() for o in world.objects]))
+        for name, data in (("trails.json", {"trails": trails, "routes": routes}),
+                           ("objects.json", [o.as_dict() for o in world.objects])):
+            (tmp / name).write_text(json.dumps(strict_json(data), allow_nan=False))
         r = world.raster
         xy = drive.truth.positions[:, :2]
         lo = xy.min(0) - GROUND_TRUTH_MARGIN
@@ -520,13 +529,27 @@ def write_ground_truth(
             ),
             "message_counts": dict(summary.counts),
         }
-        (tmp / "recording.json").write_text(json.dumps(meta, indent=1))
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        (tmp / "recording.json").write_text(
+            json.dumps(strict_json(meta), indent=1, allow_nan=False))
+        swap_folder_into_place(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def check_simulation_outputs(outputs: Sequence[Output], dataset_dir: Path | None = None, *,
+                             overwrite: bool = False) -> None:
+    """InputError (one line) for a log output or ground-truth folder that may not be written
+    (see :func:`trailmap.io.writer.check_output_log`), or a dataset folder that is neither new,
+    empty nor a YOLO segmentation dataset (frames are added to one)."""
+    if dataset_dir is not None:
+        check_output(dataset_dir, "YOLO segmentation dataset", folder=True,
+                     same_kind=lambda p: (p / "data.yaml").is_file(), overwrite=True,
+                     option="--dataset")
+    for o in outputs:
+        check_output_log(o.path, o.format, overwrite=overwrite)
+        check_output(ground_truth_dir(o.path), "ground-truth folder", folder=True,
+                     same_kind=lambda p: (p / "recording.json").is_file(), overwrite=overwrite)
 
 
 class DatasetExporter:

@@ -350,6 +350,9 @@ def _camera_worker(
     world: World, cfg: CameraConfig, seed: np.random.SeedSequence, requests, results, threads: int
 ) -> None:
     """Renderer process: frames are rendered strictly in request order (deterministic noise)."""
+    from trailmap.runtime import die_with_parent
+
+    die_with_parent()  # never outlives a simulator that was killed
     global CAST_THREADS
     CAST_THREADS = threads
     camera = ZedCamera(cfg)

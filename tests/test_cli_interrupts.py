@@ -1,0 +1,172 @@
+"""Every command's output is atomic: interrupted (Ctrl-C or SIGKILL) while writing — after the
+first staged file, just before the move into place, just after it — an existing output is
+either intact or replaced by a complete new one, and nothing else at the output's parent
+changes. After Ctrl-C no staging folder is left behind either. The command runs as a real
+process (tests/interrupt_driver.py puts the signal at the point)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from trailmap.io.mapfile import load_map
+
+REPO = Path(__file__).resolve().parents[1]
+DRIVER = REPO / "tests" / "interrupt_driver.py"
+SHORT = REPO / "data" / "samples" / "formats" / "trail_p1_short.mcap"
+SMALL = REPO / "data" / "samples" / "small" / "trail_small.mcap"
+
+POINTS = [("mid-write", "INT"), ("before-move", "KILL"), ("after-move", "KILL")]
+
+
+def _digest(path: Path) -> dict[str, str]:
+    if path.is_file():
+        return {"": hashlib.blake2b(path.read_bytes(), digest_size=8).hexdigest()}
+    return {str(p.relative_to(path)): hashlib.blake2b(p.read_bytes(), digest_size=8).hexdigest()
+            for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def _complete(command: str, path: Path) -> bool:
+    """Whether ``path`` is a whole output of ``command``."""
+    try:
+        if command in ("simulate", "terrain"):
+            from mcap.reader import make_reader
+
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+            ok = summary is not None and summary.statistics.message_count > 0
+            if command == "simulate":
+                from trailmap.sim.truth import ground_truth_dir
+
+                ok = ok and (ground_truth_dir(path) / "recording.json").is_file()
+            return ok
+        if command == "build-map":
+            load_map(path)
+            return all((path / n).is_file() for n in (
+                "map.npz", "map.ply", "map.mcap", "meta.json", "map.png",
+                "map_traversability.png", "build.json", "config.yaml"))
+        if command == "plan":
+            json.loads((path / "plan.json").read_text())
+            return (path / "plan.mcap").is_file() and (path / "plan.png").is_file()
+        if command == "sweep-weights":
+            json.loads((path / "sweep.json").read_text())
+            return all((path / n).is_file() for n in ("sweep.csv", "table.md", "metrics.png",
+                                                       "paths.png"))
+        if command == "eval-seg":
+            return "miou" in json.loads(path.read_text())
+    except Exception:
+        return False
+    raise AssertionError(command)
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"),
+                                                        os.environ.get("PYTHONPATH", "")])}
+
+
+def _run(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """Run ``argv`` in its own session; output through files, not pipes (a killed process's
+    children must not keep the test waiting), and the session cleaned up after."""
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(argv, cwd=cwd, env=_env(), stdout=out, stderr=err,
+                                start_new_session=True)
+        try:
+            code = proc.wait(timeout=600)
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)  # anything it left running
+            except (ProcessLookupError, PermissionError):
+                pass
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(argv, code, out.read(), err.read())
+
+
+def _trailmap(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return _run([sys.executable, "-m", "trailmap.cli", *args], cwd)
+
+
+@pytest.fixture(scope="module")
+def map_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("imap") / "map"
+    r = _trailmap(["build-map", str(SMALL), "--segmenter", "labels", "--out", str(out),
+                   "--no-cache"], out.parent)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _commands(map_dir: Path) -> dict[str, tuple[str, list[str]]]:
+    """command -> (output name, args writing it)."""
+    return {
+        "simulate": ("run.mcap", ["simulate", "--route", "path1", "--seed", "5",
+                                  "--duration", "1", "--out", "run.mcap"]),
+        "terrain": ("t.mcap", ["terrain", str(SHORT), "--out", "t.mcap", "--no-cache"]),
+        "build-map": ("map", ["build-map", str(SHORT), "--segmenter", "labels", "--out",
+                              "map", "--no-cache"]),
+        "plan": ("plan", ["plan", "--map", str(map_dir), "--goal", "-35.0", "-37.6", "2.0",
+                          "--iterations", "400", "--out", "plan"]),
+        "sweep-weights": ("sweep", ["sweep-weights", str(map_dir), "--weights", "0,1", "--runs",
+                                    "1", "--iterations", "300", "--start", "-44", "-39.5",
+                                    "2.0", "--goal", "-35.0", "-37.6", "2.0", "--out", "sweep"]),
+        "eval-seg": ("m.json", ["eval-seg", str(SMALL), "--every", "20", "--json", "m.json"]),
+    }
+
+
+@pytest.fixture(scope="module")
+def earlier_outputs(tmp_path_factory, map_dir):
+    """command -> a folder holding that command's output of an earlier run (made once)."""
+    made: dict[str, Path] = {}
+
+    def get(command: str) -> Path:
+        if command not in made:
+            folder = tmp_path_factory.mktemp(f"earlier-{command}")
+            name, args = _commands(map_dir)[command]
+            first = _trailmap(args, folder)
+            assert first.returncode == 0, first.stderr[-2000:]
+            assert _complete(command, folder / name)
+            made[command] = folder
+        return made[command]
+
+    return get
+
+
+@pytest.mark.parametrize("point,sig", POINTS)
+@pytest.mark.parametrize("command", ["simulate", "terrain", "build-map", "plan",
+                                     "sweep-weights", "eval-seg"])
+def test_an_interrupted_command_leaves_the_old_output_or_a_complete_new_one(
+        tmp_path, map_dir, earlier_outputs, command, point, sig):
+    import shutil
+
+    name, args = _commands(map_dir)[command]
+    if command == "eval-seg" and point == "mid-write":  # one file: nothing is staged before it
+        point = "before-move"
+    shutil.copytree(earlier_outputs(command), tmp_path, dirs_exist_ok=True, symlinks=True)
+    (tmp_path / "thesis.tex").write_text("\\chapter{Trails}\n")
+    target = tmp_path / name
+    assert _complete(command, target)
+    old = _digest(target)
+    proc = _run([sys.executable, str(DRIVER), point, sig, str(target), "--", *args,
+                 "--overwrite"], tmp_path)
+    expected = -signal.SIGKILL if sig == "KILL" else 130
+    assert proc.returncode == expected, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert _complete(command, target), f"{target} is not a whole {command} output"
+    now = _digest(target)
+    if point == "before-move":
+        assert now == old  # still the old one
+    assert (tmp_path / "thesis.tex").read_text() == "\\chapter{Trails}\n"
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("."))
+    left = [n for n in left if not n.startswith(".trailmap-cache")]
+    if sig == "INT":
+        assert left == [], left  # Ctrl-C cleans its staging up
+    else:
+        assert all(".partial" in n or n.endswith(".old") for n in left), left
