@@ -189,3 +189,33 @@ def test_pairing_takes_the_terrain_cloud_nearest_in_time():
         (0, 10), (100, 90), (140, 90), (520, 600)
     ]
     assert dropped == {"no terrain cloud in time": 1}  # 450: 150 ms from the nearest (600)
+
+
+def test_parallel_branches_build_the_same_map_as_a_serial_run():
+    """The camera and the LiDAR branch in two threads give the serial run's map bit for bit
+    (trailnet segmentation, ICP on: every stage with state)."""
+    maps = {}
+    for parallel in (False, True):
+        with Pipeline(parallel=parallel) as pipe:
+            result = pipe.build_map(SMALL, None)
+        assert result.counters["perception"].computed > 0
+        assert result.counters["terrain"].computed > 0
+        maps[parallel] = result.map
+    a, b = maps[False], maps[True]
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.semantic_cost, b.semantic_cost)
+    np.testing.assert_array_equal(a.geometric_cost, b.geometric_cost)
+
+
+def test_an_error_in_a_branch_stops_the_run(monkeypatch):
+    """A stage that fails inside its thread fails the build (raised in the caller)."""
+    from trailmap.terrain import stage as terrain_stage
+
+    def boom(self, *a, **kw):
+        raise RuntimeError("terrain branch failed")
+
+    monkeypatch.setattr(terrain_stage.TerrainStage, "process", boom)
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    with Pipeline(cfg) as pipe, pytest.raises(RuntimeError, match="terrain branch failed"):
+        pipe.build_map(SMALL, None)

@@ -227,6 +227,8 @@ class Pipeline:
     a resumed entry keeps the chunk size it was started with. ``overwrite``: replace an
     existing output of the same kind (without it, an existing non-empty output is refused
     before any work; something that is not a trailmap output is always refused).
+    ``parallel``: run the camera and the LiDAR branch of build-map in two threads (results
+    identical to the serial order, ``parallel=False``).
 
     Example (the Python API)::
 
@@ -244,6 +246,7 @@ class Pipeline:
         progress: StageProgress | None = None,
         chunk_items: int | None = None,
         overwrite: bool = False,
+        parallel: bool = True,
     ) -> None:
         from trailmap.config import load_config
 
@@ -258,6 +261,7 @@ class Pipeline:
                                                                                "planning")}
         self.notes: list[str] = []
         self.overwrite = overwrite
+        self.parallel = parallel
         self._segmenter = None
         self._clock = _Clock()
         env = os.environ.get(CHUNK_ENV)
@@ -450,14 +454,28 @@ class Pipeline:
                 self.progress.cached(stage, run.skip, ITEM_UNITS[stage] + " resumed")
         t_read = time.perf_counter()
         busy = 0.0
-        for item in stream:
-            stage = "terrain" if isinstance(item, LidarScan) else "perception"
-            t0 = time.perf_counter()
-            runs[stage].feed(item)
-            dt = time.perf_counter() - t0
-            busy += dt
-            self._clock.seconds[stage] += dt
-            self.progress.advance(stage)
+        if self.parallel and len(runs) == 2:  # the camera and the LiDAR branch side by side
+            branches = {stage: _Branch(stage, run, self.progress) for stage, run in runs.items()}
+            try:
+                for item in stream:
+                    t0 = time.perf_counter()
+                    branches["terrain" if isinstance(item, LidarScan) else "perception"].put(item)
+                    busy += time.perf_counter() - t0  # waiting for a branch to take it
+            finally:
+                for b in branches.values():
+                    b.close()
+            for stage, b in branches.items():
+                b.raise_error()
+                self._clock.seconds[stage] += b.seconds
+        else:
+            for item in stream:
+                stage = "terrain" if isinstance(item, LidarScan) else "perception"
+                t0 = time.perf_counter()
+                runs[stage].feed(item)
+                dt = time.perf_counter() - t0
+                busy += dt
+                self._clock.seconds[stage] += dt
+                self.progress.advance(stage)
         self._clock.seconds["read"] += time.perf_counter() - t_read - busy
         extra = {"pose_lines": lg.pose_lines, "read_lines": lg.reader.report.lines(),
                  "start_pose": trajectory.transforms_at([trajectory.start_ns])[0].tolist(),
@@ -1001,6 +1019,60 @@ def _resume_point(entry: CacheEntry, chunks: int, names: list[str]
         names = names[:chunks]
         entry.truncate(chunks)
     return chunks, names, None if snapshot is None else snapshot[1]
+
+
+class _Branch:
+    """One stage fed from its own thread: the camera branch (segmentation, semantic cloud) and
+    the LiDAR branch (deskew, terrain analysis) of build-map run side by side, both cores busy
+    (torch, Open3D and numpy release the GIL in their kernels). Items arrive in log order
+    through a bounded queue, so the stage sees exactly the sequence of a serial run and its
+    results are identical. An error in the branch stops the read at the next item."""
+
+    _END = object()
+
+    def __init__(self, stage: str, run: _ChunkedRun, progress: StageProgress,
+                 depth: int = 8) -> None:
+        import queue
+        import threading
+
+        self.stage, self.run, self.progress = stage, run, progress
+        self.seconds = 0.0
+        self.error: BaseException | None = None
+        self.stopping = False
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._thread = threading.Thread(target=self._work, name=f"trailmap-{stage}", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._END:
+                return
+            if self.error is not None or self.stopping:
+                continue  # drain
+            try:
+                t0 = time.perf_counter()
+                self.run.feed(item)
+                self.seconds += time.perf_counter() - t0
+                self.progress.advance(self.stage)
+            except BaseException as exc:  # re-raised in the reading thread
+                self.error = exc
+
+    def put(self, item: Any) -> None:
+        self.raise_error()
+        self._queue.put(item)
+
+    def raise_error(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> None:
+        """Let the branch finish its queue (or drop it when the read was interrupted)."""
+        import sys
+
+        self.stopping = sys.exc_info()[0] is not None
+        self._queue.put(self._END)
+        self._thread.join()
 
 
 class _ChunkedRun:
