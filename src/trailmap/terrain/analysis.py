@@ -215,6 +215,10 @@ class TerrainAnalyzer:
         si, sj = np.divmod(np.arange(self._W * self._W), self._W)
         g = p.gather_half_width
         self._central = (np.abs(si - self._hw) <= g) & (np.abs(sj - self._hw) <= g)
+        self._gw = g
+        # First slot of each row of the central block; slot boundaries in the leaf keys.
+        self._central_rows = np.arange(self._hw - g, self._hw + g + 1) * self._W + self._hw - g
+        self._slot_starts = np.arange(self._W * self._W + 1, dtype=np.int64) << _SLOT_SHIFT
         self._clearing_dis = p.clearing_dis
         # Dynamic-obstacle angle tests as slopes (§6): elevation, vertical field of view.
         self._tan_dy_obs = np.tan(np.radians(p.min_dy_obs_angle))
@@ -397,18 +401,24 @@ class TerrainAnalyzer:
         # §4 crop. Local coordinates = map - origin (exact for whole-metre origins at map
         # scale); offsets from the sensor d = local - v give r and dz.
         loc = np.subtract(pts.T, origin[:, None], out=np.empty((3, len(pts))))
-        d = loc - v[:, None]
-        r = np.sqrt(d[0] * d[0] + d[1] * d[1])
-        keep = (r < p.crop_radius) & (d[2] > p.min_rel_z - p.dis_ratio_z * r)
-        keep &= d[2] < p.max_rel_z + p.dis_ratio_z * r
-        scan = np.compress(keep, loc, axis=1)
+        d = np.subtract(loc, v[:, None], out=np.empty_like(loc))
+        r = d[0] * d[0]
+        r += d[1] * d[1]
+        np.sqrt(r, out=r)
+        kr = p.dis_ratio_z * r
+        keep = r < p.crop_radius
+        keep &= d[2] > p.min_rel_z - kr
+        keep &= d[2] < p.max_rel_z + kr
+        del kr
+        n_keep = int(np.count_nonzero(keep))
         scan_d = np.compress(keep, d, axis=1)
         # Pass B of the dynamic-obstacle check (§6) needs only the scan's elevated points.
         scan_high = None
         if p.clear_dy_obs:
             rk = np.compress(keep, r)
-            scan_high = scan_d[:, scan_d[2] - p.min_dy_obs_rel_z > rk * self._tan_dy_obs]
-        del loc, d, r, keep
+            rk *= self._tan_dy_obs
+            scan_high = np.compress(scan_d[2] - p.min_dy_obs_rel_z > rk, scan_d, axis=1)
+            del rk
 
         # §5.1 roll the bucket array (contents move, counters/timers stay with the slots).
         W, hw = self._W, self._hw
@@ -421,17 +431,21 @@ class TerrainAnalyzer:
 
         # §5.2 insert the cropped scan, binned relative to the exact vehicle position.
         vs = p.terrain_voxel_size
-        cij = cell_index(scan_d[:2], vs, hw)
-        ok = (cij[0] >= 0) & (cij[0] < W) & (cij[1] >= 0) & (cij[1] < W)
-        new = np.empty((4, int(ok.sum())))
-        if ok.all():
-            new[:3] = scan
-        else:
-            np.compress(ok, scan, axis=1, out=new[:3])
-            cij = cij[:, ok]
+        ci = cell_index(scan_d[0], vs, hw)
+        cj = cell_index(scan_d[1], vs, hw)
+        del scan_d
+        ok = (ci >= 0) & (ci < W)
+        ok &= cj >= 0
+        ok &= cj < W
+        new = np.empty((4, n_keep))
+        np.compress(keep, loc, axis=1, out=new[:3])
+        del loc, d, r, keep
+        if not ok.all():
+            new = np.compress(ok, new, axis=1)
+            ci, cj = ci[ok], cj[ok]
         new[3] = t_store
-        ci, cj = cij
-        new_slot = ci * W + cj
+        new_slot = ci * W
+        new_slot += cj
         self._insert_count += np.bincount(new_slot, minlength=W * W)
 
         # §5.3 bucket maintenance.
@@ -442,22 +456,26 @@ class TerrainAnalyzer:
             maint[:] = True
         self._maintain(new, new_slot, t, v, maint)
         self._insert_count[maint] = 0
-        self._last_maint[maint] = t
+        # The node keeps terrainVoxelUpdateTime as float: in cmu_compat the timer is rounded
+        # to float32 (the elapsed time is then evaluated in float64, as in the C++ expression).
+        self._last_maint[maint] = np.float32(t) if p.cmu_compat else t
 
-        # §5.4 gather the central 11 x 11 buckets.
-        work = np.concatenate(
-            [
-                np.compress(self._central[self._Rslot], self._R[:3], axis=1),
-                np.compress(self._central[self._Dkey >> _SLOT_SHIFT], self._D[:3], axis=1),
-            ],
-            axis=1,
-        )
+        # §5.4 gather the central 11 x 11 buckets (stored points: 11 runs of slots each).
+        parts = [np.compress(self._central[self._Rslot], self._R[:3], axis=1)]
+        b = self._slot_bounds(self._Dkey)
+        lo, hi = b[self._central_rows], b[self._central_rows + 2 * self._gw + 1]
+        parts += [self._D[:3, i:j] for i, j in zip(lo.tolist(), hi.tolist(), strict=True)]
+        work = np.concatenate(parts, axis=1)
 
         out_xyz, out_h = self._planar(work, v, rot, scan_high, origin)
         self._clearing_pending = False
         return TerrainCloud(stamp_ns=stamp_ns, frame_id=self.frame_id, points=out_xyz, height=out_h)
 
     # ----------------------------------------------------------------------- maintenance
+    def _slot_bounds(self, key: np.ndarray) -> np.ndarray:
+        """(W*W + 1,) start of each slot's run in the sorted leaf keys ``key`` (and the end)."""
+        return np.searchsorted(key, self._slot_starts)
+
     def _maintain(
         self, new: np.ndarray, new_slot: np.ndarray, t: float, v: np.ndarray, maint: np.ndarray
     ) -> None:
@@ -465,72 +483,84 @@ class TerrainAnalyzer:
 
         Down-sampling (PCL ``VoxelGrid`` per bucket) is incremental: the stored points are
         already one per (slot, leaf), so only the leaves that receive raw points are averaged
-        (the stored point first, then the raw points, each with weight one, as PCL averages
-        the bucket cloud); every other stored point is its own leaf's mean and stays as it is.
+        (the stored point first, then the raw points in arrival order, each with weight one, as
+        PCL averages the bucket cloud); every other stored point is its own leaf's mean and stays
+        as it is.
         """
         p = self.params
-        mr = maint[self._Rslot]
-        mn = maint[new_slot]
         # Raw points of the maintained buckets; the others keep theirs (old first, then new).
-        raw = np.concatenate([_columns(self._R, mr), _columns(new, mn)], axis=1)
-        raw_slot = np.concatenate([self._Rslot[mr], new_slot[mn]])
-        stay_r, stay_n = ~mr, ~mn
-        self._R = np.concatenate([_columns(self._R, stay_r), _columns(new, stay_n)], axis=1)
-        self._Rslot = np.concatenate([self._Rslot[stay_r], new_slot[stay_n]])
+        old_m, old_keep, old_slot_m, old_slot_keep = _split(self._R, self._Rslot, maint)
+        new_m, new_keep, new_slot_m, new_slot_keep = _split(new, new_slot, maint)
+        e4, e1 = np.empty((4, 0)), np.empty(0, dtype=np.int64)
+        raw, raw_slot = _cat(old_m, new_m, e4), _cat(old_slot_m, new_slot_m, e1)
+        self._R = _cat(old_keep, new_keep, e4)
+        self._Rslot = _cat(old_slot_keep, new_slot_keep, e1)
         D, Dkey = self._D, self._Dkey
 
         # Leaves of the raw points, grouped; a group's stored point (if any) by binary search.
         n_raw = raw.shape[1]
         if n_raw:
-            rkey = _leaf_keys(raw, raw_slot, self._inv_leaf, self._origin, p.cmu_compat)
-            order = np.argsort(rkey)
-            sk = rkey[order]
-            first = np.empty(n_raw, dtype=bool)
-            first[0] = True
-            np.not_equal(sk[1:], sk[:-1], out=first[1:])
+            leaf = _leaf_index(raw, self._inv_leaf, self._origin, p.cmu_compat)
+            order, first = _sort_leaves(raw_slot, leaf, self._W * self._W)
             starts = np.flatnonzero(first)
-            ukey = sk[starts]
+            g = len(starts)
+            at = order[starts]
+            ukey = _keys_of(raw_slot.take(at), np.take(leaf, at, axis=1))  # ascending
             gid = np.cumsum(first, dtype=np.int64)
             gid -= 1
-            del sk, first
-            g = len(ukey)
+            group = np.empty(n_raw, dtype=np.int64)
+            group[order] = gid  # each raw point's group (in arrival order)
+            del order, first, gid, leaf, at
             pos = np.searchsorted(Dkey, ukey)
             if len(Dkey):
-                hit = Dkey[np.minimum(pos, len(Dkey) - 1)] == ukey
+                hit = Dkey.take(np.minimum(pos, len(Dkey) - 1)) == ukey
             else:
                 hit = np.zeros(g, dtype=bool)
             hit_group = np.flatnonzero(hit)
             hit_pos = pos[hit_group]
-            # Means per leaf: stored point first, then the raw points; sums in index order.
-            members = np.concatenate([np.take(D, hit_pos, axis=1), np.take(raw, order, axis=1)], 1)
-            member_gid = np.concatenate([hit_group, gid])
-            del order, gid
+            # Means per leaf, summed in the bucket cloud's order: the stored point, then the
+            # raw points in arrival order (bincount adds in index order).
             cnt = np.diff(np.append(starts, n_raw)).astype(np.float64)
             cnt[hit_group] += 1.0
+            if len(hit_group):
+                group = np.concatenate([hit_group, group])
             means = np.empty((4, g))
             for row in range(4):
-                means[row] = np.bincount(member_gid, weights=members[row], minlength=g)
-            means /= cnt
-            del members, member_gid
-            if len(hit_group):
-                D[:, hit_pos] = means[:, hit_group]
+                m = means[row]
+                w = np.concatenate([D[row].take(hit_pos), raw[row]]) if len(hit_group) else raw[row]
+                m[:] = np.bincount(group, weights=w, minlength=g)
+                m /= cnt
+                if len(hit_group):
+                    D[row, hit_pos] = m.take(hit_group)
+            del group, w
             fresh = np.flatnonzero(~hit)
             new_pts = np.take(means, fresh, axis=1)
-            new_key = ukey[fresh]
-            new_pos = pos[fresh]
+            new_key = ukey.take(fresh)
+            new_pos = pos.take(fresh)
         else:
             new_pts = np.empty((4, 0))
             new_key = np.empty(0, dtype=np.int64)
             new_pos = np.empty(0, dtype=np.int64)
 
         # Crop band, decay and clearing of the maintained stored points and the new leaves.
-        drop = maint[Dkey >> _SLOT_SHIFT]
-        drop &= ~self._kept(D, t, v)
+        runs = np.diff(self._slot_bounds(Dkey))
+        mslot = np.repeat(maint, runs)  # stored points of the maintained buckets
+        n_m = int(np.count_nonzero(mslot))
+        if 2 * n_m >= len(Dkey):  # mostly maintained: evaluate all, keep the others
+            keep = self._kept(D, t, v)
+            if n_m < len(Dkey):
+                keep |= ~mslot
+        else:
+            keep = np.ones(len(Dkey), dtype=bool)
+            if n_m:
+                idx = np.flatnonzero(mslot)
+                keep[idx] = self._kept(np.take(D, idx, axis=1), t, v)
         keep_new = self._kept(new_pts, t, v)
         if not keep_new.all():
-            new_pts, new_key, new_pos = new_pts[:, keep_new], new_key[keep_new], new_pos[keep_new]
-        if drop.any() or len(new_key):
-            D, Dkey = _merge_sorted(D, Dkey, ~drop, new_pts, new_key, new_pos)
+            new_pts = np.compress(keep_new, new_pts, axis=1)
+            new_key, new_pos = new_key[keep_new], new_pos[keep_new]
+        if not keep.all() or len(new_key):
+            D, Dkey = _merge_sorted(D, Dkey, keep, new_pts, new_key, new_pos)
         self._D, self._Dkey = D, Dkey
 
     def _kept(self, a: np.ndarray, t: float, v: np.ndarray) -> np.ndarray:
@@ -567,48 +597,62 @@ class TerrainAnalyzer:
         """
         p = self.params
         PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
-        n_cells = PW * PW
+        # Points are indexed on the grid padded by one cell: (k + 1) * pad + l + 1 for
+        # -1 <= k, l <= PW (a cell's 3x3 neighbourhood reaches the pad), n_pad for the rest.
+        pad = PW + 2
+        n_pad = pad * pad
         d = work - v[:, None]
-        k, ll = cell_index(d[:2], ps, ph)
-        inband = (d[2] > p.min_rel_z) & (d[2] < p.max_rel_z)
-        ingrid = (k >= 0) & (k < PW) & (ll >= 0) & (ll < PW)
-        cell = k * PW + ll
+        k = cell_index(d[0], ps, ph)
+        ll = cell_index(d[1], ps, ph)
+        inpad = (k >= -1) & (k <= PW)
+        inpad &= ll >= -1
+        inpad &= ll <= PW
+        k += 1
+        k *= pad
+        k += ll
+        k += 1
+        pidx = np.where(inpad, k, n_pad)
+        inband = d[2] > p.min_rel_z
+        inband &= d[2] < p.max_rel_z
+        del k, inpad
+        sample = np.where(inband, pidx, n_pad)
 
         # §5.5 + §5.7: samples of each cell's 3x3 neighbourhood and the ground elevation.
-        pad = PW + 2
-        sm = inband & (k >= -1) & (k <= PW) & (ll >= -1) & (ll <= PW)
-        zs = work[2, sm]
-        pk, pl = k[sm] + 1, ll[sm] + 1
-        pidx = pk * pad + pl
-        counts = _box3_sum(np.bincount(pidx, minlength=pad * pad).reshape(pad, pad))
+        counts = _box3_sum(np.bincount(sample, minlength=n_pad + 1)[:n_pad].reshape(pad, pad))
         if not p.use_sorting:
-            own_min = np.full(pad * pad, np.inf)
-            np.minimum.at(own_min, pidx, zs)
-            ground = _box3_min(own_min.reshape(pad, pad))
+            own_min = np.full(n_pad + 1, np.inf)
+            np.minimum.at(own_min, sample, work[2])
+            ground = _box3_min(own_min[:n_pad].reshape(pad, pad))
         else:
-            ground = self._quantile_ground(zs, pk - 1, pl - 1)
+            sm = sample < n_pad
+            pk, pl = np.divmod(sample[sm], pad)
+            ground = self._quantile_ground(work[2, sm], pk - 1, pl - 1)
+        del sample
         ground = np.where(counts > 0, ground, -origin[2])  # no samples: ground z = 0 (never used)
         if p.cmu_compat and not p.use_sorting:
             ground = np.where(ground + origin[2] >= _SENTINEL_Z, -origin[2], ground)
-        counts_f = counts.reshape(-1)
-        ground_f = ground.reshape(-1)
 
         # §5.6 dynamic-obstacle counters.
-        dyn = np.zeros(n_cells)
+        dyn = np.zeros((PW, PW))
         if p.clear_dy_obs:
-            dyn = self._dyn_counters(d, ingrid, cell, rot, scan_high)
+            dyn = self._dyn_counters(d, pidx, rot, scan_high)
 
-        # §5.8 output.
-        om = inband & ingrid
-        idx = np.flatnonzero(om)
-        c = cell[idx]
-        ok = counts_f[c] >= p.min_block_point_num
+        # §5.8 output: points in the band, in cells with enough samples and no dynamic obstacle
+        # (look-up tables on the padded grid; the pad and the bin n_pad never pass).
+        ok_lut = np.zeros(n_pad + 1, dtype=bool)
+        ok_cells = counts >= p.min_block_point_num
         if p.clear_dy_obs:
-            ok &= dyn[c] < p.min_dy_obs_point_num
-        idx, c = idx[ok], c[ok]
-        h = work[2, idx] - ground_f[c]
+            ok_cells &= dyn < p.min_dy_obs_point_num
+        ok_lut[:n_pad].reshape(pad, pad)[1:-1, 1:-1] = ok_cells
+        ground_lut = np.zeros(n_pad + 1)
+        ground_lut[:n_pad].reshape(pad, pad)[1:-1, 1:-1] = ground
+        ok = ok_lut.take(pidx)
+        ok &= inband
+        idx = np.flatnonzero(ok)
+        h = work[2].take(idx)
+        h -= ground_lut.take(pidx.take(idx))
         if p.consider_drop:
-            h = np.abs(h)
+            np.abs(h, out=h)
         ok = (h >= 0) & (h < p.vehicle_height)
         out_xyz = np.take(work, idx[ok], axis=1).T + origin
         out_h = h[ok]
@@ -631,7 +675,7 @@ class TerrainAnalyzer:
         self.last_grid = PlanarGrid(
             counts=counts,
             ground=ground + origin[2],
-            dyn=dyn.reshape(PW, PW),
+            dyn=dyn,
             vehicle=v + origin,
             cell_size=ps,
         )
@@ -661,51 +705,75 @@ class TerrainAnalyzer:
     def _dyn_counters(
         self,
         d: np.ndarray,
-        ingrid: np.ndarray,
-        cell: np.ndarray,
+        pidx: np.ndarray,
         rot: np.ndarray,
         scan_high: np.ndarray | None,
     ) -> np.ndarray:
-        """Dynamic-obstacle counters per planar cell (terrain.md §6, passes A and B).
+        """(PW, PW) dynamic-obstacle counters per planar cell (terrain.md §6, passes A and B).
 
-        ``d``: (3, n) offsets from the sensor (map axes) of the gathered points, ``ingrid`` /
-        ``cell`` their planar cell (valid where ``ingrid``); ``scan_high``: offsets of the
-        current scan's points above the angle min_dy_obs_angle (pass B).
+        ``d``: (3, n) offsets from the sensor (map axes) of the gathered points, ``pidx`` their
+        cell on the padded grid (see :meth:`_planar`; pad cells and the bin beyond count
+        nowhere); ``scan_high``: offsets of the current scan's points above the angle
+        min_dy_obs_angle (pass B).
         The angle tests ``atan2(y, x) > theta`` (x >= 0, |theta| < 90 deg) are evaluated as
         ``y > x * tan(theta)``.
         """
         p = self.params
         PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
-        n_cells = PW * PW
+        pad = PW + 2
         tan_a = self._tan_dy_obs
         tan_lo, tan_hi = self._tan_vfov
-        r = np.sqrt(d[0] * d[0] + d[1] * d[1])
+        r = d[0] * d[0]
+        r += d[1] * d[1]
+        np.sqrt(r, out=r)
         far = r > p.min_dy_obs_dis
         # alpha > min_dy_obs_angle: elevation seen from min_dy_obs_rel_z below the sensor.
-        cand = far & (d[2] - p.min_dy_obs_rel_z > r * tan_a)
-        cand &= ingrid
+        r *= tan_a
+        cand = d[2] - p.min_dy_obs_rel_z > r
+        cand &= far
         cand = np.flatnonzero(cand)
         # Sensor-frame z and horizontal norm of R^T v (undo yaw, then pitch, then roll).
-        dc = d[:, cand]
+        dc = np.take(d, cand, axis=1)
         zs = rot[0, 2] * dc[0] + rot[1, 2] * dc[1] + rot[2, 2] * dc[2]
         hs = np.sqrt(np.maximum(np.einsum("ij,ij->j", dc, dc) - zs * zs, 0.0))
         inview = ((zs > hs * tan_lo) & (zs < hs * tan_hi)) | (np.abs(zs) < p.abs_dy_obs_rel_z_thre)
         incr = np.zeros(d.shape[1])
         incr[cand] = inview
         incr[~far] = p.min_dy_obs_point_num
-        bins = np.where(ingrid, cell, n_cells)  # points outside the grid count nowhere
-        dyn = np.bincount(bins, weights=incr, minlength=n_cells + 1)[:n_cells]
+        dyn = np.bincount(pidx, weights=incr, minlength=pad * pad + 1)[: pad * pad]
+        dyn = dyn.reshape(pad, pad)[1:-1, 1:-1].copy()
         # Pass B: cells in which the current scan sees something above min_dy_obs_rel_z.
         if scan_high is not None and scan_high.shape[1]:
-            k, ll = cell_index(scan_high[:2], ps, ph)
+            k = cell_index(scan_high[0], ps, ph)
+            ll = cell_index(scan_high[1], ps, ph)
             ing = (k >= 0) & (k < PW) & (ll >= 0) & (ll < PW)
-            dyn[k[ing] * PW + ll[ing]] = 0.0
+            dyn[k[ing], ll[ing]] = 0.0
         return dyn
 
 
-def _columns(a: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Columns of ``a`` where ``mask`` is True (``a`` itself when all are)."""
-    return a if mask.all() else np.compress(mask, a, axis=1)
+def _split(
+    a: np.ndarray, slot: np.ndarray, maint: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """Columns of ``a`` (and their ``slot``) in maintained slots and the rest (None: none)."""
+    if len(slot) == 0:
+        return None, None, None, None
+    m = maint.take(slot)
+    n_m = int(np.count_nonzero(m))
+    if n_m == len(slot):
+        return a, None, slot, None
+    if n_m == 0:
+        return None, a, None, slot
+    rest = ~m
+    return np.compress(m, a, axis=1), np.compress(rest, a, axis=1), slot[m], slot[rest]
+
+
+def _cat(a: np.ndarray | None, b: np.ndarray | None, empty: np.ndarray) -> np.ndarray:
+    """``a`` and ``b`` joined along their last axis (None: absent; both absent: ``empty``)."""
+    if a is None or b is None:
+        if a is None and b is None:
+            return empty
+        return a if b is None else b
+    return np.concatenate([a, b], axis=-1)
 
 
 def _shift(
@@ -722,25 +790,22 @@ def _shift(
     slot = ids >> slot_shift
     si = slot // w - delta[0]
     sj = slot % w - delta[1]
-    inside = np.flatnonzero((si >= 0) & (si < w) & (sj >= 0) & (sj < w))
+    inside = (si >= 0) & (si < w)
+    inside &= sj >= 0
+    inside &= sj < w
     moved = ids[inside]
     moved -= (int(delta[0]) * w + int(delta[1])) << slot_shift
-    return np.take(a, inside, axis=1), moved
+    return np.compress(inside, a, axis=1), moved
 
 
-def _leaf_keys(
-    a: np.ndarray,
-    slot: np.ndarray,
-    inv_leaf: float,
-    origin: np.ndarray | None = None,
-    float32: bool = False,
+def _leaf_index(
+    a: np.ndarray, inv_leaf: float, origin: np.ndarray | None = None, float32: bool = False
 ) -> np.ndarray:
-    """Leaf key ``slot << 42 | leaf z, y, x (14 bits each)`` of (4, K) local points.
+    """(3, K) leaf indices of (4, K) local points, kept modulo 2**14 (int64).
 
     Leaf index ``floor(map_coord * inv_leaf)`` per axis with map_coord = local + ``origin``
     (world-aligned leaves; in float32 when ``float32``, like PCL), kept modulo 2**14: unique
     within a bucket, whose points span a few metres (the parameters are checked for it).
-    Within a slot, keys order leaves by z, y, x as PCL does (up to the modulo wrap).
     """
     f = a[:3] + (0.0 if origin is None else origin[:, None])
     if float32:
@@ -750,11 +815,60 @@ def _leaf_keys(
     np.floor(f, out=f)
     leaf = f.astype(np.int64)
     leaf &= _LEAF_MASK
+    return leaf
+
+
+def _keys_of(slot: np.ndarray, leaf: np.ndarray) -> np.ndarray:
+    """Leaf key ``slot << 42 | leaf z, y, x (14 bits each)`` of slots and (3, K) leaf indices.
+
+    Within a slot, keys order leaves by z, y, x as PCL does (up to the modulo wrap).
+    """
     key = slot << _SLOT_SHIFT
     key |= leaf[2] << (2 * _LEAF_BITS)
     key |= leaf[1] << _LEAF_BITS
     key |= leaf[0]
     return key
+
+
+def _sort_leaves(slot: np.ndarray, leaf: np.ndarray, n_slots: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stable order of points by leaf key (:func:`_keys_of`) and the group starts in it.
+
+    Returns ``order`` (points sorted by key, ties in index order) and ``first`` (True where a
+    new key starts in the sorted sequence). The keys are re-packed for the sort: each leaf
+    axis minus its minimum in as many bits as its span needs, then the point index, so that
+    one ``np.sort`` of int64 (much faster than ``argsort``) gives both the order and the
+    groups; the packing keeps the key order. Where it does not fit 63 bits (the modulo wrap
+    of a leaf axis inside the points), a stable ``argsort`` of the keys is used.
+    """
+    n = len(slot)
+    lo = leaf.min(axis=1)
+    span = leaf.max(axis=1) - lo
+    bits = [int(x).bit_length() for x in span.tolist()]
+    sbits = max(n_slots - 1, 1).bit_length()
+    ibits = max(n - 1, 1).bit_length()
+    if sbits + sum(bits) + ibits > 63:
+        key = _keys_of(slot, leaf)
+        order = np.argsort(key, kind="stable")
+        sk = key.take(order)
+        first = np.empty(n, dtype=bool)
+        first[0] = True
+        np.not_equal(sk[1:], sk[:-1], out=first[1:])
+        return order, first
+    packed = slot.copy()
+    tmp = np.empty(n, dtype=np.int64)
+    for ax in (2, 1, 0):  # z, y, x
+        packed <<= bits[ax]
+        np.subtract(leaf[ax], lo[ax], out=tmp)
+        packed |= tmp
+    packed <<= ibits
+    packed |= np.arange(n, dtype=np.int64)
+    packed.sort()
+    order = packed & ((1 << ibits) - 1)
+    packed >>= ibits
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(packed[1:], packed[:-1], out=first[1:])
+    return order, first
 
 
 def _merge_sorted(
@@ -770,14 +884,23 @@ def _merge_sorted(
     ``key``/``bkey`` are the columns' sort keys (``bkey`` ascending, ``pos`` from a
     searchsorted in ``key``), so the result stays sorted.
     """
-    kept = np.flatnonzero(keep)
-    m, k = len(kept), len(bkey)
-    dst_b = np.searchsorted(kept, pos)
+    k = len(bkey)
+    if k == 0:
+        return np.compress(keep, a, axis=1), key[keep]
+    # Destination of b's columns: kept columns of a before pos, plus the earlier b columns.
+    kept_before = np.cumsum(keep, dtype=np.int64)
+    m = int(kept_before[-1]) if len(kept_before) else 0
+    dst_b = np.zeros(k, dtype=np.int64) if m == 0 else np.where(
+        pos > 0, kept_before.take(np.maximum(pos - 1, 0)), 0)
     dst_b += np.arange(k)
     is_a = np.ones(m + k, dtype=bool)
     is_a[dst_b] = False
-    src = np.empty(m + k, dtype=np.int64)
-    src[is_a] = kept
-    src[dst_b] = np.arange(len(key), len(key) + k)
-    both = np.concatenate([a, b], axis=1) if k else a
-    return np.take(both, src, axis=1), np.concatenate([key, bkey])[src]
+    out = np.empty((a.shape[0], m + k), dtype=a.dtype)
+    for row in range(a.shape[0]):
+        o = out[row]
+        o[is_a] = np.compress(keep, a[row])
+        o[dst_b] = b[row]
+    okey = np.empty(m + k, dtype=key.dtype)
+    okey[is_a] = key[keep]
+    okey[dst_b] = bkey
+    return out, okey
