@@ -410,7 +410,6 @@ class TerrainAnalyzer:
         keep &= d[2] > p.min_rel_z - kr
         keep &= d[2] < p.max_rel_z + kr
         del kr
-        n_keep = int(np.count_nonzero(keep))
         scan_d = np.compress(keep, d, axis=1)
         # Pass B of the dynamic-obstacle check (§6) needs only the scan's elevated points.
         scan_high = None
@@ -437,16 +436,13 @@ class TerrainAnalyzer:
         ok = (ci >= 0) & (ci < W)
         ok &= cj >= 0
         ok &= cj < W
-        new = np.empty((4, n_keep))
-        np.compress(keep, loc, axis=1, out=new[:3])
+        scan = np.compress(keep, loc, axis=1)
         del loc, d, r, keep
+        scan_slot = ci * W
+        scan_slot += cj
         if not ok.all():
-            new = np.compress(ok, new, axis=1)
-            ci, cj = ci[ok], cj[ok]
-        new[3] = t_store
-        new_slot = ci * W
-        new_slot += cj
-        self._insert_count += np.bincount(new_slot, minlength=W * W)
+            scan_slot[~ok] = W * W  # outside the bucket array: dropped
+        self._insert_count += np.bincount(scan_slot, minlength=W * W + 1)[: W * W]
 
         # §5.3 bucket maintenance.
         maint = (self._insert_count >= p.voxel_point_update_thre) | (
@@ -454,7 +450,7 @@ class TerrainAnalyzer:
         )
         if self._clearing_pending:
             maint[:] = True
-        self._maintain(new, new_slot, t, v, maint)
+        self._maintain(scan, scan_slot, t_store, t, v, maint)
         self._insert_count[maint] = 0
         # The node keeps terrainVoxelUpdateTime as float: in cmu_compat the timer is rounded
         # to float32 (the elapsed time is then evaluated in float64, as in the C++ expression).
@@ -477,9 +473,18 @@ class TerrainAnalyzer:
         return np.searchsorted(key, self._slot_starts)
 
     def _maintain(
-        self, new: np.ndarray, new_slot: np.ndarray, t: float, v: np.ndarray, maint: np.ndarray
+        self,
+        scan: np.ndarray,
+        scan_slot: np.ndarray,
+        t_store: float,
+        t: float,
+        v: np.ndarray,
+        maint: np.ndarray,
     ) -> None:
         """Insert the scan; down-sample, crop, decay and clear the maintained buckets (§5.3).
+
+        ``scan``: (3, n) cropped points (local frame), ``scan_slot`` their bucket slot (W * W:
+        outside the array, dropped), ``t_store`` their observation time as stored.
 
         Down-sampling (PCL ``VoxelGrid`` per bucket) is incremental: the stored points are
         already one per (slot, leaf), so only the leaves that receive raw points are averaged
@@ -490,7 +495,9 @@ class TerrainAnalyzer:
         p = self.params
         # Raw points of the maintained buckets; the others keep theirs (old first, then new).
         old_m, old_keep, old_slot_m, old_slot_keep = _split(self._R, self._Rslot, maint)
-        new_m, new_keep, new_slot_m, new_slot_keep = _split(new, new_slot, maint)
+        new_m, new_keep, new_slot_m, new_slot_keep = _insert_split(
+            scan, scan_slot, t_store, maint
+        )
         e4, e1 = np.empty((4, 0)), np.empty(0, dtype=np.int64)
         raw, raw_slot = _cat(old_m, new_m, e4), _cat(old_slot_m, new_slot_m, e1)
         self._R = _cat(old_keep, new_keep, e4)
@@ -767,6 +774,32 @@ def _split(
     return np.compress(m, a, axis=1), np.compress(rest, a, axis=1), slot[m], slot[rest]
 
 
+def _insert_split(
+    scan: np.ndarray, slot: np.ndarray, t_store: float, maint: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """The scan's (4, k) points (x, y, z, ``t_store``) and slots in maintained buckets and in
+    the others (as :func:`_split`); slot W * W (outside the array) is in neither."""
+    ext = np.append(maint, False)
+    m = ext.take(slot)
+    ext[:-1] = ~maint
+    rest = ext.take(slot)
+    out: list[np.ndarray | None] = []
+    for mask in (m, rest):
+        k = int(np.count_nonzero(mask))
+        if k == 0:
+            out.append(None)
+            continue
+        a = np.empty((4, k))
+        if k == len(slot):
+            a[:3] = scan
+        else:
+            np.compress(mask, scan, axis=1, out=a[:3])
+        a[3] = t_store
+        out.append(a)
+    slots = [None if o is None else slot[mask] for o, mask in zip(out, (m, rest), strict=True)]
+    return out[0], out[1], slots[0], slots[1]
+
+
 def _cat(a: np.ndarray | None, b: np.ndarray | None, empty: np.ndarray) -> np.ndarray:
     """``a`` and ``b`` joined along their last axis (None: absent; both absent: ``empty``)."""
     if a is None or b is None:
@@ -801,19 +834,25 @@ def _shift(
 def _leaf_index(
     a: np.ndarray, inv_leaf: float, origin: np.ndarray | None = None, float32: bool = False
 ) -> np.ndarray:
-    """(3, K) leaf indices of (4, K) local points, kept modulo 2**14 (int64).
+    """(3, K) leaf indices of (4, K) local points, relative and modulo 2**14 (int64).
 
     Leaf index ``floor(map_coord * inv_leaf)`` per axis with map_coord = local + ``origin``
-    (world-aligned leaves; in float32 when ``float32``, like PCL), kept modulo 2**14: unique
-    within a bucket, whose points span a few metres (the parameters are checked for it).
+    (world-aligned leaves; in float32 when ``float32``, like PCL), taken relative to the
+    origin's leaf minus 2**13 and kept modulo 2**14: unique within a bucket, whose points
+    span a few metres (the parameters are checked for it), and without a wrap within
+    2**13 leaves (409.6 m at 5 cm) of the origin (the sort of :func:`_sort_leaves` is fastest
+    without one; a wrap is handled).
     """
-    f = a[:3] + (0.0 if origin is None else origin[:, None])
+    o = np.zeros(3) if origin is None else origin
+    f = a[:3] + o[:, None]
     if float32:
         f = (f.astype(np.float32) * np.float32(inv_leaf)).astype(np.float64)
     else:
         f *= inv_leaf
     np.floor(f, out=f)
     leaf = f.astype(np.int64)
+    base = np.floor(o * inv_leaf).astype(np.int64) - (1 << (_LEAF_BITS - 1))
+    leaf -= base[:, None]
     leaf &= _LEAF_MASK
     return leaf
 
@@ -830,20 +869,36 @@ def _keys_of(slot: np.ndarray, leaf: np.ndarray) -> np.ndarray:
     return key
 
 
+def _compact_axis(c: np.ndarray) -> tuple[np.ndarray, int]:
+    """Order-preserving compaction of one axis of leaf indices (0 .. 2**14 - 1): ``c`` minus
+    its minimum, or, where the values straddle the modulo wrap (indices on both sides of a
+    multiple of 2**14 * leaf), the two clusters [0, A] and [B, 2**14) moved together.
+    Returns the compacted values (int64) and their maximum."""
+    lo, hi = int(c.min()), int(c.max())
+    half = 1 << (_LEAF_BITS - 1)
+    if hi - lo < half:
+        return c - lo, hi - lo
+    high = c >= half
+    a_max = int(np.max(c, where=~high, initial=0))
+    b_min = int(np.min(c, where=high, initial=_LEAF_MASK))
+    gap = b_min - a_max - 1
+    out = c - high * gap if gap > 0 else c.copy()
+    return out, int(out.max())
+
+
 def _sort_leaves(slot: np.ndarray, leaf: np.ndarray, n_slots: int) -> tuple[np.ndarray, np.ndarray]:
     """Stable order of points by leaf key (:func:`_keys_of`) and the group starts in it.
 
     Returns ``order`` (points sorted by key, ties in index order) and ``first`` (True where a
     new key starts in the sorted sequence). The keys are re-packed for the sort: each leaf
-    axis minus its minimum in as many bits as its span needs, then the point index, so that
-    one ``np.sort`` of int64 (much faster than ``argsort``) gives both the order and the
-    groups; the packing keeps the key order. Where it does not fit 63 bits (the modulo wrap
-    of a leaf axis inside the points), a stable ``argsort`` of the keys is used.
+    axis compacted (:func:`_compact_axis`, order-preserving) in as many bits as its span
+    needs, then the point index, so that one ``np.sort`` of int64 (much faster than
+    ``argsort``) gives both the order and the groups. Where that does not fit 63 bits, a
+    stable ``argsort`` of the keys is used.
     """
     n = len(slot)
-    lo = leaf.min(axis=1)
-    span = leaf.max(axis=1) - lo
-    bits = [int(x).bit_length() for x in span.tolist()]
+    comp = [_compact_axis(leaf[ax]) for ax in range(3)]
+    bits = [int(m).bit_length() for _, m in comp]
     sbits = max(n_slots - 1, 1).bit_length()
     ibits = max(n - 1, 1).bit_length()
     if sbits + sum(bits) + ibits > 63:
@@ -855,11 +910,10 @@ def _sort_leaves(slot: np.ndarray, leaf: np.ndarray, n_slots: int) -> tuple[np.n
         np.not_equal(sk[1:], sk[:-1], out=first[1:])
         return order, first
     packed = slot.copy()
-    tmp = np.empty(n, dtype=np.int64)
     for ax in (2, 1, 0):  # z, y, x
         packed <<= bits[ax]
-        np.subtract(leaf[ax], lo[ax], out=tmp)
-        packed |= tmp
+        packed |= comp[ax][0]
+    del comp
     packed <<= ibits
     packed |= np.arange(n, dtype=np.int64)
     packed.sort()
