@@ -510,7 +510,44 @@ def test_cmu_compat_sentinel_and_float32():
     assert abs(len(_moving_scene_outputs(high)) - len(base)) <= 0.005 * len(base)
 
 
-# -------------------------------------------------------------------- §12.14 no-data obstacles
+def _first_ns_rounding(sign: int, start_ns: int = 2_000_000_001) -> int:
+    """First stamp (ns, >= start) whose time in s rounds to float32 by more than 50 ns in the
+    direction ``sign`` (+1: float32 above the float64 time, -1: below)."""
+    ns = start_ns
+    while sign * (float(np.float32(ns * 1e-9)) - ns * 1e-9) <= 5e-8:
+        ns += 1
+    return ns
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_cmu_compat_maintenance_timer_is_float32(sign):
+    # A sparse bucket (3 points a scan, never count-triggered) is maintained by its timer
+    # alone: t - last >= voxel_time_update_thre. The node keeps the last maintenance time
+    # (terrainVoxelUpdateTime) as float, so in cmu_compat the timer is rounded to float32
+    # and the bucket is maintained a scan earlier or later than with a float64 timer.
+    thr = LAUNCH.voxel_time_update_thre
+    ns_a = _first_ns_rounding(sign)  # first maintenance (t_a >= thr since the start)
+    t_a = ns_a * 1e-9
+    ns_b = ns_a + int(thr * 1e9) + sign * 20  # 20 ns after (before) t_a + thr
+    t_b = ns_b * 1e-9
+    rule64 = t_b - t_a >= thr
+    rule32 = t_b - float(np.float32(t_a)) >= thr
+    assert rule64 != rule32  # the two rules disagree at t_b (else the test shows nothing)
+    stamps = [0, 500_000_000, 1_000_000_000, 1_500_000_000, ns_a,
+              ns_a + 500_000_000, ns_a + 1_000_000_000, ns_a + 1_500_000_000, ns_b,
+              ns_b + 100_000_000]  # fmt: skip
+    pts = np.array([[2.325, 1.325, 0.0], [2.425, 1.325, 0.0], [2.325, 1.425, 0.0]])  # 3 leaves
+    for compat, rule in ((False, rule64), (True, rule32)):
+        an = TerrainAnalyzer(LAUNCH.model_copy(update={"cmu_compat": compat}))
+        stored = []
+        for ns in stamps:
+            an.process(pts, pose(), ns)
+            stored.append(len(an.stored_points()[1]))
+        # Maintenance merges the bucket's raw points into its 3 leaves.
+        assert stored[:4] == [3, 6, 9, 12] and stored[4] == 3
+        assert stored[5:8] == [6, 9, 12]
+        assert stored[8] == (3 if rule else 15)
+        assert stored[9] == (6 if rule else 3)  # maintained at t_b or at the scan after
 def test_no_data_obstacles():
     params = LAUNCH.model_copy(update={"no_data_obstacle": True})
     rng = np.random.default_rng(17)
