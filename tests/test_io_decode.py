@@ -31,6 +31,8 @@ from trailmap.io.decode import (
     decode_pointcloud2,
     decode_rgb,
     decode_tf,
+    pointcloud2_array,
+    pointcloud2_xyz,
     relative_point_time,
 )
 
@@ -151,6 +153,79 @@ def test_cloud_errors(msgs: Msgs) -> None:
     noxyz = [msgs.field("a", 0, 7)]
     with pytest.raises(UnsupportedMessage, match="x/y/z"):
         decode_pointcloud2(msgs.cloud(T0, "l", b"\0" * 40, noxyz, width=10, point_step=4))
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1"])
+def test_cloud_written_by_the_writer_decodes_through_one_view(tmp_path, fmt: str) -> None:
+    # The simulator's layout (22-byte points, unaligned fields), written and read back by the
+    # project's own writer and reader, with NaN returns.
+    from trailmap.io.reader import open_log
+    from trailmap.io.writer import LogWriter, pointcloud2_msg
+    from trailmap.sim.record import POINT_DTYPE
+
+    rng = np.random.default_rng(3)
+    n = 5000
+    a = np.zeros(n, POINT_DTYPE)
+    for c in "xyz":
+        a[c] = rng.normal(0.0, 10.0, n)
+    a["x"][::97] = np.nan
+    a["intensity"] = rng.uniform(0, 255, n)
+    a["ring"] = np.arange(n) % 32
+    a["time"] = np.linspace(0.0, 0.1, n)
+    path = tmp_path / ("c.mcap" if fmt == "mcap" else "c.bag")
+    with LogWriter(path) as w:
+        w.write("/velodyne_points", "sensor_msgs/msg/PointCloud2", T0,
+                pointcloud2_msg(T0, "velodyne", a))  # fmt: skip
+    with open_log(path) as r:
+        msg = next(iter(r.messages(["/velodyne_points"]))).msg
+    arr = pointcloud2_array(msg)
+    view = pointcloud2_xyz(arr)
+    assert view is not None and view.shape == (n, 3) and np.shares_memory(view, arr)
+    scan = decode_pointcloud2(msg)
+    ok = np.isfinite(a["x"])
+    expect = np.stack([a["x"], a["y"], a["z"]], axis=1)[ok]
+    np.testing.assert_array_equal(scan.points, expect)
+    assert scan.points.dtype == np.float32 and scan.points.flags.c_contiguous
+    assert scan.points.flags.writeable  # a copy, not a view of the message buffer
+    np.testing.assert_array_equal(scan.intensity, a["intensity"][ok])
+    np.testing.assert_array_equal(scan.ring, a["ring"][ok])
+    np.testing.assert_array_equal(scan.time, a["time"][ok])
+    assert scan.stamp_ns == T0 and scan.frame_id == "velodyne"
+
+
+@pytest.mark.parametrize("layout", ["padded", "shuffled", "float64"])
+def test_cloud_with_a_non_default_layout(msgs: Msgs, layout: str) -> None:
+    # padded: leading padding, xyz at offset 8, a 48-byte point_step (one view);
+    # shuffled: z, x, y at offsets 0, 4, 12 (not consecutive: one column per axis);
+    # float64: consecutive float64 xyz after an intensity (one view, converted to float32).
+    n = 257
+    rng = np.random.default_rng(5)
+    xyz = rng.normal(0.0, 20.0, (n, 3))
+    xyz[5, 2] = np.inf
+    ftype, offsets, step = {
+        "padded": ("<f4", (8, 12, 16), 48),
+        "shuffled": ("<f4", (4, 12, 0), 20),
+        "float64": ("<f8", (4, 12, 20), 28),
+    }[layout]
+    names, formats, offs = ["x", "y", "z"], [ftype] * 3, list(offsets)
+    names.append("intensity")
+    formats.append("<f4")
+    offs.append(0 if layout == "float64" else step - 4)
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offs, "itemsize": step})
+    a = np.zeros(n, dt)
+    a["x"], a["y"], a["z"] = xyz.T
+    a["intensity"] = np.arange(n)
+    code = 8 if ftype == "<f8" else 7
+    fields = [msgs.field(c, o, code) for c, o in zip("xyz", offsets, strict=True)]
+    fields.append(msgs.field("intensity", offs[3], 7))
+    msg = msgs.cloud(T0, "l", a.tobytes(), fields, width=n, point_step=step)
+    view = pointcloud2_xyz(pointcloud2_array(msg))
+    assert (view is None) == (layout == "shuffled")
+    scan = decode_pointcloud2(msg)
+    ok = np.isfinite(xyz).all(axis=1)
+    np.testing.assert_array_equal(scan.points, xyz[ok].astype(np.float32))
+    np.testing.assert_array_equal(scan.intensity, np.arange(n)[ok])
+    assert scan.points.dtype == np.float32 and len(scan) == n - 1
 
 
 def test_70k_point_scan_decodes_in_a_few_ms(msgs: Msgs) -> None:

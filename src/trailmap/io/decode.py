@@ -122,6 +122,26 @@ def pointcloud2_array(msg: Any) -> np.ndarray:
     return np.ascontiguousarray(rows).view(dtype).reshape(-1)
 
 
+def pointcloud2_xyz(arr: np.ndarray) -> np.ndarray | None:
+    """(N, 3) view of the x, y, z fields of a cloud's structured array, without a copy.
+
+    Possible where x, y and z are scalar fields of one float type at consecutive offsets
+    (``y`` right after ``x``, ``z`` right after ``y``: the layout of every common driver,
+    whatever the other fields, padding or point_step); None otherwise.
+    """
+    fields = arr.dtype.fields or {}
+    if not all(a in fields for a in "xyz"):
+        return None
+    (tx, ox), (ty, oy), (tz, oz) = (fields[a][:2] for a in "xyz")
+    if not (tx == ty == tz and tx.kind == "f" and tx.shape == ()):
+        return None
+    if oy != ox + tx.itemsize or oz != oy + tx.itemsize:
+        return None
+    xyz = np.dtype({"names": ["xyz"], "formats": [(tx, (3,))], "offsets": [ox],
+                    "itemsize": arr.dtype.itemsize})  # fmt: skip
+    return arr.view(xyz)["xyz"]
+
+
 def pointcloud2_fields(msg: Any) -> list[str]:
     """Field names of a PointCloud2 (``x``, ``y``, ``z``, ``intensity``, ``ring``, ...)."""
     return [f.name for f in msg.fields]
@@ -180,17 +200,24 @@ def decode_pointcloud2(msg: Any, stamp: int | None = None) -> LidarScan:
         )
     if stamp is None:
         stamp = stamp_ns(msg.header)
+    # One (N, 3) view of the buffer where the layout allows, copied once into float32 (else
+    # one column per axis); NaN/inf rows are looked for only when there are any.
     pts = np.empty((len(arr), 3), dtype=np.float32)
-    for i, axis in enumerate("xyz"):  # three columns, vectorised over points
-        pts[:, i] = _first(arr[axis])
-    valid = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # NaN/inf in any axis
-    keep = None if valid.all() else valid
+    xyz = pointcloud2_xyz(arr)
+    if xyz is not None:
+        np.copyto(pts, xyz, casting="same_kind")
+    else:
+        for i, axis in enumerate("xyz"):
+            pts[:, i] = _first(arr[axis])
+    keep = None
+    if not np.isfinite(pts).all():
+        keep = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # NaN/inf in any axis
+        pts = pts[keep]
 
     def pick(v: np.ndarray | None, dtype: Any) -> np.ndarray | None:
         if v is None:
             return None
-        out = v.astype(dtype)
-        return out if keep is None else out[keep]
+        return v.astype(dtype) if keep is None else v[keep].astype(dtype, copy=False)
 
     intensity = pick(_field(arr, INTENSITY_FIELDS), np.float32)
     ring = pick(_field(arr, RING_FIELDS), np.uint16)
@@ -202,7 +229,7 @@ def decode_pointcloud2(msg: Any, stamp: int | None = None) -> LidarScan:
     return LidarScan(
         stamp_ns=stamp,
         frame_id=frame_id(msg.header.frame_id),
-        points=pts if keep is None else pts[keep],
+        points=pts,
         intensity=intensity,
         ring=ring,
         time=time,
