@@ -1,12 +1,22 @@
-"""Benchmark of the terrain analysis on a synthetic HDL-32E scan stream (self-contained).
+"""Benchmark of the terrain analysis: CPU time per real-size HDL-32E scan, and a long drive.
 
-Scans: 32 rings from +10.67 deg to -30.67 deg, 0.16 deg azimuth steps (72 000 rays), cast
-analytically (no Open3D) against a procedural heightfield, rock boxes on and beside the trail and
-two vegetation walls along it; the sensor rides 0.75 m above the ground, driving +x at 1 m/s,
-10 Hz. Points are given to :class:`TerrainAnalyzer` in the map frame (a registered scan).
+Per-scan figures (the targets of issue 14: CMU's C++ node on this machine takes 16 ms per
+69k-point scan with a static sensor and 61 ms on a fast drive of 0.5 m per scan; stretch 0.75x):
+:meth:`TerrainAnalyzer.process` alone (no I/O), CPU time (``time.process_time``; the machine is
+shared, wall time would measure the other users), median over the scans after a warm-up of
+25 scans (the stored cloud fills up over the 2 s decay time), on two scan sources:
 
-Usage: ``.venv/bin/python bench/bench_terrain.py [--quick] [--minutes M]``; prints a table and
-writes ``bench/results/terrain.json``.
+* ``recording``: scans of a simulator recording (~53-61k points; bench/terrain_scans.py),
+  static (the densest turn again with fresh range noise) and every 5th scan (0.5 m per scan);
+* ``synthetic``: the analytic HDL-32E below (~67k points), static and at 5 m/s (0.5 m per scan).
+
+Long drive (``--minutes``, default 10): scans of the analytic HDL-32E (32 rings from +10.67 deg
+to -30.67 deg, 0.16 deg azimuth steps, 72 000 rays), cast against a procedural heightfield, rock
+boxes on and beside the trail and two vegetation walls along it; the sensor rides 0.75 m above
+the ground, driving +x at 1 m/s, 10 Hz: time per scan in the first and the last minute.
+
+Usage: ``.venv/bin/python bench/bench_terrain.py [--quick] [--minutes M] [--no-drive]``; prints
+a table and writes ``bench/results/terrain.json``.
 """
 
 from __future__ import annotations
@@ -19,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from terrain_scans import load_sequences
 from trailmap.runtime import tune_allocator
 from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.params import TerrainParams
@@ -198,49 +209,123 @@ def _loadavg() -> float | None:
         return None
 
 
+TARGETS_MS = {"static": 16.0, "drive": 61.0}  # CMU's C++ node per 69k-point scan (issue 14)
+STRETCH = 0.75
+WARMUP = 25
+
+
+def _cpu_per_scan(points, poses, stamps) -> tuple[float, float]:
+    """Median and 90th percentile CPU ms of :meth:`TerrainAnalyzer.process` after the warm-up."""
+    analyzer = TerrainAnalyzer(TerrainParams())
+    cpu = []
+    for i, (pts, pose, ns) in enumerate(zip(points, poses, stamps, strict=True)):
+        c0 = time.process_time()
+        analyzer.process(pts, pose, ns)
+        if i >= WARMUP:
+            cpu.append((time.process_time() - c0) * 1e3)
+    return float(np.median(cpu)), float(np.percentile(cpu, 90))
+
+
+def _synthetic(n_scans: int, step_m: float, seed: int = 0):
+    """Scans of the analytic HDL-32E, the sensor moving ``step_m`` along +x per scan."""
+    rng = np.random.default_rng(seed)
+    scanner = HDL32Scanner(make_rocks(n_scans * step_m, rng), noise=0.01, rng=rng)
+    points, poses = [], []
+    for i in range(n_scans):
+        x = i * step_m
+        o = np.array([x, 0.0, float(terrain_z(np.array([x]), np.array([0.0]))[0]) + SENSOR_HEIGHT])
+        pose = np.eye(4)
+        pose[:3, 3] = o
+        points.append(scanner.scan(o))
+        poses.append(pose)
+    return points, poses, [int(i * 1e9 / RATE_HZ) for i in range(n_scans)]
+
+
+def per_scan(n_timed: int) -> dict:
+    """CPU ms per scan, static and 0.5 m/scan, on recording and synthetic scans."""
+    n = WARMUP + n_timed
+    out: dict = {}
+    seqs = load_sequences(n)
+    for kind, seq in seqs.items():
+        med, p90 = _cpu_per_scan(seq.points, seq.poses, seq.stamps_ns)
+        out[f"recording_{kind}"] = {
+            "scans_timed": len(seq) - WARMUP, "points_per_scan": float(np.mean(
+                [len(p) for p in seq.points])), "step_m": seq.step_m,
+            "cpu_median_ms": med, "cpu_p90_ms": p90}  # fmt: skip
+    for kind, step in (("static", 0.0), ("drive", 0.5)):
+        pts, poses, stamps = _synthetic(n, step)
+        med, p90 = _cpu_per_scan(pts, poses, stamps)
+        out[f"synthetic_{kind}"] = {
+            "scans_timed": n - WARMUP, "points_per_scan": float(np.mean([len(p) for p in pts])),
+            "step_m": step, "cpu_median_ms": med, "cpu_p90_ms": p90}  # fmt: skip
+    return out
+
+
 def main() -> None:
     tune_allocator()  # as the trailmap command line does
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a 20 s drive instead of 10 minutes")
     ap.add_argument("--minutes", type=float, default=10.0, help="drive duration (default 10)")
+    ap.add_argument("--no-drive", action="store_true", help="per-scan figures only")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "terrain.json")
     args = ap.parse_args()
-    minutes = 1.0 / 3.0 if args.quick else args.minutes
-    res = run(minutes, args.seed)
-    rows = [
-        ("scans", f"{res['scans']}"),
-        ("points / scan (mean)", f"{res['points_per_scan_mean']:.0f}"),
-        ("stored points (mean)", f"{res['stored_points_mean']:.0f}"),
-        ("output points (mean)", f"{res['output_points_mean']:.0f}"),
-        ("median ms / scan (wall)", f"{res['median_ms']:.1f}"),
-        ("p90 ms / scan (wall)", f"{res['p90_ms']:.1f}"),
-        ("first-minute median ms (wall)", f"{res['first_minute_median_ms']:.1f}"),
-        ("last-minute median ms (wall)", f"{res['last_minute_median_ms']:.1f}"),
-        ("median ms / scan (CPU)", f"{res['cpu_median_ms']:.1f}"),
-        (
-            "first / last minute (CPU)",
-            f"{res['cpu_first_minute_median_ms']:.1f} / {res['cpu_last_minute_median_ms']:.1f}",
-        ),
-        ("load average at end", f"{res['load_average_1min_at_end']}"),
-        ("scan generation ms (mean)", f"{res['scan_generation_ms_mean']:.1f}"),
-    ]
-    w = max(len(a) for a, _ in rows)
-    print(f"terrain analysis, synthetic HDL-32E, {res['minutes']:.2f} min at 1 m/s")
-    for a, b in rows:
-        print(f"  {a:<{w}}  {b:>10}")
-    drift = res["last_minute_median_ms"] / res["first_minute_median_ms"]
-    res["figures"] = [
-        _fig("median per scan (wall)", res["median_ms"], "ms", "<= 30", res["median_ms"] <= 30),
-        _fig(
-            "median per scan (CPU)", res["cpu_median_ms"], "ms", "<= 30", res["cpu_median_ms"] <= 30
-        ),
-        _fig("first-minute median (wall)", res["first_minute_median_ms"], "ms"),
-        _fig("last-minute median (wall)", res["last_minute_median_ms"], "ms"),
-        _fig("last / first minute", drift, "", "flat (<= 1.2)", drift <= 1.2),
-        _fig("points per scan", res["points_per_scan_mean"], ""),
-        _fig("load average at end", res["load_average_1min_at_end"], ""),
-    ]
+    load0 = _loadavg()
+    scans = per_scan(15 if args.quick else 25)
+    res: dict = {"per_scan": scans, "load_average_1min_at_start": load0,
+                 "timing": "CPU time (time.process_time) of TerrainAnalyzer.process per scan, "
+                 "median after a 25-scan warm-up; shared machine"}  # fmt: skip
+    figures = []
+    print("terrain analysis, CPU ms per scan (TerrainAnalyzer.process, shared machine)")
+    for name, r in scans.items():
+        kind = name.split("_", 1)[1]
+        target = TARGETS_MS[kind]
+        ok = r["cpu_median_ms"] <= target
+        stretch = r["cpu_median_ms"] <= STRETCH * target
+        print(f"  {name:<20} {r['points_per_scan']:>7.0f} pts  {r['step_m']:.2f} m/scan  "
+              f"median {r['cpu_median_ms']:6.1f} ms  p90 {r['cpu_p90_ms']:6.1f} ms  "
+              f"target {target:g} ({'met' if ok else 'NOT met'}), stretch "
+              f"{STRETCH * target:g} ({'met' if stretch else 'not met'})")  # fmt: skip
+        figures.append(_fig(f"{name} CPU per scan ({r['points_per_scan'] / 1e3:.0f}k points)",
+                            r["cpu_median_ms"], "ms", f"<= {target:g}", ok))  # fmt: skip
+        figures.append(_fig(f"{name} CPU per scan vs stretch", r["cpu_median_ms"], "ms",
+                            f"<= {STRETCH * target:g}", stretch))  # fmt: skip
+    if not args.no_drive:
+        minutes = 1.0 / 3.0 if args.quick else args.minutes
+        drive = run(minutes, args.seed)
+        res.update(drive)
+        rows = [
+            ("scans", f"{drive['scans']}"),
+            ("points / scan (mean)", f"{drive['points_per_scan_mean']:.0f}"),
+            ("stored points (mean)", f"{drive['stored_points_mean']:.0f}"),
+            ("output points (mean)", f"{drive['output_points_mean']:.0f}"),
+            ("median ms / scan (wall)", f"{drive['median_ms']:.1f}"),
+            ("median ms / scan (CPU)", f"{drive['cpu_median_ms']:.1f}"),
+            (
+                "first / last minute (CPU)",
+                f"{drive['cpu_first_minute_median_ms']:.1f} / "
+                f"{drive['cpu_last_minute_median_ms']:.1f}",
+            ),
+            ("load average at end", f"{drive['load_average_1min_at_end']}"),
+        ]
+        w = max(len(a) for a, _ in rows)
+        print(f"long drive, synthetic HDL-32E, {drive['minutes']:.2f} min at 1 m/s")
+        for a, b in rows:
+            print(f"  {a:<{w}}  {b:>10}")
+        drift = drive["cpu_last_minute_median_ms"] / drive["cpu_first_minute_median_ms"]
+        figures += [
+            _fig("long drive median per scan (CPU)", drive["cpu_median_ms"], "ms", "<= 30",
+                 drive["cpu_median_ms"] <= 30),
+            _fig("long drive first-minute median (CPU)", drive["cpu_first_minute_median_ms"],
+                 "ms"),
+            _fig("long drive last-minute median (CPU)", drive["cpu_last_minute_median_ms"], "ms"),
+            _fig("long drive last / first minute (CPU)", drift, "", "flat (<= 1.2)",
+                 drift <= 1.2),
+        ]
+    res["load_average_1min_at_end"] = _loadavg()
+    figures.append(_fig("load average (1 min) at start / end",
+                        f"{load0} / {res['load_average_1min_at_end']}", ""))  # fmt: skip
+    res["figures"] = figures
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.out}")
