@@ -410,7 +410,8 @@ class TerrainAnalyzer:
         keep &= d[2] > p.min_rel_z - kr
         keep &= d[2] < p.max_rel_z + kr
         del kr
-        scan_d = np.compress(keep, d, axis=1)
+        scan = np.compress(keep, loc, axis=1)
+        scan_d = scan - v[:, None]  # = compress(keep, d), bit for bit
         # Pass B of the dynamic-obstacle check (§6) needs only the scan's elevated points.
         scan_high = None
         if p.clear_dy_obs:
@@ -436,7 +437,6 @@ class TerrainAnalyzer:
         ok = (ci >= 0) & (ci < W)
         ok &= cj >= 0
         ok &= cj < W
-        scan = np.compress(keep, loc, axis=1)
         del loc, d, r, keep
         scan_slot = ci * W
         scan_slot += cj
@@ -529,17 +529,16 @@ class TerrainAnalyzer:
             # raw points in arrival order (bincount adds in index order).
             cnt = np.diff(np.append(starts, n_raw)).astype(np.float64)
             cnt[hit_group] += 1.0
-            if len(hit_group):
-                group = np.concatenate([hit_group, group])
-            means = np.empty((4, g))
+            means = np.zeros((4, g))
             for row in range(4):
                 m = means[row]
-                w = np.concatenate([D[row].take(hit_pos), raw[row]]) if len(hit_group) else raw[row]
-                m[:] = np.bincount(group, weights=w, minlength=g)
+                if len(hit_group):
+                    m[hit_group] = D[row].take(hit_pos)
+                np.add.at(m, group, raw[row])  # in index order, after the stored point
                 m /= cnt
                 if len(hit_group):
                     D[row, hit_pos] = m.take(hit_group)
-            del group, w
+            del group
             fresh = np.flatnonzero(~hit)
             new_pts = np.take(means, fresh, axis=1)
             new_key = ukey.take(fresh)
