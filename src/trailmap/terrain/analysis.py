@@ -13,7 +13,11 @@ The 21 x 21 bucket array itself is only the per-slot counters/timers and the int
 shift; there are no per-bucket or per-point Python loops. Maintenance is incremental: a stored
 point is its own leaf's mean, so only the leaves that receive raw points are averaged again
 (found by binary search in the sorted keys); the rest are only checked against the crop band,
-the decay and clearing.
+the decay and clearing. A leaf's mean sums its stored point first, then its raw points in
+arrival order (as the reference transcription in the tests does), so the result does not
+depend on the sort; the raw points are grouped by one ``np.sort`` of their keys packed with
+their index (see :func:`_sort_leaves`), and the stored points of a bucket are one run of the
+sorted keys (the gather and the maintenance take runs, not masks).
 
 Decisions on the subtleties of terrain.md §11 (and a few more):
 
@@ -526,7 +530,7 @@ class TerrainAnalyzer:
             hit_group = np.flatnonzero(hit)
             hit_pos = pos[hit_group]
             # Means per leaf, summed in the bucket cloud's order: the stored point, then the
-            # raw points in arrival order (bincount adds in index order).
+            # raw points in arrival order (np.add.at adds in index order).
             cnt = np.diff(np.append(starts, n_raw)).astype(np.float64)
             cnt[hit_group] += 1.0
             means = np.zeros((4, g))
