@@ -17,7 +17,10 @@ from pydantic import ValidationError
 from scipy.spatial import cKDTree
 
 from trailmap.terrain.analysis import (
+    _LEAF_MASK,
     TerrainAnalyzer,
+    _keys_of,
+    _sort_leaves,
     cell_index,
     ground_elevation,
     no_data_edges,
@@ -125,6 +128,31 @@ def test_params_presets_and_overrides():
     with pytest.raises(ValidationError, match="scan_voxel_size"):
         TerrainParams(scan_voxel_size=0.001)
     assert TerrainParams(scan_voxel_size=0.004).scan_voxel_size == 0.004
+
+
+@pytest.mark.parametrize("case", ["compact", "wrap", "full_range"])
+def test_sort_leaves_is_a_stable_sort_of_the_leaf_keys(case):
+    # The packed np.sort (compact and straddling the modulo wrap) and the argsort fallback
+    # (spans too wide to pack) give the stable order of the leaf keys and their groups.
+    rng = np.random.default_rng(11)
+    n = 20_000 if case != "full_range" else 9_000
+    slot = rng.integers(0, 441, n)
+    if case == "compact":
+        leaf = rng.integers(0, 300, (3, n)) + np.array([[8000], [8100], [8190]])
+    elif case == "wrap":  # x and z on both sides of the wrap (indices -150 .. 149)
+        leaf = rng.integers(-150, 150, (3, n)) & _LEAF_MASK
+        leaf[1] = rng.integers(100, 400, n)
+    else:
+        leaf = rng.integers(0, _LEAF_MASK + 1, (3, n))
+    leaf[:, n // 2 :] = leaf[:, : n - n // 2]  # repeated leaves: groups of several points
+    slot[n // 2 :] = slot[: n - n // 2]
+    key = _keys_of(slot, leaf)
+    order, first = _sort_leaves(slot, leaf, 441)
+    expect = np.argsort(key, kind="stable")
+    np.testing.assert_array_equal(order, expect)
+    sk = key[expect]
+    np.testing.assert_array_equal(first, np.r_[True, sk[1:] != sk[:-1]])
+    assert first.sum() < n  # there are groups
 
 
 def test_cell_index_cxx_convention():
