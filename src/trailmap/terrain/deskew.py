@@ -64,5 +64,18 @@ def deskew_scan(
     uniq, inv = np.unique(stamps, return_inverse=True)
     poses = sensor_poses_at(trajectory, uniq, T_base_sensor)
     inv = inv.reshape(-1)
-    rot = poses[:, :3, :3][inv]
-    return np.einsum("nij,nj->ni", rot, pts) + poses[:, :3, 3][inv]
+    # R p + t per point, one output axis at a time from the per-time entries (no (N, 3, 3)
+    # gather of rotations): row i = R[i, 0] x + R[i, 1] y + R[i, 2] z + t[i].
+    m = poses[:, :3, :].reshape(len(uniq), 12).T.copy()  # (12, U): R row-major, t
+    p = pts.T
+    out = np.empty((len(pts), 3))
+    for i in range(3):
+        o = m[4 * i].take(inv)
+        o *= p[0]
+        for j in (1, 2):
+            term = m[4 * i + j].take(inv)
+            term *= p[j]
+            o += term
+        o += m[4 * i + 3].take(inv)
+        out[:, i] = o
+    return out
