@@ -122,11 +122,13 @@ class TerrainStage:
             report.notice("scans outside the trajectory's time span were skipped")
             return None
         pts = np.asarray(scan.points, dtype=np.float64).reshape(-1, 3)
-        finite = np.isfinite(pts).all(axis=1)
-        n_bad = int(len(pts) - finite.sum())
-        if n_bad:
-            report.non_finite_points += n_bad
+        n_in = len(pts)
+        finite = None  # all finite (the common case: one flat check, no per-row mask)
+        if not np.isfinite(pts).all():
+            finite = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
             pts = pts[finite]
+        n_bad = n_in - len(pts)
+        report.non_finite_points += n_bad
         pose = sensor_pose_at(trajectory, stamp, t_bs)
         use_time = deskew is not False and scan.time is not None
         if deskew is not False and scan.time is None:
@@ -134,11 +136,11 @@ class TerrainStage:
             report.notice("scans without a per-point time field were not deskewed")
         if use_time and len(pts):
             tt = np.asarray(scan.time, dtype=np.float64).reshape(-1)
-            if len(tt) != len(finite):
+            if len(tt) != n_in:
                 raise InputError(
-                    f"LiDAR scan at {stamp} has {len(tt)} point times for {len(finite)} points"
+                    f"LiDAR scan at {stamp} has {len(tt)} point times for {n_in} points"
                 )
-            if n_bad:
+            if finite is not None:
                 tt = tt[finite]
             fin = tt[np.isfinite(tt)]
             if (
