@@ -498,14 +498,32 @@ class TerrainAnalyzer:
         """
         p = self.params
         # Raw points of the maintained buckets; the others keep theirs (old first, then new).
+        # The maintained ones are averaged at once: x, y, z in ``raw`` (old raw points, then
+        # the scan's); their times are the old points' and the scan's ``t_store``.
         old_m, old_keep, old_slot_m, old_slot_keep = _split(self._R, self._Rslot, maint)
-        new_m, new_keep, new_slot_m, new_slot_keep = _insert_split(
-            scan, scan_slot, t_store, maint
-        )
-        e4, e1 = np.empty((4, 0)), np.empty(0, dtype=np.int64)
-        raw, raw_slot = _cat(old_m, new_m, e4), _cat(old_slot_m, new_slot_m, e1)
-        self._R = _cat(old_keep, new_keep, e4)
-        self._Rslot = _cat(old_slot_keep, new_slot_keep, e1)
+        ext = np.append(maint, False)  # slot W * W: outside the array
+        in_m = ext.take(scan_slot)
+        ext[:-1] = ~maint
+        in_rest = ext.take(scan_slot)
+        n_o = 0 if old_m is None else old_m.shape[1]
+        k_m = int(np.count_nonzero(in_m))
+        raw = np.empty((3, n_o + k_m))
+        if n_o:
+            raw[:, :n_o] = old_m[:3]
+        if k_m:
+            for row in range(3):
+                np.compress(in_m, scan[row], out=raw[row, n_o:])
+        e1 = np.empty(0, dtype=np.int64)
+        raw_slot = _cat(old_slot_m, scan_slot[in_m] if k_m else None, e1)
+        k_r = int(np.count_nonzero(in_rest))
+        new_keep = None
+        if k_r:
+            new_keep = np.empty((4, k_r))
+            np.compress(in_rest, scan, axis=1, out=new_keep[:3])
+            new_keep[3] = t_store
+        self._R = _cat(old_keep, new_keep, np.empty((4, 0)))
+        self._Rslot = _cat(old_slot_keep, scan_slot[in_rest] if k_r else None, e1)
+        del in_m, in_rest
         D, Dkey = self._D, self._Dkey
 
         # Leaves of the raw points, grouped; a group's stored point (if any) by binary search.
@@ -538,7 +556,14 @@ class TerrainAnalyzer:
                 m = means[row]
                 if len(hit_group):
                     m[hit_group] = D[row].take(hit_pos)
-                np.add.at(m, group, raw[row])  # in index order, after the stored point
+                # in index order, after the stored point
+                if row < 3:
+                    np.add.at(m, group, raw[row])
+                else:
+                    if n_o:
+                        np.add.at(m, group[:n_o], old_m[3])
+                    if k_m:
+                        np.add.at(m, group[n_o:], t_store)
                 m /= cnt
                 if len(hit_group):
                     D[row, hit_pos] = m.take(hit_group)
@@ -775,32 +800,6 @@ def _split(
         return None, a, None, slot
     rest = ~m
     return np.compress(m, a, axis=1), np.compress(rest, a, axis=1), slot[m], slot[rest]
-
-
-def _insert_split(
-    scan: np.ndarray, slot: np.ndarray, t_store: float, maint: np.ndarray
-) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-    """The scan's (4, k) points (x, y, z, ``t_store``) and slots in maintained buckets and in
-    the others (as :func:`_split`); slot W * W (outside the array) is in neither."""
-    ext = np.append(maint, False)
-    m = ext.take(slot)
-    ext[:-1] = ~maint
-    rest = ext.take(slot)
-    out: list[np.ndarray | None] = []
-    for mask in (m, rest):
-        k = int(np.count_nonzero(mask))
-        if k == 0:
-            out.append(None)
-            continue
-        a = np.empty((4, k))
-        if k == len(slot):
-            a[:3] = scan
-        else:
-            np.compress(mask, scan, axis=1, out=a[:3])
-        a[3] = t_store
-        out.append(a)
-    slots = [None if o is None else slot[mask] for o, mask in zip(out, (m, rest), strict=True)]
-    return out[0], out[1], slots[0], slots[1]
 
 
 def _cat(a: np.ndarray | None, b: np.ndarray | None, empty: np.ndarray) -> np.ndarray:
