@@ -172,6 +172,8 @@ LOG_COMMANDS = {
     "terrain": lambda log: ["terrain", str(log), "--out", "t.mcap"],
     "build-map": lambda log: ["build-map", str(log), "--segmenter", "labels", "--out", "map"],
     "eval-seg": lambda log: ["eval-seg", str(log)],
+    "sweep-weights": lambda log: ["sweep-weights", str(log), "--segmenter", "labels",
+                                  "--start", "0", "0", "0", "--goal", "1", "1", "0", "--out", "s"],
 }
 BAD_LOGS = {
     "missing file": ("nope.mcap", "not found"),
@@ -216,7 +218,7 @@ def test_truncated_logs_with_recover_report_the_loss(inputs, work, command, cut,
     ("missing lidar channel", "no_lidar.mcap", [], "lidar"),
     ("wrong topic name", "cut97.mcap", ["--lidar-topic", "/nope"], "/nope"),
 ])
-@pytest.mark.parametrize("command", ["terrain", "build-map"])
+@pytest.mark.parametrize("command", ["terrain", "build-map", "sweep-weights"])
 def test_missing_data(inputs, work, command, case, log, extra, expect):
     if log == "cut97.mcap":
         log = str(SHORT)

@@ -61,6 +61,10 @@ def _complete(command: str, path: Path) -> bool:
                                                        "paths.png"))
         if command == "eval-seg":
             return "miou" in json.loads(path.read_text())
+        if command == "train-seg":
+            import torch
+
+            return "state_dict" in torch.load(path, map_location="cpu", weights_only=True)
     except Exception:
         return False
     raise AssertionError(command)
@@ -104,7 +108,7 @@ def map_dir(tmp_path_factory):
     return out
 
 
-def _commands(map_dir: Path) -> dict[str, tuple[str, list[str]]]:
+def _commands(map_dir: Path, dataset: Path) -> dict[str, tuple[str, list[str]]]:
     """command -> (output name, args writing it)."""
     return {
         "simulate": ("run.mcap", ["simulate", "--route", "path1", "--seed", "5",
@@ -118,18 +122,26 @@ def _commands(map_dir: Path) -> dict[str, tuple[str, list[str]]]:
                                     "1", "--iterations", "300", "--start", "-44", "-39.5",
                                     "2.0", "--goal", "-35.0", "-37.6", "2.0", "--out", "sweep"]),
         "eval-seg": ("m.json", ["eval-seg", str(SMALL), "--every", "20", "--json", "m.json"]),
+        "train-seg": ("m.pt", ["train-seg", str(dataset), "--out", "m.pt", "--epochs", "1",
+                               "--batch-size", "4"]),
     }
 
 
 @pytest.fixture(scope="module")
-def earlier_outputs(tmp_path_factory, map_dir):
+def dataset(tiny_recording):
+    """A small YOLO segmentation export (the tiny world's frames)."""
+    return tiny_recording[0] / "dataset"
+
+
+@pytest.fixture(scope="module")
+def earlier_outputs(tmp_path_factory, map_dir, dataset):
     """command -> a folder holding that command's output of an earlier run (made once)."""
     made: dict[str, Path] = {}
 
     def get(command: str) -> Path:
         if command not in made:
             folder = tmp_path_factory.mktemp(f"earlier-{command}")
-            name, args = _commands(map_dir)[command]
+            name, args = _commands(map_dir, dataset)[command]
             first = _trailmap(args, folder)
             assert first.returncode == 0, first.stderr[-2000:]
             assert _complete(command, folder / name)
@@ -141,13 +153,13 @@ def earlier_outputs(tmp_path_factory, map_dir):
 
 @pytest.mark.parametrize("point,sig", POINTS)
 @pytest.mark.parametrize("command", ["simulate", "terrain", "build-map", "plan",
-                                     "sweep-weights", "eval-seg"])
+                                     "sweep-weights", "eval-seg", "train-seg"])
 def test_an_interrupted_command_leaves_the_old_output_or_a_complete_new_one(
-        tmp_path, map_dir, earlier_outputs, command, point, sig):
+        tmp_path, map_dir, dataset, earlier_outputs, command, point, sig):
     import shutil
 
-    name, args = _commands(map_dir)[command]
-    if command == "eval-seg" and point == "mid-write":  # one file: nothing is staged before it
+    name, args = _commands(map_dir, dataset)[command]
+    if command in ("eval-seg", "train-seg") and point == "mid-write":  # one file, not staged
         point = "before-move"
     shutil.copytree(earlier_outputs(command), tmp_path, dirs_exist_ok=True, symlinks=True)
     (tmp_path / "thesis.tex").write_text("\\chapter{Trails}\n")

@@ -215,7 +215,7 @@ def test_model_file_errors(tmp_path, saved_model):
 
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"\x00garbage" * 100)
-    with pytest.raises(InputError, match="not a readable torch checkpoint") as e:
+    with pytest.raises(InputError, match="not a torch checkpoint") as e:
         load_checkpoint(corrupt)
     _one_line(e, corrupt)
 

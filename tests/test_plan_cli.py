@@ -265,9 +265,9 @@ def test_plan_png_is_the_rendered_plan(planned, direct):
     _, out = planned
     img = cv2.imread(str(out / "plan.png"), cv2.IMREAD_COLOR)
     assert img is not None
-    expected = render_plan(None, direct.plan, direct.schedule)
+    expected = render_plan(None, direct.plan, direct.schedule, weight=direct.weight)
     assert img.shape == expected.shape
-    assert abs(img.shape[1] - 44 / 0.1) < 5  # 40 m + 2 m margins at 0.1 m per pixel
+    assert abs(img.shape[1] - 1200) < 5  # sized to the map: 40 m + 2 m margins in ~1200 px
     assert np.array_equal(img, expected)
 
 
