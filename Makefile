@@ -65,11 +65,27 @@ small-sample: $(VENV)/.installed
 # (seeds distinct from the sample recordings'), evaluated on held-out simulated frames.
 DATASETS := data/datasets
 MODEL := $(SAMPLES)/models/trailnet.pt
+# Training and held-out worlds: the standard park and parks generated from world seeds
+# (trailmap simulate --world-seed); held-out seeds never appear in training. Whole routes,
+# every 40th camera frame (configs/train/dataset_sim.yaml), sensor seed = world seed + route.
+TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011
+HELDOUT_WORLDS := 2001 2002 2003 2004
+DATASET_SIM := configs/train/dataset_sim.yaml
 model: $(VENV)/.installed $(SAMPLES)/.standard
-	rm -rf $(DATASETS)/sim_train
-	$(TRAILMAP) simulate --route path1 --seed 101 --dataset $(DATASETS)/sim_train
-	$(TRAILMAP) simulate --route path2 --seed 102 --dataset $(DATASETS)/sim_train
+	rm -rf $(DATASETS)/sim_train $(DATASETS)/heldout_worlds
+	$(TRAILMAP) simulate --route path1 --seed 101 --sim-config $(DATASET_SIM) \
+		--dataset $(DATASETS)/sim_train
+	$(TRAILMAP) simulate --route path2 --seed 102 --sim-config $(DATASET_SIM) \
+		--dataset $(DATASETS)/sim_train
+	set -e; for w in $(TRAIN_WORLDS); do for r in 1 2; do \
+		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
+			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/sim_train; done; done
+	set -e; for w in $(HELDOUT_WORLDS); do for r in 1 2; do \
+		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
+			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/heldout_worlds; done; done
 	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml --out $(MODEL)
+	$(TRAILMAP) eval-seg $(DATASETS)/heldout_worlds --split all --model $(MODEL) \
+		--json $(SAMPLES)/models/trailnet.heldout_worlds.json
 	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(MODEL) \
 		--json $(SAMPLES)/models/trailnet.heldout.json
 

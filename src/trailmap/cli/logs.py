@@ -45,6 +45,11 @@ def simulate(
         ),
     ] = None,
     world: Annotated[Path, typer.Option(help="world YAML")] = DEFAULT_WORLD,
+    world_seed: Annotated[
+        int | None,
+        typer.Option(help="generate a park from this seed and the world file (see "
+                     "WorldVariation for the ranges); default: the world file as it is", min=0),
+    ] = None,
     route: Annotated[str, typer.Option(help="route of the world to drive")] = "path1",
     seed: Annotated[int, typer.Option(help="seed of the sensor noise, wander and drift")] = 0,
     duration: Annotated[
@@ -76,7 +81,7 @@ def simulate(
     from trailmap.sim.config import load_world
     from trailmap.sim.record import Output
     from trailmap.sim.record import simulate as run_simulation
-    from trailmap.sim.world import build_world
+    from trailmap.sim.world import build_world, generate_world
 
     if fmt is not None and fmt not in ("mcap", "ros1", "ros2"):
         raise TrailmapError(f"--format {fmt!r}: use mcap, ros1 or ros2")
@@ -87,6 +92,8 @@ def simulate(
         raise TrailmapError("--format applies to a single --out; name each output by extension")
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
     world_cfg = load_world(world)
+    if world_seed is not None:
+        world_cfg = generate_world(world_cfg, world_seed)
     sim = load_sim_config(sim_config)
     if lidar_packets:
         from pydantic import ValidationError

@@ -10,7 +10,15 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
 
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
@@ -86,6 +94,38 @@ class DensityConfig(_Model):
     leaning_tree_fraction: float = Field(0.2, ge=0, le=1)
 
 
+class AppearanceConfig(_Model):
+    """How the camera sees the world: sun, light levels, haze and surface colours.
+
+    The defaults are the standard look (what a world without ``appearance`` renders); the LiDAR
+    and the ground truth do not depend on it. Directions are in the world frame (ENU).
+    """
+
+    sun_azimuth: float = Field(
+        0.8, ge=-2 * np.pi, le=2 * np.pi, description="sun direction, rad counter-clockwise from +x"
+    )
+    sun_elevation: float = Field(0.9, gt=0, le=np.pi / 2, description="sun above horizon, rad")
+    ambient: float = Field(0.5, ge=0, le=1.5, description="light on faces turned from the sun")
+    diffuse: float = Field(0.6, ge=0, le=1.5, description="extra light on faces lit head-on")
+    haze_distance: float = Field(90.0, gt=0, description="m over which haze transmits 1/e")
+    texture_scale: float = Field(
+        1.0, gt=0, description="multiplies every class's texture tile size (m per tile)"
+    )
+    texture_contrast: float = Field(
+        1.0, ge=0, le=2.0, description="multiplies every class's texture contrast"
+    )
+    tint: tuple[tuple[float, float, float], ...] | None = Field(
+        None,
+        description="RGB gain per class (8 rows in class-id order, 1 = standard colour)",
+    )
+
+    @model_validator(mode="after")
+    def _check_tint(self) -> AppearanceConfig:
+        if self.tint is not None and len(self.tint) != 8:
+            raise ValueError("tint needs one RGB gain per class (8 rows)")
+        return self
+
+
 class WorldConfig(_Model):
     """A procedural hiking-trail world; deterministic from ``seed`` and these values."""
 
@@ -102,6 +142,17 @@ class WorldConfig(_Model):
     clearings: tuple[ClearingConfig, ...] = ()
     density: DensityConfig = DensityConfig()
     raster_resolution: float = Field(0.1, gt=0, le=0.1, description="ground-truth raster, m")
+    appearance: AppearanceConfig | None = Field(
+        None, description="lighting and colours of the camera images (None: the standard look)"
+    )
+
+    @model_serializer(mode="wrap")
+    def _drop_standard_look(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """Without ``appearance`` a dump is what it was before the field existed."""
+        data = handler(self)
+        if isinstance(data, dict) and data.get("appearance", 0) is None:
+            del data["appearance"]
+        return data
 
     @model_validator(mode="after")
     def _check_names(self) -> WorldConfig:
@@ -119,6 +170,61 @@ class WorldConfig(_Model):
         if not (xmin < xmax and ymin < ymax):
             raise ValueError("bounds must be (xmin, xmax, ymin, ymax) with min < max")
         return self
+
+
+class WorldVariation(_Model):
+    """Ranges :func:`~trailmap.sim.world.generate_world` draws a park from, given a world seed.
+
+    Each field is a (low, high) range drawn uniformly (counts: integers, both ends included),
+    or a scale applied to the base world's value. Distances in metres, angles in radians.
+    """
+
+    symmetry: bool = Field(
+        True,
+        description="rotate the park by a random multiple of 90 deg about the bounds' centre "
+        "and mirror it with probability 1/2 (quarter turns only when the bounds are square)",
+    )
+    point_jitter: float = Field(
+        2.0, ge=0, description="m, each interior trail control point moves up to this far"
+    )
+    bend_offset: float = Field(
+        2.0,
+        ge=0,
+        description="m, a new control point between two others (with probability 1/2) sits up "
+        "to this far beside their midpoint: more and other curves",
+    )
+    width_low: tuple[float, float] = Field(
+        (0.9, 1.2), description="m, range of each trail's narrowest width"
+    )
+    width_span: tuple[float, float] = Field(
+        (0.2, 0.6), description="m, range of each trail's widest minus narrowest width"
+    )
+    rough_stretches: tuple[int, int] = Field((0, 3), description="rough stretches per trail")
+    rough_length: tuple[float, float] = Field((8.0, 20.0), description="m, rough stretch length")
+    hazards: tuple[int, int] = Field((2, 5), description="impassable rocks / trunks on trails")
+    hazard_rock_size: tuple[float, float] = Field((0.45, 0.8), description="m, rock height")
+    hazard_log_size: tuple[float, float] = Field((0.35, 0.5), description="m, trunk diameter")
+    structures: tuple[int, int] = Field((2, 6), description="benches and signs beside trails")
+    structure_offset: tuple[float, float] = Field(
+        (1.3, 2.2), description="m, structure distance from the centre line (either side)"
+    )
+    hill_scale: tuple[float, float] = Field(
+        (0.5, 1.5), description="scale of the base world's fixed hills' heights"
+    )
+    random_hills: tuple[int, int] = Field((4, 12), description="extra seeded hills")
+    density_scale: tuple[float, float] = Field(
+        (0.6, 1.6), description="scale of each density (trees, bushes, rocks, roots), drawn apart"
+    )
+    leaning_tree_fraction: tuple[float, float] = Field((0.05, 0.4), description="leaning trees")
+    sun_elevation: tuple[float, float] = Field((0.45, 1.3), description="rad above the horizon")
+    ambient: tuple[float, float] = Field((0.38, 0.62), description="see AppearanceConfig")
+    diffuse: tuple[float, float] = Field((0.45, 0.75), description="see AppearanceConfig")
+    haze_distance: tuple[float, float] = Field((60.0, 140.0), description="m, see Appearance")
+    texture_scale: tuple[float, float] = Field((0.7, 1.4), description="see AppearanceConfig")
+    texture_contrast: tuple[float, float] = Field((0.7, 1.3), description="see AppearanceConfig")
+    tint: float = Field(
+        0.08, ge=0, lt=0.5, description="each class's RGB gains lie in 1 +- this (drawn apart)"
+    )
 
 
 class LidarConfig(_Model):

@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from trailmap.classes import NUM_CLASSES, UNKNOWN, TrailClass
-from trailmap.sim.config import CameraConfig, LidarConfig
+from trailmap.sim.config import AppearanceConfig, CameraConfig, LidarConfig
 from trailmap.sim.world import World
 from trailmap.types import CameraIntrinsics, Trajectory
 
@@ -212,16 +212,23 @@ _SKY_TOP = np.array([0.42, 0.60, 0.88], np.float32)
 _LEVELS = 32  # quantisation of the texture values
 
 
-def _colour_lut() -> np.ndarray:
-    """Surface colour for every (class, fine texture level, grain level)."""
+def _colour_lut(appearance: AppearanceConfig | None = None) -> np.ndarray:
+    """Surface colour for every (class, fine texture level, grain level); ``appearance``
+    scales the texture contrast and tints each class (None: the standard colours)."""
     q = (np.arange(_LEVELS, dtype=np.float32) + 0.5) / _LEVELS
     mix = np.clip(q * 1.6 - 0.3, 0, 1)[None, :, None, None]
     grain = q[None, None, :, None]
-    contrast = _CONTRAST[:, None, None, None]
-    colour = _BASE[:, None, None] * (1 - mix) + _ALT[:, None, None] * mix
+    base, alt, contrast = _BASE, _ALT, _CONTRAST
+    if appearance is not None:
+        contrast = contrast * np.float32(appearance.texture_contrast)
+        if appearance.tint is not None:
+            tint = np.asarray(appearance.tint, np.float32)
+            base, alt = base * tint, alt * tint
+    contrast = contrast[:, None, None, None]
+    colour = base[:, None, None] * (1 - mix) + alt[:, None, None] * mix
     colour = colour * (1 - contrast / 2 + contrast * grain)
     gravel = np.broadcast_to(
-        _ALT[TrailClass.ROUGH_TRAIL] * (0.8 + 0.4 * q[:, None]), (_LEVELS, _LEVELS, 3)
+        alt[TrailClass.ROUGH_TRAIL] * (0.8 + 0.4 * q[:, None]), (_LEVELS, _LEVELS, 3)
     )
     rough = colour[TrailClass.ROUGH_TRAIL]
     rough[:, q > 0.72] = gravel[:, q > 0.72]
@@ -252,8 +259,23 @@ class CameraFrameData:
 class ZedCamera:
     """ZED 2i left camera with depth registered to it."""
 
-    def __init__(self, cfg: CameraConfig, sun_azimuth: float = 0.8, sun_elevation: float = 0.9):
+    def __init__(
+        self,
+        cfg: CameraConfig,
+        sun_azimuth: float = 0.8,
+        sun_elevation: float = 0.9,
+        appearance: AppearanceConfig | None = None,
+    ):
+        """``appearance`` (a world's look: sun, light, haze, colours) overrides the sun."""
         self.cfg = cfg
+        self.lut, self.scale = _COLOUR_LUT, _SCALE
+        self.ambient, self.diffuse, self.haze = 0.5, 0.6, 90.0
+        if appearance is not None:
+            sun_azimuth, sun_elevation = appearance.sun_azimuth, appearance.sun_elevation
+            self.lut = _colour_lut(appearance)
+            self.scale = _SCALE * np.float32(appearance.texture_scale)
+            self.ambient, self.diffuse = appearance.ambient, appearance.diffuse
+            self.haze = appearance.haze_distance
         self.intrinsics = intrinsics_for(cfg)
         k = self.intrinsics
         u, v = np.meshgrid(np.arange(cfg.width), np.arange(cfg.height))
@@ -320,7 +342,7 @@ class ZedCamera:
         b = np.where(horizontal, pts[:, 1], pts[:, 2])
         a = np.where(cls == TrailClass.TREE_TRUNK, a * 4.0, a)  # bark: stretched along the trunk
         texq, size = world.texture_levels, world.textures.shape[1]
-        inv = np.float32(size) / _SCALE[cls]
+        inv = np.float32(size) / self.scale[cls]
         layer = (cls % texq.shape[0]) * size * size
         fine = texq.ravel()[
             layer
@@ -338,9 +360,9 @@ class ZedCamera:
                 + ((a * inv2).astype(np.int32) & (size - 1))
             )
         ]
-        colour = _COLOUR_LUT[(cls * _LEVELS + fine) * _LEVELS + grain]
-        clear = np.exp(t * np.float32(-1.0 / 90.0))  # atmospheric transmission
-        colour *= ((0.5 + 0.6 * np.clip(lambert, 0, 1)) * clear)[:, None]
+        colour = self.lut[(cls * _LEVELS + fine) * _LEVELS + grain]
+        clear = np.exp(t * np.float32(-1.0 / self.haze))  # atmospheric transmission
+        colour *= ((self.ambient + self.diffuse * np.clip(lambert, 0, 1)) * clear)[:, None]
         colour += _SKY_HORIZON * (1.0 - clear)[:, None]
         out[idx] = colour
         return out
@@ -352,7 +374,7 @@ def _camera_worker(
     """Renderer process: frames are rendered strictly in request order (deterministic noise)."""
     global CAST_THREADS
     CAST_THREADS = threads
-    camera = ZedCamera(cfg)
+    camera = ZedCamera(cfg, appearance=world.config.appearance)
     noise = NoisePool(np.random.default_rng(seed))
     while True:
         item = requests.get()

@@ -1,0 +1,175 @@
+"""Parks generated from a world seed (simulate --world-seed); the standard world unchanged."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from trailmap.classes import TrailClass
+from trailmap.cli import app
+from trailmap.robot import load_profile
+from trailmap.sim.config import AppearanceConfig, SimConfig, WorldConfig, WorldVariation, load_world
+from trailmap.sim.record import simulate
+from trailmap.sim.sensors import ZedCamera
+from trailmap.sim.world import build_world, catmull_rom, generate_world
+
+from .conftest import REPO, TINY_WORLD
+
+DEFAULT_WORLD = REPO / "configs" / "worlds" / "trail_park.yaml"
+
+# Digests of the standard world and of a short dataset-only drive through it, computed with the
+# code before world seeds existed (commit dac54b0): the samples and every test rest on them.
+STANDARD_WORLD_SHA256 = "64bd853c5f2462c529da079ad422e7fe754a058fbf60d976b242221f9f9f5dc9"
+STANDARD_FRAMES_SHA256 = "3b95bde4a3dea283bb7643ced7da4b2e9fe0eeb6382cba863307242eda63ed39"
+
+
+def world_digest(w) -> str:
+    h = hashlib.sha256()
+    r = w.raster
+    for a in (w.heightfield.z, w.textures, r.ground_class, r.top_class, r.height, r.trail_sdf,
+              r.rough):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for k in sorted(w.meshes):
+        for a in w.meshes[k]:
+            h.update(np.ascontiguousarray(a).tobytes())
+    for _, route in sorted(w.routes.items()):
+        h.update(route.xy.tobytes())
+    h.update(json.dumps([o.as_dict() for o in w.objects]).encode())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def base() -> WorldConfig:
+    return load_world(DEFAULT_WORLD)
+
+
+def test_standard_world_is_unchanged(base):
+    assert world_digest(build_world(base)) == STANDARD_WORLD_SHA256
+    # without appearance a world's dump (ground truth's world.yaml) has no new key
+    assert "appearance" not in base.model_dump(mode="json")
+
+
+def test_short_standard_drive_renders_the_same_frames(tmp_path):
+    world = build_world(load_world(DEFAULT_WORLD))
+    out = tmp_path / "ds"
+    simulate(world, SimConfig(), load_profile("husky_hdl32e_zed2i"), "path1", 5, 2.0, [], out)
+    h = hashlib.sha256()
+    files = sorted(p for p in out.rglob("*") if p.is_file())
+    assert sum(p.suffix == ".jpg" for p in files) == 6
+    for p in files:
+        h.update(p.relative_to(tmp_path).as_posix().encode())
+        h.update(p.read_bytes())
+    assert h.hexdigest() == STANDARD_FRAMES_SHA256
+
+
+def test_same_seed_same_world_other_seed_other_world():
+    tiny = load_world(TINY_WORLD)
+    a, again, b = (generate_world(tiny, s) for s in (11, 11, 12))
+    assert a == again and a != b
+    wa, wagain, wb = (build_world(c) for c in (a, again, b))
+    assert world_digest(wa) == world_digest(wagain)
+    assert not np.array_equal(wa.raster.top_class, wb.raster.top_class)
+    assert not np.allclose(wa.routes["tiny"].xy[len(wa.routes["tiny"].xy) // 2],
+                           wb.routes["tiny"].xy[len(wb.routes["tiny"].xy) // 2])
+
+
+def _route_trails_connect(cfg: WorldConfig) -> None:
+    trails = {t.name: t for t in cfg.trails}
+    for route, names in cfg.routes.items():
+        for first, second in itertools.pairwise(names):
+            assert trails[first].points[-1] == trails[second].points[0], route
+
+
+def test_generated_parks_vary_within_the_documented_ranges(base):
+    v = WorldVariation()
+    configs = [generate_world(base, s) for s in range(30)]
+    xmin, xmax, ymin, ymax = base.bounds
+    for cfg in configs:
+        assert {t.name for t in cfg.trails} == {t.name for t in base.trails}
+        assert cfg.routes == base.routes
+        _route_trails_connect(cfg)
+        pts = np.array([p for t in cfg.trails for p in t.points])
+        assert (pts[:, 0] > xmin).all() and (pts[:, 0] < xmax).all()
+        assert (pts[:, 1] > ymin).all() and (pts[:, 1] < ymax).all()
+        for t in cfg.trails:
+            assert v.width_low[0] <= t.width[0] <= v.width_low[1]
+            assert v.width_span[0] <= t.width[1] - t.width[0] <= v.width_span[1] + 1e-3
+            length = catmull_rom(np.array(t.points)).length
+            assert all(0 <= a < b <= length for a, b in t.rough)
+        assert v.hazards[0] <= len(cfg.hazards) <= v.hazards[1]
+        assert v.structures[0] <= len(cfg.structures) <= v.structures[1]
+        assert v.random_hills[0] <= cfg.terrain.random_hills <= v.random_hills[1]
+        look = cfg.appearance
+        assert look is not None and v.sun_elevation[0] <= look.sun_elevation <= v.sun_elevation[1]
+        assert np.all(np.abs(np.array(look.tint) - 1) <= v.tint + 1e-4)
+        # its dump is a world file that loads back into the same world
+        assert WorldConfig.model_validate(yaml.safe_load(yaml.safe_dump(
+            cfg.model_dump(mode="json")))) == cfg
+    # the draws spread: different layouts, densities, lighting, kinds of structure
+    assert len({c.seed for c in configs}) == 30
+    assert len({c.trails[1].points[3] for c in configs}) > 20
+    assert np.ptp([c.density.trees_per_100m2 for c in configs]) > 0.5
+    assert np.ptp([c.appearance.sun_azimuth for c in configs]) > 3.0
+    assert {s.kind for c in configs for s in c.structures} == {"bench", "sign"}
+    assert {h.kind for c in configs for h in c.hazards} == {"rock", "log"}
+
+
+@pytest.mark.parametrize("world_seed", [0, 7])
+def test_routes_follow_the_trail_in_generated_parks(base, world_seed):
+    world = build_world(generate_world(base, world_seed))
+    r = world.raster
+    for name in ("path1", "path2"):
+        route = world.route(name)
+        assert 120.0 <= route.length <= 230.0
+        j = ((route.xy[:, 0] - r.x0) / r.resolution).astype(int)
+        i = ((route.xy[:, 1] - r.y0) / r.resolution).astype(int)
+        on = np.isin(r.ground_class[i, j], [TrailClass.TRAIL, TrailClass.ROUGH_TRAIL])
+        assert on.mean() > 0.98, name
+    kinds = {o.kind for o in world.objects}
+    assert {"tree", "bush", "rock", "root"} <= kinds and kinds & {"bench", "sign"}
+    assert kinds & {"hazard_rock", "log"}
+
+
+def test_appearance_changes_the_image_not_the_labels(tiny_world):
+    cam_cfg = SimConfig().camera.model_copy(update={"width": 96, "height": 54})
+    pose = np.eye(4)
+    # optical frame looking along the trail (+x), 1 m above the ground at its start
+    pose[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    x0, y0 = tiny_world.route("tiny").xy[5]
+    pose[:3, 3] = [x0, y0, float(tiny_world.heightfield.height_at(x0, y0)) + 1.0]
+    look = AppearanceConfig(sun_azimuth=-2.0, sun_elevation=0.5, ambient=0.4, diffuse=0.7,
+                            haze_distance=60.0, texture_scale=1.3, texture_contrast=0.8,
+                            tint=[(1.05, 0.95, 1.0)] * 8)
+    frames = [
+        cam.render(tiny_world, pose, np.random.default_rng(0))
+        for cam in (ZedCamera(cam_cfg), ZedCamera(cam_cfg, appearance=AppearanceConfig()),
+                    ZedCamera(cam_cfg, appearance=look))
+    ]
+    np.testing.assert_array_equal(frames[0].rgb, frames[1].rgb)  # the defaults: standard look
+    np.testing.assert_array_equal(frames[0].labels, frames[2].labels)
+    assert (frames[0].labels != 255).mean() > 0.3
+    diff = np.abs(frames[0].rgb.astype(int) - frames[2].rgb.astype(int))
+    assert diff.mean() > 3.0
+
+
+runner = CliRunner()
+
+
+def test_cli_world_seed_writes_the_generated_world(tmp_path: Path):
+    out = tmp_path / "w.mcap"
+    args = ["simulate", "--world", str(TINY_WORLD), "--route", "tiny", "--duration", "0.3",
+            "--world-seed", "5", "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    saved = load_world(tmp_path / "w.groundtruth" / "world.yaml")
+    assert saved == generate_world(load_world(TINY_WORLD), 5)
+    assert saved.name == "tiny_w5"
+    result = runner.invoke(app, [*args[:-4], "--world-seed", "-1", "--out", str(out)])
+    assert result.exit_code != 0 and "Traceback" not in result.output
