@@ -11,7 +11,7 @@ SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/t
 	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup setup-yolo samples demo test lint bench sweep small-sample model clean-samples clean help
+.PHONY: setup setup-yolo samples demo test lint bench sweep small-sample model model-standard clean-samples clean help
 
 help:
 	@echo "make demo     run trailmap on the shipped sample recording"
@@ -21,7 +21,8 @@ help:
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
 	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
-	@echo "make model    retrain the shipped segmentation model (long)"
+	@echo "make model    train trailnet on many worlds, evaluate on held-out worlds (long)"
+	@echo "make model-standard  retrain the shipped segmentation model (long)"
 
 # -- environment ------------------------------------------------------------------------------
 setup: $(VENV)/.installed
@@ -71,6 +72,8 @@ MODEL := $(SAMPLES)/models/trailnet.pt
 TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011
 HELDOUT_WORLDS := 2001 2002 2003 2004
 DATASET_SIM := configs/train/dataset_sim.yaml
+# the candidate; it replaces $(MODEL) only by hand, when better (see the model card)
+WORLDS_MODEL := out/models/trailnet_worlds.pt
 model: $(VENV)/.installed $(SAMPLES)/.standard
 	rm -rf $(DATASETS)/sim_train $(DATASETS)/heldout_worlds
 	$(TRAILMAP) simulate --route path1 --seed 101 --sim-config $(DATASET_SIM) \
@@ -83,9 +86,20 @@ model: $(VENV)/.installed $(SAMPLES)/.standard
 	set -e; for w in $(HELDOUT_WORLDS); do for r in 1 2; do \
 		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
 			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/heldout_worlds; done; done
-	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml --out $(MODEL)
-	$(TRAILMAP) eval-seg $(DATASETS)/heldout_worlds --split all --model $(MODEL) \
-		--json $(SAMPLES)/models/trailnet.heldout_worlds.json
+	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml \
+		--out $(WORLDS_MODEL)
+	$(TRAILMAP) eval-seg $(DATASETS)/heldout_worlds --split all --model $(WORLDS_MODEL) \
+		--json out/models/trailnet_worlds.heldout_worlds.json
+	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(WORLDS_MODEL) \
+		--json out/models/trailnet_worlds.heldout.json
+
+# The recipe of the shipped weights: the standard park only (seeds 101/102, every 5th frame).
+model-standard: $(VENV)/.installed $(SAMPLES)/.standard
+	rm -rf $(DATASETS)/sim_standard
+	$(TRAILMAP) simulate --route path1 --seed 101 --dataset $(DATASETS)/sim_standard
+	$(TRAILMAP) simulate --route path2 --seed 102 --dataset $(DATASETS)/sim_standard
+	$(TRAILMAP) train-seg $(DATASETS)/sim_standard --config configs/train/trailnet_standard.yaml \
+		--out $(MODEL)
 	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(MODEL) \
 		--json $(SAMPLES)/models/trailnet.heldout.json
 

@@ -1,7 +1,9 @@
-# Training of the shipped trailnet model (make model). The paper trained YOLOv8-seg for 100
-# epochs at batch 64 on a GPU; trailnet is ~0.5 M parameters and trains on a CPU.
+# Training of trailnet on many worlds (make model). The paper trained YOLOv8-seg for 100
+# epochs at batch 64 on a GPU; trailnet is ~0.5 M parameters and trains on a CPU. The data:
+# whole routes of 12 worlds (the standard park and 11 generated ones), every 40th frame, so
+# fewer epochs over more varied frames than one world's every 5th frame.
 train:
-  epochs: 12
+  epochs: 8
   batch_size: 8
   lr: 0.002
   input_size: [384, 224]
@@ -11,3 +13,4 @@ train:
   noise_fraction: 0.0018
   hflip: true
   class_weights: inverse_sqrt
+  eval_every: 2
