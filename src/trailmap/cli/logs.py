@@ -54,6 +54,12 @@ def simulate(
     ] = None,
     world: Annotated[Path, typer.Option(rich_help_panel=INPUTS, help="world YAML")] = (
         DEFAULT_WORLD),
+    world_seed: Annotated[
+        int | None,
+        typer.Option(rich_help_panel=INPUTS, min=0,
+                     help="generate a park from this seed and the world file (see "
+                     "WorldVariation for the ranges); default: the world file as it is"),
+    ] = None,
     route: Annotated[str, typer.Option(rich_help_panel=INPUTS,
                                        help="route of the world to drive")] = "path1",
     robot: Annotated[str, typer.Option(rich_help_panel=INPUTS,
@@ -88,7 +94,7 @@ def simulate(
     from trailmap.sim.config import load_world
     from trailmap.sim.record import Output, check_simulation_outputs
     from trailmap.sim.record import simulate as run_simulation
-    from trailmap.sim.world import build_world
+    from trailmap.sim.world import build_world, generate_world
 
     if fmt is not None and fmt not in ("mcap", "ros1", "ros2"):
         raise TrailmapError(f"--format {fmt!r}: use mcap, ros1 or ros2")
@@ -100,6 +106,8 @@ def simulate(
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
     check_simulation_outputs(outputs, dataset, overwrite=overwrite)
     world_cfg = load_world(world)
+    if world_seed is not None:
+        world_cfg = generate_world(world_cfg, world_seed)
     sim = load_sim_config(sim_config)
     if lidar_packets:
         from pydantic import ValidationError
