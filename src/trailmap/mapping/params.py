@@ -65,27 +65,49 @@ class AssociationParams(_Params):
 
 
 class RegistrationParams(_Params):
-    """Point-to-point ICP of each keyframe's LiDAR terrain cloud against the global map.
+    """Registration of each keyframe's LiDAR terrain cloud against the registration map.
 
     The initial guess is odometry: the previous keyframe's correction applied to the current
-    odometry pose. ``voxel_size_m``: the source cloud and the registration map are voxel means
-    at this size; ``target_radius_m``: the target is the registration map within this distance
-    of the sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings.
+    odometry pose. ``estimator``: ``point_to_point`` (the paper's: Open3D ICP minimising
+    1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Σ ((R q_i + t − p_i)·n_i)² against the
+    map's normals) or ``gicp`` (Open3D generalized ICP, plane-to-plane covariances);
+    ``enabled: false`` keeps odometry throughout (the CLI's ``--registration off``).
+    ``voxel_size_m``: the source cloud and the registration map are voxel means at this size;
+    ``target_radius_m``: the target is the registration map within this distance of the
+    sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings;
+    ``robust_kernel`` / ``kernel_scale_m``: the M-estimator (Open3D ``TukeyLoss`` /
+    ``HuberLoss``, scale in m) of point-to-plane and GICP (point-to-point has none);
+    ``normal_radius_m`` / ``normal_max_nn``: neighbourhood of the map normals (and of the
+    degeneracy check).
+
+    Degeneracy (``min_constraint``): at the result, the point-to-plane information of the
+    correspondences is split into a translation block Σ n nᵀ / N and a rotation block
+    Σ (q×n)(q×n)ᵀ / (N·mean|q|²) (q: source point relative to the sensor); each block's
+    eigenvalues lie in [0, 1]. The step beyond the initial guess (a rotation about the sensor
+    and a translation of it) keeps only its components along eigenvectors with eigenvalue ≥
+    ``min_constraint``: on open flat ground (normals all vertical) that is z, roll and pitch,
+    and the unconstrained x, y and yaw stay odometry's; ``min_constraint: 0`` keeps all six.
+
     A result is rejected (odometry kept) when its fitness (share of source points with a
-    correspondence) is below ``min_fitness``, when the ICP step beyond the initial guess is
-    larger than ``max_correction_m`` (measured at the sensor) or ``max_correction_deg``, when
-    it lowers the truncated mean squared distance of the source to the target by less than
-    ``min_improvement`` (relative; a deadband: ICP against a map built from the same rolling
-    terrain cloud otherwise random-walks by centimetres where odometry is already
-    consistent), or when source or target have fewer than ``min_points`` points.
-    ``enabled: false`` keeps odometry throughout.
+    correspondence) is below ``min_fitness``, when the (projected) step beyond the initial
+    guess is larger than ``max_correction_m`` (measured at the sensor) or
+    ``max_correction_deg`` — a keyframe step is 0.1 s of odometry drift, centimetres even at
+    20 times LIO-SAM's drift —, when it lowers the truncated mean squared distance of the
+    source to the target by less than ``min_improvement`` (relative; a deadband), or when
+    source or target have fewer than ``min_points`` points.
     """
 
     enabled: bool = True
+    estimator: Literal["point_to_point", "point_to_plane", "gicp"] = "point_to_plane"
     voxel_size_m: float = Field(0.2, gt=0.0)
     target_radius_m: float = Field(20.0, gt=0.0)
     max_correspondence_m: float = Field(0.5, gt=0.0)
     max_iterations: int = Field(30, ge=1)
+    robust_kernel: Literal["none", "huber", "tukey"] = "tukey"
+    kernel_scale_m: float = Field(0.15, gt=0.0)
+    normal_radius_m: float = Field(0.6, gt=0.0)
+    normal_max_nn: int = Field(20, ge=3)
+    min_constraint: float = Field(0.05, ge=0.0, lt=1.0)
     min_fitness: float = Field(0.3, ge=0.0, le=1.0)
     max_correction_m: float = Field(0.5, gt=0.0)
     max_correction_deg: float = Field(5.0, gt=0.0)

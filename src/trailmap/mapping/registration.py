@@ -1,15 +1,26 @@
-"""Registration of each keyframe into the global map: odometry guess, point-to-point ICP.
+"""Registration of each keyframe into the global map: odometry guess, then ICP.
 
 Frames: every cloud arrives in the ``map`` frame as placed by odometry (the odometry frame,
 REP-105). A keyframe's *correction* C (4x4) is the rigid transform that moves those
 odometry-placed points to where they belong in the global map: p_map = C · p_odom; the
 registered robot pose is C · T_odom_base. The paper's scheme: odometry gives the initial guess
 between the current and the previous cloud (the previous keyframe's correction applied to the
-current odometry pose, i.e. C_init = C_prev), ICP (Open3D ``registration_icp``, point-to-point,
-E = 1/N Σ |p_i − (R q_i + t)|²) refines it against the global map (here: voxel means of the
-registered LiDAR terrain points within ``target_radius_m`` of the sensor). Implausible results
-(low fitness, a step beyond the guess larger than the limits, too few points) are rejected and
-odometry is kept (C = C_init). Each keyframe records fitness, inlier RMSE and the correction.
+current odometry pose, i.e. C_init = C_prev), ICP refines it against the global map (here:
+voxel means of the registered LiDAR terrain points within ``target_radius_m`` of the sensor).
+
+Estimators (``RegistrationParams.estimator``): ``point_to_point`` (the paper's, Open3D
+``registration_icp`` with E = 1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Open3D, with a
+robust kernel, against normals of the map) and ``gicp`` (Open3D
+``registration_generalized_icp``). The terrain cloud is mostly ground: on open flat ground
+it constrains only z, roll and pitch, and an unconstrained ICP slides along the trail (or,
+with point-to-point against voxel means of the same rolling cloud, creeps down by millimetres
+per second). The step beyond the initial guess is therefore projected onto the directions the
+correspondences constrain (eigen-analysis of the point-to-plane information, see
+``RegistrationParams``; Zhang et al., "On degeneracy of optimization-based state
+estimation problems", ICRA 2016). Implausible results (low fitness, a step beyond the guess
+larger than the limits, too few points) are rejected and odometry is kept (C = C_init). Each
+keyframe records fitness, inlier RMSE, the correction and how many of the six directions were
+constrained.
 
 The LiDAR terrain cloud (360°, denser than the camera's) is what is registered; the caller
 applies the same correction to the keyframe's semantic cloud.
@@ -18,18 +29,25 @@ applies the same correction to the keyframe's semantic cloud.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from trailmap.geometry import apply, invert
 from trailmap.mapping.global_map import VoxelPoints, voxel_means
 from trailmap.mapping.params import RegistrationParams
 from trailmap.terrain.stage import TerrainResult
 
-__all__ = ["Registration", "icp_refine", "run_registration_stage"]
+__all__ = [
+    "Registration",
+    "constraint_eigen",
+    "icp_refine",
+    "run_registration_stage",
+    "systematic_correction_warnings",
+]
 
 
 @dataclass(frozen=True)
@@ -42,7 +60,10 @@ class Registration:
     a correspondence within the maximum distance, 0..1) and ``rmse`` (m, of those
     correspondences) of the ICP result; ``reason``:
     ``ok``, ``first`` (empty map), ``disabled``, ``low fitness``, ``large correction``,
-    ``too few points``; ``reused``: the same cloud as the previous keyframe's (not re-run).
+    ``too few points``, ``no improvement``; ``reused``: the same cloud as the previous
+    keyframe's (not re-run); ``centre``: the sensor (odometry-placed, map frame, m);
+    ``constrained``: how many of the six step directions the correspondences constrained (the
+    others were left at the initial guess; see ``RegistrationParams.min_constraint``).
     """
 
     stamp_ns: int
@@ -57,6 +78,7 @@ class Registration:
     target_points: int = 0
     reused: bool = False
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    constrained: int = 6
 
     @property
     def ran_icp(self) -> bool:
@@ -119,6 +141,64 @@ def _improves(src: np.ndarray, tgt: np.ndarray, initial: np.ndarray, icp: np.nda
     return after <= (1.0 - p.min_improvement) * before
 
 
+def _kernel(p: RegistrationParams):
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if p.robust_kernel == "tukey":
+        return reg.TukeyLoss(k=p.kernel_scale_m)
+    if p.robust_kernel == "huber":
+        return reg.HuberLoss(k=p.kernel_scale_m)
+    return reg.L2Loss()
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(r).as_rotvec()
+
+
+def _rotation(v: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(v).as_matrix()
+
+
+def constraint_eigen(points: np.ndarray, normals: np.ndarray, centre: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eigen-decomposition of the point-to-plane information of correspondences.
+
+    ``points`` (N, 3): source points (map frame, at the result), ``normals`` (N, 3): unit
+    normals of their target points, ``centre`` (3,): the sensor. Returns (λ_t, V_t, λ_r, V_r):
+    eigenvalues (ascending, each in [0, 1]) and eigenvectors (columns) of the translation block
+    Σ n nᵀ / N and of the rotation block Σ (q×n)(q×n)ᵀ / (N·mean|q|²), q = point − centre.
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    q = np.asarray(points, dtype=np.float64) - np.asarray(centre, dtype=np.float64)
+    m = max(len(n), 1)
+    h_t = n.T @ n / m
+    qxn = np.cross(q, n)
+    scale = max(float(np.mean(np.einsum("ij,ij->i", q, q))), 1e-9) if len(q) else 1.0
+    h_r = qxn.T @ qxn / (m * scale)
+    lt, vt = np.linalg.eigh(h_t)
+    lr, vr = np.linalg.eigh(h_r)
+    return lt, vt, lr, vr
+
+
+def _project_step(initial: np.ndarray, result: np.ndarray, centre: np.ndarray,
+                  points: np.ndarray, normals: np.ndarray, min_constraint: float
+                  ) -> tuple[np.ndarray, int]:
+    """The step result·initial⁻¹, as a rotation about ``centre`` (map frame) and a translation
+    of it, restricted to the constrained eigen-directions; returns (correction, number of
+    constrained directions of 6)."""
+    step = result @ invert(initial)
+    lt, vt, lr, vr = constraint_eigen(points, normals, centre)
+    keep_t, keep_r = vt[:, lt >= min_constraint], vr[:, lr >= min_constraint]
+    rot = keep_r @ (keep_r.T @ _rotvec(step[:3, :3]))
+    moved = apply(step, centre[None])[0] - centre
+    trans = keep_t @ (keep_t.T @ moved)
+    out = np.eye(4)
+    out[:3, :3] = _rotation(rot)
+    out[:3, 3] = centre + trans - out[:3, :3] @ centre
+    return out @ initial, int(keep_t.shape[1] + keep_r.shape[1])
+
+
 def icp_refine(
     source: np.ndarray,
     target: np.ndarray,
@@ -128,10 +208,10 @@ def icp_refine(
     stamp_ns: int = 0,
     centre: np.ndarray | None = None,
 ) -> Registration:
-    """Point-to-point ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``initial`` (4x4,
-    default identity), with the plausibility checks of ``params``; rejected → ``initial``.
-    ``centre`` (3,): where correction sizes are measured (the sensor; default: the source's
-    mean), in the source's frame."""
+    """ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``initial`` (4x4, default identity)
+    with the estimator, degeneracy projection and plausibility checks of ``params``; rejected
+    → ``initial``. ``centre`` (3,): where correction sizes are measured and rotations are
+    taken about (the sensor; default: the source's mean), in the source's frame."""
     import open3d as o3d
 
     p = params or RegistrationParams()
@@ -145,19 +225,34 @@ def icp_refine(
     reg = o3d.pipelines.registration
     s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
     t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
-    res = reg.registration_icp(
-        s,
-        t,
-        p.max_correspondence_m,
-        init,
-        reg.TransformationEstimationPointToPoint(),
-        reg.ICPConvergenceCriteria(max_iteration=p.max_iterations),
-    )
+    need_normals = p.estimator == "point_to_plane" or p.min_constraint > 0
+    if need_normals:
+        t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m,
+                                                                p.normal_max_nn))
+    criteria = reg.ICPConvergenceCriteria(max_iteration=p.max_iterations)
+    if p.estimator == "point_to_point":
+        res = reg.registration_icp(s, t, p.max_correspondence_m, init,
+                                   reg.TransformationEstimationPointToPoint(), criteria)
+    elif p.estimator == "point_to_plane":
+        res = reg.registration_icp(s, t, p.max_correspondence_m, init,
+                                   reg.TransformationEstimationPointToPlane(_kernel(p)), criteria)
+    else:
+        res = reg.registration_generalized_icp(
+            s, t, p.max_correspondence_m, init,
+            reg.TransformationEstimationForGeneralizedICP(1e-3, _kernel(p)), criteria)
     icp = np.asarray(res.transformation, dtype=np.float64).copy()
     fitness, rmse = float(res.fitness), float(res.inlier_rmse)
     centre = src.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64)
+    dofs = 6
+    if np.isfinite(icp).all() and p.min_constraint > 0:
+        corr = np.asarray(res.correspondence_set, dtype=np.int64).reshape(-1, 2)
+        if len(corr) >= p.min_points:
+            normals = np.asarray(t.normals)[corr[:, 1]]
+            pts = apply(icp, src[corr[:, 0]])
+            icp, dofs = _project_step(init, icp, apply(init, centre[None])[0], pts, normals,
+                                      p.min_constraint)
     out = Registration(int(stamp_ns), icp, init.copy(), icp, fitness, rmse, True, "ok",
-                       len(src), len(tgt), centre=centre)
+                       len(src), len(tgt), centre=centre, constrained=dofs)
     if not np.isfinite(icp).all() or fitness < p.min_fitness:
         reason = "low fitness"
     elif (out.step_translation_m > p.max_correction_m
@@ -167,7 +262,8 @@ def icp_refine(
         reason = "no improvement"
     else:
         return out
-    return _odometry(stamp_ns, init, reason, len(src), len(tgt), fitness, rmse, icp, centre)
+    return replace(_odometry(stamp_ns, init, reason, len(src), len(tgt), fitness, rmse, icp,
+                             centre), constrained=dofs)
 
 
 def run_registration_stage(
@@ -201,3 +297,58 @@ def run_registration_stage(
             reg_map.add(apply(reg.correction, src))
         prev = reg
         yield reg
+
+
+def systematic_correction_warnings(
+    registrations: Sequence[Registration],
+    base_poses: np.ndarray | None = None,
+    *,
+    min_total_m: float = 0.05,
+    min_ratio: float = 4.0,
+) -> list[str]:
+    """Warning lines when the corrections accumulate steadily in one direction.
+
+    Per registered keyframe k (in time order, reused ones skipped) the step of the correction
+    at the sensor, d_k = C_k(c_k) − C_{k−1}(c_k) (map frame, m), is split into its vertical
+    part and its along-track part (along the robot's heading: the x axis of ``base_poses[k]``
+    (N, 4, 4, base_link in the odometry frame, one per registration) or, without them, the
+    direction of travel of the sensor). Noise (and the correction of a random-walk drift)
+    adds up like a random walk, |Σ d| ≈ √(Σ d²); a bias adds up linearly. A component warns
+    when |Σ d| ≥ ``min_total_m`` and |Σ d| ≥ ``min_ratio``·√(Σ d²). The line gives the total
+    and its rate (mm/s) — a registration artefact (the point-to-point ICP creeping down) or a
+    systematic odometry error; only ground truth can tell which.
+    """
+    regs = [r for r in registrations if not r.reused]
+    if len(regs) < 3:
+        return []
+    idx = [k for k, r in enumerate(registrations) if not r.reused]
+    c = np.stack([r.correction for r in regs])
+    centres = np.stack([np.asarray(r.centre, dtype=np.float64) for r in regs])
+    now = np.einsum("nij,nj->ni", c[1:, :3, :3], centres[1:]) + c[1:, :3, 3]
+    before = np.einsum("nij,nj->ni", c[:-1, :3, :3], centres[1:]) + c[:-1, :3, 3]
+    d = now - before
+    if base_poses is not None:
+        heading = np.asarray(base_poses, dtype=np.float64)[idx][1:, :3, 0]
+    else:
+        heading = np.diff(centres, axis=0)
+    heading = heading.copy()
+    heading[:, 2] = 0.0
+    norm = np.linalg.norm(heading, axis=1)
+    heading = np.where(norm[:, None] > 1e-9, heading / np.maximum(norm, 1e-9)[:, None], 0.0)
+    seconds = max((regs[-1].stamp_ns - regs[0].stamp_ns) * 1e-9, 1e-9)
+    lines = []
+    for name, comp, signs in (
+        ("vertical", d[:, 2], ("up", "down")),
+        ("along-track", np.einsum("ij,ij->i", d, heading), ("forward", "back")),
+    ):
+        total = float(comp.sum())
+        noise = float(np.sqrt(np.sum(comp * comp)))
+        if abs(total) >= min_total_m and abs(total) >= min_ratio * noise:
+            lines.append(
+                f"registration moved the robot {signs[total < 0]} by {abs(total):.3f} m over "
+                f"{seconds:.0f} s ({1000 * total / seconds:+.1f} mm/s), steadily rather than as "
+                f"noise ({name} correction {abs(total) / max(noise, 1e-12):.0f}x its random-walk "
+                "size): either the odometry has a systematic error or the registration is "
+                "biased; compare with --registration off"
+            )
+    return lines

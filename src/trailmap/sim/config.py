@@ -156,7 +156,9 @@ class CameraConfig(_Model):
 
 
 class OdometryConfig(_Model):
-    """LIO-SAM-style mapping odometry with slow drift (random walks)."""
+    """LIO-SAM-style mapping odometry with slow drift: random walks in x, y (``drift_xy``), z
+    (``drift_z``) and yaw (``drift_yaw``), all scaled by ``drift_scale``, plus a constant
+    heading drift ``yaw_bias_deg_per_min``. Defaults: today's drift (scale 1, no bias)."""
 
     topic: str = "/lio_sam/mapping/odometry"
     frame_id: str = "odom"
@@ -165,6 +167,19 @@ class OdometryConfig(_Model):
     drift_xy: float = Field(0.003, ge=0, description="position random walk, m/sqrt(s)")
     drift_z: float = Field(0.002, ge=0, description="height random walk, m/sqrt(s)")
     drift_yaw: float = Field(0.0005, ge=0, description="yaw random walk, rad/sqrt(s)")
+    drift_scale: float = Field(
+        1.0, ge=0, description="multiplies the three random walks (0: drift-free odometry)"
+    )
+    yaw_bias_deg_per_min: float = Field(
+        0.0, description="constant heading drift rate, deg/min (added to the yaw random walk)"
+    )
+    yaw_about: Literal["origin", "path"] = Field(
+        "origin",
+        description="how the heading error moves the position: 'origin' rotates the odometry "
+        "frame about the world origin (the built-in model), 'path' integrates the robot's "
+        "motion with the erroneous heading (position error grows with distance driven, as a "
+        "real odometry's does)",
+    )
 
 
 class DriveConfig(_Model):

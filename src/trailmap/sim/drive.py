@@ -128,15 +128,37 @@ def plan_drive(
     steps = np.sqrt(1.0 / POSE_RATE_HZ)
     walk = np.cumsum(rng.normal(0, 1, (len(times), 4)) * steps, axis=0)
     walk -= walk[0]
-    walk *= [odom.drift_xy, odom.drift_xy, odom.drift_z, odom.drift_yaw]
-    drift = Trajectory(
+    scale = odom.drift_scale
+    walk *= np.array([odom.drift_xy, odom.drift_xy, odom.drift_z, odom.drift_yaw]) * scale
+    drift = _drift(truth.positions, times, walk, odom, stamps)
+    return Drive(route=route_name, truth=truth, path=path, duration_s=duration, drift=drift)
+
+
+def _drift(positions: np.ndarray, times: np.ndarray, walk: np.ndarray, odom: OdometryConfig,
+           stamps: np.ndarray) -> Trajectory:
+    """The odom <- world drift transform at each true pose sample.
+
+    ``walk`` (N, 4): the x, y, z and yaw random walks (m, rad); the heading error is
+    e(t) = walk_yaw(t) + bias·t. ``odom.yaw_about == "origin"``: D(t) = [Rz(e), walk_xyz], a
+    rotation of the odometry frame about the world origin. ``"path"``: the odometry position
+    is p(0) + Σ Rz(e_k)·(p_k − p_{k−1}) + walk_xyz (each true motion step integrated with the
+    erroneous heading), so D(t) = [Rz(e), q(t) − Rz(e)·p(t)].
+    """
+    yaw = walk[:, 3] + np.radians(odom.yaw_bias_deg_per_min / 60.0) * times
+    rot = Rotation.from_euler("z", yaw[:, None])
+    if odom.yaw_about == "origin":
+        translation = walk[:, :3]
+    else:
+        step = np.diff(positions, axis=0, prepend=positions[:1])
+        q = positions[0] + np.cumsum(rot.apply(step), axis=0) + walk[:, :3]
+        translation = q - rot.apply(positions)
+    return Trajectory(
         stamps_ns=stamps,
-        positions=walk[:, :3],
-        quaternions=Rotation.from_euler("z", walk[:, 3:4]).as_quat(),
+        positions=translation,
+        quaternions=rot.as_quat(),
         frame_id="odom",
         child_frame_id="world",
     )
-    return Drive(route=route_name, truth=truth, path=path, duration_s=duration, drift=drift)
 
 
 def _terrain_attitude(world: World, xy: np.ndarray, yaw: np.ndarray, robot: RobotProfile):

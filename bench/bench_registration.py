@@ -1,0 +1,245 @@
+"""Benchmark of the registration stage against the simulator's ground truth (issue 17).
+
+For each recording (``trailmap simulate`` output with its ``.groundtruth/``): the terrain stage
+runs once and its results are cached (``--cache``, one ``.npz`` per recording, keyed by the
+recording's size and mtime); then, per estimator (off = odometry only, point-to-point (the
+paper's), point-to-plane, gicp), ``run_registration_stage`` registers every terrain cloud and
+the bench reports
+
+* APE / RPE (translation and rotation, evo definitions: trailmap.evaluation.trajectory) of the
+  registered base_link trajectory (correction · odometry pose) at the terrain stamps, against
+  the true trajectory;
+* the map surface error: median / p95 |dz| to the true bare ground of the voxel means (0.1 m)
+  of all registered terrain clouds (nothing fused: the geometry of the map only);
+* registration time per scan (ms, wall clock of ``run_registration_stage`` per cloud).
+
+Recordings: ``--recordings`` (files) or, by default, ``--generate``: the drift levels × routes ×
+durations below, simulated once into ``--data`` (minutes each on a small machine). The drift
+levels are sim configs (configs/sim/ format): x1 = the built-in odometry drift; x5 / x20 = the
+random walks ×5 / ×20, the heading error integrated along the path (``yaw_about: path``) and a
+heading bias of 0.5 / 2 deg/min. Cameras are reduced (64x36 at 1 Hz): the bench reads only the
+LiDAR and odometry.
+
+Usage: ``.venv/bin/python bench/bench_registration.py [--quick] [--recordings A.mcap ...]``;
+prints a table and writes ``bench/results/registration.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from trailmap.evaluation.trajectory import evaluate_trajectory, surface_error
+from trailmap.mapping.global_map import VoxelPoints
+from trailmap.mapping.params import RegistrationParams
+from trailmap.mapping.registration import (
+    run_registration_stage,
+    systematic_correction_warnings,
+)
+from trailmap.sim.truth import load_ground_truth
+from trailmap.terrain.stage import TerrainResult
+from trailmap.types import TerrainCloud
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "bench" / "results"
+DRIFT = {
+    "x1": {},
+    "x5": {"drift_scale": 5, "yaw_about": "path", "yaw_bias_deg_per_min": 0.5},
+    "x20": {"drift_scale": 20, "yaw_about": "path", "yaw_bias_deg_per_min": 2.0},
+}
+SEEDS = {"path1": 401, "path2": 402}
+MAP_VOXEL_M = 0.1
+
+
+@dataclass
+class TerrainRun:
+    """Cached terrain results of one recording and the odometry base poses at their stamps."""
+
+    name: str
+    results: list[TerrainResult]
+    base_poses: np.ndarray  # (N, 4, 4) base_link in the odometry frame at the result stamps
+
+
+def _sim_yaml(level: str) -> str:
+    lines = ["camera: {width: 64, height: 36, rate_hz: 1}"]
+    if DRIFT[level]:
+        items = ", ".join(f"{k}: {v}" for k, v in DRIFT[level].items())
+        lines.append(f"odometry: {{{items}}}")
+    return "\n".join(lines) + "\n"
+
+
+def generate(data: Path, route: str, duration: float, level: str) -> Path:
+    """Simulate one bench recording (if missing) and return its path."""
+    out = data / f"{route}_{duration:g}_{level}.mcap"
+    if out.exists() and (data / f"{out.stem}.groundtruth").is_dir():
+        return out
+    data.mkdir(parents=True, exist_ok=True)
+    cfg = data / f"sim_{level}.yaml"
+    cfg.write_text(_sim_yaml(level))
+    exe = Path(sys.executable).parent / "trailmap"
+    subprocess.run([str(exe), "simulate", "--route", route, "--seed", str(SEEDS[route]),
+                    "--duration", str(duration), "--sim-config", str(cfg), "--out", str(out)],
+                   check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
+    """Terrain results of ``recording`` (cached in ``cache_dir``)."""
+    from trailmap.robot import load_profile
+    from trailmap.terrain.params import TerrainParams
+    from trailmap.terrain.run import run_terrain
+
+    st = recording.stat()
+    cache = cache_dir / f"{recording.stem}.{st.st_size}.{int(st.st_mtime)}.terrain.npz"
+    if not cache.exists():
+        results: list[TerrainResult] = []
+        robot = load_profile()
+        run_terrain(recording, None, TerrainParams(), robot, on_result=results.append)
+        t_bs = robot.extrinsics()["velodyne"]
+        sizes = np.array([len(r.cloud) for r in results], np.int64)
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        np.savez(
+            cache,
+            stamps=np.array([r.stamp_ns for r in results], np.int64),
+            sizes=sizes,
+            points=np.concatenate([r.cloud.points for r in results]).astype(np.float64),
+            height=np.concatenate([r.cloud.height for r in results]).astype(np.float32),
+            cost=np.concatenate([r.cost for r in results]).astype(np.float32),
+            sensor_pose=np.stack([r.sensor_pose for r in results]),
+            t_base_sensor=t_bs,
+            n_points=np.array([r.n_points for r in results], np.int64),
+        )
+    z = np.load(cache)
+    bounds = np.concatenate([[0], np.cumsum(z["sizes"])])
+    results = []
+    for k, stamp in enumerate(z["stamps"]):
+        a, b = bounds[k], bounds[k + 1]
+        cloud = TerrainCloud(int(stamp), "map", z["points"][a:b], z["height"][a:b])
+        results.append(TerrainResult(int(stamp), cloud, z["cost"][a:b], z["sensor_pose"][k],
+                                     True, False, int(z["n_points"][k])))
+    base = z["sensor_pose"] @ np.linalg.inv(z["t_base_sensor"])
+    return TerrainRun(recording.stem, results, base)
+
+
+def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> dict:
+    """Register ``run`` with ``params`` and evaluate against ``truth``."""
+    corrections, times, regs = [], [], []
+    t_prev = time.perf_counter()
+    for reg in run_registration_stage(run.results, params):
+        now = time.perf_counter()
+        times.append(now - t_prev)
+        corrections.append(reg.correction)
+        regs.append(reg)
+        t_prev = time.perf_counter()
+    c = np.stack(corrections)
+    poses = c @ run.base_poses
+    stamps = np.array([r.stamp_ns for r in run.results], np.int64)
+    traj = evaluate_trajectory(label, stamps, poses, truth.trajectory)
+    vox = VoxelPoints(MAP_VOXEL_M)
+    for corr, res in zip(c, run.results, strict=True):
+        pts = res.cloud.points
+        vox.add(pts @ corr[:3, :3].T + corr[:3, 3])
+    surf = surface_error(label, vox.means(), truth.raster)
+    accepted = sum(r.accepted for r in regs)
+    ran = [t for t, r in zip(times, regs, strict=True) if r.ran_icp]
+    return {
+        "estimator": label,
+        "trajectory": traj.as_dict(),
+        "surface": surf.as_dict(),
+        "accepted": accepted,
+        "scans": len(regs),
+        "ms_per_scan": 1000 * float(np.mean(ran)) if ran else 0.0,
+        "ms_per_scan_p95": 1000 * float(np.percentile(ran, 95)) if ran else 0.0,
+        "warnings": systematic_correction_warnings(regs, run.base_poses),
+        "lines": traj.lines() + surf.lines(),
+    }
+
+
+ESTIMATORS = {
+    "off": RegistrationParams(enabled=False),
+    "point_to_point": RegistrationParams(estimator="point_to_point"),
+    "point_to_plane": RegistrationParams(estimator="point_to_plane"),
+    "gicp": RegistrationParams(estimator="gicp"),
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="60 s drives of path1 only")
+    ap.add_argument("--recordings", nargs="*", type=Path, help="use these recordings")
+    ap.add_argument("--data", type=Path, default=REPO / "out" / "bench_registration")
+    ap.add_argument("--cache", type=Path, default=REPO / "out" / "bench_registration" / "cache")
+    ap.add_argument("--estimators", nargs="*", default=list(ESTIMATORS))
+    args = ap.parse_args()
+
+    if args.recordings:
+        recordings = list(args.recordings)
+    else:
+        routes = ["path1"] if args.quick else ["path1", "path2"]
+        durations = [60.0] if args.quick else [60.0, 160.0]
+        recordings = [generate(args.data, r, d, lv) for d in durations for lv in DRIFT
+                      for r in routes]
+    out: dict = {"machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
+                 "note": "timings on a shared, loaded 2-core machine", "runs": {}, "figures": []}
+    for rec in recordings:
+        truth = load_ground_truth(rec)
+        run = load_terrain(rec, args.cache)
+        rows = {}
+        for name in args.estimators:
+            rows[name] = evaluate(run, truth, ESTIMATORS[name], name)
+            r = rows[name]
+            t, s = r["trajectory"], r["surface"]
+            print(f"{rec.stem:>16} {name:>15}: APE {t['ape_translation_m']['mean']:.3f} m "
+                  f"(z {t['ape_vertical_m']['mean']:.3f}) rot "
+                  f"{t['ape_rotation_deg']['mean']:.2f} deg, RPE/1m "
+                  f"{t['rpe_translation_m']['mean']:.3f} m; surface median {s['median_m']:.3f}"
+                  f" p95 {s['p95_m']:.3f} m; {r['accepted']}/{r['scans']} accepted, "
+                  f"{r['ms_per_scan']:.1f} ms/scan", flush=True)
+            for w in r["warnings"]:
+                print(f"{'':>34}warning: {w}")
+        out["runs"][rec.stem] = rows
+        out["figures"].extend(_figures(rec.stem, rows))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "registration.json").write_text(json.dumps(out, indent=1))
+    return 0
+
+
+def _figures(name: str, rows: dict) -> list[dict]:
+    """The issue's targets for the default estimator against odometry only."""
+    default = RegistrationParams().estimator
+    if "off" not in rows or default not in rows:
+        return []
+    off, reg = rows["off"], rows[default]
+    figs = []
+    drifted = not name.endswith("_x1")
+    for key in ("median_m", "p95_m"):
+        a, b = off["surface"][key], reg["surface"][key]
+        if drifted:
+            figs.append({"metric": f"{name} surface {key} lowered", "value": round(1 - b / a, 3),
+                         "unit": "", "target": ">= 0.30", "ok": bool(b <= 0.7 * a)})
+        else:
+            figs.append({"metric": f"{name} surface {key} reg/odom", "value": round(b / a, 3),
+                         "unit": "", "target": "<= 1.10", "ok": bool(b <= 1.1 * a)})
+    a = off["trajectory"]["ape_translation_m"]["mean"]
+    b = reg["trajectory"]["ape_translation_m"]["mean"]
+    if drifted:
+        figs.append({"metric": f"{name} APE lowered", "value": round(1 - b / a, 3), "unit": "",
+                     "target": ">= 0.30", "ok": bool(b <= 0.7 * a)})
+    else:
+        figs.append({"metric": f"{name} APE reg/odom", "value": round(b / a, 3), "unit": "",
+                     "target": "(info)", "ok": None})
+    figs.append({"metric": f"{name} {default} time per scan", "value": round(reg["ms_per_scan"], 1),
+                 "unit": "ms", "target": "<= 40", "ok": bool(reg["ms_per_scan"] <= 40)})
+    return figs
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
