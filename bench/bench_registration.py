@@ -92,7 +92,8 @@ def generate(data: Path, route: str, duration: float, level: str) -> Path:
 
 
 def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
-    """Terrain results of ``recording`` (cached in ``cache_dir``)."""
+    """Terrain results of ``recording`` (cached in ``cache_dir``: the points only, float32;
+    height and Cg are zeros, registration does not read them)."""
     from trailmap.robot import load_profile
     from trailmap.terrain.params import TerrainParams
     from trailmap.terrain.run import run_terrain
@@ -100,31 +101,34 @@ def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
     st = recording.stat()
     cache = cache_dir / f"{recording.stem}.{st.st_size}.{int(st.st_mtime)}.terrain.npz"
     if not cache.exists():
-        results: list[TerrainResult] = []
         robot = load_profile()
-        run_terrain(recording, None, TerrainParams(), robot, on_result=results.append)
-        t_bs = robot.extrinsics()["velodyne"]
-        sizes = np.array([len(r.cloud) for r in results], np.int64)
+        stamps, points, poses, n_points = [], [], [], []
+
+        def keep(r: TerrainResult) -> None:
+            # copies (float32: mm at 100 km), so no buffer of the analyser is held
+            stamps.append(r.stamp_ns)
+            points.append(np.array(r.cloud.points, dtype=np.float32))
+            poses.append(np.array(r.sensor_pose))
+            n_points.append(r.n_points)
+
+        run_terrain(recording, None, TerrainParams(), robot, on_result=keep)
         cache_dir.mkdir(parents=True, exist_ok=True)
-        np.savez(
-            cache,
-            stamps=np.array([r.stamp_ns for r in results], np.int64),
-            sizes=sizes,
-            points=np.concatenate([r.cloud.points for r in results]).astype(np.float64),
-            height=np.concatenate([r.cloud.height for r in results]).astype(np.float32),
-            cost=np.concatenate([r.cost for r in results]).astype(np.float32),
-            sensor_pose=np.stack([r.sensor_pose for r in results]),
-            t_base_sensor=t_bs,
-            n_points=np.array([r.n_points for r in results], np.int64),
-        )
+        np.savez(cache, stamps=np.array(stamps, np.int64),
+                 sizes=np.array([len(p) for p in points], np.int64),
+                 points=np.concatenate(points), sensor_pose=np.stack(poses),
+                 t_base_sensor=robot.extrinsics()["velodyne"],
+                 n_points=np.array(n_points, np.int64))
+        del points
     z = np.load(cache)
     bounds = np.concatenate([[0], np.cumsum(z["sizes"])])
+    all_points = z["points"]
     results = []
     for k, stamp in enumerate(z["stamps"]):
-        a, b = bounds[k], bounds[k + 1]
-        cloud = TerrainCloud(int(stamp), "map", z["points"][a:b], z["height"][a:b])
-        results.append(TerrainResult(int(stamp), cloud, z["cost"][a:b], z["sensor_pose"][k],
-                                     True, False, int(z["n_points"][k])))
+        pts = all_points[bounds[k]:bounds[k + 1]]
+        zeros = np.zeros(len(pts), np.float32)  # height and Cg: not used by registration
+        cloud = TerrainCloud(int(stamp), "map", pts, zeros)
+        results.append(TerrainResult(int(stamp), cloud, zeros, z["sensor_pose"][k], True,
+                                     False, int(z["n_points"][k])))
     base = z["sensor_pose"] @ np.linalg.inv(z["t_base_sensor"])
     return TerrainRun(recording.stem, results, base)
 

@@ -90,7 +90,7 @@ def test_surface_error_uses_open_ground_only():
     dz = rng.normal(0.0, 0.02, 2000)
     pts = np.c_[xy, 1.0 + dz]
     pts[xy[:, 0] >= 1.0, 2] += 3.0  # tree points: not counted
-    err = surface_error("map", np.r_[pts, [[50.0, 50.0, 0.0]]], raster)
+    err = surface_error("map", np.r_[pts, [[50.0, 50.0, 0.0]]], raster, margin_m=0.0)
     left = np.abs(dz[xy[:, 0] < 1.0])
     assert err.points == len(left) and err.skipped == 2001 - len(left)
     assert err.median_m == pytest.approx(np.median(left))

@@ -16,8 +16,9 @@ which ``tests/test_evaluation_trajectory.py`` checks these numbers against:
 Statistics are evo's: rmse, mean, median, std (population), min, max over the per-pose errors.
 
 Map surface error: for map points (map frame = odometry frame = world at the start) over raster
-cells whose top class is open ground (grass, trail, rough trail: no object in the cell),
-|z − bare ground height| of the cell; median and 95th percentile (m).
+cells whose top class is open ground (grass, trail, rough trail: no object in the cell) and
+that lie at least ``margin_m`` (0.3 m) from any cell with an object, |z − bare ground height|
+of the cell; median and 95th percentile (m).
 
 Poses: ``base_link`` in the world (truth) or map/odometry frame (estimate), 4x4, REP-105.
 """
@@ -198,7 +199,8 @@ class SurfaceError:
     """|dz| of map points to the true bare ground over open-ground cells (m).
 
     ``points``: map points evaluated (on open ground inside the raster); ``skipped``: points
-    outside the raster or over a cell with an object (tree, bush, rock, structure)."""
+    outside the raster, over a cell with an object (tree, bush, rock, structure) or within
+    the margin of one."""
 
     name: str
     median_m: float
@@ -218,17 +220,26 @@ class SurfaceError:
                 "mean_m": self.mean_m, "points": self.points, "skipped": self.skipped}
 
 
-def surface_error(name: str, points: np.ndarray, raster: TruthRaster) -> SurfaceError:
-    """Map surface error of (N, 3) map points (see :class:`SurfaceError`)."""
+def surface_error(name: str, points: np.ndarray, raster: TruthRaster,
+                  margin_m: float = 0.3) -> SurfaceError:
+    """Map surface error of (N, 3) map points (see :class:`SurfaceError`): only points over
+    open-ground cells at least ``margin_m`` from any cell with an object count (a trunk's or
+    a rock's flank is not ground, wherever a small pose error puts it)."""
+    from scipy.ndimage import binary_erosion
+
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(axis=1)]
+    open_ground = np.isin(raster.top_class, GROUND_CLASSES)
+    r = int(np.ceil(margin_m / raster.resolution))
+    if r > 0:
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        disc = xx * xx + yy * yy <= r * r
+        open_ground = binary_erosion(open_ground, disc, border_value=1)
     i, j, inside = raster.lookup(pts[:, :2])
-    ground = inside & np.isin(raster.top_class[i, j], GROUND_CLASSES)
+    ground = inside & open_ground[i, j]
     dz = np.abs(pts[ground, 2] - raster.ground_height[i[ground], j[ground]])
     if len(dz) == 0:
         nan = float("nan")
         return SurfaceError(name, nan, nan, nan, 0, len(pts))
     return SurfaceError(name, float(np.median(dz)), float(np.percentile(dz, 95)),
                         float(dz.mean()), int(len(dz)), int(len(pts) - len(dz)))
-
-

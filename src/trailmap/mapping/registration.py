@@ -37,13 +37,14 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from trailmap.geometry import apply, invert
-from trailmap.mapping.global_map import VoxelPoints, voxel_means
+from trailmap.mapping.global_map import VoxelPoints, voxel_keys, voxel_means
 from trailmap.mapping.params import RegistrationParams
 from trailmap.terrain.stage import TerrainResult
 
 __all__ = [
     "Registration",
     "constraint_eigen",
+    "estimate_normals",
     "icp_refine",
     "run_registration_stage",
     "systematic_correction_warnings",
@@ -63,7 +64,9 @@ class Registration:
     ``too few points``, ``no improvement``; ``reused``: the same cloud as the previous
     keyframe's (not re-run); ``centre``: the sensor (odometry-placed, map frame, m);
     ``constrained``: how many of the six step directions the correspondences constrained (the
-    others were left at the initial guess; see ``RegistrationParams.min_constraint``).
+    others were left at the initial guess; see ``RegistrationParams.min_constraint``);
+    ``axes`` (6,): the share of each map axis (rotation x, y, z, translation x, y, z, about /
+    at the sensor) in the constrained directions, 1 = fully measured.
     """
 
     stamp_ns: int
@@ -79,6 +82,7 @@ class Registration:
     reused: bool = False
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     constrained: int = 6
+    axes: np.ndarray = field(default_factory=lambda: np.ones(6))
 
     @property
     def ran_icp(self) -> bool:
@@ -141,6 +145,45 @@ def _improves(src: np.ndarray, tgt: np.ndarray, initial: np.ndarray, icp: np.nda
     return after <= (1.0 - p.min_improvement) * before
 
 
+def estimate_normals(points: np.ndarray, p: RegistrationParams) -> np.ndarray:
+    """(N, 3) unit normals of (N, 3) points: Open3D, ``normal_radius_m`` / ``normal_max_nn``
+    neighbourhoods (a point without neighbours gets (0, 0, 1))."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m, p.normal_max_nn))
+    return np.asarray(pc.normals).copy()
+
+
+class _NormalCache:
+    """Normals of the registration map around the robot, re-estimated every
+    ``normal_refresh_s`` (the map changes slowly); a target voxel that is newer than the last
+    refresh has no normal yet and is left out of that scan's target."""
+
+    def __init__(self, p: RegistrationParams) -> None:
+        self.p = p
+        self.keys = np.empty(0, np.int64)
+        self.normals = np.empty((0, 3))
+        self.stamp: int | None = None
+
+    def target(self, reg_map: VoxelPoints, centre: np.ndarray, stamp_ns: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+        p = self.p
+        if self.stamp is None or stamp_ns - self.stamp >= p.normal_refresh_s * 1e9:
+            region = reg_map.within(centre, p.target_radius_m + 3.0)
+            keys = voxel_keys(region, p.voxel_size_m)
+            order = np.argsort(keys)
+            self.keys, self.normals = keys[order], estimate_normals(region, p)[order]
+            self.stamp = stamp_ns
+        target = reg_map.within(centre, p.target_radius_m)
+        if len(self.keys) == 0:
+            return target[:0], self.normals[:0]
+        keys = voxel_keys(target, p.voxel_size_m)
+        i = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        found = self.keys[i] == keys
+        return target[found], self.normals[i[found]]
+
+
 def _kernel(p: RegistrationParams):
     import open3d as o3d
 
@@ -183,10 +226,11 @@ def constraint_eigen(points: np.ndarray, normals: np.ndarray, centre: np.ndarray
 
 def _project_step(initial: np.ndarray, result: np.ndarray, centre: np.ndarray,
                   points: np.ndarray, normals: np.ndarray, min_constraint: float
-                  ) -> tuple[np.ndarray, int]:
+                  ) -> tuple[np.ndarray, int, np.ndarray]:
     """The step result·initial⁻¹, as a rotation about ``centre`` (map frame) and a translation
     of it, restricted to the constrained eigen-directions; returns (correction, number of
-    constrained directions of 6)."""
+    constrained directions of 6, (6,) share of each map axis — rotation x, y, z then
+    translation x, y, z — that lies in the constrained subspace)."""
     step = result @ invert(initial)
     lt, vt, lr, vr = constraint_eigen(points, normals, centre)
     keep_t, keep_r = vt[:, lt >= min_constraint], vr[:, lr >= min_constraint]
@@ -196,7 +240,8 @@ def _project_step(initial: np.ndarray, result: np.ndarray, centre: np.ndarray,
     out = np.eye(4)
     out[:3, :3] = _rotation(rot)
     out[:3, 3] = centre + trans - out[:3, :3] @ centre
-    return out @ initial, int(keep_t.shape[1] + keep_r.shape[1])
+    share = np.r_[(keep_r * keep_r).sum(axis=1), (keep_t * keep_t).sum(axis=1)]
+    return out @ initial, int(keep_t.shape[1] + keep_r.shape[1]), share
 
 
 def icp_refine(
@@ -207,11 +252,13 @@ def icp_refine(
     *,
     stamp_ns: int = 0,
     centre: np.ndarray | None = None,
+    target_normals: np.ndarray | None = None,
 ) -> Registration:
     """ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``initial`` (4x4, default identity)
     with the estimator, degeneracy projection and plausibility checks of ``params``; rejected
     → ``initial``. ``centre`` (3,): where correction sizes are measured and rotations are
-    taken about (the sensor; default: the source's mean), in the source's frame."""
+    taken about (the sensor; default: the source's mean), in the source's frame.
+    ``target_normals`` (M, 3): unit normals of ``target`` (default: estimated here)."""
     import open3d as o3d
 
     p = params or RegistrationParams()
@@ -219,7 +266,10 @@ def icp_refine(
     src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
     tgt = np.asarray(target, dtype=np.float64).reshape(-1, 3)
     src = src[np.isfinite(src).all(axis=1)]
-    tgt = tgt[np.isfinite(tgt).all(axis=1)]
+    ok = np.isfinite(tgt).all(axis=1)
+    tgt = tgt[ok]
+    if target_normals is not None:
+        target_normals = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)[ok]
     if len(src) < p.min_points or len(tgt) < p.min_points:
         return _odometry(stamp_ns, init, "too few points", len(src), len(tgt), centre=centre)
     reg = o3d.pipelines.registration
@@ -227,8 +277,8 @@ def icp_refine(
     t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
     need_normals = p.estimator == "point_to_plane" or p.min_constraint > 0
     if need_normals:
-        t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m,
-                                                                p.normal_max_nn))
+        t.normals = o3d.utility.Vector3dVector(
+            estimate_normals(tgt, p) if target_normals is None else target_normals)
     criteria = reg.ICPConvergenceCriteria(max_iteration=p.max_iterations)
     if p.estimator == "point_to_point":
         res = reg.registration_icp(s, t, p.max_correspondence_m, init,
@@ -243,16 +293,16 @@ def icp_refine(
     icp = np.asarray(res.transformation, dtype=np.float64).copy()
     fitness, rmse = float(res.fitness), float(res.inlier_rmse)
     centre = src.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64)
-    dofs = 6
+    dofs, share = 6, np.ones(6)
     if np.isfinite(icp).all() and p.min_constraint > 0:
         corr = np.asarray(res.correspondence_set, dtype=np.int64).reshape(-1, 2)
         if len(corr) >= p.min_points:
             normals = np.asarray(t.normals)[corr[:, 1]]
             pts = apply(icp, src[corr[:, 0]])
-            icp, dofs = _project_step(init, icp, apply(init, centre[None])[0], pts, normals,
+            icp, dofs, share = _project_step(init, icp, apply(init, centre[None])[0], pts, normals,
                                       p.min_constraint)
     out = Registration(int(stamp_ns), icp, init.copy(), icp, fitness, rmse, True, "ok",
-                       len(src), len(tgt), centre=centre, constrained=dofs)
+                       len(src), len(tgt), centre=centre, constrained=dofs, axes=share)
     if not np.isfinite(icp).all() or fitness < p.min_fitness:
         reason = "low fitness"
     elif (out.step_translation_m > p.max_correction_m
@@ -263,7 +313,49 @@ def icp_refine(
     else:
         return out
     return replace(_odometry(stamp_ns, init, reason, len(src), len(tgt), fitness, rmse, icp,
-                             centre), constrained=dofs)
+                             centre), constrained=dofs, axes=share)
+
+
+def _twist(step: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(6,) rotation vector and translation at ``centre`` of the 4x4 ``step`` (map frame)."""
+    return np.r_[_rotvec(step[:3, :3]), apply(step, centre[None])[0] - centre]
+
+
+def _from_twist(v: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = _rotation(v[:3])
+    out[:3, 3] = centre + v[3:] - out[:3, :3] @ centre
+    return out
+
+
+class _DriftFilter:
+    """Per-axis Kalman gain on the registration step (see ``RegistrationParams``): the state
+    is the correction's offset from the current estimate, a random walk with the odometry's
+    drift rates; ICP measures it with ``icp_sigma_m`` / ``icp_sigma_deg`` noise."""
+
+    def __init__(self, p: RegistrationParams) -> None:
+        rot = math.radians(p.drift_deg_per_sqrt_s) ** 2
+        self.q = np.array([rot, rot, rot, p.drift_xy_m_per_sqrt_s ** 2,
+                           p.drift_xy_m_per_sqrt_s ** 2, p.drift_z_m_per_sqrt_s ** 2])
+        rr = math.radians(p.icp_sigma_deg) ** 2
+        self.r = np.array([rr, rr, rr] + [p.icp_sigma_m ** 2] * 3)
+        self.var = np.zeros(6)
+        self.stamp: int | None = None
+
+    def predict(self, stamp_ns: int) -> None:
+        if self.stamp is not None:
+            self.var += self.q * max(stamp_ns - self.stamp, 0) * 1e-9
+        self.stamp = stamp_ns
+
+    def update(self, reg: Registration) -> Registration:
+        centre = apply(reg.initial, reg.centre[None])[0]
+        step = _twist(reg.correction @ invert(reg.initial), centre)
+        measured = reg.axes >= 0.5
+        gain = np.where(measured, self.var / np.maximum(self.var + self.r, 1e-300), 0.0)
+        gain = np.where(measured & (self.r == 0), 1.0, gain)
+        self.var = (1.0 - gain) * self.var
+        corrected = _from_twist(gain * step, centre) @ reg.initial
+        return replace(reg, correction=corrected)
 
 
 def run_registration_stage(
@@ -274,9 +366,12 @@ def run_registration_stage(
     map; one :class:`Registration` per input. An input with the same stamp as the previous
     one (a terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``).
     The registration map holds voxel means (``voxel_size_m``) of every registered cloud, so
-    its memory grows with the mapped area only."""
+    its memory grows with the mapped area only. An accepted step beyond the initial guess is
+    weighed against the odometry's expected drift (per-axis gain, ``RegistrationParams``)."""
     p = params or RegistrationParams()
     reg_map = VoxelPoints(p.voxel_size_m)
+    drift = _DriftFilter(p)
+    normals = _NormalCache(p)
     prev: Registration | None = None
     for result in clouds:
         stamp = int(result.stamp_ns)
@@ -286,13 +381,21 @@ def run_registration_stage(
         initial = np.eye(4) if prev is None else prev.correction
         src = voxel_means(result.cloud.points, p.voxel_size_m)
         sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
+        drift.predict(stamp)
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
         elif len(reg_map) == 0:
             reg = _odometry(stamp, initial, "first", len(src), centre=sensor)
         else:
-            target = reg_map.within(apply(initial, sensor[None])[0], p.target_radius_m)
-            reg = icp_refine(src, target, initial, p, stamp_ns=stamp, centre=sensor)
+            at = apply(initial, sensor[None])[0]
+            if p.estimator == "point_to_plane" or p.min_constraint > 0:
+                target, target_normals = normals.target(reg_map, at, stamp)
+            else:
+                target, target_normals = reg_map.within(at, p.target_radius_m), None
+            reg = icp_refine(src, target, initial, p, stamp_ns=stamp, centre=sensor,
+                             target_normals=target_normals)
+            if reg.accepted:
+                reg = drift.update(reg)
         if p.enabled:
             reg_map.add(apply(reg.correction, src))
         prev = reg
