@@ -169,6 +169,9 @@ def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> 
 
 ESTIMATORS = {
     "off": RegistrationParams(enabled=False),
+    # the paper's scheme: point-to-point, every accepted step whole, no degeneracy projection
+    "point_to_point_paper": RegistrationParams(estimator="point_to_point", min_constraint=0.0,
+                                               icp_sigma_m=0.0, icp_sigma_deg=0.0),
     "point_to_point": RegistrationParams(estimator="point_to_point"),
     "point_to_plane": RegistrationParams(estimator="point_to_plane"),
     "gicp": RegistrationParams(estimator="gicp"),
@@ -181,7 +184,9 @@ def main() -> int:
     ap.add_argument("--recordings", nargs="*", type=Path, help="use these recordings")
     ap.add_argument("--data", type=Path, default=REPO / "out" / "bench_registration")
     ap.add_argument("--cache", type=Path, default=REPO / "out" / "bench_registration" / "cache")
-    ap.add_argument("--estimators", nargs="*", default=list(ESTIMATORS))
+    ap.add_argument("--estimators", nargs="*", choices=list(ESTIMATORS),
+                    default=["off", "point_to_point_paper", "point_to_plane", "gicp"])
+    ap.add_argument("--out", type=Path, default=RESULTS / "registration.json")
     args = ap.parse_args()
 
     if args.recordings:
@@ -211,8 +216,8 @@ def main() -> int:
                 print(f"{'':>34}warning: {w}")
         out["runs"][rec.stem] = rows
         out["figures"].extend(_figures(rec.stem, rows))
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "registration.json").write_text(json.dumps(out, indent=1))
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=1))  # after each recording: partial results
     return 0
 
 

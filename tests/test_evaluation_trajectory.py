@@ -64,7 +64,7 @@ def test_ape_and_rpe_match_evo():
 
 
 def test_evaluate_trajectory_interpolates_the_truth_and_splits_out_height():
-    stamps, ref, est = _drive()
+    stamps, ref, _ = _drive()
     truth = Trajectory(stamps, ref[:, :3, 3], Rotation.from_matrix(ref[:, :3, :3]).as_quat(),
                        "world")
     perfect = evaluate_trajectory("truth", stamps[5:-5:3], ref[5:-5:3], truth)

@@ -97,16 +97,16 @@ class RegistrationParams(_Params):
     source to the target by less than ``min_improvement`` (relative; a deadband), or when
     source or target have fewer than ``min_points`` points.
 
-    Drift weighting: an accepted step is not taken whole. Per axis (rotation about and
-    translation of the sensor, map axes) the correction's unknown offset is a random walk
-    with the odometry's expected drift (``drift_xy_m_per_sqrt_s``, ``drift_z_m_per_sqrt_s``,
-    ``drift_deg_per_sqrt_s``; defaults a few times LIO-SAM's) and ICP measures it with noise
-    ``icp_sigma_m`` / ``icp_sigma_deg``; the step is scaled by the Kalman gain P/(P+R) of
-    that axis (unconstrained axes: gain 0, their P keeps growing). Accurate odometry thus
-    takes small, averaged corrections (ICP against a map built from the same rolling terrain
-    cloud random-walks by ~1 mm a scan, more than LIO-SAM drifts), a strongly drifting one
-    is tracked. ``icp_sigma_m: 0, icp_sigma_deg: 0`` take every step whole; with
-    ``min_constraint: 0`` and ``estimator: point_to_point`` that is the paper's scheme.
+    Adaptive gain: an accepted step is not always taken whole. ICP against a map built from
+    the same rolling terrain cloud random-walks by about a millimetre a scan — more than
+    LIO-SAM drifts — so per axis (rotation about and translation of the sensor, map axes)
+    the step ν is scaled by K = max(0, 1 − σ²/E[ν²]), with σ = ``icp_sigma_m`` /
+    ``icp_sigma_deg`` (ICP's per-scan noise) and E[ν²] the mean squared step over the last
+    ``innovation_window_s`` (exponential window; unconstrained axes: gain 0). Where the
+    odometry is accurate the steps stay at the noise level and are ignored; where it drifts,
+    the offset grows until it is corrected (the residual error stays near σ). The gain is
+    1 with σ = 0: with ``icp_sigma_m: 0, icp_sigma_deg: 0, min_constraint: 0`` and
+    ``estimator: point_to_point`` the scheme is the paper's.
     """
 
     enabled: bool = True
@@ -120,17 +120,15 @@ class RegistrationParams(_Params):
     normal_radius_m: float = Field(0.6, gt=0.0)
     normal_max_nn: int = Field(20, ge=3)
     normal_refresh_s: float = Field(1.0, ge=0.0)
-    min_constraint: float = Field(0.05, ge=0.0, lt=1.0)
+    min_constraint: float = Field(0.003, ge=0.0, lt=1.0)
     min_fitness: float = Field(0.3, ge=0.0, le=1.0)
     max_correction_m: float = Field(0.5, gt=0.0)
     max_correction_deg: float = Field(5.0, gt=0.0)
     min_improvement: float = Field(0.0, ge=0.0, lt=1.0)
     min_points: int = Field(50, ge=3)
-    drift_xy_m_per_sqrt_s: float = Field(0.01, ge=0.0)
-    drift_z_m_per_sqrt_s: float = Field(0.005, ge=0.0)
-    drift_deg_per_sqrt_s: float = Field(0.05, ge=0.0)
     icp_sigma_m: float = Field(0.01, ge=0.0)
     icp_sigma_deg: float = Field(0.1, ge=0.0)
+    innovation_window_s: float = Field(1.0, ge=0.0)
 
 
 class MappingParams(_Params):

@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from trailmap.geometry import apply, invert
-from trailmap.mapping.global_map import VoxelPoints, voxel_keys, voxel_means
+from trailmap.mapping.global_map import VoxelPoints, voxel_keys
 from trailmap.mapping.params import RegistrationParams
 from trailmap.terrain.stage import TerrainResult
 
@@ -153,6 +153,19 @@ def estimate_normals(points: np.ndarray, p: RegistrationParams) -> np.ndarray:
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m, p.normal_max_nn))
     return np.asarray(pc.normals).copy()
+
+
+def _downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Voxel means of (N, 3) points (Open3D ``voxel_down_sample``: the grid starts at the
+    cloud's minimum corner; several times faster than :func:`voxel_means`)."""
+    import open3d as o3d
+
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return pts
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    return np.asarray(pc.voxel_down_sample(voxel_size_m).points).copy()
 
 
 class _NormalCache:
@@ -328,32 +341,34 @@ def _from_twist(v: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return out
 
 
-class _DriftFilter:
-    """Per-axis Kalman gain on the registration step (see ``RegistrationParams``): the state
-    is the correction's offset from the current estimate, a random walk with the odometry's
-    drift rates; ICP measures it with ``icp_sigma_m`` / ``icp_sigma_deg`` noise."""
+class _AdaptiveGain:
+    """Per-axis gain on the registration step (see ``RegistrationParams``): the step ν (the
+    offset ICP measures between the current estimate and the map) is scaled by
+    K = max(0, 1 − σ²/E[ν²]), E[ν²] an exponential mean over ``innovation_window_s`` of log
+    time. Steps at ICP's noise level (σ) are ignored; an offset that keeps growing (drift)
+    is taken whole."""
 
     def __init__(self, p: RegistrationParams) -> None:
-        rot = math.radians(p.drift_deg_per_sqrt_s) ** 2
-        self.q = np.array([rot, rot, rot, p.drift_xy_m_per_sqrt_s ** 2,
-                           p.drift_xy_m_per_sqrt_s ** 2, p.drift_z_m_per_sqrt_s ** 2])
         rr = math.radians(p.icp_sigma_deg) ** 2
         self.r = np.array([rr, rr, rr] + [p.icp_sigma_m ** 2] * 3)
-        self.var = np.zeros(6)
+        self.window_ns = p.innovation_window_s * 1e9
+        self.m2: np.ndarray | None = None
         self.stamp: int | None = None
-
-    def predict(self, stamp_ns: int) -> None:
-        if self.stamp is not None:
-            self.var += self.q * max(stamp_ns - self.stamp, 0) * 1e-9
-        self.stamp = stamp_ns
 
     def update(self, reg: Registration) -> Registration:
         centre = apply(reg.initial, reg.centre[None])[0]
         step = _twist(reg.correction @ invert(reg.initial), centre)
         measured = reg.axes >= 0.5
-        gain = np.where(measured, self.var / np.maximum(self.var + self.r, 1e-300), 0.0)
-        gain = np.where(measured & (self.r == 0), 1.0, gain)
-        self.var = (1.0 - gain) * self.var
+        sq = step * step
+        if self.m2 is None or self.window_ns <= 0:
+            self.m2 = sq
+        else:
+            dt = max(reg.stamp_ns - (self.stamp or reg.stamp_ns), 0)
+            a = min(dt / self.window_ns, 1.0)
+            self.m2 = np.where(measured, (1 - a) * self.m2 + a * sq, self.m2)
+        self.stamp = reg.stamp_ns
+        gain = np.clip(1.0 - self.r / np.maximum(self.m2, 1e-300), 0.0, 1.0)
+        gain = np.where(measured, gain, 0.0)
         corrected = _from_twist(gain * step, centre) @ reg.initial
         return replace(reg, correction=corrected)
 
@@ -367,10 +382,10 @@ def run_registration_stage(
     one (a terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``).
     The registration map holds voxel means (``voxel_size_m``) of every registered cloud, so
     its memory grows with the mapped area only. An accepted step beyond the initial guess is
-    weighed against the odometry's expected drift (per-axis gain, ``RegistrationParams``)."""
+    weighed against ICP's noise (per-axis adaptive gain, ``RegistrationParams``)."""
     p = params or RegistrationParams()
     reg_map = VoxelPoints(p.voxel_size_m)
-    drift = _DriftFilter(p)
+    gain = _AdaptiveGain(p)
     normals = _NormalCache(p)
     prev: Registration | None = None
     for result in clouds:
@@ -379,9 +394,8 @@ def run_registration_stage(
             yield replace(prev, reused=True)
             continue
         initial = np.eye(4) if prev is None else prev.correction
-        src = voxel_means(result.cloud.points, p.voxel_size_m)
+        src = _downsample(result.cloud.points, p.voxel_size_m)
         sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
-        drift.predict(stamp)
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
         elif len(reg_map) == 0:
@@ -395,7 +409,7 @@ def run_registration_stage(
             reg = icp_refine(src, target, initial, p, stamp_ns=stamp, centre=sensor,
                              target_normals=target_normals)
             if reg.accepted:
-                reg = drift.update(reg)
+                reg = gain.update(reg)
         if p.enabled:
             reg_map.add(apply(reg.correction, src))
         prev = reg
