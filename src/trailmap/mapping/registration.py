@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from trailmap.geometry import apply, invert
-from trailmap.mapping.global_map import VoxelPoints, voxel_keys
+from trailmap.mapping.global_map import VoxelPoints, voxel_keys, voxel_means
 from trailmap.mapping.params import RegistrationParams
 from trailmap.terrain.stage import TerrainResult
 
@@ -153,19 +153,6 @@ def estimate_normals(points: np.ndarray, p: RegistrationParams) -> np.ndarray:
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m, p.normal_max_nn))
     return np.asarray(pc.normals).copy()
-
-
-def _downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Voxel means of (N, 3) points (Open3D ``voxel_down_sample``: the grid starts at the
-    cloud's minimum corner; several times faster than :func:`voxel_means`)."""
-    import open3d as o3d
-
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    if len(pts) == 0:
-        return pts
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    return np.asarray(pc.voxel_down_sample(voxel_size_m).points).copy()
 
 
 class _NormalCache:
@@ -381,8 +368,11 @@ def run_registration_stage(
     map; one :class:`Registration` per input. An input with the same stamp as the previous
     one (a terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``).
     The registration map holds voxel means (``voxel_size_m``) of every registered cloud, so
-    its memory grows with the mapped area only. An accepted step beyond the initial guess is
-    weighed against ICP's noise (per-axis adaptive gain, ``RegistrationParams``)."""
+    its memory grows with the mapped area only. The source is voxel means on the same grid
+    as the map (:func:`voxel_means`): with Open3D's ``voxel_down_sample`` (grid at the cloud's
+    corner) the paper's point-to-point slid tens of metres along path1 in 60 s. An accepted
+    step beyond the initial guess is weighed against ICP's noise (per-axis adaptive gain,
+    ``RegistrationParams``)."""
     p = params or RegistrationParams()
     reg_map = VoxelPoints(p.voxel_size_m)
     gain = _AdaptiveGain(p)
@@ -394,7 +384,7 @@ def run_registration_stage(
             yield replace(prev, reused=True)
             continue
         initial = np.eye(4) if prev is None else prev.correction
-        src = _downsample(result.cloud.points, p.voxel_size_m)
+        src = voxel_means(result.cloud.points, p.voxel_size_m)
         sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
