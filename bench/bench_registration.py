@@ -170,8 +170,9 @@ def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> 
 ESTIMATORS = {
     "off": RegistrationParams(enabled=False),
     # the paper's scheme: point-to-point, every accepted step whole, no degeneracy projection
-    "point_to_point_paper": RegistrationParams(estimator="point_to_point", min_constraint=0.0,
-                                               icp_sigma_m=0.0, icp_sigma_deg=0.0),
+    "point_to_point_paper": RegistrationParams(
+        estimator="point_to_point", min_constraint=0.0, icp_sigma_m=0.0, icp_sigma_deg=0.0,
+        icp_sigma_xy_m=0.0, icp_sigma_yaw_deg=0.0),
     "point_to_point": RegistrationParams(estimator="point_to_point"),
     "point_to_plane": RegistrationParams(estimator="point_to_plane"),
     "gicp": RegistrationParams(estimator="gicp"),

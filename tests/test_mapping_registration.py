@@ -15,7 +15,8 @@ from trailmap.types import TerrainCloud
 
 # icp_sigma 0: every accepted step taken whole (no drift weighting), as the paper does
 PARAMS = RegistrationParams(max_correspondence_m=1.0, max_iterations=60, voxel_size_m=0.2,
-                            icp_sigma_m=0.0, icp_sigma_deg=0.0)
+                            icp_sigma_m=0.0, icp_sigma_deg=0.0, icp_sigma_xy_m=0.0,
+                            icp_sigma_yaw_deg=0.0)
 
 
 def scene(seed: int, n_ground: int = 5000) -> np.ndarray:

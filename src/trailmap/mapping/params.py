@@ -101,12 +101,16 @@ class RegistrationParams(_Params):
     the same rolling terrain cloud random-walks by about a millimetre a scan — more than
     LIO-SAM drifts — so per axis (rotation about and translation of the sensor, map axes)
     the step ν is scaled by K = max(0, 1 − σ²/E[ν²]), with σ = ``icp_sigma_m`` /
-    ``icp_sigma_deg`` (ICP's per-scan noise) and E[ν²] the mean squared step over the last
-    ``innovation_window_s`` (exponential window; unconstrained axes: gain 0). Where the
-    odometry is accurate the steps stay at the noise level and are ignored; where it drifts,
+    ``icp_sigma_deg`` (ICP's per-scan noise in z, roll, pitch; ``icp_sigma_xy_m`` /
+    ``icp_sigma_yaw_deg`` in x, y and yaw, None = the same) and E[ν²] the mean squared step
+    over the last ``innovation_window_s`` (exponential window; unconstrained axes: gain 0). Where
+    the odometry is accurate the steps stay at the noise level and are ignored; where it drifts,
     the offset grows until it is corrected (the residual error stays near σ). The gain is
-    1 with σ = 0: with ``icp_sigma_m: 0, icp_sigma_deg: 0, min_constraint: 0`` and
-    ``estimator: point_to_point`` the scheme is the paper's.
+    1 with σ = 0: with all four σ 0, ``min_constraint: 0`` and ``estimator: point_to_point``
+    the scheme is the paper's. Defaults (measured, bench/bench_registration.py): 1 cm and
+    0.1 deg in z, roll, pitch; 3 cm and 0.3 deg in x, y, yaw, where the terrain cloud's
+    along-track evidence is weaker (1 cm there random-walked path1's 160 s drive from 0.18 to
+    0.33 m APE without drift, but corrects x20 drift better).
     """
 
     enabled: bool = True
@@ -128,6 +132,8 @@ class RegistrationParams(_Params):
     min_points: int = Field(50, ge=3)
     icp_sigma_m: float = Field(0.01, ge=0.0)
     icp_sigma_deg: float = Field(0.1, ge=0.0)
+    icp_sigma_xy_m: float | None = Field(0.03, ge=0.0)
+    icp_sigma_yaw_deg: float | None = Field(0.3, ge=0.0)
     innovation_window_s: float = Field(1.0, ge=0.0)
 
 

@@ -336,8 +336,11 @@ class _AdaptiveGain:
     is taken whole."""
 
     def __init__(self, p: RegistrationParams) -> None:
-        rr = math.radians(p.icp_sigma_deg) ** 2
-        self.r = np.array([rr, rr, rr] + [p.icp_sigma_m ** 2] * 3)
+        rp = math.radians(p.icp_sigma_deg) ** 2
+        yaw = p.icp_sigma_deg if p.icp_sigma_yaw_deg is None else p.icp_sigma_yaw_deg
+        xy = p.icp_sigma_m if p.icp_sigma_xy_m is None else p.icp_sigma_xy_m
+        self.r = np.array([rp, rp, math.radians(yaw) ** 2, xy ** 2, xy ** 2,
+                           p.icp_sigma_m ** 2])
         self.window_ns = p.innovation_window_s * 1e9
         self.m2: np.ndarray | None = None
         self.stamp: int | None = None
