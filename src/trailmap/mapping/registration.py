@@ -66,7 +66,8 @@ class Registration:
     ``constrained``: how many of the six step directions the correspondences constrained (the
     others were left at the initial guess; see ``RegistrationParams.min_constraint``);
     ``axes`` (6,): the share of each map axis (rotation x, y, z, translation x, y, z, about /
-    at the sensor) in the constrained directions, 1 = fully measured.
+    at the sensor) in the constrained directions, 1 = fully measured; ``gain`` (6,): the
+    share of the ICP step taken per axis (same order; the adaptive gain, 1 = whole).
     """
 
     stamp_ns: int
@@ -83,6 +84,7 @@ class Registration:
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     constrained: int = 6
     axes: np.ndarray = field(default_factory=lambda: np.ones(6))
+    gain: np.ndarray = field(default_factory=lambda: np.ones(6))
 
     @property
     def ran_icp(self) -> bool:
@@ -360,7 +362,7 @@ class _AdaptiveGain:
         gain = np.clip(1.0 - self.r / np.maximum(self.m2, 1e-300), 0.0, 1.0)
         gain = np.where(measured, gain, 0.0)
         corrected = _from_twist(gain * step, centre) @ reg.initial
-        return replace(reg, correction=corrected)
+        return replace(reg, correction=corrected, gain=gain)
 
 
 def run_registration_stage(
