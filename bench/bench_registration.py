@@ -94,9 +94,9 @@ def generate(data: Path, route: str, duration: float, level: str) -> Path:
 def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
     """Terrain results of ``recording`` (cached in ``cache_dir``: the points only, float32;
     height and Cg are zeros, registration does not read them)."""
+    from trailmap.config import PipelineConfig
+    from trailmap.pipeline import Pipeline
     from trailmap.robot import load_profile
-    from trailmap.terrain.params import TerrainParams
-    from trailmap.terrain.run import run_terrain
 
     st = recording.stat()
     cache = cache_dir / f"{recording.stem}.{st.st_size}.{int(st.st_mtime)}.terrain.npz"
@@ -111,7 +111,8 @@ def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
             poses.append(np.array(r.sensor_pose))
             n_points.append(r.n_points)
 
-        run_terrain(recording, None, TerrainParams(), robot, on_result=keep)
+        with Pipeline(PipelineConfig()) as pipe:  # a throwaway stage cache
+            pipe.terrain(recording, None, truth=False, on_result=keep)
         cache_dir.mkdir(parents=True, exist_ok=True)
         np.savez(cache, stamps=np.array(stamps, np.int64),
                  sizes=np.array([len(p) for p in points], np.int64),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -15,12 +16,12 @@ from rosbags.typesys import Stores, get_typestore
 from typer.testing import CliRunner
 
 from trailmap.cli import app
-from trailmap.mapping.store import load_map, save_map
+from trailmap.io.mapfile import load_map, save_map
 from trailmap.planning.follower import follow_path
 from trailmap.planning.params import FollowerParams, PlannerParams
-from trailmap.planning.pipeline import on_trail_fraction, run_plan
 from trailmap.planning.render import render_plan
 from trailmap.planning.rrt_star import EmptyMapError
+from trailmap.planning.stage import on_trail_fraction, run_plan
 from trailmap.types import TraversabilityMap
 
 runner = CliRunner()
@@ -285,14 +286,27 @@ def test_same_seed_same_messages_other_seed_other_tree(planned, map_dir):
     assert tree_a != tree_b
 
 
-def test_out_defaults_to_the_map_folder(tmp_path):
+def test_out_defaults_to_a_plan_folder_beside_the_map(tmp_path):
     folder = save_map(trail_map(), tmp_path / "map")
     result = runner.invoke(
         app, ["plan", "--map", str(folder), "--goal", "10", "0", "0", "--iterations", "400"]
     )
     assert result.exit_code == 0, result.output
-    assert (folder / "plan.mcap").is_file() and (folder / "plan.png").is_file()
+    plan = tmp_path / "plan"
+    assert (plan / "plan.mcap").is_file() and (plan / "plan.png").is_file()
+    assert f"wrote {plan / 'plan.json'}" in " ".join(result.output.split())
+    assert not (folder / "plan.json").exists()  # a rebuilt map folder loses no plan
     assert len(load_map(folder)) == len(trail_map())  # the map is untouched
+
+
+def test_plan_refuses_an_output_folder_that_is_not_a_plan(tmp_path):
+    folder = save_map(trail_map(), tmp_path / "map")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("keep me")
+    result = runner.invoke(app, ["plan", "--map", str(folder), "--goal", "10", "0", "0",
+                                 "--iterations", "400", "--out", str(tmp_path / "mine")])
+    assert result.exit_code == 2 and "is not a trailmap plan folder" in result.output
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "keep me"
 
 
 def test_weight_changes_the_route(tmp_path):
@@ -335,8 +349,8 @@ def test_unreachable_goal_exits_3_with_partial_outputs(tmp_path):
     [
         ("missing map", "map not found"),
         ("goal off map", "off the map"),
-        ("goal in obstacle", "goal (30.00, -6.00, 0.00) is inside an obstacle"),
-        ("start in obstacle", "start (30.00, -6.00, 0.00) is inside an obstacle"),
+        ("goal in obstacle", "goal (30.00, -6.00, 0.00) is inside an obstacle (T = 0)"),
+        ("start in obstacle", "start (30.00, -6.00, 0.00) is inside an obstacle (T = 0)"),
         ("empty map", "no points"),
         ("no start", "--start"),
         ("impassable map", "no map point is traversable"),
@@ -436,3 +450,26 @@ def test_on_trail_fraction_by_length():
     path = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     assert on_trail_fraction(path, pts, labels) == pytest.approx(0.5, abs=0.02)
     assert on_trail_fraction(path[:1], pts, labels) == 1.0
+
+
+def test_the_prepared_planning_map_is_cached_and_improvements_are_reported(tmp_path):
+    from trailmap.config import load_config
+    from trailmap.pipeline import Pipeline
+
+    folder = save_map(trail_map(), tmp_path / "map")
+    cfg = load_config().with_options(planner__max_iterations=400)
+    costs: list[float] = []
+    first = Pipeline(cfg, cache=tmp_path / "cache")
+    first.plan(folder, (10, 0, 0), out_dir=tmp_path / "p1",
+               on_improve=lambda cost, path, t: costs.append(cost))
+    assert first.counters["planning"].computed == 1 and first.counters["planning"].cached == 0
+    assert costs and all(b <= a for a, b in pairwise(costs))
+    again = Pipeline(cfg, cache=tmp_path / "cache")
+    again.plan(folder, (10, 0, 0), out_dir=tmp_path / "p2")
+    assert again.counters["planning"].cached == 1 and again.counters["planning"].computed == 0
+    a = json.loads((tmp_path / "p1" / "plan.json").read_text())
+    b = json.loads((tmp_path / "p2" / "plan.json").read_text())
+    assert a["waypoints"] == b["waypoints"]  # same seed and iterations: same plan from cache
+    other_w = Pipeline(cfg, cache=tmp_path / "cache")
+    other_w.plan(folder, (10, 0, 0), weight=0.2, out_dir=tmp_path / "p3")
+    assert other_w.counters["planning"].computed == 1  # T(w) changed: prepared again

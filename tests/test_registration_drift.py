@@ -27,8 +27,8 @@ def drifted(tmp_path_factory, tiny_world, robot):
     from trailmap.sim.config import CameraConfig, OdometryConfig, SimConfig
     from trailmap.sim.record import Output, simulate
     from trailmap.sim.truth import load_ground_truth
-    from trailmap.terrain.params import TerrainParams
-    from trailmap.terrain.run import run_terrain
+    from trailmap.config import PipelineConfig
+    from trailmap.pipeline import Pipeline
 
     root = tmp_path_factory.mktemp("drifted")
     sim = SimConfig(odometry=OdometryConfig(**DRIFT),
@@ -36,7 +36,8 @@ def drifted(tmp_path_factory, tiny_world, robot):
     log = root / "drift.mcap"
     simulate(tiny_world, sim, robot, "tiny", 7, 5.0, [Output(log, "mcap")])
     results = []
-    run_terrain(log, None, TerrainParams(), robot, on_result=results.append)
+    with Pipeline(PipelineConfig()) as pipe:
+        pipe.terrain(log, None, truth=False, on_result=results.append)
     t_bs = robot.extrinsics()["velodyne"]
     base = np.stack([r.sensor_pose for r in results]) @ np.linalg.inv(t_bs)
     return results, base, load_ground_truth(log)

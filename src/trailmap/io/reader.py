@@ -14,6 +14,7 @@ recorder's receive time, geometry uses the header stamp carried inside each mess
 from __future__ import annotations
 
 import heapq
+import os
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -64,6 +65,8 @@ class ReadReport:
     bytes_lost: int = 0
     damaged_chunks: int = 0
     notes: list[str] = field(default_factory=list)
+    recovered: Counter[str] = field(default_factory=Counter)
+    lost: Counter[str] = field(default_factory=Counter)
 
     def add_corrupt(self, topic: str, error: object) -> None:
         self.corrupt[topic] += 1
@@ -77,23 +80,44 @@ class ReadReport:
         """One human-readable line per problem."""
         out = list(self.notes)
         if self.truncated:
-            out.append(f"log is truncated: {self.bytes_lost} bytes at its end were unreadable")
+            out.append(
+                f"log is truncated: the last {self.bytes_lost} bytes hold no whole chunk "
+                "(messages there are lost unless recovered below)"
+            )
         if self.damaged_chunks:
-            out.append(f"{self.damaged_chunks} damaged chunk(s) skipped with their messages")
+            out.append(
+                f"{self.damaged_chunks} damaged chunk(s) (CRC or decompression error): whole "
+                "records kept up to the first bad one, their payloads unverified"
+            )
+        if self.recovered:
+            out.append(
+                f"{sum(self.recovered.values())} whole message(s) recovered from cut or damaged "
+                f"chunks ({_per_topic(self.recovered)})"
+            )
+        if self.lost:
+            out.append(f"{sum(self.lost.values())} message(s) lost ({_per_topic(self.lost)})")
         for topic, n in sorted(self.corrupt.items()):
             out.append(f"{n} corrupt message(s) skipped on {topic} ({self.first_error[topic]})")
         return out
 
 
+def _per_topic(counts: Counter[str]) -> str:
+    return ", ".join(f"{t} {n}" for t, n in sorted(counts.items()))
+
+
 def add_tf_types(store: Any) -> None:
     """Register tf2_msgs/msg/TFMessage and ROS1 tf/msg/tfMessage in ``store`` where absent
-    (rosbags' Noetic store lacks both; its ROS2 stores have the first)."""
+    (rosbags' Noetic store lacks both; its ROS2 stores have the first), and velodyne_msgs'
+    VelodynePacket / VelodyneScan (in none of them)."""
     from rosbags.typesys import get_types_from_msg
 
     text = "geometry_msgs/TransformStamped[] transforms\n"
     for name in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
         if name not in store.fielddefs:
             store.register(get_types_from_msg(text, name))
+    from trailmap.io.velodyne import add_velodyne_types
+
+    add_velodyne_types(store)
 
 
 def normalize_msgtype(name: str) -> str:
@@ -177,8 +201,17 @@ class LogReader(ABC):
                 f"({info.reason}): record it with its message definition or use another topic"
             )
 
+    def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log time ns, serialised bytes) of every message on ``topics`` (log order),
+        without deserialising: what the stage cache digests to identify a log's content."""
+        wanted = set(topics) & set(self.topics)
+        return self._iter_raw(wanted) if wanted else iter(())
+
     @abstractmethod
     def _iter(self, topics: set[str]) -> Iterator[Message]: ...
+
+    @abstractmethod
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]: ...
 
     @abstractmethod
     def close(self) -> None: ...
@@ -214,6 +247,7 @@ class _TypeResolver:
             "ros1": get_typestore(Stores.ROS1_NOETIC),
         }
         add_tf_types(self._stores["ros1"])
+        add_tf_types(self._stores["cdr"])
         self._private: dict[tuple[str, str, bytes], Any] = {}
 
     def channel(self, topic: str, encoding: str, schema: Any | None) -> _Channel:
@@ -294,6 +328,7 @@ class McapLogReader(LogReader):
         self._channels: dict[int, _Channel] = {}
         self._spans: dict[int, tuple[int, int]] = {}
         self._damaged: set[int] = set()
+        self._passed = False
         try:
             self._reader = make_reader(self._file)
             self.profile = self._reader.get_header().profile
@@ -310,7 +345,7 @@ class McapLogReader(LogReader):
                 f"{path} is truncated or damaged ({problem}): pass recover=True (CLI --recover) "
                 "to read its readable part"
             )
-        if summary is not None and summary.statistics is not None and not problem:
+        if summary is not None and summary.statistics is not None and not (problem or recover):
             counts = Counter(summary.statistics.channel_message_counts)
             for cid, ch in summary.channels.items():
                 schema = summary.schemas.get(ch.schema_id)
@@ -320,6 +355,11 @@ class McapLogReader(LogReader):
             end = stats.message_end_time if stats.message_count else None
         else:
             counts, start, end = self._scan()
+            if summary is not None and summary.statistics is not None:
+                for cid, n in summary.statistics.channel_message_counts.items():
+                    ch = summary.channels.get(cid)
+                    if ch is not None and n > counts.get(cid, 0):
+                        self.report.lost[ch.topic] += n - counts.get(cid, 0)
         self.start_ns, self.end_ns = start, end
         self.topics = _topic_table(self._channels, counts)
 
@@ -360,13 +400,34 @@ class McapLogReader(LogReader):
         return first[2].log_time, last[2].log_time
 
     def _linear_records(self) -> Iterator[Any]:
-        """Records in file order; channels/schemas registered on the way; a damaged chunk is
-        skipped and a truncation ends the pass, both recorded in ``report``."""
+        """Records in file order; channels/schemas registered on the way. A damaged chunk
+        gives the whole records of its readable prefix; a truncation ends the pass after the
+        whole records of the cut chunk. Both are recorded in ``report`` (on the first pass)."""
         from mcap.records import Channel, Chunk, Schema
+        from mcap.records import Message as McapMessage
         from mcap.stream_reader import StreamReader, breakup_chunk
 
         schemas: dict[int, Any] = {}
         damaged: set[int] = self._damaged
+        first_pass = not self._passed
+        self._passed = True
+
+        def unpack(inner: Iterable[Any], salvaged: bool) -> Iterator[Any]:
+            for r in inner:
+                if isinstance(r, Schema):
+                    schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    if r.id not in self._channels:
+                        schema = schemas.get(r.schema_id)
+                        self._channels[r.id] = self._types.channel(
+                            r.topic, r.message_encoding, schema
+                        )
+                else:
+                    if salvaged and first_pass and isinstance(r, McapMessage):
+                        ch = self._channels.get(r.channel_id)
+                        self.report.recovered[ch.topic if ch else f"channel {r.channel_id}"] += 1
+                    yield r
+
         with self.paths[0].open("rb") as f:  # own handle: passes may interleave
             records = StreamReader(f, emit_chunks=True).records
             while True:
@@ -378,37 +439,30 @@ class McapLogReader(LogReader):
                 except Exception:
                     self.report.truncated = True
                     self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
+                    yield from unpack(_cut_chunk_records(self.paths[0], pos), True)
                     return
                 if isinstance(rec, Chunk):
                     try:
                         inner = breakup_chunk(rec, validate_crc=True)
+                        salvaged = False
                     except Exception:
                         damaged.add(pos)
                         self.report.damaged_chunks = len(damaged)
-                        continue
+                        inner = _whole_records(_decompress_prefix(rec.compression, bytes(rec.data)))
+                        salvaged = True
                 else:
-                    inner = [rec]
-                for r in inner:
-                    if isinstance(r, Schema):
-                        schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        if r.id not in self._channels:
-                            schema = schemas.get(r.schema_id)
-                            self._channels[r.id] = self._types.channel(
-                                r.topic, r.message_encoding, schema
-                            )
-                    else:
-                        yield r
+                    inner, salvaged = [rec], False
+                yield from unpack(inner, salvaged)
 
-    def _iter(self, topics: set[str]) -> Iterator[Message]:
+    def _records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
+        """(channel, log time, serialised message) of ``topics`` in log order: through the
+        index, or read linearly (``recover``)."""
         from mcap.records import Message as McapMessage
 
         if self._indexed:
             try:
                 for _schema, channel, rec in self._reader.iter_messages(topics=topics):
-                    msg = self._decode(self._channels[channel.id], rec.log_time, rec.data)
-                    if msg is not None:
-                        yield msg
+                    yield self._channels[channel.id], rec.log_time, rec.data
             except InputError:
                 raise
             except Exception as exc:
@@ -421,9 +475,17 @@ class McapLogReader(LogReader):
             if isinstance(rec, McapMessage):
                 ch = self._channels.get(rec.channel_id)
                 if ch is not None and ch.topic in topics:
-                    msg = self._decode(ch, rec.log_time, rec.data)
-                    if msg is not None:
-                        yield msg
+                    yield ch, rec.log_time, rec.data
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        for ch, log_time, data in self._records(topics):
+            msg = self._decode(ch, log_time, data)
+            if msg is not None:
+                yield msg
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        for ch, log_time, data in self._records(topics):
+            yield ch.topic, log_time, data
 
     def _decode(self, ch: _Channel, log_time: int, data: bytes) -> Message | None:
         assert ch.decode is not None
@@ -435,6 +497,81 @@ class McapLogReader(LogReader):
 
     def close(self) -> None:
         self._file.close()
+
+
+_PIECE = 64 * 1024
+
+
+def _decompress_prefix(compression: str, data: bytes) -> bytes:
+    """As much of a chunk's records as decompresses, fed piece by piece: a cut or damaged
+    stream gives its readable prefix (nothing after the first error). ``compression`` as MCAP
+    ("", zstd, lz4) or ROS1 bags (none, bz2, lz4) name it."""
+    if compression in ("", "none"):
+        return data
+    if compression == "bz2":
+        import bz2
+
+        dec: Any = bz2.BZ2Decompressor()
+    elif compression == "zstd":
+        import zstandard
+
+        dec = zstandard.ZstdDecompressor().decompressobj()
+    elif compression == "lz4":
+        import lz4.frame
+
+        dec = lz4.frame.LZ4FrameDecompressor()
+    else:
+        return b""
+    out = bytearray()
+    for i in range(0, len(data), _PIECE):
+        try:
+            out += dec.decompress(data[i : i + _PIECE])
+        except Exception:
+            break
+    return bytes(out)
+
+
+def _whole_records(data: bytes) -> list[Any]:
+    """The MCAP records (opcode u8, length u64, body) of ``data`` up to the first incomplete or
+    unparsable one."""
+    import io
+    import struct
+
+    from mcap.stream_reader import StreamReader
+
+    end = 0
+    while end + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, end)
+        if opcode == 0 or end + 9 + length > len(data):
+            break
+        end += 9 + length
+    out: list[Any] = []
+    try:
+        for rec in StreamReader(io.BytesIO(data[:end]), skip_magic=True).records:
+            out.append(rec)
+    except Exception:
+        pass  # a bad record: keep those before it
+    return out
+
+
+def _cut_chunk_records(path: Path, pos: int) -> list[Any]:
+    """Whole records of a Chunk record cut off at the end of the file at byte ``pos``."""
+    import struct
+
+    with path.open("rb") as f:
+        f.seek(pos)
+        data = f.read()
+    # opcode, record length, start/end time, uncompressed size, crc, compression, records
+    if len(data) < 1 + 8 + 8 + 8 + 8 + 4 + 4 or data[0] != 0x06:
+        return []
+    off = 1 + 8 + 8 + 8 + 8 + 4
+    (n,) = struct.unpack_from("<I", data, off)
+    off += 4
+    compression = data[off : off + n].decode(errors="replace")
+    off += n + 8
+    if off > len(data):
+        return []
+    return _whole_records(_decompress_prefix(compression, data[off:]))
 
 
 def _merge_info(prev: TopicInfo | None, info: TopicInfo) -> TopicInfo:
@@ -475,8 +612,7 @@ class BagLogReader(LogReader):
         self.paths = tuple(paths)
         self.format = fmt
         default = get_typestore(Stores.ROS1_NOETIC if fmt == "ros1" else Stores.LATEST)
-        if fmt == "ros1":
-            add_tf_types(default)
+        add_tf_types(default)
         try:
             self._reader = AnyReader(list(paths), default_typestore=default)
             self._reader.open()
@@ -512,6 +648,14 @@ class BagLogReader(LogReader):
                     self.report.add_corrupt(conn.topic, exc)
         except InputError:
             raise
+        except Exception as exc:
+            raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        conns = [c for t in sorted(topics) for c in self._connections[t]]
+        try:
+            for conn, log_time, raw in self._reader.messages(connections=conns):
+                yield conn.topic, log_time, bytes(raw)
         except Exception as exc:
             raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
 
@@ -567,11 +711,187 @@ def _bag_error(paths: Sequence[Path], fmt: LogFormat, exc: Exception) -> str:
     where = paths[0] if len(paths) == 1 else f"{paths[0]} (+{len(paths) - 1} more)"
     if fmt == "ros1" and "index" in text.lower():
         return (
-            f"{where} is not indexed (recording interrupted?): run `rosbag reindex` on it "
-            f"and retry ({text})"
+            f"{where} is not indexed (recording interrupted?): pass recover=True (CLI "
+            f"--recover) to read its chunks, or run `rosbag reindex` on it ({text})"
         )
     kind = "ROS1 bag" if fmt == "ros1" else "ROS2 bag"
     return f"{where} is not a readable {kind} ({text})"
+
+
+@dataclass(frozen=True)
+class _Ros1Schema:
+    name: str
+    data: bytes
+    encoding: str = "ros1msg"
+
+
+def _ros1_header(data: bytes) -> dict[str, bytes]:
+    """Fields of a ROS1 bag record header (u32 length + ``name=value`` each)."""
+    import struct
+
+    out: dict[str, bytes] = {}
+    pos = 0
+    while pos + 4 <= len(data):
+        (size,) = struct.unpack_from("<I", data, pos)
+        pos += 4
+        name, sep, value = data[pos : pos + size].partition(b"=")
+        if not sep or pos + size > len(data):
+            raise ValueError("bad header field")
+        out[name.decode()] = value
+        pos += size
+    return out
+
+
+def _ros1_records(data: bytes) -> Iterator[tuple[dict[str, bytes], bytes]]:
+    """(header, data) of the whole records in ``data``, up to the first incomplete one."""
+    import struct
+
+    pos = 0
+    while pos + 4 <= len(data):
+        (hlen,) = struct.unpack_from("<I", data, pos)
+        if pos + 8 + hlen > len(data):
+            return
+        try:
+            head = _ros1_header(data[pos + 4 : pos + 4 + hlen])
+        except ValueError:
+            return
+        (dlen,) = struct.unpack_from("<I", data, pos + 4 + hlen)
+        end = pos + 8 + hlen + dlen
+        if end > len(data):
+            return
+        yield head, data[pos + 8 + hlen : end]
+        pos = end
+
+
+class Ros1RecoveryReader(LogReader):
+    """A ROS1 ``.bag`` whose index is missing or cut (recording interrupted), read linearly.
+
+    Chunks are read in file order; a chunk cut by the end of the file gives the whole
+    records of its readable prefix. Connections come from the connection records inside the
+    chunks; message definitions from those records. What was lost lands in ``report``.
+    """
+
+    format: LogFormat = "ros1"
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.paths = (path,)
+        self._size = path.stat().st_size
+        self._types = _TypeResolver()
+        self._conns: dict[int, _Channel] = {}
+        self._passed = False
+        self.report.notes.append(
+            f"{path.name}: index missing or cut, read linearly (`rosbag reindex` rebuilds it)"
+        )
+        counts: Counter[int] = Counter()
+        spans: dict[int, tuple[int, int]] = {}
+        for cid, t, _raw in self._records():
+            counts[cid] += 1
+            lo, hi = spans.get(cid, (t, t))
+            spans[cid] = (min(lo, t), max(hi, t))
+        self._spans = spans
+        self.start_ns = min((lo for lo, _ in spans.values()), default=None)
+        self.end_ns = max((hi for _, hi in spans.values()), default=None)
+        self.topics = _topic_table(self._conns, counts)
+
+    def _connection(self, head: dict[str, bytes], data: bytes) -> None:
+        import struct
+
+        (cid,) = struct.unpack("<I", head["conn"])
+        if cid in self._conns:
+            return
+        topic = head.get("topic", b"").decode()
+        fields = _ros1_header(data)
+        name = fields.get("type", b"?").decode()
+        schema = _Ros1Schema(name, fields.get("message_definition", b""))
+        self._conns[cid] = self._types.channel(topic, "ros1", schema)
+
+    def _records(self) -> Iterator[tuple[int, int, bytes]]:
+        """(connection id, log time ns, raw message) in file order."""
+        import struct
+
+        first = not self._passed
+        self._passed = True
+        with self.paths[0].open("rb") as f:
+            if not f.read(13).startswith(ROSBAG_MAGIC):
+                raise InputError(f"{self.paths[0]} is not a ROS1 bag (bad magic bytes)")
+            while True:
+                pos = f.tell()
+                raw = f.read(4)
+                if not raw:
+                    return
+                cut = len(raw) < 4
+                if not cut:
+                    (hlen,) = struct.unpack("<I", raw)
+                    head_raw = f.read(hlen)
+                    size_raw = f.read(4)
+                    cut = len(head_raw) < hlen or len(size_raw) < 4
+                if cut:
+                    self._lost(pos, first)
+                    return
+                try:
+                    head = _ros1_header(head_raw)
+                except ValueError:
+                    self._lost(pos, first)
+                    return
+                (dlen,) = struct.unpack("<I", size_raw)
+                data = f.read(dlen)
+                op = head.get("op", b"\x00")[0]
+                if op == 0x05:  # chunk
+                    comp = head.get("compression", b"none").decode()
+                    whole = len(data) == dlen
+                    if not whole:
+                        self._lost(pos, first)
+                    inner = _decompress_prefix(comp, data)
+                    for h, d in _ros1_records(inner):
+                        hop = h.get("op", b"\x00")[0]
+                        if hop == 0x07:
+                            self._connection(h, d)
+                        elif hop == 0x02:
+                            (cid,) = struct.unpack("<I", h["conn"])
+                            sec, nsec = struct.unpack("<II", h["time"])
+                            if first and not whole and cid in self._conns:
+                                self.report.recovered[self._conns[cid].topic] += 1
+                            yield cid, sec * 1_000_000_000 + nsec, d
+                    if not whole:
+                        return
+                elif len(data) < dlen:
+                    self._lost(pos, first)
+                    return
+                elif op == 0x07:
+                    self._connection(head, data)
+                elif op == 0x02:
+                    (cid,) = struct.unpack("<I", head["conn"])
+                    sec, nsec = struct.unpack("<II", head["time"])
+                    yield cid, sec * 1_000_000_000 + nsec, data
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        for cid, log_time, data in self._records():
+            ch = self._conns.get(cid)
+            if ch is not None and ch.topic in topics:
+                yield ch.topic, log_time, data
+
+    def _lost(self, pos: int, first: bool) -> None:
+        if first:
+            self.report.truncated = True
+            self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
+
+    def topic_span(self, topic: str) -> tuple[int, int] | None:
+        found = [self._spans[c] for c, ch in self._conns.items() if ch.topic == topic]
+        return (min(a for a, _ in found), max(b for _, b in found)) if found else None
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        for cid, t, raw in self._records():
+            ch = self._conns.get(cid)
+            if ch is None or ch.topic not in topics or ch.decode is None:
+                continue
+            try:
+                yield Message(ch.topic, ch.msgtype, t, ch.decode(raw))
+            except Exception as exc:
+                self.report.add_corrupt(ch.topic, exc)
+
+    def close(self) -> None:
+        return
 
 
 class MergedLogReader(LogReader):
@@ -600,6 +920,8 @@ class MergedLogReader(LogReader):
             self.report.bytes_lost += r.report.bytes_lost
             self.report.damaged_chunks += r.report.damaged_chunks
             self.report.notes.extend(r.report.notes)
+            self.report.recovered.update(r.report.recovered)
+            self.report.lost.update(r.report.lost)
             r.report = self.report
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
@@ -609,6 +931,11 @@ class MergedLogReader(LogReader):
     def _iter(self, topics: set[str]) -> Iterator[Message]:
         gens = [r._iter(topics & set(r.topics)) for r in self._readers if topics & set(r.topics)]
         yield from heapq.merge(*gens, key=lambda m: m.log_time_ns)
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        gens = [r._iter_raw(topics & set(r.topics)) for r in self._readers
+                if topics & set(r.topics)]
+        yield from heapq.merge(*gens, key=lambda m: m[1])
 
     def close(self) -> None:
         for r in self._readers:
@@ -642,8 +969,10 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
         mcaps = sorted(p.glob("*.mcap"))
         if mcaps:
             return "mcap", mcaps
+        if any(p.glob("*.db3")):  # rosbag2 sqlite storage without its metadata.yaml
+            return "ros2", [p]
         raise InputError(
-            f"{p} is a folder without metadata.yaml, .bag or .mcap files: pass a log file "
+            f"{p} is a folder without metadata.yaml, .bag, .mcap or .db3 files: pass a log file "
             "or a ROS2 bag folder"
         )
     if p.name == "metadata.yaml":
@@ -665,11 +994,152 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
     )
 
 
+class Ros2SqliteRecoveryReader(LogReader):
+    """A rosbag2 sqlite3 storage file (``*.db3``) read with the standard library's sqlite3, for
+    ``recover=True``: its metadata.yaml is not needed, and the rows are read in stored order up
+    to the first damaged page (a file cut by an interrupted recording); what was lost lands in
+    ``report``. Types come from rosbags' default (ROS2) typestore."""
+
+    format: LogFormat = "ros2"
+
+    def __init__(self, path: Path) -> None:
+        import sqlite3
+
+        super().__init__()
+        self.paths = (path,)
+        self._types = _TypeResolver()
+        self._copy: Path | None = None
+        try:
+            self._db = sqlite3.connect(f"file:{path}?mode=ro&immutable=1", uri=True)
+            rows = self._topics()
+        except sqlite3.DatabaseError:
+            rows = self._open_cut_copy(path)
+        self._conns = {int(tid): self._types.channel(name, "cdr" if ser == "cdr" else ser,
+                                                     _Ros1Schema(type_, b"", "ros2msg"))
+                       for tid, name, type_, ser in rows}
+        counts: Counter[int] = Counter()
+        lo = hi = None
+        for tid, t, _ in self._rows("SELECT topic_id, timestamp, NULL FROM messages", True):
+            counts[tid] += 1
+            lo = t if lo is None else min(lo, t)
+            hi = t if hi is None else max(hi, t)
+        self.start_ns, self.end_ns = lo, hi
+        self.topics = _topic_table(self._conns, counts)
+
+    def _topics(self) -> list[tuple]:
+        return self._db.execute(
+            "SELECT id, name, type, serialization_format FROM topics").fetchall()
+
+    def _open_cut_copy(self, path: Path) -> list[tuple]:
+        """A file cut short (its header still counts the pages it had) is read from a copy
+        trimmed to whole pages with the page count in its header set to what is there."""
+        import shutil
+        import sqlite3
+        import struct
+        import tempfile
+
+        self._db.close()
+        size = path.stat().st_size
+        with path.open("rb") as f:
+            head = f.read(100)
+        if len(head) < 100 or not head.startswith(SQLITE_MAGIC):
+            raise InputError(f"{path} is not a readable rosbag2 sqlite file (bad header)")
+        page = struct.unpack(">H", head[16:18])[0]
+        page = 65536 if page == 1 else page
+        pages = size // page
+        fd, name = tempfile.mkstemp(prefix="trailmap-recover-", suffix=".db3")
+        os.close(fd)
+        self._copy = Path(name)
+        shutil.copyfile(path, self._copy)
+        with self._copy.open("r+b") as f:
+            f.truncate(pages * page)
+            f.seek(28)
+            f.write(struct.pack(">I", pages))
+        try:
+            self._db = sqlite3.connect(f"file:{self._copy}?mode=ro&immutable=1", uri=True)
+            rows = self._topics()
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise InputError(f"{path} is not a readable rosbag2 sqlite file ({exc})") from None
+        self.report.truncated = True
+        self.report.bytes_lost = max(0, struct.unpack(">I", head[28:32])[0] * page - size)
+        self.report.notes.append(
+            f"{path.name}: sqlite storage cut at {size} bytes; read what its pages hold")
+        return rows
+
+    def _rows(self, query: str, first: bool = False) -> Iterator[tuple[int, int, bytes]]:
+        import sqlite3
+
+        try:
+            for tid, t, data in self._db.execute(query):
+                yield int(tid), int(t), data
+        except sqlite3.DatabaseError as exc:
+            if first:
+                self.report.truncated = True
+                self.report.notes.append(
+                    f"{self.paths[0].name}: sqlite storage damaged ({exc}); the rows before the "
+                    "damage were read")
+
+    def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+        for tid, t, data in self._rows("SELECT topic_id, timestamp, data FROM messages"):
+            ch = self._conns.get(tid)
+            if ch is not None and ch.topic in topics:
+                yield ch.topic, t, bytes(data)
+
+    def _iter(self, topics: set[str]) -> Iterator[Message]:
+        for tid, t, data in self._rows("SELECT topic_id, timestamp, data FROM messages"):
+            ch = self._conns.get(tid)
+            if ch is None or ch.topic not in topics or ch.decode is None:
+                continue
+            try:
+                yield Message(ch.topic, ch.msgtype, t, ch.decode(bytes(data)))
+            except Exception as exc:
+                self.report.add_corrupt(ch.topic, exc)
+
+    def close(self) -> None:
+        self._db.close()
+        if self._copy is not None:
+            self._copy.unlink(missing_ok=True)
+
+
+def _ros2_recovering(folders: Sequence[Path]) -> list[LogReader]:
+    """rosbag2 folders for ``recover=True``: their storage files read directly (MCAP with
+    :class:`McapLogReader`'s recovery, sqlite3 with :class:`Ros2SqliteRecoveryReader`), so a
+    missing or damaged metadata.yaml or a cut storage file loses only what is unreadable."""
+    out: list[LogReader] = []
+    for folder in folders:
+        files = sorted(folder.glob("*.mcap")) + sorted(folder.glob("*.db3"))
+        if not files:
+            raise InputError(f"{folder}: no .mcap or .db3 storage file in this rosbag2 folder")
+        for f in files:
+            out.append(McapLogReader(f, recover=True) if f.suffix == ".mcap"
+                       else Ros2SqliteRecoveryReader(f))
+    return out
+
+
+def _ros1_recovering(paths: Sequence[Path]) -> list[LogReader]:
+    """ROS1 bags for ``recover=True``: indexed ones through rosbags, the others linearly."""
+    out: list[LogReader] = []
+    indexed: list[Path] = []
+    for p in paths:
+        try:
+            BagLogReader([p], "ros1").close()
+            indexed.append(p)
+        except InputError:
+            out.append(Ros1RecoveryReader(p))
+    if indexed:
+        out.insert(0, BagLogReader(indexed, "ros1"))
+    return out
+
+
 def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False) -> LogReader:
     """Open one log, or several merged by log time (e.g. split bags, several MCAP files).
 
-    ``recover=True`` reads what is readable of a truncated or damaged MCAP and reports the loss
-    in ``reader.report``. Raises :class:`InputError` for missing or unreadable inputs.
+    ``recover=True`` reads what is readable of a truncated or damaged MCAP (every whole message
+    of a cut or damaged chunk included), of a ROS1 bag whose index is missing or cut and of a
+    rosbag2 folder (its MCAP or sqlite3 storage read directly), and reports the loss in
+    ``reader.report``. Raises :class:`InputError` for missing or
+    unreadable inputs.
     """
     items = [paths] if isinstance(paths, str | Path) else list(paths)
     if not items:
@@ -684,6 +1154,10 @@ def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False)
             if fmt == "mcap":
                 for p in found:
                     readers.append(McapLogReader(p, recover=recover))
+            elif fmt == "ros1" and recover:
+                readers.extend(_ros1_recovering(found))
+            elif fmt == "ros2" and recover:
+                readers.extend(_ros2_recovering(found))
             else:
                 readers.append(BagLogReader(found, fmt))
     except BaseException:

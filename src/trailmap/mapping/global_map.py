@@ -74,6 +74,18 @@ class _VoxelStore:
     def __len__(self) -> int:
         return self._n
 
+    def state(self) -> dict[str, np.ndarray]:
+        """The store as numpy arrays; :meth:`restore` continues bit-identically."""
+        return {"sorted": self._sorted.copy(), "order": self._order.copy(),
+                **{f"a.{k}": self._view(k).copy() for k in self._arrays}}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self._sorted = np.array(state["sorted"], np.int64)
+        self._order = np.array(state["order"], np.int64)
+        self._arrays = {k: np.array(state[f"a.{k}"], a.dtype) for k, a in self._arrays.items()}
+        self._n = len(self._sorted)
+        self._reserve(max(self._n, 64))
+
     def _view(self, name: str) -> np.ndarray:
         return self._arrays[name][: self._n]
 
@@ -202,7 +214,7 @@ class GlobalMap(_VoxelStore):
     def to_map(
         self,
         *,
-        weight: float = 0.75,
+        weight: float,
         start: np.ndarray | None = None,
         unmatched: str = "drop",
         unmatched_geometric_cost: float = 0.5,
@@ -241,7 +253,7 @@ def build_global_map(
     clouds: Iterable[FusedCloud],
     params: MappingParams | None = None,
     *,
-    weight: float = 0.75,
+    weight: float,
     start: np.ndarray | None = None,
 ) -> TraversabilityMap:
     """Integrate registered fused clouds (map frame) into a voxel map and export it."""

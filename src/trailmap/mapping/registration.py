@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -43,6 +43,7 @@ from trailmap.terrain.stage import TerrainResult
 
 __all__ = [
     "Registration",
+    "RegistrationStage",
     "constraint_eigen",
     "estimate_normals",
     "icp_refine",
@@ -184,6 +185,18 @@ class _NormalCache:
         i = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
         found = self.keys[i] == keys
         return target[found], self.normals[i[found]]
+
+    def state(self) -> dict[str, np.ndarray]:
+        stamp = -1 if self.stamp is None else self.stamp
+        return {"keys": self.keys, "normals": self.normals, "stamp": np.int64(stamp)}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        if not state:
+            return
+        self.keys = np.asarray(state["keys"], np.int64)
+        self.normals = np.asarray(state["normals"], np.float64).reshape(-1, 3)
+        stamp = int(state["stamp"])
+        self.stamp = None if stamp < 0 else stamp
 
 
 def _kernel(p: RegistrationParams):
@@ -364,51 +377,94 @@ class _AdaptiveGain:
         corrected = _from_twist(gain * step, centre) @ reg.initial
         return replace(reg, correction=corrected, gain=gain)
 
+    def state(self) -> dict[str, np.ndarray]:
+        if self.m2 is None:
+            return {}
+        return {"m2": self.m2, "stamp": np.int64(self.stamp or 0)}
 
-def run_registration_stage(
-    clouds: Iterable[TerrainResult],
-    params: RegistrationParams | None = None,
-) -> Iterator[Registration]:
-    """Register each terrain result (time order, map frame) into a growing LiDAR registration
-    map; one :class:`Registration` per input. An input with the same stamp as the previous
-    one (a terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``).
-    The registration map holds voxel means (``voxel_size_m``) of every registered cloud, so
-    its memory grows with the mapped area only. The source is voxel means on the same grid
-    as the map (:func:`voxel_means`): with Open3D's ``voxel_down_sample`` (grid at the cloud's
-    corner) the paper's point-to-point slid tens of metres along path1 in 60 s. An accepted
-    step beyond the initial guess is weighed against ICP's noise (per-axis adaptive gain,
-    ``RegistrationParams``)."""
-    p = params or RegistrationParams()
-    reg_map = VoxelPoints(p.voxel_size_m)
-    gain = _AdaptiveGain(p)
-    normals = _NormalCache(p)
-    prev: Registration | None = None
-    for result in clouds:
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        if state:
+            self.m2 = np.asarray(state["m2"], np.float64)
+            self.stamp = int(state["stamp"])
+
+
+class RegistrationStage:
+    """Registration one terrain result at a time (time order, map frame): :meth:`process`
+    returns its :class:`Registration`. The registration map holds voxel means
+    (``voxel_size_m``) of every registered cloud, so its memory grows with the mapped area
+    only. The source is voxel means on the same grid as the map (:func:`voxel_means`): with
+    Open3D's ``voxel_down_sample`` (grid at the cloud's corner) the paper's point-to-point slid
+    tens of metres along path1 in 60 s. An accepted step beyond the initial guess is weighed
+    against ICP's noise (per-axis adaptive gain, ``RegistrationParams``). :meth:`state` /
+    :meth:`restore` carry the map, the gain's window, the map normals and the previous
+    result across processes (the stage cache resumes from them)."""
+
+    def __init__(self, params: RegistrationParams | None = None) -> None:
+        self.params = params or RegistrationParams()
+        self.reg_map = VoxelPoints(self.params.voxel_size_m)
+        self.gain = _AdaptiveGain(self.params)
+        self.normals = _NormalCache(self.params)
+        self.prev: Registration | None = None
+
+    def process(self, result: TerrainResult) -> Registration:
+        p, prev = self.params, self.prev
         stamp = int(result.stamp_ns)
         if prev is not None and stamp == prev.stamp_ns:
-            yield replace(prev, reused=True)
-            continue
+            return replace(prev, reused=True)
         initial = np.eye(4) if prev is None else prev.correction
         src = voxel_means(result.cloud.points, p.voxel_size_m)
         sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
-        elif len(reg_map) == 0:
+        elif len(self.reg_map) == 0:
             reg = _odometry(stamp, initial, "first", len(src), centre=sensor)
         else:
             at = apply(initial, sensor[None])[0]
             if p.estimator == "point_to_plane" or p.min_constraint > 0:
-                target, target_normals = normals.target(reg_map, at, stamp)
+                target, target_normals = self.normals.target(self.reg_map, at, stamp)
             else:
-                target, target_normals = reg_map.within(at, p.target_radius_m), None
+                target, target_normals = self.reg_map.within(at, p.target_radius_m), None
             reg = icp_refine(src, target, initial, p, stamp_ns=stamp, centre=sensor,
                              target_normals=target_normals)
             if reg.accepted:
-                reg = gain.update(reg)
+                reg = self.gain.update(reg)
         if p.enabled:
-            reg_map.add(apply(reg.correction, src))
-        prev = reg
-        yield reg
+            self.reg_map.add(apply(reg.correction, src))
+        self.prev = reg
+        return reg
+
+
+    def state(self) -> dict[str, np.ndarray]:
+        out = {f"map.{k}": v for k, v in self.reg_map.state().items()}
+        out.update({f"gain.{k}": v for k, v in self.gain.state().items()})
+        out.update({f"normals.{k}": v for k, v in self.normals.state().items()})
+        if self.prev is not None:
+            for f in fields(Registration):
+                out[f"prev.{f.name}"] = np.asarray(getattr(self.prev, f.name))
+        return out
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        def part(prefix: str) -> dict[str, np.ndarray]:
+            return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+
+        self.reg_map.restore(part("map."))
+        self.gain.restore(part("gain."))
+        self.normals.restore(part("normals."))
+        prev = part("prev.")
+        self.prev = None if not prev else Registration(**{
+            k: (v.item() if v.ndim == 0 else np.array(v)) for k, v in prev.items()})
+
+
+def run_registration_stage(
+    clouds: Iterable[TerrainResult],
+    params: RegistrationParams | None = None,
+) -> Iterator[Registration]:
+    """:class:`RegistrationStage` over terrain results (time order, map frame); one
+    :class:`Registration` per input. An input with the same stamp as the previous one (a
+    terrain cloud shared by two RGB-D keyframes) repeats that registration (``reused``)."""
+    stage = RegistrationStage(params)
+    for result in clouds:
+        yield stage.process(result)
 
 
 def systematic_correction_warnings(

@@ -1,5 +1,7 @@
-"""planning: traversability-biased RRT*, waypoints for FALCO, the Husky follower model, plan
-pictures, and the plan stage end to end (:func:`run_plan`, :func:`write_plan_outputs`)."""
+"""planning: traversability-biased RRT* (:func:`prepare_map` -> :class:`PreparedMap`, then
+:func:`plan_on_map` with an ``on_improve`` callback and a pluggable :class:`EdgeValidator`; or
+:func:`plan_path` for both), waypoints for FALCO, the Husky follower model, plan
+pictures, and the plan stage end to end (:func:`run_plan`)."""
 
 from __future__ import annotations
 
@@ -8,14 +10,22 @@ from typing import TYPE_CHECKING
 from trailmap.planning.follower import FollowerResult, follow_path
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.planning.rrt_star import (
+    EdgeChecker,
+    EdgeValidator,
     EmptyMapError,
     GoalInObstacleError,
     GoalOffMapError,
+    ImproveCallback,
+    NoValidEdgeError,
     PlanningError,
     PlanResult,
+    PreparedMap,
     StartInObstacleError,
     StartOffMapError,
+    plan_on_map,
     plan_path,
+    prepare_map,
+    prepared_map_key,
 )
 from trailmap.planning.waypoints import (
     Waypoints,
@@ -26,39 +36,44 @@ from trailmap.planning.waypoints import (
 )
 
 if TYPE_CHECKING:
-    from trailmap.planning.pipeline import (
+    from trailmap.planning.stage import (
         GoalUnreachableError,
         PlanOutcome,
         on_trail_fraction,
         run_plan,
-        write_plan_outputs,
+        unreachable_message,
     )
 
-# the end-to-end stage pulls in cv2 and the MCAP writer: imported on first use
+# the end-to-end stage is imported on first use
 _PIPELINE = frozenset(
-    {"GoalUnreachableError", "PlanOutcome", "on_trail_fraction", "run_plan", "write_plan_outputs"}
+    {"GoalUnreachableError", "PlanOutcome", "on_trail_fraction", "run_plan", "unreachable_message"}
 )
 
 
 def __getattr__(name: str):
     if name in _PIPELINE:
-        from trailmap.planning import pipeline
+        from trailmap.planning import stage
 
-        return getattr(pipeline, name)
+        return getattr(stage, name)
     raise AttributeError(f"module 'trailmap.planning' has no attribute {name!r}")
 
 
 __all__ = [
+    "EdgeChecker",
+    "EdgeValidator",
     "EmptyMapError",
     "FollowerParams",
     "FollowerResult",
     "GoalInObstacleError",
     "GoalOffMapError",
     "GoalUnreachableError",
+    "ImproveCallback",
+    "NoValidEdgeError",
     "PlanOutcome",
     "PlanResult",
     "PlannerParams",
     "PlanningError",
+    "PreparedMap",
     "StartInObstacleError",
     "StartOffMapError",
     "WaypointParams",
@@ -66,10 +81,13 @@ __all__ = [
     "Waypoints",
     "follow_path",
     "on_trail_fraction",
+    "plan_on_map",
     "plan_path",
     "plan_waypoints",
+    "prepare_map",
+    "prepared_map_key",
     "run_plan",
     "schedule_waypoints",
     "select_waypoints",
-    "write_plan_outputs",
+    "unreachable_message",
 ]

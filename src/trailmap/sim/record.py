@@ -23,6 +23,12 @@ import yaml
 
 from trailmap import __version__
 from trailmap.classes import CLASS_NAMES, NUM_CLASSES
+from trailmap.io.velodyne import (
+    HDL32E_LASER_OF_RING,
+    VELODYNE_SCAN,
+    encode_hdl32e,
+    velodyne_scan_msg,
+)
 from trailmap.io.writer import (
     BackgroundWriter,
     LogFormat,
@@ -33,7 +39,7 @@ from trailmap.io.writer import (
 )
 from trailmap.robot import RobotProfile
 from trailmap.sim import sensors
-from trailmap.sim.config import SimConfig
+from trailmap.sim.config import LidarConfig, SimConfig
 from trailmap.sim.drive import Drive, plan_drive
 from trailmap.sim.sensors import CameraRenderer, Hdl32e, LidarScanData, NoisePool, intrinsics_for
 from trailmap.sim.truth import ground_truth_dir
@@ -108,6 +114,21 @@ def pointcloud_msg(stamp_ns: int, frame_id: str, scan: LidarScanData) -> dict:
     return pointcloud2_msg(stamp_ns, frame_id, arr)
 
 
+def packets_msg(stamp_ns: int, cfg: LidarConfig, lidar: Hdl32e, scan: LidarScanData) -> dict:
+    """velodyne_msgs/VelodyneScan dict of one simulated turn: the HDL-32E packets the driver
+    would publish (header stamp = first firing, like the driver's timestamp_first_packet)."""
+    columns = lidar.columns
+    # a laser fires < 0.8 column after its firing's start (laser_delays): floor finds the column
+    col = np.floor(scan.time.astype(np.float64) * cfg.rate_hz * columns + 0.01).astype(np.int64)
+    laser = HDL32E_LASER_OF_RING[scan.ring]
+    dist = np.linalg.norm(scan.points.astype(np.float64), axis=1)
+    # sim column c looks at pi - c * 2 pi / columns (CCW from +x); Velodyne azimuth is clockwise
+    azimuth = np.arange(columns) * (360.0 / columns) - 180.0
+    times = stamp_ns + np.round(lidar.column_time * 1e9).astype(np.int64)
+    stamps, packets = encode_hdl32e(col, laser, dist, scan.intensity, azimuth, times)
+    return velodyne_scan_msg(stamp_ns, cfg.frame_id, stamps, packets)
+
+
 def image_msg(stamp_ns: int, frame_id: str, data: np.ndarray, encoding: str) -> dict:
     h, w = data.shape[:2]
     return {
@@ -157,6 +178,34 @@ def odometry_msg(stamp_ns: int, cfg, position, quat, linear, angular) -> dict:
         },
         "twist": {"twist": {"linear": _vec(linear), "angular": _vec(angular)}, "covariance": cov},
     }
+
+
+def pose_stamped_msg(stamp_ns: int, cfg, position, quat) -> dict:
+    """geometry_msgs/PoseStamped dict: base_link's pose in ``cfg.frame_id``."""
+    return {
+        "header": header(stamp_ns, cfg.frame_id),
+        "pose": {"position": _vec(position), "orientation": _quat(quat)},
+    }
+
+
+def pose_covariance_msg(stamp_ns: int, cfg, position, quat) -> dict:
+    """geometry_msgs/PoseWithCovarianceStamped dict (AMCL style): the pose and a covariance."""
+    cov = np.zeros(36)
+    cov[[0, 7, 14]] = 0.01
+    cov[[21, 28, 35]] = 0.001
+    return {
+        "header": header(stamp_ns, cfg.frame_id),
+        "pose": {
+            "pose": {"position": _vec(position), "orientation": _quat(quat)},
+            "covariance": cov,
+        },
+    }
+
+
+POSE_MESSAGES = {
+    "pose": ("geometry_msgs/msg/PoseStamped", pose_stamped_msg),
+    "pose_covariance": ("geometry_msgs/msg/PoseWithCovarianceStamped", pose_covariance_msg),
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,12 +309,20 @@ def simulate(
             elif kind == "lidar":
                 scan = lidar.scan(world, drive.truth, t_base_lidar, stamp, lidar_noise)
                 summary.lidar_points.append(len(scan.points))
-                write(
-                    sim.lidar.topic,
-                    "sensor_msgs/msg/PointCloud2",
-                    log_ns,
-                    pointcloud_msg(stamp, sim.lidar.frame_id, scan),
-                )
+                if sim.lidar.packets:
+                    write(
+                        sim.lidar.packets_topic,
+                        VELODYNE_SCAN,
+                        log_ns,
+                        packets_msg(stamp, sim.lidar, lidar, scan),
+                    )
+                else:
+                    write(
+                        sim.lidar.topic,
+                        "sensor_msgs/msg/PointCloud2",
+                        log_ns,
+                        pointcloud_msg(stamp, sim.lidar.frame_id, scan),
+                    )
             elif kind == "camera":
                 frame = renderer.next()
                 fid = sim.camera.frame_id
@@ -306,26 +363,33 @@ def simulate(
                 cam_index += 1
             else:
                 i = odom_index[int(stamp)]
-                lin, ang = _body_twist(drive, stamp)
-                write(
-                    sim.odometry.topic,
-                    "nav_msgs/msg/Odometry",
-                    log_ns,
-                    odometry_msg(
-                        stamp, sim.odometry, odom.positions[i], odom.quaternions[i], lin, ang
-                    ),
-                )
-                t_ob = odom.transforms_at([stamp])[0]
-                write(
-                    "/tf",
-                    "tf2_msgs/msg/TFMessage",
-                    log_ns,
-                    {
-                        "transforms": [
-                            transform_msg(stamp, sim.odometry.frame_id, robot.base_frame, t_ob)
-                        ]
-                    },
-                )
+                kind_msg = sim.odometry.message
+                pos, quat = odom.positions[i], odom.quaternions[i]
+                if kind_msg == "odometry":
+                    lin, ang = _body_twist(drive, stamp)
+                    write(
+                        sim.odometry.topic,
+                        "nav_msgs/msg/Odometry",
+                        log_ns,
+                        odometry_msg(stamp, sim.odometry, pos, quat, lin, ang),
+                    )
+                elif kind_msg in POSE_MESSAGES:
+                    msgtype, build = POSE_MESSAGES[kind_msg]
+                    write(
+                        sim.odometry.topic, msgtype, log_ns, build(stamp, sim.odometry, pos, quat)
+                    )
+                if kind_msg in ("odometry", "tf"):
+                    t_ob = odom.transforms_at([stamp])[0]
+                    write(
+                        "/tf",
+                        "tf2_msgs/msg/TFMessage",
+                        log_ns,
+                        {
+                            "transforms": [
+                                transform_msg(stamp, sim.odometry.frame_id, robot.base_frame, t_ob)
+                            ]
+                        },
+                    )
             if progress:
                 progress((stamp - START_NS) * 1e-9, drive.duration_s)
         summary.loop_s = time.perf_counter() - loop0
@@ -444,7 +508,16 @@ def write_ground_truth(
             },
             "robot": robot.model_dump(mode="json"),
             "sim": sim.model_dump(mode="json"),
-            "topics": {**topics, "lidar": sim.lidar.topic, "odometry": sim.odometry.topic},
+            "topics": {
+                **topics,
+                "lidar": sim.lidar.packets_topic if sim.lidar.packets else sim.lidar.topic,
+                "odometry": sim.odometry.topic if sim.odometry.message != "tf" else None,
+            },
+            "pose_source": (
+                f"tf:{sim.odometry.frame_id}:{robot.base_frame}"
+                if sim.odometry.message == "tf"
+                else sim.odometry.topic
+            ),
             "message_counts": dict(summary.counts),
         }
         (tmp / "recording.json").write_text(json.dumps(meta, indent=1))
