@@ -117,3 +117,58 @@ def test_stage_corrects_odometry_drift_and_reuses_shared_clouds():
     off = list(run_registration_stage(clouds, RegistrationParams(enabled=False)))
     assert {r.reason for r in off} == {"disabled"}
     assert all(np.array_equal(r.correction, np.eye(4)) for r in off)
+
+
+@pytest.fixture(scope="module")
+def sample_terrain():
+    """The small sample recording's terrain clouds (50 scans, map frame)."""
+    from trailmap.config import PipelineConfig
+    from trailmap.pipeline import Pipeline
+
+    from .conftest import SAMPLES
+
+    results: list[TerrainResult] = []
+    with Pipeline(PipelineConfig()) as pipe:
+        pipe.terrain(SAMPLES / "small" / "trail_small.mcap", None, truth=False,
+                     on_result=results.append)
+    return results
+
+
+def _assert_same(a, b) -> None:
+    from dataclasses import fields
+
+    from trailmap.mapping.registration import Registration
+
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        for f in fields(Registration):
+            va, vb = getattr(ra, f.name), getattr(rb, f.name)
+            # bit for bit: NaN fitness of an odometry result equals itself
+            np.testing.assert_array_equal(np.asarray(va), np.asarray(vb), err_msg=f.name)
+
+
+@pytest.mark.parametrize("estimator", ["point_to_plane", "gicp"])
+def test_registration_is_bit_for_bit_reproducible(sample_terrain, estimator):
+    """Open3D's parallel reductions would make two runs differ by ~1e-16 m per ICP call;
+    single-threaded, two runs on the same clouds give identical registrations, and a stage
+    restored from a snapshot (through npz bytes, as the cache stores it) continues exactly."""
+    import io
+
+    from trailmap.mapping.registration import RegistrationStage
+
+    params = RegistrationParams(estimator=estimator)
+    first = list(run_registration_stage(sample_terrain, params))
+    second = list(run_registration_stage(sample_terrain, params))
+    assert sum(r.accepted for r in first) > 0.8 * len(first)
+    _assert_same(first, second)
+
+    stage = RegistrationStage(params)
+    head = [stage.process(r) for r in sample_terrain[:23]]
+    buf = io.BytesIO()
+    np.savez(buf, **stage.state())
+    with np.load(io.BytesIO(buf.getvalue())) as z:
+        snapshot = {k: z[k] for k in z.files}
+    resumed = RegistrationStage(params)
+    resumed.restore(snapshot)
+    tail = [resumed.process(r) for r in sample_terrain[23:]]
+    _assert_same(first, head + tail)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -48,6 +49,7 @@ __all__ = [
     "estimate_normals",
     "icp_refine",
     "run_registration_stage",
+    "single_threaded",
     "systematic_correction_warnings",
 ]
 
@@ -148,13 +150,35 @@ def _improves(src: np.ndarray, tgt: np.ndarray, initial: np.ndarray, icp: np.nda
     return after <= (1.0 - p.min_improvement) * before
 
 
+@contextmanager
+def single_threaded() -> Iterator[None]:
+    """Open3D on one thread inside the block (its previous limit restored after).
+
+    Open3D's ICP and GICP sum their normal equations and the fitness over the correspondences
+    in parallel (oneAPI TBB in Open3D 0.20), in an order that changes from run to run: the
+    transforms then differ by ~1e-16 m per call, which the adaptive gain and the growing map
+    amplify to ~1e-12 m over a drive, so a resumed build would not equal an uninterrupted
+    one bit for bit. On one thread the order is fixed and every result is reproducible
+    (measured on this 2-core machine: no slower, bench/bench_registration.py)."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
 def estimate_normals(points: np.ndarray, p: RegistrationParams) -> np.ndarray:
     """(N, 3) unit normals of (N, 3) points: Open3D, ``normal_radius_m`` / ``normal_max_nn``
     neighbourhoods (a point without neighbours gets (0, 0, 1))."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m, p.normal_max_nn))
+    with single_threaded():
+        pc.estimate_normals(
+            o3d.geometry.KDTreeSearchParamHybrid(p.normal_radius_m, p.normal_max_nn))
     return np.asarray(pc.normals).copy()
 
 
@@ -295,16 +319,18 @@ def icp_refine(
         t.normals = o3d.utility.Vector3dVector(
             estimate_normals(tgt, p) if target_normals is None else target_normals)
     criteria = reg.ICPConvergenceCriteria(max_iteration=p.max_iterations)
-    if p.estimator == "point_to_point":
-        res = reg.registration_icp(s, t, p.max_correspondence_m, init,
-                                   reg.TransformationEstimationPointToPoint(), criteria)
-    elif p.estimator == "point_to_plane":
-        res = reg.registration_icp(s, t, p.max_correspondence_m, init,
-                                   reg.TransformationEstimationPointToPlane(_kernel(p)), criteria)
-    else:
-        res = reg.registration_generalized_icp(
-            s, t, p.max_correspondence_m, init,
-            reg.TransformationEstimationForGeneralizedICP(1e-3, _kernel(p)), criteria)
+    with single_threaded():  # bit-for-bit reproducible (see single_threaded)
+        if p.estimator == "point_to_point":
+            res = reg.registration_icp(s, t, p.max_correspondence_m, init,
+                                       reg.TransformationEstimationPointToPoint(), criteria)
+        elif p.estimator == "point_to_plane":
+            res = reg.registration_icp(
+                s, t, p.max_correspondence_m, init,
+                reg.TransformationEstimationPointToPlane(_kernel(p)), criteria)
+        else:
+            res = reg.registration_generalized_icp(
+                s, t, p.max_correspondence_m, init,
+                reg.TransformationEstimationForGeneralizedICP(1e-3, _kernel(p)), criteria)
     icp = np.asarray(res.transformation, dtype=np.float64).copy()
     fitness, rmse = float(res.fitness), float(res.inlier_rmse)
     centre = src.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64)
