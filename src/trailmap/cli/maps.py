@@ -107,6 +107,11 @@ def build_map(
     model: Annotated[
         Path | None, typer.Option(help="segmentation model (default: the shipped trailnet.pt)")
     ] = None,
+    registration: Annotated[
+        str | None,
+        typer.Option(help="off | point-to-point (the paper's) | point-to-plane | gicp "
+                     "(config: point-to-plane)"),
+    ] = None,
     lidar_topic: LidarTopic = None,
     rgb_topic: RgbTopic = None,
     depth_topic: DepthTopic = None,
@@ -123,7 +128,7 @@ def build_map(
 ) -> None:
     """Fuse semantics and terrain geometry of a log into one global traversability map."""
     cfg = _config(config, fusion__weight=weight, segmenter__backend=segmenter,
-                  segmenter__model=model)
+                  segmenter__model=model, **_registration_options(registration))
     overrides = topic_overrides(
         lidar=lidar_topic,
         rgb=rgb_topic,
@@ -141,16 +146,30 @@ def build_map(
     _print_build(result)
 
 
+def _registration_options(choice: str | None) -> dict:
+    """``--registration`` as config overrides (``mapping.registration.enabled/estimator``)."""
+    if choice is None:
+        return {}
+    name = choice.strip().lower().replace("-", "_")
+    if name == "off":
+        return {"mapping__registration__enabled": False}
+    if name not in ("point_to_point", "point_to_plane", "gicp"):
+        raise TrailmapError(f"--registration {choice}: use off, point-to-point, "
+                            "point-to-plane or gicp")
+    return {"mapping__registration__enabled": True, "mapping__registration__estimator": name}
+
+
 def _print_build(result) -> None:
     r = result.report
     icp = r["icp"]
     drops = ", ".join(f"{n} {why}" for why, n in r["frames_dropped"].items())
     if not icp["enabled"]:
-        icp_line = "disabled (odometry only)"
+        icp_line = "disabled"
     else:
         fit = "-" if icp["mean_fitness"] is None else f"{icp['mean_fitness']:.3f}"
         rmse = "-" if icp["mean_rmse"] is None else f"{icp['mean_rmse']:.3f}"
-        icp_line = f"{icp['accepted']} of {icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m"
+        icp_line = (f"{icp['estimator'].replace('_', '-')} ICP: {icp['accepted']} of "
+                    f"{icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m")
     cached = [f"{s} {c.cached}" for s, c in result.counters.items() if c.cached]
     table = Table(title=f"map of {r['log']} (w = {r['weight']:g})", show_header=False,
                   show_edge=False)
@@ -165,9 +184,10 @@ def _print_build(result) -> None:
          "without geometry left out)"),
         (f"traversable (T >= {r['traversable_threshold']:g})",
          f"{100 * r['traversable_fraction']:.1f} %"),
-        ("ICP", icp_line),
-        ("final correction", f"{icp['final_correction_m']:.3f} m, "
-         f"{icp['final_correction_deg']:.2f} deg"),
+        ("registration", icp_line),
+        *([] if not icp["enabled"] else [
+            ("final correction", f"{icp['final_correction_m']:.3f} m, "
+             f"{icp['final_correction_deg']:.2f} deg")]),
         ("segmenter", r["segmenter"]),
         ("from cache", ", ".join(cached) if cached else "nothing"),
         ("time", f"{r['wall_s']:.1f} s ("
@@ -178,6 +198,8 @@ def _print_build(result) -> None:
     for line in result.notes:
         if line not in _Progress.printed:
             console.print(f"[yellow]note:[/] {line}", highlight=False)
+    for line in (r.get("truth") or {}).get("lines", []):
+        out.print(f"ground truth: {line}", highlight=False)
     names = ", ".join(p.name for p in result.outputs)
     out.print(f"wrote {result.out_dir}/ ({names})")
 

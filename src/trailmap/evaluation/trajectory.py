@@ -210,6 +210,8 @@ class SurfaceError:
     skipped: int
 
     def lines(self) -> list[str]:
+        if self.points == 0:
+            return [f"{self.name} map surface: no map point over open ground of the truth"]
         return [
             f"{self.name} map surface: |dz| to the true ground median {self.median_m:.3f} m, "
             f"p95 {self.p95_m:.3f} m over {self.points} points on open ground"

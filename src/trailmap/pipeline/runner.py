@@ -32,6 +32,7 @@ import numpy as np
 
 from trailmap.config import PipelineConfig
 from trailmap.errors import InputError
+from trailmap.evaluation.build_truth import evaluate_build, find_build_truth
 from trailmap.io import (
     LogReader,
     RGBDReport,
@@ -49,7 +50,11 @@ from trailmap.io import (
 from trailmap.io.mapfile import load_map, load_map_meta, map_folder
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe, pair_keyframes, semantic_cost
 from trailmap.mapping.global_map import GlobalMap
-from trailmap.mapping.registration import Registration, RegistrationStage
+from trailmap.mapping.registration import (
+    Registration,
+    RegistrationStage,
+    systematic_correction_warnings,
+)
 from trailmap.pipeline import outputs
 from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache
 from trailmap.pipeline.keys import stage_key, topic_digests
@@ -100,11 +105,13 @@ class StageCounter:
 
 @dataclass(frozen=True)
 class IcpStats:
-    """ICP over the distinct registered clouds: runs, accepted, rejections by reason, mean
-    fitness and RMSE (m) of the accepted runs (None when none), largest accepted step (m, deg)
-    and the final correction's size against pure odometry (m, deg)."""
+    """ICP over the distinct registered clouds: the estimator (None when disabled), runs,
+    accepted, rejections by reason, mean fitness and RMSE (m) of the accepted runs (None when
+    none), largest accepted step (m, deg) and the final correction's size against pure
+    odometry (m, deg)."""
 
     enabled: bool
+    estimator: str | None
     registrations: int
     runs: int
     accepted: int
@@ -541,12 +548,14 @@ class Pipeline:
         mp = cfg.mapping
         if out_dir is not None:
             outputs.check_output_folder(out_dir, "map")
+        truth = find_build_truth(log)  # None unless a simulator recording
         lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar"),
                         PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
         with lg.reader:
             keys = {"perception": self._perception_key(lg), "terrain": self._terrain_key(lg, None)}
             self._verify_reads(keys)
             sensor = self._run_sensor_stages(lg, keys, ("perception", "terrain"), None)
+            odometry = lg.trajectory if truth is not None else None
         p_entry = self.cache.entry("perception", keys["perception"])
         t_entry = self.cache.entry("terrain", keys["terrain"])
 
@@ -565,6 +574,13 @@ class Pipeline:
 
         # the report and the outputs at the run's w
         report, keyframes = self._build_report(lg, sensor, fusion, regs, tmap, stats)
+        report["truth"] = None
+        if truth is not None:  # against the simulator's ground truth
+            with self._clock.stage("truth"):
+                judged = evaluate_build(
+                    truth, odometry, kf_terrain,
+                    np.stack([regs[s].correction for s in kf_terrain]), tmap.points)
+            report["truth"] = {**judged.report, "lines": judged.lines}
         report["cache"] = {"root": None if self.cache.ephemeral else str(self.cache.root),
                            "keys": keys}
         written: list[Path] = []
@@ -738,7 +754,7 @@ class Pipeline:
                 f"{mp.association.radius_m} m"
             )
         ordered = [regs[s] for s in fusion["terrain_stamps"]]
-        icp = _icp_stats(ordered, mp.registration.enabled)
+        icp = _icp_stats(ordered, mp.registration.enabled, mp.registration.estimator)
         frames_dropped = {
             "RGB without depth": rgbd["unpaired_rgb"], "outside pose coverage":
             rgbd["outside_pose"], "before camera_info": rgbd["no_camera_info"],
@@ -754,6 +770,8 @@ class Pipeline:
         if icp.rejected:
             notes.append("ICP rejected (odometry kept): " + ", ".join(
                 f"{n} {k}" for k, n in icp.rejected.items()))
+        if icp.enabled:
+            notes += systematic_correction_warnings(ordered)
         keyframes = []
         for r in records:
             reg = regs[r["terrain_stamp_ns"]]
@@ -1041,7 +1059,7 @@ class _ChunkedRun:
         return self.entry.summary
 
 
-def _icp_stats(regs: list[Registration], enabled: bool) -> IcpStats:
+def _icp_stats(regs: list[Registration], enabled: bool, estimator: str) -> IcpStats:
     runs = [r for r in regs if r.ran_icp]
     ok = [r for r in regs if r.accepted]
     rejected: dict[str, int] = {}
@@ -1051,6 +1069,7 @@ def _icp_stats(regs: list[Registration], enabled: bool) -> IcpStats:
     last = regs[-1] if regs else None
     return IcpStats(
         enabled=enabled,
+        estimator=estimator if enabled else None,
         registrations=len(regs),
         runs=len(runs),
         accepted=len(ok),

@@ -1,0 +1,110 @@
+"""build-map judged against the simulator's ground truth: APE/RPE of raw odometry and of the
+registered trajectory and the map's surface error in the summary and build.json (strict JSON),
+and `--registration off|point-to-point|point-to-plane|gicp` on the command line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from trailmap.cli import app
+from trailmap.evaluation.build_truth import evaluate_build, find_build_truth
+from trailmap.sim.truth import load_ground_truth
+from trailmap.types import Trajectory
+
+from .conftest import SAMPLES
+
+runner = CliRunner()
+SMALL = SAMPLES / "small" / "trail_small.mcap"
+
+
+def _build(tmp_path, *args: str):
+    out = tmp_path / "map"
+    result = runner.invoke(app, ["build-map", str(SMALL), "--segmenter", "labels", "--out",
+                                 str(out), "--no-cache", *args])
+    assert result.exit_code == 0, result.output
+    text = (out / "build.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    return result.output, json.loads(text)
+
+
+def _row(output: str, name: str) -> str:
+    """The value of summary row ``name`` (the table's separator left out)."""
+    for line in output.splitlines():
+        words = line.replace("\u2502", " ").split()
+        if words[:1] == [name]:
+            return " ".join(words[1:])
+    raise AssertionError(f"no row {name!r} in:\n{output}")
+
+
+def test_registration_off_says_disabled_and_reports_the_truth(tmp_path):
+    output, report = _build(tmp_path, "--registration", "off")
+    assert _row(output, "registration") == "disabled"
+    assert "final correction" not in output and "accepted" not in output
+    text = " ".join(output.split())
+    assert report["icp"]["enabled"] is False and report["icp"]["estimator"] is None
+    truth = report["truth"]
+    assert truth["poses"] == 20
+    odo, reg = truth["odometry"], truth["registered"]
+    # registration off: the registered trajectory is the odometry
+    assert odo["ape_translation_m"] == reg["ape_translation_m"]
+    assert 0 < odo["ape_translation_m"]["mean"] < 0.1  # the simulator's small drift
+    assert odo["rpe_translation_m"]["n"] > 0 and odo["ape_rotation_deg"]["mean"] >= 0
+    surface = truth["map_surface"]
+    assert surface["points"] > 1000 and 0 < surface["median_m"] <= surface["p95_m"] < 0.1
+    assert "ground truth: odometry: APE" in text and "ground truth: registered: APE" in text
+    assert "built map surface" in text
+
+
+@pytest.mark.parametrize(("option", "estimator"), [("point-to-point", "point_to_point"),
+                                                    ("gicp", "gicp")])
+def test_registration_is_chosen_on_the_command_line(tmp_path, option, estimator):
+    output, report = _build(tmp_path, "--registration", option)
+    assert report["icp"]["estimator"] == estimator and report["icp"]["runs"] > 0
+    assert _row(output, "registration").startswith(f"{option} ICP:")
+    config = (tmp_path / "map" / "config.yaml").read_text()
+    assert f"estimator: {estimator}" in config
+    assert report["truth"]["registered"]["ape_translation_m"]["n"] == 20
+
+
+def test_a_bad_registration_choice_is_one_line(tmp_path):
+    result = runner.invoke(app, ["build-map", str(SMALL), "--registration", "icp", "--out",
+                                 str(tmp_path / "m"), "--no-cache"])
+    assert result.exit_code != 0
+    assert "--registration icp" in result.output and "point-to-plane" in result.output
+    assert "Traceback" not in result.output
+
+
+def test_evaluate_build_measures_what_the_corrections_fix():
+    """Odometry 0.2 m off (x) and 0.1 m up from the truth; corrections that undo it give a
+    registered APE of zero, and a map with no point on open ground gives None, not NaN."""
+    truth = load_ground_truth(SMALL)
+    t = truth.trajectory
+    shifted = Trajectory(t.stamps_ns, t.positions + np.array([0.2, 0.0, 0.1]), t.quaternions)
+    stamps = t.stamps_ns[5:-5:7]
+    undo = np.tile(np.eye(4), (len(stamps), 1, 1))
+    undo[:, :3, 3] = [-0.2, 0.0, -0.1]
+    judged = evaluate_build(truth, shifted, stamps, undo, t.positions)
+    odo, reg = judged.report["odometry"], judged.report["registered"]
+    assert odo["ape_translation_m"]["mean"] == pytest.approx(math.hypot(0.2, 0.1))
+    assert odo["ape_vertical_m"]["mean"] == pytest.approx(0.1)
+    assert reg["ape_translation_m"]["max"] == pytest.approx(0.0, abs=1e-9)
+    assert odo["rpe_translation_m"]["mean"] == pytest.approx(0.0, abs=1e-9)  # a constant offset
+
+    empty = evaluate_build(truth, shifted, stamps, undo, np.empty((0, 3)))
+    assert empty.report["map_surface"]["median_m"] is None
+    assert json.dumps(empty.report, allow_nan=False)
+    assert any("no map point" in line for line in empty.lines)
+
+
+def test_a_real_recording_has_no_truth(tmp_path):
+    import shutil
+
+    log = tmp_path / "copy.mcap"
+    shutil.copy(SMALL, log)
+    assert find_build_truth(log) is None
+    assert find_build_truth([SMALL, log]) is not None
