@@ -224,31 +224,41 @@ def main() -> int:
 
 
 def _figures(name: str, rows: dict) -> list[dict]:
-    """The issue's targets for the default estimator against odometry only."""
-    default = RegistrationParams().estimator
-    if "off" not in rows or default not in rows:
+    """The issue's targets, per estimator against odometry only (``off``): drift-free (x1)
+    surface median and p95 within +10 % of odometry's; drifted (x5, x20) APE (translation,
+    mean) and surface median and p95 lowered by >= 30 %; time per scan <= 40 ms for the
+    default estimator (the others' times are information)."""
+    if "off" not in rows:
         return []
-    off, reg = rows["off"], rows[default]
-    figs = []
+    default = RegistrationParams().estimator
+    off = rows["off"]
     drifted = not name.endswith("_x1")
-    for key in ("median_m", "p95_m"):
-        a, b = off["surface"][key], reg["surface"][key]
+    figs = []
+    for est, reg in rows.items():
+        if est == "off":
+            continue
+        for key in ("median_m", "p95_m"):
+            a, b = off["surface"][key], reg["surface"][key]
+            if drifted:
+                figs.append({"metric": f"{name} {est} surface {key} lowered",
+                             "value": round(1 - b / a, 3), "unit": "", "target": ">= 0.30",
+                             "ok": bool(b <= 0.7 * a)})
+            else:
+                figs.append({"metric": f"{name} {est} surface {key} reg/odom",
+                             "value": round(b / a, 3), "unit": "", "target": "<= 1.10",
+                             "ok": bool(b <= 1.1 * a)})
+        a = off["trajectory"]["ape_translation_m"]["mean"]
+        b = reg["trajectory"]["ape_translation_m"]["mean"]
         if drifted:
-            figs.append({"metric": f"{name} surface {key} lowered", "value": round(1 - b / a, 3),
+            figs.append({"metric": f"{name} {est} APE lowered", "value": round(1 - b / a, 3),
                          "unit": "", "target": ">= 0.30", "ok": bool(b <= 0.7 * a)})
         else:
-            figs.append({"metric": f"{name} surface {key} reg/odom", "value": round(b / a, 3),
-                         "unit": "", "target": "<= 1.10", "ok": bool(b <= 1.1 * a)})
-    a = off["trajectory"]["ape_translation_m"]["mean"]
-    b = reg["trajectory"]["ape_translation_m"]["mean"]
-    if drifted:
-        figs.append({"metric": f"{name} APE lowered", "value": round(1 - b / a, 3), "unit": "",
-                     "target": ">= 0.30", "ok": bool(b <= 0.7 * a)})
-    else:
-        figs.append({"metric": f"{name} APE reg/odom", "value": round(b / a, 3), "unit": "",
-                     "target": "(info)", "ok": None})
-    figs.append({"metric": f"{name} {default} time per scan", "value": round(reg["ms_per_scan"], 1),
-                 "unit": "ms", "target": "<= 40", "ok": bool(reg["ms_per_scan"] <= 40)})
+            figs.append({"metric": f"{name} {est} APE reg/odom", "value": round(b / a, 3),
+                         "unit": "", "target": "(info)", "ok": None})
+        ms = round(reg["ms_per_scan"], 1)
+        figs.append({"metric": f"{name} {est} time per scan", "value": ms, "unit": "ms",
+                     "target": "<= 40" if est == default else "(info)",
+                     "ok": bool(ms <= 40) if est == default else None})
     return figs
 
 

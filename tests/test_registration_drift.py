@@ -24,11 +24,11 @@ DRIFT = {"drift_scale": 40.0, "yaw_about": "path", "yaw_bias_deg_per_min": 6.0}
 
 @pytest.fixture(scope="module")
 def drifted(tmp_path_factory, tiny_world, robot):
+    from trailmap.config import PipelineConfig
+    from trailmap.pipeline import Pipeline
     from trailmap.sim.config import CameraConfig, OdometryConfig, SimConfig
     from trailmap.sim.record import Output, simulate
     from trailmap.sim.truth import load_ground_truth
-    from trailmap.config import PipelineConfig
-    from trailmap.pipeline import Pipeline
 
     root = tmp_path_factory.mktemp("drifted")
     sim = SimConfig(odometry=OdometryConfig(**DRIFT),

@@ -23,7 +23,9 @@ keyframe records fitness, inlier RMSE, the correction and how many of the six di
 constrained.
 
 The LiDAR terrain cloud (360°, denser than the camera's) is what is registered; the caller
-applies the same correction to the keyframe's semantic cloud.
+applies the same correction to the keyframe's semantic cloud. Open3D runs on one thread here
+(:func:`single_threaded`), so a registration, and a build resumed from a snapshot, is
+reproducible bit for bit.
 """
 
 from __future__ import annotations
