@@ -160,8 +160,10 @@ def single_threaded() -> Iterator[None]:
     in parallel (oneAPI TBB in Open3D 0.20), in an order that changes from run to run: the
     transforms then differ by ~1e-16 m per call, which the adaptive gain and the growing map
     amplify to ~1e-12 m over a drive, so a resumed build would not equal an uninterrupted
-    one bit for bit. On one thread the order is fixed and every result is reproducible
-    (measured on this 2-core machine: no slower, bench/bench_registration.py)."""
+    one bit for bit. On one thread the order is fixed and every result is reproducible. Cost:
+    on the project's 2-core machine (shared, loaded) 150 scans of path1 took 107-225 ms/scan
+    on one thread against 114-181 ms/scan on Open3D's default two, no difference beyond the
+    load's noise; on a many-core machine the parallel ICP would be faster."""
     import open3d as o3d
 
     previous = o3d.utility.get_max_threads()
