@@ -65,32 +65,76 @@ class AssociationParams(_Params):
 
 
 class RegistrationParams(_Params):
-    """Point-to-point ICP of each keyframe's LiDAR terrain cloud against the global map.
+    """Registration of each keyframe's LiDAR terrain cloud against the registration map.
 
     The initial guess is odometry: the previous keyframe's correction applied to the current
-    odometry pose. ``voxel_size_m``: the source cloud and the registration map are voxel means
-    at this size; ``target_radius_m``: the target is the registration map within this distance
-    of the sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings.
+    odometry pose. ``estimator``: ``point_to_point`` (the paper's: Open3D ICP minimising
+    1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Σ ((R q_i + t − p_i)·n_i)² against the
+    map's normals) or ``gicp`` (Open3D generalized ICP, plane-to-plane covariances);
+    ``enabled: false`` keeps odometry throughout (the CLI's ``--registration off``).
+    ``voxel_size_m``: the source cloud and the registration map are voxel means at this size;
+    ``target_radius_m``: the target is the registration map within this distance of the
+    sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings;
+    ``robust_kernel`` / ``kernel_scale_m``: the M-estimator (Open3D ``TukeyLoss`` /
+    ``HuberLoss``, scale in m) of point-to-plane and GICP (point-to-point has none);
+    ``normal_radius_m`` / ``normal_max_nn``: neighbourhood of the map normals (and of the
+    degeneracy check), re-estimated every ``normal_refresh_s`` of log time (0: every scan;
+    map voxels newer than the last estimate are left out of the target until the next).
+
+    Degeneracy (``min_constraint``): at the result, the point-to-plane information of the
+    correspondences is split into a translation block Σ n nᵀ / N and a rotation block
+    Σ (q×n)(q×n)ᵀ / (N·mean|q|²) (q: source point relative to the sensor); each block's
+    eigenvalues lie in [0, 1]. The step beyond the initial guess (a rotation about the sensor
+    and a translation of it) keeps only its components along eigenvectors with eigenvalue ≥
+    ``min_constraint``: on open flat ground (normals all vertical) that is z, roll and pitch,
+    and the unconstrained x, y and yaw stay odometry's; ``min_constraint: 0`` keeps all six.
+
     A result is rejected (odometry kept) when its fitness (share of source points with a
-    correspondence) is below ``min_fitness``, when the ICP step beyond the initial guess is
-    larger than ``max_correction_m`` (measured at the sensor) or ``max_correction_deg``, when
-    it lowers the truncated mean squared distance of the source to the target by less than
-    ``min_improvement`` (relative; a deadband: ICP against a map built from the same rolling
-    terrain cloud otherwise random-walks by centimetres where odometry is already
-    consistent), or when source or target have fewer than ``min_points`` points.
-    ``enabled: false`` keeps odometry throughout.
+    correspondence) is below ``min_fitness``, when the (projected) step beyond the initial
+    guess is larger than ``max_correction_m`` (measured at the sensor) or
+    ``max_correction_deg`` — a keyframe step is 0.1 s of odometry drift, centimetres even at
+    20 times LIO-SAM's drift —, when it lowers the truncated mean squared distance of the
+    source to the target by less than ``min_improvement`` (relative; a deadband), or when
+    source or target have fewer than ``min_points`` points.
+
+    Adaptive gain: an accepted step is not always taken whole. ICP against a map built from
+    the same rolling terrain cloud random-walks by about a millimetre a scan — more than
+    LIO-SAM drifts — so per axis (rotation about and translation of the sensor, map axes)
+    the step ν is scaled by K = max(0, 1 − σ²/E[ν²]), with σ = ``icp_sigma_m`` /
+    ``icp_sigma_deg`` (ICP's per-scan noise in z, roll, pitch; ``icp_sigma_xy_m`` /
+    ``icp_sigma_yaw_deg`` in x, y and yaw, None = the same) and E[ν²] the mean squared step
+    over the last ``innovation_window_s`` (exponential window; unconstrained axes: gain 0). Where
+    the odometry is accurate the steps stay at the noise level and are ignored; where it drifts,
+    the offset grows until it is corrected (the residual error stays near σ). The gain is
+    1 with σ = 0: with all four σ 0, ``min_constraint: 0`` and ``estimator: point_to_point``
+    the scheme is the paper's. Defaults (measured, bench/bench_registration.py): 1 cm and
+    0.1 deg in z, roll, pitch; 3 cm and 0.3 deg in x, y, yaw, where the terrain cloud's
+    along-track evidence is weaker (1 cm there random-walked path1's 160 s drive from 0.18 to
+    0.33 m APE without drift, but corrects x20 drift better).
     """
 
     enabled: bool = True
+    estimator: Literal["point_to_point", "point_to_plane", "gicp"] = "point_to_plane"
     voxel_size_m: float = Field(0.2, gt=0.0)
     target_radius_m: float = Field(20.0, gt=0.0)
     max_correspondence_m: float = Field(0.5, gt=0.0)
     max_iterations: int = Field(30, ge=1)
+    robust_kernel: Literal["none", "huber", "tukey"] = "tukey"
+    kernel_scale_m: float = Field(0.15, gt=0.0)
+    normal_radius_m: float = Field(0.6, gt=0.0)
+    normal_max_nn: int = Field(20, ge=3)
+    normal_refresh_s: float = Field(1.0, ge=0.0)
+    min_constraint: float = Field(0.003, ge=0.0, lt=1.0)
     min_fitness: float = Field(0.3, ge=0.0, le=1.0)
     max_correction_m: float = Field(0.5, gt=0.0)
     max_correction_deg: float = Field(5.0, gt=0.0)
     min_improvement: float = Field(0.0, ge=0.0, lt=1.0)
     min_points: int = Field(50, ge=3)
+    icp_sigma_m: float = Field(0.01, ge=0.0)
+    icp_sigma_deg: float = Field(0.1, ge=0.0)
+    icp_sigma_xy_m: float | None = Field(0.03, ge=0.0)
+    icp_sigma_yaw_deg: float | None = Field(0.3, ge=0.0)
+    innovation_window_s: float = Field(1.0, ge=0.0)
 
 
 class MappingParams(_Params):
