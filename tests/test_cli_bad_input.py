@@ -214,15 +214,13 @@ def test_truncated_logs_with_recover_report_the_loss(inputs, work, command, cut,
         assert r.exit_code == 2 and r.stderr.count("error:") == 1, text
 
 
-@pytest.mark.parametrize("case,log,extra,expect", [
-    ("missing lidar channel", "no_lidar.mcap", [], "lidar"),
-    ("wrong topic name", "cut97.mcap", ["--lidar-topic", "/nope"], "/nope"),
-])
-@pytest.mark.parametrize("command", ["terrain", "build-map", "sweep-weights"])
-def test_missing_data(inputs, work, command, case, log, extra, expect):
-    if log == "cut97.mcap":
-        log = str(SHORT)
-    _fails_cleanly(LOG_COMMANDS[command](inputs / log) + extra, work, expect=expect)
+@pytest.mark.parametrize("command,log,extra,expect", [
+    *[(c, "no_lidar.mcap", [], "lidar") for c in ("terrain", "build-map", "sweep-weights")],
+    *[(c, "SHORT", ["--lidar-topic", "/nope"], "/nope") for c in ("terrain", "build-map")],
+])  # missing lidar channel; wrong topic name (sweep-weights takes no topic options)
+def test_missing_data(inputs, work, command, log, extra, expect):
+    path = SHORT if log == "SHORT" else inputs / log
+    _fails_cleanly([*LOG_COMMANDS[command](path), *extra], work, expect=expect)
 
 
 @pytest.mark.parametrize("log", ["nan_poses.mcap", "backwards.mcap"])

@@ -23,7 +23,8 @@ DRIVER = REPO / "tests" / "interrupt_driver.py"
 SHORT = REPO / "data" / "samples" / "formats" / "trail_p1_short.mcap"
 SMALL = REPO / "data" / "samples" / "small" / "trail_small.mcap"
 
-POINTS = [("mid-write", "INT"), ("before-move", "KILL"), ("after-move", "KILL")]
+POINTS = [("mid-write", "INT"), ("before-move", "INT"), ("after-move", "INT"),
+          ("before-move", "KILL"), ("after-move", "KILL")]
 
 
 def _digest(path: Path) -> dict[str, str]:

@@ -273,6 +273,7 @@ def simulate(
                                for o in outputs])
     exporter = DatasetExporter(dataset_dir, f"{route}_s{seed}") if dataset_dir else None
     gt_dirs: list[Path] = []
+    staged: dict[Path, Path | None] = {}
     renderer = None
     try:
         events = _schedule(drive.duration_s, sim)
@@ -402,9 +403,12 @@ def simulate(
                 progress((stamp - START_NS) * 1e-9, drive.duration_s)
         summary.loop_s = time.perf_counter() - loop0
         for d in sorted({ground_truth_dir(o.path) for o in outputs}):
-            write_ground_truth(d, world, sim, robot, drive, seed, summary, topics)
+            staged[d] = write_ground_truth(d, world, sim, robot, drive, seed, summary, topics)
+        writer.close()  # the logs in place; then their ground truth (old pairs stay old pairs)
+        for d, tmp in staged.items():
+            swap_folder_into_place(tmp, d)
+            staged[d] = None
             gt_dirs.append(d)
-        writer.close()
         if renderer:
             renderer.close()
             sensors.CAST_THREADS = cast_threads
@@ -415,8 +419,9 @@ def simulate(
             renderer.close()
             sensors.CAST_THREADS = cast_threads
         writer.abort()
-        for d in gt_dirs:
-            shutil.rmtree(d, ignore_errors=True)
+        for tmp in staged.values():
+            if tmp is not None:  # staged, not yet in place
+                shutil.rmtree(tmp, ignore_errors=True)
         if exporter:
             exporter.abort()
         raise
@@ -450,9 +455,11 @@ def write_ground_truth(
     seed: int,
     summary: SimulationSummary,
     topics: dict[str, str],
-) -> None:
-    """World config, trails, objects, a cropped class/height raster and the true trajectory."""
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+) -> Path:
+    """World config, trails, objects, a cropped class/height raster and the true trajectory,
+    written into a staging folder beside ``path``; returns it (the caller swaps it into place
+    with :func:`~trailmap.fileio.swap_folder_into_place` once the log itself is in place)."""
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     tmp.chmod(0o755)
     try:
         cfg = world.config
@@ -531,10 +538,10 @@ def write_ground_truth(
         }
         (tmp / "recording.json").write_text(
             json.dumps(strict_json(meta), indent=1, allow_nan=False))
-        swap_folder_into_place(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return tmp
 
 
 def check_simulation_outputs(outputs: Sequence[Output], dataset_dir: Path | None = None, *,
