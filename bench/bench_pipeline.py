@@ -1,19 +1,31 @@
-"""Benchmark of the pipeline's stage cache on a full-rate simulator recording.
+"""Benchmark of build-map on a full-rate simulator recording: speed, memory and the stage cache.
 
 Generates (once, into bench/recordings/, git-ignored) a recording of route path1 at the standard
-sensor rates, then times: the cold build-map (empty cache), the warm rebuild with only the
-fusion weight w changed (target <= 5 % of the cold time, and zero perception / terrain /
-registration work by the pipeline's counters), and a rebuild with a changed terrain setting;
-prints the cache size per minute of log, per stage.
+sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
 
-Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S]``; prints a table and
-writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording.
+- the cold build-map (empty cache) in a child process, as ``trailmap build-map`` runs it (the
+  camera and the LiDAR branch in two threads): wall time, real-time factor (log seconds / wall
+  seconds, target >= 1), CPU-seconds per log-second (all threads, ``time.process_time``), wall
+  ms per item of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS
+  (``ru_maxrss`` of the child and of its children);
+- the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
+  zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
+  a changed terrain setting; the cache size per minute of log, per stage;
+- with ``--minutes M``, also a cold build of an M-minute drive: wall ms per RGB-D frame and
+  per scan in its first and in its last minute (target: last within 20 % of first) and peak
+  RSS (target <= 4 GB).
+
+Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
+prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording.
+Timings depend on what else the machine runs: the load average is recorded with them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -25,13 +37,15 @@ from rich.console import Console
 from rich.table import Table
 
 from trailmap.config import load_config
-from trailmap.pipeline import STAGES, Pipeline, StageCache
+from trailmap.pipeline import STAGES, Pipeline, StageCache, StageProgress
 
 BENCH = Path(__file__).resolve().parent
 
 
 def _recording(seconds: float) -> Path:
-    path = BENCH / "recordings" / f"pipeline_p1_{seconds:g}s.mcap"
+    name = f"pipeline_p1_{seconds / 60:g}min.mcap" if seconds >= 600 else \
+        f"pipeline_p1_{seconds:g}s.mcap"
+    path = BENCH / "recordings" / name
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         trailmap = Path(sys.executable).with_name("trailmap")
@@ -48,17 +62,130 @@ def _build(log: Path, cache: Path, out: Path, **options) -> tuple[float, Pipelin
     return time.perf_counter() - t0, pipe
 
 
+class _Stamps(StageProgress):
+    """Wall time (perf_counter) at which each perception / terrain item finished."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, list[float]] = {"perception": [], "terrain": []}
+
+    def advance(self, stage: str, n: int = 1) -> None:
+        if stage in self.times:
+            self.times[stage].extend([time.perf_counter()] * n)
+
+
+def _child(log: Path, cache: Path, out: Path, result: Path) -> int:
+    """The cold build, measured in a process of its own (its peak RSS is the build's)."""
+    from trailmap.runtime import tune_allocator
+
+    tune_allocator()  # as the CLI does
+    stamps = _Stamps()
+    pipe = Pipeline(load_config(), cache=cache, overwrite=True, progress=stamps)
+    c0, t0 = time.process_time(), time.perf_counter()
+    res = pipe.build_map(log, out)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    result.write_text(json.dumps({
+        "wall_s": wall, "cpu_s": cpu, "maxrss_kb": own, "children_maxrss_kb": kids,
+        "stage_seconds": pipe._stage_seconds(),
+        "computed": {s: c.computed for s, c in pipe.counters.items()},
+        "frames_read": res.report["frames_read"], "scans_read": res.report["scans_read"],
+        "frames_used": res.report["frames_used"], "stamps": stamps.times,
+        "load_average": os.getloadavg()[0],
+    }))
+    return 0
+
+
+def _cold(log: Path, cache: Path, out: Path) -> dict:
+    """Run :func:`_child` in a fresh interpreter (with the CLI's OMP_WAIT_POLICY)."""
+    result = out.parent / f"{out.name}.measure.json"
+    env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+    subprocess.run([sys.executable, __file__, "--_child", str(log), str(cache), str(out),
+                    str(result)], check=True, env=env)
+    return json.loads(result.read_text())
+
+
+def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
+    """Wall ms per item of each stage of a measured build, with the item count."""
+    sec, done = m["stage_seconds"], m["computed"]
+    items = {"read": m["frames_read"] + m["scans_read"], "perception": done["perception"],
+             "terrain": done["terrain"], "fusion": done["fusion"],
+             "registration": done["registration"], "map": done["fusion"]}
+    return {s: (1e3 * sec.get(s, 0.0) / max(n, 1), n) for s, n in items.items()}
+
+
+def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
+    rtf = seconds / m["wall_s"]
+    per_log_s = m["cpu_s"] / seconds
+    rss_mb = max(m["maxrss_kb"], m["children_maxrss_kb"]) / 1024
+    units = {"read": "ms/message", "perception": "ms/RGB-D frame", "terrain": "ms/scan",
+             "fusion": "ms/keyframe", "registration": "ms/scan", "map": "ms/keyframe"}
+    budget = {"perception": 1e3 / 15, "terrain": 1e3 / 10}  # real time: one item per period
+    figures = [
+        {"metric": f"{label}: cold build-map wall time", "value": round(m["wall_s"], 1),
+         "unit": "s"},
+        {"metric": f"{label}: real-time factor (log s / wall s)", "value": round(rtf, 3),
+         "target": ">= 1.0", "ok": rtf >= 1.0},
+        {"metric": f"{label}: CPU-seconds per log-second (all threads)",
+         "value": round(per_log_s, 3), "unit": "CPU-s/s", "target": "<= 2 (2 cores)",
+         "ok": per_log_s <= 2.0},
+    ]
+    for stage, (ms, n) in _per_item_ms(m).items():
+        f = {"metric": f"{label}: {stage} wall per item ({n} items)", "value": round(ms, 2),
+             "unit": units[stage]}
+        if stage in budget:
+            f.update(target=f"<= {budget[stage]:.1f}", ok=ms <= budget[stage])
+        figures.append(f)
+    figures.append({"metric": f"{label}: peak RSS (build process and its children)",
+                    "value": round(rss_mb, 1), "unit": "MB", "target": "<= 4096",
+                    "ok": rss_mb <= 4096})
+    figures.append({"metric": f"{label}: load average (1 min) at the end",
+                    "value": round(m["load_average"], 2), "unit": f"on {os.cpu_count()} CPUs"})
+    return figures
+
+
+def _minute_ms(times: list[float], seconds: float, last: bool) -> float:
+    """Wall ms per item over the first (or the last) minute of the log's items."""
+    n = len(times)
+    per_min = max(int(round(n * 60.0 / seconds)), 2)
+    span = times[-per_min:] if last else times[:per_min]
+    return 1e3 * (span[-1] - span[0]) / max(len(span) - 1, 1)
+
+
+def _long_figures(m: dict, seconds: float) -> list[dict]:
+    label = f"{seconds / 60:g}-minute drive"
+    figures = [f for f in _speed_figures(m, seconds, label) if "wall per item" not in f["metric"]]
+    for stage, unit in (("perception", "ms/RGB-D frame"), ("terrain", "ms/scan")):
+        first = _minute_ms(m["stamps"][stage], seconds, last=False)
+        last = _minute_ms(m["stamps"][stage], seconds, last=True)
+        figures += [
+            {"metric": f"{label}: {stage} wall per item, first minute", "value": round(first, 2),
+             "unit": unit},
+            {"metric": f"{label}: {stage} wall per item, last minute", "value": round(last, 2),
+             "unit": unit},
+            {"metric": f"{label}: {stage} last / first minute", "value": round(last / first, 3),
+             "target": "<= 1.2", "ok": last / first <= 1.2},
+        ]
+    return figures
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--minutes", type=float, default=0.0,
+                    help="also time a cold build of a drive this long (e.g. 10)")
+    ap.add_argument("--_child", nargs=4, type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args._child:
+        return _child(*args._child)
     seconds = 10.0 if args.quick else args.seconds
     log = _recording(seconds)
     work = Path(tempfile.mkdtemp(prefix="trailmap-bench-pipeline-"))
     cache = work / "cache"
     try:
-        cold_s, cold = _build(log, cache, work / "cold")
+        measured = _cold(log, cache, work / "cold")
+        cold_s = measured["wall_s"]
         warm_s, warm = _build(log, cache, work / "warm", fusion__weight=0.5)
         terr_s, terr = _build(log, cache, work / "terrain", terrain__cost__threshold=0.15)
         sizes: dict[str, int] = {}
@@ -67,6 +194,10 @@ def main() -> int:
             sizes[info.stage] = sizes.get(info.stage, 0) + info.size_bytes
         # the terrain rebuild added a second terrain / fusion / registration / map entry
         per_min = {s: sizes.get(s, 0) / 1e6 / (seconds / 60.0) for s in STAGES}
+        long = None
+        if args.minutes > 0:
+            long_s = 60.0 * args.minutes
+            long = _cold(_recording(long_s), work / "cache-long", work / "long")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",
@@ -74,6 +205,7 @@ def main() -> int:
     ratio = warm_s / cold_s
     figures = [
         {"metric": "log length", "value": seconds, "unit": "s"},
+        *_speed_figures(measured, seconds, f"{seconds:g} s recording"),
         {"metric": "cold build", "value": round(cold_s, 1), "unit": "s"},
         {"metric": "warm rebuild (only w changed)", "value": round(warm_s, 2), "unit": "s"},
         {"metric": "warm / cold", "value": round(ratio, 4), "target": "<= 0.05",
@@ -88,16 +220,21 @@ def main() -> int:
         *({"metric": f"cache size per minute of log: {s} (2 entries: terrain..map)"
            if s != "perception" else f"cache size per minute of log: {s}",
            "value": round(v, 1), "unit": "MB/min"} for s, v in per_min.items()),
-        {"metric": "cold stage seconds", "value": cold._stage_seconds()},
+        {"metric": "cold stage seconds", "value": measured["stage_seconds"]},
     ]
+    if long is not None:
+        figures += _long_figures(long, 60.0 * args.minutes)
     out = BENCH / "results"
     out.mkdir(exist_ok=True)
     (out / "pipeline.json").write_text(json.dumps({"figures": figures}, indent=1) + "\n")
-    table = Table(title=f"pipeline cache, {seconds:g} s full-rate recording")
-    for col in ("figure", "value", "target"):
+    table = Table(title=f"build-map, {seconds:g} s full-rate recording"
+                  + (f" and a {args.minutes:g}-minute drive" if long is not None else ""))
+    for col in ("figure", "value", "target", "ok"):
         table.add_column(col)
     for f in figures:
-        table.add_row(f["metric"], f"{f['value']} {f.get('unit', '')}", str(f.get("target", "")))
+        ok = f.get("ok")
+        table.add_row(f["metric"], f"{f['value']} {f.get('unit', '')}", str(f.get("target", "")),
+                      "" if ok is None else ("yes" if ok else "[red]no[/]"))
     Console().print(table)
     return 0
 

@@ -41,6 +41,10 @@ class SegmenterParams(_Params):
     ``detection_confidence`` / ``nms_iou``: yolo/onnx instance score threshold and class-wise
     NMS IoU (ultralytics' predict defaults). ``class_map``: yolo/onnx model class name ->
     trailmap class name or id (255 / "unknown" = ignore); other names use the synonym table.
+    ``num_threads``: intra-op threads of the segmenter (trailnet: torch and OpenCV, set
+    process-wide when the segmenter is made; onnx: onnxruntime's session); None = as they are
+    (torch: one per core), except in build-map's parallel run, where the camera branch shares
+    the machine with the LiDAR branch's thread and gets 1.
     """
 
     backend: BackendName = "trailnet"

@@ -97,6 +97,31 @@ def _apply_min_confidence(labels: np.ndarray, conf: np.ndarray, min_confidence: 
         labels[conf < min_confidence] = UNKNOWN
 
 
+
+def labels_from_logits(logits: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel (labels uint8 channel index, confidence float32) of (C, h, w) logits upsampled
+    bilinearly (half-pixel centres) to ``size`` (width, height).
+
+    labels = the first channel of the largest logit; confidence = the top softmax probability
+    1 / sum_c exp(l_c - l_max) (in 1/C..1). One plane at a time: no (C, H, W) float array.
+    """
+    w, h = size
+    planes = [cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR)
+              if p.shape != (h, w) else np.array(p, np.float32) for p in logits]
+    top = planes[0].copy()
+    arg = np.zeros((h, w), np.uint8)
+    for c in range(1, len(planes)):
+        np.putmask(arg, planes[c] > top, c)  # strictly larger: ties keep the first channel
+        np.maximum(top, planes[c], out=top)
+    total = np.zeros((h, w), np.float32)
+    tmp = np.empty((h, w), np.float32)
+    for p in planes:  # OpenCV's exp: no slow path on the tiny results of large negatives
+        cv2.subtract(p, top, dst=tmp)
+        cv2.exp(tmp, dst=tmp)
+        cv2.add(total, tmp, dst=total)
+    return arg, np.reciprocal(total, out=total)
+
+
 class LabelsSegmenter(Segmenter):
     """Ground-truth backend: returns the label image carried on each RGBDFrame.
 
@@ -147,14 +172,23 @@ class TrailnetSegmenter(Segmenter):
                  num_threads: int | None = None) -> None:
         import torch
 
-        from trailmap.perception.trailnet import TrailnetCheckpoint, load_checkpoint
+        from trailmap.perception.trailnet import (
+            TrailnetCheckpoint,
+            fold_batchnorm,
+            load_checkpoint,
+        )
 
-        if num_threads:
+        if num_threads:  # process-wide, as the caller asked: torch's and OpenCV's pools
             torch.set_num_threads(int(num_threads))
+            cv2.setNumThreads(int(num_threads))
+        self.num_threads = int(num_threads) if num_threads else None
         self.device = torch.device(device)
         ckpt = model if isinstance(model, TrailnetCheckpoint) else load_checkpoint(model, device)
         self.checkpoint = ckpt
         self.model = ckpt.model.to(self.device).eval()
+        # what runs: BatchNorm folded into the convolutions, NHWC (channels_last) memory, the
+        # layout the prepared images already have and the one oneDNN's depthwise kernels take
+        self._net = fold_batchnorm(self.model).to(memory_format=torch.channels_last)
         self.input_size = tuple(input_size) if input_size else ckpt.input_size
         self.min_confidence = float(min_confidence)
         self.bgr = ckpt.channel_order == "BGR"
@@ -163,7 +197,7 @@ class TrailnetSegmenter(Segmenter):
         std = np.asarray(ckpt.std, np.float32) * 255.0
         self._scale = (1.0 / std).astype(np.float32)
         self._offset = (-mean / std).astype(np.float32)
-        self._lut = torch.tensor(ckpt.class_ids, dtype=torch.uint8)  # output channel -> id
+        self._lut_np = np.asarray(ckpt.class_ids, dtype=np.uint8)  # output channel -> id
         self._identity = list(ckpt.class_ids) == list(range(len(ckpt.class_ids)))
 
     @cached_property
@@ -180,32 +214,46 @@ class TrailnetSegmenter(Segmenter):
         rgb = resize_to_input(rgb, self.input_size)
         if self.bgr:
             rgb = rgb[:, :, ::-1]
-        return rgb.astype(np.float32) * self._scale + self._offset
+        x = np.multiply(rgb, self._scale, dtype=np.float32)
+        x += self._offset
+        return x
 
-    def segment_batch(self, images: Sequence[np.ndarray]) -> list[Segmentation]:
-        """Segment images; those of equal size run as one batch."""
+    def _logits(self, x: np.ndarray) -> np.ndarray:
+        """(n, C, h/4, w/4) float32 logits of a (n, h, w, 3) prepared batch (numpy, CPU)."""
         import torch
 
+        from trailmap.perception.trailnet import quarter_size
+
+        with torch.inference_mode():
+            # NHWC memory viewed as NCHW: a channels_last tensor without a copy
+            xt = torch.from_numpy(x).to(self.device).permute(0, 3, 1, 2)
+            q = quarter_size(int(xt.shape[2]), int(xt.shape[3]))
+            logits = self._net(xt, output_size=q)  # the network's own last step is then a copy
+            return logits.float().cpu().contiguous().numpy()
+
+    def segment_batch(self, images: Sequence[np.ndarray]) -> list[Segmentation]:
+        """Segment images; those of equal size run as one batch.
+
+        The network's 1/4-resolution logits are upsampled bilinearly (half-pixel centres, as
+        its own ``F.interpolate(align_corners=False)``) to the image size plane by plane with
+        OpenCV; labels = first arg-max over classes, confidence = top softmax probability
+        1 / sum_c exp(l_c - l_max), both per pixel at the image size.
+        """
         images = [_check_rgb(im) for im in images]
         out: list[Segmentation | None] = [None] * len(images)
         groups: dict[tuple[int, int], list[int]] = {}
         for i, im in enumerate(images):
             groups.setdefault(im.shape[:2], []).append(i)
         for (h, w), idx in groups.items():
-            x = np.stack([self._prepare(images[i]) for i in idx]).transpose(0, 3, 1, 2)
-            with torch.inference_mode():
-                xt = torch.from_numpy(np.ascontiguousarray(x)).to(self.device)
-                logits = self.model(xt, output_size=(h, w))
-                top, arg = logits.max(dim=1)
-                # top softmax probability = 1 / sum(exp(l - l_max)), in place
-                conf = logits.sub_(top.unsqueeze(1)).exp_().sum(dim=1).reciprocal_()
-                lab = arg.to(torch.uint8) if self._identity else self._lut.to(arg.device)[arg]
-            lab_np = lab.cpu().numpy()
-            conf_np = conf.float().cpu().numpy()
+            prepared = [self._prepare(images[i]) for i in idx]
+            x = prepared[0][None] if len(idx) == 1 else np.stack(prepared)
+            low = self._logits(x)
             for j, i in enumerate(idx):
-                lab_i, conf_i = lab_np[j].copy(), conf_np[j].copy()
-                _apply_min_confidence(lab_i, conf_i, self.min_confidence)
-                out[i] = Segmentation(labels=lab_i, confidence=conf_i)
+                lab, conf = labels_from_logits(low[j], (w, h))
+                if not self._identity:
+                    lab = self._lut_np[lab]
+                _apply_min_confidence(lab, conf, self.min_confidence)
+                out[i] = Segmentation(labels=lab, confidence=conf)
         return out  # type: ignore[return-value]
 
     def segment(self, rgb: np.ndarray) -> Segmentation:

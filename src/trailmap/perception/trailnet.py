@@ -342,3 +342,42 @@ def load_checkpoint(path: str | os.PathLike, device: str = "cpu") -> TrailnetChe
         std=tuple(float(v) for v in raw.get("std", DEFAULT_STD)),  # type: ignore[arg-type]
         metadata=dict(raw.get("metadata") or {}),
     )
+
+
+def fold_batchnorm(model: TrailNet) -> TrailNet:
+    """An inference copy of ``model`` with every BatchNorm folded into the convolution before it.
+
+    Each conv + BN pair (in :class:`ConvBNReLU` and the pointwise half of :class:`DSConv`)
+    becomes one convolution with W' = W * g / sqrt(var + eps) and b' = (b - mean) * g /
+    sqrt(var + eps) + beta, the BN replaced by an identity: the same function in eval mode (to
+    float32 rounding, ~1e-5 in the logits), one pass over each feature map less. The network's
+    structure, parameter names and checkpoint format are untouched (``model`` is not changed;
+    the copy is not for training or saving).
+    """
+    import copy
+    import itertools
+
+    folded = copy.deepcopy(model).eval()
+    with torch.no_grad():
+        for seq in folded.modules():
+            if not isinstance(seq, nn.Sequential):
+                continue
+            names = list(seq._modules)
+            for a, b in itertools.pairwise(names):
+                conv, bn = seq._modules[a], seq._modules[b]
+                if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
+                    continue
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+                conv.weight = nn.Parameter(conv.weight * scale.reshape(-1, 1, 1, 1),
+                                           requires_grad=False)
+                conv.bias = nn.Parameter((bias - bn.running_mean) * scale + bn.bias,
+                                         requires_grad=False)
+                seq._modules[b] = nn.Identity()
+    return folded
+
+
+def quarter_size(height: int, width: int) -> tuple[int, int]:
+    """(height, width) of trailnet's 1/4 features (and logits before the final upsampling) for
+    an input of ``height`` x ``width`` pixels: two stride-2, padding-1 3x3 convolutions."""
+    return ((height + 1) // 2 + 1) // 2, ((width + 1) // 2 + 1) // 2

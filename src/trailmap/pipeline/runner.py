@@ -570,7 +570,12 @@ class Pipeline:
 
         for path in log if isinstance(log, list | tuple) else [log]:
             detect_format(path)  # a missing log is said before the model is loaded
-        self._segmenter = make_segmenter(cfg.segmenter)  # a bad model fails before any reading
+        # a bad model fails before any reading; beside the LiDAR branch's thread, torch and
+        # OpenCV get one intra-op thread unless segmenter.num_threads says otherwise
+        seg = cfg.segmenter
+        if self.parallel and seg.num_threads is None:
+            seg = seg.model_copy(update={"num_threads": 1})
+        self._segmenter = make_segmenter(seg)
         lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar"),
                         PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
         with lg.reader:
