@@ -87,7 +87,7 @@ def _child(log: Path, cache: Path, out: Path, result: Path) -> int:
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     result.write_text(json.dumps({
         "wall_s": wall, "cpu_s": cpu, "maxrss_kb": own, "children_maxrss_kb": kids,
-        "stage_seconds": pipe._stage_seconds(),
+        "stage_seconds": pipe._stage_seconds(), "stage_cpu_seconds": pipe.stage_cpu_seconds(),
         "computed": {s: c.computed for s, c in pipe.counters.items()},
         "frames_read": res.report["frames_read"], "scans_read": res.report["scans_read"],
         "frames_used": res.report["frames_used"], "stamps": stamps.times,
@@ -136,6 +136,12 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
         if stage in budget:
             f.update(target=f"<= {budget[stage]:.1f}", ok=ms <= budget[stage])
         figures.append(f)
+    cpu = m.get("stage_cpu_seconds", {})
+    for stage in ("perception", "terrain"):
+        n = max(m["computed"][stage], 1)
+        figures.append({"metric": f"{label}: {stage} CPU per item in its branch thread",
+                        "value": round(1e3 * cpu.get(stage, 0.0) / n, 2),
+                        "unit": units[stage].replace("ms", "CPU ms")})
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
                     "value": round(rss_mb, 1), "unit": "MB", "target": "<= 4096",
                     "ok": rss_mb <= 4096})

@@ -64,3 +64,39 @@ def test_stage_with_pose_callable():
     assert len(results) == 1 and results[0].stamp_ns == 20
     # camera looks along base x, which the yaw turns to map +y
     assert (results[0].cloud.points[:, 1] > 1.0).all()
+
+
+def test_keyframe_selector_by_distance_and_by_angle():
+    from trailmap.perception.stage import KeyframeSelector
+
+    steps = [transform_from_rpy([0.1 * i, 0.0, 0.0], 0.0, 0.0, 0.0) for i in range(10)]
+    select = KeyframeSelector(distance_m=0.25)
+    assert [select.accept(t) for t in steps] == [True, False, False, True, False, False,
+                                                  True, False, False, True]
+    assert (select.accepted, select.skipped) == (4, 6)
+    turns = [transform_from_rpy([1.0, 2.0, 0.0], 0.0, 0.0, np.radians(5.0 * i))
+             for i in range(7)]
+    select = KeyframeSelector(angle_deg=12.0)  # a turn on the spot: distance plays no part
+    assert [select.accept(t) for t in turns] == [True, False, False, True, False, False, True]
+    off = KeyframeSelector()
+    assert all(off.accept(t) for t in steps + turns)
+
+
+def test_keyframe_selection_off_keeps_every_frame_and_on_skips():
+    traj = Trajectory(
+        stamps_ns=np.array([0, 10_000], np.int64),
+        positions=np.array([[0.0, 0, 0], [1.0, 0, 0]]),  # 0.1 m per 1000 ns
+        quaternions=np.array([[0.0, 0, 0, 1], [0.0, 0, 0, 1]]),
+        frame_id="map",
+    )
+    frames = [frame(1_000 * i, i) for i in range(11)]
+    seg = LabelsSegmenter()
+    every = list(run_perception_stage(with_poses(frames, traj), seg, T_BC,
+                                      SemanticCloudParams()))
+    assert [r.stamp_ns for r in every] == [f.stamp_ns for f in frames]
+    kf = list(run_perception_stage(with_poses(frames, traj), seg, T_BC,
+                                   SemanticCloudParams(keyframe_distance_m=0.35)))
+    assert [r.stamp_ns for r in kf] == [0, 4_000, 8_000]
+    for r in kf:  # a keyframe's result is the frame's own, as without selection
+        same = every[r.stamp_ns // 1_000]
+        np.testing.assert_array_equal(r.cloud.points, same.cloud.points)

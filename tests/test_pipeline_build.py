@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from trailmap.classes import TrailClass
 from trailmap.cli import app
 from trailmap.config import PipelineConfig
-from trailmap.io import load_trajectory, open_log, roles_for
+from trailmap.io import iter_rgbd_frames, load_trajectory, open_log, roles_for
 from trailmap.io.mapfile import load_map
 from trailmap.mapping.fusion import pair_keyframes
 from trailmap.mapping.params import MappingParams, RegistrationParams
@@ -59,6 +59,10 @@ def test_build_map_writes_a_map_folder(built, trajectory):
         assert (out / name).is_file(), name
     report = json.loads((out / BUILD_JSON).read_text())
     assert report["frames_used"] == report["frames_read"] == 20
+    # keyframe selection is off by default: every frame is segmented and fused
+    assert report["keyframe_selection"] == {"distance_m": 0.0, "angle_deg": 0.0,
+                                            "enabled": False, "used": 20, "skipped": 0}
+    assert "not a keyframe (motion)" not in report["frames_dropped"]
     assert report["map_points"] == len(tmap)
     assert len(report["keyframes"]) == 20
     icp = report["icp"]
@@ -219,3 +223,30 @@ def test_an_error_in_a_branch_stops_the_run(monkeypatch):
     cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
     with Pipeline(cfg) as pipe, pytest.raises(RuntimeError, match="terrain branch failed"):
         pipe.build_map(SMALL, None)
+
+
+def test_keyframe_selection_by_motion_segments_fewer_frames():
+    """With keyframe_distance_m set, only frames 0.3 m apart are segmented and fused."""
+    from trailmap.perception.stage import KeyframeSelector
+
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"),
+                         semantic_cloud={"keyframe_distance_m": 0.3})
+    with Pipeline(cfg) as pipe:
+        result = pipe.build_map(SMALL, None)
+    sel = result.report["keyframe_selection"]
+    assert sel["enabled"] and sel["distance_m"] == 0.3
+    assert sel["used"] + sel["skipped"] == result.report["frames_read"] == 20
+    assert 2 <= sel["used"] < 20
+    assert result.counters["perception"].computed == sel["used"] == result.report["frames_used"]
+    assert result.report["frames_dropped"]["not a keyframe (motion)"] == sel["skipped"]
+    # the same decisions as the selector on the frames' poses
+    with open_log(SMALL) as reader:
+        traj = load_trajectory(reader, roles_for(reader))[0]
+        rgb = [int(f.stamp_ns) for f in iter_rgbd_frames(reader, roles_for(reader),
+                                                          trajectory=traj)]
+    select = KeyframeSelector(0.3)
+    expected = sum(select.accept(traj.transforms_at([s])[0]) for s in rgb
+                   if traj.covers([s])[0])
+    assert sel["used"] == expected
+    assert len(result.map) > 500
+

@@ -67,6 +67,11 @@ class SemanticCloudParams(_Params):
     attitude is respected) above it are dropped (m); the robot profile supplies it.
     ``voxel_size``: voxel edge (m) of the map-aligned grid; each voxel -> centroid + majority label.
     ``sor_k``/``sor_alpha``: two-sided statistical outlier removal on the voxel centroids.
+    ``keyframe_distance_m``/``keyframe_angle_deg``: keyframe selection by motion: an RGB-D
+    frame is segmented and fused only when base_link moved at least this far (m, Euclidean)
+    or turned at least this much (deg, the angle of the relative rotation) since the last frame
+    used; the first frame is always used; 0 disables a criterion, both 0 (the default) use
+    every frame.
     """
 
     min_range: float = Field(0.5, ge=0.0)
@@ -79,6 +84,13 @@ class SemanticCloudParams(_Params):
     sor_k: int = Field(10, ge=1)
     sor_alpha: float = Field(2.0, gt=0.0)
     drop_unknown: bool = False
+    keyframe_distance_m: float = Field(0.0, ge=0.0)
+    keyframe_angle_deg: float = Field(0.0, ge=0.0, le=180.0)
+
+    @property
+    def keyframe_selection(self) -> bool:
+        """Whether frames are selected by motion (a threshold is set)."""
+        return self.keyframe_distance_m > 0 or self.keyframe_angle_deg > 0
 
     @model_validator(mode="after")
     def _check_range(self) -> SemanticCloudParams:

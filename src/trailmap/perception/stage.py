@@ -54,6 +54,43 @@ def with_poses(frames: Iterable[RGBDFrame], poses: PoseSource
                 yield frame, np.asarray(t, dtype=np.float64)
 
 
+class KeyframeSelector:
+    """Keyframe selection by motion (``SemanticCloudParams.keyframe_distance_m`` /
+    ``keyframe_angle_deg``): :meth:`accept` a pose T_map_base (4x4) when base_link moved at
+    least ``distance_m`` (m) or turned at least ``angle_deg`` (deg, the angle of the relative
+    rotation) since the last accepted pose; the first pose is accepted; a threshold of 0 is no
+    criterion, both 0 accept every pose. Stateful: feed poses in time order. ``accepted`` /
+    ``skipped`` count the decisions."""
+
+    def __init__(self, distance_m: float = 0.0, angle_deg: float = 0.0) -> None:
+        self.distance_m, self.angle_deg = float(distance_m), float(angle_deg)
+        self._cos = np.cos(np.radians(self.angle_deg))
+        self._last: np.ndarray | None = None
+        self.accepted = self.skipped = 0
+
+    @classmethod
+    def from_params(cls, params: SemanticCloudParams) -> KeyframeSelector:
+        return cls(params.keyframe_distance_m, params.keyframe_angle_deg)
+
+    def accept(self, T_map_base: np.ndarray) -> bool:
+        t = np.asarray(T_map_base, dtype=np.float64)
+        take = self._last is None or not (self.distance_m > 0 or self.angle_deg > 0)
+        if not take:
+            last = self._last
+            moved = self.distance_m > 0 and (
+                np.linalg.norm(t[:3, 3] - last[:3, 3]) >= self.distance_m)
+            # cos(angle of R_last^T R) = (trace - 1) / 2
+            cos = (np.einsum("ij,ij->", last[:3, :3], t[:3, :3]) - 1.0) / 2.0
+            turned = self.angle_deg > 0 and cos <= self._cos
+            take = bool(moved or turned)
+        if take:
+            self._last = t.copy()
+            self.accepted += 1
+        else:
+            self.skipped += 1
+        return take
+
+
 def perceive_frame(frame: RGBDFrame, T_map_base: np.ndarray, segmenter: Segmenter,
                    T_base_camera: np.ndarray, params: SemanticCloudParams | None = None
                    ) -> PerceptionResult:
@@ -79,8 +116,11 @@ def run_perception_stage(frames: Iterable[tuple[RGBDFrame, np.ndarray]], segment
                          progress: Callable[[int], None] | None = None
                          ) -> Iterator[PerceptionResult]:
     """:func:`perceive_frame` over (RGBDFrame, T_map_base) pairs, e.g. from :func:`with_poses`
-    (lazy: one result per input pair); ``progress(n)`` is called after each frame."""
+    (lazy: one result per input pair, or per keyframe when ``params`` select keyframes by
+    motion: :class:`KeyframeSelector`); ``progress(n)`` is called after each frame."""
+    select = KeyframeSelector.from_params(params or SemanticCloudParams())
     for n, (frame, t_mb) in enumerate(frames, start=1):
-        yield perceive_frame(frame, t_mb, segmenter, T_base_camera, params)
+        if select.accept(t_mb):
+            yield perceive_frame(frame, t_mb, segmenter, T_base_camera, params)
         if progress is not None:
             progress(n)

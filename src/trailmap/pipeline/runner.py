@@ -163,6 +163,7 @@ class _Clock:
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
+        self.cpu: dict[str, float] = defaultdict(float)  # thread CPU s of the sensor stages
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -467,14 +468,16 @@ class Pipeline:
             for stage, b in branches.items():
                 b.raise_error()
                 self._clock.seconds[stage] += b.seconds
+                self._clock.cpu[stage] += b.cpu_seconds
         else:
             for item in stream:
                 stage = "terrain" if isinstance(item, LidarScan) else "perception"
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 runs[stage].feed(item)
                 dt = time.perf_counter() - t0
                 busy += dt
                 self._clock.seconds[stage] += dt
+                self._clock.cpu[stage] += time.thread_time() - c0
                 self.progress.advance(stage)
         self._clock.seconds["read"] += time.perf_counter() - t_read - busy
         extra = {"pose_lines": lg.pose_lines, "read_lines": lg.reader.report.lines(),
@@ -493,7 +496,7 @@ class Pipeline:
     def _perception_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str]
                         ) -> _ChunkedRun:
         from trailmap.perception.segmenter import make_segmenter
-        from trailmap.perception.stage import perceive_frame
+        from trailmap.perception.stage import KeyframeSelector, perceive_frame
 
         cfg = self.config
         trajectory = lg.trajectory
@@ -501,20 +504,28 @@ class Pipeline:
         sc = self._semantic_cloud_params(lg.profile)
         segmenter = self._segmenter or make_segmenter(cfg.segmenter)
         counter = self.counters["perception"]
+        select = KeyframeSelector.from_params(sc)  # every frame unless configured
+
+        def covered(frame: RGBDFrame) -> bool:  # and a keyframe (advances the selection)
+            if not bool(trajectory.covers([frame.stamp_ns])[0]):
+                return False
+            return select.accept(trajectory.transforms_at([frame.stamp_ns])[0])
 
         def compute(frame: RGBDFrame) -> SemanticCloud | None:
-            if not bool(trajectory.covers([frame.stamp_ns])[0]):
+            if not covered(frame):
                 return None
             t_mb = trajectory.transforms_at([frame.stamp_ns])[0]
             counter.computed += 1
             return perceive_frame(frame, t_mb, segmenter, cam.transform, sc).cloud
 
-        def covered(frame: RGBDFrame) -> bool:
-            return bool(trajectory.covers([frame.stamp_ns])[0])
-
+        keyframes = {"distance_m": sc.keyframe_distance_m, "angle_deg": sc.keyframe_angle_deg,
+                     "enabled": sc.keyframe_selection}
         return _ChunkedRun(entry, "perception", chunks, names, compute, covered,
                            encode_perception,
-                           summary={"extrinsic": cam.source, "segmenter": segmenter.fingerprint()})
+                           summary={"extrinsic": cam.source, "segmenter": segmenter.fingerprint(),
+                                    "keyframe_selection": lambda: {
+                                        **keyframes, "used": select.accepted,
+                                        "skipped": select.skipped}})
 
     def _terrain_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str], *,
                      deskew: bool | None) -> _ChunkedRun:
@@ -625,6 +636,11 @@ class Pipeline:
 
     def _stage_seconds(self) -> dict[str, float]:
         return {k: round(v, 3) for k, v in self._clock.seconds.items()}
+
+    def stage_cpu_seconds(self) -> dict[str, float]:
+        """CPU seconds of the thread that ran perception / terrain, per stage (the time of
+        torch's or OpenCV's own pool threads, if more than one, is not in it)."""
+        return {k: round(v, 3) for k, v in self._clock.cpu.items()}
 
     def _fusion(self, key: str, p_entry: CacheEntry, t_entry: CacheEntry, log_name: str
                 ) -> dict[str, Any]:
@@ -779,6 +795,7 @@ class Pipeline:
             "RGB without depth": rgbd["unpaired_rgb"], "outside pose coverage":
             rgbd["outside_pose"], "before camera_info": rgbd["no_camera_info"],
             "late": rgbd["late"], "corrupt": rgbd["corrupt"], **fusion["dropped"],
+            "not a keyframe (motion)": (p_sum.get("keyframe_selection") or {}).get("skipped", 0),
         }  # fmt: skip
         scans_dropped = {
             "outside pose coverage": scans["outside_pose"] + treport["no_pose"],
@@ -802,6 +819,7 @@ class Pipeline:
             "topics": dict(lg.roles.topics),
             "extrinsics": {"lidar": t_sum["extrinsic"], "camera": p_sum["extrinsic"]},
             "segmenter": p_sum["segmenter"],
+            "keyframe_selection": p_sum.get("keyframe_selection"),
             "weight": float(cfg.fusion.weight),
             "frames_read": rgbd["rgb"],
             "frames_used": len(records),
@@ -1041,7 +1059,7 @@ class _Branch:
         import threading
 
         self.stage, self.run, self.progress = stage, run, progress
-        self.seconds = 0.0
+        self.seconds = self.cpu_seconds = 0.0  # wall and this thread's CPU in the stage
         self.error: BaseException | None = None
         self.stopping = False
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
@@ -1056,9 +1074,10 @@ class _Branch:
             if self.error is not None or self.stopping:
                 continue  # drain
             try:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 self.run.feed(item)
                 self.seconds += time.perf_counter() - t0
+                self.cpu_seconds += time.thread_time() - c0
                 self.progress.advance(self.stage)
             except BaseException as exc:  # re-raised in the reading thread
                 self.error = exc
