@@ -73,13 +73,14 @@ class _Stamps(StageProgress):
             self.times[stage].extend([time.perf_counter()] * n)
 
 
-def _child(log: Path, cache: Path, out: Path, result: Path) -> int:
+def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int:
     """The cold build, measured in a process of its own (its peak RSS is the build's)."""
     from trailmap.runtime import tune_allocator
 
     tune_allocator()  # as the CLI does
     stamps = _Stamps()
-    pipe = Pipeline(load_config(), cache=cache, overwrite=True, progress=stamps)
+    cfg = load_config().with_options(**json.loads(options))
+    pipe = Pipeline(cfg, cache=cache, overwrite=True, progress=stamps)
     c0, t0 = time.process_time(), time.perf_counter()
     res = pipe.build_map(log, out)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -96,19 +97,20 @@ def _child(log: Path, cache: Path, out: Path, result: Path) -> int:
     return 0
 
 
-def _cold(log: Path, cache: Path, out: Path) -> dict:
+def _cold(log: Path, cache: Path, out: Path, options: dict) -> dict:
     """Run :func:`_child` in a fresh interpreter (with the CLI's OMP_WAIT_POLICY)."""
     result = out.parent / f"{out.name}.measure.json"
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     subprocess.run([sys.executable, __file__, "--_child", str(log), str(cache), str(out),
-                    str(result)], check=True, env=env)
+                    str(result), json.dumps(options)], check=True, env=env)
     return json.loads(result.read_text())
 
 
 def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
     """Wall ms per item of each stage of a measured build, with the item count."""
     sec, done = m["stage_seconds"], m["computed"]
-    items = {"read": m["frames_read"] + m["scans_read"], "perception": done["perception"],
+    # perception per RGB-D frame of the log (with keyframe selection fewer are segmented)
+    items = {"read": m["frames_read"] + m["scans_read"], "perception": m["frames_read"],
              "terrain": done["terrain"], "fusion": done["fusion"],
              "registration": done["registration"], "map": done["fusion"]}
     return {s: (1e3 * sec.get(s, 0.0) / max(n, 1), n) for s, n in items.items()}
@@ -139,7 +141,8 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     cpu = m.get("stage_cpu_seconds", {})
     for stage in ("perception", "terrain"):
         n = max(m["computed"][stage], 1)
-        figures.append({"metric": f"{label}: {stage} CPU per item in its branch thread",
+        what = "segmented RGB-D frame" if stage == "perception" else "scan"
+        figures.append({"metric": f"{label}: {stage} CPU per {what} ({n}) in its thread",
                         "value": round(1e3 * cpu.get(stage, 0.0) / n, 2),
                         "unit": units[stage].replace("ms", "CPU ms")})
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
@@ -181,19 +184,27 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--minutes", type=float, default=0.0,
                     help="also time a cold build of a drive this long (e.g. 10)")
-    ap.add_argument("--_child", nargs=4, type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
+                    help="keyframe selection: fuse a frame after M metres or DEG degrees "
+                    "(default: the config's, off)")
+    ap.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
-        return _child(*args._child)
+        *paths, options = args._child
+        return _child(*map(Path, paths), options)
+    options = {} if args.keyframes is None else {
+        "semantic_cloud__keyframe_distance_m": args.keyframes[0],
+        "semantic_cloud__keyframe_angle_deg": args.keyframes[1]}
     seconds = 10.0 if args.quick else args.seconds
     log = _recording(seconds)
     work = Path(tempfile.mkdtemp(prefix="trailmap-bench-pipeline-"))
     cache = work / "cache"
     try:
-        measured = _cold(log, cache, work / "cold")
+        measured = _cold(log, cache, work / "cold", options)
         cold_s = measured["wall_s"]
-        warm_s, warm = _build(log, cache, work / "warm", fusion__weight=0.5)
-        terr_s, terr = _build(log, cache, work / "terrain", terrain__cost__threshold=0.15)
+        warm_s, warm = _build(log, cache, work / "warm", fusion__weight=0.5, **options)
+        terr_s, terr = _build(log, cache, work / "terrain", terrain__cost__threshold=0.15,
+                              **options)
         sizes: dict[str, int] = {}
         for e in StageCache(cache).entries():
             info = e.info()
@@ -203,7 +214,7 @@ def main() -> int:
         long = None
         if args.minutes > 0:
             long_s = 60.0 * args.minutes
-            long = _cold(_recording(long_s), work / "cache-long", work / "long")
+            long = _cold(_recording(long_s), work / "cache-long", work / "long", options)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",
@@ -211,6 +222,8 @@ def main() -> int:
     ratio = warm_s / cold_s
     figures = [
         {"metric": "log length", "value": seconds, "unit": "s"},
+        {"metric": "keyframe selection (m, deg; 0 0 = every frame)",
+         "value": list(args.keyframes or (0.0, 0.0))},
         *_speed_figures(measured, seconds, f"{seconds:g} s recording"),
         {"metric": "cold build", "value": round(cold_s, 1), "unit": "s"},
         {"metric": "warm rebuild (only w changed)", "value": round(warm_s, 2), "unit": "s"},
