@@ -11,7 +11,7 @@ SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/t
 	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup setup-yolo samples demo test lint bench sweep small-sample model model-standard clean-samples clean help
+.PHONY: setup setup-yolo samples demo test lint bench bench-long sweep small-sample model model-standard clean-samples clean help
 
 help:
 	@echo "make demo     run trailmap on the shipped sample recording"
@@ -19,6 +19,7 @@ help:
 	@echo "make setup-yolo  the Ultralytics environment of the yolo backend (~6 GB, cached)"
 	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
+	@echo "make bench-long  build-map on a 10-minute drive (time per frame, peak RSS; long)"
 	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
 	@echo "make model    train trailnet on many worlds, evaluate on held-out worlds (long)"
@@ -140,6 +141,11 @@ lint: $(VENV)/.installed
 bench: $(VENV)/.installed $(SAMPLES)/.standard
 	$(BIN)/pip install -q -e '.[dev,bench]'
 	$(BIN)/python bench/run.py
+
+# build-map on a 10-minute drive: time per frame in the first and last minute, peak RSS (long)
+bench-long: $(VENV)/.installed
+	$(BIN)/pip install -q -e '.[dev,bench]'
+	$(BIN)/python bench/bench_pipeline.py --minutes 10
 
 clean:
 	rm -rf out bench/results .pytest_cache .ruff_cache
