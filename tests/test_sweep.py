@@ -99,3 +99,30 @@ def test_runs_whose_planner_fails_are_counted_and_the_sweep_goes_on(tmp_path):
     assert len(rows) == 2 and all("goal" in r["error"] for r in rows)
     assert "| 0.5 |" in (tmp_path / "s" / "table.md").read_text()
     assert "2/2" in (tmp_path / "s" / "table.md").read_text()
+
+
+def test_a_route_runs_between_its_first_and_last_mapped_points(tmp_path):
+    """--route path1 on a recording whose map does not reach under the robot's first pose
+    (the camera sees from 0.5 m ahead): start and goal are the route's first and last points
+    on the map, so the runs plan and drive instead of failing 'off the map'."""
+    import numpy as np
+
+    from trailmap.io.mapfile import load_map
+
+    cache = tmp_path / "cache"
+    args = ["sweep-weights", str(SMALL), "--segmenter", "labels", "--route", "path1",
+            "--cache-dir", str(cache), "--weights", "1", "--runs", "1", "--iterations", "600",
+            "--out", str(tmp_path / "s")]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    data = json.loads((tmp_path / "s" / "sweep.json").read_text())
+    runs = data["runs"]
+    assert runs and all(r["reached"] and not r["error"] for r in runs), runs
+    spec = data["spec"]
+    built = runner.invoke(app, ["build-map", str(SMALL), "--segmenter", "labels", "--cache-dir",
+                                str(cache), "--out", str(tmp_path / "map")])
+    assert built.exit_code == 0, built.output
+    pts = load_map(tmp_path / "map").points
+    for end in (spec["start"], spec["goal"]):
+        assert np.min(np.linalg.norm(pts[:, :2] - np.asarray(end[:2]), axis=1)) <= 0.5
+    assert np.linalg.norm(np.subtract(spec["goal"][:2], spec["start"][:2])) > 3.0

@@ -1208,9 +1208,11 @@ def _report_lines(cls, data: Mapping[str, Any]) -> list[str]:
     return cls(**{k: v for k, v in data.items() if k in names}).lines()
 
 
-def _route_ends(truth, route: str, tmap: TraversabilityMap):
+def _route_ends(truth, route: str, tmap: TraversabilityMap, on_map_m: float = 0.5):
     """Start and goal (map frame = the simulated world's frame, m) of a route of the world the
-    recording was made in: its first and last points, at the map's height there."""
+    recording was made in: its first and last points that lie on the map (a map point within
+    ``on_map_m``: the robot's own start is usually not mapped, the camera sees from 0.5 m
+    ahead), at the map's height there."""
     from scipy.spatial import cKDTree
 
     from trailmap.sim.config import load_world
@@ -1222,8 +1224,13 @@ def _route_ends(truth, route: str, tmap: TraversabilityMap):
     world = build_world(load_world(Path(truth.path) / "world.yaml"))
     line = world.route(route)
     tree = cKDTree(np.asarray(tmap.points)[:, :2])
+    dist, idx = tree.query(np.asarray(line.xy))
+    on_map = np.flatnonzero(dist <= on_map_m)
+    if len(on_map) < 2:
+        raise InputError(f"--route {route}: the route does not run over this map (no map point "
+                         f"within {on_map_m} m of it); give --start X Y Z and --goal X Y Z")
     ends = []
-    for xy in (line.xy[0], line.xy[-1]):
-        _, i = tree.query(xy)
-        ends.append((float(xy[0]), float(xy[1]), float(tmap.points[i, 2])))
+    for k in (on_map[0], on_map[-1]):
+        xy = line.xy[k]
+        ends.append((float(xy[0]), float(xy[1]), float(tmap.points[idx[k], 2])))
     return ends[0], ends[1]
