@@ -259,6 +259,11 @@ CacheDir = Annotated[
 NoCache = Annotated[
     bool, typer.Option("--no-cache", rich_help_panel=CACHE, help="keep no stage cache for this run")
 ]
+ConfigFile = Annotated[
+    Path | None,
+    typer.Option("--config", rich_help_panel=SETTINGS,
+                 help="pipeline config YAML (default: configs/default.yaml)"),
+]
 Overwrite = Annotated[
     bool,
     typer.Option("--overwrite", rich_help_panel=OUTPUTS,

@@ -14,6 +14,7 @@ from trailmap.cli.common import (
     SETTINGS,
     CacheDir,
     CameraInfoTopic,
+    ConfigFile,
     DepthInfoTopic,
     DepthTopic,
     Force,
@@ -49,10 +50,7 @@ def terrain(
                      help="terrain MCAP to write (default: out/<log>/terrain.mcap)"),
     ] = None,
     overwrite: Overwrite = False,
-    config: Annotated[
-        Path | None, typer.Option(rich_help_panel=SETTINGS,
-                                  help="pipeline config YAML (default: configs/default.yaml)"),
-    ] = None,
+    config: ConfigFile = None,
     deskew: Annotated[
         bool | None,
         typer.Option("--deskew/--no-deskew", rich_help_panel=SETTINGS,
@@ -108,10 +106,7 @@ def build_map(
                            help="map folder to write (what `trailmap plan` reads)")
     ] = Path("out/map"),
     overwrite: Overwrite = False,
-    config: Annotated[
-        Path | None, typer.Option(rich_help_panel=SETTINGS,
-                                  help="pipeline config YAML (default: configs/default.yaml)"),
-    ] = None,
+    config: ConfigFile = None,
     weight: Annotated[
         float | None,
         typer.Option(min=0.0, max=1.0, rich_help_panel=SETTINGS,

@@ -13,6 +13,7 @@ from trailmap.cli.common import (
     OUTPUTS,
     SETTINGS,
     CacheDir,
+    ConfigFile,
     NoCache,
     Overwrite,
     Recover,
@@ -184,9 +185,7 @@ def sweep_weights(
     out_dir: Annotated[Path, typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
                                           help="sweep folder to write")] = Path("out/sweep"),
     overwrite: Overwrite = False,
-    config: Annotated[Path | None, typer.Option(rich_help_panel=SETTINGS, help="pipeline "
-                                                "config YAML (default: configs/default.yaml)")
-                      ] = None,
+    config: ConfigFile = None,
     segmenter: Annotated[
         str | None, typer.Option(rich_help_panel=SETTINGS, help="segmenter for a recording's "
                                  "map (default: trailnet)")
