@@ -230,3 +230,83 @@ def test_prepared_map_key_follows_content_and_preparation_settings():
     assert key != prepared_map_key(pts, t2, params())
     assert key != prepared_map_key(pts, t, params(voxel_size_m=0.5))
     assert key != prepared_map_key(pts, t, params(), labels=np.zeros(len(pts), np.uint8))
+
+
+def test_trail_points_are_the_top_quantile_or_the_ties_at_it():
+    from trailmap.planning.rrt_star import trail_points
+
+    w = np.r_[np.zeros(5), np.full(90, 0.55), np.full(5, 1.0)]  # a map of three T values
+    assert np.array_equal(trail_points(w, 0.85), w == 1.0)
+    w = np.r_[0.0, np.linspace(0.1, 1.0, 100)]  # continuous T: the top 15 % of usable points
+    m = trail_points(w, 0.85)
+    assert m.sum() == 15 and w[m].min() > w[~m].max()
+    assert trail_points(np.full(10, 0.7), 0.85).all()  # all tied: all are the trail
+    assert not trail_points(np.zeros(4), 0.85).any()
+
+
+def test_trail_share_of_samples_and_only_inside_the_pool():
+    from trailmap.planning.rrt_star import _Sampler, trail_points
+
+    rng = np.random.default_rng(0)
+    w = np.r_[np.full(970, 0.55), np.full(30, 1.0)]  # trail: 3 % of the points
+    trail = trail_points(w, 0.85)
+    s = _Sampler(w, goal=0, bias=0.0, batch=4096, rng=rng)
+    plain = np.array([s.next() for _ in range(20000)])
+    s.set_trail(trail, 0.25)
+    biased = np.array([s.next() for _ in range(20000)])
+    p_plain = 30 / (30 + 970 * 0.55)  # proportional to T: 5.3 %
+    assert abs(trail[plain].mean() - p_plain) < 0.01
+    assert abs(trail[biased].mean() - (0.25 + 0.75 * p_plain)) < 0.015
+    pool = np.r_[np.arange(500), np.arange(985, 1000)]  # an informed set holding half the trail
+    s.set_pool(pool)
+    inside = np.array([s.next() for _ in range(20000)])
+    assert np.isin(inside, pool).all()
+    assert abs(trail[inside].mean() - (0.25 + 0.75 * 15 / (15 + 500 * 0.55))) < 0.015
+
+
+def test_trail_share_finds_the_trail_route_sooner():
+    """A trail (T = 1) that detours 22 m up and back around a grass field (T = 0.55): about
+    127 along the trail against about 155 straight across the grass (step 5 m, W = 2). With the
+    trail share the search settles on the trail in fewer samples (same seeds, iteration stop)."""
+    xs, ys = np.arange(0.0, 100.01, 1.0), np.arange(0.0, 40.01, 1.0)
+    gx, gy = np.meshgrid(xs, ys)
+    xy = np.c_[gx.ravel(), gy.ravel()] + np.random.default_rng(0).uniform(-0.3, 0.3, (gx.size, 2))
+    pts = np.c_[xy, np.zeros(len(xy))]
+    x, y = pts[:, 0], pts[:, 1]
+    trail = (np.abs(x - 5) < 1.5) | (np.abs(x - 95) < 1.5)
+    trail = (trail & (y < 26.5)) | ((np.abs(y - 25) < 1.5) & (x > 3.5) & (x < 96.5))
+    t = np.where(trail, 1.0, 0.55)
+    costs = {}
+    for share in (0.0, 0.25):
+        p = params(max_iterations=1200, step_m=5.0, traversability_weight=2.0, trail_bias=share)
+        pm = prepare_map(pts, t, p)
+        seeds = [p.model_copy(update={"seed": s}) for s in range(7)]
+        runs = [plan_on_map(pm, (5, 3), (95, 3), q) for q in seeds]
+        assert all(r.reached for r in runs)
+        costs[share] = float(np.median([r.cost for r in runs]))
+    assert costs[0.25] < 135.0  # the trail route
+    assert costs[0.25] < 0.92 * costs[0.0]
+
+
+def test_edge_check_near_point_stage_gives_the_k_d_tree_answers():
+    import dataclasses
+
+    pts = grid(50.0, 1.0, 0.35, seed=2)
+    keep = np.hypot(pts[:, 0] - 25, pts[:, 1] - 25) > 6  # an unmapped hole: gaps to find
+    pts = pts[keep]
+    t = field_t(pts)
+    pm = prepare_map(pts, t, params(voxel_size_m=0.0))
+    assert pm.raster.near_point is not None
+    fast = EdgeChecker(pm)
+    slow_map = dataclasses.replace(pm, raster=dataclasses.replace(pm.raster, near_point=None))
+    slow = EdgeChecker(slow_map)
+    rng = np.random.default_rng(1)
+    use = np.flatnonzero(pm.usable)
+    n_invalid = 0
+    for _ in range(300):
+        a = pm.points[rng.choice(use)]
+        b = pm.points[rng.choice(use, 12)]
+        got = fast.check_from(a, b, on_map=True, obstacles=False)
+        np.testing.assert_array_equal(got, slow.check_from(a, b, on_map=True, obstacles=False))
+        n_invalid += int((~got).sum())
+    assert n_invalid > 50  # the hole rejected edges: the comparison covered both answers

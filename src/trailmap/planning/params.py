@@ -149,6 +149,30 @@ class PlannerParams(_Frozen):
     path_tube_m: float | None = Field(
         None, gt=0, description="Radius of that tube around the best path (m; None: step_m)."
     )
+    trail_bias: float = Field(
+        0.25,
+        ge=0,
+        lt=1,
+        description=(
+            "Share of samples drawn (with probability proportional to T there as well) from "
+            "the map's most traversable points, those with T above the trail_quantile of the "
+            "usable points' T (the trail), within the informed set once a path exists; drawn "
+            "after the tube share, so the tube gets path_bias x (1 - trail_bias). A trail is "
+            "a few per cent of the map but carries the cheapest paths; with samples only "
+            "proportional to T, RRT* rarely finds a long trail before it settles on a shorter "
+            "path across grass (bench/bench_planner.py: 5x fewer iterations to within 10 % "
+            "of the best-known cost on a 200 m, 1 m map). 0: off (the paper's sampling)."
+        ),
+    )
+    trail_quantile: float = Field(
+        0.85,
+        gt=0,
+        lt=1,
+        description=(
+            "The trail is the usable points with T above this quantile of their T (ties at "
+            "the quantile count only when nothing lies above it)."
+        ),
+    )
     rewire_factor: float = Field(
         1.1, gt=0, description="Multiplies the RRT* gamma computed from the free-space measure."
     )
@@ -184,8 +208,14 @@ class PlannerParams(_Frozen):
 
     @classmethod
     def paper_literal(cls, **overrides) -> PlannerParams:
-        """The paper read literally: far samples discarded, edges checked at their nodes only."""
-        values = {"reject_far_samples": True, "edge_check": "nodes", **overrides}
+        """The paper read literally: far samples discarded, edges checked at their nodes only,
+        samples proportional to T without a trail share."""
+        values = {
+            "reject_far_samples": True,
+            "edge_check": "nodes",
+            "trail_bias": 0.0,
+            **overrides,
+        }
         return cls(**values)
 
 

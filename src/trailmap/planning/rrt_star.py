@@ -66,6 +66,7 @@ __all__ = [
     "prepare_map",
     "prepared_map_key",
     "rrt_radius_gamma",
+    "trail_points",
     "voxel_downsample",
 ]
 
@@ -211,6 +212,10 @@ class EdgeRaster:
     (ny * nx,) is a lower bound (m) on the horizontal distance from any point of the cell to
     the nearest obstacle point (any height; ``None`` without obstacles); heights in
     ``[cov_lo, cov_hi]`` are certainly within ``max_gap_m / 2`` of a planning point.
+    ``near_point`` (ny * nx,) is a planning point in the nearest occupied cell (the one whose
+    height ``cov_lo`` / ``cov_hi`` are built on): a sample outside the interval is still
+    covered when it lies within ``max_gap_m / 2`` of that point, which settles almost every
+    sample without a k-d tree query (``None`` in maps prepared before it existed).
     """
 
     origin: np.ndarray
@@ -219,6 +224,7 @@ class EdgeRaster:
     clear_lb: np.ndarray | None
     cov_lo: np.ndarray
     cov_hi: np.ndarray
+    near_point: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -302,6 +308,8 @@ class PreparedMap:
             out["raster_h_shape"] = np.array([r.h, r.shape[0], r.shape[1]])
             out["raster_cov_lo"] = r.cov_lo
             out["raster_cov_hi"] = r.cov_hi
+            if r.near_point is not None:
+                out["raster_near_point"] = r.near_point
             if r.clear_lb is not None:
                 out["raster_clear_lb"] = r.clear_lb
         return out
@@ -321,6 +329,11 @@ class PreparedMap:
                 ),
                 cov_lo=np.asarray(arrays["raster_cov_lo"]),
                 cov_hi=np.asarray(arrays["raster_cov_hi"]),
+                near_point=(
+                    np.asarray(arrays["raster_near_point"], dtype=np.intp)
+                    if "raster_near_point" in arrays
+                    else None
+                ),
             )
         sc = np.asarray(arrays["scalars"], dtype=np.float64)
         return cls(
@@ -362,7 +375,7 @@ def prepared_map_key(
         h.update(f"{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
     h.update(json.dumps(_prep_key(params), sort_keys=True).encode())
-    h.update(b"prepared-map-v1")
+    h.update(b"prepared-map-v2")
     return h.hexdigest()
 
 
@@ -575,20 +588,18 @@ def _build_raster(pts: np.ndarray, obst_xy: np.ndarray, max_gap: float, clearanc
         clear_lb = (d * h - diag).astype(np.float32) - np.float32(1e-4)
     # heights certainly within gap_radius of a planning point: the nearest occupied cell's
     # point is at most (centre distance + one diagonal) away horizontally from the whole cell
-    pc = cells(pts[:, :2])
-    zc = np.zeros(ny * nx)
-    zc[pc] = pts[:, 2]
-    empty = np.ones(ny * nx, dtype=bool)
-    empty[pc] = False
+    cell_point = np.full(ny * nx, -1, dtype=np.intp)
+    cell_point[cells(pts[:, :2])] = np.arange(len(pts))  # one planning point per cell
+    empty = cell_point < 0
     d, idx = ndimage.distance_transform_edt(empty.reshape(ny, nx), return_indices=True)
     r_xy = d.ravel() * h + diag
-    near = (idx[0] * nx + idx[1]).ravel()
+    near_point = cell_point[(idx[0] * nx + idx[1]).ravel()]
     hz = np.sqrt(np.maximum(gap_radius**2 - r_xy**2, 0.0))
     ok = r_xy < gap_radius
-    z = zc[near]
+    z = pts[near_point, 2]
     cov_lo = np.where(ok, z - hz, np.inf)
     cov_hi = np.where(ok, z + hz, -np.inf)
-    return EdgeRaster(lo_xy, float(h), (ny, nx), clear_lb, cov_lo, cov_hi)
+    return EdgeRaster(lo_xy, float(h), (ny, nx), clear_lb, cov_lo, cov_hi, near_point)
 
 
 def _near_obstacle(pts, okd: cKDTree, obst_z, raster: EdgeRaster, clearance: float, params):
@@ -685,6 +696,8 @@ class EdgeChecker:
             self.h, self.inv_h, self.origin, self.shape = r.h, 1.0 / r.h, r.origin, r.shape
             self.clear_ok = None if r.clear_lb is None else r.clear_lb >= self.need_clear
             self.cov_lo, self.cov_hi = r.cov_lo, r.cov_hi
+            self.near_point = r.near_point
+            self.cell_max = np.array([r.shape[1] - 1, r.shape[0] - 1], dtype=np.intp)
 
     def _exact_obstacle(self, a: np.ndarray, seg: np.ndarray, l_max: float) -> np.ndarray:
         """Rows of ``seg`` (edges from ``a``) with an obstacle point in the robot corridor."""
@@ -734,8 +747,7 @@ class EdgeChecker:
                 np.clip(cell[..., 0], 0, nx - 1, out=cell[..., 0])
                 np.clip(cell[..., 1], 0, ny - 1, out=cell[..., 1])
         g = cell.astype(np.intp)  # truncation = floor for the non-negative cells
-        np.minimum(g[..., 0], nx - 1, out=g[..., 0])
-        np.minimum(g[..., 1], ny - 1, out=g[..., 1])
+        np.minimum(g, self.cell_max, out=g)
         flat = g[..., 1] * nx + g[..., 0]
         if obstacles and self.clear_ok is not None:
             fast = self.clear_ok[flat]
@@ -754,8 +766,14 @@ class EdgeChecker:
         sure[~valid] = True
         if not sure.all():
             r, c = np.nonzero(~sure)
-            dist, _ = self.pmap.kd.query(samples[r, c], distance_upper_bound=self.gap_radius)
-            valid[r[~np.isfinite(dist)]] = False
+            q = samples[r, c]
+            if self.near_point is not None:  # the point of the nearest occupied cell
+                dq = q - self.pmap.points[self.near_point[flat[r, c]]]
+                far = np.einsum("ij,ij->i", dq, dq) > self.gap_radius * self.gap_radius
+                r, q = r[far], q[far]
+            if len(r):
+                dist, _ = self.pmap.kd.query(q, distance_upper_bound=self.gap_radius)
+                valid[r[~np.isfinite(dist)]] = False
         return valid
 
     def check(self, a: np.ndarray, b: np.ndarray) -> bool:
@@ -880,19 +898,31 @@ def _probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams
 
 
 class _GrowingIndex:
-    """Nearest / radius queries over a growing point set: a k-d tree over the points present at
-    the last rebuild plus brute force over the ones added since (rebuilt geometrically)."""
+    """Nearest / radius queries over a growing point set. Nearest: a k-d tree over the points
+    present at the last rebuild plus brute force over the ones added since (rebuilt
+    geometrically). Radius queries up to ``cell_m``: a horizontal hash grid of cell ``cell_m``
+    (the 3 x 3 cells around the query hold every point within ``cell_m``), cheaper per query
+    than a k-d tree call."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, cell_m: float) -> None:
         self.pts = np.empty((max(capacity, 16), 3))
         self.n = 0
         self.kd: cKDTree | None = None
         self.n_built = 0
+        self.cell = float(cell_m)
+        self.inv_cell = 1.0 / self.cell
+        self.grid: dict[tuple[int, int], list[int]] = {}
 
     def add(self, p: np.ndarray) -> None:
         if self.n == len(self.pts):
             self.pts = np.concatenate([self.pts, np.empty_like(self.pts)])
         self.pts[self.n] = p
+        key = (math.floor(p[0] * self.inv_cell), math.floor(p[1] * self.inv_cell))
+        cell = self.grid.get(key)
+        if cell is None:
+            self.grid[key] = [self.n]
+        else:
+            cell.append(self.n)
         self.n += 1
         if self.n - self.n_built >= max(_KD_REBUILD_MIN, self.n_built // 16):
             self.kd = cKDTree(self.pts[: self.n], **_KD)
@@ -913,7 +943,25 @@ class _GrowingIndex:
         return best_i, best_d
 
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
-        """Ids of the points within ``radius`` of ``q`` (any order)."""
+        """Ids of the points within ``radius`` of ``q`` (ascending)."""
+        if radius > self.cell:
+            return self._within_kd(q, radius)
+        ix = math.floor(q[0] * self.inv_cell)
+        iy = math.floor(q[1] * self.inv_cell)
+        grid = self.grid
+        ids: list[int] = []
+        for cx in (ix - 1, ix, ix + 1):
+            for cy in (iy - 1, iy, iy + 1):
+                cell = grid.get((cx, cy))
+                if cell is not None:
+                    ids += cell
+        if not ids:
+            return np.empty(0, dtype=np.intp)
+        cand = np.array(ids, dtype=np.intp)
+        r = self.pts[cand] - q
+        return cand[np.einsum("ij,ij->i", r, r) <= radius * radius]
+
+    def _within_kd(self, q: np.ndarray, radius: float) -> np.ndarray:
         parts = []
         if self.kd is not None and radius > 0:
             found = self.kd.query_ball_point(q, radius, return_sorted=False)
@@ -984,11 +1032,26 @@ class _Tree:
         return np.asarray(out[::-1], dtype=np.int64)
 
 
+def trail_points(weights: np.ndarray, quantile: float) -> np.ndarray:
+    """(M,) mask of the trail: points whose weight (T on usable points, 0 elsewhere) lies above
+    the ``quantile`` of the positive weights; those at it when none lies above (a map of a
+    few T values, e.g. T = 1 on 3 % of the points, has its trail exactly at T = 1)."""
+    pos = weights[weights > 0]
+    if not len(pos):
+        return np.zeros(len(weights), dtype=bool)
+    thr = float(np.quantile(pos, quantile))
+    mask = weights > thr
+    if not mask.any():
+        mask = weights >= thr
+    return mask
+
+
 class _Sampler:
     """Map-point indices drawn with probability proportional to ``weights`` (T on usable
     points, 0 elsewhere) from a pool (all points, or the informed set), in vectorised batches;
-    with probability ``tube_bias`` from a second pool (the tube around the best path), again
-    proportional to T; with probability ``goal_bias`` the goal index."""
+    with probability ``tube_bias`` from a second pool (the tube around the best path), with
+    probability ``trail_bias`` from the trail points within the pool, again proportional to T
+    in each; with probability ``goal_bias`` the goal index."""
 
     def __init__(self, weights: np.ndarray, goal: int, bias: float, batch: int, rng) -> None:
         self.weights = weights
@@ -998,6 +1061,9 @@ class _Sampler:
         self.rng = rng
         self.tube_bias = 0.0
         self.tube_idx = None
+        self.trail_bias = 0.0
+        self.trail_mask: np.ndarray | None = None
+        self.trail_idx: np.ndarray | None = None
         self.set_pool(None)
 
     @staticmethod
@@ -1008,8 +1074,20 @@ class _Sampler:
         """Sample from the points ``idx`` only (None: all points); drops the drawn batch."""
         self.idx = idx
         self.cdf = self._cdf(self.weights, idx)
+        if self.trail_mask is not None:
+            tr = np.flatnonzero(self.trail_mask) if idx is None else idx[self.trail_mask[idx]]
+            self.trail_idx = tr if len(tr) else None
+            if self.trail_idx is not None:
+                self.trail_cdf = self._cdf(self.weights, tr)
         self.buf: list[int] = []
         self.pos = 0
+
+    def set_trail(self, mask: np.ndarray, bias: float) -> None:
+        """Draw a share ``bias`` of the samples from the points of ``mask`` (M,) that lie in
+        the pool (now and after every :meth:`set_pool`); drops the drawn batch."""
+        self.trail_mask = mask
+        self.trail_bias = bias
+        self.set_pool(self.idx)
 
     def set_tube(self, idx: np.ndarray, bias: float) -> None:
         """Draw a share ``bias`` of the samples from the points ``idx``; drops the batch."""
@@ -1031,6 +1109,9 @@ class _Sampler:
             if self.tube_bias > 0:
                 tube = self.rng.random(self.batch) < self.tube_bias
                 idx[tube] = self._draw(self.tube_cdf, self.tube_idx, int(tube.sum()))
+            if self.trail_bias > 0 and self.trail_idx is not None:
+                tr = self.rng.random(self.batch) < self.trail_bias
+                idx[tr] = self._draw(self.trail_cdf, self.trail_idx, int(tr.sum()))
             if self.bias > 0:
                 idx[self.rng.random(self.batch) < self.bias] = self.goal
             self.buf = idx.tolist()
@@ -1183,7 +1264,7 @@ class _Search:
         self.t_begin = t_begin
         cap = min(len(pmap), (params.max_iterations or 100_000) + 2)
         self.tree = _Tree(cap)
-        self.index = _GrowingIndex(cap)
+        self.index = _GrowingIndex(cap, params.step_m)
         self.in_tree = np.zeros(len(pmap), dtype=bool)
         self.vert_of = np.full(len(pmap), -1, dtype=np.int64)
         self.goal_vertex = -1
@@ -1320,6 +1401,8 @@ class _Search:
         rng = np.random.default_rng(p.seed)
         weights = np.where(usable, tmap, 0.0)
         sampler = _Sampler(weights, g_idx, p.goal_bias, p.sample_batch, rng)
+        if p.trail_bias > 0:
+            sampler.set_trail(trail_points(weights, p.trail_quantile), p.trail_bias)
         focal = None  # |x - start| + |x - goal| per map point, for the informed set
         informed_cost = math.inf
         tube_cost = math.inf
@@ -1403,8 +1486,9 @@ class _Search:
                 else:
                     order = np.argsort(through)
                     first = order[:_LAZY_FIRST]
-                    maybe = np.flatnonzero(through[first[0]] + ec < c_n - 1e-9)
-                    sel = np.union1d(first, maybe)
+                    pick = through[first[0]] + ec < c_n - 1e-9
+                    pick[first] = True
+                    sel = np.flatnonzero(pick)
                 batch = cand_pts[sel]
                 if goal_row:
                     batch = np.vstack([batch, goal_pt])
@@ -1413,7 +1497,7 @@ class _Search:
                 valid[sel] = res[: len(sel)]
                 goal_ok = goal_row and bool(res[-1])
                 if len(sel) < k and not valid[first].any():
-                    rest = np.setdiff1d(np.arange(k), sel, assume_unique=True)
+                    rest = np.flatnonzero(~pick)
                     valid[rest] = check(q, cand_pts[rest])
                 through = np.where(valid, through, np.inf)
                 j = int(np.argmin(through))
