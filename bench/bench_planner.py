@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -509,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {
             "python": sys.version.split()[0],
             "platform": platform.platform(),
-            "note": "shared, loaded 2-core machine",
+            "note": f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at the end",
         },
     }
     tmp = args.out.with_suffix(".tmp")
@@ -542,7 +543,8 @@ def _print_field(name, best, summary, verdict, improved, setting) -> None:
 
 def _markdown(results: dict, seeds: int, horizon: float) -> str:
     lines = [
-        f"Medians over {seeds} seeds, {horizon:g} s per run; shared, loaded 2-core machine.",
+        f"Medians over {seeds} seeds, {horizon:g} s per run; {os.cpu_count()} cores, "
+        f"load average {os.getloadavg()[0]:.1f} at the end.",
         "",
         "| field | points | planner | time to 10 % (s) | success 1/2/5 s | cost at 5 s | "
         "targets (t10 < 0.5x OMPL, cost <= OMPL) |",

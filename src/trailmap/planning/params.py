@@ -154,14 +154,15 @@ class PlannerParams(_Frozen):
         ge=0,
         lt=1,
         description=(
-            "Share of samples drawn (with probability proportional to T there as well) from "
-            "the map's most traversable points, those with T above the trail_quantile of the "
-            "usable points' T (the trail), within the informed set once a path exists; drawn "
+            "Once a path exists, the share of samples drawn (with probability proportional to "
+            "T there as well) from the map's most traversable points in the informed set: "
+            "those with T above the trail_quantile of the usable points' T (the trail). Drawn "
             "after the tube share, so the tube gets path_bias x (1 - trail_bias). A trail is "
             "a few per cent of the map but carries the cheapest paths; with samples only "
             "proportional to T, RRT* rarely finds a long trail before it settles on a shorter "
-            "path across grass (bench/bench_planner.py: 5x fewer iterations to within 10 % "
-            "of the best-known cost on a 200 m, 1 m map). 0: off (the paper's sampling)."
+            "path across grass (bench/bench_planner.py: 3x fewer iterations to within 10 % "
+            "of the best-known cost on a 200 m, 1 m map). Before the first path the samples "
+            "explore the whole map, as without it. 0: off (the paper's sampling)."
         ),
     )
     trail_quantile: float = Field(

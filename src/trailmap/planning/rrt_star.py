@@ -25,6 +25,12 @@ the *measured* measure of the set the search samples: the area the planning poin
 It therefore does not depend on how the map was voxelised: a 1 m survey grid and a 0.25 m voxel
 map of the same ground give the same radius. Once a path exists the samples come from the
 informed ellipsoid only (still proportional to T there), see :attr:`PlannerParams.informed`.
+
+Sampling departs from a literal reading in two shares, each drawn proportional to T inside its
+own set: once a path exists, ``trail_bias`` of the samples come from the trail (the points of
+highest T) and ``path_bias`` of the rest from a tube around the best path. Until then the
+samples explore the whole map.
+:meth:`PlannerParams.paper_literal` turns the trail share off.
 """
 
 from __future__ import annotations
@@ -1401,8 +1407,6 @@ class _Search:
         rng = np.random.default_rng(p.seed)
         weights = np.where(usable, tmap, 0.0)
         sampler = _Sampler(weights, g_idx, p.goal_bias, p.sample_batch, rng)
-        if p.trail_bias > 0:
-            sampler.set_trail(trail_points(weights, p.trail_quantile), p.trail_bias)
         focal = None  # |x - start| + |x - goal| per map point, for the informed set
         informed_cost = math.inf
         tube_cost = math.inf
@@ -1545,6 +1549,8 @@ class _Search:
                         if len(pool):
                             sampler.set_pool(pool)
                             informed_cost = best
+                    if p.trail_bias > 0 and sampler.trail_mask is None:  # from the first path
+                        sampler.set_trail(trail_points(weights, p.trail_quantile), p.trail_bias)
                     if retube:
                         tube = self._tube(self.pmap.kd_xy, tube_r, weights)
                         if len(tube):
