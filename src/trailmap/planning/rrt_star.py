@@ -906,9 +906,9 @@ def _probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams
 class _GrowingIndex:
     """Nearest / radius queries over a growing point set. Nearest: a k-d tree over the points
     present at the last rebuild plus brute force over the ones added since (rebuilt
-    geometrically). Radius queries up to ``cell_m``: a horizontal hash grid of cell ``cell_m``
-    (the 3 x 3 cells around the query hold every point within ``cell_m``), cheaper per query
-    than a k-d tree call."""
+    geometrically). Radius queries up to ``cell_m`` (the RRT* radius never exceeds the step):
+    a horizontal hash grid of cell ``cell_m`` (the 3 x 3 cells around the query hold every
+    point within ``cell_m``), cheaper per query than a k-d tree call."""
 
     def __init__(self, capacity: int, cell_m: float) -> None:
         self.pts = np.empty((max(capacity, 16), 3))
@@ -949,9 +949,7 @@ class _GrowingIndex:
         return best_i, best_d
 
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
-        """Ids of the points within ``radius`` of ``q`` (ascending)."""
-        if radius > self.cell:
-            return self._within_kd(q, radius)
+        """Ids of the points within ``radius`` (at most ``cell_m``) of ``q`` (ascending)."""
         ix = math.floor(q[0] * self.inv_cell)
         iy = math.floor(q[1] * self.inv_cell)
         grid = self.grid
@@ -966,20 +964,6 @@ class _GrowingIndex:
         cand = np.array(ids, dtype=np.intp)
         r = self.pts[cand] - q
         return cand[np.einsum("ij,ij->i", r, r) <= radius * radius]
-
-    def _within_kd(self, q: np.ndarray, radius: float) -> np.ndarray:
-        parts = []
-        if self.kd is not None and radius > 0:
-            found = self.kd.query_ball_point(q, radius, return_sorted=False)
-            if found:
-                parts.append(np.asarray(found, dtype=np.intp))
-        if self.n > self.n_built:
-            r = self.pts[self.n_built : self.n] - q
-            d2 = np.einsum("ij,ij->i", r, r)
-            parts.append(np.flatnonzero(d2 <= radius * radius) + self.n_built)
-        if not parts:
-            return np.empty(0, dtype=np.intp)
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
 # --------------------------------------------------------------------------------------------
