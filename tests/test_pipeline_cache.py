@@ -94,12 +94,18 @@ def test_a_killed_build_resumes_to_the_same_map(tmp_path):
     proc.wait()
     done_p, done_t = len(_chunks(cache, "perception")), len(_chunks(cache, "terrain"))
     assert done_p >= 2 and done_t >= 1 and not out.exists()
+    # terrain is stateful: it resumes after its newest state snapshot, so a chunk written just
+    # before the kill but without its snapshot is recomputed (at most one chunk)
+    states = [int(p.name.split("-")[1].split(".")[0])
+              for p in (cache / "terrain").glob("*/state-*.npz")]
+    resumable_t = min(done_t, max(states) + 1) if states else 0
+    assert resumable_t >= done_t - 1
     assert not list((cache / "perception").glob("*/manifest.json"))  # not complete
 
     pipe = Pipeline(PipelineConfig(), cache=cache)
     pipe.build_map(SMALL, out)
     assert pipe.counters["perception"].cached >= 3 * done_p
-    assert pipe.counters["terrain"].cached >= 3 * done_t
+    assert pipe.counters["terrain"].cached >= 3 * resumable_t
     assert pipe.counters["perception"].computed == 20 - pipe.counters["perception"].cached
     # the interrupted-and-resumed map equals a map built in one go (trailnet both times)
     fresh = tmp_path / "fresh"
