@@ -9,8 +9,13 @@ the bench reports
 * APE / RPE (translation and rotation, evo definitions: trailmap.evaluation.trajectory) of the
   registered base_link trajectory (correction · odometry pose) at the terrain stamps, against
   the true trajectory;
-* the map surface error: median / p95 |dz| to the true bare ground of the voxel means (0.1 m)
-  of all registered terrain clouds (nothing fused: the geometry of the map only);
+* the map surface error: median / p95 |dz| to the true bare ground of the lowest voxel mean
+  (0.1 m voxels) per 0.2 m cell of all registered LiDAR sweeps (``TerrainResult.scan``: single
+  sweeps, as the camera's points that build-map fuses are single frames; the lowest per cell
+  is the ground under canopy and leaves) — the figure the targets use — and, for
+  information, of all registered terrain clouds (each a rolling accumulation of seconds of
+  scans placed by the drifting odometry, so it is smeared by the drift of its window whatever
+  the registration does);
 * registration time per scan (ms, wall clock of ``run_registration_stage`` per cloud).
 
 Recordings: ``--recordings`` (files) or, by default, ``--generate``: the drift levels × routes ×
@@ -37,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trailmap.evaluation.trajectory import evaluate_trajectory, surface_error
+from trailmap.evaluation.trajectory import evaluate_trajectory, lowest_per_cell, surface_error
 from trailmap.mapping.global_map import VoxelPoints
 from trailmap.mapping.params import RegistrationParams
 from trailmap.mapping.registration import (
@@ -57,6 +62,7 @@ DRIFT = {
 }
 SEEDS = {"path1": 401, "path2": 402}
 MAP_VOXEL_M = 0.1
+GROUND_CELL_M = 0.2
 
 
 @dataclass
@@ -99,10 +105,10 @@ def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
     from trailmap.robot import load_profile
 
     st = recording.stat()
-    cache = cache_dir / f"{recording.stem}.{st.st_size}.{int(st.st_mtime)}.terrain.npz"
+    cache = cache_dir / f"{recording.stem}.{st.st_size}.{int(st.st_mtime)}.terrain-v2.npz"
     if not cache.exists():
         robot = load_profile()
-        stamps, points, poses, n_points = [], [], [], []
+        stamps, points, poses, n_points, scans = [], [], [], [], []
 
         def keep(r: TerrainResult) -> None:
             # copies (float32: mm at 100 km), so no buffer of the analyser is held
@@ -110,6 +116,7 @@ def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
             points.append(np.array(r.cloud.points, dtype=np.float32))
             poses.append(np.array(r.sensor_pose))
             n_points.append(r.n_points)
+            scans.append(np.array(r.scan, dtype=np.float32))
 
         with Pipeline(PipelineConfig()) as pipe:  # a throwaway stage cache
             pipe.terrain(recording, None, truth=False, on_result=keep)
@@ -118,18 +125,22 @@ def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
                  sizes=np.array([len(p) for p in points], np.int64),
                  points=np.concatenate(points), sensor_pose=np.stack(poses),
                  t_base_sensor=robot.extrinsics()["velodyne"],
-                 n_points=np.array(n_points, np.int64))
+                 n_points=np.array(n_points, np.int64),
+                 scan_sizes=np.array([len(p) for p in scans], np.int64),
+                 scans=np.concatenate(scans))
         del points
     z = np.load(cache)
     bounds = np.concatenate([[0], np.cumsum(z["sizes"])])
-    all_points = z["points"]
+    sb = np.concatenate([[0], np.cumsum(z["scan_sizes"])])
+    all_points, all_scans = z["points"], z["scans"]
     results = []
     for k, stamp in enumerate(z["stamps"]):
         pts = all_points[bounds[k]:bounds[k + 1]]
         zeros = np.zeros(len(pts), np.float32)  # height and Cg: not used by registration
         cloud = TerrainCloud(int(stamp), "map", pts, zeros)
         results.append(TerrainResult(int(stamp), cloud, zeros, z["sensor_pose"][k], True,
-                                     False, int(z["n_points"][k])))
+                                     False, int(z["n_points"][k]),
+                                     scan=all_scans[sb[k]:sb[k + 1]]))
     base = z["sensor_pose"] @ np.linalg.inv(z["t_base_sensor"])
     return TerrainRun(recording.stem, results, base)
 
@@ -148,17 +159,19 @@ def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> 
     poses = c @ run.base_poses
     stamps = np.array([r.stamp_ns for r in run.results], np.int64)
     traj = evaluate_trajectory(label, stamps, poses, truth.trajectory)
-    vox = VoxelPoints(MAP_VOXEL_M)
+    vox, vox_terrain = VoxelPoints(MAP_VOXEL_M), VoxelPoints(MAP_VOXEL_M)
     for corr, res in zip(c, run.results, strict=True):
-        pts = res.cloud.points
-        vox.add(pts @ corr[:3, :3].T + corr[:3, 3])
-    surf = surface_error(label, vox.means(), truth.raster)
+        vox.add(res.scan @ corr[:3, :3].T + corr[:3, 3])
+        vox_terrain.add(res.cloud.points @ corr[:3, :3].T + corr[:3, 3])
+    surf = surface_error(label, lowest_per_cell(vox.means(), GROUND_CELL_M), truth.raster)
+    surf_terrain = surface_error(label, vox_terrain.means(), truth.raster)
     accepted = sum(r.accepted for r in regs)
     ran = [t for t, r in zip(times, regs, strict=True) if r.ran_icp]
     return {
         "estimator": label,
         "trajectory": traj.as_dict(),
         "surface": surf.as_dict(),
+        "surface_terrain_clouds": surf_terrain.as_dict(),
         "accepted": accepted,
         "scans": len(regs),
         "ms_per_scan": 1000 * float(np.mean(ran)) if ran else 0.0,
@@ -170,10 +183,15 @@ def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> 
 
 ESTIMATORS = {
     "off": RegistrationParams(enabled=False),
-    # the paper's scheme: point-to-point, every accepted step whole, no degeneracy projection
+    # the paper's scheme: point-to-point of the terrain cloud, every accepted step whole, no
+    # degeneracy projection
     "point_to_point_paper": RegistrationParams(
-        estimator="point_to_point", min_constraint=0.0, icp_sigma_m=0.0, icp_sigma_deg=0.0,
-        icp_sigma_xy_m=0.0, icp_sigma_yaw_deg=0.0),
+        estimator="point_to_point", source="terrain", voxel_size_m=0.2, min_constraint=0.0,
+        icp_sigma_m=0.0, icp_sigma_deg=0.0, icp_sigma_xy_m=0.0, icp_sigma_yaw_deg=0.0),
+    # the previous default: point-to-plane of the terrain cloud
+    "point_to_plane_terrain": RegistrationParams(
+        estimator="point_to_plane", source="terrain", voxel_size_m=0.2, icp_sigma_xy_m=0.03,
+        icp_sigma_yaw_deg=0.3),
     "point_to_point": RegistrationParams(estimator="point_to_point"),
     "point_to_plane": RegistrationParams(estimator="point_to_plane"),
     "gicp": RegistrationParams(estimator="gicp"),
@@ -187,7 +205,8 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=REPO / "out" / "bench_registration")
     ap.add_argument("--cache", type=Path, default=REPO / "out" / "bench_registration" / "cache")
     ap.add_argument("--estimators", nargs="*", choices=list(ESTIMATORS),
-                    default=["off", "point_to_point_paper", "point_to_plane", "gicp"])
+                    default=["off", "point_to_point_paper", "point_to_plane_terrain",
+                             "point_to_point", "point_to_plane", "gicp"])
     ap.add_argument("--out", type=Path, default=RESULTS / "registration.json")
     args = ap.parse_args()
 
@@ -207,12 +226,13 @@ def main() -> int:
         for name in args.estimators:
             rows[name] = evaluate(run, truth, ESTIMATORS[name], name)
             r = rows[name]
-            t, s = r["trajectory"], r["surface"]
-            print(f"{rec.stem:>16} {name:>15}: APE {t['ape_translation_m']['mean']:.3f} m "
+            t, s, st = r["trajectory"], r["surface"], r["surface_terrain_clouds"]
+            print(f"{rec.stem:>16} {name:>22}: APE {t['ape_translation_m']['mean']:.3f} m "
                   f"(z {t['ape_vertical_m']['mean']:.3f}) rot "
                   f"{t['ape_rotation_deg']['mean']:.2f} deg, RPE/1m "
                   f"{t['rpe_translation_m']['mean']:.3f} m; surface median {s['median_m']:.3f}"
-                  f" p95 {s['p95_m']:.3f} m; {r['accepted']}/{r['scans']} accepted, "
+                  f" p95 {s['p95_m']:.3f} m (terrain clouds {st['median_m']:.3f} / "
+                  f"{st['p95_m']:.3f}); {r['accepted']}/{r['scans']} accepted, "
                   f"{r['ms_per_scan']:.1f} ms/scan", flush=True)
             for w in r["warnings"]:
                 print(f"{'':>34}warning: {w}")

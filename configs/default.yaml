@@ -40,9 +40,11 @@ mapping:                         # build-map: association, ICP, global voxel map
     radius_m: 0.3                # nearest terrain point within this gives Cg; else Cg unknown
     max_pair_dt_s: 0.1           # RGB-D frame <-> terrain cloud nearest in time
     unmatched: drop              # voxels that never got a Cg: drop | fill
-  registration:                  # point-to-point ICP of the LiDAR terrain cloud
+  registration:                  # ICP of each keyframe's LiDAR sweep against the registered map
     enabled: true
-    voxel_size_m: 0.2
+    estimator: point_to_plane      # point_to_point (the paper's) | point_to_plane | gicp
+    source: scan                   # scan: the de-skewed sweep alone | terrain: the terrain cloud
+    voxel_size_m: 0.4              # source and registration-map voxel means
     target_radius_m: 20.0        # global map near the robot used as the target
     max_correspondence_m: 0.5
     max_iterations: 30

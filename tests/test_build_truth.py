@@ -65,7 +65,8 @@ def test_registration_off_says_disabled_and_reports_the_truth(tmp_path):
 def test_registration_is_chosen_on_the_command_line(tmp_path, option, estimator):
     output, report = _build(tmp_path, "--registration", option)
     assert report["icp"]["estimator"] == estimator and report["icp"]["runs"] > 0
-    assert _row(output, "registration").startswith(f"{option} ICP:")
+    assert _row(output, "registration").startswith(f"{option} ICP of the LiDAR sweeps:")
+    assert report["icp"]["source"] == "scan"
     config = (tmp_path / "map" / "config.yaml").read_text()
     assert f"estimator: {estimator}" in config
     assert report["truth"]["registered"]["ape_translation_m"]["n"] == 20

@@ -96,3 +96,21 @@ def test_surface_error_uses_open_ground_only():
     assert err.median_m == pytest.approx(np.median(left))
     assert err.p95_m == pytest.approx(np.percentile(left, 95))
     assert "median 0.01" in err.lines()[0]
+
+
+def test_lowest_per_cell_keeps_the_ground_under_a_canopy():
+    from trailmap.evaluation.trajectory import lowest_per_cell
+
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(0, 2, (400, 2))
+    ground = np.c_[xy, 0.01 * xy[:, 0]]
+    canopy = np.c_[xy[:200], 3.0 + rng.uniform(0, 1, 200)]  # leaves above half the ground
+    out = lowest_per_cell(np.r_[canopy, ground], 0.5)
+    assert len(out) == 16  # one point per occupied 0.5 m cell of the 2 m square
+    assert out[:, 2].max() < 0.05  # every cell's lowest point is a ground point
+    cells = np.floor(out[:, :2] / 0.5).astype(int)
+    for (i, j), p in zip(cells, out, strict=True):  # and it is the lowest of its cell
+        inside = (np.floor(ground[:, :2] / 0.5).astype(int) == (i, j)).all(axis=1)
+        assert p[2] == ground[inside, 2].min()
+    only_canopy = lowest_per_cell(canopy[:1], 0.5)
+    np.testing.assert_array_equal(only_canopy, canopy[:1])

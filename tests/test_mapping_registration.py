@@ -91,7 +91,8 @@ def test_icp_without_enough_improvement_keeps_odometry():
 
 def _result(stamp: int, points: np.ndarray, pose: np.ndarray) -> TerrainResult:
     cloud = TerrainCloud(stamp, "map", points, np.zeros(len(points)))
-    return TerrainResult(stamp, cloud, np.zeros(len(points)), pose, False, False, len(points))
+    return TerrainResult(stamp, cloud, np.zeros(len(points)), pose, False, False, len(points),
+                         scan=points)  # one sweep: the terrain cloud and the scan alike
 
 
 def test_stage_corrects_odometry_drift_and_reuses_shared_clouds():

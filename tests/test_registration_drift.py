@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trailmap.evaluation.trajectory import evaluate_trajectory, surface_error
+from trailmap.evaluation.trajectory import evaluate_trajectory, lowest_per_cell, surface_error
 from trailmap.mapping.global_map import VoxelPoints
 from trailmap.mapping.params import RegistrationParams
 from trailmap.mapping.registration import (
@@ -48,10 +48,10 @@ def _evaluate(results, base, truth, params):
     c = np.stack([r.correction for r in regs])
     stamps = np.array([r.stamp_ns for r in results])
     traj = evaluate_trajectory("x", stamps, c @ base, truth.trajectory)
-    vox = VoxelPoints(0.1)
-    for corr, res in zip(c, results, strict=True):
-        vox.add(res.cloud.points @ corr[:3, :3].T + corr[:3, 3])
-    return regs, traj, surface_error("x", vox.means(), truth.raster)
+    vox = VoxelPoints(0.1)  # the map of the registered sweeps (single scans, as build-map's
+    for corr, res in zip(c, results, strict=True):  # camera frames are), its lowest points
+        vox.add(res.scan @ corr[:3, :3].T + corr[:3, 3])
+    return regs, traj, surface_error("x", lowest_per_cell(vox.means(), 0.2), truth.raster)
 
 
 def test_drift_is_configurable(drifted):
@@ -61,9 +61,7 @@ def test_drift_is_configurable(drifted):
     assert raw.ape_translation.max > 0.1  # the injected drift is there
 
 
-# The default estimator only: on this 5 s recording point-to-point and GICP do not beat the
-# drifting odometry (see bench/bench_registration.py for the comparison on longer drives).
-@pytest.mark.parametrize("estimator", ["point_to_plane"])
+@pytest.mark.parametrize("estimator", ["point_to_plane", "point_to_point", "gicp"])
 def test_registration_beats_drifting_odometry(drifted, estimator):
     results, base, truth = drifted
     _, raw, raw_surface = _evaluate(results, base, truth, RegistrationParams(enabled=False))
@@ -73,6 +71,17 @@ def test_registration_beats_drifting_odometry(drifted, estimator):
     assert reg.ape_translation.mean < raw.ape_translation.mean  # the direction (issue 17)
     assert reg_surface.median_m < raw_surface.median_m
     assert reg_surface.p95_m < raw_surface.p95_m
+
+
+def test_the_terrain_cloud_as_source_follows_the_odometry(drifted):
+    """Registering the terrain analyser's rolling cloud (which the map already holds, placed by
+    the same drifting odometry) corrects much less of the drift than the sweep alone."""
+    results, base, truth = drifted
+    _, raw, _ = _evaluate(results, base, truth, RegistrationParams(enabled=False))
+    _, scan, _ = _evaluate(results, base, truth, RegistrationParams())
+    _, terrain, _ = _evaluate(results, base, truth, RegistrationParams(source="terrain"))
+    assert scan.ape_translation.mean < 0.7 * raw.ape_translation.mean
+    assert scan.ape_translation.mean < terrain.ape_translation.mean
 
 
 def test_flat_ground_constrains_only_z_roll_pitch():

@@ -170,3 +170,45 @@ def test_geometric_cost_modes():
     assert np.array_equal(step[:6], [0, 0, 0, 0, 0, 1]) and np.isnan(step[6])
     paper = geometric_cost(h, CostParams(mode="step", threshold=0.1))
     assert np.array_equal(paper[:6], [0, 0, 0, 0, 1, 1])
+
+
+def test_stage_keeps_the_sweep_for_registration():
+    """With a ScanSample the result holds this scan alone (not the accumulated terrain cloud):
+    float32 voxel means in the map frame, only points in the range band."""
+    from trailmap.geometry import voxel_means
+    from trailmap.terrain.stage import ScanSample, TerrainStage
+
+    rng = np.random.default_rng(4)
+    traj = trajectory()
+    ss = scans(traj, 3, rng)
+    sample = ScanSample(0.2, 1.0, 4.0)
+    stage = TerrainStage(traj, T_BASE_SENSOR, TerrainParams(), scan_sample=sample)
+    results = [stage.process(s) for s in ss]
+    last, scan = results[-1], ss[-1]
+    assert last.scan is not None and last.scan.dtype == np.float32
+    assert len(last.cloud.points) > len(results[0].cloud.points)  # the cloud accumulates
+    sensor = last.sensor_pose[:3, 3]
+    rng_m = np.linalg.norm(last.scan - sensor, axis=1)
+    assert rng_m.min() >= 1.0 - 0.15 and rng_m.max() <= 4.0 + 0.15  # means of in-band points
+    r = np.linalg.norm(scan.points, axis=1)  # the static robot: sensor frame = map at the pose
+    band = scan.points[(r >= 1.0) & (r <= 4.0)].astype(np.float64)
+    expected = voxel_means(band @ last.sensor_pose[:3, :3].T + sensor, 0.2)
+    assert len(last.scan) == len(expected)
+    np.testing.assert_allclose(np.sort(last.scan, axis=0), np.sort(expected, axis=0), atol=1e-4)
+    plain = TerrainStage(traj, T_BASE_SENSOR, TerrainParams()).process(ss[0])
+    assert plain.scan is None
+
+
+def test_registration_of_sweeps_needs_them():
+    from trailmap.mapping.params import RegistrationParams
+    from trailmap.mapping.registration import RegistrationStage
+
+    rng = np.random.default_rng(5)
+    traj = trajectory()
+    result = next(iter(run_terrain_stage(scans(traj, 1, rng), traj, T_BASE_SENSOR)))
+    with pytest.raises(ValueError, match="scan_sample"):
+        RegistrationStage(RegistrationParams()).process(result)
+    reg = RegistrationStage(RegistrationParams(source="terrain")).process(result)
+    assert reg.reason == "first"
+    with pytest.raises(ValueError, match="source_min_range_m"):
+        RegistrationParams(source_min_range_m=30.0)

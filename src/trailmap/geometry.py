@@ -1,4 +1,5 @@
-"""Rigid-transform helpers (REP-103: x forward, y left, z up; quaternions as x, y, z, w)."""
+"""Rigid-transform and voxel helpers (REP-103: x forward, y left, z up; quaternions as x, y, z,
+w; voxels ``floor(p / size)`` of the points' frame, metres)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,31 @@ def invert(transform: np.ndarray) -> np.ndarray:
     inv[:3, :3] = r.T
     inv[:3, 3] = -r.T @ transform[:3, 3]
     return inv
+
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)  # voxel indices in [-2^20, 2^20): ±104 km at 0.1 m
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Packed int64 key of the voxel ``floor(p / voxel_size)`` of each (N, 3) point (m)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    ijk = np.floor(pts / float(voxel_size)).astype(np.int64)
+    if len(ijk) and (ijk.min() < -_OFFSET or ijk.max() >= _OFFSET):
+        raise ValueError(
+            f"points lie beyond ±{_OFFSET * voxel_size:.0f} m of the map origin; "
+            "the map frame is not an odometry frame"
+        )
+    u = ijk + _OFFSET
+    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+
+
+def voxel_means(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Voxel-grid downsampling: the mean of the points in each occupied voxel, (M, 3)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return pts.copy()
+    _, inv, cnt = np.unique(voxel_keys(pts, voxel_size), return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    sums = np.stack([np.bincount(inv, weights=pts[:, i]) for i in range(3)], axis=1)
+    return sums / cnt[:, None]

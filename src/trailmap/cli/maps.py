@@ -182,7 +182,9 @@ def _print_build(result) -> None:
     else:
         fit = "-" if icp["mean_fitness"] is None else f"{icp['mean_fitness']:.3f}"
         rmse = "-" if icp["mean_rmse"] is None else f"{icp['mean_rmse']:.3f}"
-        icp_line = (f"{icp['estimator'].replace('_', '-')} ICP: {icp['accepted']} of "
+        of = {"scan": " of the LiDAR sweeps", "terrain": " of the terrain clouds"}.get(
+            icp.get("source"), "")
+        icp_line = (f"{icp['estimator'].replace('_', '-')} ICP{of}: {icp['accepted']} of "
                     f"{icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m")
     cached = [f"{s} {c.cached}" for s, c in result.counters.items() if c.cached]
     table = Table(title=f"map of {r['log']} (w = {r['weight']:g})", show_header=False,

@@ -38,6 +38,7 @@ __all__ = [
     "TrajectoryError",
     "absolute_pose_error",
     "evaluate_trajectory",
+    "lowest_per_cell",
     "relative_pose_error",
     "surface_error",
     "trajectory_poses",
@@ -220,6 +221,22 @@ class SurfaceError:
     def as_dict(self) -> dict:
         return {"name": self.name, "median_m": self.median_m, "p95_m": self.p95_m,
                 "mean_m": self.mean_m, "points": self.points, "skipped": self.skipped}
+
+
+def lowest_per_cell(points: np.ndarray, cell_m: float) -> np.ndarray:
+    """The lowest of (N, 3) points in each horizontal cell of ``cell_m`` (m): the ground
+    surface of a LiDAR map, whose sweeps also hit canopy and leaves above open ground
+    (a digital terrain model's lowest return per cell). Returns (M, 3), one point per cell."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return pts
+    ij = np.floor(pts[:, :2] / float(cell_m)).astype(np.int64)
+    order = np.lexsort((pts[:, 2], ij[:, 1], ij[:, 0]))  # by cell, then z ascending
+    ij = ij[order]
+    first = np.ones(len(ij), bool)
+    first[1:] = (ij[1:] != ij[:-1]).any(axis=1)
+    return pts[order[first]]
 
 
 def surface_error(name: str, points: np.ndarray, raster: TruthRaster,

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from trailmap.classes import CLASS_NAMES, UNKNOWN
 
@@ -72,6 +72,15 @@ class RegistrationParams(_Params):
     1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Σ ((R q_i + t − p_i)·n_i)² against the
     map's normals) or ``gicp`` (Open3D generalized ICP, plane-to-plane covariances);
     ``enabled: false`` keeps odometry throughout (the CLI's ``--registration off``).
+    ``source``: what is registered — ``scan``, the keyframe's de-skewed LiDAR sweep alone
+    (voxel means at ``source_voxel_m`` of its points ``source_min_range_m`` to
+    ``source_max_range_m`` from the sensor, kept by the terrain stage), or ``terrain``, the
+    terrain analyser's cloud. The terrain cloud is a rolling accumulation of the last seconds of
+    scans, so the map built from earlier ones already holds most of its points where odometry
+    put them: ICP of it against that map finds the drift it was built with, not the
+    odometry's error, and the registered trajectory stays at odometry's (measured,
+    bench/bench_registration.py: APE 0.72 m with and without it at 20× drift on path2). A
+    single sweep carries only its own stamp's odometry error.
     ``voxel_size_m``: the source cloud and the registration map are voxel means at this size;
     ``target_radius_m``: the target is the registration map within this distance of the
     sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings;
@@ -106,16 +115,22 @@ class RegistrationParams(_Params):
     over the last ``innovation_window_s`` (exponential window; unconstrained axes: gain 0). Where
     the odometry is accurate the steps stay at the noise level and are ignored; where it drifts,
     the offset grows until it is corrected (the residual error stays near σ). The gain is
-    1 with σ = 0: with all four σ 0, ``min_constraint: 0`` and ``estimator: point_to_point``
-    the scheme is the paper's. Defaults (measured, bench/bench_registration.py): 1 cm and
-    0.1 deg in z, roll, pitch; 3 cm and 0.3 deg in x, y, yaw, where the terrain cloud's
-    along-track evidence is weaker (1 cm there random-walked path1's 160 s drive from 0.18 to
-    0.33 m APE without drift, but corrects x20 drift better).
+    1 with σ = 0: with all four σ 0, ``min_constraint: 0``, ``estimator: point_to_point`` and
+    ``source: terrain`` the scheme is the paper's. Defaults (measured,
+    bench/bench_registration.py, scan source): 1 cm and 0.1 deg in z, roll, pitch, where a
+    sweep's ground points random-walk the height by millimetres a scan; 0 (the whole step) in
+    x, y and yaw, where trunks, rocks and slopes constrain the sweep well (σ_xy 1 cm doubled
+    path1's APE at 20× drift, 0.030 → 0.065 m); registration map and source at 0.4 m voxels
+    (0.2 m: APE 0.030 instead of 0.067 m at 20× drift, but 80 instead of 37 ms a scan).
     """
 
     enabled: bool = True
     estimator: Literal["point_to_point", "point_to_plane", "gicp"] = "point_to_plane"
-    voxel_size_m: float = Field(0.2, gt=0.0)
+    source: Literal["scan", "terrain"] = "scan"
+    source_voxel_m: float = Field(0.2, gt=0.0)
+    source_min_range_m: float = Field(1.0, ge=0.0)
+    source_max_range_m: float = Field(25.0, gt=0.0)
+    voxel_size_m: float = Field(0.4, gt=0.0)
     target_radius_m: float = Field(20.0, gt=0.0)
     max_correspondence_m: float = Field(0.5, gt=0.0)
     max_iterations: int = Field(30, ge=1)
@@ -132,9 +147,18 @@ class RegistrationParams(_Params):
     min_points: int = Field(50, ge=3)
     icp_sigma_m: float = Field(0.01, ge=0.0)
     icp_sigma_deg: float = Field(0.1, ge=0.0)
-    icp_sigma_xy_m: float | None = Field(0.03, ge=0.0)
-    icp_sigma_yaw_deg: float | None = Field(0.3, ge=0.0)
+    icp_sigma_xy_m: float | None = Field(0.0, ge=0.0)
+    icp_sigma_yaw_deg: float | None = Field(0.0, ge=0.0)
     innovation_window_s: float = Field(1.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _source_range(self) -> RegistrationParams:
+        if self.source_min_range_m >= self.source_max_range_m:
+            raise ValueError(
+                f"source_min_range_m {self.source_min_range_m} must be below "
+                f"source_max_range_m {self.source_max_range_m}"
+            )
+        return self
 
 
 class MappingParams(_Params):

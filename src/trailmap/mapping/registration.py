@@ -6,7 +6,7 @@ odometry-placed points to where they belong in the global map: p_map = C · p_od
 registered robot pose is C · T_odom_base. The paper's scheme: odometry gives the initial guess
 between the current and the previous cloud (the previous keyframe's correction applied to the
 current odometry pose, i.e. C_init = C_prev), ICP refines it against the global map (here:
-voxel means of the registered LiDAR terrain points within ``target_radius_m`` of the sensor).
+voxel means of the registered LiDAR points within ``target_radius_m`` of the sensor).
 
 Estimators (``RegistrationParams.estimator``): ``point_to_point`` (the paper's, Open3D
 ``registration_icp`` with E = 1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Open3D, with a
@@ -22,10 +22,12 @@ larger than the limits, too few points) are rejected and odometry is kept (C = C
 keyframe records fitness, inlier RMSE, the correction and how many of the six directions were
 constrained.
 
-The LiDAR terrain cloud (360°, denser than the camera's) is what is registered; the caller
-applies the same correction to the keyframe's semantic cloud. Open3D runs on one thread here
-(:func:`single_threaded`), so a registration, and a build resumed from a snapshot, is
-reproducible bit for bit.
+What is registered (``RegistrationParams.source``) is the keyframe's de-skewed LiDAR sweep
+(``TerrainResult.scan``, 360°, denser than the camera's) or, selectable, the terrain
+analyser's rolling cloud; the registration map is the voxel means of the registered sources.
+The caller applies the same correction to the keyframe's semantic and terrain clouds. Open3D
+runs on one thread here (:func:`single_threaded`), so a registration, and a build resumed from
+a snapshot, is reproducible bit for bit.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from scipy.spatial.transform import Rotation
 from trailmap.geometry import apply, invert
 from trailmap.mapping.global_map import VoxelPoints, voxel_keys, voxel_means
 from trailmap.mapping.params import RegistrationParams
-from trailmap.terrain.stage import TerrainResult
+from trailmap.terrain.stage import ScanSample, TerrainResult
 
 __all__ = [
     "Registration",
@@ -50,6 +52,7 @@ __all__ = [
     "constraint_eigen",
     "estimate_normals",
     "icp_refine",
+    "registration_scan_sample",
     "run_registration_stage",
     "single_threaded",
     "systematic_correction_warnings",
@@ -442,7 +445,14 @@ class RegistrationStage:
         if prev is not None and stamp == prev.stamp_ns:
             return replace(prev, reused=True)
         initial = np.eye(4) if prev is None else prev.correction
-        src = voxel_means(result.cloud.points, p.voxel_size_m)
+        if p.source == "scan":
+            if result.scan is None:
+                raise ValueError(
+                    "registration source 'scan' needs TerrainResult.scan (a TerrainStage "
+                    "with scan_sample=registration_scan_sample(params)); or set source: terrain")
+            src = voxel_means(result.scan, p.voxel_size_m)
+        else:
+            src = voxel_means(result.cloud.points, p.voxel_size_m)
         sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
@@ -483,6 +493,12 @@ class RegistrationStage:
         prev = part("prev.")
         self.prev = None if not prev else Registration(**{
             k: (v.item() if v.ndim == 0 else np.array(v)) for k, v in prev.items()})
+
+
+def registration_scan_sample(params: RegistrationParams) -> ScanSample:
+    """What the terrain stage keeps of each scan for ``params`` (its source voxel and range)."""
+    return ScanSample(params.source_voxel_m, params.source_min_range_m,
+                      params.source_max_range_m)
 
 
 def run_registration_stage(

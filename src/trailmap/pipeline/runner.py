@@ -54,6 +54,7 @@ from trailmap.mapping.global_map import GlobalMap
 from trailmap.mapping.registration import (
     Registration,
     RegistrationStage,
+    registration_scan_sample,
     systematic_correction_warnings,
 )
 from trailmap.pipeline import outputs
@@ -79,7 +80,7 @@ from trailmap.pipeline.stages import (
     encode_terrain,
 )
 from trailmap.robot import RobotProfile, load_profile
-from trailmap.terrain.stage import StageReport, TerrainResult, TerrainStage
+from trailmap.terrain.stage import ScanSample, StageReport, TerrainResult, TerrainStage
 from trailmap.types import LidarScan, RGBDFrame, SemanticCloud, Trajectory, TraversabilityMap
 
 __all__ = ["BuildResult", "IcpStats", "Pipeline", "StageCounter", "TerrainRun"]
@@ -106,7 +107,8 @@ class StageCounter:
 
 @dataclass(frozen=True)
 class IcpStats:
-    """ICP over the distinct registered clouds: the estimator (None when disabled), runs,
+    """ICP over the distinct registered clouds: the estimator and its source cloud (``scan`` or
+    ``terrain``; both None when disabled), runs,
     accepted, rejections by reason, mean fitness and RMSE (m) of the accepted runs (None when
     none), largest accepted step (m, deg) and the final correction's size against pure
     odometry (m, deg)."""
@@ -123,6 +125,7 @@ class IcpStats:
     max_step_deg: float
     final_correction_m: float
     final_correction_deg: float
+    source: str | None = None
 
 
 @dataclass(frozen=True)
@@ -334,8 +337,14 @@ class Pipeline:
         return stage_key(
             "terrain", STAGE_VERSIONS["terrain"], topics=lg.topics_of(TERRAIN_TOPICS),
             roles=dict(lg.roles.topics), terrain=self.config.terrain, deskew=deskew,
-            profile=lg.profile, recover=lg.recover, source=lg.source,
+            scan_sample=dataclasses.asdict(self._scan_sample()), profile=lg.profile,
+            recover=lg.recover, source=lg.source,
         )
+
+    def _scan_sample(self) -> ScanSample:
+        """What the terrain stage keeps of each scan for registration (always kept, so that
+        switching registration or its estimator never recomputes terrain)."""
+        return registration_scan_sample(self.config.mapping.registration)
 
     def _fusion_key(self, keys: dict[str, str]) -> str:
         return stage_key("fusion", STAGE_VERSIONS["fusion"], perception=keys["perception"],
@@ -538,7 +547,8 @@ class Pipeline:
                      deskew: bool | None) -> _ChunkedRun:
         trajectory = lg.trajectory
         ext = lg.extrinsic("lidar", "velodyne")
-        stage = TerrainStage(trajectory, ext.transform, self.config.terrain, deskew)
+        stage = TerrainStage(trajectory, ext.transform, self.config.terrain, deskew,
+                             scan_sample=self._scan_sample())
         counter = self.counters["terrain"]
         chunks, names, arrays = _resume_point(entry, chunks, names)
         if arrays is not None:
@@ -806,7 +816,8 @@ class Pipeline:
                 f"{mp.association.radius_m} m"
             )
         ordered = [regs[s] for s in fusion["terrain_stamps"]]
-        icp = _icp_stats(ordered, mp.registration.enabled, mp.registration.estimator)
+        icp = _icp_stats(ordered, mp.registration.enabled, mp.registration.estimator,
+                         mp.registration.source)
         frames_dropped = {
             "RGB without depth": rgbd["unpaired_rgb"], "outside pose coverage":
             rgbd["outside_pose"], "before camera_info": rgbd["no_camera_info"],
@@ -1178,7 +1189,8 @@ class _ChunkedRun:
         return self.entry.summary
 
 
-def _icp_stats(regs: list[Registration], enabled: bool, estimator: str) -> IcpStats:
+def _icp_stats(regs: list[Registration], enabled: bool, estimator: str, source: str
+               ) -> IcpStats:
     runs = [r for r in regs if r.ran_icp]
     ok = [r for r in regs if r.accepted]
     rejected: dict[str, int] = {}
@@ -1199,6 +1211,7 @@ def _icp_stats(regs: list[Registration], enabled: bool, estimator: str) -> IcpSt
         max_step_deg=max((r.step_rotation_deg for r in ok), default=0.0),
         final_correction_m=last.correction_translation_m if last else 0.0,
         final_correction_deg=last.correction_rotation_deg if last else 0.0,
+        source=source if enabled else None,
     )
 
 

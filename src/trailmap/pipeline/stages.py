@@ -48,7 +48,7 @@ __all__ = [
 STAGES = ("perception", "terrain", "fusion", "registration", "map")
 # bump a stage's number when what it computes changes: its entries (and those downstream,
 # whose keys contain its key) are then recomputed
-STAGE_VERSIONS = {"perception": 2, "terrain": 2, "fusion": 1, "registration": 2, "map": 1}
+STAGE_VERSIONS = {"perception": 2, "terrain": 3, "fusion": 1, "registration": 3, "map": 1}
 DOWNSTREAM = {
     "perception": ("perception", "fusion", "registration", "map"),
     "terrain": ("terrain", "fusion", "registration", "map"),
@@ -107,16 +107,21 @@ def decode_perception(arrays: dict[str, np.ndarray], frame_id: str = "map"
 # --------------------------------------------------------------------------------- terrain
 def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     """Terrain results: points and heights as float32 (sub-0.1 mm at 1 km from the origin),
-    the sensor pose, flags and counts. Cg is not stored: it is ``geometric_cost`` of the
-    height with the stage's own cost parameters, recomputed on decoding."""
+    the sensor pose, flags and counts, and the registration's scan sample (float32 voxel
+    means; ``has_scan`` false where the result kept none). Cg is not stored: it is
+    ``geometric_cost`` of the height with the stage's own cost parameters, recomputed on
+    decoding."""
     return _pack([
         {"stamp_ns": np.int64(r.stamp_ns), "sensor_pose": np.asarray(r.sensor_pose, np.float64),
          "deskewed": np.bool_(r.deskewed), "reset": np.bool_(r.reset),
          "n_points": np.int64(r.n_points),
          "points": np.asarray(r.cloud.points, np.float32).reshape(-1, 3),
-         "height": np.asarray(r.cloud.height, np.float32)}
+         "height": np.asarray(r.cloud.height, np.float32),
+         "has_scan": np.bool_(r.scan is not None),
+         "scan": (np.zeros((0, 3), np.float32) if r.scan is None
+                  else np.asarray(r.scan, np.float32).reshape(-1, 3))}
         for r in results
-    ], ragged=("points", "height"))  # fmt: skip
+    ], ragged=("points", "height", "scan"))  # fmt: skip
 
 
 def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: str = "map"
@@ -129,6 +134,7 @@ def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: st
             stamp_ns=int(r["stamp_ns"]), cloud=TerrainCloud(int(r["stamp_ns"]), frame_id, pts, h),
             cost=geometric_cost(h, cost), sensor_pose=r["sensor_pose"],
             deskewed=bool(r["deskewed"]), reset=bool(r["reset"]), n_points=int(r["n_points"]),
+            scan=r["scan"] if bool(r["has_scan"]) else None,
         ))  # fmt: skip
     return out
 

@@ -2,9 +2,11 @@
 
 For each scan (sensor frame, e.g. ``velodyne``): de-skew it with the per-point times when it has
 them (else transform it with the pose at its stamp), hand it with the time-matched sensor pose
-to :class:`TerrainAnalyzer`, attach Cg = :func:`geometric_cost` of the heights. Nothing is
-dropped silently: scans outside the trajectory's time span, empty scans, state resets (pose
-jumps) and missing time fields are counted in :class:`StageReport` and logged at the end.
+to :class:`TerrainAnalyzer`, attach Cg = :func:`geometric_cost` of the heights, and (with
+:class:`ScanSample`) keep the de-skewed scan itself, voxel means in the map frame, as the
+registration's source. Nothing is dropped silently: scans outside the trajectory's time span,
+empty scans, state resets (pose jumps) and missing time fields are counted in
+:class:`StageReport` and logged at the end.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from trailmap.errors import InputError
-from trailmap.geometry import apply
+from trailmap.geometry import apply, voxel_means
 from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.cost import geometric_cost
 from trailmap.terrain.deskew import deskew_scan, sensor_pose_at
@@ -27,12 +29,34 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
+class ScanSample:
+    """What of the de-skewed scan a :class:`TerrainResult` keeps for registration: voxel means
+    (edge ``voxel_m``, voxels of the map frame) of the points ``min_range_m`` to
+    ``max_range_m`` from the sensor (3-D, m; the lower bound drops the robot's own body)."""
+
+    voxel_m: float
+    min_range_m: float
+    max_range_m: float
+
+    def of(self, points_map: np.ndarray, sensor: np.ndarray) -> np.ndarray:
+        """(M, 3) float32 voxel means of ``points_map`` (N, 3, map frame) around ``sensor``
+        (3,, map frame: the sensor at the scan's stamp)."""
+        d = points_map - sensor
+        d2 = np.einsum("ij,ij->i", d, d)
+        keep = (d2 >= self.min_range_m ** 2) & (d2 <= self.max_range_m ** 2)
+        return voxel_means(points_map[keep], self.voxel_m).astype(np.float32)
+
+
+@dataclass(frozen=True)
 class TerrainResult:
     """Terrain analysis of one scan: cloud (map frame, height above ground in m) and Cg in [0, 1].
 
     ``sensor_pose``: map <- sensor at the stamp; ``deskewed``: per-point motion compensation was
     applied; ``reset``: the analyser state was reset before this scan (pose jump / time jump);
-    ``n_points``: finite input points.
+    ``n_points``: finite input points. ``scan``: (M, 3) float32 voxel means of this scan alone,
+    de-skewed, in the map frame as odometry placed it (:class:`ScanSample`; None when the stage
+    was not asked to keep it). The terrain ``cloud`` accumulates many scans (the analyser's
+    rolling terrain map); ``scan`` is one sweep, so it carries this stamp's odometry error only.
     """
 
     stamp_ns: int
@@ -42,6 +66,7 @@ class TerrainResult:
     deskewed: bool
     reset: bool
     n_points: int
+    scan: np.ndarray | None = None
 
 
 @dataclass
@@ -85,8 +110,9 @@ class TerrainStage:
     ``trajectory``: base_link in the map/odom frame; ``T_base_sensor``: base_link <- sensor
     (4x4). ``deskew``: None (auto) or True = de-skew every scan that has per-point times and
     count/notice those that have none (they use the pose at the stamp); False = never de-skew.
-    :attr:`report` holds the counts. :meth:`state` / :meth:`restore` carry the analyser's
-    state across processes (the stage cache resumes from them).
+    ``scan_sample``: keep each scan's voxel means in the result (``TerrainResult.scan``, the
+    registration source); None: do not. :attr:`report` holds the counts. :meth:`state` /
+    :meth:`restore` carry the analyser's state across processes (the stage cache resumes from them).
     """
 
     def __init__(
@@ -95,8 +121,10 @@ class TerrainStage:
         T_base_sensor: np.ndarray,
         params: TerrainParams | None = None,
         deskew: bool | None = None,
+        scan_sample: ScanSample | None = None,
     ) -> None:
         self.params = params or TerrainParams()
+        self.scan_sample = scan_sample
         self.trajectory = trajectory
         self.t_bs = np.asarray(T_base_sensor, dtype=np.float64)
         if self.t_bs.shape != (4, 4):
@@ -170,6 +198,7 @@ class TerrainStage:
             deskewed=bool(use_time and len(pts)),
             reset=analyzer.last_reset,
             n_points=len(pts),
+            scan=None if self.scan_sample is None else self.scan_sample.of(pts_map, pose[:3, 3]),
         )
 
 
