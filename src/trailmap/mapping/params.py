@@ -121,7 +121,10 @@ class RegistrationParams(_Params):
     sweep's ground points random-walk the height by millimetres a scan; 0 (the whole step) in
     x, y and yaw, where trunks, rocks and slopes constrain the sweep well (σ_xy 1 cm doubled
     path1's APE at 20× drift, 0.030 → 0.065 m); registration map and source at 0.4 m voxels
-    (0.2 m: APE 0.030 instead of 0.067 m at 20× drift, but 80 instead of 37 ms a scan).
+    (0.2 m: APE 0.030 instead of 0.067 m at 20× drift, but 80 instead of 37 ms a scan). On
+    sparse sweeps (a few thousand points) the whole step lets ICP's noise through; there
+    σ_xy 3 cm and σ_yaw 0.3 deg keep the APE near odometry's (0.017 against 0.015 m on the
+    committed small sample).
     """
 
     enabled: bool = True

@@ -25,7 +25,7 @@ constrained.
 What is registered (``RegistrationParams.source``) is the keyframe's de-skewed LiDAR sweep
 (``TerrainResult.scan``, 360°, denser than the camera's) or, selectable, the terrain
 analyser's rolling cloud; the registration map is the voxel means of the registered sources.
-The caller applies the same correction to the keyframe's semantic and terrain clouds. Open3D
+The caller applies the same correction to the keyframe's fused points. Open3D
 runs on one thread here (:func:`single_threaded`), so a registration, and a build resumed from
 a snapshot, is reproducible bit for bit.
 """
