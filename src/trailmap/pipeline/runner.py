@@ -51,6 +51,7 @@ from trailmap.io.mapfile import load_map, load_map_meta, map_folder
 from trailmap.io.writer import check_output_log
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe, pair_keyframes, semantic_cost
 from trailmap.mapping.global_map import GlobalMap
+from trailmap.mapping.params import RegistrationParams
 from trailmap.mapping.registration import (
     Registration,
     RegistrationStage,
@@ -816,8 +817,7 @@ class Pipeline:
                 f"{mp.association.radius_m} m"
             )
         ordered = [regs[s] for s in fusion["terrain_stamps"]]
-        icp = _icp_stats(ordered, mp.registration.enabled, mp.registration.estimator,
-                         mp.registration.source)
+        icp = _icp_stats(ordered, mp.registration)
         frames_dropped = {
             "RGB without depth": rgbd["unpaired_rgb"], "outside pose coverage":
             rgbd["outside_pose"], "before camera_info": rgbd["no_camera_info"],
@@ -1189,8 +1189,7 @@ class _ChunkedRun:
         return self.entry.summary
 
 
-def _icp_stats(regs: list[Registration], enabled: bool, estimator: str, source: str
-               ) -> IcpStats:
+def _icp_stats(regs: list[Registration], params: RegistrationParams) -> IcpStats:
     runs = [r for r in regs if r.ran_icp]
     ok = [r for r in regs if r.accepted]
     rejected: dict[str, int] = {}
@@ -1198,9 +1197,10 @@ def _icp_stats(regs: list[Registration], enabled: bool, estimator: str, source: 
         if r.reason not in ("ok", "first", "disabled"):
             rejected[r.reason] = rejected.get(r.reason, 0) + 1
     last = regs[-1] if regs else None
+    enabled = params.enabled
     return IcpStats(
         enabled=enabled,
-        estimator=estimator if enabled else None,
+        estimator=params.estimator if enabled else None,
         registrations=len(regs),
         runs=len(runs),
         accepted=len(ok),
@@ -1211,7 +1211,7 @@ def _icp_stats(regs: list[Registration], enabled: bool, estimator: str, source: 
         max_step_deg=max((r.step_rotation_deg for r in ok), default=0.0),
         final_correction_m=last.correction_translation_m if last else 0.0,
         final_correction_deg=last.correction_rotation_deg if last else 0.0,
-        source=source if enabled else None,
+        source=params.source if enabled else None,
     )
 
 
