@@ -47,6 +47,7 @@ def test_registration_off_says_disabled_and_reports_the_truth(tmp_path):
     assert "final correction" not in output and "accepted" not in output
     text = " ".join(output.split())
     assert report["icp"]["enabled"] is False and report["icp"]["estimator"] is None
+    assert report["icp"]["median_sigma"] is None
     truth = report["truth"]
     assert truth["poses"] == 20
     odo, reg = truth["odometry"], truth["registered"]
@@ -67,6 +68,11 @@ def test_registration_is_chosen_on_the_command_line(tmp_path, option, estimator)
     assert report["icp"]["estimator"] == estimator and report["icp"]["runs"] > 0
     assert _row(output, "registration").startswith(f"{option} ICP of the LiDAR sweeps:")
     assert report["icp"]["source"] == "scan"
+    # how well the sweeps constrain ICP: millimetres, from each result's own information
+    sigma = report["icp"]["median_sigma"]
+    assert all(0 < sigma[k] < 0.05 for k in ("x_m", "y_m", "z_m")) and 0 < sigma["yaw_deg"] < 1
+    text = " ".join(output.replace("│", " ").split())  # the table's cells run over lines
+    assert f"median σ x/y/z {1000 * sigma['x_m']:.1f}/" in text
     config = (tmp_path / "map" / "config.yaml").read_text()
     assert f"estimator: {estimator}" in config
     assert report["truth"]["registered"]["ape_translation_m"]["n"] == 20

@@ -173,3 +173,42 @@ def test_registration_is_bit_for_bit_reproducible(sample_terrain, estimator):
     resumed.restore(snapshot)
     tail = [resumed.process(r) for r in sample_terrain[23:]]
     _assert_same(first, head + tail)
+
+
+def test_icp_sigma_matches_the_spread_of_repeated_icp():
+    """icp_sigma's rmse²·H⁻¹ is the spread of point-to-plane ICP over re-drawn noise: 60 ICP
+    runs of the scene seen with new 2 cm noise each time, against one clean copy with its
+    normals; the per-axis standard deviation of the results is within a factor 1.6 of the
+    predicted one (itself far from constant across axes: yaw and z are constrained by
+    different surfaces)."""
+    from trailmap.mapping.registration import _twist, estimate_normals, icp_sigma
+
+    rng = np.random.default_rng(7)
+    target = scene(1)
+    params = PARAMS.model_copy(update={"min_constraint": 0.0, "robust_kernel": "none",
+                                       "max_correspondence_m": 0.3})
+    normals = estimate_normals(target, params)
+    twists, sigmas = [], []
+    for _ in range(60):
+        source = target + rng.normal(0, 0.02, target.shape)
+        reg = icp_refine(source, target, np.eye(4), params, centre=np.zeros(3),
+                         target_normals=normals)
+        assert reg.accepted
+        twists.append(_twist(reg.correction, np.zeros(3)))
+        sigmas.append(reg.sigma)
+    spread = np.std(twists, axis=0)
+    predicted = np.median(sigmas, axis=0)
+    assert np.all(np.isfinite(predicted)) and predicted.max() / predicted.min() > 3
+    np.testing.assert_array_less(spread, 1.3 * predicted)
+    np.testing.assert_array_less(predicted, 1.3 * spread)
+
+    # flat ground alone says nothing about x, y and yaw: those axes get inf
+    xy = rng.uniform(-8, 8, (3000, 2))
+    up = np.tile([0.0, 0.0, 1.0], (3000, 1))
+    dz = rng.choice([-0.01, 0.01], 3000)
+    dz -= dz.mean()  # plane residuals of RMS 1 cm about the fitted height
+    flat = icp_sigma(np.c_[xy, dz], np.c_[xy, np.zeros(3000)], up, np.zeros(3))
+    assert np.all(np.isinf(flat[[2, 3, 4]])) and np.all(np.isfinite(flat[[0, 1, 5]]))
+    # z: s/√N (s² = Σr²/(N − 6)), up to the small coupling with roll and pitch
+    assert flat[5] == pytest.approx(math.sqrt(float(dz @ dz) / 2994 / 3000), rel=0.01)
+

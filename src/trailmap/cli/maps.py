@@ -173,6 +173,18 @@ def _registration_options(choice: str | None) -> dict:
     return {"mapping__registration__enabled": True, "mapping__registration__estimator": name}
 
 
+def _sigma_text(sigma: dict | None) -> str:
+    """', σ x/y/z a/b/c mm, yaw d°' of the median ICP standard deviations (None: unknown)."""
+    if not sigma:
+        return ""
+
+    def mm(k: str) -> str:
+        return "-" if sigma.get(k) is None else f"{1000 * sigma[k]:.1f}"
+
+    yaw = "-" if sigma.get("yaw_deg") is None else f"{sigma['yaw_deg']:.3f}"
+    return f", median σ x/y/z {mm('x_m')}/{mm('y_m')}/{mm('z_m')} mm, yaw {yaw}°"
+
+
 def _print_build(result) -> None:
     r = result.report
     icp = r["icp"]
@@ -185,7 +197,8 @@ def _print_build(result) -> None:
         of = {"scan": " of the LiDAR sweeps", "terrain": " of the terrain clouds"}.get(
             icp.get("source"), "")
         icp_line = (f"{icp['estimator'].replace('_', '-')} ICP{of}: {icp['accepted']} of "
-                    f"{icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m")
+                    f"{icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m"
+                    + _sigma_text(icp.get("median_sigma")))
     cached = [f"{s} {c.cached}" for s, c in result.counters.items() if c.cached]
     table = Table(title=f"map of {r['log']} (w = {r['weight']:g})", show_header=False,
                   show_edge=False)

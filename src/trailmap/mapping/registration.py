@@ -52,6 +52,7 @@ __all__ = [
     "constraint_eigen",
     "estimate_normals",
     "icp_refine",
+    "icp_sigma",
     "registration_scan_sample",
     "run_registration_stage",
     "single_threaded",
@@ -75,7 +76,10 @@ class Registration:
     others were left at the initial guess; see ``RegistrationParams.min_constraint``);
     ``axes`` (6,): the share of each map axis (rotation x, y, z, translation x, y, z, about /
     at the sensor) in the constrained directions, 1 = fully measured; ``gain`` (6,): the
-    share of the ICP step taken per axis (same order; the adaptive gain, 1 = whole).
+    share of the ICP step taken per axis (same order; the adaptive gain, 1 = whole);
+    ``sigma`` (6,): the ICP result's standard deviation per axis (same order, rad and m;
+    :func:`icp_sigma`, from the point-to-plane information of its correspondences; inf where
+    unconstrained or not computed: no normals, or no ICP run).
     """
 
     stamp_ns: int
@@ -93,6 +97,7 @@ class Registration:
     constrained: int = 6
     axes: np.ndarray = field(default_factory=lambda: np.ones(6))
     gain: np.ndarray = field(default_factory=lambda: np.ones(6))
+    sigma: np.ndarray = field(default_factory=lambda: np.full(6, np.inf))
 
     @property
     def ran_icp(self) -> bool:
@@ -270,6 +275,26 @@ def constraint_eigen(points: np.ndarray, normals: np.ndarray, centre: np.ndarray
     return lt, vt, lr, vr
 
 
+def icp_sigma(points: np.ndarray, targets: np.ndarray, normals: np.ndarray, centre: np.ndarray
+              ) -> np.ndarray:
+    """(6,) standard deviation of a point-to-plane ICP result per map axis — rotation about x,
+    y, z (rad) then translation along x, y, z (m), about / at ``centre`` — from its
+    correspondences: ``points`` (N, 3) at the result, ``targets`` (N, 3) and their unit
+    ``normals`` (N, 3), map frame. It is the diagonal of s²·H⁻¹, H = Σ J Jᵀ, J = (q×n, n),
+    q = point − centre, s² = Σ r²/(N − 6) of the plane residuals r = n·(point − target).
+    An axis the correspondences do not constrain gets inf."""
+    n = np.asarray(normals, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64)
+    r = np.einsum("ij,ij->i", p - np.asarray(targets, dtype=np.float64), n)
+    s2 = float(r @ r) / max(len(r) - 6, 1)
+    jac = np.hstack([np.cross(p - np.asarray(centre, dtype=np.float64), n), n])
+    w, v = np.linalg.eigh(jac.T @ jac)
+    ok = w > 1e-9 * max(float(w[-1]), 1e-300)
+    var = (v * v) @ np.where(ok, 1.0 / np.where(ok, w, 1.0), 0.0)
+    var[(v * v)[:, ~ok].sum(axis=1) > 1e-6] = np.inf
+    return np.sqrt(s2 * var)
+
+
 def _project_step(initial: np.ndarray, result: np.ndarray, centre: np.ndarray,
                   points: np.ndarray, normals: np.ndarray, min_constraint: float
                   ) -> tuple[np.ndarray, int, np.ndarray]:
@@ -341,16 +366,19 @@ def icp_refine(
     icp = np.asarray(res.transformation, dtype=np.float64).copy()
     fitness, rmse = float(res.fitness), float(res.inlier_rmse)
     centre = src.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64)
-    dofs, share = 6, np.ones(6)
-    if np.isfinite(icp).all() and p.min_constraint > 0:
+    dofs, share, sigma = 6, np.ones(6), np.full(6, np.inf)
+    if np.isfinite(icp).all() and need_normals:
         corr = np.asarray(res.correspondence_set, dtype=np.int64).reshape(-1, 2)
         if len(corr) >= p.min_points:
             normals = np.asarray(t.normals)[corr[:, 1]]
             pts = apply(icp, src[corr[:, 0]])
-            icp, dofs, share = _project_step(init, icp, apply(init, centre[None])[0], pts, normals,
-                                      p.min_constraint)
+            at = apply(init, centre[None])[0]
+            sigma = icp_sigma(pts, tgt[corr[:, 1]], normals, at)
+            if p.min_constraint > 0:
+                icp, dofs, share = _project_step(init, icp, at, pts, normals, p.min_constraint)
     out = Registration(int(stamp_ns), icp, init.copy(), icp, fitness, rmse, True, "ok",
-                       len(src), len(tgt), centre=centre, constrained=dofs, axes=share)
+                       len(src), len(tgt), centre=centre, constrained=dofs, axes=share,
+                       sigma=sigma)
     if not np.isfinite(icp).all() or fitness < p.min_fitness:
         reason = "low fitness"
     elif (out.step_translation_m > p.max_correction_m

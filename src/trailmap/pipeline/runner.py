@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections import defaultdict
@@ -127,6 +128,7 @@ class IcpStats:
     final_correction_m: float
     final_correction_deg: float
     source: str | None = None
+    median_sigma: dict[str, float | None] | None = None
 
 
 @dataclass(frozen=True)
@@ -1212,7 +1214,20 @@ def _icp_stats(regs: list[Registration], params: RegistrationParams) -> IcpStats
         final_correction_m=last.correction_translation_m if last else 0.0,
         final_correction_deg=last.correction_rotation_deg if last else 0.0,
         source=params.source if enabled else None,
+        median_sigma=_median_sigma(ok) if enabled else None,
     )
+
+
+def _median_sigma(regs: list[Registration]) -> dict[str, float | None]:
+    """Median ICP standard deviation per axis over ``regs`` (x, y, z in m, yaw in deg; an
+    axis none of them constrained: None)."""
+    sig = np.array([r.sigma for r in regs]).reshape(-1, 6)
+    out: dict[str, float | None] = {}
+    for name, axis, scale in (("x_m", 3, 1.0), ("y_m", 4, 1.0), ("z_m", 5, 1.0),
+                              ("yaw_deg", 2, math.degrees(1.0))):
+        col = sig[:, axis][np.isfinite(sig[:, axis])]
+        out[name] = float(np.median(col)) * scale if len(col) else None
+    return out
 
 
 def _report_lines(cls, data: Mapping[str, Any]) -> list[str]:
