@@ -204,6 +204,9 @@ def test_parallel_branches_build_the_same_map_as_a_serial_run():
             result = pipe.build_map(SMALL, None)
         assert result.counters["perception"].computed > 0
         assert result.counters["terrain"].computed > 0
+        # a cold parallel build fuses and registers beside the branches, a serial one after
+        assert result.report["fusion_beside_branches"] is parallel
+        assert result.counters["registration"].computed > 0
         maps[parallel] = result.map
     a, b = maps[False], maps[True]
     np.testing.assert_array_equal(a.points, b.points)
@@ -222,6 +225,25 @@ def test_an_error_in_a_branch_stops_the_run(monkeypatch):
     monkeypatch.setattr(terrain_stage.TerrainStage, "process", boom)
     cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
     with Pipeline(cfg) as pipe, pytest.raises(RuntimeError, match="terrain branch failed"):
+        pipe.build_map(SMALL, None)
+
+
+@pytest.mark.parametrize("where", ["fusion", "registration"])
+def test_an_error_beside_the_branches_stops_the_run(monkeypatch, where):
+    """Fusion and registration run in threads of their own in a cold build: a failure there
+    fails the build (raised in the caller) instead of hanging the branches."""
+    from trailmap.mapping import registration
+    from trailmap.pipeline import runner
+
+    def boom(*a, **kw):
+        raise RuntimeError(f"{where} failed")
+
+    if where == "fusion":
+        monkeypatch.setattr(runner, "fuse_keyframe", boom)
+    else:
+        monkeypatch.setattr(registration.RegistrationStage, "process", boom)
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    with Pipeline(cfg) as pipe, pytest.raises(RuntimeError, match=f"{where} failed"):
         pipe.build_map(SMALL, None)
 
 

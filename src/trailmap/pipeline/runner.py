@@ -353,9 +353,10 @@ class Pipeline:
         return stage_key("fusion", STAGE_VERSIONS["fusion"], perception=keys["perception"],
                          terrain=keys["terrain"], association=self.config.mapping.association)
 
-    def _registration_key(self, keys: dict[str, str], terrain_stamps: list[int]) -> str:
+    def _registration_key(self, keys: dict[str, str]) -> str:
+        # the fusion key fixes which terrain clouds are keyframes (their pairing)
         return stage_key("registration", STAGE_VERSIONS["registration"], terrain=keys["terrain"],
-                         registration=self.config.mapping.registration, stamps=terrain_stamps)
+                         fusion=keys["fusion"], registration=self.config.mapping.registration)
 
     def _map_key(self, keys: dict[str, str]) -> str:
         mp = self.config.mapping
@@ -410,13 +411,12 @@ class Pipeline:
 
     def _verify_reads(self, keys: dict[str, str]) -> None:
         """Verify the upstream entries that the downstream stages of this build will read."""
-        fusion = self._done("fusion", self._fusion_key(keys))
+        fusion = self._done("fusion", keys["fusion"])
         if fusion is None:
             self._verify("perception", keys["perception"])
             self._verify("terrain", keys["terrain"])
             return
-        reg_key = self._registration_key(keys, fusion.summary["terrain_stamps"])
-        if self._done("registration", reg_key) is None:
+        if self._done("registration", keys["registration"]) is None:
             self._verify("terrain", keys["terrain"])
 
     def _damaged(self, stage: str, path: Path, why: str) -> None:
@@ -431,9 +431,12 @@ class Pipeline:
 
     # ------------------------------------------------------------------- sensor stages
     def _run_sensor_stages(self, lg: _Log, keys: dict[str, str], want: Iterable[str],
-                           deskew: bool | None) -> dict[str, dict[str, Any]]:
+                           deskew: bool | None, join: _Join | None = None
+                           ) -> dict[str, dict[str, Any]]:
         """Run perception and/or terrain (those in ``want`` whose entries are incomplete) in
-        one pass over the log; returns each stage's summary (its report)."""
+        one pass over the log; returns each stage's summary (its report). ``join``: fusion and
+        registration to run beside the branches when both start from nothing (then
+        ``join.attached``)."""
         summaries: dict[str, dict[str, Any]] = {}
         todo: dict[str, tuple[CacheEntry, int, list[str]]] = {}
         for stage in want:
@@ -475,6 +478,8 @@ class Pipeline:
         t_read = time.perf_counter()
         busy = 0.0
         if self.parallel and len(runs) == 2:  # the camera and the LiDAR branch side by side
+            if join is not None and not any(run.skip for run in runs.values()):
+                join.attach(runs)
             branches = {stage: _Branch(stage, run, self.progress) for stage, run in runs.items()}
             try:
                 for item in stream:
@@ -484,10 +489,14 @@ class Pipeline:
             finally:
                 for b in branches.values():
                     b.close()
+                if join is not None:
+                    join.close()
             for stage, b in branches.items():
                 b.raise_error()
                 self._clock.seconds[stage] += b.seconds
                 self._clock.cpu[stage] += b.cpu_seconds
+            if join is not None and join.attached:
+                join.raise_error()
         else:
             for item in stream:
                 stage = "terrain" if isinstance(item, LidarScan) else "perception"
@@ -510,6 +519,8 @@ class Pipeline:
             summaries["terrain"] = runs["terrain"].finish(extra_t)
         for stage in runs:
             self.progress.done(stage)
+        if join is not None and join.attached:
+            join.finish()
         return summaries
 
     def _perception_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str]
@@ -612,20 +623,25 @@ class Pipeline:
                         PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
         with lg.reader:
             keys = {"perception": self._perception_key(lg), "terrain": self._terrain_key(lg, None)}
+            keys["fusion"] = self._fusion_key(keys)
+            keys["registration"] = self._registration_key(keys)
             self._verify_reads(keys)
-            sensor = self._run_sensor_stages(lg, keys, ("perception", "terrain"), None)
+            # a cold build fuses and registers beside the sensor branches (see _Join)
+            join = self._join(keys, lg) if self.parallel else None
+            sensor = self._run_sensor_stages(lg, keys, ("perception", "terrain"), None,
+                                             join=join)
             odometry = lg.trajectory if truth is not None else None
         p_entry = self.cache.entry("perception", keys["perception"])
         t_entry = self.cache.entry("terrain", keys["terrain"])
-
-        # fusion: pair each RGB-D frame with the terrain cloud nearest in time, associate
-        keys["fusion"] = self._fusion_key(keys)
-        fusion = self._fusion(keys["fusion"], p_entry, t_entry, lg.reader.name)
+        if join is not None and join.attached:
+            fusion, regs = join.fusion_summary, join.registrations()
+        else:
+            # fusion: pair each RGB-D frame with the terrain cloud nearest in time, associate
+            fusion = self._fusion(keys["fusion"], p_entry, t_entry, lg.reader.name)
+            # registration of the keyframes' terrain clouds
+            regs = self._registration(keys["registration"], t_entry, fusion["terrain_stamps"],
+                                      lg.reader.name)
         kf_terrain = fusion["terrain_stamps"]
-
-        # registration of the keyframes' terrain clouds
-        keys["registration"] = self._registration_key(keys, kf_terrain)
-        regs = self._registration(keys["registration"], t_entry, kf_terrain, lg.reader.name)
 
         # the global map (Cs from the labels and the cost table)
         keys["map"] = self._map_key(keys)
@@ -633,6 +649,8 @@ class Pipeline:
 
         # the report and the outputs at the run's w
         report, keyframes = self._build_report(lg, sensor, fusion, regs, tmap, stats)
+        # fusion and registration ran beside the sensor branches (a cold build) or after them
+        report["fusion_beside_branches"] = join is not None and join.attached
         report["truth"] = None
         if truth is not None:  # against the simulator's ground truth
             with self._clock.stage("truth"):
@@ -673,7 +691,6 @@ class Pipeline:
 
     def _fusion(self, key: str, p_entry: CacheEntry, t_entry: CacheEntry, log_name: str
                 ) -> dict[str, Any]:
-        mp = self.config.mapping
         entry = self.cache.entry("fusion", key)
         if "fusion" not in self.force and entry.complete:
             n = int(entry.manifest["items"])
@@ -685,9 +702,21 @@ class Pipeline:
         dropped: dict[str, int] = {}
         perception = self._read_entry(p_entry, decode_perception)
         terrain = self._read_entry(t_entry, lambda a: decode_terrain(a, cost))
-        pairs = pair_keyframes(perception, terrain, mp.association.max_pair_dt_s, dropped)
-        counter = self.counters["fusion"]
+        pairs = pair_keyframes(perception, terrain, self.config.mapping.association.max_pair_dt_s,
+                               dropped)
         self.progress.start("fusion", int(p_entry.manifest["items"]), ITEM_UNITS["fusion"])
+        feed, finish = self._fusion_run(entry, chunks, names)
+        for pair in pairs:
+            feed(pair)
+        return finish(dropped)
+
+    def _fusion_run(self, entry: CacheEntry, chunks: int, names: list[str]
+                    ) -> tuple[Callable[[tuple], None], Callable[[dict[str, int]], dict]]:
+        """(feed, finish) of the fusion stage: ``feed`` fuses one (semantic cloud, terrain
+        result) pair (pairs in stamp order; the first chunks already in the entry are passed
+        over), ``finish(dropped)`` stores the rest and returns the stage's summary."""
+        mp = self.config.mapping
+        counter = self.counters["fusion"]
         records: list[dict[str, Any]] = []
 
         def compute(pair) -> FusedKeyframe:
@@ -699,25 +728,27 @@ class Pipeline:
             return FusedKeyframe(fused.stamp_ns, fused.terrain_stamp_ns, fused.points,
                                  fused.labels, fused.geometric_cost, fused.match_distance)
 
-        def tap(pairs_iter):
-            for semantic, terrain_result in pairs_iter:
-                records.append({"stamp_ns": int(semantic.stamp_ns),
-                                "terrain_stamp_ns": int(terrain_result.stamp_ns),
-                                "semantic_points": len(semantic)})
-                self.progress.advance("fusion")
-                yield semantic, terrain_result
-
         run = _ChunkedRun(entry, "fusion", chunks, names, compute, lambda _p: True, encode_fusion)
         if run.skip:
             counter.cached += run.skip
             self.progress.cached("fusion", run.skip, "keyframes resumed")
-        for pair in tap(pairs):
+
+        def feed(pair) -> None:
+            semantic, terrain_result = pair
+            records.append({"stamp_ns": int(semantic.stamp_ns),
+                            "terrain_stamp_ns": int(terrain_result.stamp_ns),
+                            "semantic_points": len(semantic)})
+            self.progress.advance("fusion")
             run.feed(pair)
-        stamps = sorted({r["terrain_stamp_ns"] for r in records})
-        summary = run.finish({"keyframes": records, "dropped": dropped,
-                              "terrain_stamps": stamps})
-        self.progress.done("fusion")
-        return summary
+
+        def finish(dropped: dict[str, int]) -> dict[str, Any]:
+            stamps = sorted({r["terrain_stamp_ns"] for r in records})
+            summary = run.finish({"keyframes": records, "dropped": dropped,
+                                  "terrain_stamps": stamps})
+            self.progress.done("fusion")
+            return summary
+
+        return feed, finish
 
     def _registration(self, key: str, t_entry: CacheEntry, stamps: list[int], log_name: str
                       ) -> dict[int, Registration]:
@@ -728,15 +759,25 @@ class Pipeline:
             self.progress.cached("registration", len(regs), ITEM_UNITS["registration"])
             return {r.stamp_ns: r for r in regs}
         entry, chunks, names = self._entry("registration", key, log_name)
-        chunks, names, arrays = _resume_point(entry, chunks, names)
-        stage = RegistrationStage(self.config.mapping.registration)
-        if arrays is not None:
-            stage.restore(arrays)
         wanted = set(stamps)
         cost = self.config.terrain.cost
         clouds = (r for r in self._read_entry(t_entry, lambda a: decode_terrain(a, cost))
                   if r.stamp_ns in wanted)
         self.progress.start("registration", len(stamps), ITEM_UNITS["registration"])
+        run = self._registration_run(entry, chunks, names)
+        for result in clouds:
+            run.feed(result)
+            self.progress.advance("registration")
+        return self._registration_finish(run, entry)
+
+    def _registration_run(self, entry: CacheEntry, chunks: int, names: list[str]
+                          ) -> _ChunkedRun:
+        """The registration stage over keyframe terrain results in stamp order, resumed from
+        the entry's last state snapshot."""
+        chunks, names, arrays = _resume_point(entry, chunks, names)
+        stage = RegistrationStage(self.config.mapping.registration)
+        if arrays is not None:
+            stage.restore(arrays)
         counter = self.counters["registration"]
 
         def compute(result: TerrainResult) -> Registration:
@@ -749,13 +790,24 @@ class Pipeline:
         if run.skip:
             counter.cached += run.skip
             self.progress.cached("registration", run.skip, "scans resumed")
-        for result in clouds:
-            run.feed(result)
-            self.progress.advance("registration")
+        return run
+
+    def _registration_finish(self, run: _ChunkedRun, entry: CacheEntry
+                             ) -> dict[int, Registration]:
         run.finish({})
         self.progress.done("registration")
-        return {r.stamp_ns: r for r in self._read_entry(entry,
-                                                         decode_registrations)}
+        return {r.stamp_ns: r for r in self._read_entry(entry, decode_registrations)}
+
+    def _join(self, keys: dict[str, str], lg: _Log) -> _Join | None:
+        """The fusion and registration of a cold build, to run beside the sensor branches; None
+        when either has anything in the cache (then they run after, from the cache)."""
+        entries = {}
+        for stage in ("fusion", "registration"):
+            entry = self.cache.entry(stage, keys[stage])
+            if stage not in self.force and (entry.complete or entry.chunk_files()):
+                return None
+            entries[stage] = entry
+        return _Join(self, entries, lg)
 
     def _map(self, key: str, fusion_key: str, regs: dict[int, Registration],
              sensor: dict[str, dict[str, Any]], log_name: str
@@ -1128,6 +1180,131 @@ class _Branch:
         self.stopping = sys.exc_info()[0] is not None
         self._queue.put(self._END)
         self._thread.join()
+
+
+class _Join:
+    """Fusion and registration of a cold build, beside the sensor branches: each semantic
+    cloud and terrain result a branch computes is also handed here, in the form the cache
+    gives back (encoded and decoded, so the results are those of a build that reads them from
+    the cache). A fusion thread pairs them in stamp order (``pair_keyframes``) and fuses each
+    pair; each new keyframe terrain cloud goes on to a registration thread (a
+    :class:`_Branch`). Both stages write their cache entries as they go, so a killed build
+    resumes from them as from any other.
+
+    The queues from the branches are bounded well above how far one branch can run ahead of
+    the other (the reader feeds both in log order through queues of 8), so the fusion thread,
+    waiting for the other stream, never blocks a branch; after an error or the end of its
+    pairs it drains both queues to their end."""
+
+    _END = object()
+
+    def __init__(self, pipe: Pipeline, entries: dict[str, CacheEntry], lg: _Log,
+                 depth: int = 64) -> None:
+        import queue
+
+        self.pipe, self.entries, self.lg = pipe, entries, lg
+        self.attached = False
+        self.error: BaseException | None = None
+        self.stopping = False
+        self.dropped: dict[str, int] = {}
+        self.fusion_summary: dict[str, Any] = {}
+        self._frames: queue.Queue = queue.Queue(maxsize=depth)
+        self._clouds: queue.Queue = queue.Queue(maxsize=depth)
+        self._ended: set[int] = set()
+        self._thread = None
+        self._registration: _Branch | None = None
+        self._reg_run: _ChunkedRun | None = None
+
+    def attach(self, runs: dict[str, _ChunkedRun]) -> None:
+        """Tap the perception and terrain runs' outputs and start the threads."""
+        import threading
+
+        pipe, log_name = self.pipe, self.lg.reader.name
+        cost = pipe.config.terrain.cost
+        f_entry, chunks, names = pipe._entry("fusion", self.entries["fusion"].key, log_name)
+        self._feed, self._finish = pipe._fusion_run(f_entry, chunks, names)
+        r_entry, chunks, names = pipe._entry("registration", self.entries["registration"].key,
+                                             log_name)
+        self._reg_entry = r_entry
+        self._reg_run = pipe._registration_run(r_entry, chunks, names)
+        info = self.lg.reader.topics.get(self.lg.roles["rgb"])
+        pipe.progress.start("fusion", info.count if info else None, ITEM_UNITS["fusion"])
+        pipe.progress.start("registration", None, ITEM_UNITS["registration"])
+        self._registration = _Branch("registration", self._reg_run, pipe.progress, depth=256)
+
+        def tap(run: _ChunkedRun, out: Any, roundtrip: Callable[[Any], Any]) -> None:
+            compute = run.compute
+
+            def computed(item: Any) -> Any:
+                result = compute(item)
+                if result is not None:
+                    out.put(roundtrip(result))
+                return result
+
+            run.compute = computed
+
+        tap(runs["perception"], self._frames,
+            lambda c: decode_perception(encode_perception([c]))[0])
+        tap(runs["terrain"], self._clouds,
+            lambda r: decode_terrain(encode_terrain([r]), cost)[0])
+        self._thread = threading.Thread(target=self._work, name="trailmap-fusion", daemon=True)
+        self._thread.start()
+        self.attached = True
+
+    def _stream(self, q) -> Iterator[Any]:
+        while True:
+            item = q.get()
+            if item is self._END:
+                self._ended.add(id(q))
+                return
+            yield item
+
+    def _work(self) -> None:
+        max_dt = self.pipe.config.mapping.association.max_pair_dt_s
+        last = None
+        try:
+            for pair in pair_keyframes(self._stream(self._frames), self._stream(self._clouds),
+                                       max_dt, self.dropped):
+                if self.stopping:
+                    break
+                self._feed(pair)
+                stamp = int(pair[1].stamp_ns)
+                if stamp != last:  # consecutive frames may share a terrain cloud
+                    self._registration.put(pair[1])
+                    last = stamp
+        except BaseException as exc:  # re-raised in the reading thread
+            self.error = exc
+        for q in (self._frames, self._clouds):
+            if id(q) not in self._ended:
+                for _ in self._stream(q):
+                    pass
+
+    def close(self) -> None:
+        """The branches are done (or stopped): end both streams and wait for the threads."""
+        import sys
+
+        if not self.attached:
+            return
+        self.stopping = sys.exc_info()[0] is not None
+        self._frames.put(self._END)
+        self._clouds.put(self._END)
+        self._thread.join()
+        self._registration.close()
+
+    def raise_error(self) -> None:
+        if self.error is not None:
+            raise self.error
+        self._registration.raise_error()
+
+    def finish(self) -> None:
+        """Store what is left and the summaries (after :meth:`close`, without error)."""
+        self.raise_error()
+        pipe = self.pipe
+        self.fusion_summary = self._finish(self.dropped)
+        self._regs = pipe._registration_finish(self._reg_run, self._reg_entry)
+
+    def registrations(self) -> dict[int, Registration]:
+        return self._regs
 
 
 class _ChunkedRun:
