@@ -72,6 +72,33 @@ def test_reweighting_is_free_and_a_terrain_change_recomputes_downstream_only(tmp
     assert work["registration"] > 0
 
 
+def test_a_rebuild_takes_the_trajectory_from_the_cache(tmp_path, monkeypatch):
+    """The odometry that the ground-truth report needs is read from the log once: a rebuild
+    from the cache takes it from the memo (the same report), and a damaged memo is read
+    again from the log."""
+    from trailmap.pipeline import runner
+
+    cache = tmp_path / "cache"
+    cold = Pipeline(PipelineConfig.model_validate(LABELS), cache=cache).build_map(SMALL, None)
+    memos = list((cache / "logs").glob("*.trajectory.npz"))
+    assert len(memos) == 1
+
+    def no_log_read(*a, **kw):
+        raise AssertionError("the trajectory was read from the log again")
+
+    with monkeypatch.context() as m:
+        m.setattr(runner, "load_trajectory", no_log_read)
+        warm = Pipeline(PipelineConfig.model_validate({**LABELS, "fusion": {"weight": 0.3}}),
+                        cache=cache).build_map(SMALL, None)
+    assert warm.report["truth"]["odometry"] == cold.report["truth"]["odometry"]
+
+    memos[0].write_bytes(b"not an npz")
+    again = Pipeline(PipelineConfig.model_validate({**LABELS, "fusion": {"weight": 0.4}}),
+                     cache=cache).build_map(SMALL, None)
+    assert again.report["truth"]["odometry"] == cold.report["truth"]["odometry"]
+    assert memos[0].read_bytes()[:2] == b"PK"  # rewritten
+
+
 def _chunks(cache: Path, stage: str) -> list[Path]:
     return sorted((cache / stage).glob("*/chunk-*.npz"))
 

@@ -198,7 +198,8 @@ class _Log:
     digests: dict[str, str]
     recover: bool
     source: dict[str, Any]
-    _trajectory: tuple[Trajectory, Any] | None = None
+    memo_dir: Path | None = None
+    _trajectory: tuple[Trajectory, list[str]] | None = None
     _tf: Any = None
 
     def topics_of(self, roles: Iterable[str]) -> dict[str, str]:
@@ -210,16 +211,31 @@ class _Log:
 
     @property
     def trajectory(self) -> Trajectory:
+        """The robot trajectory from the pose source; memoised in the cache (``memo_dir``:
+        ``logs/<key>.trajectory.npz``, keyed by the digests of the topics this run read, the
+        roles and the base frame), so a rebuild from the cache need not read the log again."""
         if self._trajectory is None:
-            self._trajectory = load_trajectory(self.reader, self.roles,
+            memo = None
+            if self.memo_dir is not None:
+                key = stage_key("trajectory", 1, digests=self.digests,
+                                roles=dict(sorted(self.roles.topics.items())),
+                                pose_source=repr(self.roles.pose_source),
+                                base_frame=self.profile.base_frame)
+                memo = self.memo_dir / "logs" / f"{key}.trajectory.npz"
+                self._trajectory = _load_trajectory_memo(memo)
+            if self._trajectory is None:
+                traj, report = load_trajectory(self.reader, self.roles,
                                                base_frame=self.profile.base_frame)
+                self._trajectory = (traj, report.lines())
+                if memo is not None:
+                    _save_trajectory_memo(memo, traj, self._trajectory[1])
         return self._trajectory[0]
 
     @property
     def pose_lines(self) -> list[str]:
         _ = self.trajectory
         assert self._trajectory is not None
-        return self._trajectory[1].lines()
+        return list(self._trajectory[1])
 
     def extrinsic(self, role: str, default_frame: str):
         if self._tf is None:
@@ -228,6 +244,33 @@ class _Log:
         frame = sensor_frame(self.reader, topic, default_frame)
         return resolve_extrinsic(self._tf, self.profile.base_frame, frame,
                                  self.profile.extrinsics(), role=role)
+
+
+def _load_trajectory_memo(path: Path) -> tuple[Trajectory, list[str]] | None:
+    """A memoised trajectory and its pose report lines (None when absent or unreadable)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            traj = Trajectory(z["stamps_ns"], z["positions"], z["quaternions"],
+                              str(z["frame_id"]), str(z["child_frame_id"]))
+            return traj, [str(line) for line in z["lines"]]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _save_trajectory_memo(path: Path, traj: Trajectory, lines: list[str]) -> None:
+    import io
+
+    from trailmap.fileio import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.savez(buf, stamps_ns=traj.stamps_ns, positions=traj.positions,
+             quaternions=traj.quaternions, frame_id=np.array(traj.frame_id),
+             child_frame_id=np.array(traj.child_frame_id), lines=np.array(lines, dtype=str))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError:
+        pass  # the memo is an optimisation only
 
 
 class Pipeline:
@@ -317,7 +360,8 @@ class Pipeline:
             reader.close()
             raise
         return _Log(reader, roles, profile, digests, recover,
-                    {"pose_source": pose_source, "lidar_model": lidar_model})
+                    {"pose_source": pose_source, "lidar_model": lidar_model},
+                    None if self.cache.ephemeral else self.cache.root)
 
     # ------------------------------------------------------------------------ the keys
     def _perception_key(self, lg: _Log) -> str:
