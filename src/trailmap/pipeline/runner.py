@@ -284,8 +284,9 @@ class Pipeline:
     a resumed entry keeps the chunk size it was started with. ``overwrite``: replace an
     existing output of the same kind (without it, an existing non-empty output is refused
     before any work; something that is not a trailmap output is always refused).
-    ``parallel``: run the camera and the LiDAR branch of build-map in two threads (results
-    identical to the serial order, ``parallel=False``).
+    ``parallel``: run the camera and the LiDAR branch of build-map in two threads and, in a
+    cold build, fusion and registration beside them (:class:`_Join`); results identical to
+    the serial order, ``parallel=False``.
 
     Example (the Python API)::
 
