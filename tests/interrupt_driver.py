@@ -21,6 +21,9 @@ def main() -> None:
     point, sig_name, target = sys.argv[1], sys.argv[2], Path(sys.argv[3]).resolve()
     args = sys.argv[sys.argv.index("--") + 1:]
     sig = getattr(signal, f"SIG{sig_name}")
+    # Ctrl-C as in a terminal: a process started in the background of a non-interactive shell
+    # (as a CI runner may start the tests) inherits SIGINT ignored, and Python keeps it so
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     fired = [False]
 
     def fire() -> None:
