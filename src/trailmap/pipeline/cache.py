@@ -78,7 +78,8 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """``arrays`` as the bytes of an uncompressed ``.npz`` file."""
     buf = io.BytesIO()
     np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     return buf.getvalue()
@@ -236,7 +237,7 @@ class CacheEntry:
 
     def write_chunk(self, index: int, arrays: Mapping[str, np.ndarray]) -> str:
         """Write chunk ``index`` atomically; returns its file name."""
-        data = _npz_bytes(arrays)
+        data = npz_bytes(arrays)
         name = f"chunk-{index:05d}.{digest_bytes(data)}.npz"
         for i, p, _d in self.chunk_files():  # a recomputed chunk replaces a damaged one
             if i == index and p.name != name:
@@ -246,7 +247,7 @@ class CacheEntry:
 
     def write_state(self, index: int, arrays: Mapping[str, np.ndarray]) -> None:
         """Snapshot a stateful stage after chunk ``index``; older snapshots are removed."""
-        data = _npz_bytes(arrays)
+        data = npz_bytes(arrays)
         name = f"state-{index:05d}.{digest_bytes(data)}.npz"
         _atomic_write(self.path / name, data)
         for p in self.path.iterdir():

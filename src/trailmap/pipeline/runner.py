@@ -60,7 +60,7 @@ from trailmap.mapping.registration import (
     systematic_correction_warnings,
 )
 from trailmap.pipeline import outputs
-from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache
+from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache, npz_bytes
 from trailmap.pipeline.keys import stage_key, topic_digests
 from trailmap.pipeline.progress import StageProgress
 from trailmap.pipeline.stages import (
@@ -258,17 +258,15 @@ def _load_trajectory_memo(path: Path) -> tuple[Trajectory, list[str]] | None:
 
 
 def _save_trajectory_memo(path: Path, traj: Trajectory, lines: list[str]) -> None:
-    import io
-
     from trailmap.fileio import atomic_write_bytes
 
-    buf = io.BytesIO()
-    np.savez(buf, stamps_ns=traj.stamps_ns, positions=traj.positions,
-             quaternions=traj.quaternions, frame_id=np.array(traj.frame_id),
-             child_frame_id=np.array(traj.child_frame_id), lines=np.array(lines, dtype=str))
+    data = npz_bytes({"stamps_ns": traj.stamps_ns, "positions": traj.positions,
+                      "quaternions": traj.quaternions, "frame_id": np.array(traj.frame_id),
+                      "child_frame_id": np.array(traj.child_frame_id),
+                      "lines": np.array(lines, dtype=str)})
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, buf.getvalue())
+        atomic_write_bytes(path, data)
     except OSError:
         pass  # the memo is an optimisation only
 
@@ -846,13 +844,11 @@ class Pipeline:
     def _join(self, keys: dict[str, str], lg: _Log) -> _Join | None:
         """The fusion and registration of a cold build, to run beside the sensor branches; None
         when either has anything in the cache (then they run after, from the cache)."""
-        entries = {}
         for stage in ("fusion", "registration"):
             entry = self.cache.entry(stage, keys[stage])
             if stage not in self.force and (entry.complete or entry.chunk_files()):
                 return None
-            entries[stage] = entry
-        return _Join(self, entries, lg)
+        return _Join(self, keys, lg)
 
     def _map(self, key: str, fusion_key: str, regs: dict[int, Registration],
              sensor: dict[str, dict[str, Any]], log_name: str
@@ -1243,11 +1239,11 @@ class _Join:
 
     _END = object()
 
-    def __init__(self, pipe: Pipeline, entries: dict[str, CacheEntry], lg: _Log,
+    def __init__(self, pipe: Pipeline, keys: dict[str, str], lg: _Log,
                  depth: int = 64) -> None:
         import queue
 
-        self.pipe, self.entries, self.lg = pipe, entries, lg
+        self.pipe, self.keys, self.lg = pipe, keys, lg
         self.attached = False
         self.error: BaseException | None = None
         self.stopping = False
@@ -1266,9 +1262,9 @@ class _Join:
 
         pipe, log_name = self.pipe, self.lg.reader.name
         cost = pipe.config.terrain.cost
-        f_entry, chunks, names = pipe._entry("fusion", self.entries["fusion"].key, log_name)
+        f_entry, chunks, names = pipe._entry("fusion", self.keys["fusion"], log_name)
         self._feed, self._finish = pipe._fusion_run(f_entry, chunks, names)
-        r_entry, chunks, names = pipe._entry("registration", self.entries["registration"].key,
+        r_entry, chunks, names = pipe._entry("registration", self.keys["registration"],
                                              log_name)
         self._reg_entry = r_entry
         self._reg_run = pipe._registration_run(r_entry, chunks, names)
