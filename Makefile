@@ -71,21 +71,23 @@ DATASETS := data/datasets
 MODEL := $(SAMPLES)/models/trailnet.pt
 # Training and held-out worlds: the standard park and parks generated from world seeds
 # (trailmap simulate --world-seed); held-out seeds never appear in training. Whole routes,
-# every 40th camera frame (configs/train/dataset_sim.yaml), sensor seed = world seed + route.
+# every 40th camera frame (configs/train/dataset_sim.yaml), sensor seed = world seed + route;
+# the training sets add every 15th frame with a structure in view (dataset_sim_train.yaml).
 TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011
 HELDOUT_WORLDS := 2001 2002 2003 2004
 DATASET_SIM := configs/train/dataset_sim.yaml
+DATASET_SIM_TRAIN := configs/train/dataset_sim_train.yaml
 # the candidate; it replaces $(MODEL) only by hand, when better (see the model card)
 WORLDS_MODEL := out/models/trailnet_worlds.pt
 model: $(VENV)/.installed $(SAMPLES)/.standard
 	rm -rf $(DATASETS)/sim_train $(DATASETS)/heldout_worlds
-	$(TRAILMAP) simulate --route path1 --seed 101 --sim-config $(DATASET_SIM) \
+	$(TRAILMAP) simulate --route path1 --seed 101 --sim-config $(DATASET_SIM_TRAIN) \
 		--dataset $(DATASETS)/sim_train
-	$(TRAILMAP) simulate --route path2 --seed 102 --sim-config $(DATASET_SIM) \
+	$(TRAILMAP) simulate --route path2 --seed 102 --sim-config $(DATASET_SIM_TRAIN) \
 		--dataset $(DATASETS)/sim_train
 	set -e; for w in $(TRAIN_WORLDS); do for r in 1 2; do \
 		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
-			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/sim_train; done; done
+			--sim-config $(DATASET_SIM_TRAIN) --dataset $(DATASETS)/sim_train; done; done
 	set -e; for w in $(HELDOUT_WORLDS); do for r in 1 2; do \
 		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
 			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/heldout_worlds; done; done

@@ -321,3 +321,36 @@ def test_cosine_schedule_and_class_weights(tmp_path):
     assert report.valid is None and len(report.history) == 3
     assert len(lrs) == 12 and lrs[0] < lrs[1] < lrs[2]  # warm-up over 4 of 12 steps ...
     assert lrs[-1] == pytest.approx(1e-4)  # ... then cosine decay to 1 % of lr
+
+
+def test_class_offsets_undo_a_pull_towards_one_class():
+    from trailmap.perception.train import fit_class_bias
+
+    rng = np.random.default_rng(3)
+    labels = rng.choice(3, size=40_000, p=[0.6, 0.3, 0.1])
+    logits = rng.normal(0.0, 1.0, (3, labels.size)).astype(np.float32)
+    logits[labels, np.arange(labels.size)] += 2.0
+    fair, _, after_fair = fit_class_bias(logits, labels)
+    logits[2] += 1.5  # what a loss weighting class 2 up does to its scores
+    bias, before, after = fit_class_bias(logits, labels)
+    assert after > before + 0.03  # the pull costs IoU and the offsets win it back ...
+    assert after == pytest.approx(after_fair, abs=0.01)
+    assert abs(bias.sum()) < 1e-5  # centred: softmax ignores a common offset
+    shifted = bias - fair  # ... by moving class 2 down against the others, by about the pull
+    assert shifted[2] - shifted[[0, 1]].mean() == pytest.approx(-1.5, abs=0.4)
+
+
+def test_training_folds_the_fitted_offsets_into_the_classifier(trained, tmp_path):
+    root, out, report, _ = trained
+    cb = report.class_bias
+    assert cb is not None and cb["split"] == "val" and len(cb["offsets"]) == 8
+    assert cb["val_miou_after"] >= cb["val_miou_before"]
+    raw = torch.load(out, weights_only=True)
+    assert raw["metadata"]["class_bias"] == cb
+    plain = tmp_path / "plain.pt"
+    report2 = train_segmenter(root, plain, TrainParams(epochs=8, class_bias=False, **FAST))
+    assert report2.class_bias is None
+    bias = torch.load(plain, weights_only=True)["state_dict"]["classifier.bias"]
+    # the same seeded training: the two classifiers differ by the offsets alone
+    assert torch.allclose(raw["state_dict"]["classifier.bias"] - bias,
+                          torch.tensor(cb["offsets"]), atol=1e-5)

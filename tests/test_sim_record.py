@@ -397,3 +397,24 @@ def test_lidar_skew_is_in_the_points(tiny_world, robot):
     assert on_trunk.sum() > 50
     assert np.median(trunk_residual(right[on_trunk])) < 0.04
     assert np.median(trunk_residual(naive[on_trunk])) > 0.15
+
+
+def test_dataset_adds_frames_with_a_rare_class_in_view(tmp_path, tiny_world, robot):
+    plain = SimConfig(dataset_every=40)
+    near = SimConfig(dataset_every=40,
+                     dataset_near={"classes": ["structure"], "within_m": 8.0, "every": 2})
+    counts, seen = {}, {}
+    for name, sim in (("plain", plain), ("near", near)):
+        ds = tmp_path / name
+        summary = simulate(tiny_world, sim, robot, "tiny", 4, 3.0, [], dataset_dir=ds)
+        labels = sorted(ds.glob("*/labels/*.txt"))
+        counts[name] = summary.dataset_frames
+        assert len(labels) == summary.dataset_frames
+        seen[name] = {p.stem: any(line.split()[0] == str(int(TrailClass.STRUCTURE))
+                                  for line in p.read_text().splitlines()) for p in labels}
+    assert set(seen["plain"]) < set(seen["near"])  # the every-40th frames, and more
+    extra = set(seen["near"]) - set(seen["plain"])
+    assert counts["near"] >= counts["plain"] + 5
+    assert all(seen["near"][k] for k in extra)  # each added frame shows the bench
+    with pytest.raises(ValueError, match="unknown class 'bench'"):
+        SimConfig(dataset_near={"classes": ["bench"]})

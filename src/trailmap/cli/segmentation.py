@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from trailmap.classes import CLASS_NAMES
 from trailmap.cli.common import (
     INPUTS,
     OUTPUTS,
@@ -105,6 +106,13 @@ def train_seg(
                 bar.console.print(f"epoch {ev.epoch}: val mIoU {ev.metrics.miou:.3f}")
 
         report = train_segmenter(dataset, out_model, params, tick)
+    if report.class_bias is not None:
+        cb = report.class_bias
+        offsets = " ".join(f"{n} {v:+.2f}" for n, v in zip(CLASS_NAMES, cb["offsets"],
+                                                            strict=True))
+        out.print(f"class offsets fitted on the {cb['split']} split (mIoU at the input size "
+                  f"{100 * cb['val_miou_before']:.1f} -> {100 * cb['val_miou_after']:.1f} %): "
+                  f"{offsets}")
     for name, metrics in (("valid", report.valid), ("test", report.test)):
         if metrics is not None:
             out.print(metrics_table(metrics, title=f"{name} split"))

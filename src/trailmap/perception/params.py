@@ -109,7 +109,10 @@ class TrainParams(_Params):
     ``class_map``: export class name -> trailmap class name or id (255 / "unknown" = ignore);
     names not listed are matched by the default synonym table.
     ``class_weights``: "none", "inverse_sqrt" / "inverse" of training pixel frequencies, or 8
-    explicit weights. ``state_path``: resumable training state (default ``<out>.state.pt``).
+    explicit weights. ``class_bias``: after training, per-class offsets of the logits that
+    maximise the validation split's mIoU are folded into the classifier's bias (they undo the
+    class weights' pull towards rare classes; see ``train.fit_class_bias``).
+    ``state_path``: resumable training state (default ``<out>.state.pt``).
     """
 
     epochs: int = Field(40, ge=1)
@@ -127,6 +130,7 @@ class TrainParams(_Params):
     brightness: float = Field(0.2, ge=0.0, le=1.0)
     contrast: float = Field(0.2, ge=0.0, le=1.0)
     class_weights: Literal["none", "inverse_sqrt", "inverse"] | list[float] = "none"
+    class_bias: bool = True
     class_map: dict[str, str | int] = Field(default_factory=dict)
     train_split: str = "train"
     val_split: str = "val"

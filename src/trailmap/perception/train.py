@@ -105,7 +105,8 @@ class EpochRecord:
 
 @dataclass(frozen=True)
 class TrainReport:
-    """Outcome of :func:`train_segmenter`; ``valid``/``test`` at native image size."""
+    """Outcome of :func:`train_segmenter`; ``valid``/``test`` at native image size (after the
+    class offsets, which were fitted on the val split: its figures are optimistic)."""
 
     model_path: Path
     state_path: Path
@@ -121,6 +122,7 @@ class TrainReport:
     num_train: int
     num_val: int
     seconds: float
+    class_bias: dict[str, Any] | None = None  # the fitted logit offsets, see fit_class_bias
 
 
 ProgressFn = Callable[[TrainProgress], None]
@@ -298,6 +300,58 @@ def _evaluate_resized(model: torch.nn.Module, imgs: np.ndarray, labs: np.ndarray
     return (loss_sum / n_pix if n_pix else float("nan")), metrics_from_confusion(total)
 
 
+def _labelled_logits(model: torch.nn.Module, imgs: np.ndarray, labs: np.ndarray, batch: int,
+                     device: torch.device, stride: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(C, P) float32 logits and (P,) labels of the labelled pixels of every ``stride``-th
+    row and column of the images (at the training input size)."""
+    model.eval()
+    logits, labels = [], []
+    with torch.inference_mode():
+        for s in range(0, len(imgs), batch):
+            out = model(_to_tensor(imgs[s:s + batch]).to(device))[:, :, ::stride, ::stride]
+            lab = labs[s:s + batch, ::stride, ::stride]
+            keep = lab != UNKNOWN
+            logits.append(out.permute(1, 0, 2, 3).cpu().numpy()[:, keep])
+            labels.append(lab[keep])
+    return np.concatenate(logits, axis=1), np.concatenate(labels)
+
+
+def fit_class_bias(logits: np.ndarray, labels: np.ndarray, rounds: int = 3,
+                   steps: tuple[float, ...] = (-1.5, -1.0, -0.6, -0.3, -0.15,
+                                               0.15, 0.3, 0.6, 1.0, 1.5)
+                   ) -> tuple[np.ndarray, float, float]:
+    """Per-class offsets b of the logits that maximise the mIoU of argmax(logits + b).
+
+    Class weights in the loss move the decision boundary towards the up-weighted rare classes
+    (a weighted loss fits scores of w_c·p_c); the offsets undo that shift as far as it costs
+    IoU. Coordinate ascent over ``steps`` per class, ``rounds`` times; b is centred (softmax
+    does not change with a common offset). ``logits`` (C, P), ``labels`` (P,) in 0..C-1.
+    Returns (b, mIoU before, mIoU after).
+    """
+    c = logits.shape[0]
+    lab = labels.astype(np.int64) * c
+
+    def miou(b: np.ndarray) -> float:
+        pred = np.argmax(logits + b[:, None].astype(logits.dtype), axis=0)
+        conf = np.bincount(lab + pred, minlength=c * c).reshape(c, c)
+        return metrics_from_confusion(conf).miou
+
+    b = np.zeros(c, np.float64)
+    start = best = miou(b)
+    for _ in range(rounds):
+        improved = False
+        for k in range(c):
+            for d in steps:
+                t = b.copy()
+                t[k] += d
+                v = miou(t)
+                if v > best + 1e-6:
+                    best, b, improved = v, t, True
+        if not improved:
+            break
+    return (b - b.mean()).astype(np.float32), start, best
+
+
 def _load_state(state_path: Path, p: TrainParams) -> dict[str, Any]:
     try:
         state = torch.load(state_path, map_location="cpu", weights_only=True)
@@ -439,6 +493,15 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
     if val is None or start_epoch == p.epochs:  # else done with the last validation
         recalibrate_batchnorm(model, imgs, p.batch_size, device, p.seed)
     model.eval()
+    class_bias = None
+    if p.class_bias and val is not None:  # folded into the classifier: nothing new at run time
+        logits, labels = _labelled_logits(model, val[0], val[1], p.batch_size, device)
+        bias, before, after = fit_class_bias(logits, labels)
+        del logits, labels
+        with torch.no_grad():
+            model.classifier.bias += torch.from_numpy(bias).to(device)
+        class_bias = {"split": p.val_split, "offsets": [float(v) for v in bias],
+                      "val_miou_before": before, "val_miou_after": after}
     metadata = {
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "torch": torch.__version__,
@@ -450,6 +513,7 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
         "epochs": p.epochs,
         "params": _params_dict(p),
         "history": [asdict(h) for h in history],
+        "class_bias": class_bias,
     }
     ckpt = make_checkpoint(model, dict(p.hparams), input_size=p.input_size,
                            class_names=CLASS_NAMES, channel_order="RGB", mean=DEFAULT_MEAN,
@@ -483,4 +547,5 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
         num_train=int(n),
         num_val=len(val_ds) if val_ds is not None else 0,
         seconds=time.perf_counter() - t_start,
+        class_bias=class_bias,
     )

@@ -16,10 +16,12 @@ from pydantic import (
     Field,
     SerializerFunctionWrapHandler,
     ValidationError,
+    field_validator,
     model_serializer,
     model_validator,
 )
 
+from trailmap.classes import CLASS_NAMES
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
 
@@ -345,6 +347,24 @@ class DriveConfig(_Model):
     detour_clearance: float = Field(0.75, ge=0, description="margin around on-trail hazards, m")
 
 
+class DatasetNearConfig(_Model):
+    """Extra data-set frames where rare classes are in view (training data only: a set meant
+    for evaluation keeps the plain every-n-th sampling, the distribution users drive)."""
+
+    classes: tuple[str, ...] = Field(("structure",), min_length=1,
+                                     description="class names whose objects call for frames")
+    within_m: float = Field(10.0, gt=0, description="m, object distance along the optical axis")
+    every: int = Field(5, ge=1, description="export every n-th camera frame with one in view")
+
+    @field_validator("classes")
+    @classmethod
+    def _known(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [c for c in v if c not in CLASS_NAMES]
+        if unknown:
+            raise ValueError(f"unknown class {unknown[0]!r} (one of {', '.join(CLASS_NAMES)})")
+        return v
+
+
 class SimConfig(_Model):
     """Everything ``trailmap simulate`` needs besides the world."""
 
@@ -353,6 +373,9 @@ class SimConfig(_Model):
     odometry: OdometryConfig = OdometryConfig()
     drive: DriveConfig = DriveConfig()
     dataset_every: int = Field(5, ge=1, description="export every n-th camera frame")
+    dataset_near: DatasetNearConfig | None = Field(
+        None, description="also export frames with objects of rare classes in view"
+    )
 
 
 def load_world(path: str | Path) -> WorldConfig:

@@ -232,6 +232,34 @@ def _schedule(duration_s: float, cfg: SimConfig) -> list[tuple[int, int, str, in
     return events
 
 
+def exported_frames(world: World, sim: SimConfig, drive: Drive, t_base_cam: np.ndarray,
+                   cam_stamps: Sequence[int]) -> set[int]:
+    """Indices of the camera frames a data set exports: every ``dataset_every``-th, and with
+    ``dataset_near`` also every ``every``-th of those that see an object of its classes.
+
+    An object is in view when its centre (half its height above its base, world frame) lies
+    in front of the camera within ``within_m`` along the optical axis (z) and inside the
+    horizontal field of view; occlusion is not checked.
+    """
+    picked = set(range(0, len(cam_stamps), sim.dataset_every))
+    near = sim.dataset_near
+    if near is None or not cam_stamps:
+        return picked
+    ids = {CLASS_NAMES.index(c) for c in near.classes}
+    objs = [o for o in world.objects if o.class_id in ids]
+    if not objs:
+        return picked
+    centres = np.array([(o.x, o.y, o.z + o.height / 2) for o in objs])
+    t_wc = drive.truth.transforms_at(list(cam_stamps)) @ t_base_cam  # (n, 4, 4), optical frame
+    rel = centres[None, :, :] - t_wc[:, None, :3, 3]
+    p_cam = np.einsum("nji,nkj->nki", t_wc[:, :3, :3], rel)  # R^T (p - t) per frame / object
+    z = p_cam[..., 2]
+    half = np.tan(np.radians(sim.camera.hfov_deg) / 2)
+    seen = ((z > 0.3) & (z < near.within_m) & (np.abs(p_cam[..., 0]) < half * z)).any(axis=1)
+    candidates = np.flatnonzero(seen)
+    return picked | {int(i) for i in candidates[:: near.every]}
+
+
 def simulate(
     world: World,
     sim: SimConfig,
@@ -282,8 +310,9 @@ def simulate(
             raise ValueError("simulate needs at least one output or a dataset folder")
         # camera frames to render, in order (dataset-only runs render only exported frames)
         cam_stamps = [e[3] for e in events if e[2] == "camera"]
+        exported = exported_frames(world, sim, drive, t_base_cam, cam_stamps) if exporter else set()
         if dataset_only:
-            cam_stamps = cam_stamps[:: sim.dataset_every]
+            cam_stamps = [s for i, s in enumerate(cam_stamps) if i in exported]
         if cam_stamps:
             renderer = CameraRenderer(world, sim.camera, seed_cam)
             # the camera renders in two worker processes beside this one: one core each
@@ -304,7 +333,7 @@ def simulate(
         for log_ns, _, kind, stamp in events:
             if dataset_only and kind != "camera":
                 continue
-            if dataset_only and cam_index % sim.dataset_every:
+            if dataset_only and cam_index not in exported:
                 cam_index += 1  # only the exported frames are rendered
                 continue
             if kind == "tf_static":
@@ -367,7 +396,7 @@ def simulate(
                     log_ns,
                     image_msg(stamp, fid, frame.labels, "mono8"),
                 )
-                if exporter and cam_index % sim.dataset_every == 0:
+                if exporter and cam_index in exported:
                     exporter.add(cam_index, frame.rgb, frame.labels)
                 cam_index += 1
             else:
