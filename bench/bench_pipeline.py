@@ -4,11 +4,10 @@ Generates (once, into bench/recordings/, git-ignored) a recording of route path1
 sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
 
 - the cold build-map (empty cache) in a child process, as ``trailmap build-map`` runs it (the
-  camera and the LiDAR branch in two threads, the camera's work in a process of its own unless
-  ``--perception-process off``): wall time, real-time factor (log seconds / wall seconds,
-  target >= 1), CPU-seconds per log-second (all threads and the camera's process), wall ms per
-  item of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS
-  (``ru_maxrss`` of the child plus that of its children, which run beside it);
+  camera and the LiDAR branch in two threads): wall time, real-time factor (log seconds / wall
+  seconds, target >= 1), CPU-seconds per log-second (all threads, ``time.process_time``), wall
+  ms per item of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS
+  (``ru_maxrss`` of the child and of its children);
 - the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
   zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
   a changed terrain setting; the cache size per minute of log, per stage;
@@ -16,8 +15,7 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
   per scan in its first and in its last minute (target: last within 20 % of first) and peak
   RSS (target <= 4 GB).
 
-Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]
-[--perception-process auto|on|off]``;
+Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
 prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording.
 Timings depend on what else the machine runs: the load average is recorded with them.
 """
@@ -81,20 +79,11 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
 
     tune_allocator()  # as the CLI does
     stamps = _Stamps()
-    opts = json.loads(options)
-    process = {"auto": None, "on": True, "off": False}[opts.pop("_perception_process", "auto")]
-    cfg = load_config().with_options(**opts)
-    pipe = Pipeline(cfg, cache=cache, overwrite=True, progress=stamps,
-                    perception_process=process)
-
-    def kids_cpu() -> float:  # the camera branch's child process, once it has ended
-        r = resource.getrusage(resource.RUSAGE_CHILDREN)
-        return r.ru_utime + r.ru_stime
-
-    c0, k0, t0 = time.process_time(), kids_cpu(), time.perf_counter()
+    cfg = load_config().with_options(**json.loads(options))
+    pipe = Pipeline(cfg, cache=cache, overwrite=True, progress=stamps)
+    c0, t0 = time.process_time(), time.perf_counter()
     res = pipe.build_map(log, out)
-    wall = time.perf_counter() - t0
-    cpu = time.process_time() - c0 + kids_cpu() - k0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     result.write_text(json.dumps({
@@ -104,7 +93,6 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
         "frames_read": res.report["frames_read"], "scans_read": res.report["scans_read"],
         "frames_used": res.report["frames_used"], "stamps": stamps.times,
         "load_average": os.getloadavg()[0],
-        "perception_process": res.report["perception_process"],
     }))
     return 0
 
@@ -131,8 +119,7 @@ def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
 def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     rtf = seconds / m["wall_s"]
     per_log_s = m["cpu_s"] / seconds
-    # the build and the camera branch's child run at once: the sum of their peaks bounds it
-    rss_mb = (m["maxrss_kb"] + m["children_maxrss_kb"]) / 1024
+    rss_mb = max(m["maxrss_kb"], m["children_maxrss_kb"]) / 1024
     units = {"read": "ms/message", "perception": "ms/RGB-D frame", "terrain": "ms/scan",
              "fusion": "ms/keyframe", "registration": "ms/scan", "map": "ms/keyframe"}
     budget = {"perception": 1e3 / 15, "terrain": 1e3 / 10}  # real time: one item per period
@@ -155,12 +142,10 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     for stage in ("perception", "terrain"):
         n = max(m["computed"][stage], 1)
         what = "segmented RGB-D frame" if stage == "perception" else "scan"
-        where = ("in its process" if stage == "perception" and m.get("perception_process")
-                 else "in its thread")
-        figures.append({"metric": f"{label}: {stage} CPU per {what} ({n}) {where}",
+        figures.append({"metric": f"{label}: {stage} CPU per {what} ({n}) in its thread",
                         "value": round(1e3 * cpu.get(stage, 0.0) / n, 2),
                         "unit": units[stage].replace("ms", "CPU ms")})
-    figures.append({"metric": f"{label}: peak RSS (build process + its children's peak)",
+    figures.append({"metric": f"{label}: peak RSS (build process and its children)",
                     "value": round(rss_mb, 1), "unit": "MB", "target": "<= 4096",
                     "ok": rss_mb <= 4096})
     figures.append({"metric": f"{label}: load average (1 min) at the end",
@@ -202,9 +187,6 @@ def main() -> int:
     ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
                     help="keyframe selection: fuse a frame after M metres or DEG degrees "
                     "(default: the config's, off)")
-    ap.add_argument("--perception-process", choices=("auto", "on", "off"), default="auto",
-                    help="the camera branch in a child process (default: the pipeline's "
-                    "choice, on for logs of 100 RGB frames or more)")
     ap.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
@@ -213,13 +195,12 @@ def main() -> int:
     options = {} if args.keyframes is None else {
         "semantic_cloud__keyframe_distance_m": args.keyframes[0],
         "semantic_cloud__keyframe_angle_deg": args.keyframes[1]}
-    process = {"_perception_process": args.perception_process}
     seconds = 10.0 if args.quick else args.seconds
     log = _recording(seconds)
     work = Path(tempfile.mkdtemp(prefix="trailmap-bench-pipeline-"))
     cache = work / "cache"
     try:
-        measured = _cold(log, cache, work / "cold", {**options, **process})
+        measured = _cold(log, cache, work / "cold", options)
         cold_s = measured["wall_s"]
         warm_s, warm = _build(log, cache, work / "warm", fusion__weight=0.5, **options)
         terr_s, terr = _build(log, cache, work / "terrain", terrain__cost__threshold=0.15,
@@ -233,8 +214,7 @@ def main() -> int:
         long = None
         if args.minutes > 0:
             long_s = 60.0 * args.minutes
-            long = _cold(_recording(long_s), work / "cache-long", work / "long",
-                         {**options, **process})
+            long = _cold(_recording(long_s), work / "cache-long", work / "long", options)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",

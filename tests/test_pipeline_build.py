@@ -196,28 +196,23 @@ def test_pairing_takes_the_terrain_cloud_nearest_in_time():
 
 
 def test_parallel_branches_build_the_same_map_as_a_serial_run():
-    """The camera and the LiDAR branch in two threads, with the camera's work in a child
-    process or not, give the serial run's map bit for bit (trailnet segmentation, ICP on:
-    every stage with state)."""
+    """The camera and the LiDAR branch in two threads give the serial run's map bit for bit
+    (trailnet segmentation, ICP on: every stage with state)."""
     maps = {}
-    for parallel, process in ((False, None), (True, False), (True, True)):
-        with Pipeline(parallel=parallel, perception_process=process) as pipe:
+    for parallel in (False, True):
+        with Pipeline(parallel=parallel) as pipe:
             result = pipe.build_map(SMALL, None)
-            cpu = pipe.stage_cpu_seconds()
         assert result.counters["perception"].computed > 0
         assert result.counters["terrain"].computed > 0
         # a cold parallel build fuses and registers beside the branches, a serial one after
         assert result.report["fusion_beside_branches"] is parallel
-        assert result.report["perception_process"] is bool(process)
         assert result.counters["registration"].computed > 0
-        assert cpu["perception"] > 0  # the child's CPU is counted with the stage's
-        maps[parallel, process] = result.map
-    a = maps[False, None]
-    for b in (maps[True, False], maps[True, True]):
-        np.testing.assert_array_equal(a.points, b.points)
-        np.testing.assert_array_equal(a.labels, b.labels)
-        np.testing.assert_array_equal(a.semantic_cost, b.semantic_cost)
-        np.testing.assert_array_equal(a.geometric_cost, b.geometric_cost)
+        maps[parallel] = result.map
+    a, b = maps[False], maps[True]
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.semantic_cost, b.semantic_cost)
+    np.testing.assert_array_equal(a.geometric_cost, b.geometric_cost)
 
 
 def test_an_error_in_a_branch_stops_the_run(monkeypatch):

@@ -59,7 +59,6 @@ from trailmap.mapping.registration import (
     registration_scan_sample,
     systematic_correction_warnings,
 )
-from trailmap.perception.params import SegmenterParams
 from trailmap.pipeline import outputs
 from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache, npz_bytes
 from trailmap.pipeline.keys import stage_key, topic_digests
@@ -82,7 +81,6 @@ from trailmap.pipeline.stages import (
     encode_registrations,
     encode_terrain,
 )
-from trailmap.pipeline.worker import PerceptionWorker
 from trailmap.robot import RobotProfile, load_profile
 from trailmap.terrain.stage import ScanSample, StageReport, TerrainResult, TerrainStage
 from trailmap.types import LidarScan, RGBDFrame, SemanticCloud, Trajectory, TraversabilityMap
@@ -97,9 +95,6 @@ TERRAIN_TOPICS = ("lidar", "odometry", "tf", "tf_static")
 POSE_TYPES = frozenset({"nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped",
                         "geometry_msgs/msg/PoseWithCovarianceStamped", "tf2_msgs/msg/TFMessage"})
 CHUNK_ENV = "TRAILMAP_CHUNK_ITEMS"
-# a parallel build segments in a child process from this many RGB frames on (the child's start,
-# about 2 s of imports and model load, is then a small part of the camera branch's time)
-PROCESS_MIN_FRAMES = 100
 
 
 @dataclass
@@ -289,10 +284,7 @@ class Pipeline:
     before any work; something that is not a trailmap output is always refused).
     ``parallel``: run the camera and the LiDAR branch of build-map in two threads and, in a
     cold build, fusion and registration beside them (:class:`_Join`); results identical to
-    the serial order, ``parallel=False``. ``perception_process``: in a parallel build, the
-    camera branch's segmentation and semantic clouds run in a child process
-    (:class:`~trailmap.pipeline.worker.PerceptionWorker`, past the interpreter lock); None
-    (default): when a model backend segments at least ``PROCESS_MIN_FRAMES`` frames.
+    the serial order, ``parallel=False``.
 
     Example (the Python API)::
 
@@ -311,7 +303,6 @@ class Pipeline:
         chunk_items: int | None = None,
         overwrite: bool = False,
         parallel: bool = True,
-        perception_process: bool | None = None,
     ) -> None:
         from trailmap.config import load_config
 
@@ -327,10 +318,7 @@ class Pipeline:
         self.notes: list[str] = []
         self.overwrite = overwrite
         self.parallel = parallel
-        self.perception_process = perception_process
         self._segmenter = None
-        self._segmenter_params: SegmenterParams | None = None
-        self._worker_used = False
         self._clock = _Clock()
         env = os.environ.get(CHUNK_ENV)
         self.chunk_items = chunk_items or (int(env) if env and env.isdigit() else None)
@@ -507,9 +495,8 @@ class Pipeline:
             return summaries
         trajectory = lg.trajectory
         runs: dict[str, _ChunkedRun] = {}
-        worker = self._perception_worker(lg, todo)
         if "perception" in todo:
-            runs["perception"] = self._perception_run(lg, *todo["perception"], worker=worker)
+            runs["perception"] = self._perception_run(lg, *todo["perception"])
         if "terrain" in todo:
             runs["terrain"] = self._terrain_run(lg, *todo["terrain"], deskew=deskew)
         rgbd_report, scan_report = RGBDReport(), ScanReport()
@@ -524,37 +511,6 @@ class Pipeline:
         else:
             stream = iter_lidar_scans(lg.reader, lg.roles, trajectory=trajectory,
                                       report=scan_report)
-        try:
-            return self._feed_sensor_stages(lg, runs, stream, summaries, trajectory,
-                                            rgbd_report, scan_report, join)
-        finally:
-            if worker is not None:
-                worker.close()
-                self._clock.cpu["perception"] += worker.cpu_seconds
-
-    def _perception_worker(self, lg: _Log, todo: dict[str, Any]) -> PerceptionWorker | None:
-        """The child process of the camera branch, when this build should use one: both
-        branches run in parallel and ``perception_process`` says so or, when None, a model
-        backend has at least ``PROCESS_MIN_FRAMES`` RGB frames before it."""
-        want = self.perception_process
-        seg = self._segmenter_params
-        if not self.parallel or len(todo) != 2 or seg is None:
-            return None
-        if want is None:
-            info = lg.reader.topics.get(lg.roles["rgb"])
-            want = (seg.backend != "labels" and info is not None
-                    and info.count >= PROCESS_MIN_FRAMES)
-        if not want:
-            return None
-        cam = lg.extrinsic("camera", "zed2i_left_camera_optical_frame")
-        self._worker_used = True
-        return PerceptionWorker(seg, cam.transform, self._semantic_cloud_params(lg.profile),
-                                keep_labels=seg.backend == "labels")
-
-    def _feed_sensor_stages(self, lg: _Log, runs: dict[str, _ChunkedRun], stream: Iterator,
-                            summaries: dict[str, dict[str, Any]], trajectory: Trajectory,
-                            rgbd_report: RGBDReport, scan_report: ScanReport,
-                            join: _Join | None) -> dict[str, dict[str, Any]]:
         for stage, run in runs.items():
             topic = lg.roles["rgb" if stage == "perception" else "lidar"]
             info = lg.reader.topics.get(topic)
@@ -610,8 +566,8 @@ class Pipeline:
             join.finish()
         return summaries
 
-    def _perception_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str],
-                        worker: PerceptionWorker | None = None) -> _ChunkedRun:
+    def _perception_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str]
+                        ) -> _ChunkedRun:
         from trailmap.perception.segmenter import make_segmenter
         from trailmap.perception.stage import KeyframeSelector, perceive_frame
 
@@ -633,8 +589,6 @@ class Pipeline:
                 return None
             t_mb = trajectory.transforms_at([frame.stamp_ns])[0]
             counter.computed += 1
-            if worker is not None:  # the same call, in the child process
-                return worker.perceive(frame, t_mb)
             return perceive_frame(frame, t_mb, segmenter, cam.transform, sc).cloud
 
         keyframes = {"distance_m": sc.keyframe_distance_m, "angle_deg": sc.keyframe_angle_deg,
@@ -707,7 +661,6 @@ class Pipeline:
         if self.parallel and seg.num_threads is None:
             seg = seg.model_copy(update={"num_threads": 1})
         self._segmenter = make_segmenter(seg)
-        self._segmenter_params = seg
         truth = find_build_truth(log)  # None unless a simulator recording
         lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar"),
                         PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
@@ -741,7 +694,6 @@ class Pipeline:
         report, keyframes = self._build_report(lg, sensor, fusion, regs, tmap, stats)
         # fusion and registration ran beside the sensor branches (a cold build) or after them
         report["fusion_beside_branches"] = join is not None and join.attached
-        report["perception_process"] = self._worker_used
         report["truth"] = None
         if truth is not None:  # against the simulator's ground truth
             with self._clock.stage("truth"):
@@ -776,9 +728,8 @@ class Pipeline:
         return {k: round(v, 3) for k, v in self._clock.seconds.items()}
 
     def stage_cpu_seconds(self) -> dict[str, float]:
-        """CPU seconds of the thread that ran perception / terrain, per stage, with the
-        camera branch's child process when it had one (the time of torch's or OpenCV's own
-        pool threads, if more than one, is not in it)."""
+        """CPU seconds of the thread that ran perception / terrain, per stage (the time of
+        torch's or OpenCV's own pool threads, if more than one, is not in it)."""
         return {k: round(v, 3) for k, v in self._clock.cpu.items()}
 
     def _fusion(self, key: str, p_entry: CacheEntry, t_entry: CacheEntry, log_name: str
