@@ -22,8 +22,8 @@ help:
 	@echo "make bench-long  build-map on a 10-minute drive (time per frame, peak RSS; long)"
 	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
-	@echo "make model    train trailnet on many worlds, evaluate on held-out worlds (long)"
-	@echo "make model-standard  retrain the shipped segmentation model (long)"
+	@echo "make model    train the shipped model's recipe (many worlds), evaluate on held-out worlds (long)"
+	@echo "make model-standard  train the previous recipe (the standard park only; long)"
 
 # -- environment ------------------------------------------------------------------------------
 setup: $(VENV)/.installed
@@ -77,7 +77,8 @@ TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011
 HELDOUT_WORLDS := 2001 2002 2003 2004
 DATASET_SIM := configs/train/dataset_sim.yaml
 DATASET_SIM_TRAIN := configs/train/dataset_sim_train.yaml
-# the candidate; it replaces $(MODEL) only by hand, when better (see the model card)
+# the recipe of the shipped weights; its output replaces $(MODEL) only by hand, once its
+# figures are checked (see the model card)
 WORLDS_MODEL := out/models/trailnet_worlds.pt
 model: $(VENV)/.installed $(SAMPLES)/.standard
 	rm -rf $(DATASETS)/sim_train $(DATASETS)/heldout_worlds
@@ -98,15 +99,16 @@ model: $(VENV)/.installed $(SAMPLES)/.standard
 	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(WORLDS_MODEL) \
 		--json out/models/trailnet_worlds.heldout.json --overwrite
 
-# The recipe of the shipped weights: the standard park only (seeds 101/102, every 5th frame).
+# The recipe of the previous weights: the standard park only (seeds 101/102, every 5th frame).
+STANDARD_MODEL := out/models/trailnet_standard.pt
 model-standard: $(VENV)/.installed $(SAMPLES)/.standard
 	rm -rf $(DATASETS)/sim_standard
 	$(TRAILMAP) simulate --route path1 --seed 101 --dataset $(DATASETS)/sim_standard
 	$(TRAILMAP) simulate --route path2 --seed 102 --dataset $(DATASETS)/sim_standard
 	$(TRAILMAP) train-seg $(DATASETS)/sim_standard --config configs/train/trailnet_standard.yaml \
-		--out $(MODEL) --overwrite
-	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(MODEL) \
-		--json $(SAMPLES)/models/trailnet.heldout.json --overwrite
+		--out $(STANDARD_MODEL) --overwrite
+	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(STANDARD_MODEL) \
+		--json out/models/trailnet_standard.heldout.json --overwrite
 
 # The paper's Table I study: survey drives of both routes (simulated once, as the paper
 # teleoperated before planning), their maps (stage cache), 5 weights x 5 runs per route.

@@ -29,3 +29,26 @@ def test_shipped_model_meets_the_accuracy_targets():
     assert metrics.num_images >= 300
     assert metrics.miou >= 0.80
     assert metrics.iou[TrailClass.TRAIL] >= 0.90
+
+
+def test_shipped_model_on_a_world_it_never_saw(tmp_path):
+    """A park generated from a held-out world seed (make model trains on 1001-1011 and the
+    standard park): both targets hold there too."""
+    from typer.testing import CliRunner
+
+    from trailmap.cli import app
+
+    from .conftest import REPO
+
+    out = tmp_path / "heldout_world"
+    result = CliRunner().invoke(app, [
+        "simulate", "--world-seed", "2002", "--route", "path2", "--seed", "20022",
+        "--sim-config", str(REPO / "configs" / "train" / "dataset_sim.yaml"),
+        "--dataset", str(out)])
+    assert result.exit_code == 0, result.output
+    segmenter = make_segmenter(SegmenterParams(model=DEFAULT_MODEL))
+    metrics = evaluate_dataset(segmenter, out, "all")
+    print(metrics.as_dict())
+    assert metrics.num_images >= 50
+    assert metrics.miou >= 0.80
+    assert metrics.iou[TrailClass.TRAIL] >= 0.90
