@@ -49,8 +49,10 @@ def _recording(seconds: float) -> Path:
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         trailmap = Path(sys.executable).with_name("trailmap")
+        # path1 takes under 3 minutes: a longer drive goes out and back along it
+        longer = ["--out-and-back"] if seconds > 120 else []
         subprocess.run([str(trailmap), "simulate", "--route", "path1", "--seed", "41",
-                        "--duration", str(seconds), "--out", str(path)], check=True)
+                        "--duration", str(seconds), *longer, "--out", str(path)], check=True)
     return path
 
 

@@ -49,3 +49,33 @@ def test_heading_bias_integrated_along_the_path(tiny_world, robot):
     pos_o, _ = _errors(o)
     r = np.linalg.norm(o.truth.transforms_at(o.truth.stamps_ns[::40])[:, :2, 3], axis=1)
     np.testing.assert_allclose(pos_o, 2 * r * np.sin(np.radians(0.1 * t) / 2), atol=1e-6)
+
+
+def test_out_and_back_drives_past_the_route_and_returns(tiny_world, robot):
+    plain = plan_drive(tiny_world, "tiny", robot, DriveConfig(), OdometryConfig(), 1000.0,
+                       np.random.default_rng(1), 0)
+    route_s = plain.duration_s  # capped at the route's end
+    assert route_s < 1000.0
+    cfg = DriveConfig(out_and_back=True, turn_rate=0.5)
+    long = plan_drive(tiny_world, "tiny", robot, cfg, OdometryConfig(), 2.5 * route_s,
+                      np.random.default_rng(1), 0)
+    truth = long.truth
+    t = (truth.stamps_ns - truth.stamps_ns[0]) / 1e9
+    assert long.duration_s == pytest.approx(2.5 * route_s)
+    assert t[-1] == pytest.approx(2.5 * route_s, abs=0.02)
+    dt = np.diff(t)
+    speed = np.linalg.norm(np.diff(truth.positions[:, :2], axis=0), axis=1) / dt
+    assert speed.max() <= cfg.speed + 0.1  # no jump: it slows, stops, turns and goes back
+    yaw = np.unwrap(Rotation.from_quat(truth.quaternions).as_euler("ZYX")[:, 0])
+    assert (np.abs(np.diff(yaw)) / dt).max() <= 2.0
+    # the first stop: the route's end, turned in place by pi at turn_rate
+    still = np.flatnonzero(speed < 1e-6)
+    first = still[: np.argmax(np.diff(still) > 1)] if (np.diff(still) > 1).any() else still
+    turn_s = np.pi / cfg.turn_rate
+    assert t[first[-1]] - t[first[0]] == pytest.approx(turn_s, abs=0.05)
+    assert yaw[first[-1]] - yaw[first[0]] == pytest.approx(np.pi, abs=0.02)
+    end = truth.positions[first[0], :2]
+    assert np.linalg.norm(end - plain.truth.positions[-1, :2]) < 0.05
+    # then back along the route: at the start again after another route's time
+    back = int(np.searchsorted(t, 2 * t[first[0]] + turn_s))
+    assert np.linalg.norm(truth.positions[back, :2] - truth.positions[0, :2]) < 0.05

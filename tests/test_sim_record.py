@@ -287,6 +287,7 @@ def test_cli_bad_inputs_give_one_line_errors(tmp_path):
         (["--route", "nope"], "unknown route"),
         (["--world", str(tmp_path / "missing.yaml")], "not found"),
         (["--format", "tar"], "--format"),
+        (["--route", "tiny", "--out-and-back"], "--out-and-back needs --duration"),
     ]
     for extra, needle in cases:
         result = runner.invoke(

@@ -86,6 +86,12 @@ def simulate(
                      help="record the HDL-32E as raw velodyne_msgs/VelodyneScan packets on "
                      "/velodyne_packets instead of PointCloud2"),
     ] = False,
+    out_and_back: Annotated[
+        bool,
+        typer.Option("--out-and-back", rich_help_panel=SETTINGS,
+                     help="past the route's end, turn in place and drive it back, again and "
+                     "again, until --duration (drives longer than the route)"),
+    ] = False,
 ) -> None:
     """Drive a route of a simulated hiking-trail world and record its sensors to logs."""
     from trailmap.io.writer import format_from_path
@@ -119,6 +125,10 @@ def simulate(
                 {**sim.model_dump(), "lidar": {**sim.lidar.model_dump(), "packets": True}})
         except ValidationError as exc:
             raise TrailmapError(validation_message("--lidar-packets", exc)) from None
+    if out_and_back:
+        if duration is None:
+            raise TrailmapError("--out-and-back needs --duration SECONDS (the drive's length)")
+        sim = sim.model_copy(update={"drive": sim.drive.model_copy(update={"out_and_back": True})})
     profile = load_profile(robot)
     with console.status("building world"):
         built = build_world(world_cfg)

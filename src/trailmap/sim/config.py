@@ -345,6 +345,10 @@ class DriveConfig(_Model):
     max_lateral_accel: float = Field(0.4, gt=0, description="slows the robot in turns, m/s^2")
     wander: float = Field(0.12, ge=0, description="lateral wander amplitude, m")
     detour_clearance: float = Field(0.75, ge=0, description="margin around on-trail hazards, m")
+    out_and_back: bool = Field(
+        False, description="past the route's end, turn in place and drive it back (and again) "
+        "until the duration; off: a drive ends at the route's end")
+    turn_rate: float = Field(0.5, gt=0, description="rad/s of the turns in place (out_and_back)")
 
 
 class DatasetNearConfig(_Model):

@@ -105,15 +105,23 @@ def plan_drive(
     curvature = np.abs(gaussian_filter1d(np.gradient(heading, path.s), 5.0))
     speed = np.minimum(cfg.speed, np.sqrt(cfg.max_lateral_accel / np.maximum(curvature, 1e-6)))
     speed = np.minimum(speed, np.sqrt(2 * 0.5 * path.s) + 0.05)  # 0.5 m/s^2 from rest
+    back = cfg.out_and_back and duration_s is not None
+    if back:  # and to rest at the route's end, where it turns
+        speed = np.minimum(speed, np.sqrt(2 * 0.5 * (path.s[-1] - path.s)) + 0.05)
     dt = np.diff(path.s) / (0.5 * (speed[1:] + speed[:-1]))
     t_of_s = np.concatenate([[0.0], np.cumsum(dt)])
     total = float(t_of_s[-1])
     duration = total if duration_s is None else min(float(duration_s), total)
+    if back:
+        duration = float(duration_s)
 
     times = np.arange(0.0, duration + 1e-9, 1.0 / POSE_RATE_HZ)
-    u = np.interp(times, t_of_s, path.s)
+    if back and duration > total:
+        u, yaw = _out_and_back(times, t_of_s, path.s, heading, np.pi / cfg.turn_rate)
+    else:
+        u = np.interp(times, t_of_s, path.s)
+        yaw = np.interp(u, path.s, heading)
     pos2 = path.at(u)
-    yaw = np.interp(u, path.s, heading)
     pose = _terrain_attitude(world, pos2, yaw, robot)
     stamps = start_ns + np.round(times * 1e9).astype(np.int64)
     truth = Trajectory(
@@ -132,6 +140,31 @@ def plan_drive(
     walk *= np.array([odom.drift_xy, odom.drift_xy, odom.drift_z, odom.drift_yaw]) * scale
     drift = _drift(truth.positions, times, walk, odom, stamps)
     return Drive(route=route_name, truth=truth, path=path, duration_s=duration, drift=drift)
+
+
+def _out_and_back(times: np.ndarray, t_of_s: np.ndarray, s: np.ndarray, heading: np.ndarray,
+                  turn_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length u(t) (m) and yaw(t) (rad, continuous) of a drive that goes to the route's
+    end, turns there in place by +pi over ``turn_s``, drives back (the same speeds, reversed),
+    turns by +pi again at the start, and so on."""
+    total = float(t_of_s[-1])
+    tc = np.mod(times, 2 * (total + turn_s))
+    laps = np.floor_divide(times, 2 * (total + turn_s))
+    u = np.empty_like(times)
+    yaw = np.empty_like(times)
+    out = tc < total
+    turn_end = (tc >= total) & (tc < total + turn_s)
+    ret = (tc >= total + turn_s) & (tc < 2 * total + turn_s)
+    turn_start = tc >= 2 * total + turn_s
+    u[out] = np.interp(tc[out], t_of_s, s)
+    yaw[out] = np.interp(u[out], s, heading)
+    u[turn_end] = s[-1]
+    yaw[turn_end] = heading[-1] + np.pi * (tc[turn_end] - total) / turn_s
+    u[ret] = np.interp(2 * total + turn_s - tc[ret], t_of_s, s)
+    yaw[ret] = np.interp(u[ret], s, heading) + np.pi
+    u[turn_start] = s[0]
+    yaw[turn_start] = heading[0] + np.pi + np.pi * (tc[turn_start] - 2 * total - turn_s) / turn_s
+    return u, yaw + 2 * np.pi * laps
 
 
 def _drift(positions: np.ndarray, times: np.ndarray, walk: np.ndarray, odom: OdometryConfig,
