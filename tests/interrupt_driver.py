@@ -4,7 +4,7 @@
 
 POINT: ``mid-write`` (after the first file lands in the staging folder, or the 5th message of
 a log file), ``before-move`` (just before the rename / folder exchange that puts TARGET in
-place) or ``after-move`` (just after it). SIGNAL: INT (Ctrl-C) or KILL. The hooks wrap
+place) or ``after-move`` (just after it). SIGNAL: INT (Ctrl-C), TERM or KILL. The hooks wrap
 ``os.replace``, ``os.rename``, trailmap's folder exchange and ``LogWriter.write`` of this
 process only; the command itself is the real CLI.
 """

@@ -24,7 +24,8 @@ SHORT = REPO / "data" / "samples" / "formats" / "trail_p1_short.mcap"
 SMALL = REPO / "data" / "samples" / "small" / "trail_small.mcap"
 
 POINTS = [("mid-write", "INT"), ("before-move", "INT"), ("after-move", "INT"),
-          ("before-move", "KILL"), ("after-move", "KILL")]
+          ("mid-write", "TERM"), ("before-move", "KILL"), ("after-move", "KILL")]
+EXIT = {"INT": 130, "TERM": 143, "KILL": -signal.SIGKILL}
 
 
 def _digest(path: Path) -> dict[str, str]:
@@ -169,8 +170,7 @@ def test_an_interrupted_command_leaves_the_old_output_or_a_complete_new_one(
     old = _digest(target)
     proc = _run([sys.executable, str(DRIVER), point, sig, str(target), "--", *args,
                  "--overwrite"], tmp_path)
-    expected = -signal.SIGKILL if sig == "KILL" else 130
-    assert proc.returncode == expected, proc.stderr[-2000:]
+    assert proc.returncode == EXIT[sig], proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
     assert _complete(command, target), f"{target} is not a whole {command} output"
     now = _digest(target)
@@ -179,7 +179,7 @@ def test_an_interrupted_command_leaves_the_old_output_or_a_complete_new_one(
     assert (tmp_path / "thesis.tex").read_text() == "\\chapter{Trails}\n"
     left = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("."))
     left = [n for n in left if not n.startswith(".trailmap-cache")]
-    if sig == "INT":
-        assert left == [], left  # Ctrl-C cleans its staging up
+    if sig in ("INT", "TERM"):
+        assert left == [], left  # Ctrl-C and SIGTERM clean the staging up
     else:
         assert all(".partial" in n or n.endswith(".old") for n in left), left

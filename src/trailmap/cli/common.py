@@ -96,38 +96,63 @@ def _root(
     tune_allocator()
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a service manager, a job's time limit), raised in the main thread like
+    Ctrl-C so that the same clean-up runs."""
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
 def user_errors(fn):
     """The error path of every command: a user mistake (TrailmapError, a pydantic validation
     error of a value, an OS error naming a file) becomes one ``error:`` line on stderr and exit
-    code 2; Ctrl-C exits 130 after the unfinished outputs were discarded. Anything else is a bug
-    and keeps its traceback (exit 1)."""
+    code 2; Ctrl-C exits 130 and SIGTERM 143, both after the unfinished outputs were discarded.
+    Anything else is a bug and keeps its traceback (exit 1)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from pydantic import ValidationError
+        import signal
+        import threading
 
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, _terminate)
         try:
-            return fn(*args, **kwargs)
-        except TrailmapError as exc:
-            _error_line(str(exc))
-            raise typer.Exit(exc.exit_code) from None
-        except ValidationError as exc:
-            from trailmap.configfile import validation_message
-
-            _error_line(validation_message("options", exc))
-            raise typer.Exit(2) from None
-        except OSError as exc:
-            if exc.filename is None:
-                raise
-            what = exc.strerror or type(exc).__name__
-            _error_line(f"{exc.filename}: {what} (check the path and its permissions)")
-            raise typer.Exit(2) from None
-        except KeyboardInterrupt:
-            console.print("[yellow]interrupted[/]: unfinished outputs were discarded",
-                          highlight=False)
-            raise typer.Exit(130) from None
+            return _run_command(fn, args, kwargs)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
 
     return wrapper
+
+
+def _run_command(fn, args, kwargs):
+    """``fn(*args, **kwargs)`` with user mistakes and interrupts turned into exit codes."""
+    from pydantic import ValidationError
+
+    try:
+        return fn(*args, **kwargs)
+    except TrailmapError as exc:
+        _error_line(str(exc))
+        raise typer.Exit(exc.exit_code) from None
+    except ValidationError as exc:
+        from trailmap.configfile import validation_message
+
+        _error_line(validation_message("options", exc))
+        raise typer.Exit(2) from None
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        what = exc.strerror or type(exc).__name__
+        _error_line(f"{exc.filename}: {what} (check the path and its permissions)")
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        console.print(f"[yellow]{what}[/]: unfinished outputs were discarded",
+                      highlight=False)
+        raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
 
 
 def _error_line(text: str) -> None:
