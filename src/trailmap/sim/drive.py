@@ -111,12 +111,13 @@ def plan_drive(
     dt = np.diff(path.s) / (0.5 * (speed[1:] + speed[:-1]))
     t_of_s = np.concatenate([[0.0], np.cumsum(dt)])
     total = float(t_of_s[-1])
-    duration = total if duration_s is None else min(float(duration_s), total)
-    if back:
-        duration = float(duration_s)
+    if duration_s is None:
+        duration = total
+    else:  # out and back: as long as asked; else at most to the route's end
+        duration = float(duration_s) if back else min(float(duration_s), total)
 
     times = np.arange(0.0, duration + 1e-9, 1.0 / POSE_RATE_HZ)
-    if back and duration > total:
+    if back:
         u, yaw = _out_and_back(times, t_of_s, path.s, heading, np.pi / cfg.turn_rate)
     else:
         u = np.interp(times, t_of_s, path.s)
