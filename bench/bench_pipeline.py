@@ -188,7 +188,7 @@ def main() -> int:
                     help="also time a cold build of a drive this long (e.g. 10)")
     ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
                     help="keyframe selection: fuse a frame after M metres or DEG degrees "
-                    "(default: the config's, off)")
+                    "(default: the config's; 0 0 = every frame)")
     ap.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
@@ -225,7 +225,8 @@ def main() -> int:
     figures = [
         {"metric": "log length", "value": seconds, "unit": "s"},
         {"metric": "keyframe selection (m, deg; 0 0 = every frame)",
-         "value": list(args.keyframes or (0.0, 0.0))},
+         "value": list(args.keyframes or (load_config().semantic_cloud.keyframe_distance_m,
+                                          load_config().semantic_cloud.keyframe_angle_deg))},
         *_speed_figures(measured, seconds, f"{seconds:g} s recording"),
         {"metric": "cold build", "value": round(cold_s, 1), "unit": "s"},
         {"metric": "warm rebuild (only w changed)", "value": round(warm_s, 2), "unit": "s"},

@@ -15,6 +15,8 @@ semantic_cloud:                  # DESIGN §1 / the paper's semantic point cloud
   voxel_size: 0.1                # m, voxel centroids with the majority label
   sor_k: 10                      # statistical outlier removal, two-sided
   sor_alpha: 2.0
+  keyframe_distance_m: 0.3       # segment and fuse a frame after 0.3 m or 10 deg of motion
+  keyframe_angle_deg: 10.0       # (both 0: every frame)
 
 terrain:                         # CMU terrain analysis (shared/terrain.md)
   preset: cmu_launch             # or cmu_cxx; single keys below override the preset
@@ -48,10 +50,13 @@ mapping:                         # build-map: association, ICP, global voxel map
     target_radius_m: 20.0        # global map near the robot used as the target
     max_correspondence_m: 0.5
     max_iterations: 30
+    convergence: 1.0e-4          # ICP stops below this relative change of fitness and RMSE
     min_fitness: 0.3             # below: odometry kept
     max_correction_m: 0.5        # ICP step beyond the odometry guess; above: odometry kept
     max_correction_deg: 5.0
     min_improvement: 0.0         # > 0: keep odometry unless ICP lowers the error this much
+    keyframe_distance_m: 0.0     # > 0: ICP only after this motion (every sweep is mapped)
+    keyframe_angle_deg: 0.0      # both 0: ICP on every sweep
   voxel_size_m: 0.1              # global map voxels (running means of x, y, z, Cs, Cg)
 
 planner:                         # traversability-biased RRT*

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from trailmap.classes import TrailClass
 from trailmap.cli import app
 from trailmap.evaluation.build_truth import evaluate_build, find_build_truth
 from trailmap.sim.truth import load_ground_truth
@@ -49,7 +50,7 @@ def test_registration_off_says_disabled_and_reports_the_truth(tmp_path):
     assert report["icp"]["enabled"] is False and report["icp"]["estimator"] is None
     assert report["icp"]["median_sigma"] is None
     truth = report["truth"]
-    assert truth["poses"] == 20
+    assert truth["poses"] == report["scans_fused"] > 5  # the fused keyframes' sweeps
     odo, reg = truth["odometry"], truth["registered"]
     # registration off: the registered trajectory is the odometry
     assert odo["ape_translation_m"] == reg["ape_translation_m"]
@@ -75,7 +76,8 @@ def test_registration_is_chosen_on_the_command_line(tmp_path, option, estimator)
     assert f"median σ x/y/z {1000 * sigma['x_m']:.1f}/" in text
     config = (tmp_path / "map" / "config.yaml").read_text()
     assert f"estimator: {estimator}" in config
-    assert report["truth"]["registered"]["ape_translation_m"]["n"] == 20
+    assert report["icp"]["registrations"] == 50 and report["icp"]["between_keyframes"] == 0
+    assert report["truth"]["registered"]["ape_translation_m"]["n"] == report["scans_fused"]
 
 
 def test_a_bad_registration_choice_is_one_line(tmp_path):
@@ -102,8 +104,28 @@ def test_evaluate_build_measures_what_the_corrections_fix():
     assert reg["ape_translation_m"]["max"] == pytest.approx(0.0, abs=1e-9)
     assert odo["rpe_translation_m"]["mean"] == pytest.approx(0.0, abs=1e-9)  # a constant offset
 
-    empty = evaluate_build(truth, shifted, stamps, undo, np.empty((0, 3)))
+    # class accuracy: the raster's own top classes are all right; one class swapped is wrong
+    r = truth.raster
+    ii, jj = np.meshgrid(np.arange(0, r.top_class.shape[0], 7),
+                         np.arange(0, r.top_class.shape[1], 7), indexing="ij")
+    centres = np.stack([r.x0 + (jj.ravel() + 0.5) * r.resolution,
+                        r.y0 + (ii.ravel() + 0.5) * r.resolution, np.zeros(ii.size)], axis=1)
+    top = r.top_class[ii.ravel(), jj.ravel()]
+    right = evaluate_build(truth, shifted, stamps, undo, centres, top)
+    assert right.report["map_classes"]["accuracy"] == pytest.approx(1.0)
+    assert right.report["map_classes"]["points"] == len(centres)
+    trail = top == TrailClass.TRAIL
+    assert trail.any()
+    wrong = evaluate_build(truth, shifted, stamps, undo, centres,
+                           np.where(trail, TrailClass.GRASS, top))
+    acc = wrong.report["map_classes"]
+    assert acc["accuracy"] == pytest.approx(1.0 - trail.mean())
+    assert acc["per_class"]["trail"] == 0.0 and acc["per_class"]["grass"] == 1.0
+    assert any("map classes:" in line and "trail 0.0 %" in line for line in wrong.lines)
+
+    empty = evaluate_build(truth, shifted, stamps, undo, np.empty((0, 3)), np.empty(0))
     assert empty.report["map_surface"]["median_m"] is None
+    assert empty.report["map_classes"]["accuracy"] is None
     assert json.dumps(empty.report, allow_nan=False)
     assert any("no map point" in line for line in empty.lines)
 
@@ -115,3 +137,18 @@ def test_a_real_recording_has_no_truth(tmp_path):
     shutil.copy(SMALL, log)
     assert find_build_truth(log) is None
     assert find_build_truth([SMALL, log]) is not None
+
+
+def test_registration_keyframes_skip_icp_and_say_so(tmp_path):
+    """mapping.registration.keyframe_distance_m: ICP on fewer sweeps, every sweep still
+    registered (the rest keep the previous correction), and the summary says how many."""
+    cfg = tmp_path / "kf.yaml"
+    cfg.write_text("mapping:\n  registration:\n    keyframe_distance_m: 0.5\n"
+                   "    keyframe_angle_deg: 10.0\n")
+    output, report = _build(tmp_path, "--config", str(cfg))
+    icp = report["icp"]
+    assert icp["registrations"] == 50 and 0 < icp["between_keyframes"] < 50
+    assert icp["runs"] + icp["between_keyframes"] + 1 == 50  # the first sweep starts the map
+    joined = " ".join(output.replace("│", " ").split())
+    assert (f"ICP of the LiDAR sweeps ({icp['between_keyframes']} of 50 between keyframes, "
+            "not run)") in joined

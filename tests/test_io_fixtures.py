@@ -522,6 +522,7 @@ def write_mcap(
     raw: dict[str, bytes] | None = None,
     schema_override: dict[str, tuple[str, str, bytes]] | None = None,
     compression: str = "zstd",
+    enable_crcs: bool = True,
 ) -> Path:
     """Standalone MCAP with the mcap library's Writer and rosbags-serialised payloads.
 
@@ -533,7 +534,8 @@ def write_mcap(
     ros1 = profile == "ros1"
     raw = dict(raw or {})
     with path.open("wb") as f:
-        w = Writer(f, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
+        w = Writer(f, chunk_size=chunk_size, compression=CompressionType[compression.upper()],
+                   enable_crcs=enable_crcs)
         w.start(profile=profile, library="trailmap-tests")
         schemas: dict[str, int] = {}
         chans: dict[str, int] = {}

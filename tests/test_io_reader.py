@@ -467,3 +467,42 @@ def test_ros1_bag_with_its_index_cut_off_reads_its_chunks(tmp_path: Path) -> Non
             assert any("index missing or cut" in line for line in r.report.lines())
             span = r.topic_span(ODOM)
             assert span is not None and span[0] == min(m.log_time_ns for m in odom)
+
+
+def test_index_digests_read_no_chunk_and_follow_the_content(tmp_path: Path, ros2_items,
+                                                             monkeypatch) -> None:
+    """An indexed MCAP is digested from its index: the same records give the same digests
+    whatever the compression, a changed message changes its topic's digest, the stage cache
+    reads no message for it, and a file without chunk CRCs is digested from its messages."""
+    from trailmap.io.reader import McapLogReader
+    from trailmap.pipeline.keys import topic_digests
+
+    ts, items = ros2_items
+    first = next(it for it in items if it.topic == LIDAR)
+    changed = bytearray(ts.serialize_cdr(first.msg, first.msgtype))
+    changed[-5] ^= 0xFF  # one byte of the point data
+    paths = {
+        "zstd": write_mcap(tmp_path / "a.mcap", ts, items),
+        "none": write_mcap(tmp_path / "b.mcap", ts, items, compression="none"),
+        "changed": write_mcap(tmp_path / "c.mcap", ts, items, raw={LIDAR: bytes(changed)}),
+        "no crc": write_mcap(tmp_path / "d.mcap", ts, items, enable_crcs=False),
+    }
+    digests = {}
+    for name, path in paths.items():
+        with open_log(path) as r:
+            topics = sorted(r.topics)
+            digests[name] = r.index_digests(topics)
+    assert digests["zstd"] is not None and set(digests["zstd"]) == set(topics)
+    assert digests["none"] == digests["zstd"]
+    assert digests["changed"][LIDAR] != digests["zstd"][LIDAR]
+    assert digests["no crc"] is None
+    with open_log(paths["no crc"]) as r:  # falls back to a digest of the messages
+        full = topic_digests(r, topics, None)
+        assert set(full) == set(topics) and full != digests["zstd"]
+
+    def no_read(*_args, **_kwargs):
+        raise AssertionError("the messages were read")
+
+    monkeypatch.setattr(McapLogReader, "raw_messages", no_read)
+    with open_log(paths["zstd"]) as r:
+        assert topic_digests(r, topics, None) == digests["zstd"]

@@ -13,10 +13,12 @@ from trailmap.mapping.registration import icp_refine, run_registration_stage
 from trailmap.terrain.stage import TerrainResult
 from trailmap.types import TerrainCloud
 
-# icp_sigma 0: every accepted step taken whole (no drift weighting), as the paper does
+# icp_sigma 0: every accepted step taken whole (no drift weighting), as the paper does; ICP
+# on every sweep (no keyframe spacing)
 PARAMS = RegistrationParams(max_correspondence_m=1.0, max_iterations=60, voxel_size_m=0.2,
                             icp_sigma_m=0.0, icp_sigma_deg=0.0, icp_sigma_xy_m=0.0,
-                            icp_sigma_yaw_deg=0.0)
+                            icp_sigma_yaw_deg=0.0, keyframe_distance_m=0.0,
+                            keyframe_angle_deg=0.0)
 
 
 def scene(seed: int, n_ground: int = 5000) -> np.ndarray:
@@ -120,6 +122,43 @@ def test_stage_corrects_odometry_drift_and_reuses_shared_clouds():
     assert all(np.array_equal(r.correction, np.eye(4)) for r in off)
 
 
+def test_icp_runs_at_keyframes_and_every_sweep_enters_the_map():
+    """With keyframes 0.3 m / 10 deg, ICP runs on the first sweep past either threshold since
+    the last ICP; a sweep in between keeps the latest correction, and its points still enter
+    the registration map; a stage restored from a snapshot decides as the original does."""
+    from trailmap.mapping.registration import RegistrationStage
+
+    params = PARAMS.model_copy(update={"keyframe_distance_m": 0.3, "keyframe_angle_deg": 10.0})
+    drift = transform_from_rpy((0.05, 0.02, 0.0), 0.0, 0.0, math.radians(1.0))
+    steps = [(0.0, 0.0), (0.1, 0.0), (0.2, 0.0), (0.4, 0.0), (0.5, 0.0), (0.5, 12.0)]
+    clouds = []
+    for k, (x, yaw) in enumerate(steps):
+        sensor = transform_from_rpy((x, 0.0, 0.75), 0.0, 0.0, math.radians(yaw))
+        odom = np.eye(4) if k == 0 else drift  # odometry drifted after the first sweep
+        clouds.append(_result(k + 1, apply(odom, scene(10 + k)), odom @ sensor))
+    stage = RegistrationStage(params)
+    sizes, regs = [], []
+    for c in clouds:
+        regs.append(stage.process(c))
+        sizes.append(len(stage.reg_map))
+        if len(regs) == 3:
+            snapshot = stage.state()
+    assert [r.reason for r in regs] == ["first", "between keyframes", "between keyframes",
+                                        "ok", "between keyframes", "ok"]
+    assert not any(r.ran_icp for r in regs if r.reason == "between keyframes")
+    np.testing.assert_array_equal(regs[1].correction, regs[0].correction)
+    np.testing.assert_array_equal(regs[4].correction, regs[3].correction)
+    err = regs[3].correction @ drift
+    assert np.linalg.norm(err[:3, 3]) < 0.05
+    assert sizes[1] > sizes[0] and sizes[4] > sizes[3]  # the skipped sweeps were mapped
+    again = RegistrationStage(params)
+    again.restore(snapshot)
+    resumed = [again.process(c) for c in clouds[3:]]
+    assert [r.reason for r in resumed] == [r.reason for r in regs[3:]]
+    for a, b in zip(resumed, regs[3:], strict=True):
+        np.testing.assert_array_equal(a.correction, b.correction)
+
+
 @pytest.fixture(scope="module")
 def sample_terrain():
     """The small sample recording's terrain clouds (50 scans, map frame)."""
@@ -160,7 +199,8 @@ def test_registration_is_bit_for_bit_reproducible(sample_terrain, estimator):
     params = RegistrationParams(estimator=estimator)
     first = list(run_registration_stage(sample_terrain, params))
     second = list(run_registration_stage(sample_terrain, params))
-    assert sum(r.accepted for r in first) > 0.8 * len(first)
+    ran = [r for r in first if r.ran_icp]  # the keyframes: a sweep in between keeps its
+    assert len(ran) >= 8 and sum(r.accepted for r in ran) > 0.8 * len(ran)  # predecessor's
     _assert_same(first, second)
 
     stage = RegistrationStage(params)

@@ -58,15 +58,18 @@ def test_build_map_writes_a_map_folder(built, trajectory):
                  BUILD_JSON, CONFIG_YAML):
         assert (out / name).is_file(), name
     report = json.loads((out / BUILD_JSON).read_text())
-    assert report["frames_used"] == report["frames_read"] == 20
-    # keyframe selection is off by default: every frame is segmented and fused
-    assert report["keyframe_selection"] == {"distance_m": 0.0, "angle_deg": 0.0,
-                                            "enabled": False, "used": 20, "skipped": 0}
-    assert "not a keyframe (motion)" not in report["frames_dropped"]
+    # keyframe selection by motion is on by default (0.3 m / 10 deg): fewer frames are fused
+    sel = report["keyframe_selection"]
+    assert report["frames_read"] == 20 and report["frames_used"] == sel["used"] < 20
+    assert {k: sel[k] for k in ("distance_m", "angle_deg", "enabled")} == {
+        "distance_m": 0.3, "angle_deg": 10.0, "enabled": True}
+    assert sel["used"] + sel["skipped"] == 20 and sel["used"] >= 5
+    assert report["frames_dropped"]["not a keyframe (motion)"] == sel["skipped"]
     assert report["map_points"] == len(tmap)
-    assert len(report["keyframes"]) == 20
-    icp = report["icp"]
-    assert icp["runs"] == icp["accepted"] >= 15 and icp["mean_fitness"] > 0.8
+    assert len(report["keyframes"]) == sel["used"]
+    icp = report["icp"]  # every sweep is registered, whichever frames are fused
+    assert icp["registrations"] == 50 and icp["between_keyframes"] == 0
+    assert icp["runs"] == icp["accepted"] >= 40 and icp["mean_fitness"] > 0.8
     # the correction stays small: the simulator's odometry drifts by millimetres per metre
     assert icp["final_correction_m"] < 0.2
     # build.json is written by the write stage itself: its time is in the summary only
@@ -248,11 +251,21 @@ def test_an_error_beside_the_branches_stops_the_run(monkeypatch, where):
 
 
 def test_keyframe_selection_by_motion_segments_fewer_frames():
-    """With keyframe_distance_m set, only frames 0.3 m apart are segmented and fused."""
+    """With keyframe_distance_m set (and no angle), only frames 0.3 m apart are segmented and
+    fused; with both thresholds 0 every frame is, as before keyframe selection existed."""
     from trailmap.perception.stage import KeyframeSelector
 
+    every = PipelineConfig(segmenter=SegmenterParams(backend="labels"),
+                           semantic_cloud={"keyframe_distance_m": 0.0, "keyframe_angle_deg": 0.0})
+    with Pipeline(every) as pipe:
+        off = pipe.build_map(SMALL, None)
+    assert off.report["frames_used"] == off.report["frames_read"] == 20
+    assert off.report["keyframe_selection"]["enabled"] is False
+    assert "not a keyframe (motion)" not in off.report["frames_dropped"]
+    assert off.counters["perception"].computed == 20
+
     cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"),
-                         semantic_cloud={"keyframe_distance_m": 0.3})
+                         semantic_cloud={"keyframe_distance_m": 0.3, "keyframe_angle_deg": 0.0})
     with Pipeline(cfg) as pipe:
         result = pipe.build_map(SMALL, None)
     sel = result.report["keyframe_selection"]

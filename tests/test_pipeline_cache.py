@@ -130,10 +130,10 @@ def test_a_killed_build_resumes_to_the_same_map(tmp_path):
     assert not list((cache / "perception").glob("*/manifest.json"))  # not complete
 
     pipe = Pipeline(PipelineConfig(), cache=cache)
-    pipe.build_map(SMALL, out)
+    used = pipe.build_map(SMALL, out).report["frames_used"]  # the keyframes
     assert pipe.counters["perception"].cached >= 3 * done_p
     assert pipe.counters["terrain"].cached >= 3 * resumable_t
-    assert pipe.counters["perception"].computed == 20 - pipe.counters["perception"].cached
+    assert pipe.counters["perception"].computed == used - pipe.counters["perception"].cached
     # the interrupted-and-resumed map equals a map built in one go (trailnet both times)
     fresh = tmp_path / "fresh"
     Pipeline(PipelineConfig(), cache=None).build_map(SMALL, fresh)
@@ -178,7 +178,8 @@ def test_damaged_entries_are_detected_reported_and_recomputed(tmp_path):
 
 def test_an_interrupted_registration_resumes_from_its_snapshot(tmp_path):
     """A registration entry cut after its third chunk, with the state snapshot a run writes
-    there, continues from it: 12 registrations reused, 8 computed, the same map."""
+    there, continues from it: 12 registrations reused, the rest of the scans computed, the
+    same map."""
     from trailmap.mapping.registration import RegistrationStage
     from trailmap.pipeline.stages import decode_terrain
 
@@ -188,10 +189,10 @@ def test_an_interrupted_registration_resumes_from_its_snapshot(tmp_path):
     entries = {e.stage: e for e in StageCache(cache).entries()}
     assert entries["registration"].latest_state() is None  # complete: no snapshot kept
     entries["registration"].truncate(3)
-    wanted = set(entries["fusion"].summary["terrain_stamps"])
-    stage = RegistrationStage(cfg.mapping.registration)
+    stage = RegistrationStage(cfg.mapping.registration)  # every scan is registered
     results = [r for arrays in entries["terrain"].iter_chunks()
-               for r in decode_terrain(arrays, cfg.terrain.cost) if r.stamp_ns in wanted]
+               for r in decode_terrain(arrays, cfg.terrain.cost)]
+    assert len(results) == entries["terrain"].manifest["items"] > 12
     for r in results[:12]:
         stage.process(r)
     entries["registration"].write_state(2, stage.state())
@@ -199,7 +200,7 @@ def test_an_interrupted_registration_resumes_from_its_snapshot(tmp_path):
     again = Pipeline(cfg, cache=cache, chunk_items=4)
     again.build_map(SMALL, tmp_path / "resumed")
     assert again.counters["registration"].cached == 12
-    assert again.counters["registration"].computed == 20 - 12
+    assert again.counters["registration"].computed == len(results) - 12
     a, b = _arrays(tmp_path / "ref"), _arrays(tmp_path / "resumed")
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -230,12 +231,13 @@ def test_cli_shows_cache_hits_and_the_cache_command_lists_and_prunes(tmp_path):
     assert first.exit_code == 0, first.output
     second = runner.invoke(app, [*base, "--out", str(tmp_path / "b"), "--weight", "0.5"])
     assert second.exit_code == 0, second.output
-    assert "perception: 20 RGB-D frames from cache" in second.output
+    used = json.loads((tmp_path / "a" / "build.json").read_text())["frames_used"]
+    assert f"perception: {used} RGB-D frames from cache" in second.output
     assert "terrain: 50 scans from cache" in second.output
     forced = runner.invoke(app, [*base, "--out", str(tmp_path / "c"), "--force", "registration"])
     assert forced.exit_code == 0, forced.output
     report = json.loads((tmp_path / "c" / "build.json").read_text())
-    assert report["counters"]["registration"]["computed"] == 20
+    assert report["counters"]["registration"]["computed"] == 50  # every scan
     assert report["counters"]["terrain"]["computed"] == 0
     bad = runner.invoke(app, [*base, "--out", str(tmp_path / "d"), "--force", "icp"])
     assert bad.exit_code == 2 and "not a stage" in bad.output

@@ -67,7 +67,8 @@ def test_registration_beats_drifting_odometry(drifted, estimator):
     _, raw, raw_surface = _evaluate(results, base, truth, RegistrationParams(enabled=False))
     regs, reg, reg_surface = _evaluate(results, base, truth,
                                        RegistrationParams(estimator=estimator))
-    assert sum(r.accepted for r in regs) > 0.8 * len(regs)
+    ran = [r for r in regs if r.ran_icp]  # the keyframes (0.3 m / 10 deg apart)
+    assert len(ran) >= 8 and sum(r.accepted for r in ran) > 0.8 * len(ran)
     assert reg.ape_translation.mean < raw.ape_translation.mean  # the direction (issue 17)
     assert reg_surface.median_m < raw_surface.median_m
     assert reg_surface.p95_m < raw_surface.p95_m

@@ -90,3 +90,24 @@ def test_deskew_input_checks_and_edge_cases():
     p = np.array([[1.0, 2.0, 3.0]])
     a = deskew_scan(p, np.array([np.nan]), T0_NS, traj, T_BASE_SENSOR)
     assert np.allclose(a, transform_scan(p, T0_NS, traj, T_BASE_SENSOR))
+
+
+def test_deskew_interpolates_the_poses_as_the_trajectory_does():
+    """The vectorised slerp of deskew gives Trajectory.transforms_at's poses (to rounding):
+    between key poses, at them, beyond the span (clamped), across a quaternion sign flip and
+    for a one-pose trajectory."""
+    from trailmap.terrain.deskew import _slerp_transforms
+
+    rng = np.random.default_rng(3)
+    n = 40
+    stamps = np.cumsum(rng.integers(10_000_000, 60_000_000, n)).astype(np.int64)
+    quats = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.3, (n, 3)), axis=0)).as_quat()
+    quats[::3] *= -1  # the same rotations, the other sign
+    traj = Trajectory(stamps, np.cumsum(rng.normal(0, 0.1, (n, 3)), axis=0), quats,
+                      "odom", "base_link")
+    query = np.sort(np.r_[rng.integers(stamps[0] - 10**8, stamps[-1] + 10**8, 3000), stamps])
+    np.testing.assert_allclose(_slerp_transforms(traj, query), traj.transforms_at(query),
+                               atol=1e-12)
+    one = Trajectory(stamps[:1], traj.positions[:1], quats[:1], "odom", "base_link")
+    np.testing.assert_allclose(_slerp_transforms(one, query[:5]), one.transforms_at(query[:5]),
+                               atol=1e-12)

@@ -196,8 +196,11 @@ def _print_build(result) -> None:
         rmse = "-" if icp["mean_rmse"] is None else f"{icp['mean_rmse']:.3f}"
         of = {"scan": " of the LiDAR sweeps", "terrain": " of the terrain clouds"}.get(
             icp.get("source"), "")
-        icp_line = (f"{icp['estimator'].replace('_', '-')} ICP{of}: {icp['accepted']} of "
-                    f"{icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m"
+        between = icp.get("between_keyframes") or 0
+        where = (f" ({between} of {icp['registrations']} between keyframes, not run)"
+                 if between else "")
+        icp_line = (f"{icp['estimator'].replace('_', '-')} ICP{of}{where}: {icp['accepted']} "
+                    f"of {icp['runs']} accepted, mean fitness {fit}, RMSE {rmse} m"
                     + _sigma_text(icp.get("median_sigma")))
     cached = [f"{s} {c.cached}" for s, c in result.counters.items() if c.cached]
     table = Table(title=f"map of {r['log']} (w = {r['weight']:g})", show_header=False,

@@ -201,6 +201,12 @@ class LogReader(ABC):
                 f"({info.reason}): record it with its message definition or use another topic"
             )
 
+    def index_digests(self, topics: Iterable[str]) -> dict[str, str] | None:
+        """A digest (32 hex) per topic from the log's index alone, without reading the
+        messages; None when the format or the file has no index that can stand for its
+        content (then the caller digests :meth:`raw_messages`)."""
+        return None
+
     def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
         """(topic, log time ns, serialised bytes) of every message on ``topics`` (log order),
         without deserialising: what the stage cache digests to identify a log's content."""
@@ -343,6 +349,7 @@ class McapLogReader(LogReader):
                              "file was copied completely") from None
         summary, problem = self._read_summary()
         self._indexed = bool(summary is not None and summary.chunk_indexes and not recover)
+        self._summary = summary if self._indexed and not problem else None
         if problem and not recover:
             self._file.close()
             raise InputError(
@@ -388,6 +395,67 @@ class McapLogReader(LogReader):
         start = min((lo for lo, _ in spans.values()), default=None)
         end = max((hi for _, hi in spans.values()), default=None)
         return counts, start, end
+
+    def index_digests(self, topics: Iterable[str]) -> dict[str, str] | None:
+        """Per-topic digests from the summary's chunk indexes, each chunk's CRC32 of its
+        uncompressed records and the message index entries (log time, offset in the chunk) of
+        the topic's messages: no chunk is decompressed. A change in any message of a topic
+        changes its chunk's CRC, so its digest (it also changes when another topic's message
+        in the same chunk does). None, for a full read instead, when the file is not indexed,
+        a chunk has no CRC (a writer may leave it 0) or the message indexes do not account
+        for every message the statistics count."""
+        import hashlib
+
+        summary = self._summary
+        if summary is None or summary.statistics is None:
+            return None
+        wanted = set(topics)
+        ids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in wanted}
+        hashes = {t: hashlib.blake2b(b"mcap-index\0" + t.encode(), digest_size=16)
+                  for t in wanted}
+        seen: Counter[int] = Counter()
+        with self.paths[0].open("rb") as f:  # own handle: the reader's may be mid-read
+            if not self._digest_chunks(f, summary, ids, hashes, seen):
+                return None
+        counts = summary.statistics.channel_message_counts
+        if any(seen[cid] != counts.get(cid, 0) for cid in ids):
+            return None
+        return {t: h.hexdigest() for t, h in hashes.items()}
+
+    @staticmethod
+    def _digest_chunks(f: IO[bytes], summary: Any, ids: dict[int, str], hashes: dict,
+                       seen: Counter[int]) -> bool:
+        """Feed each chunk's (size, CRC, message index entries) to the hashes of ``ids``'
+        topics; False when a chunk has no CRC or its records are not where the index says."""
+        import struct
+
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            present = sorted(cid for cid in ci.message_index_offsets if cid in ids)
+            if not present:
+                continue
+            f.seek(ci.chunk_start_offset)
+            head = f.read(37)  # opcode, record length, start, end, uncompressed size, CRC
+            if len(head) < 37 or head[0] != 0x06:
+                return False
+            size, crc = struct.unpack_from("<QI", head, 25)
+            if crc == 0:
+                return False
+            base = min(ci.message_index_offsets.values())
+            f.seek(base)
+            block = f.read(ci.message_index_length)
+            for cid in present:
+                at = ci.message_index_offsets[cid] - base
+                if at < 0 or at + 15 > len(block) or block[at] != 0x07:
+                    return False
+                n_bytes = struct.unpack_from("<I", block, at + 11)[0]
+                entries = block[at + 15:at + 15 + n_bytes]
+                if len(entries) != n_bytes or n_bytes % 16:
+                    return False
+                seen[cid] += n_bytes // 16
+                h = hashes[ids[cid]]
+                h.update(struct.pack("<QIQ", size, crc, n_bytes))
+                h.update(entries)
+        return True
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
         ids = [cid for cid, ch in self._channels.items() if ch.topic == topic]

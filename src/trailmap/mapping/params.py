@@ -84,6 +84,9 @@ class RegistrationParams(_Params):
     ``voxel_size_m``: the source cloud and the registration map are voxel means at this size;
     ``target_radius_m``: the target is the registration map within this distance of the
     sensor; ``max_correspondence_m`` / ``max_iterations``: Open3D ICP settings;
+    ``convergence``: ICP stops when an iteration changes its fitness and inlier RMSE by less
+    than this, relative (Open3D's default is 1e-6: at 1e-4 a sweep takes 19-20 instead of
+    25-29 ms with the same APE and surface error to the millimetre on the bench's drives);
     ``robust_kernel`` / ``kernel_scale_m``: the M-estimator (Open3D ``TukeyLoss`` /
     ``HuberLoss``, scale in m) of point-to-plane and GICP (point-to-point has none);
     ``normal_radius_m`` / ``normal_max_nn``: neighbourhood of the map normals (and of the
@@ -125,6 +128,16 @@ class RegistrationParams(_Params):
     sparse sweeps (a few thousand points) the whole step lets ICP's noise through; there
     σ_xy 3 cm and σ_yaw 0.3 deg keep the APE near odometry's (0.017 against 0.015 m on the
     committed small sample).
+
+    Keyframes (``keyframe_distance_m`` / ``keyframe_angle_deg``): ICP runs on a sweep when the
+    sensor (as odometry placed it) moved at least this far or turned at least this much since
+    the last sweep ICP ran on (both 0, the default: every sweep); a sweep in between keeps the
+    latest correction (reason ``between keyframes``) and still enters the registration map,
+    placed by it. Measured (bench/bench_registration.py's drives): at 0.3 m / 10 deg the APE
+    and surface error are those of every sweep at drift x1 and x5 for a third of the ICP
+    time, but at x20 the APE of path2 60 s rises from 0.059 to 0.184 m, as the sweeps placed
+    with a stale correction pull the next ICP towards it; with only the ICP'd sweeps in the
+    map, the registered map of trail_p1 sinks by 3.4 cm.
     """
 
     enabled: bool = True
@@ -137,6 +150,7 @@ class RegistrationParams(_Params):
     target_radius_m: float = Field(20.0, gt=0.0)
     max_correspondence_m: float = Field(0.5, gt=0.0)
     max_iterations: int = Field(30, ge=1)
+    convergence: float = Field(1e-4, gt=0.0, lt=1.0)
     robust_kernel: Literal["none", "huber", "tukey"] = "tukey"
     kernel_scale_m: float = Field(0.15, gt=0.0)
     normal_radius_m: float = Field(0.6, gt=0.0)
@@ -153,6 +167,8 @@ class RegistrationParams(_Params):
     icp_sigma_xy_m: float | None = Field(0.0, ge=0.0)
     icp_sigma_yaw_deg: float | None = Field(0.0, ge=0.0)
     innovation_window_s: float = Field(1.0, ge=0.0)
+    keyframe_distance_m: float = Field(0.0, ge=0.0)
+    keyframe_angle_deg: float = Field(0.0, ge=0.0, le=180.0)
 
     @model_validator(mode="after")
     def _source_range(self) -> RegistrationParams:

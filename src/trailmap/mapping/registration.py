@@ -66,20 +66,21 @@ class Registration:
 
     ``correction``: 4x4 applied to the odometry-placed cloud (map <- odometry-placed map);
     ``initial``: the odometry guess it started from; ``icp``: what ICP returned (used only if
-    ``accepted``, else ``correction`` = ``initial``); ``fitness`` (share of source points with
-    a correspondence within the maximum distance, 0..1) and ``rmse`` (m, of those
-    correspondences) of the ICP result; ``reason``:
-    ``ok``, ``first`` (empty map), ``disabled``, ``low fitness``, ``large correction``,
-    ``too few points``, ``no improvement``; ``reused``: the same cloud as the previous
-    keyframe's (not re-run); ``centre``: the sensor (odometry-placed, map frame, m);
-    ``constrained``: how many of the six step directions the correspondences constrained (the
-    others were left at the initial guess; see ``RegistrationParams.min_constraint``);
-    ``axes`` (6,): the share of each map axis (rotation x, y, z, translation x, y, z, about /
-    at the sensor) in the constrained directions, 1 = fully measured; ``gain`` (6,): the
-    share of the ICP step taken per axis (same order; the adaptive gain, 1 = whole);
-    ``sigma`` (6,): the ICP result's standard deviation per axis (same order, rad and m;
-    :func:`icp_sigma`, from the point-to-plane information of its correspondences; inf where
-    unconstrained or not computed: no normals, or no ICP run).
+    ``accepted``, else ``correction`` = ``initial``); ``fitness`` (share of source points with a
+    correspondence within the maximum distance, 0..1) and ``rmse`` (m, of those correspondences)
+    of the ICP result; ``reason``: ``ok``, ``first`` (empty map), ``disabled``, ``between
+    keyframes`` (no ICP run: the previous correction kept, see
+    ``RegistrationParams.keyframe_distance_m``), ``low fitness``, ``large correction``, ``too
+    few points``, ``no improvement``; ``reused``: the same cloud as the previous keyframe's (not
+    re-run); ``centre``: the sensor (odometry-placed, map frame, m); ``constrained``: how many
+    of the six step directions the correspondences constrained (the others were left at the
+    initial guess; see ``RegistrationParams.min_constraint``); ``axes`` (6,): the share of each
+    map axis (rotation x, y, z, translation x, y, z, about / at the sensor) in the constrained
+    directions, 1 = fully measured; ``gain`` (6,): the share of the ICP step taken per axis
+    (same order; the adaptive gain, 1 = whole); ``sigma`` (6,): the ICP result's standard
+    deviation per axis (same order, rad and m; :func:`icp_sigma`, from the point-to-plane
+    information of its correspondences; inf where unconstrained or not computed: no normals, or
+    no ICP run).
     """
 
     stamp_ns: int
@@ -101,7 +102,7 @@ class Registration:
 
     @property
     def ran_icp(self) -> bool:
-        return self.reason not in ("first", "disabled", "too few points")
+        return self.reason not in ("first", "disabled", "too few points", "between keyframes")
 
     @property
     def step_translation_m(self) -> float:
@@ -350,7 +351,9 @@ def icp_refine(
     if need_normals:
         t.normals = o3d.utility.Vector3dVector(
             estimate_normals(tgt, p) if target_normals is None else target_normals)
-    criteria = reg.ICPConvergenceCriteria(max_iteration=p.max_iterations)
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=p.convergence,
+                                          relative_rmse=p.convergence,
+                                          max_iteration=p.max_iterations)
     with single_threaded():  # bit-for-bit reproducible (see single_threaded)
         if p.estimator == "point_to_point":
             res = reg.registration_icp(s, t, p.max_correspondence_m, init,
@@ -466,6 +469,17 @@ class RegistrationStage:
         self.gain = _AdaptiveGain(self.params)
         self.normals = _NormalCache(self.params)
         self.prev: Registration | None = None
+        self.keyframe: np.ndarray | None = None  # sensor pose (odometry) of the last ICP
+
+    def _between_keyframes(self, sensor_pose: np.ndarray) -> bool:
+        """Whether the sensor moved less than the keyframe distance and turned less than its
+        angle since the last sweep ICP ran on (never with both thresholds 0)."""
+        p, last = self.params, self.keyframe
+        if last is None or (p.keyframe_distance_m <= 0 and p.keyframe_angle_deg <= 0):
+            return False
+        moved = float(np.linalg.norm(sensor_pose[:3, 3] - last[:3, 3]))
+        turned = _angle_deg(invert(last) @ sensor_pose)
+        return moved < p.keyframe_distance_m and turned < p.keyframe_angle_deg
 
     def process(self, result: TerrainResult) -> Registration:
         p, prev = self.params, self.prev
@@ -481,12 +495,17 @@ class RegistrationStage:
             src = voxel_means(result.scan, p.voxel_size_m)
         else:
             src = voxel_means(result.cloud.points, p.voxel_size_m)
-        sensor = np.asarray(result.sensor_pose, dtype=np.float64)[:3, 3]
+        sensor_pose = np.asarray(result.sensor_pose, dtype=np.float64)
+        sensor = sensor_pose[:3, 3]
         if not p.enabled:
             reg = _odometry(stamp, initial, "disabled", len(src), centre=sensor)
         elif len(self.reg_map) == 0:
             reg = _odometry(stamp, initial, "first", len(src), centre=sensor)
+            self.keyframe = sensor_pose
+        elif self._between_keyframes(sensor_pose):
+            reg = _odometry(stamp, initial, "between keyframes", len(src), centre=sensor)
         else:
+            self.keyframe = sensor_pose
             at = apply(initial, sensor[None])[0]
             if p.estimator == "point_to_plane" or p.min_constraint > 0:
                 target, target_normals = self.normals.target(self.reg_map, at, stamp)
@@ -506,6 +525,8 @@ class RegistrationStage:
         out = {f"map.{k}": v for k, v in self.reg_map.state().items()}
         out.update({f"gain.{k}": v for k, v in self.gain.state().items()})
         out.update({f"normals.{k}": v for k, v in self.normals.state().items()})
+        if self.keyframe is not None:
+            out["keyframe"] = self.keyframe
         if self.prev is not None:
             for f in fields(Registration):
                 out[f"prev.{f.name}"] = np.asarray(getattr(self.prev, f.name))
@@ -518,6 +539,8 @@ class RegistrationStage:
         self.reg_map.restore(part("map."))
         self.gain.restore(part("gain."))
         self.normals.restore(part("normals."))
+        self.keyframe = (np.asarray(state["keyframe"], np.float64).reshape(4, 4)
+                         if "keyframe" in state else None)
         prev = part("prev.")
         self.prev = None if not prev else Registration(**{
             k: (v.item() if v.ndim == 0 else np.array(v)) for k, v in prev.items()})

@@ -70,8 +70,11 @@ class SemanticCloudParams(_Params):
     ``keyframe_distance_m``/``keyframe_angle_deg``: keyframe selection by motion: an RGB-D
     frame is segmented and fused only when base_link moved at least this far (m, Euclidean)
     or turned at least this much (deg, the angle of the relative rotation) since the last frame
-    used; the first frame is always used; 0 disables a criterion, both 0 (the default) use
-    every frame.
+    used; the first frame is always used; 0 disables a criterion, both 0 use every frame.
+    The default, 0.3 m / 10 deg, segments about one frame in five at a walking pace (73 of
+    375 on trail_p1) with the map's class accuracy against the truth no lower than with every
+    frame (trail_p1 95.3 against 94.6 %, trail_p2 94.1 against 93.7 %); the registration
+    still places every LiDAR sweep, so the map's geometry does not depend on it.
     """
 
     min_range: float = Field(0.5, ge=0.0)
@@ -84,8 +87,8 @@ class SemanticCloudParams(_Params):
     sor_k: int = Field(10, ge=1)
     sor_alpha: float = Field(2.0, gt=0.0)
     drop_unknown: bool = False
-    keyframe_distance_m: float = Field(0.0, ge=0.0)
-    keyframe_angle_deg: float = Field(0.0, ge=0.0, le=180.0)
+    keyframe_distance_m: float = Field(0.3, ge=0.0)
+    keyframe_angle_deg: float = Field(10.0, ge=0.0, le=180.0)
 
     @property
     def keyframe_selection(self) -> bool:

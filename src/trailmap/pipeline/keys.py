@@ -1,10 +1,13 @@
 """Cache keys: what a stage's output depends on, reduced to one digest.
 
-- The log's identity is a BLAKE2b digest per topic of the messages' log times and serialised
-  bytes (:func:`topic_digests`), so a stage's key changes when a topic it reads changes, and
-  not when another topic, the file's name or its modification time does. Computing them reads
-  the log once without decoding; the result is memoised under the cache root by each file's
-  (path, size, mtime, inode), so repeated runs on an unchanged file do not read it again.
+- The log's identity is a BLAKE2b digest per topic (:func:`topic_digests`), so a stage's key
+  changes when a topic it reads changes, and not when the file's name or its modification
+  time does. An indexed MCAP file is digested from its index (each chunk's CRC32 of its
+  records and the topic's message index entries: no chunk is decompressed, so a cold build
+  reads the log's messages once); other logs from the messages' log times and serialised
+  bytes, in a pass without decoding. The result is memoised under the cache root by each
+  file's (path, size, mtime, inode), so repeated runs on an unchanged file do not read it
+  again.
 - A config section enters as its canonical JSON (:func:`stage_key` of a pydantic model dump).
 - Each stage has a code version (``STAGE_VERSIONS`` in :mod:`trailmap.pipeline.stages`): a
   change in what a stage computes bumps it and invalidates that stage and everything after it.
@@ -80,6 +83,9 @@ def topic_digests(
         except (OSError, ValueError):
             known = {}
     missing = [t for t in wanted if t not in known]
+    if missing and (indexed := reader.index_digests(missing)) is not None:
+        known.update(indexed)
+        missing = []
     if missing:
         hashes = {t: hashlib.blake2b(t.encode(), digest_size=16) for t in missing}
         for topic, log_time, data in reader.raw_messages(missing):

@@ -24,6 +24,7 @@ import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,7 +114,8 @@ class IcpStats:
     ``terrain``; both None when disabled), runs,
     accepted, rejections by reason, mean fitness and RMSE (m) of the accepted runs (None when
     none), largest accepted step (m, deg) and the final correction's size against pure
-    odometry (m, deg)."""
+    odometry (m, deg); ``between_keyframes``: sweeps that kept the previous correction
+    without an ICP run (``RegistrationParams.keyframe_distance_m``)."""
 
     enabled: bool
     estimator: str | None
@@ -129,6 +131,7 @@ class IcpStats:
     final_correction_deg: float
     source: str | None = None
     median_sigma: dict[str, float | None] | None = None
+    between_keyframes: int = 0
 
 
 @dataclass(frozen=True)
@@ -367,9 +370,7 @@ class Pipeline:
         from trailmap.perception.segmenter import file_digest
 
         seg = self.config.segmenter
-        model = seg.model
-        if model is not None and not Path(model).is_file():
-            raise InputError(f"{model}: model file not found; pass --model PATH")
+        model = _checked_model(seg.model)
         model_digest = file_digest(model) if model is not None else None
         return stage_key(
             "perception", STAGE_VERSIONS["perception"],
@@ -397,9 +398,9 @@ class Pipeline:
                          terrain=keys["terrain"], association=self.config.mapping.association)
 
     def _registration_key(self, keys: dict[str, str]) -> str:
-        # the fusion key fixes which terrain clouds are keyframes (their pairing)
+        # every scan is registered, whichever RGB-D frames are fused: perception is no input
         return stage_key("registration", STAGE_VERSIONS["registration"], terrain=keys["terrain"],
-                         fusion=keys["fusion"], registration=self.config.mapping.registration)
+                         registration=self.config.mapping.registration)
 
     def _map_key(self, keys: dict[str, str]) -> str:
         mp = self.config.mapping
@@ -576,6 +577,8 @@ class Pipeline:
         cam = lg.extrinsic("camera", "zed2i_left_camera_optical_frame")
         sc = self._semantic_cloud_params(lg.profile)
         segmenter = self._segmenter or make_segmenter(cfg.segmenter)
+        if isinstance(segmenter, Future):
+            segmenter = self._segmenter = segmenter.result()
         counter = self.counters["perception"]
         select = KeyframeSelector.from_params(sc)  # every frame unless configured
 
@@ -660,7 +663,15 @@ class Pipeline:
         seg = cfg.segmenter
         if self.parallel and seg.num_threads is None:
             seg = seg.model_copy(update={"num_threads": 1})
-        self._segmenter = make_segmenter(seg)
+        _checked_model(seg.model)
+        # the model loads (torch's import, the checkpoint) while the log's index and
+        # trajectory are read; a bad model is raised before the first frame is
+        if self.parallel:
+            pool = ThreadPoolExecutor(1, thread_name_prefix="trailmap-load")
+            self._segmenter = pool.submit(make_segmenter, seg)
+            pool.shutdown(wait=False)  # the thread ends when the model is loaded
+        else:
+            self._segmenter = make_segmenter(seg)
         truth = find_build_truth(log)  # None unless a simulator recording
         lg = self._open(log, overrides, recover, ("rgb", "depth", "lidar"),
                         PERCEPTION_TOPICS + TERRAIN_TOPICS, pose_source, lidar_model)
@@ -681,9 +692,8 @@ class Pipeline:
         else:
             # fusion: pair each RGB-D frame with the terrain cloud nearest in time, associate
             fusion = self._fusion(keys["fusion"], p_entry, t_entry, lg.reader.name)
-            # registration of the keyframes' terrain clouds
-            regs = self._registration(keys["registration"], t_entry, fusion["terrain_stamps"],
-                                      lg.reader.name)
+            # registration of every scan's sweep
+            regs = self._registration(keys["registration"], t_entry, lg.reader.name)
         kf_terrain = fusion["terrain_stamps"]
 
         # the global map (Cs from the labels and the cost table)
@@ -699,7 +709,8 @@ class Pipeline:
             with self._clock.stage("truth"):
                 judged = evaluate_build(
                     truth, odometry, kf_terrain,
-                    np.stack([regs[s].correction for s in kf_terrain]), tmap.points)
+                    np.stack([regs[s].correction for s in kf_terrain]), tmap.points,
+                    tmap.labels)
             report["truth"] = {**judged.report, "lines": judged.lines}
         report["cache"] = {"root": None if self.cache.ephemeral else str(self.cache.root),
                            "keys": keys}
@@ -793,7 +804,7 @@ class Pipeline:
 
         return feed, finish
 
-    def _registration(self, key: str, t_entry: CacheEntry, stamps: list[int], log_name: str
+    def _registration(self, key: str, t_entry: CacheEntry, log_name: str
                       ) -> dict[int, Registration]:
         entry = self.cache.entry("registration", key)
         if "registration" not in self.force and entry.complete:
@@ -802,11 +813,10 @@ class Pipeline:
             self.progress.cached("registration", len(regs), ITEM_UNITS["registration"])
             return {r.stamp_ns: r for r in regs}
         entry, chunks, names = self._entry("registration", key, log_name)
-        wanted = set(stamps)
         cost = self.config.terrain.cost
-        clouds = (r for r in self._read_entry(t_entry, lambda a: decode_terrain(a, cost))
-                  if r.stamp_ns in wanted)
-        self.progress.start("registration", len(stamps), ITEM_UNITS["registration"])
+        clouds = self._read_entry(t_entry, lambda a: decode_terrain(a, cost))
+        self.progress.start("registration", int(t_entry.manifest["items"]),
+                            ITEM_UNITS["registration"])
         run = self._registration_run(entry, chunks, names)
         for result in clouds:
             run.feed(result)
@@ -815,8 +825,12 @@ class Pipeline:
 
     def _registration_run(self, entry: CacheEntry, chunks: int, names: list[str]
                           ) -> _ChunkedRun:
-        """The registration stage over keyframe terrain results in stamp order, resumed from
-        the entry's last state snapshot."""
+        """The registration stage over every terrain result in stamp order, resumed from the
+        entry's last state snapshot. Every scan, not only those of the fused RGB-D frames: the
+        sweeps registered before a scan are its target, and registering at the LiDAR's rate
+        keeps that map dense and the steps small whatever keyframe selection fuses (with
+        registration only at keyframes 0.3 m apart the registered map of trail_p1 sank by
+        3.6 cm, against 0.9 cm for odometry)."""
         chunks, names, arrays = _resume_point(entry, chunks, names)
         stage = RegistrationStage(self.config.mapping.registration)
         if arrays is not None:
@@ -911,7 +925,7 @@ class Pipeline:
                 f"{stats['unmatched_points']} without a terrain point within "
                 f"{mp.association.radius_m} m"
             )
-        ordered = [regs[s] for s in fusion["terrain_stamps"]]
+        ordered = [regs[s] for s in sorted(regs)]  # every registered sweep, in time order
         icp = _icp_stats(ordered, mp.registration)
         frames_dropped = {
             "RGB without depth": rgbd["unpaired_rgb"], "outside pose coverage":
@@ -1225,10 +1239,10 @@ class _Branch:
 
 class _Join:
     """Fusion and registration of a cold build, beside the sensor branches: each semantic
-    cloud and terrain result a branch computes is also handed here, in the form the cache
-    gives back (encoded and decoded, so the results are those of a build that reads them from
-    the cache). A fusion thread pairs them in stamp order (``pair_keyframes``) and fuses each
-    pair; each new keyframe terrain cloud goes on to a registration thread (a
+    cloud and terrain result a branch computes is also handed here and turned into the form
+    the cache gives back (encoded and decoded, so the results are those of a build that reads
+    them from the cache). A fusion thread pairs them in stamp order (``pair_keyframes``) and
+    fuses each pair; every terrain result also goes to a registration thread (a
     :class:`_Branch`). Both stages write their cache entries as they go, so a killed build
     resumes from them as from any other.
 
@@ -1255,6 +1269,7 @@ class _Join:
         self._thread = None
         self._registration: _Branch | None = None
         self._reg_run: _ChunkedRun | None = None
+        self._roundtrip: dict[int, Callable[[Any], Any]] = {}
 
     def attach(self, runs: dict[str, _ChunkedRun]) -> None:
         """Tap the perception and terrain runs' outputs and start the threads."""
@@ -1273,51 +1288,54 @@ class _Join:
         pipe.progress.start("registration", None, ITEM_UNITS["registration"])
         self._registration = _Branch("registration", self._reg_run, pipe.progress, depth=256)
 
-        def tap(run: _ChunkedRun, out: Any, roundtrip: Callable[[Any], Any]) -> None:
+        def tap(run: _ChunkedRun, out: Any) -> None:
             compute = run.compute
 
             def computed(item: Any) -> Any:
                 result = compute(item)
                 if result is not None:
-                    out.put(roundtrip(result))
+                    out.put(result)
                 return result
 
             run.compute = computed
 
-        tap(runs["perception"], self._frames,
-            lambda c: decode_perception(encode_perception([c]))[0])
-        tap(runs["terrain"], self._clouds,
-            lambda r: decode_terrain(encode_terrain([r]), cost)[0])
+        def roundtrip_terrain(r: TerrainResult) -> TerrainResult:
+            return decode_terrain(encode_terrain([r]), cost)[0]
+
+        tap(runs["perception"], self._frames)
+        tap(runs["terrain"], self._clouds)
+        tap(runs["terrain"], self._registration)  # every scan, as the cache will give it
+        register = self._reg_run.compute
+        self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
+        self._roundtrip = {  # in the fusion thread, off the branches' threads
+            id(self._frames): lambda c: decode_perception(encode_perception([c]))[0],
+            id(self._clouds): roundtrip_terrain}
         self._thread = threading.Thread(target=self._work, name="trailmap-fusion", daemon=True)
         self._thread.start()
         self.attached = True
 
-    def _stream(self, q) -> Iterator[Any]:
+    def _stream(self, q, convert: bool = True) -> Iterator[Any]:
+        roundtrip = self._roundtrip.get(id(q)) if convert else None
         while True:
             item = q.get()
             if item is self._END:
                 self._ended.add(id(q))
                 return
-            yield item
+            yield item if roundtrip is None else roundtrip(item)
 
     def _work(self) -> None:
         max_dt = self.pipe.config.mapping.association.max_pair_dt_s
-        last = None
         try:
             for pair in pair_keyframes(self._stream(self._frames), self._stream(self._clouds),
                                        max_dt, self.dropped):
                 if self.stopping:
                     break
                 self._feed(pair)
-                stamp = int(pair[1].stamp_ns)
-                if stamp != last:  # consecutive frames may share a terrain cloud
-                    self._registration.put(pair[1])
-                    last = stamp
         except BaseException as exc:  # re-raised in the reading thread
             self.error = exc
         for q in (self._frames, self._clouds):
             if id(q) not in self._ended:
-                for _ in self._stream(q):
+                for _ in self._stream(q, convert=False):
                     pass
 
     def close(self) -> None:
@@ -1409,12 +1427,19 @@ class _ChunkedRun:
         return self.entry.summary
 
 
+def _checked_model(model: str | Path | None) -> str | Path | None:
+    """``model`` (a checkpoint path or None: the backend's default), if it is a file."""
+    if model is not None and not Path(model).is_file():
+        raise InputError(f"{model}: model file not found; pass --model PATH")
+    return model
+
+
 def _icp_stats(regs: list[Registration], params: RegistrationParams) -> IcpStats:
     runs = [r for r in regs if r.ran_icp]
     ok = [r for r in regs if r.accepted]
     rejected: dict[str, int] = {}
     for r in regs:
-        if r.reason not in ("ok", "first", "disabled"):
+        if r.reason not in ("ok", "first", "disabled", "between keyframes"):
             rejected[r.reason] = rejected.get(r.reason, 0) + 1
     last = regs[-1] if regs else None
     enabled = params.enabled
@@ -1433,6 +1458,7 @@ def _icp_stats(regs: list[Registration], params: RegistrationParams) -> IcpStats
         final_correction_deg=last.correction_rotation_deg if last else 0.0,
         source=params.source if enabled else None,
         median_sigma=_median_sigma(ok) if enabled else None,
+        between_keyframes=sum(r.reason == "between keyframes" for r in regs),
     )
 
 

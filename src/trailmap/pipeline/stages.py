@@ -7,7 +7,7 @@ Stage order (each depends on the ones before it that it names)::
                                                                  odometry, tf
     terrain    (LiDAR scans -> terrain clouds with height, Cg)   reads lidar, odometry, tf
     fusion     (perception x terrain -> fused points: labels, Cg)
-    registration (terrain clouds of the keyframes -> corrections)
+    registration (every scan's terrain result -> corrections)
     map        (fused points x corrections x Cs table -> global voxel map)
 
 The fusion weight w is applied at output time only: T(w) = 1 − (w·Cs + (1 − w)·Cg) from the
@@ -48,11 +48,11 @@ __all__ = [
 STAGES = ("perception", "terrain", "fusion", "registration", "map")
 # bump a stage's number when what it computes changes: its entries (and those downstream,
 # whose keys contain its key) are then recomputed
-STAGE_VERSIONS = {"perception": 2, "terrain": 3, "fusion": 1, "registration": 4, "map": 1}
+STAGE_VERSIONS = {"perception": 2, "terrain": 3, "fusion": 1, "registration": 5, "map": 1}
 DOWNSTREAM = {
-    "perception": ("perception", "fusion", "registration", "map"),
+    "perception": ("perception", "fusion", "map"),
     "terrain": ("terrain", "fusion", "registration", "map"),
-    "fusion": ("fusion", "registration", "map"),
+    "fusion": ("fusion", "map"),
     "registration": ("registration", "map"),
     "map": ("map",),
 }

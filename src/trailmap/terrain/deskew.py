@@ -24,6 +24,48 @@ def sensor_poses_at(trajectory: Trajectory, stamps_ns, T_base_sensor: np.ndarray
     )
 
 
+def _slerp_transforms(trajectory: Trajectory, stamps_ns: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) map <- base_link at ``stamps_ns`` (clamped to the span): positions linear and
+    rotations slerped between the key poses around each stamp, as
+    :meth:`Trajectory.transforms_at` interpolates them (the same poses to rounding), in numpy
+    throughout: a scan's ~1800 firing times cost a few hundred microseconds, not milliseconds."""
+    keys = trajectory.stamps_ns
+    s = np.clip(np.asarray(stamps_ns, dtype=np.int64), keys[0], keys[-1])
+    out = np.zeros((len(s), 4, 4))
+    out[:, 3, 3] = 1.0
+    if len(trajectory) == 1:
+        out[:] = trajectory.transforms_at(s[:1])[0]
+        return out
+    i = np.clip(np.searchsorted(keys, s, "right") - 1, 0, len(keys) - 2)
+    span = (keys[i + 1] - keys[i]).astype(np.float64)
+    f = np.divide((s - keys[i]).astype(np.float64), span, out=np.zeros(len(s)), where=span > 0)
+    p0, p1 = trajectory.positions[i], trajectory.positions[i + 1]
+    out[:, :3, 3] = p0 + f[:, None] * (p1 - p0)
+    q0 = trajectory.quaternions[i]  # x, y, z, w
+    q1 = trajectory.quaternions[i + 1]
+    dot = np.einsum("ij,ij->i", q0, q1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)  # the shorter arc
+    theta = np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
+    sin_t = np.sin(theta)
+    near = sin_t < 1e-9  # (almost) no rotation between the keys: linear, renormalised
+    safe = np.where(near, 1.0, sin_t)
+    w0 = np.where(near, 1.0 - f, np.sin((1.0 - f) * theta) / safe)
+    w1 = np.where(near, f, np.sin(f * theta) / safe)
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    out[:, 0, 1] = 2 * (x * y - z * w)
+    out[:, 0, 2] = 2 * (x * z + y * w)
+    out[:, 1, 0] = 2 * (x * y + z * w)
+    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    out[:, 1, 2] = 2 * (y * z - x * w)
+    out[:, 2, 0] = 2 * (x * z - y * w)
+    out[:, 2, 1] = 2 * (y * z + x * w)
+    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
 def sensor_pose_at(trajectory: Trajectory, stamp_ns: int, T_base_sensor: np.ndarray) -> np.ndarray:
     """4x4 map <- sensor transform at ``stamp_ns``."""
     return sensor_poses_at(trajectory, [int(stamp_ns)], T_base_sensor)[0]
@@ -62,7 +104,7 @@ def deskew_scan(
     res_ns = max(int(round(time_resolution_s * 1e9)), 1)
     stamps = int(stamp_ns) + np.round(tt * (1e9 / res_ns)).astype(np.int64) * res_ns
     uniq, inv = np.unique(stamps, return_inverse=True)
-    poses = sensor_poses_at(trajectory, uniq, T_base_sensor)
+    poses = _slerp_transforms(trajectory, uniq) @ np.asarray(T_base_sensor, dtype=np.float64)
     inv = inv.reshape(-1)
     # R p + t per point, one output axis at a time from the per-time entries (no (N, 3, 3)
     # gather of rotations): row i = R[i, 0] x + R[i, 1] y + R[i, 2] z + t[i].
