@@ -91,8 +91,8 @@ def test_keyframe_selection_off_keeps_every_frame_and_on_skips():
     )
     frames = [frame(1_000 * i, i) for i in range(11)]
     seg = LabelsSegmenter()
-    every = list(run_perception_stage(with_poses(frames, traj), seg, T_BC,
-                                      SemanticCloudParams()))
+    off = SemanticCloudParams(keyframe_distance_m=0, keyframe_angle_deg=0)
+    every = list(run_perception_stage(with_poses(frames, traj), seg, T_BC, off))
     assert [r.stamp_ns for r in every] == [f.stamp_ns for f in frames]
     kf = list(run_perception_stage(with_poses(frames, traj), seg, T_BC,
                                    SemanticCloudParams(keyframe_distance_m=0.35)))

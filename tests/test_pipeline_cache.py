@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from trailmap.cli import app
 from trailmap.config import PipelineConfig
+from trailmap.errors import DamagedLogError
 from trailmap.pipeline import STAGES, Pipeline, StageCache
 from trailmap.pipeline.cache import CacheEntry
 
@@ -222,6 +223,31 @@ def test_cache_entries_verify_their_manifest(tmp_path):
     manifest.write_text(manifest.read_text().replace('"items": 5', '"items": 6'))
     fresh = CacheEntry(tmp_path / "e", "terrain", "k")
     assert not fresh.complete and fresh.manifest_damaged
+
+
+def test_a_damaged_log_discards_what_its_run_created_and_nothing_else(tmp_path):
+    """A run that fails on a damaged log removes the entries and memos it created (they are
+    keyed by that log's digests and can never be completed); older entries stay."""
+    cache = StageCache(tmp_path / "cache")
+    old = cache.entry("terrain", "old")
+    old.start({"log": "a"})
+    old.write_chunk(0, {"x": np.arange(3)})
+    with pytest.raises(DamagedLogError), Pipeline(PipelineConfig(), cache=cache.root) as pipe:
+        new = pipe.cache.entry("terrain", "new")
+        new.start({"log": "b"})
+        new.write_chunk(0, {"x": np.arange(3)})
+        pipe.cache.entry("fusion", "new").start({"log": "b"})  # a new stage folder
+        memo = pipe.cache.memo_path("b.trajectory.npz")
+        memo.parent.mkdir()
+        memo.write_bytes(b"memo")
+        pipe.cache.entry("terrain", "old").write_chunk(1, {"x": np.arange(2)})  # resumed
+        raise DamagedLogError("b.mcap is damaged")
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["terrain"]
+    assert [p.name for p in (tmp_path / "cache" / "terrain").iterdir()] == ["old"]
+    assert len(old.chunk_files()) == 2  # the resumed entry keeps what was added to it
+    with Pipeline(PipelineConfig(), cache=cache.root) as pipe:  # any other error: all kept
+        pipe.cache.entry("fusion", "kept").start({"log": "c"})
+    assert (tmp_path / "cache" / "fusion" / "kept").is_dir()
 
 
 def test_cli_shows_cache_hits_and_the_cache_command_lists_and_prunes(tmp_path):

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, Literal
 
-from trailmap.errors import InputError
+from trailmap.errors import DamagedLogError, InputError
 
 LogFormat = Literal["mcap", "ros1", "ros2"]
 
@@ -352,7 +352,7 @@ class McapLogReader(LogReader):
         self._summary = summary if self._indexed and not problem else None
         if problem and not recover:
             self._file.close()
-            raise InputError(
+            raise DamagedLogError(
                 f"{path} is truncated or damaged ({problem}); run again with --recover to read "
                 "its readable part"
             )
@@ -538,7 +538,7 @@ class McapLogReader(LogReader):
             except InputError:
                 raise
             except Exception as exc:
-                raise InputError(
+                raise DamagedLogError(
                     f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}); run again with "
                     "--recover to skip damaged chunks"
                 ) from None
@@ -721,7 +721,7 @@ class BagLogReader(LogReader):
         except InputError:
             raise
         except Exception as exc:
-            raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+            raise DamagedLogError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
 
     def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
         conns = [c for t in sorted(topics) for c in self._connections[t]]
@@ -729,7 +729,7 @@ class BagLogReader(LogReader):
             for conn, log_time, raw in self._reader.messages(connections=conns):
                 yield conn.topic, log_time, bytes(raw)
         except Exception as exc:
-            raise InputError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+            raise DamagedLogError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
         if self.format != "ros1":

@@ -33,7 +33,7 @@ import re
 import shutil
 import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,10 +127,12 @@ class EntryInfo:
 class CacheEntry:
     """The stored output of one stage for one key; see the module docstring for the files."""
 
-    def __init__(self, path: Path, stage: str, key: str) -> None:
+    def __init__(self, path: Path, stage: str, key: str,
+                 on_create: Callable[[Path], None] | None = None) -> None:
         self.path = path
         self.stage = stage
         self.key = key
+        self._on_create = on_create  # told of the folder before :meth:`start` creates it
         self._manifest: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------------- reading
@@ -230,6 +232,8 @@ class CacheEntry:
     # ------------------------------------------------------------------------- writing
     def start(self, info: Mapping[str, Any]) -> None:
         """Create the entry folder and its info.json (kept if it exists: a resumed entry)."""
+        if self._on_create is not None:
+            self._on_create(self.path)
         self.path.mkdir(parents=True, exist_ok=True)
         p = self.path / _INFO
         if not p.exists():
@@ -318,6 +322,7 @@ class StageCache:
         self.root = Path(tempfile.mkdtemp(prefix="trailmap-nocache-")) if root is None else Path(
             root
         )
+        self._created: list[Path] = []  # what this process created: see discard_created
 
     @staticmethod
     def default_root(output: str | os.PathLike | None = None) -> Path:
@@ -330,7 +335,33 @@ class StageCache:
         return base / CACHE_DIR_NAME
 
     def entry(self, stage: str, key: str) -> CacheEntry:
-        return CacheEntry(self.root / stage / key, stage, key)
+        return CacheEntry(self.root / stage / key, stage, key, self._track)
+
+    def memo_path(self, name: str) -> Path:
+        """``logs/<name>`` under the root: a memo of a log (its digests, its trajectory)."""
+        path = self.root / "logs" / name
+        self._track(path)
+        return path
+
+    def _track(self, path: Path) -> None:
+        """Remember the outermost missing folder or file on the way to ``path`` (about to be
+        created)."""
+        new = None
+        while not path.exists() and path != path.parent:
+            new, path = path, path.parent
+        if new is not None and new not in self._created:
+            self._created.append(new)
+
+    def discard_created(self) -> None:
+        """Remove every entry, memo and folder this cache object created: the run that made
+        them read a damaged log, so nothing in them can be reused (a repaired or ``--recover``
+        read of it has other digests). Entries that existed before are left as they are."""
+        for path in reversed(self._created):
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+        self._created.clear()
 
     def entries(self) -> list[CacheEntry]:
         out = []

@@ -18,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -64,18 +64,21 @@ def _stat_id(paths: Iterable[Path], recover: bool) -> str:
 
 
 def topic_digests(
-    reader: LogReader, topics: Iterable[str], memo_dir: Path | None, *, recover: bool = False
+    reader: LogReader, topics: Iterable[str], memo: Callable[[str], Path] | None, *,
+    recover: bool = False,
 ) -> dict[str, str]:
-    """BLAKE2b digest (32 hex) of each topic's messages (log time + bytes) in ``reader``.
+    """Digest (32 hex) of each topic's messages in ``reader``: from the MCAP index when it has
+    one (:meth:`LogReader.index_digests`), else BLAKE2b of the log times and bytes.
 
-    Topics are hashed in one pass; the digests are memoised in ``memo_dir`` (None: not) by the
-    log files' stat, and only missing topics are read.
+    Topics are hashed in one pass; read digests are memoised at ``memo(name)``
+    (``StageCache.memo_path``; None: not) by the log files' stat, and only missing topics are
+    read.
     """
     wanted = sorted(set(topics))
     memo_path = None
     known: dict[str, str] = {}
-    if memo_dir is not None:
-        memo_path = memo_dir / "logs" / f"{_stat_id(reader.paths, recover)}.json"
+    if memo is not None:
+        memo_path = memo(f"{_stat_id(reader.paths, recover)}.json")
         try:
             data = json.loads(memo_path.read_text())
             if isinstance(data, dict):

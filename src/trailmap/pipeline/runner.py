@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from trailmap.config import PipelineConfig
-from trailmap.errors import InputError
+from trailmap.errors import DamagedLogError, InputError
 from trailmap.evaluation.build_truth import evaluate_build, find_build_truth
 from trailmap.io import (
     LogReader,
@@ -201,8 +201,10 @@ class _Log:
     digests: dict[str, str]
     recover: bool
     source: dict[str, Any]
-    memo_dir: Path | None = None
+    memo: Callable[[str], Path] | None = None  # StageCache.memo_path (None: no memo)
+    hold_memo: bool = False  # keep a new trajectory memo unwritten until save_memo()
     _trajectory: tuple[Trajectory, list[str]] | None = None
+    _unsaved: Path | None = None
     _tf: Any = None
 
     def topics_of(self, roles: Iterable[str]) -> dict[str, str]:
@@ -214,25 +216,33 @@ class _Log:
 
     @property
     def trajectory(self) -> Trajectory:
-        """The robot trajectory from the pose source; memoised in the cache (``memo_dir``:
-        ``logs/<key>.trajectory.npz``, keyed by the digests of the topics this run read, the
+        """The robot trajectory from the pose source; memoised in the cache
+        (``logs/<key>.trajectory.npz``, keyed by the digests of the topics this run read, the
         roles and the base frame), so a rebuild from the cache need not read the log again."""
         if self._trajectory is None:
             memo = None
-            if self.memo_dir is not None:
+            if self.memo is not None:
                 key = stage_key("trajectory", 1, digests=self.digests,
                                 roles=dict(sorted(self.roles.topics.items())),
                                 pose_source=repr(self.roles.pose_source),
                                 base_frame=self.profile.base_frame)
-                memo = self.memo_dir / "logs" / f"{key}.trajectory.npz"
+                memo = self.memo(f"{key}.trajectory.npz")
                 self._trajectory = _load_trajectory_memo(memo)
             if self._trajectory is None:
                 traj, report = load_trajectory(self.reader, self.roles,
                                                base_frame=self.profile.base_frame)
                 self._trajectory = (traj, report.lines())
-                if memo is not None:
-                    _save_trajectory_memo(memo, traj, self._trajectory[1])
+                self._unsaved = memo
+                if not self.hold_memo:
+                    self.save_memo()
         return self._trajectory[0]
+
+    def save_memo(self) -> None:
+        """Write the trajectory memo held back by ``hold_memo`` (if any)."""
+        self.hold_memo = False
+        if self._unsaved is not None and self._trajectory is not None:
+            _save_trajectory_memo(self._unsaved, *self._trajectory)
+            self._unsaved = None
 
     @property
     def pose_lines(self) -> list[str]:
@@ -333,7 +343,9 @@ class Pipeline:
     def __enter__(self) -> Pipeline:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if isinstance(exc, DamagedLogError):  # nothing computed from a damaged log is kept
+            self.cache.discard_created()
         self.close()
 
     # -------------------------------------------------------------------------- the log
@@ -354,16 +366,13 @@ class Pipeline:
             profile = load_profile(cfg.robot)
             topics = [t for r in topic_roles if (t := roles.get(r))]
             topics += [t for t, info in reader.topics.items() if info.msgtype in POSE_TYPES]
-            digests = topic_digests(
-                reader, topics, None if self.cache.ephemeral else self.cache.root,
-                recover=recover,
-            )
+            memo = None if self.cache.ephemeral else self.cache.memo_path
+            digests = topic_digests(reader, topics, memo, recover=recover)
         except BaseException:
             reader.close()
             raise
         return _Log(reader, roles, profile, digests, recover,
-                    {"pose_source": pose_source, "lidar_model": lidar_model},
-                    None if self.cache.ephemeral else self.cache.root)
+                    {"pose_source": pose_source, "lidar_model": lidar_model}, memo)
 
     # ------------------------------------------------------------------------ the keys
     def _perception_key(self, lg: _Log) -> str:
@@ -482,7 +491,7 @@ class Pipeline:
         registration to run beside the branches when both start from nothing (then
         ``join.attached``)."""
         summaries: dict[str, dict[str, Any]] = {}
-        todo: dict[str, tuple[CacheEntry, int, list[str]]] = {}
+        pending = []
         for stage in want:
             entry = self.cache.entry(stage, keys[stage])
             if stage not in self.force and entry.complete:
@@ -490,10 +499,18 @@ class Pipeline:
                 n = int(entry.manifest["items"])
                 self.counters[stage].cached += n
                 self.progress.cached(stage, n, ITEM_UNITS[stage])
-                continue
-            todo[stage] = self._entry(stage, keys[stage], lg.reader.name)
-        if not todo:
+            else:
+                pending.append(stage)
+        if not pending:
             return summaries
+        if "perception" in pending and isinstance(self._segmenter, Future):
+            # the trajectory is read while the model loads; a bad model is raised before
+            # anything is written to the cache
+            lg.hold_memo = True
+            _ = lg.trajectory
+            self._segmenter = self._segmenter.result()
+            lg.save_memo()
+        todo = {stage: self._entry(stage, keys[stage], lg.reader.name) for stage in pending}
         trajectory = lg.trajectory
         runs: dict[str, _ChunkedRun] = {}
         if "perception" in todo:
