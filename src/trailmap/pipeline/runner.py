@@ -593,9 +593,8 @@ class Pipeline:
         trajectory = lg.trajectory
         cam = lg.extrinsic("camera", "zed2i_left_camera_optical_frame")
         sc = self._semantic_cloud_params(lg.profile)
+        # a model loading beside the reading was waited for in _run_sensor_stages
         segmenter = self._segmenter or make_segmenter(cfg.segmenter)
-        if isinstance(segmenter, Future):
-            segmenter = self._segmenter = segmenter.result()
         counter = self.counters["perception"]
         select = KeyframeSelector.from_params(sc)  # every frame unless configured
 
