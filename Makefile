@@ -72,16 +72,18 @@ MODEL := $(SAMPLES)/models/trailnet.pt
 # Training and held-out worlds: the standard park and parks generated from world seeds
 # (trailmap simulate --world-seed); held-out seeds never appear in training. Whole routes,
 # every 40th camera frame (configs/train/dataset_sim.yaml), sensor seed = world seed + route;
-# the training sets add every 15th frame with a structure in view (dataset_sim_train.yaml).
+# the training sets add every 6th frame with a structure in view (dataset_sim_train.yaml).
 TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011
 HELDOUT_WORLDS := 2001 2002 2003 2004
+# a second held-out set, first judged after the weights were chosen (the card gives both)
+HELDOUT_WORLDS_B := 2005 2006 2007 2008
 DATASET_SIM := configs/train/dataset_sim.yaml
 DATASET_SIM_TRAIN := configs/train/dataset_sim_train.yaml
 # the recipe of the shipped weights; its output replaces $(MODEL) only by hand, once its
 # figures are checked (see the model card)
 WORLDS_MODEL := out/models/trailnet_worlds.pt
 model: $(VENV)/.installed $(SAMPLES)/.standard
-	rm -rf $(DATASETS)/sim_train $(DATASETS)/heldout_worlds
+	rm -rf $(DATASETS)/sim_train $(DATASETS)/heldout_worlds $(DATASETS)/heldout_worlds_b
 	$(TRAILMAP) simulate --route path1 --seed 101 --sim-config $(DATASET_SIM_TRAIN) \
 		--dataset $(DATASETS)/sim_train
 	$(TRAILMAP) simulate --route path2 --seed 102 --sim-config $(DATASET_SIM_TRAIN) \
@@ -92,10 +94,15 @@ model: $(VENV)/.installed $(SAMPLES)/.standard
 	set -e; for w in $(HELDOUT_WORLDS); do for r in 1 2; do \
 		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
 			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/heldout_worlds; done; done
+	set -e; for w in $(HELDOUT_WORLDS_B); do for r in 1 2; do \
+		$(TRAILMAP) simulate --world-seed $$w --route path$$r --seed $$w$$r \
+			--sim-config $(DATASET_SIM) --dataset $(DATASETS)/heldout_worlds_b; done; done
 	$(TRAILMAP) train-seg $(DATASETS)/sim_train --config configs/train/trailnet.yaml \
 		--out $(WORLDS_MODEL) --overwrite
 	$(TRAILMAP) eval-seg $(DATASETS)/heldout_worlds --split all --model $(WORLDS_MODEL) \
 		--json out/models/trailnet_worlds.heldout_worlds.json --overwrite
+	$(TRAILMAP) eval-seg $(DATASETS)/heldout_worlds_b --split all --model $(WORLDS_MODEL) \
+		--json out/models/trailnet_worlds.heldout_worlds_b.json --overwrite
 	$(TRAILMAP) eval-seg $(SAMPLES)/heldout --split all --model $(WORLDS_MODEL) \
 		--json out/models/trailnet_worlds.heldout.json --overwrite
 

@@ -24,13 +24,19 @@ from .conftest import REPO, TINY_WORLD
 
 DEFAULT_WORLD = REPO / "configs" / "worlds" / "trail_park.yaml"
 
-# Digests of the standard world and of a short dataset-only drive through it, computed with the
-# code before world seeds existed (commit dac54b0): the samples and every test rest on them.
-STANDARD_WORLD_SHA256 = "64bd853c5f2462c529da079ad422e7fe754a058fbf60d976b242221f9f9f5dc9"
+# The standard world and a short dataset-only drive through it as the code before world seeds
+# existed made them (commit dac54b0): the samples and every test rest on them. The world's
+# fingerprint (tests/data/standard_world.json) holds its integer arrays' digests and, per float
+# array, its sum and three fixed random projections, compared to a relative 1e-9: numpy's
+# AVX-512 kernels round sin/cos/exp in the last bit otherwise than its AVX2 ones (the
+# heightfield differs by 2e-15 m between such CPUs), so the bytes of the floats are not the
+# same on every machine.
+STANDARD_WORLD = Path(__file__).parent / "data" / "standard_world.json"
 STANDARD_FRAMES_SHA256 = "3b95bde4a3dea283bb7643ced7da4b2e9fe0eeb6382cba863307242eda63ed39"
 
 
 def world_digest(w) -> str:
+    """Exact digest of a world (the same process, the same CPU: determinism)."""
     h = hashlib.sha256()
     r = w.raster
     for a in (w.heightfield.z, w.textures, r.ground_class, r.top_class, r.height, r.trail_sdf,
@@ -45,13 +51,56 @@ def world_digest(w) -> str:
     return h.hexdigest()
 
 
+def _array_print(a: np.ndarray):
+    a = np.ascontiguousarray(a)
+    if not np.issubdtype(a.dtype, np.floating):
+        return hashlib.sha256(a.tobytes() + str(a.shape).encode()).hexdigest()
+    x = a.astype(np.float64).ravel()
+    r = np.random.default_rng(len(x)).standard_normal((3, len(x)))
+    return [float(x.sum()), *map(float, r @ x)]
+
+
+def world_fingerprint(w) -> dict:
+    """Integer arrays: digests; float arrays: sum and projections (see STANDARD_WORLD)."""
+    r = w.raster
+    out = {name: _array_print(a) for name, a in (
+        ("heightfield", w.heightfield.z), ("textures", w.textures),
+        ("ground_class", r.ground_class), ("top_class", r.top_class), ("height", r.height),
+        ("trail_sdf", r.trail_sdf), ("rough", r.rough))}
+    for k in sorted(w.meshes):
+        for i, a in enumerate(w.meshes[k]):
+            out[f"mesh_{k}_{i}"] = _array_print(a)
+    for name, route in sorted(w.routes.items()):
+        out[f"route_{name}"] = _array_print(route.xy)
+    objects = [o.as_dict() for o in w.objects]
+    def is_real(v) -> bool:
+        return isinstance(v, float) or (
+            isinstance(v, (list, tuple)) and all(isinstance(x, float) for x in v))
+
+    numbers = [x for o in objects for v in o.values() if is_real(v) for x in np.ravel(v)]
+    rest = [{k: v for k, v in o.items() if not is_real(v)} for o in objects]
+    out["objects_numbers"] = _array_print(np.array(numbers))
+    out["objects_rest"] = hashlib.sha256(json.dumps(rest).encode()).hexdigest()
+    return out
+
+
+def assert_same_world(got: dict, want: dict) -> None:
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        if isinstance(v, str):
+            assert got[k] == v, k
+        else:
+            np.testing.assert_allclose(got[k], v, rtol=1e-9, atol=1e-9, err_msg=k)
+
+
 @pytest.fixture(scope="module")
 def base() -> WorldConfig:
     return load_world(DEFAULT_WORLD)
 
 
 def test_standard_world_is_unchanged(base):
-    assert world_digest(build_world(base)) == STANDARD_WORLD_SHA256
+    want = json.loads(STANDARD_WORLD.read_text())
+    assert_same_world(world_fingerprint(build_world(base)), want)
     # without appearance a world's dump (ground truth's world.yaml) has no new key
     assert "appearance" not in base.model_dump(mode="json")
 
