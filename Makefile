@@ -138,7 +138,8 @@ demo: $(VENV)/.installed
 	$(TRAILMAP) info $(SMALL)
 	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
 	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap --overwrite
-	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --out out/demo/map --overwrite
+	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --config configs/sparse_lidar.yaml \
+		--out out/demo/map --overwrite
 	$(TRAILMAP) plan --map out/demo/map --goal -35.0 -37.6 2.0 --out out/demo/plan --overwrite
 	@echo "demo outputs in out/demo/: terrain.mcap, map/ (map.mcap, map.ply, map.png),"
 	@echo "plan/ (plan.mcap, plan.png); open the .mcap files in Foxglove"

@@ -120,14 +120,16 @@ class RegistrationParams(_Params):
     the offset grows until it is corrected (the residual error stays near σ). The gain is
     1 with σ = 0: with all four σ 0, ``min_constraint: 0``, ``estimator: point_to_point`` and
     ``source: terrain`` the scheme is the paper's. Defaults (measured,
-    bench/bench_registration.py, scan source): 1 cm and 0.1 deg in z, roll, pitch, where a
-    sweep's ground points random-walk the height by millimetres a scan; 0 (the whole step) in
+    bench/bench_registration.py, scan source): 2 mm and 0.1 deg in z, roll, pitch (z at 1 cm,
+    the residual height error followed it: vertical APE 8-11 instead of 2-4 mm at 5× drift,
+    map surface p95 5.3 instead of 4.7 cm on path1; 0 in z gives the same as 2 mm, 0.05 deg in
+    roll and pitch lets the noise through: surface median 5-7 cm); 0 (the whole step) in
     x, y and yaw, where trunks, rocks and slopes constrain the sweep well (σ_xy 1 cm doubled
     path1's APE at 20× drift, 0.030 → 0.065 m); registration map and source at 0.4 m voxels
     (0.2 m: APE 0.030 instead of 0.067 m at 20× drift, but 80 instead of 37 ms a scan). On
     sparse sweeps (a few thousand points) the whole step lets ICP's noise through; there
-    σ_xy 3 cm and σ_yaw 0.3 deg keep the APE near odometry's (0.017 against 0.015 m on the
-    committed small sample).
+    σ_xy 3 cm and σ_yaw 0.3 deg (configs/sparse_lidar.yaml) keep the APE at odometry's (0.014 m
+    on the committed small sample, against 0.068 m with the whole step).
 
     Keyframes (``keyframe_distance_m`` / ``keyframe_angle_deg``): ICP runs on a sweep when the
     sensor (as odometry placed it) moved at least this far or turned at least this much since
@@ -162,7 +164,7 @@ class RegistrationParams(_Params):
     max_correction_deg: float = Field(5.0, gt=0.0)
     min_improvement: float = Field(0.0, ge=0.0, lt=1.0)
     min_points: int = Field(50, ge=3)
-    icp_sigma_m: float = Field(0.01, ge=0.0)
+    icp_sigma_m: float = Field(0.002, ge=0.0)
     icp_sigma_deg: float = Field(0.1, ge=0.0)
     icp_sigma_xy_m: float | None = Field(0.0, ge=0.0)
     icp_sigma_yaw_deg: float | None = Field(0.0, ge=0.0)
