@@ -17,7 +17,7 @@ from trailmap.evaluation.build_truth import evaluate_build, find_build_truth
 from trailmap.sim.truth import load_ground_truth
 from trailmap.types import Trajectory
 
-from .conftest import SAMPLES
+from .conftest import REPO, SAMPLES
 
 runner = CliRunner()
 SMALL = SAMPLES / "small" / "trail_small.mcap"
@@ -152,3 +152,21 @@ def test_registration_keyframes_skip_icp_and_say_so(tmp_path):
     joined = " ".join(output.replace("│", " ").split())
     assert (f"ICP of the LiDAR sweeps ({icp['between_keyframes']} of 50 between keyframes, "
             "not run)") in joined
+
+
+def test_sparse_sweeps_are_told_and_the_sparse_config_keeps_odometry_s_accuracy(tmp_path):
+    # the small sample is decimated to ~2.9k points a sweep: ICP's own σ in x / y is above
+    # what the default gain (whole step in x, y, yaw) can afford
+    output, report = _build(tmp_path)
+    sigma = report["icp"]["median_sigma"]
+    assert max(sigma["x_m"], sigma["y_m"]) > 0.003
+    assert any("sparse sweeps" in n for n in report["notes"])
+    assert "configs/sparse_lidar.yaml" in " ".join(output.split())
+    default_ape = report["truth"]["registered"]["ape_translation_m"]["mean"]
+
+    sparse = REPO / "configs" / "sparse_lidar.yaml"
+    output, report = _build(tmp_path / "sparse", "--config", str(sparse))
+    assert not any("sparse sweeps" in n for n in report["notes"])
+    truth = report["truth"]
+    odo, reg = truth["odometry"]["ape_translation_m"], truth["registered"]["ape_translation_m"]
+    assert reg["mean"] <= 1.2 * odo["mean"] < default_ape

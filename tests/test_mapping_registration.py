@@ -252,3 +252,15 @@ def test_icp_sigma_matches_the_spread_of_repeated_icp():
     # z: s/√N (s² = Σr²/(N − 6)), up to the small coupling with roll and pitch
     assert flat[5] == pytest.approx(math.sqrt(float(dz @ dz) / 2994 / 3000), rel=0.01)
 
+
+
+def test_sparse_sweep_warning_only_where_the_gain_takes_a_noisy_step_whole():
+    from trailmap.mapping.registration import sparse_sweep_warnings
+
+    noisy = {"x_m": 0.005, "y_m": 0.0045, "z_m": 0.001, "yaw_deg": 0.04}
+    quiet = {"x_m": 0.002, "y_m": 0.0019, "z_m": 0.0008, "yaw_deg": 0.011}
+    assert len(sparse_sweep_warnings(noisy, RegistrationParams())) == 1
+    assert sparse_sweep_warnings(quiet, RegistrationParams()) == []
+    assert sparse_sweep_warnings(noisy, RegistrationParams(icp_sigma_xy_m=0.03)) == []
+    assert sparse_sweep_warnings(noisy, RegistrationParams(enabled=False)) == []
+    assert sparse_sweep_warnings(None, RegistrationParams()) == []

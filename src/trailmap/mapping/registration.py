@@ -56,6 +56,7 @@ __all__ = [
     "registration_scan_sample",
     "run_registration_stage",
     "single_threaded",
+    "sparse_sweep_warnings",
     "systematic_correction_warnings",
 ]
 
@@ -617,3 +618,29 @@ def systematic_correction_warnings(
                 "biased; compare with --registration off"
             )
     return lines
+
+
+def sparse_sweep_warnings(
+    median_sigma: dict[str, float | None] | None,
+    params: RegistrationParams,
+    *,
+    max_sigma_m: float = 0.003,
+) -> list[str]:
+    """A warning line when the gain takes ICP's step in x / y (nearly) whole
+    (``icp_sigma_xy_m`` below ``max_sigma_m``) while ICP's own median standard deviation there
+    (``median_sigma``: :func:`icp_sigma` per axis, m) is above ``max_sigma_m``: sparse sweeps,
+    whose noise then passes into the trajectory (the committed small sample: σ 5 mm, registered
+    APE 0.068 m against odometry's 0.014 m; full-rate HDL-32E sweeps: σ about 2 mm)."""
+    if not params.enabled or not median_sigma:
+        return []
+    xy = [s for s in (median_sigma.get("x_m"), median_sigma.get("y_m")) if s is not None]
+    assumed = params.icp_sigma_m if params.icp_sigma_xy_m is None else params.icp_sigma_xy_m
+    if not xy or max(xy) <= max_sigma_m or assumed >= max_sigma_m:
+        return []
+    return [
+        f"ICP's median σ in x / y is {1000 * max(xy):.1f} mm (full-rate sweeps: about 2 mm) "
+        f"while the registration takes its step there whole (icp_sigma_xy_m {assumed:g} m): "
+        "sparse sweeps let ICP's noise into the trajectory; build with --config "
+        "configs/sparse_lidar.yaml (or mapping.registration.icp_sigma_xy_m: 0.03, "
+        "icp_sigma_yaw_deg: 0.3) or --registration off"
+    ]

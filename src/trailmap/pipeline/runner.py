@@ -58,6 +58,7 @@ from trailmap.mapping.registration import (
     Registration,
     RegistrationStage,
     registration_scan_sample,
+    sparse_sweep_warnings,
     systematic_correction_warnings,
 )
 from trailmap.pipeline import outputs
@@ -961,6 +962,7 @@ class Pipeline:
                 f"{n} {k}" for k, n in icp.rejected.items()))
         if icp.enabled:
             notes += systematic_correction_warnings(ordered)
+            notes += sparse_sweep_warnings(icp.median_sigma, mp.registration)
         keyframes = []
         for r in records:
             reg = regs[r["terrain_stamp_ns"]]
