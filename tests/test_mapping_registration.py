@@ -9,7 +9,7 @@ import pytest
 
 from trailmap.geometry import apply, invert, transform_from_rpy
 from trailmap.mapping.params import RegistrationParams
-from trailmap.mapping.registration import icp_refine, run_registration_stage
+from trailmap.mapping.registration import icp_refine, run_registration_stage, sparse_sweep_warnings
 from trailmap.terrain.stage import TerrainResult
 from trailmap.types import TerrainCloud
 
@@ -253,10 +253,7 @@ def test_icp_sigma_matches_the_spread_of_repeated_icp():
     assert flat[5] == pytest.approx(math.sqrt(float(dz @ dz) / 2994 / 3000), rel=0.01)
 
 
-
 def test_sparse_sweep_warning_only_where_the_gain_takes_a_noisy_step_whole():
-    from trailmap.mapping.registration import sparse_sweep_warnings
-
     noisy = {"x_m": 0.005, "y_m": 0.0045, "z_m": 0.001, "yaw_deg": 0.04}
     quiet = {"x_m": 0.002, "y_m": 0.0019, "z_m": 0.0008, "yaw_deg": 0.011}
     assert len(sparse_sweep_warnings(noisy, RegistrationParams())) == 1

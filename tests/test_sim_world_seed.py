@@ -28,7 +28,7 @@ DEFAULT_WORLD = REPO / "configs" / "worlds" / "trail_park.yaml"
 # existed made them (commit dac54b0): the samples and every test rest on them. The world's
 # fingerprint (tests/data/standard_world.json) holds its integer arrays' digests and, per float
 # array, its sum and three fixed random projections, compared to a relative 1e-9: numpy's
-# AVX-512 kernels round sin/cos/exp in the last bit otherwise than its AVX2 ones (the
+# AVX-512 kernels round some float functions in the last bit otherwise than its AVX2 ones (the
 # heightfield differs by 2e-15 m between such CPUs), so the bytes of the floats are not the
 # same on every machine.
 STANDARD_WORLD = Path(__file__).parent / "data" / "standard_world.json"

@@ -122,8 +122,9 @@ class RegistrationParams(_Params):
     ``source: terrain`` the scheme is the paper's. Defaults (measured,
     bench/bench_registration.py, scan source): 2 mm and 0.1 deg in z, roll, pitch (z at 1 cm,
     the residual height error followed it: vertical APE 8-11 instead of 2-4 mm at 5× drift,
-    map surface p95 5.3 instead of 4.7 cm on path1; 0 in z gives the same as 2 mm, 0.05 deg in
-    roll and pitch lets the noise through: surface median 5-7 cm); 0 (the whole step) in
+    map surface p95 5.3 instead of 4.7 cm on path1; 0 or 3 mm in z: surface within 3 mm and
+    APE within 2 mm of 2 mm's; 0.05 deg in roll and pitch lets the noise through: surface
+    median 4.8-6.9 cm); 0 (the whole step) in
     x, y and yaw, where trunks, rocks and slopes constrain the sweep well (σ_xy 1 cm doubled
     path1's APE at 20× drift, 0.030 → 0.065 m); registration map and source at 0.4 m voxels
     (0.2 m: APE 0.030 instead of 0.067 m at 20× drift, but 80 instead of 37 ms a scan). On
@@ -171,6 +172,16 @@ class RegistrationParams(_Params):
     innovation_window_s: float = Field(1.0, ge=0.0)
     keyframe_distance_m: float = Field(0.0, ge=0.0)
     keyframe_angle_deg: float = Field(0.0, ge=0.0, le=180.0)
+
+    @property
+    def sigma_xy_m(self) -> float:
+        """σ of the gain in x and y (m): ``icp_sigma_xy_m``, or ``icp_sigma_m`` when None."""
+        return self.icp_sigma_m if self.icp_sigma_xy_m is None else self.icp_sigma_xy_m
+
+    @property
+    def sigma_yaw_deg(self) -> float:
+        """σ of the gain in yaw (deg): ``icp_sigma_yaw_deg``, or ``icp_sigma_deg`` when None."""
+        return self.icp_sigma_deg if self.icp_sigma_yaw_deg is None else self.icp_sigma_yaw_deg
 
     @model_validator(mode="after")
     def _source_range(self) -> RegistrationParams:

@@ -417,9 +417,8 @@ class _AdaptiveGain:
 
     def __init__(self, p: RegistrationParams) -> None:
         rp = math.radians(p.icp_sigma_deg) ** 2
-        yaw = p.icp_sigma_deg if p.icp_sigma_yaw_deg is None else p.icp_sigma_yaw_deg
-        xy = p.icp_sigma_m if p.icp_sigma_xy_m is None else p.icp_sigma_xy_m
-        self.r = np.array([rp, rp, math.radians(yaw) ** 2, xy ** 2, xy ** 2,
+        xy = p.sigma_xy_m
+        self.r = np.array([rp, rp, math.radians(p.sigma_yaw_deg) ** 2, xy ** 2, xy ** 2,
                            p.icp_sigma_m ** 2])
         self.window_ns = p.innovation_window_s * 1e9
         self.m2: np.ndarray | None = None
@@ -627,14 +626,14 @@ def sparse_sweep_warnings(
     max_sigma_m: float = 0.003,
 ) -> list[str]:
     """A warning line when the gain takes ICP's step in x / y (nearly) whole
-    (``icp_sigma_xy_m`` below ``max_sigma_m``) while ICP's own median standard deviation there
+    (its σ in x / y below ``max_sigma_m``) while ICP's own median standard deviation there
     (``median_sigma``: :func:`icp_sigma` per axis, m) is above ``max_sigma_m``: sparse sweeps,
-    whose noise then passes into the trajectory (the committed small sample: σ 5 mm, registered
+    whose noise then passes into the trajectory (the committed small sample: σ 4.6 mm, registered
     APE 0.068 m against odometry's 0.014 m; full-rate HDL-32E sweeps: σ about 2 mm)."""
     if not params.enabled or not median_sigma:
         return []
     xy = [s for s in (median_sigma.get("x_m"), median_sigma.get("y_m")) if s is not None]
-    assumed = params.icp_sigma_m if params.icp_sigma_xy_m is None else params.icp_sigma_xy_m
+    assumed = params.sigma_xy_m
     if not xy or max(xy) <= max_sigma_m or assumed >= max_sigma_m:
         return []
     return [
