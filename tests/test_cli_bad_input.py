@@ -5,6 +5,7 @@ behind and none deleted (the working folder is compared before and after each ru
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 from pathlib import Path
@@ -408,3 +409,41 @@ def _icp_off(folder: Path) -> Path:
     cfg = folder / "icp_off.yaml"
     cfg.write_text("mapping:\n  registration:\n    enabled: false\n")
     return cfg
+
+
+def test_a_full_disk_is_one_error_line_and_a_rerun_continues(tmp_path, monkeypatch):
+    """The disk fills while build-map writes its cache (the OS's ENOSPC, injected at the 4th
+    terrain chunk): one line naming the file and what to do, exit 2, no partial file and no
+    map left; with room again, the rerun continues from the chunks that landed."""
+    import errno
+
+    cache, out = tmp_path / "cache", tmp_path / "map"
+    args = ["build-map", str(SMALL), "--segmenter", "labels", "--out", str(out),
+            "--cache-dir", str(cache)]
+    monkeypatch.setenv("TRAILMAP_CHUNK_ITEMS", "3")
+    real = Path.write_bytes
+    chunks: list[Path] = []
+
+    def write_bytes(self: Path, data: bytes) -> int:
+        if cache in self.parents and self.parent.parent.name == "terrain" and "chunk-" in self.name:
+            chunks.append(self)
+            if len(chunks) == 4:
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", write_bytes)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2, r.output
+    lines = [line for line in r.output.splitlines() if "error:" in line]
+    text = " ".join(r.output.split())
+    assert len(lines) == 1 and "Traceback" not in r.output
+    assert "No space left on device" in text and "trailmap cache --prune" in text
+    assert "chunk-00003" in text  # the file it could not write
+    assert not out.exists()
+    assert not [p for p in cache.rglob("*") if p.name.endswith(".partial")]
+    monkeypatch.undo()
+    monkeypatch.setenv("TRAILMAP_CHUNK_ITEMS", "3")
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "build.json").read_text())
+    assert report["counters"]["terrain"]["cached"] >= 3 * 3  # the three chunks that landed

@@ -137,7 +137,8 @@ def test_a_killed_build_resumes_to_the_same_map(tmp_path):
     assert pipe.counters["perception"].computed == used - pipe.counters["perception"].cached
     # the interrupted-and-resumed map equals a map built in one go (trailnet both times)
     fresh = tmp_path / "fresh"
-    Pipeline(PipelineConfig(), cache=None).build_map(SMALL, fresh)
+    with Pipeline(PipelineConfig(), cache=None) as one_go:
+        one_go.build_map(SMALL, fresh)
     a, b = _arrays(out), _arrays(fresh)
     assert a.keys() == b.keys()
     for k in a:
@@ -169,12 +170,34 @@ def test_damaged_entries_are_detected_reported_and_recomputed(tmp_path):
     assert 0 < report["counters"]["perception"]["computed"] < 20  # from the damaged chunk on
     assert report["counters"]["terrain"]["computed"] == 50  # stateful: from the start
     # and the result equals a build without any damaged cache
-    clean = Pipeline(PipelineConfig.model_validate(
-        {**LABELS, "mapping": {"association": {"radius_m": 0.25}}}), cache=None)
-    clean.build_map(SMALL, tmp_path / "clean")
+    with Pipeline(PipelineConfig.model_validate(
+            {**LABELS, "mapping": {"association": {"radius_m": 0.25}}}), cache=None) as clean:
+        clean.build_map(SMALL, tmp_path / "clean")
     a, b = _arrays(tmp_path / "m2"), _arrays(tmp_path / "clean")
     for k in ("points", "semantic_cost", "geometric_cost", "labels"):
         np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_a_throwaway_cache_is_removed_even_without_close(tmp_path):
+    """``cache=None`` (``--no-cache``): the temporary folder goes at close, and also when the
+    object is collected unclosed or the process exits, instead of piling up in /tmp."""
+    import gc
+
+    closed = StageCache(None)
+    (closed.root / "x").write_text("x")
+    closed.close()
+    dropped = StageCache(None)
+    root = dropped.root
+    (root / "terrain").mkdir()
+    del dropped
+    gc.collect()
+    assert not closed.root.exists() and not root.exists()
+    (tmp_path / "terrain").mkdir()
+    kept = StageCache(tmp_path)  # a named cache is never removed by it
+    kept.close()
+    del kept
+    gc.collect()
+    assert (tmp_path / "terrain").is_dir()
 
 
 def test_an_interrupted_registration_resumes_from_its_snapshot(tmp_path):

@@ -94,14 +94,18 @@ def strict_json(value: Any) -> Any:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (the folder must exist); returns the path."""
+    """Write ``data`` to ``path`` atomically (the folder must exist); returns the path. On a
+    failure nothing is left behind, and an OSError without a file name (a full disk) gets
+    ``path``'s."""
     target = Path(path)
     tmp = target.with_name(f".{target.name}.{os.getpid()}.partial")
     try:
         tmp.write_bytes(data)
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename is None:
+            raise OSError(exc.errno, exc.strerror, str(target)) from None
         raise
     return target
 

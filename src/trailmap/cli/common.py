@@ -4,6 +4,7 @@ display of the pipeline's stages."""
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import sys
@@ -128,6 +129,9 @@ def user_errors(fn):
     return wrapper
 
 
+_NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
 def _run_command(fn, args, kwargs):
     """``fn(*args, **kwargs)`` with user mistakes and interrupts turned into exit codes."""
     from pydantic import ValidationError
@@ -143,10 +147,17 @@ def _run_command(fn, args, kwargs):
         _error_line(validation_message("options", exc))
         raise typer.Exit(2) from None
     except OSError as exc:
+        what = exc.strerror or type(exc).__name__
+        where = f"{exc.filename}: " if exc.filename else ""
+        if exc.errno in _NO_ROOM:  # a full disk or quota, a file-size limit
+            disk = "there" if where else "on the disk of the outputs or of the stage cache"
+            _error_line(f"{where}{what}: free space {disk} (`trailmap cache --prune` removes "
+                        "stage-cache entries) or write to another disk (--cache-dir, --out); "
+                        "a rerun continues from what is cached")
+            raise typer.Exit(2) from None
         if exc.filename is None:
             raise
-        what = exc.strerror or type(exc).__name__
-        _error_line(f"{exc.filename}: {what} (check the path and its permissions)")
+        _error_line(f"{where}{what} (check the path and its permissions)")
         raise typer.Exit(2) from None
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"

@@ -33,12 +33,15 @@ import re
 import shutil
 import tempfile
 import time
+import weakref
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from trailmap.fileio import atomic_write_bytes
 
 __all__ = [
     "CACHE_ENV",
@@ -70,13 +73,6 @@ def digest_bytes(data: bytes, size: int = 8) -> str:
     """Hex digest of ``data`` (the first ``size`` bytes of its SHA-256: the hash that CPUs
     accelerate, 2-3x BLAKE2b's speed here on the cache's gigabytes per minute of log)."""
     return hashlib.sha256(data).hexdigest()[:2 * size]
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
@@ -238,7 +234,7 @@ class CacheEntry:
         p = self.path / _INFO
         if not p.exists():
             body = {"stage": self.stage, "key": self.key, "created": time.time(), **info}
-            _atomic_write(p, (json.dumps(body, indent=1, default=str) + "\n").encode())
+            atomic_write_bytes(p, (json.dumps(body, indent=1, default=str) + "\n").encode())
 
     def write_chunk(self, index: int, arrays: Mapping[str, np.ndarray]) -> str:
         """Write chunk ``index`` atomically; returns its file name."""
@@ -247,14 +243,14 @@ class CacheEntry:
         for i, p, _d in self.chunk_files():  # a recomputed chunk replaces a damaged one
             if i == index and p.name != name:
                 p.unlink(missing_ok=True)
-        _atomic_write(self.path / name, data)
+        atomic_write_bytes(self.path / name, data)
         return name
 
     def write_state(self, index: int, arrays: Mapping[str, np.ndarray]) -> None:
         """Snapshot a stateful stage after chunk ``index``; older snapshots are removed."""
         data = npz_bytes(arrays)
         name = f"state-{index:05d}.{digest_bytes(data)}.npz"
-        _atomic_write(self.path / name, data)
+        atomic_write_bytes(self.path / name, data)
         for p in self.path.iterdir():
             if _STATE_RE.match(p.name) and p.name != name:
                 p.unlink(missing_ok=True)
@@ -283,7 +279,7 @@ class CacheEntry:
             "finished": time.time(),
         }
         body["checksum"] = _json_checksum(body)
-        _atomic_write(self.path / _MANIFEST, (json.dumps(body, indent=1) + "\n").encode())
+        atomic_write_bytes(self.path / _MANIFEST, (json.dumps(body, indent=1) + "\n").encode())
         self._manifest = None
         for p in self.path.iterdir():
             if _STATE_RE.match(p.name):
@@ -323,6 +319,9 @@ class StageCache:
             root
         )
         self._created: list[Path] = []  # what this process created: see discard_created
+        # a throwaway cache goes at close, or when the object is collected / the process exits
+        self._cleanup = (weakref.finalize(self, shutil.rmtree, self.root, ignore_errors=True)
+                         if self.ephemeral else None)
 
     @staticmethod
     def default_root(output: str | os.PathLike | None = None) -> Path:
@@ -391,5 +390,5 @@ class StageCache:
         return n, size
 
     def close(self) -> None:
-        if self.ephemeral:
-            shutil.rmtree(self.root, ignore_errors=True)
+        if self._cleanup is not None:
+            self._cleanup()
