@@ -4,7 +4,8 @@ The bare reader (``mcap.reader.make_reader(...).iter_messages(topics=...)``) onl
 chunks and yields payloads; trailmap.io also deserialises them (rosbags typestore) and decodes
 them to numpy (LidarScan, RGB, depth in metres, intrinsics, poses). The figure of merit is the
 ratio of the two wall times (target <= 3x). A third pass times the frame API (RGB-D pairing and
-LiDAR scans ordered by stamp).
+LiDAR scans ordered by stamp), a fourth the same without decoding to arrays: build-map's reading
+thread, whose camera and LiDAR branches decode what they use (``reading_thread_s``).
 
 Usage: ``.venv/bin/python bench/bench_io.py [LOG] [--synthetic] [--seconds S] [--repeat N]``.
 Without LOG it uses data/samples/trail_p1.mcap when present (unless --synthetic), else writes a
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from trailmap.io import (
+    EncodedScan,
     decode_camera_info,
     decode_depth,
     decode_odometry,
@@ -243,16 +245,17 @@ def decoded(path: Path) -> tuple[float, int, dict[str, float], dict[str, int]]:
     return time.perf_counter() - t, n, per_role, counts
 
 
-def frames_api(path: Path) -> tuple[float, int, int]:
+def frames_api(path: Path, decode: bool = True) -> tuple[float, int, int]:
     """Seconds, RGB-D frames and scans through the frame API: the trajectory pass, then one
-    pass pairing RGB-D and ordering scans (``iter_sensor_frames``)."""
+    pass pairing RGB-D and ordering scans (``iter_sensor_frames``). ``decode=False`` is what
+    build-map's reading thread does (its branches decode the frames)."""
     t = time.perf_counter()
     with open_log(path) as r:
         roles = roles_for(r)
         traj, _ = load_trajectory(r, roles)
         frames = scans = 0
-        for item in iter_sensor_frames(r, roles, trajectory=traj):
-            if isinstance(item, LidarScan):
+        for item in iter_sensor_frames(r, roles, trajectory=traj, decode=decode):
+            if isinstance(item, LidarScan | EncodedScan):
                 scans += 1
             else:
                 frames += 1
@@ -287,6 +290,7 @@ def main() -> None:
         runs_bare = [bare(path, topics) for _ in range(args.repeat)]
         runs_dec = [decoded(path) for _ in range(args.repeat)]
         runs_frames = [frames_api(path) for _ in range(args.repeat)]
+        runs_reading = [frames_api(path, decode=False) for _ in range(args.repeat)]
         t_bare, n_bare, size = min(runs_bare)
         t_dec, n_dec, per_role, counts = min(runs_dec, key=lambda x: x[0])
         t_frames, n_frames, n_scans = min(runs_frames)
@@ -308,6 +312,7 @@ def main() -> None:
                 k: round(1e3 * per_role[k] / counts[k], 3) for k in sorted(per_role)
             },
             "frames_api_s": round(t_frames, 3),
+            "reading_thread_s": round(min(runs_reading)[0], 3),
             "rgbd_frames": n_frames,
             "scans": n_scans,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
@@ -329,6 +334,7 @@ def main() -> None:
         "decode_mb_per_s",
         "realtime_factor",
         "frames_api_s",
+        "reading_thread_s",
         "rgbd_frames",
         "scans",
         "peak_rss_mb",

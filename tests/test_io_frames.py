@@ -26,6 +26,8 @@ from tests.test_io_fixtures import (
 )
 from trailmap.errors import InputError
 from trailmap.io import (
+    EncodedRGBDFrame,
+    EncodedScan,
     RGBDReport,
     ScanReport,
     iter_lidar_scans,
@@ -284,6 +286,41 @@ def test_sensor_frames_in_one_pass_match_separate_passes(log, monkeypatch) -> No
         assert stamps == sorted(stamps)
     got = sorted((type(i).__name__, i.stamp_ns) for i in items)
     assert got == sorted((type(i).__name__, i.stamp_ns) for i in separate)
+
+
+def test_encoded_frames_decode_where_used_to_the_same_frames_and_counts(tmp_path: Path) -> None:
+    """``decode=False``: the reading pairs and orders without decoding (nothing counted as
+    decoded yet); decoding the items afterwards, corrupt ones included, gives the frames and
+    the report of the decoding read."""
+    ts, items = scenario(False)
+    rgb_topic = next(it.topic for it in items if it.topic.endswith("image_rect_color"))
+    rgb = [it for it in items if it.topic == rgb_topic]
+    rgb[2].msg.data = rgb[2].msg.data[:10]  # a truncated image: corrupt when decoded
+    lidar = [it for it in items if it.topic == LIDAR]
+    lidar[4].msg.data = lidar[4].msg.data[:100]  # a truncated cloud
+    path = write_mcap(tmp_path / "c.mcap", ts, items)
+    with open_log(path) as r:
+        roles = roles_for(r)
+        traj, _ = load_trajectory(r, roles)
+        reports = {True: (RGBDReport(), ScanReport()), False: (RGBDReport(), ScanReport())}
+        out = {}
+        for decode in (True, False):
+            rgbd, scans = reports[decode]
+            out[decode] = list(iter_sensor_frames(r, roles, trajectory=traj, rgbd_report=rgbd,
+                                                  scan_report=scans, decode=decode))
+    encoded = out[False]
+    assert {type(i) for i in encoded} == {EncodedRGBDFrame, EncodedScan}
+    rgbd, scans = reports[False]
+    assert rgbd.frames == scans.scans == rgbd.corrupt == scans.corrupt == 0  # none decoded yet
+    decoded = [f for f in (i.decode() for i in encoded) if f is not None]
+    assert len(decoded) == len(out[True]) == len(encoded) - 2
+    assert reports[False] == reports[True]
+    assert rgbd.corrupt == 1 and scans.corrupt == 1 and rgbd.frames == 4 and scans.scans == 9
+    for a, b in zip(decoded, out[True], strict=True):
+        assert type(a) is type(b) and a.stamp_ns == b.stamp_ns
+        for name in ("rgb", "depth", "labels", "points", "ring", "time"):
+            if hasattr(a, name):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
 
 
 def test_sensor_frame_of_first_message_or_default(tmp_path: Path) -> None:

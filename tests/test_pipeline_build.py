@@ -15,7 +15,15 @@ from typer.testing import CliRunner
 from trailmap.classes import TrailClass
 from trailmap.cli import app
 from trailmap.config import PipelineConfig
-from trailmap.io import iter_rgbd_frames, load_trajectory, open_log, roles_for
+from trailmap.io import (
+    RGBDReport,
+    ScanReport,
+    iter_rgbd_frames,
+    iter_sensor_frames,
+    load_trajectory,
+    open_log,
+    roles_for,
+)
 from trailmap.io.mapfile import load_map
 from trailmap.mapping.fusion import pair_keyframes
 from trailmap.mapping.params import MappingParams, RegistrationParams
@@ -216,6 +224,46 @@ def test_parallel_branches_build_the_same_map_as_a_serial_run():
     np.testing.assert_array_equal(a.labels, b.labels)
     np.testing.assert_array_equal(a.semantic_cost, b.semantic_cost)
     np.testing.assert_array_equal(a.geometric_cost, b.geometric_cost)
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
+    """The reading thread only reads, pairs and orders: RGB and depth images are decoded in
+    the camera branch's thread and LiDAR scans in the LiDAR branch's (a serial build decodes
+    in its one thread), every frame once."""
+    import threading
+    from collections import Counter
+
+    from trailmap.io import frames
+
+    calls: dict[str, Counter] = {}
+
+    def traced(name: str):
+        original = getattr(frames, name)
+
+        def decode(*a, **kw):
+            calls.setdefault(name, Counter())[threading.current_thread().name] += 1
+            return original(*a, **kw)
+        return decode
+
+    for name in ("decode_rgb", "decode_depth", "decode_pointcloud2"):
+        monkeypatch.setattr(frames, name, traced(name))
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    with Pipeline(cfg, parallel=parallel) as pipe:
+        result = pipe.build_map(SMALL, None)
+    assert result.counters["perception"].computed > 0
+    monkeypatch.undo()
+    with open_log(SMALL) as reader:  # how many frames and scans the build gets to decode
+        roles = roles_for(reader)
+        traj = load_trajectory(reader, roles)[0]
+        rgbd, scans = RGBDReport(), ScanReport()
+        for _ in iter_sensor_frames(reader, roles, trajectory=traj, rgbd_report=rgbd,
+                                    scan_report=scans):
+            pass
+    main = threading.main_thread().name
+    camera, lidar = ("trailmap-perception", "trailmap-terrain") if parallel else (main, main)
+    assert calls["decode_rgb"] == calls["decode_depth"] == Counter({camera: rgbd.frames})
+    assert calls["decode_pointcloud2"] == Counter({lidar: scans.scans})
 
 
 def test_an_error_in_a_branch_stops_the_run(monkeypatch):

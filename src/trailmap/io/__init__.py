@@ -19,6 +19,8 @@ from trailmap.io.decode import (
     decode_tf,
 )
 from trailmap.io.frames import (
+    EncodedRGBDFrame,
+    EncodedScan,
     RGBDReport,
     ScanReport,
     iter_lidar_scans,
@@ -61,6 +63,8 @@ __all__ = [
     "ROLES",
     "ROLE_FLAGS",
     "CorruptMessage",
+    "EncodedRGBDFrame",
+    "EncodedScan",
     "Extrinsic",
     "LogInfo",
     "LogReader",

@@ -4,6 +4,11 @@ Everything is aligned on header stamps (ns), not log times. Streams are read onc
 order, with a small reorder window so out-of-order stamps come out sorted; memory stays bounded
 by that window whatever the log's length. Whatever is dropped (unpaired, outside pose coverage,
 corrupt, late) is counted in a report dataclass the caller passes in: never silently.
+
+With ``decode=False`` the iterators yield :class:`EncodedRGBDFrame` / :class:`EncodedScan`
+(paired and ordered, not yet turned into arrays): the consumer decodes each in the thread that
+uses it (build-map's camera and LiDAR branches), so the reading thread only reads, pairs and
+orders. The same counts land in the reports either way.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import math
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from itertools import count
@@ -35,6 +41,8 @@ from trailmap.io.velodyne import VELODYNE_SCAN, decode_velodyne_scan
 from trailmap.types import CameraIntrinsics, LidarScan, RGBDFrame, Trajectory
 
 __all__ = [
+    "EncodedRGBDFrame",
+    "EncodedScan",
     "PoseReport",
     "RGBDReport",
     "ScanReport",
@@ -86,6 +94,16 @@ class _PoseGate:
             report.outside_pose += 1
             return False
         return True
+
+
+_COUNT_LOCK = threading.Lock()
+
+
+def _add(report: Any, name: str, n: int = 1) -> None:
+    """``report.name += n`` under one lock: the reading thread and a decoding thread may both
+    count the same field (``corrupt``)."""
+    with _COUNT_LOCK:
+        setattr(report, name, getattr(report, name) + n)
 
 
 def _decode(func: Any, msg: Any, topic: str | None, reader: LogReader, **kwargs: Any) -> Any:
@@ -154,7 +172,8 @@ def _pop_nearest(pending: list, stamp: int, tol: int) -> tuple[Any, int]:
 
 
 class _RGBDPairer:
-    """Pairs RGB with depth (and labels) by stamp; fed messages, yields frames in stamp order."""
+    """Pairs RGB with depth (and labels) by stamp; fed messages, yields encoded frames in stamp
+    order (:meth:`decode` turns one into arrays, in whichever thread uses it)."""
 
     def __init__(
         self,
@@ -187,12 +206,12 @@ class _RGBDPairer:
         self.noted = False
         self.before = {t: reader.report.corrupt[t] for t in self.pend}
 
-    def feed(self, m: Message) -> Iterator[RGBDFrame]:
+    def feed(self, m: Message) -> Iterator[EncodedRGBDFrame]:
         if m.topic in (self.info, self.dinfo):
             try:
                 self.known[m.topic] = _decode(decode_camera_info, m.msg, m.topic, self.reader)
             except CorruptMessage:
-                self.rep.corrupt += 1
+                _add(self.rep, "corrupt")
             return
         stamp, from_log = _header_stamp(m.msg, m.log_time_ns)
         self.rep.stamps_from_log_time += from_log
@@ -204,13 +223,13 @@ class _RGBDPairer:
         self.newest = max(self.newest, stamp)
         yield from self._flush(self.newest - self.window - self.tol)
 
-    def finish(self) -> Iterator[RGBDFrame]:
+    def finish(self) -> Iterator[EncodedRGBDFrame]:
         yield from self._flush(math.inf)
         self.rep.unpaired_depth += len(self.pend[self.depth])
         for t, n in self.before.items():
-            self.rep.corrupt += self.reader.report.corrupt[t] - n
+            _add(self.rep, "corrupt", self.reader.report.corrupt[t] - n)
 
-    def _flush(self, limit: float) -> Iterator[RGBDFrame]:
+    def _flush(self, limit: float) -> Iterator[EncodedRGBDFrame]:
         rep, queue = self.rep, self.pend[self.rgb]
         while queue and queue[0][0] <= limit:
             stamp, _, rmsg = queue.pop(0)
@@ -227,30 +246,53 @@ class _RGBDPairer:
             if k_depth is None:
                 rep.no_camera_info += 1
                 continue
-            try:
-                rgb_img = _decode(decode_rgb, rmsg, self.rgb, self.reader)
-                depth_img = _decode(decode_depth, dmsg, self.depth, self.reader)
-                lab = None
-                if lmsg is not None:
-                    lab = _decode(decode_labels, lmsg, self.labels, self.reader)
-            except CorruptMessage:
-                rep.corrupt += 1
-                continue
-            if self.labels:
-                if lab is None:
-                    rep.labels_missing += 1
-                else:
-                    rep.labels_matched += 1
-            size = (k_depth.width, k_depth.height)
-            if size != (depth_img.shape[1], depth_img.shape[0]) and not self.noted:
-                self.noted = True
-                rep.notes.append(
-                    f"camera_info is {size[0]}x{size[1]} but depth is "
-                    f"{depth_img.shape[1]}x{depth_img.shape[0]}: intrinsics do not fit the depth"
-                )
+            # the stamp holds its place in the order whether or not its images decode
             self.last = stamp
-            rep.frames += 1
-            yield RGBDFrame(stamp, rgb_img, depth_img, k_depth, lab, k_rgb)
+            yield EncodedRGBDFrame(stamp, rmsg, dmsg, lmsg, k_depth, k_rgb, self)
+
+    def decode(self, enc: EncodedRGBDFrame) -> RGBDFrame | None:
+        """The frame's arrays; None (counted ``corrupt``) when an image does not decode.
+        Called from the thread that uses the frame, in stamp order."""
+        rep = self.rep
+        try:
+            rgb_img = _decode(decode_rgb, enc.rgb, self.rgb, self.reader)
+            depth_img = _decode(decode_depth, enc.depth, self.depth, self.reader)
+            lab = None
+            if enc.labels is not None:
+                lab = _decode(decode_labels, enc.labels, self.labels, self.reader)
+        except CorruptMessage:
+            _add(rep, "corrupt")
+            return None
+        if self.labels:
+            _add(rep, "labels_missing" if lab is None else "labels_matched")
+        k_depth = enc.intrinsics
+        size = (k_depth.width, k_depth.height)
+        if size != (depth_img.shape[1], depth_img.shape[0]) and not self.noted:
+            self.noted = True
+            rep.notes.append(
+                f"camera_info is {size[0]}x{size[1]} but depth is "
+                f"{depth_img.shape[1]}x{depth_img.shape[0]}: intrinsics do not fit the depth"
+            )
+        _add(rep, "frames")
+        return RGBDFrame(enc.stamp_ns, rgb_img, depth_img, k_depth, lab, enc.rgb_intrinsics)
+
+
+@dataclass(frozen=True)
+class EncodedRGBDFrame:
+    """An RGB-D frame paired by stamp (ns) and admitted (pose coverage, order), its images
+    still messages: :meth:`decode` gives the :class:`RGBDFrame`, or None when an image is
+    corrupt (counted in the pairing's report)."""
+
+    stamp_ns: int
+    rgb: Any
+    depth: Any
+    labels: Any | None
+    intrinsics: CameraIntrinsics
+    rgb_intrinsics: CameraIntrinsics | None
+    _pairer: _RGBDPairer = field(repr=False, compare=False)
+
+    def decode(self) -> RGBDFrame | None:
+        return self._pairer.decode(self)
 
 
 def iter_rgbd_frames(
@@ -263,18 +305,21 @@ def iter_rgbd_frames(
     max_pose_gap_s: float | None = 1.0,
     intrinsics: CameraIntrinsics | None = None,
     report: RGBDReport | None = None,
-) -> Iterator[RGBDFrame]:
+    decode: bool = True,
+) -> Iterator[RGBDFrame] | Iterator[EncodedRGBDFrame]:
     """RGB + depth (+ labels) paired by header stamp within ``tolerance_s``, in stamp order.
 
     ``intrinsics`` is the fallback (robot profile) when the log has no camera_info. With a
     ``trajectory``, frames outside its span or inside a pose gap over ``max_pose_gap_s`` are
     dropped. Counts land in ``report``. Missing roles raise :class:`InputError` right away.
+    ``decode=False`` yields :class:`EncodedRGBDFrame` for the consumer to decode.
     """
     return _one_pass(
         reader,
         roles,
         _PoseGate(trajectory, max_pose_gap_s),
         reorder_window_s,
+        decode,
         rgbd=report if report is not None else RGBDReport(),
         tolerance_s=tolerance_s,
         intrinsics=intrinsics,
@@ -310,7 +355,8 @@ class ScanReport:
 
 
 class _ScanOrderer:
-    """Orders LiDAR scans by stamp within a window; fed messages, yields decoded scans."""
+    """Orders LiDAR scans by stamp within a window; fed messages, yields encoded scans
+    (:meth:`decode` turns one into a :class:`LidarScan`)."""
 
     def __init__(
         self,
@@ -332,7 +378,7 @@ class _ScanOrderer:
         self.newest = -math.inf
         self.before = reader.report.corrupt[self.topic]
 
-    def feed(self, m: Message) -> Iterator[LidarScan]:
+    def feed(self, m: Message) -> Iterator[EncodedScan]:
         self.rep.messages += 1
         stamp, from_log = _header_stamp(m.msg, m.log_time_ns)
         self.rep.stamps_from_log_time += from_log
@@ -340,36 +386,49 @@ class _ScanOrderer:
         self.newest = max(self.newest, stamp)
         yield from self._emit(self.newest - self.window)
 
-    def finish(self) -> Iterator[LidarScan]:
+    def finish(self) -> Iterator[EncodedScan]:
         yield from self._emit(math.inf)
-        self.rep.corrupt += self.reader.report.corrupt[self.topic] - self.before
+        _add(self.rep, "corrupt", self.reader.report.corrupt[self.topic] - self.before)
 
-    def _emit(self, limit: float) -> Iterator[LidarScan]:
-        rep = self.rep
+    def _emit(self, limit: float) -> Iterator[EncodedScan]:
         while self.heap and self.heap[0][0] <= limit:
             stamp, _, msg = heapq.heappop(self.heap)
-            if not self.gate.admit(stamp, self.last, rep):
+            if not self.gate.admit(stamp, self.last, self.rep):
                 continue
-            try:  # the stamp may be the log time: point times are relative to it
-                if self.packets:
-                    scan = _decode(
-                        decode_velodyne_scan,
-                        msg,
-                        self.topic,
-                        self.reader,
-                        stamp=stamp,
-                        model=self.model,
-                    )
-                else:
-                    scan = _decode(decode_pointcloud2, msg, self.topic, self.reader, stamp=stamp)
-            except CorruptMessage:
-                rep.corrupt += 1
-                continue
-            rep.without_time += scan.time is None
-            rep.without_ring += scan.ring is None
-            self.last = stamp
-            rep.scans += 1
-            yield scan
+            self.last = stamp  # its place in the order, whether or not it decodes
+            yield EncodedScan(stamp, msg, self)
+
+    def decode(self, enc: EncodedScan) -> LidarScan | None:
+        """The scan's arrays; None (counted ``corrupt``) when the message does not decode.
+        The stamp may be the log time: point times are relative to it."""
+        rep = self.rep
+        try:
+            if self.packets:
+                scan = _decode(decode_velodyne_scan, enc.msg, self.topic, self.reader,
+                               stamp=enc.stamp_ns, model=self.model)
+            else:
+                scan = _decode(decode_pointcloud2, enc.msg, self.topic, self.reader,
+                               stamp=enc.stamp_ns)
+        except CorruptMessage:
+            _add(rep, "corrupt")
+            return None
+        rep.without_time += scan.time is None
+        rep.without_ring += scan.ring is None
+        rep.scans += 1
+        return scan
+
+
+@dataclass(frozen=True)
+class EncodedScan:
+    """A LiDAR scan ordered by stamp (ns) and admitted, still a message: :meth:`decode` gives
+    the :class:`LidarScan` (sensor frame), or None when it is corrupt (counted)."""
+
+    stamp_ns: int
+    msg: Any
+    _orderer: _ScanOrderer = field(repr=False, compare=False)
+
+    def decode(self) -> LidarScan | None:
+        return self._orderer.decode(self)
 
 
 def iter_lidar_scans(
@@ -380,16 +439,19 @@ def iter_lidar_scans(
     reorder_window_s: float = 0.5,
     max_pose_gap_s: float | None = 1.0,
     report: ScanReport | None = None,
-) -> Iterator[LidarScan]:
+    decode: bool = True,
+) -> Iterator[LidarScan] | Iterator[EncodedScan]:
     """LiDAR scans (sensor frame) in header-stamp order; counts land in ``report``.
 
     With a ``trajectory``, scans outside its span or inside a pose gap are dropped and counted.
+    ``decode=False`` yields :class:`EncodedScan` for the consumer to decode.
     """
     return _one_pass(
         reader,
         roles,
         _PoseGate(trajectory, max_pose_gap_s),
         reorder_window_s,
+        decode,
         scans=report if report is not None else ScanReport(),
     )
 
@@ -405,7 +467,8 @@ def iter_sensor_frames(
     intrinsics: CameraIntrinsics | None = None,
     rgbd_report: RGBDReport | None = None,
     scan_report: ScanReport | None = None,
-) -> Iterator[RGBDFrame | LidarScan]:
+    decode: bool = True,
+) -> Iterator[RGBDFrame | LidarScan] | Iterator[EncodedRGBDFrame | EncodedScan]:
     """RGB-D frames and LiDAR scans from ONE pass over the log (each kind in stamp order).
 
     Same options as :func:`iter_rgbd_frames` and :func:`iter_lidar_scans`; a standalone MCAP
@@ -416,6 +479,7 @@ def iter_sensor_frames(
         roles,
         _PoseGate(trajectory, max_pose_gap_s),
         reorder_window_s,
+        decode,
         rgbd=rgbd_report if rgbd_report is not None else RGBDReport(),
         scans=scan_report if scan_report is not None else ScanReport(),
         tolerance_s=tolerance_s,
@@ -428,6 +492,7 @@ def _one_pass(
     roles: RoleAssignment,
     gate: _PoseGate,
     reorder_window_s: float,
+    decode: bool,
     *,
     rgbd: RGBDReport | None = None,
     scans: ScanReport | None = None,
@@ -445,7 +510,8 @@ def _one_pass(
         )
     if scans is not None:
         procs.append(_ScanOrderer(reader, roles, gate, reorder_window_s, scans))
-    return _run(reader, procs)
+    items = _run(reader, procs)
+    return _decoded(items) if decode else items
 
 
 def _run(reader: LogReader, procs: list[Any]) -> Iterator[Any]:
@@ -457,3 +523,11 @@ def _run(reader: LogReader, procs: list[Any]) -> Iterator[Any]:
                 yield from p.feed(m)
     for p in procs:
         yield from p.finish()
+
+
+def _decoded(items: Iterator[EncodedRGBDFrame | EncodedScan]) -> Iterator[Any]:
+    """The items decoded where they are read; the corrupt ones (counted) left out."""
+    for item in items:
+        out = item.decode()
+        if out is not None:
+            yield out

@@ -36,6 +36,8 @@ from trailmap.config import PipelineConfig
 from trailmap.errors import DamagedLogError, InputError
 from trailmap.evaluation.build_truth import evaluate_build, find_build_truth
 from trailmap.io import (
+    EncodedRGBDFrame,
+    EncodedScan,
     LogReader,
     RGBDReport,
     ScanReport,
@@ -519,17 +521,18 @@ class Pipeline:
         if "terrain" in todo:
             runs["terrain"] = self._terrain_run(lg, *todo["terrain"], deskew=deskew)
         rgbd_report, scan_report = RGBDReport(), ScanReport()
+        # the reading thread reads, pairs and orders; each branch decodes what it uses
         if len(runs) == 2:
             stream: Iterator = iter_sensor_frames(
                 lg.reader, lg.roles, trajectory=trajectory, rgbd_report=rgbd_report,
-                scan_report=scan_report,
+                scan_report=scan_report, decode=False,
             )
         elif "perception" in runs:
             stream = iter_rgbd_frames(lg.reader, lg.roles, trajectory=trajectory,
-                                      report=rgbd_report)
+                                      report=rgbd_report, decode=False)
         else:
             stream = iter_lidar_scans(lg.reader, lg.roles, trajectory=trajectory,
-                                      report=scan_report)
+                                      report=scan_report, decode=False)
         for stage, run in runs.items():
             topic = lg.roles["rgb" if stage == "perception" else "lidar"]
             info = lg.reader.topics.get(topic)
@@ -542,11 +545,12 @@ class Pipeline:
         if self.parallel and len(runs) == 2:  # the camera and the LiDAR branch side by side
             if join is not None and not any(run.skip for run in runs.values()):
                 join.attach(runs)
-            branches = {stage: _Branch(stage, run, self.progress) for stage, run in runs.items()}
+            branches = {stage: _Branch(stage, run, self.progress, decodes=True)
+                        for stage, run in runs.items()}
             try:
                 for item in stream:
                     t0 = time.perf_counter()
-                    branches["terrain" if isinstance(item, LidarScan) else "perception"].put(item)
+                    branches["terrain" if isinstance(item, EncodedScan) else "perception"].put(item)
                     busy += time.perf_counter() - t0  # waiting for a branch to take it
             finally:
                 for b in branches.values():
@@ -561,14 +565,15 @@ class Pipeline:
                 join.raise_error()
         else:
             for item in stream:
-                stage = "terrain" if isinstance(item, LidarScan) else "perception"
+                stage = "terrain" if isinstance(item, EncodedScan) else "perception"
                 t0, c0 = time.perf_counter(), time.thread_time()
-                runs[stage].feed(item)
+                decoded = _feed_decoded(runs[stage], item)
                 dt = time.perf_counter() - t0
                 busy += dt
                 self._clock.seconds[stage] += dt
                 self._clock.cpu[stage] += time.thread_time() - c0
-                self.progress.advance(stage)
+                if decoded:
+                    self.progress.advance(stage)
         self._clock.seconds["read"] += time.perf_counter() - t_read - busy
         extra = {"pose_lines": lg.pose_lines, "read_lines": lg.reader.report.lines(),
                  "start_pose": trajectory.transforms_at([trajectory.start_ns])[0].tolist(),
@@ -1200,21 +1205,32 @@ def _resume_point(entry: CacheEntry, chunks: int, names: list[str]
     return chunks, names, None if snapshot is None else snapshot[1]
 
 
+def _feed_decoded(run: _ChunkedRun, item: EncodedRGBDFrame | EncodedScan) -> bool:
+    """Decode ``item`` here (in the thread of the stage that uses it) and feed it to ``run``;
+    False when it was corrupt (counted in the reading's report, not fed)."""
+    frame = item.decode()
+    if frame is None:
+        return False
+    run.feed(frame)
+    return True
+
+
 class _Branch:
     """One stage fed from its own thread: the camera branch (segmentation, semantic cloud) and
     the LiDAR branch (deskew, terrain analysis) of build-map run side by side, both cores busy
     (torch, Open3D and numpy release the GIL in their kernels). Items arrive in log order
     through a bounded queue, so the stage sees exactly the sequence of a serial run and its
-    results are identical. An error in the branch stops the read at the next item."""
+    results are identical. With ``decodes`` the items are encoded sensor frames, decoded here.
+    An error in the branch stops the read at the next item."""
 
     _END = object()
 
     def __init__(self, stage: str, run: _ChunkedRun, progress: StageProgress,
-                 depth: int = 8) -> None:
+                 depth: int = 8, *, decodes: bool = False) -> None:
         import queue
         import threading
 
-        self.stage, self.run, self.progress = stage, run, progress
+        self.stage, self.run, self.progress, self.decodes = stage, run, progress, decodes
         self.seconds = self.cpu_seconds = 0.0  # wall and this thread's CPU in the stage
         self.error: BaseException | None = None
         self.stopping = False
@@ -1231,10 +1247,15 @@ class _Branch:
                 continue  # drain
             try:
                 t0, c0 = time.perf_counter(), time.thread_time()
-                self.run.feed(item)
+                if self.decodes:
+                    fed = _feed_decoded(self.run, item)
+                else:
+                    self.run.feed(item)
+                    fed = True
                 self.seconds += time.perf_counter() - t0
                 self.cpu_seconds += time.thread_time() - c0
-                self.progress.advance(self.stage)
+                if fed:
+                    self.progress.advance(self.stage)
             except BaseException as exc:  # re-raised in the reading thread
                 self.error = exc
 
