@@ -19,7 +19,7 @@ help:
 	@echo "make setup-yolo  the Ultralytics environment of the yolo backend (~6 GB, cached)"
 	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
-	@echo "make bench-long  build-map on a 10-minute drive (time per frame, peak RSS; long)"
+	@echo "make bench-long  only build-map's bench, 60 s and 10-minute drives (part of make bench)"
 	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
 	@echo "make model    train the shipped model's recipe (many worlds), evaluate on held-out worlds (long)"
@@ -154,7 +154,8 @@ bench: $(VENV)/.installed $(SAMPLES)/.standard
 	$(BIN)/pip install -q -e '.[dev,bench]'
 	$(BIN)/python bench/run.py
 
-# build-map on a 10-minute drive: time per frame in the first and last minute, peak RSS (long)
+# build-map's bench alone: the 60 s recording and a 10-minute drive (time per frame in its first
+# and last minute, peak RSS); make bench runs it too
 bench-long: $(VENV)/.installed
 	$(BIN)/pip install -q -e '.[dev,bench]'
 	$(BIN)/python bench/bench_pipeline.py --minutes 10

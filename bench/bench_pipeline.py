@@ -11,12 +11,16 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
 - the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
   zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
   a changed terrain setting; the cache size per minute of log, per stage;
-- with ``--minutes M``, also a cold build of an M-minute drive: wall ms per RGB-D frame and
-  per scan in its first and in its last minute (target: last within 20 % of first) and peak
-  RSS (target <= 4 GB).
+- a cold build of an M-minute drive (``--minutes``, 10 by default, 0 skips it): wall ms per
+  RGB-D frame and per scan in its first and in its last minute (target: last within 20 % of
+  first) and peak RSS (target <= 4 GB). Its recording takes about 1.5 GB of disk per minute
+  (generated once, 12 minutes on a fast 2-core machine) and its cache about 1.1 GB per minute
+  while it runs; with too little free disk the drive is skipped with a note saying how much
+  it needs.
 
 Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
-prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording.
+prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording
+and no long drive.
 Timings depend on what else the machine runs: the load average is recorded with them.
 """
 
@@ -42,10 +46,14 @@ from trailmap.pipeline import STAGES, Pipeline, StageCache, StageProgress
 BENCH = Path(__file__).resolve().parent
 
 
-def _recording(seconds: float) -> Path:
+def _recording_path(seconds: float) -> Path:
     name = f"pipeline_p1_{seconds / 60:g}min.mcap" if seconds >= 600 else \
         f"pipeline_p1_{seconds:g}s.mcap"
-    path = BENCH / "recordings" / name
+    return BENCH / "recordings" / name
+
+
+def _recording(seconds: float) -> Path:
+    path = _recording_path(seconds)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         trailmap = Path(sys.executable).with_name("trailmap")
@@ -54,6 +62,31 @@ def _recording(seconds: float) -> Path:
         subprocess.run([str(trailmap), "simulate", "--route", "path1", "--seed", "41",
                         "--duration", str(seconds), *longer, "--out", str(path)], check=True)
     return path
+
+
+# disk per minute of drive, with a margin over what was measured (the 10-minute recording
+# 15.2 GB, one build's cache 1.1 GB a minute, almost all of it the terrain entry)
+RECORDING_GB_PER_MIN = 1.6
+CACHE_GB_PER_MIN = 1.2
+
+
+def _short_of_disk(minutes: float, work: Path) -> str | None:
+    """Why an M-minute drive cannot run here (too little free disk), or None."""
+    rec = _recording_path(60.0 * minutes)
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    tmp = work.parent  # the cache goes in a temporary folder there
+    need = {tmp: CACHE_GB_PER_MIN * minutes}  # GB per folder, folders on one disk summed
+    if not rec.exists():
+        if os.stat(rec.parent).st_dev == os.stat(tmp).st_dev:
+            need[tmp] += RECORDING_GB_PER_MIN * minutes
+        else:
+            need[rec.parent] = RECORDING_GB_PER_MIN * minutes
+    for folder, gb in need.items():
+        free = shutil.disk_usage(folder).free / 1e9
+        if free < gb:
+            return (f"{free:.1f} GB free under {folder}, the drive needs about {gb:.0f} GB "
+                    "(free some, or run with --minutes 0)")
+    return None
 
 
 def _build(log: Path, cache: Path, out: Path, **options) -> tuple[float, Pipeline]:
@@ -184,8 +217,9 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--minutes", type=float, default=0.0,
-                    help="also time a cold build of a drive this long (e.g. 10)")
+    ap.add_argument("--minutes", type=float, default=None,
+                    help="also time a cold build of a drive this long (default 10, 0 = none; "
+                    "--quick: none)")
     ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
                     help="keyframe selection: fuse a frame after M metres or DEG degrees "
                     "(default: the config's; 0 0 = every frame)")
@@ -198,6 +232,7 @@ def main() -> int:
         "semantic_cloud__keyframe_distance_m": args.keyframes[0],
         "semantic_cloud__keyframe_angle_deg": args.keyframes[1]}
     seconds = 10.0 if args.quick else args.seconds
+    minutes = args.minutes if args.minutes is not None else (0.0 if args.quick else 10.0)
     log = _recording(seconds)
     work = Path(tempfile.mkdtemp(prefix="trailmap-bench-pipeline-"))
     cache = work / "cache"
@@ -213,10 +248,13 @@ def main() -> int:
             sizes[info.stage] = sizes.get(info.stage, 0) + info.size_bytes
         # the terrain rebuild added a second terrain / fusion / registration / map entry
         per_min = {s: sizes.get(s, 0) / 1e6 / (seconds / 60.0) for s in STAGES}
-        long = None
-        if args.minutes > 0:
-            long_s = 60.0 * args.minutes
-            long = _cold(_recording(long_s), work / "cache-long", work / "long", options)
+        long, skipped = None, None
+        if minutes > 0:
+            shutil.rmtree(cache, ignore_errors=True)  # room for the long drive's cache
+            skipped = _short_of_disk(minutes, work)
+            if skipped is None:
+                long = _cold(_recording(60.0 * minutes), work / "cache-long", work / "long",
+                             options)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",
@@ -245,12 +283,14 @@ def main() -> int:
         {"metric": "cold stage seconds", "value": measured["stage_seconds"]},
     ]
     if long is not None:
-        figures += _long_figures(long, 60.0 * args.minutes)
+        figures += _long_figures(long, 60.0 * minutes)
+    elif skipped is not None:
+        figures.append({"metric": f"{minutes:g}-minute drive", "value": "skipped: " + skipped})
     out = BENCH / "results"
     out.mkdir(exist_ok=True)
     (out / "pipeline.json").write_text(json.dumps({"figures": figures}, indent=1) + "\n")
     table = Table(title=f"build-map, {seconds:g} s full-rate recording"
-                  + (f" and a {args.minutes:g}-minute drive" if long is not None else ""))
+                  + (f" and a {minutes:g}-minute drive" if long is not None else ""))
     for col in ("figure", "value", "target", "ok"):
         table.add_column(col)
     for f in figures:
