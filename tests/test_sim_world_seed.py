@@ -30,9 +30,14 @@ DEFAULT_WORLD = REPO / "configs" / "worlds" / "trail_park.yaml"
 # array, its sum and three fixed random projections, compared to a relative 1e-9: numpy's
 # AVX-512 kernels round some float functions in the last bit otherwise than its AVX2 ones (the
 # heightfield differs by 2e-15 m between such CPUs), so the bytes of the floats are not the
-# same on every machine.
+# same on every machine. For the same reason a rendered frame can differ by a level or two in
+# a few hundred pixels (numpy limited to its baseline x86-64-v2 kernels: 209 values, one
+# frame): the drive's fingerprint (tests/data/standard_frames.json) holds every file's digest
+# but the JPEG frames', which are compared as 40x40-pixel block means to 0.05 levels (such a
+# CPU moves them by 0.003; consecutive frames differ by up to 20).
 STANDARD_WORLD = Path(__file__).parent / "data" / "standard_world.json"
-STANDARD_FRAMES_SHA256 = "3b95bde4a3dea283bb7643ced7da4b2e9fe0eeb6382cba863307242eda63ed39"
+STANDARD_FRAMES = Path(__file__).parent / "data" / "standard_frames.json"
+FRAME_BLOCK = 40  # pixels
 
 
 def world_digest(w) -> str:
@@ -105,17 +110,36 @@ def test_standard_world_is_unchanged(base):
     assert "appearance" not in base.model_dump(mode="json")
 
 
+def frames_fingerprint(folder: Path) -> dict:
+    """Per file of a dataset folder: its SHA-256, or for a JPEG frame its block means (see
+    STANDARD_FRAMES), rounded to 0.001 levels."""
+    import cv2
+
+    out: dict = {}
+    for p in sorted(p for p in folder.rglob("*") if p.is_file()):
+        name = p.relative_to(folder).as_posix()
+        if p.suffix == ".jpg":
+            img = cv2.imread(str(p)).astype(np.float64)
+            h, w, c = img.shape
+            blocks = img.reshape(h // FRAME_BLOCK, FRAME_BLOCK, w // FRAME_BLOCK, FRAME_BLOCK, c)
+            out[name] = np.round(blocks.mean(axis=(1, 3)), 3).tolist()
+        else:
+            out[name] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
 def test_short_standard_drive_renders_the_same_frames(tmp_path):
     world = build_world(load_world(DEFAULT_WORLD))
     out = tmp_path / "ds"
     simulate(world, SimConfig(), load_profile("husky_hdl32e_zed2i"), "path1", 5, 2.0, [], out)
-    h = hashlib.sha256()
-    files = sorted(p for p in out.rglob("*") if p.is_file())
-    assert sum(p.suffix == ".jpg" for p in files) == 6
-    for p in files:
-        h.update(p.relative_to(tmp_path).as_posix().encode())
-        h.update(p.read_bytes())
-    assert h.hexdigest() == STANDARD_FRAMES_SHA256
+    got, want = frames_fingerprint(out), json.loads(STANDARD_FRAMES.read_text())
+    assert got.keys() == want.keys()
+    assert sum(name.endswith(".jpg") for name in got) == 6
+    for name, value in want.items():
+        if isinstance(value, str):
+            assert got[name] == value, name
+        else:
+            np.testing.assert_allclose(got[name], value, rtol=0, atol=0.05, err_msg=name)
 
 
 def test_same_seed_same_world_other_seed_other_world():
