@@ -1344,8 +1344,12 @@ class _Join:
         tap(runs["perception"], self._frames)
         tap(runs["terrain"], self._clouds)
         tap(runs["terrain"], self._registration)  # every scan, as the cache will give it
-        register = self._reg_run.compute
-        self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
+        if pipe.config.mapping.registration.source != "scan":
+            register = self._reg_run.compute
+            self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
+        # else registration reads the stamp, the sensor pose and the scan sample, which the
+        # cache stores as they are (int64, float64, float32): the roundtrip (9 ms of CPU a
+        # scan, almost all of it the terrain cloud) would give them back unchanged
         self._roundtrip = {  # in the fusion thread, off the branches' threads
             id(self._frames): lambda c: decode_perception(encode_perception([c]))[0],
             id(self._clouds): roundtrip_terrain}
@@ -1364,12 +1368,19 @@ class _Join:
 
     def _work(self) -> None:
         max_dt = self.pipe.config.mapping.association.max_pair_dt_s
+        roundtrip = self._roundtrip[id(self._clouds)]
+        last: tuple[Any, Any] = (None, None)  # the last cloud paired, as the cache gives it
         try:
-            for pair in pair_keyframes(self._stream(self._frames), self._stream(self._clouds),
-                                       max_dt, self.dropped):
+            # clouds are paired by stamp as computed and only the paired ones roundtripped
+            # (with keyframes, 3 in 10 of them)
+            for frame, cloud in pair_keyframes(self._stream(self._frames),
+                                               self._stream(self._clouds, convert=False),
+                                               max_dt, self.dropped):
                 if self.stopping:
                     break
-                self._feed(pair)
+                if last[0] is not cloud:
+                    last = (cloud, roundtrip(cloud))
+                self._feed((frame, last[1]))
         except BaseException as exc:  # re-raised in the reading thread
             self.error = exc
         for q in (self._frames, self._clouds):
