@@ -1308,7 +1308,9 @@ class _Join:
         self._thread = None
         self._registration: _Branch | None = None
         self._reg_run: _ChunkedRun | None = None
-        self._roundtrip: dict[int, Callable[[Any], Any]] = {}
+        # each item through the cache codec, as a later run reads it (in the fusion thread)
+        self._frame_roundtrip: Callable[[Any], Any] | None = None
+        self._cloud_roundtrip: Callable[[Any], Any] | None = None
 
     def attach(self, runs: dict[str, _ChunkedRun]) -> None:
         """Tap the perception and terrain runs' outputs and start the threads."""
@@ -1350,15 +1352,13 @@ class _Join:
         # else registration reads the stamp, the sensor pose and the scan sample, which the
         # cache stores as they are (int64, float64, float32): the roundtrip (9 ms of CPU a
         # scan, almost all of it the terrain cloud) would give them back unchanged
-        self._roundtrip = {  # in the fusion thread, off the branches' threads
-            id(self._frames): lambda c: decode_perception(encode_perception([c]))[0],
-            id(self._clouds): roundtrip_terrain}
+        self._frame_roundtrip = lambda c: decode_perception(encode_perception([c]))[0]
+        self._cloud_roundtrip = roundtrip_terrain
         self._thread = threading.Thread(target=self._work, name="trailmap-fusion", daemon=True)
         self._thread.start()
         self.attached = True
 
-    def _stream(self, q, convert: bool = True) -> Iterator[Any]:
-        roundtrip = self._roundtrip.get(id(q)) if convert else None
+    def _stream(self, q, roundtrip: Callable[[Any], Any] | None = None) -> Iterator[Any]:
         while True:
             item = q.get()
             if item is self._END:
@@ -1368,14 +1368,14 @@ class _Join:
 
     def _work(self) -> None:
         max_dt = self.pipe.config.mapping.association.max_pair_dt_s
-        roundtrip = self._roundtrip[id(self._clouds)]
+        roundtrip = self._cloud_roundtrip
         last: tuple[Any, Any] = (None, None)  # the last cloud paired, as the cache gives it
         try:
             # clouds are paired by stamp as computed and only the paired ones roundtripped
             # (with keyframes, 3 in 10 of them)
-            for frame, cloud in pair_keyframes(self._stream(self._frames),
-                                               self._stream(self._clouds, convert=False),
-                                               max_dt, self.dropped):
+            for frame, cloud in pair_keyframes(self._stream(self._frames, self._frame_roundtrip),
+                                               self._stream(self._clouds), max_dt,
+                                               self.dropped):
                 if self.stopping:
                     break
                 if last[0] is not cloud:
@@ -1385,7 +1385,7 @@ class _Join:
             self.error = exc
         for q in (self._frames, self._clouds):
             if id(q) not in self._ended:
-                for _ in self._stream(q, convert=False):
+                for _ in self._stream(q):
                     pass
 
     def close(self) -> None:
