@@ -4,10 +4,11 @@ Generates (once, into bench/recordings/, git-ignored) a recording of route path1
 sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
 
 - the cold build-map (empty cache) in a child process, as ``trailmap build-map`` runs it (the
-  camera and the LiDAR branch in two threads): wall time, real-time factor (log seconds / wall
-  seconds, target >= 1), CPU-seconds per log-second (all threads, ``time.process_time``), wall
-  ms per item of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS
-  (``ru_maxrss`` of the child and of its children);
+  camera and the LiDAR branch side by side, the terrain and the registration stage in
+  processes of their own): wall time, real-time factor (log seconds / wall seconds, target
+  >= 1), CPU-seconds per log-second (all threads and the stages' processes), wall ms per item
+  of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS (``ru_maxrss``
+  of the build's process plus each stage process's own: an upper bound);
 - the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
   zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
   a changed terrain setting; the cache size per minute of log, per stage;
@@ -116,11 +117,16 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
     stamps = _Stamps()
     cfg = load_config().with_options(**json.loads(options))
     pipe = Pipeline(cfg, cache=cache, overwrite=True, progress=stamps)
-    c0, t0 = time.process_time(), time.perf_counter()
+    def kids_cpu() -> float:  # the stages' own processes, once ended
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    c0, k0, t0 = time.process_time(), kids_cpu(), time.perf_counter()
     res = pipe.build_map(log, out)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0 + kids_cpu() - k0
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    kids = sum(pipe.worker_peak_rss_kb.values())  # each worker's own peak, added up
     result.write_text(json.dumps({
         "wall_s": wall, "cpu_s": cpu, "maxrss_kb": own, "children_maxrss_kb": kids,
         "stage_seconds": pipe._stage_seconds(), "stage_cpu_seconds": pipe.stage_cpu_seconds(),
@@ -154,7 +160,7 @@ def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
 def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     rtf = seconds / m["wall_s"]
     per_log_s = m["cpu_s"] / seconds
-    rss_mb = max(m["maxrss_kb"], m["children_maxrss_kb"]) / 1024
+    rss_mb = (m["maxrss_kb"] + m["children_maxrss_kb"]) / 1024  # peaks added: an upper bound
     units = {"read": "ms/message", "perception": "ms/RGB-D frame", "terrain": "ms/scan",
              "fusion": "ms/keyframe", "registration": "ms/scan", "map": "ms/keyframe"}
     budget = {"perception": 1e3 / 15, "terrain": 1e3 / 10}  # real time: one item per period
@@ -177,7 +183,8 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     for stage in ("perception", "terrain"):
         n = max(m["computed"][stage], 1)
         what = "segmented RGB-D frame" if stage == "perception" else "scan"
-        figures.append({"metric": f"{label}: {stage} CPU per {what} ({n}) in its thread",
+        where = "its thread" if stage == "perception" else "its thread and process"
+        figures.append({"metric": f"{label}: {stage} CPU per {what} ({n}), {where}",
                         "value": round(1e3 * cpu.get(stage, 0.0) / n, 2),
                         "unit": units[stage].replace("ms", "CPU ms")})
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",

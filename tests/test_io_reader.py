@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -506,3 +508,53 @@ def test_index_digests_read_no_chunk_and_follow_the_content(tmp_path: Path, ros2
     monkeypatch.setattr(McapLogReader, "raw_messages", no_read)
     with open_log(paths["zstd"]) as r:
         assert topic_digests(r, topics, None) == digests["zstd"]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_indexed_read_gives_the_mcap_librarys_messages_in_its_order(tmp_path: Path, ros2_items,
+                                                                    compression) -> None:
+    """The index-guided read (each chunk decompressed only up to its last wanted message, read
+    ahead in threads) yields exactly what mcap's ``iter_messages`` yields, in its order: for
+    one sparse topic, several, all of them, with chunks that overlap in time (messages
+    written out of log-time order) and several messages at one log time."""
+    ts, items = ros2_items
+    rng = np.random.default_rng(3)
+    shuffled = list(items)
+    for i in range(0, len(shuffled), 25):  # out of order within windows: chunks overlap
+        window = shuffled[i:i + 25]
+        shuffled[i:i + 25] = [window[k] for k in rng.permutation(len(window))]
+    tied = [replace(it, log_time=items[0].log_time) for it in items[:5]]  # equal log times
+    path = write_mcap(tmp_path / "a.mcap", ts, tied + shuffled, chunk_size=16 * 1024,
+                      compression=compression)
+    with open_log(path) as r, path.open("rb") as f:
+        lib = make_reader(f)
+        overlaps = sorted((c.message_start_time, c.message_end_time)
+                          for c in lib.get_summary().chunk_indexes)
+        assert any(b[0] < a[1] for a, b in itertools.pairwise(overlaps))
+        topics = sorted(r.topics)
+        for wanted in ([ODOM], [ODOM, LIDAR], topics):
+            ours = [(t, lt, bytes(d)) for t, lt, d in r.raw_messages(wanted)]
+            theirs = [(ch.topic, m.log_time, bytes(m.data))
+                      for _s, ch, m in lib.iter_messages(topics=wanted)]
+            assert ours == theirs and ours
+
+
+def test_a_wrong_message_index_is_a_damaged_log(tmp_path: Path, ros2_items) -> None:
+    """A message index entry that points at no message is reported as damage (one line,
+    --recover named), not read as garbage."""
+    import struct
+
+    from trailmap.errors import DamagedLogError
+
+    ts, items = ros2_items
+    path = write_mcap(tmp_path / "a.mcap", ts, items)
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    ci = summary.chunk_indexes[0]
+    cid = next(iter(ci.message_index_offsets))
+    data = bytearray(path.read_bytes())
+    at = ci.message_index_offsets[cid] + 15 + 8  # the first entry's offset in the chunk
+    struct.pack_into("<Q", data, at, struct.unpack_from("<Q", data, at)[0] + 3)
+    path.write_bytes(bytes(data))
+    with open_log(path) as r, pytest.raises(DamagedLogError, match="--recover"):
+        list(r.raw_messages(sorted(r.topics)))

@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 from trailmap.classes import TrailClass
 from trailmap.cli import app
 from trailmap.config import PipelineConfig
+from trailmap.errors import InputError
 from trailmap.io import (
     RGBDReport,
     ScanReport,
@@ -266,24 +267,37 @@ def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
     assert calls["decode_pointcloud2"] == Counter({lidar: scans.scans})
 
 
-def test_an_error_in_a_branch_stops_the_run(monkeypatch):
-    """A stage that fails inside its thread fails the build (raised in the caller)."""
-    from trailmap.terrain import stage as terrain_stage
+@pytest.mark.parametrize("where", ["thread", "process"])
+def test_an_error_in_a_branch_stops_the_run(monkeypatch, where):
+    """A stage that fails inside its thread, or in the LiDAR branch's process, fails the build
+    (raised in the caller, the process's exception as it was)."""
+    import dataclasses
 
-    def boom(self, *a, **kw):
-        raise RuntimeError("terrain branch failed")
+    from trailmap.io.frames import EncodedScan
 
-    monkeypatch.setattr(terrain_stage.TerrainStage, "process", boom)
+    decode = EncodedScan.decode
+
+    def bad(self):
+        if where == "thread":
+            raise RuntimeError("terrain branch failed")
+        scan = decode(self)  # one point time too few: TerrainStage.process refuses it
+        return dataclasses.replace(scan, time=scan.time[:-1])
+
+    monkeypatch.setattr(EncodedScan, "decode", bad)
     cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
-    with Pipeline(cfg) as pipe, pytest.raises(RuntimeError, match="terrain branch failed"):
+    error = RuntimeError if where == "thread" else InputError
+    match = "terrain branch failed" if where == "thread" else "point times for"
+    with Pipeline(cfg) as pipe, pytest.raises(error, match=match):
         pipe.build_map(SMALL, None)
 
 
-@pytest.mark.parametrize("where", ["fusion", "registration"])
+@pytest.mark.parametrize("where", ["fusion", "registration", "registration process"])
 def test_an_error_beside_the_branches_stops_the_run(monkeypatch, where):
-    """Fusion and registration run in threads of their own in a cold build: a failure there
-    fails the build (raised in the caller) instead of hanging the branches."""
-    from trailmap.mapping import registration
+    """Fusion and registration run in threads (registration's stage in a process) of their
+    own in a cold build: a failure there fails the build (raised in the caller) instead of
+    hanging the branches."""
+    import dataclasses
+
     from trailmap.pipeline import runner
 
     def boom(*a, **kw):
@@ -291,10 +305,16 @@ def test_an_error_beside_the_branches_stops_the_run(monkeypatch, where):
 
     if where == "fusion":
         monkeypatch.setattr(runner, "fuse_keyframe", boom)
-    else:
-        monkeypatch.setattr(registration.RegistrationStage, "process", boom)
+        match = "fusion failed"
+    elif where == "registration":
+        monkeypatch.setattr(runner, "_without_cloud", boom)
+        match = "registration failed"
+    else:  # the stage in its process refuses a result without its scan sample
+        monkeypatch.setattr(runner, "_without_cloud",
+                            lambda r: dataclasses.replace(r, scan=None))
+        match = "needs TerrainResult.scan"
     cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
-    with Pipeline(cfg) as pipe, pytest.raises(RuntimeError, match=f"{where} failed"):
+    with Pipeline(cfg) as pipe, pytest.raises((RuntimeError, ValueError), match=match):
         pipe.build_map(SMALL, None)
 
 

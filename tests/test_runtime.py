@@ -1,12 +1,16 @@
-"""Allocator tuning used by the command line and the benchmarks."""
+"""Allocator tuning used by the command line and the benchmarks; a stage in a process of its
+own (the parallel build-map's LiDAR branch and registration)."""
 
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
+import pytest
 
-from trailmap.runtime import tune_allocator
+from trailmap.mapping.registration import RegistrationStage
+from trailmap.runtime import StageProcess, WorkerError, tune_allocator
 
 
 def test_tune_allocator_is_idempotent_and_harmless():
@@ -16,3 +20,106 @@ def test_tune_allocator_is_idempotent_and_harmless():
         assert first  # glibc accepts the thresholds
     a = np.ones(4_000_000)  # a large block still allocates and frees normally
     assert a.sum() == 4_000_000
+
+
+class Counter:
+    """A small stateful stage: process adds, state/restore carry the total."""
+
+    def __init__(self, start: int) -> None:
+        self.total = start
+        self.pid = os.getpid()
+
+    def process(self, x: np.ndarray) -> np.ndarray:
+        if x.size == 0:
+            raise ValueError("empty input")
+        self.total += int(x.sum())
+        return x * 2
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"total": np.array(self.total)}
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        self.total = int(state["total"])
+
+
+def test_stage_process_runs_the_stage_in_a_child_with_its_state_and_errors():
+    worker = StageProcess("test-counter", preload=("numpy",)).build(Counter, 5)
+    try:
+        assert worker.in_child
+        assert worker.attribute("pid") != os.getpid()
+        assert np.array_equal(worker.process(np.arange(4)), np.arange(4) * 2)
+        assert int(worker.state()["total"]) == 11
+        worker.restore({"total": np.array(100)})
+        worker.set_attribute("total", worker.attribute("total") + 1)
+        assert int(worker.state()["total"]) == 101
+        with pytest.raises(ValueError, match="empty input"):  # raised here, child still up
+            worker.process(np.zeros(0))
+        assert int(worker.state()["total"]) == 101
+        assert worker.cpu_seconds >= 0.0
+    finally:
+        worker.close()
+    worker.close()  # idempotent
+
+
+def test_stage_process_says_so_when_its_child_dies():
+    worker = StageProcess("test-counter").build(Counter, 0)
+    try:
+        assert worker.in_child
+        worker._process.kill()
+        worker._process.wait()
+        with pytest.raises(WorkerError, match="test-counter process ended unexpectedly"):
+            worker.process(np.ones(3))
+    finally:
+        worker.close()
+
+
+class _NotInChild:
+    """A factory the child cannot build (it fails there, works here)."""
+
+    def __init__(self) -> None:
+        if os.environ.get("TRAILMAP_TEST_PARENT_PID") != str(os.getpid()):
+            raise RuntimeError("not buildable in the child")
+        self.pid = os.getpid()
+
+    def process(self, x):
+        return x + 1
+
+
+def test_stage_process_runs_the_stage_here_when_the_child_cannot_build_it(monkeypatch):
+    monkeypatch.setenv("TRAILMAP_TEST_PARENT_PID", str(os.getpid()))
+    worker = StageProcess("test-local").build(_NotInChild)
+    try:
+        assert not worker.in_child
+        assert worker.process(1) == 2 and worker.attribute("pid") == os.getpid()
+    finally:
+        worker.close()
+
+
+def test_registration_in_a_child_equals_registration_here():
+    """The registration stage gives bit-identical results in its own process."""
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-10, 10, (3000, 2)), rng.normal(0, 0.02, 3000)]
+    walls = np.c_[rng.uniform(-10, 10, 800), np.full(800, 6.0), rng.uniform(0, 2, 800)]
+    cloud = np.vstack([ground, walls]).astype(np.float32)
+    from trailmap.terrain.stage import TerrainResult
+    from trailmap.types import TerrainCloud
+
+    def result(k: int) -> TerrainResult:
+        pose = np.eye(4)
+        pose[0, 3] = 0.3 * k
+        scan = cloud + np.float32([0.3 * k + 0.01 * np.sin(k), 0.0, 0.0])
+        empty = TerrainCloud(k, "map", np.zeros((0, 3)), np.zeros(0))
+        return TerrainResult(stamp_ns=k, cloud=empty, cost=np.zeros(0), sensor_pose=pose,
+                             deskewed=True, reset=False, n_points=len(scan), scan=scan)
+
+    here, reasons = RegistrationStage(), []
+    worker = StageProcess("test-registration").build(RegistrationStage)
+    try:
+        for k in range(6):
+            a, b = here.process(result(k)), worker.process(result(k))
+            assert a.reason == b.reason
+            reasons.append(a.reason)
+            assert np.array_equal(a.correction, b.correction)
+    finally:
+        worker.close()
+    assert "ok" in reasons  # ICP ran, not only the first / between-keyframes cases

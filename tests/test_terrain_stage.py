@@ -212,3 +212,25 @@ def test_registration_of_sweeps_needs_them():
     assert reg.reason == "first"
     with pytest.raises(ValueError, match="source_min_range_m"):
         RegistrationParams(source_min_range_m=30.0)
+
+
+def test_float32_clouds_are_the_results_as_the_cache_gives_them_back():
+    """``float32_clouds`` (the result sent from the LiDAR branch's process) equals the float64
+    result through the cache codec: same float32 points and heights, same Cg."""
+    from trailmap.pipeline.stages import decode_terrain, encode_terrain
+    from trailmap.terrain.stage import TerrainStage
+
+    traj = trajectory()
+    params = TerrainParams()
+    wide, narrow = (TerrainStage(traj, T_BASE_SENSOR, params, float32_clouds=f)
+                    for f in (False, True))
+    for scan in scans(traj, 6, np.random.default_rng(1)):
+        a, b = wide.process(scan), narrow.process(scan)
+        assert a.cloud.points.dtype == np.float64 and b.cloud.points.dtype == np.float32
+        back = decode_terrain(encode_terrain([a]), params.cost)[0]
+        assert np.array_equal(back.cloud.points, b.cloud.points)
+        assert np.array_equal(back.cloud.height, b.cloud.height)
+        assert np.array_equal(back.cost, b.cost) and len(b.cost) > 1000
+        assert encode_terrain([a]).keys() == encode_terrain([b]).keys()
+        assert all(np.array_equal(x, y) for x, y in zip(
+            encode_terrain([a]).values(), encode_terrain([b]).values(), strict=True))

@@ -1,4 +1,4 @@
-"""Process-level tuning for the numpy-heavy stages.
+"""Process-level tuning for the numpy-heavy stages, and a stage run in a process of its own.
 
 The stages allocate many large temporary arrays per scan or frame (several MB each). glibc
 serves those with fresh ``mmap`` pages by default, so every scan pays for page faults on memory
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+from collections.abc import Callable
+from typing import Any
 
 _M_TRIM_THRESHOLD = -1
 _M_TOP_PAD = -2
@@ -50,3 +52,175 @@ def die_with_parent() -> bool:
         return libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0  # PR_SET_PDEATHSIG = 1
     except (AttributeError, OSError):
         return False
+
+
+class WorkerError(RuntimeError):
+    """A :class:`StageProcess` whose process ended before answering (killed, out of memory)."""
+
+
+class StageProcess:
+    """A stateful stage object (``factory(*args)``, with ``process``, ``state`` and ``restore``)
+    living in a process of its own, called from one thread of the pipeline.
+
+    The calls are synchronous: the calling thread waits on the pipe without the GIL while the
+    child computes, so a stage whose libraries hold the GIL (Open3D's normal estimation and
+    voxel grids do) no longer stalls the pipeline's other threads. The child is a fresh
+    interpreter (``python -c``, not ``multiprocessing``'s spawn, which would import the
+    caller's ``__main__`` again), ignores Ctrl-C (the parent stops it) and dies with the
+    parent. Arguments and results travel pickled between the two processes of one run
+    (nothing is stored). An exception in the child is raised in the caller (as a RuntimeError
+    naming it when it cannot be pickled). When the child cannot build the stage, it is built and
+    run here instead, with the same results (``in_child`` then False). ``cpu_seconds``: the
+    child's CPU time in its calls; ``peak_rss_kb``: its peak resident memory (after close).
+    """
+
+    def __init__(self, name: str = "trailmap-worker", preload: tuple[str, ...] = ()) -> None:
+        """Start the child, importing the ``preload`` modules while the caller goes on; the
+        stage is built by :meth:`build`."""
+        import os
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
+
+        self.name = name
+        self.cpu_seconds = 0.0
+        self.peak_rss_kb = 0  # the child's, read when it is closed
+        self._factory: Any = None
+        self._args: tuple = ()
+        self._local: Any = None
+        self._ready: bool | None = None
+        ours, theirs = socket.socketpair()
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        with theirs:
+            self._process = subprocess.Popen(
+                [sys.executable, "-c", "from trailmap.runtime import _serve; "
+                 f"_serve({theirs.fileno()}, {tuple(preload)!r})"],
+                pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
+        self._conn = Connection(ours.detach())
+
+    def build(self, factory: Callable[..., Any], *args: Any) -> StageProcess:
+        """Build the stage in the child as ``factory(*args)`` (both pickled); returns self."""
+        self._factory, self._args = factory, args
+        try:
+            self._conn.send((factory, args))
+        except OSError:
+            pass  # the child is gone: in_child builds the stage here
+        return self
+
+    @property
+    def in_child(self) -> bool:
+        """Whether the stage runs in the child (waits for it to start the first time)."""
+        if self._ready is None:
+            try:
+                status, _, _ = self._conn.recv()
+                self._ready = status == "ready"
+            except (EOFError, OSError):
+                self._ready = False
+            if not self._ready:
+                self.close()
+                self._local = self._factory(*self._args)
+        return self._ready
+
+    def call(self, method: str, *args):
+        """``getattr(stage, method)(*args)`` in the child (or here, see above); its result."""
+        if not self.in_child:
+            return getattr(self._local, method)(*args)
+        try:
+            self._conn.send((method, args))
+            status, value, cpu = self._conn.recv()
+        except (EOFError, OSError):
+            raise WorkerError(f"the {self.name} process ended unexpectedly "
+                              f"(exit code {self._process.poll()})") from None
+        self.cpu_seconds += cpu
+        if status == "error":
+            raise value
+        return value
+
+    def process(self, item):
+        return self.call("process", item)
+
+    def state(self):
+        return self.call("state")
+
+    def restore(self, state) -> None:
+        self.call("restore", state)
+
+    def attribute(self, name: str) -> Any:
+        """The stage's attribute ``name`` (a copy, from the child)."""
+        return self.call("__getattribute__", name)
+
+    def set_attribute(self, name: str, value: Any) -> None:
+        self.call("__setattr__", name, value)
+
+    def close(self) -> None:
+        """End the child (it finishes the call in progress, if any) and wait for it."""
+        if self._conn.closed:
+            return
+        if self._ready is None:  # never used: nothing to finish
+            self._conn.close()
+            self._process.kill()
+            self._process.wait()
+            return
+        try:
+            if self._ready:
+                self._conn.send(("_peak_rss_kb", ()))
+                self.peak_rss_kb = int(self._conn.recv()[1])
+            self._conn.send(None)
+        except (EOFError, OSError):
+            pass
+        self._conn.close()
+        try:
+            self._process.wait(10.0)
+        except Exception:  # subprocess.TimeoutExpired
+            self._process.kill()
+            self._process.wait()
+
+
+def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
+    """The child's loop: import ``preload``, build the stage, then answer (method, args) until
+    None or EOF."""
+    import importlib
+    import pickle
+    import signal
+    import time
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    die_with_parent()
+    tune_allocator()
+    conn = Connection(fd)
+    try:
+        for module in preload:
+            importlib.import_module(module)
+        factory, args = conn.recv()
+        stage = factory(*args)
+    except (EOFError, OSError):
+        return
+    except BaseException as exc:  # said to the parent, which runs the stage itself
+        conn.send(("failed", repr(exc), 0.0))
+        return
+    conn.send(("ready", None, 0.0))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        method, margs = msg
+        c0 = time.process_time()
+        try:
+            if method == "_peak_rss_kb":  # the child's own peak resident set (KiB)
+                import resource
+
+                out = ("ok", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+            else:
+                out = ("ok", getattr(stage, method)(*margs))
+        except BaseException as exc:
+            try:
+                pickle.loads(pickle.dumps(exc))
+                out = ("error", exc)
+            except Exception:
+                out = ("error", RuntimeError(f"{type(exc).__name__}: {exc}"))
+        conn.send((*out, time.process_time() - c0))

@@ -86,8 +86,16 @@ from trailmap.pipeline.stages import (
     encode_terrain,
 )
 from trailmap.robot import RobotProfile, load_profile
+from trailmap.runtime import StageProcess
 from trailmap.terrain.stage import ScanSample, StageReport, TerrainResult, TerrainStage
-from trailmap.types import LidarScan, RGBDFrame, SemanticCloud, Trajectory, TraversabilityMap
+from trailmap.types import (
+    LidarScan,
+    RGBDFrame,
+    SemanticCloud,
+    TerrainCloud,
+    Trajectory,
+    TraversabilityMap,
+)
 
 __all__ = ["BuildResult", "IcpStats", "Pipeline", "StageCounter", "TerrainRun"]
 
@@ -336,6 +344,8 @@ class Pipeline:
         self.parallel = parallel
         self._segmenter = None
         self._clock = _Clock()
+        self._workers: dict[str, StageProcess] = {}  # started early, built when used
+        self.worker_peak_rss_kb: dict[str, int] = {}  # of the stages' own processes, per stage
         env = os.environ.get(CHUNK_ENV)
         self.chunk_items = chunk_items or (int(env) if env and env.isdigit() else None)
 
@@ -518,8 +528,12 @@ class Pipeline:
         runs: dict[str, _ChunkedRun] = {}
         if "perception" in todo:
             runs["perception"] = self._perception_run(lg, *todo["perception"])
+        # side by side, the terrain stage runs in a process of its own (off the GIL; build_map
+        # started it and ends it)
+        worker = self._workers.get("terrain") if len(todo) == 2 else None
         if "terrain" in todo:
-            runs["terrain"] = self._terrain_run(lg, *todo["terrain"], deskew=deskew)
+            runs["terrain"] = self._terrain_run(lg, *todo["terrain"], deskew=deskew,
+                                                worker=worker)
         rgbd_report, scan_report = RGBDReport(), ScanReport()
         # the reading thread reads, pairs and orders; each branch decodes what it uses
         if len(runs) == 2:
@@ -626,16 +640,30 @@ class Pipeline:
                                         "skipped": select.skipped}})
 
     def _terrain_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str], *,
-                     deskew: bool | None) -> _ChunkedRun:
+                     deskew: bool | None, worker: StageProcess | None = None) -> _ChunkedRun:
+        """The terrain stage over the log's scans, resumed from the entry's last state
+        snapshot; ``worker``: the TerrainStage built in that process of its own (the parallel
+        build's LiDAR branch, which then holds the GIL only to decode and store)."""
         trajectory = lg.trajectory
         ext = lg.extrinsic("lidar", "velodyne")
-        stage = TerrainStage(trajectory, ext.transform, self.config.terrain, deskew,
-                             scan_sample=self._scan_sample())
+        args = (trajectory, ext.transform, self.config.terrain, deskew, self._scan_sample())
+        # from the worker, the clouds come as the cache stores them (float32): a third of the
+        # bytes through the pipe, the same chunks and the same roundtripped results
+        stage: Any = (worker.build(TerrainStage, *args, True) if worker
+                      else TerrainStage(*args))
         counter = self.counters["terrain"]
+
+        def report() -> StageReport:
+            return worker.attribute("report") if worker else stage.report
+
         chunks, names, arrays = _resume_point(entry, chunks, names)
         if arrays is not None:
             stage.restore({k: v for k, v in arrays.items() if k != "_report"})
-            stage.report = StageReport(**json.loads(str(arrays["_report"])))
+            restored = StageReport(**json.loads(str(arrays["_report"])))
+            if worker:
+                worker.set_attribute("report", restored)
+            else:
+                stage.report = restored
 
         def compute(scan: LidarScan) -> TerrainResult | None:
             result = stage.process(scan)
@@ -647,12 +675,12 @@ class Pipeline:
 
         def snapshot_state() -> dict[str, np.ndarray]:
             return {**stage.state(),
-                    "_report": np.array(json.dumps(dataclasses.asdict(stage.report)))}
+                    "_report": np.array(json.dumps(dataclasses.asdict(report())))}
 
         return _ChunkedRun(entry, "terrain", chunks, names, compute, covered, encode_terrain,
                            state=snapshot_state,
                            summary={"extrinsic": ext.source, "lidar_topic": lg.roles["lidar"],
-                                    "report": lambda: dataclasses.asdict(stage.report)})
+                                    "report": lambda: dataclasses.asdict(report())})
 
     # -------------------------------------------------------------------- build the map
     def build_map(
@@ -702,10 +730,24 @@ class Pipeline:
             keys["fusion"] = self._fusion_key(keys)
             keys["registration"] = self._registration_key(keys)
             self._verify_reads(keys)
+            if self.parallel and not any(self._done(s, keys[s]) for s in ("perception",
+                                                                           "terrain")):
+                # the LiDAR branch's process imports its modules while the trajectory is read
+                self._workers["terrain"] = StageProcess("trailmap-terrain",
+                                                        preload=("trailmap.terrain.stage",))
             # a cold build fuses and registers beside the sensor branches (see _Join)
             join = self._join(keys, lg) if self.parallel else None
-            sensor = self._run_sensor_stages(lg, keys, ("perception", "terrain"), None,
-                                             join=join)
+            try:
+                sensor = self._run_sensor_stages(lg, keys, ("perception", "terrain"), None,
+                                                 join=join)
+            finally:
+                if join is not None:
+                    join.release()
+                for stage, worker in self._workers.items():
+                    worker.close()
+                    self._clock.cpu[stage] += worker.cpu_seconds
+                    self.worker_peak_rss_kb[stage] = worker.peak_rss_kb
+                self._workers.clear()
             odometry = lg.trajectory if truth is not None else None
         p_entry = self.cache.entry("perception", keys["perception"])
         t_entry = self.cache.entry("terrain", keys["terrain"])
@@ -762,7 +804,8 @@ class Pipeline:
 
     def stage_cpu_seconds(self) -> dict[str, float]:
         """CPU seconds of the thread that ran perception / terrain, per stage (the time of
-        torch's or OpenCV's own pool threads, if more than one, is not in it)."""
+        torch's or OpenCV's own pool threads, if more than one, is not in it), with those of
+        the terrain and registration stages' own processes (a parallel cold build's)."""
         return {k: round(v, 3) for k, v in self._clock.cpu.items()}
 
     def _fusion(self, key: str, p_entry: CacheEntry, t_entry: CacheEntry, log_name: str
@@ -845,24 +888,29 @@ class Pipeline:
             self.progress.advance("registration")
         return self._registration_finish(run, entry)
 
-    def _registration_run(self, entry: CacheEntry, chunks: int, names: list[str]
-                          ) -> _ChunkedRun:
+    def _registration_run(self, entry: CacheEntry, chunks: int, names: list[str],
+                          worker: StageProcess | None = None) -> _ChunkedRun:
         """The registration stage over every terrain result in stamp order, resumed from the
         entry's last state snapshot. Every scan, not only those of the fused RGB-D frames: the
         sweeps registered before a scan are its target, and registering at the LiDAR's rate
         keeps that map dense and the steps small whatever keyframe selection fuses (with
         registration only at keyframes 0.3 m apart the registered map of trail_p1 sank by
-        3.6 cm, against 0.9 cm for odometry)."""
+        3.6 cm, against 0.9 cm for odometry). ``worker``: a RegistrationStage in a process of
+        its own (a cold build's, see :class:`_Join`)."""
         chunks, names, arrays = _resume_point(entry, chunks, names)
-        stage = RegistrationStage(self.config.mapping.registration)
+        params = self.config.mapping.registration
+        stage = worker or RegistrationStage(params)
         if arrays is not None:
             stage.restore(arrays)
         counter = self.counters["registration"]
+        # with the scan as source the stage reads stamp, sensor pose and scan sample only:
+        # the terrain cloud stays here instead of being sent to the worker
+        slim = worker is not None and params.source == "scan"
 
         def compute(result: TerrainResult) -> Registration:
             counter.computed += 1
             with self._clock.stage("registration"):
-                return stage.process(result)
+                return stage.process(_without_cloud(result) if slim else result)
 
         run = _ChunkedRun(entry, "registration", chunks, names, compute, lambda _r: True,
                           encode_registrations, state=stage.state)
@@ -1205,6 +1253,12 @@ def _resume_point(entry: CacheEntry, chunks: int, names: list[str]
     return chunks, names, None if snapshot is None else snapshot[1]
 
 
+def _without_cloud(result: TerrainResult) -> TerrainResult:
+    """``result`` with an empty terrain cloud (what registration from the scan sample sends)."""
+    cloud = TerrainCloud(result.stamp_ns, result.cloud.frame_id, np.zeros((0, 3)), np.zeros(0))
+    return dataclasses.replace(result, cloud=cloud, cost=np.zeros(0))
+
+
 def _feed_decoded(run: _ChunkedRun, item: EncodedRGBDFrame | EncodedScan) -> bool:
     """Decode ``item`` here (in the thread of the stage that uses it) and feed it to ``run``;
     False when it was corrupt (counted in the reading's report, not fed)."""
@@ -1218,7 +1272,9 @@ def _feed_decoded(run: _ChunkedRun, item: EncodedRGBDFrame | EncodedScan) -> boo
 class _Branch:
     """One stage fed from its own thread: the camera branch (segmentation, semantic cloud) and
     the LiDAR branch (deskew, terrain analysis) of build-map run side by side, both cores busy
-    (torch, Open3D and numpy release the GIL in their kernels). Items arrive in log order
+    (torch and OpenCV release the GIL in their kernels; the terrain stage itself runs in a
+    process of its own, a :class:`StageProcess`, as much of its numpy work holds the GIL in
+    short steps that the other threads would stall). Items arrive in log order
     through a bounded queue, so the stage sees exactly the sequence of a serial run and its
     results are identical. With ``decodes`` the items are encoded sensor frames, decoded here.
     An error in the branch stops the read at the next item."""
@@ -1282,8 +1338,9 @@ class _Join:
     the cache gives back (encoded and decoded, so the results are those of a build that reads
     them from the cache). A fusion thread pairs them in stamp order (``pair_keyframes``) and
     fuses each pair; every terrain result also goes to a registration thread (a
-    :class:`_Branch`). Both stages write their cache entries as they go, so a killed build
-    resumes from them as from any other.
+    :class:`_Branch`) whose stage runs in a process of its own (Open3D's normal estimation
+    and voxel grid hold the GIL for their whole call). Both stages write their cache entries
+    as they go, so a killed build resumes from them as from any other.
 
     The queues from the branches are bounded well above how far one branch can run ahead of
     the other (the reader feeds both in log order through queues of 8), so the fusion thread,
@@ -1311,6 +1368,11 @@ class _Join:
         # each item through the cache codec, as a later run reads it (in the fusion thread)
         self._frame_roundtrip: Callable[[Any], Any] | None = None
         self._cloud_roundtrip: Callable[[Any], Any] | None = None
+        # registration in a process of its own (started now: its imports overlap the
+        # trajectory's read), off the GIL that the LiDAR branch needs; see StageProcess
+        self._worker: StageProcess | None = StageProcess(
+            "trailmap-registration", preload=("trailmap.mapping.registration",)
+        ).build(RegistrationStage, pipe.config.mapping.registration)
 
     def attach(self, runs: dict[str, _ChunkedRun]) -> None:
         """Tap the perception and terrain runs' outputs and start the threads."""
@@ -1323,7 +1385,7 @@ class _Join:
         r_entry, chunks, names = pipe._entry("registration", self.keys["registration"],
                                              log_name)
         self._reg_entry = r_entry
-        self._reg_run = pipe._registration_run(r_entry, chunks, names)
+        self._reg_run = pipe._registration_run(r_entry, chunks, names, self._worker)
         info = self.lg.reader.topics.get(self.lg.roles["rgb"])
         pipe.progress.start("fusion", info.count if info else None, ITEM_UNITS["fusion"])
         pipe.progress.start("registration", None, ITEM_UNITS["registration"])
@@ -1399,6 +1461,15 @@ class _Join:
         self._clouds.put(self._END)
         self._thread.join()
         self._registration.close()
+        self.release()
+
+    def release(self) -> None:
+        """End the registration worker (idempotent; also when the join never attached)."""
+        if self._worker is not None:
+            self._worker.close()
+            self.pipe._clock.cpu["registration"] += self._worker.cpu_seconds
+            self.pipe.worker_peak_rss_kb["registration"] = self._worker.peak_rss_kb
+            self._worker = None
 
     def raise_error(self) -> None:
         if self.error is not None:
