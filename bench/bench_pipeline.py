@@ -117,6 +117,7 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
     stamps = _Stamps()
     cfg = load_config().with_options(**json.loads(options))
     pipe = Pipeline(cfg, cache=cache, overwrite=True, progress=stamps)
+
     def kids_cpu() -> float:  # the stages' own processes, once ended
         r = resource.getrusage(resource.RUSAGE_CHILDREN)
         return r.ru_utime + r.ru_stime

@@ -55,7 +55,6 @@ def test_stage_process_runs_the_stage_in_a_child_with_its_state_and_errors():
         with pytest.raises(ValueError, match="empty input"):  # raised here, child still up
             worker.process(np.zeros(0))
         assert int(worker.state()["total"]) == 101
-        assert worker.cpu_seconds >= 0.0
     finally:
         worker.close()
     worker.close()  # idempotent

@@ -18,6 +18,7 @@ import os
 from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, Literal
@@ -440,17 +441,13 @@ class McapLogReader(LogReader):
             size, crc = struct.unpack_from("<QI", head, 25)
             if crc == 0:
                 return False
-            base = min(ci.message_index_offsets.values())
-            f.seek(base)
+            f.seek(min(ci.message_index_offsets.values()))
             block = f.read(ci.message_index_length)
             for cid in present:
-                at = ci.message_index_offsets[cid] - base
-                if at < 0 or at + 15 > len(block) or block[at] != 0x07:
+                entries = _index_entries(ci, block, cid)
+                if entries is None:
                     return False
-                n_bytes = struct.unpack_from("<I", block, at + 11)[0]
-                entries = block[at + 15:at + 15 + n_bytes]
-                if len(entries) != n_bytes or n_bytes % 16:
-                    return False
+                n_bytes = len(entries)
                 seen[cid] += n_bytes // 16
                 h = hashes[ids[cid]]
                 h.update(struct.pack("<QIQ", size, crc, n_bytes))
@@ -559,10 +556,6 @@ class McapLogReader(LogReader):
         is decompressed only up to the end of its last message of ``topics`` (the pose pass
         over a log of images and scans decompresses about half its bytes) and only those
         messages are parsed."""
-
-
-        from concurrent.futures import ThreadPoolExecutor
-
         summary, fd = self._summary, self._file.fileno()
         ids = {cid for cid, ch in summary.channels.items() if ch.topic in topics}
         heap: list[tuple[int, int, int, Any]] = []
@@ -610,16 +603,14 @@ class McapLogReader(LogReader):
 
         import numpy as np
 
-        base = min(ci.message_index_offsets.values())
-        block = os.pread(fd, ci.message_index_length, base)
+        block = os.pread(fd, ci.message_index_length, min(ci.message_index_offsets.values()))
         entries = []
         for cid in ids.intersection(ci.message_index_offsets):
-            i = ci.message_index_offsets[cid] - base
-            if i < 0 or i + 15 > len(block) or block[i] != 0x07:
+            raw = _index_entries(ci, block, cid)
+            if raw is None:
                 raise DamagedLogError(f"{self.paths[0]}: a message index is not where the "
                                       "chunk index says; run again with --recover")
-            (n_bytes,) = struct.unpack_from("<I", block, i + 11)
-            pairs = np.frombuffer(block, "<u8", n_bytes // 8, i + 15).reshape(-1, 2)
+            pairs = np.frombuffer(raw, "<u8").reshape(-1, 2)
             entries.extend((int(t), int(o), cid) for t, o in pairs)
         if not entries:
             return []
@@ -695,6 +686,21 @@ class McapLogReader(LogReader):
 
 
 _PIECE = 64 * 1024
+
+
+def _index_entries(ci: Any, block: bytes, cid: int) -> bytes | None:
+    """The (log time u64, offset u64) entries of channel ``cid``'s MessageIndex record in the
+    message index ``block`` read after chunk ``ci``; None when the record is not where the
+    chunk index says or is cut."""
+    import struct
+
+    at = ci.message_index_offsets[cid] - min(ci.message_index_offsets.values())
+    if at < 0 or at + 15 > len(block) or block[at] != 0x07:
+        return None
+    (n_bytes,) = struct.unpack_from("<I", block, at + 11)
+    entries = block[at + 15:at + 15 + n_bytes]
+    return entries if len(entries) == n_bytes and n_bytes % 16 == 0 else None
+
 _AHEAD = 4  # chunks read and decompressed ahead of the one being parsed
 
 
