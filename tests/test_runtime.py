@@ -94,6 +94,59 @@ def test_stage_process_runs_the_stage_here_when_the_child_cannot_build_it(monkey
         worker.close()
 
 
+class _Sleeper:
+    """A stage whose ``process`` sleeps ``seconds`` (a stuck child, as far as the caller can
+    tell)."""
+
+    def process(self, seconds: float) -> float:
+        import time
+
+        time.sleep(seconds)
+        return seconds
+
+
+def test_a_child_that_does_not_answer_is_ended_with_an_error_naming_it(capfd):
+    import time
+
+    worker = StageProcess("test-sleeper", call_timeout_s=2.0).build(_Sleeper)
+    try:
+        assert worker.in_child and worker.process(0.0) == 0.0
+        t0 = time.monotonic()
+        with pytest.raises(WorkerError, match="test-sleeper process did not answer process "
+                                              "in 2 s"):
+            worker.process(3600.0)
+        assert time.monotonic() - t0 < 30.0
+        assert worker._process.poll() is not None  # ended, not left running
+        with pytest.raises(WorkerError, match="ended after an earlier failure"):
+            worker.process(0.0)
+    finally:
+        worker.close()
+    # the stuck child's stacks were printed (faulthandler, on the parent's SIGUSR1)
+    err = capfd.readouterr().err
+    assert "in _serve" in err and "test_runtime.py" in err
+
+
+def test_a_child_that_is_not_ready_in_time_is_replaced_by_a_stage_here(tmp_path, monkeypatch):
+    """A child stuck on start (here: a preload module that sleeps on import) is ended after
+    the start timeout and the stage built in the calling process, with the reason kept."""
+    import time
+
+    (tmp_path / "trailmap_test_slow_import.py").write_text("import time\ntime.sleep(3600)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    t0 = time.monotonic()
+    worker = StageProcess("test-slow", preload=("trailmap_test_slow_import",),
+                          start_timeout_s=2.0).build(Counter, 1)
+    try:
+        assert not worker.in_child
+        assert time.monotonic() - t0 < 30.0
+        assert "not ready in 2 s" in worker.fallback_reason
+        assert worker._process.poll() is not None
+        assert np.array_equal(worker.process(np.arange(3)), np.arange(3) * 2)
+        assert worker.attribute("pid") == os.getpid()
+    finally:
+        worker.close()
+
+
 def test_registration_in_a_child_equals_registration_here():
     """The registration stage gives bit-identical results in its own process."""
     rng = np.random.default_rng(0)

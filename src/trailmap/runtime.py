@@ -55,7 +55,21 @@ def die_with_parent() -> bool:
 
 
 class WorkerError(RuntimeError):
-    """A :class:`StageProcess` whose process ended before answering (killed, out of memory)."""
+    """A :class:`StageProcess` whose process ended before answering (killed, out of memory)
+    or did not answer in time."""
+
+
+START_TIMEOUT_S = 300.0
+"""Seconds a stage's process may take to import and build its stage; a child not ready by
+then is ended and the stage built in the calling process instead."""
+CALL_TIMEOUT_S = 900.0
+"""Seconds one call may go unanswered (a terrain scan takes tens of ms, a registration step
+well under a second) before the child is taken as stuck: its threads' stacks are printed to
+stderr, it is ended and the call raises :class:`WorkerError`."""
+
+
+class _NoAnswer(Exception):
+    """The child did not answer in time (not an OSError, unlike the builtin TimeoutError)."""
 
 
 class StageProcess:
@@ -74,16 +88,23 @@ class StageProcess:
     child's CPU time in its calls; ``peak_rss_kb``: its peak resident memory (after close).
     """
 
-    def __init__(self, name: str = "trailmap-worker", preload: tuple[str, ...] = ()) -> None:
+    def __init__(self, name: str = "trailmap-worker", preload: tuple[str, ...] = (), *,
+                 start_timeout_s: float = START_TIMEOUT_S,
+                 call_timeout_s: float = CALL_TIMEOUT_S) -> None:
         """Start the child, importing the ``preload`` modules while the caller goes on; the
-        stage is built by :meth:`build`."""
+        stage is built by :meth:`build`. No wait on the child is unbounded: a child that
+        exits is noticed within a second, one that takes longer than the timeouts (seconds)
+        is ended (see :data:`START_TIMEOUT_S`, :data:`CALL_TIMEOUT_S`)."""
         import os
         import socket
+        import struct
         import subprocess
         import sys
         from multiprocessing.connection import Connection
 
         self.name = name
+        self.start_timeout_s, self.call_timeout_s = start_timeout_s, call_timeout_s
+        self.fallback_reason: str | None = None  # why the stage runs here, if it does
         self.cpu_seconds = 0.0
         self.peak_rss_kb = 0  # the child's, read when it is closed
         self._factory: Any = None
@@ -91,6 +112,9 @@ class StageProcess:
         self._local: Any = None
         self._ready: bool | None = None
         ours, theirs = socket.socketpair()
+        # a send that a stuck child never reads fails after the call timeout (OSError)
+        seconds = max(1, int(call_timeout_s))
+        ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, struct.pack("ll", seconds, 0))
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         with theirs:
             self._process = subprocess.Popen(
@@ -108,15 +132,53 @@ class StageProcess:
             pass  # the child is gone: in_child builds the stage here
         return self
 
+    def _receive(self, timeout: float) -> Any:
+        """The child's next message. EOFError when the child has ended without one (noticed
+        from its exit too, should its end of the socket be held open elsewhere),
+        :class:`_NoAnswer` after ``timeout`` seconds."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        while not self._conn.poll(0.25):
+            if self._process.poll() is not None and not self._conn.poll(0):
+                raise EOFError
+            if time.monotonic() > deadline:
+                raise _NoAnswer
+        return self._conn.recv()
+
+    def _end_stuck(self) -> None:
+        """Print the stuck child's thread stacks (to stderr, by faulthandler) and end it."""
+        import os
+        import signal
+        import time
+
+        try:
+            os.kill(self._process.pid, signal.SIGUSR1)
+            time.sleep(0.5)
+        except OSError:
+            pass
+        self._process.kill()
+        self._process.wait()
+        self._conn.close()
+
     @property
     def in_child(self) -> bool:
         """Whether the stage runs in the child (waits for it to start the first time)."""
         if self._ready is None:
             try:
-                status, _, _ = self._conn.recv()
+                status, reason, _ = self._receive(self.start_timeout_s)
                 self._ready = status == "ready"
+                if not self._ready:
+                    self.fallback_reason = f"the stage failed to build there: {reason}"
             except (EOFError, OSError):
                 self._ready = False
+                self.fallback_reason = (f"the process ended on start (exit code "
+                                        f"{self._process.poll()})")
+            except _NoAnswer:
+                self._ready = False
+                self.fallback_reason = (f"the process was not ready in "
+                                        f"{self.start_timeout_s:.0f} s")
+                self._end_stuck()
             if not self._ready:
                 self.close()
                 self._local = self._factory(*self._args)
@@ -126,12 +188,19 @@ class StageProcess:
         """``getattr(stage, method)(*args)`` in the child (or here, see above); its result."""
         if not self.in_child:
             return getattr(self._local, method)(*args)
+        if self._conn.closed:
+            raise WorkerError(f"the {self.name} process was ended after an earlier failure")
         try:
             self._conn.send((method, args))
-            status, value, cpu = self._conn.recv()
+            status, value, cpu = self._receive(self.call_timeout_s)
         except (EOFError, OSError):
             raise WorkerError(f"the {self.name} process ended unexpectedly "
                               f"(exit code {self._process.poll()})") from None
+        except _NoAnswer:
+            self._end_stuck()
+            raise WorkerError(f"the {self.name} process did not answer {method} in "
+                              f"{self.call_timeout_s:.0f} s and was ended (its stacks are "
+                              "on stderr)") from None
         self.cpu_seconds += cpu
         if status == "error":
             raise value
@@ -165,9 +234,9 @@ class StageProcess:
         try:
             if self._ready:
                 self._conn.send(("_peak_rss_kb", ()))
-                self.peak_rss_kb = int(self._conn.recv()[1])
+                self.peak_rss_kb = int(self._receive(10.0)[1])
             self._conn.send(None)
-        except (EOFError, OSError):
+        except (EOFError, OSError, _NoAnswer):
             pass
         self._conn.close()
         try:
@@ -180,6 +249,7 @@ class StageProcess:
 def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
     """The child's loop: import ``preload``, build the stage, then answer (method, args) until
     None or EOF."""
+    import faulthandler
     import importlib
     import pickle
     import signal
@@ -187,6 +257,7 @@ def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the parent's "you are stuck"
     die_with_parent()
     tune_allocator()
     conn = Connection(fd)

@@ -744,9 +744,7 @@ class Pipeline:
                 if join is not None:
                     join.release()
                 for stage, worker in self._workers.items():
-                    worker.close()
-                    self._clock.cpu[stage] += worker.cpu_seconds
-                    self.worker_peak_rss_kb[stage] = worker.peak_rss_kb
+                    self._close_worker(stage, worker)
                 self._workers.clear()
             odometry = lg.trajectory if truth is not None else None
         p_entry = self.cache.entry("perception", keys["perception"])
@@ -798,6 +796,18 @@ class Pipeline:
         report["stage_seconds"] = self._stage_seconds()
         report["wall_s"] = time.perf_counter() - t_start
         return BuildResult(report, tmap, dict(self.counters), written, list(report["notes"]))
+
+    def _close_worker(self, stage: str, worker: StageProcess) -> None:
+        """End a stage's process; its CPU time and peak memory go to the run's figures, and
+        a stage that had to run in the build's own process is said in the notes."""
+        worker.close()
+        self._clock.cpu[stage] += worker.cpu_seconds
+        self.worker_peak_rss_kb[stage] = worker.peak_rss_kb
+        if worker.fallback_reason:
+            line = (f"the {stage} stage ran in the build's own process "
+                    f"({worker.fallback_reason})")
+            self.notes.append(line)
+            self.progress.note(line)
 
     def _stage_seconds(self) -> dict[str, float]:
         return {k: round(v, 3) for k, v in self._clock.seconds.items()}
@@ -1466,9 +1476,7 @@ class _Join:
     def release(self) -> None:
         """End the registration worker (idempotent; also when the join never attached)."""
         if self._worker is not None:
-            self._worker.close()
-            self.pipe._clock.cpu["registration"] += self._worker.cpu_seconds
-            self.pipe.worker_peak_rss_kb["registration"] = self._worker.peak_rss_kb
+            self.pipe._close_worker("registration", self._worker)
             self._worker = None
 
     def raise_error(self) -> None:
