@@ -558,3 +558,49 @@ def test_a_wrong_message_index_is_a_damaged_log(tmp_path: Path, ros2_items) -> N
     path.write_bytes(bytes(data))
     with open_log(path) as r, pytest.raises(DamagedLogError, match="--recover"):
         list(r.raw_messages(sorted(r.topics)))
+
+
+_ABANDONED_READ = """
+import gc, sys, threading
+from trailmap.io import open_log
+
+reader = open_log(sys.argv[1])
+read = reader.messages(["/velodyne_points"])
+next(read)  # a read-ahead thread is running
+cycle = [read]
+cycle.append(cycle)  # only the cyclic collector frees it
+del read, cycle
+gc.disable()
+maintain, fired = getattr(threading, "_maintain_shutdown_locks", None), []
+
+def collect_under_the_lock():  # runs with threading._shutdown_locks_lock held
+    if not fired:
+        fired.append(1)
+        gc.collect()  # finalizes the abandoned read here
+    maintain()
+
+if maintain is None:  # a Python without that bookkeeping: collected in a plain thread
+    fired.append(1)
+    threading.Thread(target=gc.collect).start()
+else:
+    threading._maintain_shutdown_locks = collect_under_the_lock
+t = threading.Thread(target=lambda: None)
+t.start()
+t.join()
+reader.close()
+print("ok", fired)
+"""
+
+
+def test_an_abandoned_read_freed_by_the_garbage_collector_does_not_deadlock():
+    """A read left suspended (say by an exception) may be finalized by the cyclic collector
+    anywhere, also inside threading's bookkeeping with its lock held (Python 3.11); its
+    read-ahead threads must then not be joined there, which deadlocked a failed build-map."""
+    import subprocess
+    import sys
+
+    log = Path(__file__).resolve().parents[1] / "data/samples/small/trail_small.mcap"
+    out = subprocess.run([sys.executable, "-c", _ABANDONED_READ, str(log)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["ok", "[1]"]

@@ -272,6 +272,7 @@ def test_an_error_in_a_branch_stops_the_run(monkeypatch, where):
     """A stage that fails inside its thread, or in the LiDAR branch's process, fails the build
     (raised in the caller, the process's exception as it was)."""
     import dataclasses
+    import threading
 
     from trailmap.io.frames import EncodedScan
 
@@ -289,6 +290,9 @@ def test_an_error_in_a_branch_stops_the_run(monkeypatch, where):
     match = "terrain branch failed" if where == "thread" else "point times for"
     with Pipeline(cfg) as pipe, pytest.raises(error, match=match):
         pipe.build_map(SMALL, None)
+    # the interrupted read was ended with the build, its read-ahead threads joined (not left
+    # to the garbage collector, see test_io_reader)
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("trailmap-chunks")]
 
 
 @pytest.mark.parametrize("where", ["fusion", "registration", "registration process"])

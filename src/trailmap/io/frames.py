@@ -517,10 +517,16 @@ def _one_pass(
 def _run(reader: LogReader, procs: list[Any]) -> Iterator[Any]:
     """One pass over the processors' topics, each message fed to the processors that want it."""
     topics = sorted(set().union(*(p.topics for p in procs)))
-    for m in reader.messages(topics):
-        for p in procs:
-            if m.topic in p.topics:
-                yield from p.feed(m)
+    messages = reader.messages(topics)
+    try:
+        for m in messages:
+            for p in procs:
+                if m.topic in p.topics:
+                    yield from p.feed(m)
+    finally:  # a pass ended early ends the read at once (its read-ahead threads with it)
+        close = getattr(messages, "close", None)
+        if close is not None:
+            close()
     for p in procs:
         yield from p.finish()
 

@@ -331,6 +331,7 @@ class McapLogReader(LogReader):
         self.paths = (path,)
         self._file: IO[bytes] = path.open("rb")
         self._size = path.stat().st_size
+        self._pools: set[ThreadPoolExecutor] = set()  # read-ahead threads, joined by close()
         self._types = _TypeResolver()
         self._channels: dict[int, _Channel] = {}
         self._spans: dict[int, tuple[int, int]] = {}
@@ -570,6 +571,7 @@ class McapLogReader(LogReader):
         sparse = 4 * sum(counts.get(c, 0) for c in ids) < sum(counts.values())
         order = iter(sorted(heap, key=lambda h: h[:2]))
         pool = ThreadPoolExecutor(2 if sparse else 1, thread_name_prefix="trailmap-chunks")
+        self._pools.add(pool)
         ahead: dict[int, Any] = {}
 
         def submit() -> None:
@@ -591,9 +593,10 @@ class McapLogReader(LogReader):
                 for t, o, cid, data in entries:
                     heapq.heappush(heap, (t, chunk_at, o, (cid, data)))
         finally:
-            for future in ahead.values():
-                future.cancel()
-            pool.shutdown(wait=True)
+            # no join here: an abandoned read is closed by the garbage collector, which may
+            # run inside threading's own bookkeeping with a lock held that a join takes again
+            # (a deadlock, Python 3.11); close() joins the threads
+            pool.shutdown(wait=False, cancel_futures=True)
 
     def _chunk_entries(self, fd: int, ci: Any, ids: set[int]
                        ) -> list[tuple[int, int, int, bytes]]:
@@ -682,6 +685,10 @@ class McapLogReader(LogReader):
             return None
 
     def close(self) -> None:
+        """Close the log, once the read-ahead threads of every read are done with it."""
+        for pool in list(self._pools):
+            pool.shutdown(wait=True, cancel_futures=True)
+            self._pools.discard(pool)
         self._file.close()
 
 

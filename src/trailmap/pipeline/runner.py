@@ -556,6 +556,34 @@ class Pipeline:
                 self.progress.cached(stage, run.skip, ITEM_UNITS[stage] + " resumed")
         t_read = time.perf_counter()
         busy = 0.0
+        try:
+            busy = self._read_into(runs, stream, join)
+        finally:
+            # an interrupted read is ended here, not left to the garbage collector (whose
+            # finalizers must not join threads)
+            stream.close()
+        self._clock.seconds["read"] += time.perf_counter() - t_read - busy
+        extra = {"pose_lines": lg.pose_lines, "read_lines": lg.reader.report.lines(),
+                 "start_pose": trajectory.transforms_at([trajectory.start_ns])[0].tolist(),
+                 "start_ns": trajectory.start_ns}
+        if "perception" in runs:
+            extra_p = {**extra, "rgbd": dataclasses.asdict(rgbd_report)}
+            summaries["perception"] = runs["perception"].finish(extra_p)
+        if "terrain" in runs:
+            extra_t = {**extra, "scans": dataclasses.asdict(scan_report)}
+            summaries["terrain"] = runs["terrain"].finish(extra_t)
+        for stage in runs:
+            self.progress.done(stage)
+        if join is not None and join.attached:
+            join.finish()
+        return summaries
+
+    def _read_into(self, runs: dict[str, _ChunkedRun], stream: Iterator,
+                   join: _Join | None) -> float:
+        """Feed the sensor frames of ``stream`` to the runs: side by side in a branch thread
+        each (parallel, both stages), else here in log order. Returns the seconds spent
+        waiting for the stages (not reading)."""
+        busy = 0.0
         if self.parallel and len(runs) == 2:  # the camera and the LiDAR branch side by side
             if join is not None and not any(run.skip for run in runs.values()):
                 join.attach(runs)
@@ -588,21 +616,7 @@ class Pipeline:
                 self._clock.cpu[stage] += time.thread_time() - c0
                 if decoded:
                     self.progress.advance(stage)
-        self._clock.seconds["read"] += time.perf_counter() - t_read - busy
-        extra = {"pose_lines": lg.pose_lines, "read_lines": lg.reader.report.lines(),
-                 "start_pose": trajectory.transforms_at([trajectory.start_ns])[0].tolist(),
-                 "start_ns": trajectory.start_ns}
-        if "perception" in runs:
-            extra_p = {**extra, "rgbd": dataclasses.asdict(rgbd_report)}
-            summaries["perception"] = runs["perception"].finish(extra_p)
-        if "terrain" in runs:
-            extra_t = {**extra, "scans": dataclasses.asdict(scan_report)}
-            summaries["terrain"] = runs["terrain"].finish(extra_t)
-        for stage in runs:
-            self.progress.done(stage)
-        if join is not None and join.attached:
-            join.finish()
-        return summaries
+        return busy
 
     def _perception_run(self, lg: _Log, entry: CacheEntry, chunks: int, names: list[str]
                         ) -> _ChunkedRun:
