@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from trailmap.errors import TrailmapError
 from trailmap.mapping.registration import RegistrationStage
 from trailmap.runtime import StageProcess, WorkerError, tune_allocator
 
@@ -61,12 +62,16 @@ def test_stage_process_runs_the_stage_in_a_child_with_its_state_and_errors():
 
 
 def test_stage_process_says_so_when_its_child_dies():
+    """A killed child is a WorkerError, which the CLI prints as one line (a TrailmapError)."""
+    assert issubclass(WorkerError, TrailmapError)
     worker = StageProcess("test-counter").build(Counter, 0)
     try:
         assert worker.in_child
         worker._process.kill()
         worker._process.wait()
-        with pytest.raises(WorkerError, match="test-counter process ended unexpectedly"):
+        with pytest.raises(WorkerError, match=r"test-counter process ended unexpectedly "
+                                              r"\(exit code -9 \(killed: out of memory\?\)\); "
+                                              "a rerun continues"):
             worker.process(np.ones(3))
     finally:
         worker.close()

@@ -13,6 +13,8 @@ import ctypes.util
 from collections.abc import Callable
 from typing import Any
 
+from trailmap.errors import TrailmapError
+
 _M_TRIM_THRESHOLD = -1
 _M_TOP_PAD = -2
 _M_MMAP_THRESHOLD = -3
@@ -54,9 +56,11 @@ def die_with_parent() -> bool:
         return False
 
 
-class WorkerError(RuntimeError):
+class WorkerError(TrailmapError):
     """A :class:`StageProcess` whose process ended before answering (killed, out of memory)
-    or did not answer in time."""
+    or did not answer in time: one line from the CLI, and a rerun continues from the cache."""
+
+    exit_code = 1
 
 
 START_TIMEOUT_S = 300.0
@@ -194,13 +198,15 @@ class StageProcess:
             self._conn.send((method, args))
             status, value, cpu = self._receive(self.call_timeout_s)
         except (EOFError, OSError):
-            raise WorkerError(f"the {self.name} process ended unexpectedly "
-                              f"(exit code {self._process.poll()})") from None
+            code = self._process.poll()
+            why = " (killed: out of memory?)" if code == -9 else ""
+            raise WorkerError(f"the {self.name} process ended unexpectedly (exit code "
+                              f"{code}{why}); a rerun continues from what is cached") from None
         except _NoAnswer:
             self._end_stuck()
             raise WorkerError(f"the {self.name} process did not answer {method} in "
                               f"{self.call_timeout_s:.0f} s and was ended (its stacks are "
-                              "on stderr)") from None
+                              "on stderr); a rerun continues from what is cached") from None
         self.cpu_seconds += cpu
         if status == "error":
             raise value
