@@ -555,7 +555,6 @@ class Pipeline:
                 self.counters[stage].cached += run.skip
                 self.progress.cached(stage, run.skip, ITEM_UNITS[stage] + " resumed")
         t_read = time.perf_counter()
-        busy = 0.0
         try:
             busy = self._read_into(runs, stream, join)
         finally:
