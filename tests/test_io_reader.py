@@ -571,7 +571,7 @@ cycle = [read]
 cycle.append(cycle)  # only the cyclic collector frees it
 del read, cycle
 gc.disable()
-maintain, fired = getattr(threading, "_maintain_shutdown_locks", None), []
+maintain, fired = threading._maintain_shutdown_locks, []
 
 def collect_under_the_lock():  # runs with threading._shutdown_locks_lock held
     if not fired:
@@ -579,11 +579,7 @@ def collect_under_the_lock():  # runs with threading._shutdown_locks_lock held
         gc.collect()  # finalizes the abandoned read here
     maintain()
 
-if maintain is None:  # a Python without that bookkeeping: collected in a plain thread
-    fired.append(1)
-    threading.Thread(target=gc.collect).start()
-else:
-    threading._maintain_shutdown_locks = collect_under_the_lock
+threading._maintain_shutdown_locks = collect_under_the_lock
 t = threading.Thread(target=lambda: None)
 t.start()
 t.join()
