@@ -18,7 +18,9 @@ from trailmap.robot import load_profile
 from trailmap.sim.config import AppearanceConfig, SimConfig, WorldConfig, WorldVariation, load_world
 from trailmap.sim.record import simulate
 from trailmap.sim.sensors import ZedCamera
-from trailmap.sim.world import build_world, catmull_rom, generate_world
+from trailmap.sim.trails import catmull_rom
+from trailmap.sim.variation import generate_world
+from trailmap.sim.world import build_world
 
 from .conftest import REPO, TINY_WORLD
 

@@ -100,7 +100,8 @@ def simulate(
     from trailmap.sim.config import load_world
     from trailmap.sim.record import Output, check_simulation_outputs
     from trailmap.sim.record import simulate as run_simulation
-    from trailmap.sim.world import build_world, generate_world
+    from trailmap.sim.variation import generate_world
+    from trailmap.sim.world import build_world
 
     if fmt is not None and fmt not in ("mcap", "ros1", "ros2"):
         raise TrailmapError(f"--format {fmt!r}: use mcap, ros1 or ros2")

@@ -175,7 +175,7 @@ class WorldConfig(_Model):
 
 
 class WorldVariation(_Model):
-    """Ranges :func:`~trailmap.sim.world.generate_world` draws a park from, given a world seed.
+    """Ranges :func:`~trailmap.sim.variation.generate_world` draws a park from, given a world seed.
 
     Each field is a (low, high) range drawn uniformly (counts: integers, both ends included),
     or a scale applied to the base world's value. Distances in metres, angles in radians.

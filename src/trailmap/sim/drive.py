@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 
 from trailmap.robot import RobotProfile
 from trailmap.sim.config import DriveConfig, OdometryConfig
-from trailmap.sim.world import TRAIL_SPACING, Polyline, World, resample
+from trailmap.sim.trails import TRAIL_SPACING, Polyline, resample
+from trailmap.sim.world import World
 from trailmap.types import Trajectory
 
 POSE_RATE_HZ = 200.0  # sampling of the true trajectory (sensors interpolate between samples)
