@@ -161,7 +161,7 @@ def test_cloud_written_by_the_writer_decodes_through_one_view(tmp_path, fmt: str
     # project's own writer and reader, with NaN returns.
     from trailmap.io.reader import open_log
     from trailmap.io.writer import LogWriter, pointcloud2_msg
-    from trailmap.sim.record import POINT_DTYPE
+    from trailmap.sim.messages import POINT_DTYPE
 
     rng = np.random.default_rng(3)
     n = 5000

@@ -20,7 +20,9 @@ from typer.testing import CliRunner
 from trailmap.classes import NUM_CLASSES, TrailClass
 from trailmap.cli import app
 from trailmap.sim.config import SimConfig
-from trailmap.sim.record import START_NS, DatasetExporter, Output, simulate
+from trailmap.sim.dataset_export import DatasetExporter
+from trailmap.sim.record import Output, simulate
+from trailmap.sim.schedule import START_NS
 
 from .conftest import TINY_WORLD, standard_sample
 
