@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from trailmap.geometry import apply, invert, transform_from_rpy
+from trailmap.mapping.icp import icp_refine
 from trailmap.mapping.params import RegistrationParams
-from trailmap.mapping.registration import icp_refine, run_registration_stage, sparse_sweep_warnings
+from trailmap.mapping.registration import run_registration_stage, sparse_sweep_warnings
 from trailmap.terrain.stage import TerrainResult
 from trailmap.types import TerrainCloud
 
@@ -221,7 +222,7 @@ def test_icp_sigma_matches_the_spread_of_repeated_icp():
     normals; the per-axis standard deviation of the results is within a factor 1.6 of the
     predicted one (itself far from constant across axes: yaw and z are constrained by
     different surfaces)."""
-    from trailmap.mapping.registration import _twist, estimate_normals, icp_sigma
+    from trailmap.mapping.icp import estimate_normals, icp_sigma, step_to_twist
 
     rng = np.random.default_rng(7)
     target = scene(1)
@@ -234,7 +235,7 @@ def test_icp_sigma_matches_the_spread_of_repeated_icp():
         reg = icp_refine(source, target, np.eye(4), params, centre=np.zeros(3),
                          target_normals=normals)
         assert reg.accepted
-        twists.append(_twist(reg.correction, np.zeros(3)))
+        twists.append(step_to_twist(reg.correction, np.zeros(3)))
         sigmas.append(reg.sigma)
     spread = np.std(twists, axis=0)
     predicted = np.median(sigmas, axis=0)

@@ -9,13 +9,9 @@ import pytest
 
 from trailmap.evaluation.trajectory import evaluate_trajectory, lowest_per_cell, surface_error
 from trailmap.mapping.global_map import VoxelPoints
+from trailmap.mapping.icp import constraint_eigen, icp_refine
 from trailmap.mapping.params import RegistrationParams
-from trailmap.mapping.registration import (
-    constraint_eigen,
-    icp_refine,
-    run_registration_stage,
-    systematic_correction_warnings,
-)
+from trailmap.mapping.registration import run_registration_stage, systematic_correction_warnings
 
 # 40x today's random walks and a 6 deg/min heading bias, integrated along the path: after
 # 5 s the odometry is ~0.2-0.3 m off (today's drift would be ~1 cm).

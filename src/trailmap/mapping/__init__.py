@@ -3,7 +3,8 @@
 Modules (imported on use; none is loaded by this package): :mod:`~trailmap.mapping.params`
 (the ``mapping:`` config section), :mod:`~trailmap.mapping.fusion` (keyframe pairing and
 per-keyframe association, Cs and Cg kept apart), :mod:`~trailmap.mapping.registration`
-(odometry-guess ICP) and :mod:`~trailmap.mapping.global_map` (voxel map). The ``build-map``
+(the stateful odometry-guess registration stage and its warnings), :mod:`~trailmap.mapping.icp`
+(its ICP estimators) and :mod:`~trailmap.mapping.global_map` (voxel map). The ``build-map``
 command that runs them lives in :mod:`trailmap.pipeline`; the map folder format in
 :mod:`trailmap.io.mapfile`.
 """
