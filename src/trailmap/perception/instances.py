@@ -16,7 +16,7 @@ import numpy as np
 from trailmap.classes import UNKNOWN
 from trailmap.errors import InputError
 from trailmap.perception.dataset import DatasetWarning, map_class_names
-from trailmap.perception.segmenter import Segmentation, _apply_min_confidence
+from trailmap.perception.segmenter import Segmentation, apply_min_confidence
 
 MAX_DETECTIONS = 300  # instances kept per image after NMS (as ultralytics)
 
@@ -86,5 +86,5 @@ class InstanceCanvas:
 
     def result(self, min_confidence: float = 0.0) -> Segmentation:
         """The painted :class:`Segmentation` (pixels below ``min_confidence`` become 255)."""
-        _apply_min_confidence(self.labels, self.confidence, min_confidence)
+        apply_min_confidence(self.labels, self.confidence, min_confidence)
         return Segmentation(labels=self.labels, confidence=self.confidence)

@@ -40,7 +40,7 @@ from trailmap.perception.params import SegmenterParams
 from trailmap.perception.segmenter import (
     Segmentation,
     Segmenter,
-    _check_rgb,
+    check_rgb,
     file_digest,
     register_backend,
 )
@@ -428,7 +428,7 @@ class OnnxSegmenter(Segmenter):
 
     def detect(self, rgb: np.ndarray) -> tuple[Detections, np.ndarray, Letterbox]:
         """Run the model: detections (boxes in image pixels), prototypes, letterbox."""
-        rgb = _check_rgb(rgb)
+        rgb = check_rgb(rgb)
         box = self.letterbox(rgb)
         x = box.apply(rgb).transpose(2, 0, 1)[None].astype(np.float32) / 255.0
         pred, protos = self.session.run(self._outputs, {self._input: x})

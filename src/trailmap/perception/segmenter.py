@@ -85,14 +85,16 @@ def resize_to_input(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(rgb, (w, h), interpolation=interp)
 
 
-def _check_rgb(rgb: np.ndarray) -> np.ndarray:
+def check_rgb(rgb: np.ndarray) -> np.ndarray:
+    """``rgb`` as an array, checked to be an (H, W, 3) uint8 RGB image (ValueError if not)."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
     return rgb
 
 
-def _apply_min_confidence(labels: np.ndarray, conf: np.ndarray, min_confidence: float) -> None:
+def apply_min_confidence(labels: np.ndarray, conf: np.ndarray, min_confidence: float) -> None:
+    """Set ``labels`` (in place) to unknown (255) where ``conf`` is below ``min_confidence``."""
     if min_confidence > 0:
         labels[conf < min_confidence] = UNKNOWN
 
@@ -239,7 +241,7 @@ class TrailnetSegmenter(Segmenter):
         OpenCV; labels = first arg-max over classes, confidence = top softmax probability
         1 / sum_c exp(l_c - l_max), both per pixel at the image size.
         """
-        images = [_check_rgb(im) for im in images]
+        images = [check_rgb(im) for im in images]
         out: list[Segmentation | None] = [None] * len(images)
         groups: dict[tuple[int, int], list[int]] = {}
         for i, im in enumerate(images):
@@ -252,7 +254,7 @@ class TrailnetSegmenter(Segmenter):
                 lab, conf = labels_from_logits(low[j], (w, h))
                 if not self._identity:
                     lab = self._lut_np[lab]
-                _apply_min_confidence(lab, conf, self.min_confidence)
+                apply_min_confidence(lab, conf, self.min_confidence)
                 out[i] = Segmentation(labels=lab, confidence=conf)
         return out  # type: ignore[return-value]
 

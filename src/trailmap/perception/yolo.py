@@ -36,7 +36,7 @@ from trailmap.perception.params import SegmenterParams
 from trailmap.perception.segmenter import (
     Segmentation,
     Segmenter,
-    _check_rgb,
+    check_rgb,
     file_digest,
     register_backend,
 )
@@ -196,7 +196,7 @@ class YoloSegmenter(Segmenter):
 
     def predict(self, images: Sequence[np.ndarray]) -> list[Any]:
         """Ultralytics ``Results`` of RGB ``images`` (full-resolution masks)."""
-        bgr = [np.ascontiguousarray(_check_rgb(im)[:, :, ::-1]) for im in images]
+        bgr = [np.ascontiguousarray(check_rgb(im)[:, :, ::-1]) for im in images]
         kwargs: dict[str, Any] = {"imgsz": self.imgsz} if self.imgsz else {}
         return self.model.predict(
             bgr,
