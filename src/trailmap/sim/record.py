@@ -2,7 +2,10 @@
 
 Messages carry header.stamp = sensor time; log times add each driver's latency, so readers
 must use header stamps for geometry (as with real bags). One simulation can feed several
-outputs at once: they then hold identical messages.
+outputs at once: they then hold identical messages. The message dicts are in
+:mod:`~trailmap.sim.messages`, the clock in :mod:`~trailmap.sim.schedule`, the ground-truth
+folder in :mod:`~trailmap.sim.truth_writer`, the dataset export in
+:mod:`~trailmap.sim.dataset_export`.
 """
 
 from __future__ import annotations

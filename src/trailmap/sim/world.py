@@ -3,7 +3,10 @@
 Everything is in the world frame (ENU, metres; the simulated odometry frame starts aligned with
 it). :func:`build_world` is deterministic from the :class:`~trailmap.sim.config.WorldConfig`
 (including its seed). Geometry is kept as triangle meshes, one per class, for ray casting; the
-ground truth is a top-down raster of class and height.
+ground truth is a top-down raster of class and height. The parts: :mod:`~trailmap.sim.trails`,
+:mod:`~trailmap.sim.heightfield`, :mod:`~trailmap.sim.objects` (with
+:mod:`~trailmap.sim.meshes`), :mod:`~trailmap.sim.raster`; parks drawn from a world seed:
+:mod:`~trailmap.sim.variation`.
 """
 
 from __future__ import annotations
