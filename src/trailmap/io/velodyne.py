@@ -22,10 +22,14 @@ from typing import Any
 import numpy as np
 
 from trailmap.io.decode import CorruptMessage, UnsupportedMessage, frame_id, stamp_ns
+from trailmap.io.typestore import (  # noqa: F401  (re-exported)
+    VELODYNE_MSGDEFS,
+    VELODYNE_PACKET,
+    VELODYNE_SCAN,
+    add_velodyne_types,
+)
 from trailmap.types import LidarScan
 
-VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
-VELODYNE_PACKET = "velodyne_msgs/msg/VelodynePacket"
 PACKET_SIZE = 1206
 BLOCKS = 12
 LASERS = 32
@@ -63,22 +67,6 @@ HDL32E_ELEVATIONS_DEG = tuple(
 HDL32E_RING_OF_LASER = np.argsort(np.argsort(HDL32E_ELEVATIONS_DEG)).astype(np.uint16)
 HDL32E_LASER_OF_RING = np.argsort(HDL32E_ELEVATIONS_DEG).astype(np.uint16)
 HDL32E_ELEVATIONS_BY_RING_DEG = tuple(float(v) for v in _BY_RING)
-VELODYNE_MSGDEFS = {
-    VELODYNE_PACKET: "time stamp\nuint8[1206] data\n",
-    VELODYNE_SCAN: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
-}
-
-
-def add_velodyne_types(store: Any) -> None:
-    """Register velodyne_msgs/msg/VelodynePacket and VelodyneScan in ``store`` where absent
-    (rosbags' stores lack them; logs without message definitions need them)."""
-    from rosbags.typesys import get_types_from_msg
-
-    for name in (VELODYNE_PACKET, VELODYNE_SCAN):
-        if name not in store.fielddefs:
-            store.register(get_types_from_msg(VELODYNE_MSGDEFS[name], name))
-
-
 def lidar_model_name(model: str | None) -> str | None:
     """``--lidar-model`` value -> velodyne-decoder model name (None: detect from packets)."""
     if model is None or not model.strip() or model.strip().lower() == "auto":

@@ -29,7 +29,7 @@ from trailmap import __version__
 from trailmap.errors import InputError
 from trailmap.fileio import check_output, swap_folder_into_place
 from trailmap.geometry import quaternion_of
-from trailmap.io.reader import LogFormat, add_tf_types
+from trailmap.io.typestore import LogFormat, add_tf_types, add_velodyne_types
 
 # Durability for latched topics, as ROS 2 records it in offered_qos_profiles.
 _LATCHED_QOS = (
@@ -70,8 +70,6 @@ def latched_qos() -> Any:
 
 def typestore_for(ros_version: int) -> Typestore:
     """The typestore used for writing ROS1 (Noetic) or ROS2 (Humble) messages."""
-    from trailmap.io.velodyne import add_velodyne_types
-
     if ros_version == 1:
         store = get_typestore(Stores.ROS1_NOETIC)
         add_tf_types(store)
