@@ -414,9 +414,10 @@ def test_recover_keeps_whole_messages_of_a_cut_chunk(tmp_path: Path) -> None:
         assert any(f"{ODOM} {len(odom)}" in line for line in lines)
 
 
-def test_recover_damaged_chunk_keeps_its_prefix_and_counts_the_loss(tmp_path: Path) -> None:
-    """A record header broken inside the only chunk: the records before it are kept, the
-    summary (intact) says per topic what was lost."""
+def test_recover_drops_a_damaged_chunk_whole_and_counts_the_loss(tmp_path: Path) -> None:
+    """A record header broken inside the only chunk: its CRC no longer matches, so the whole
+    chunk is dropped (none of its records kept unverified), and the message indexes after it
+    say per topic what was lost."""
     import struct
 
     from tests.test_io_fixtures import scenario
@@ -427,23 +428,17 @@ def test_recover_damaged_chunk_keeps_its_prefix_and_counts_the_loss(tmp_path: Pa
     with path.open("rb") as f:
         chunk = make_reader(f).get_summary().chunk_indexes[0]
     records = chunk.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + 0 + 8
-    pos, before = records, 0
+    pos = records
     while pos < chunk.chunk_start_offset + chunk.chunk_length * 2 // 3:
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        before += opcode == 0x05  # messages before the broken record
+        _opcode, length = struct.unpack_from("<BQ", data, pos)
         pos += 9 + length
-    data[pos] = 0  # no such opcode: the first bad record
+    data[pos] = 0  # no such opcode
     path.write_bytes(bytes(data))
     with open_log(path, recover=True) as r:
-        got = list(r.messages())
-        assert r.report.damaged_chunks == 1
-        assert len(got) == before == r.message_count == r.report.recovered.total()
-        assert [m.log_time_ns for m in got] == [it.log_time for it in items[:before]]
-        # the summary's statistics say what is missing, per topic
-        assert r.report.lost.total() == len(items) - before
-        odom_lost = sum(it.topic == ODOM for it in items[before:])
-        assert odom_lost > 0 and r.report.lost[ODOM] == odom_lost
-        assert f"{len(items) - before} message(s) lost (" in "\n".join(r.report.lines())
+        assert list(r.messages()) == [] and r.message_count == 0
+        assert r.report.damaged_chunks == 1 and not r.report.recovered
+        assert r.report.dropped.total() == len(items) and not r.report.lost
+        assert r.report.dropped[ODOM] == sum(it.topic == ODOM for it in items)
 
 
 def test_ros1_bag_with_its_index_cut_off_reads_its_chunks(tmp_path: Path) -> None:
@@ -471,11 +466,11 @@ def test_ros1_bag_with_its_index_cut_off_reads_its_chunks(tmp_path: Path) -> Non
             assert span is not None and span[0] == min(m.log_time_ns for m in odom)
 
 
-def test_index_digests_read_no_chunk_and_follow_the_content(tmp_path: Path, ros2_items,
-                                                             monkeypatch) -> None:
-    """An indexed MCAP is digested from its index: the same records give the same digests
-    whatever the compression, a changed message changes its topic's digest, the stage cache
-    reads no message for it, and a file without chunk CRCs is digested from its messages."""
+def test_index_digests_follow_the_stored_bytes(tmp_path: Path, ros2_items,
+                                               monkeypatch) -> None:
+    """An indexed MCAP is digested from the chunks it stores, through its index: a copy gives
+    the same digests, a changed message changes its topic's digest, the stage cache decodes
+    no message for it, and a file without chunk CRCs is digested the same way."""
     from trailmap.io.reader import McapLogReader
     from trailmap.pipeline.keys import topic_digests
 
@@ -485,7 +480,7 @@ def test_index_digests_read_no_chunk_and_follow_the_content(tmp_path: Path, ros2
     changed[-5] ^= 0xFF  # one byte of the point data
     paths = {
         "zstd": write_mcap(tmp_path / "a.mcap", ts, items),
-        "none": write_mcap(tmp_path / "b.mcap", ts, items, compression="none"),
+        "copy": write_mcap(tmp_path / "b.mcap", ts, items),
         "changed": write_mcap(tmp_path / "c.mcap", ts, items, raw={LIDAR: bytes(changed)}),
         "no crc": write_mcap(tmp_path / "d.mcap", ts, items, enable_crcs=False),
     }
@@ -495,12 +490,9 @@ def test_index_digests_read_no_chunk_and_follow_the_content(tmp_path: Path, ros2
             topics = sorted(r.topics)
             digests[name] = r.index_digests(topics)
     assert digests["zstd"] is not None and set(digests["zstd"]) == set(topics)
-    assert digests["none"] == digests["zstd"]
+    assert digests["copy"] == digests["zstd"]
     assert digests["changed"][LIDAR] != digests["zstd"][LIDAR]
-    assert digests["no crc"] is None
-    with open_log(paths["no crc"]) as r:  # falls back to a digest of the messages
-        full = topic_digests(r, topics, None)
-        assert set(full) == set(topics) and full != digests["zstd"]
+    assert digests["no crc"] is not None and digests["no crc"] != digests["zstd"]
 
     def no_read(*_args, **_kwargs):
         raise AssertionError("the messages were read")
@@ -513,8 +505,8 @@ def test_index_digests_read_no_chunk_and_follow_the_content(tmp_path: Path, ros2
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_indexed_read_gives_the_mcap_librarys_messages_in_its_order(tmp_path: Path, ros2_items,
                                                                     compression) -> None:
-    """The index-guided read (each chunk decompressed only up to its last wanted message, read
-    ahead in threads) yields exactly what mcap's ``iter_messages`` yields, in its order: for
+    """The index-guided read (each chunk decompressed and checked against its CRC, read ahead
+    in threads) yields exactly what mcap's ``iter_messages`` yields, in its order: for
     one sparse topic, several, all of them, with chunks that overlap in time (messages
     written out of log-time order) and several messages at one log time."""
     ts, items = ros2_items

@@ -165,6 +165,7 @@ def describe(
     ``pose_source`` / ``lidar_model`` are ``--pose-source`` / ``--lidar-model`` (see
     :func:`~trailmap.io.roles.detect_roles`).
     """
+    reader.verify()
     roles = roles_for(reader, overrides, pose_source=pose_source, lidar_model=lidar_model)
     warn: list[str] = []
     dur = reader.duration_s

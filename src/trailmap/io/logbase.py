@@ -45,16 +45,20 @@ class Message:
 
 @dataclass
 class ReadReport:
-    """What could not be read: corrupt messages per topic, truncation, damaged chunks."""
+    """What could not be read: corrupt messages per topic, truncation (bytes after the last
+    whole chunk), damaged chunks (dropped whole: their bytes and messages per topic), whole
+    messages recovered from a cut chunk, and messages the summary counts that were not read."""
 
     corrupt: Counter[str] = field(default_factory=Counter)
     first_error: dict[str, str] = field(default_factory=dict)
     truncated: bool = False
     bytes_lost: int = 0
     damaged_chunks: int = 0
+    damaged_bytes: int = 0
     notes: list[str] = field(default_factory=list)
     recovered: Counter[str] = field(default_factory=Counter)
     lost: Counter[str] = field(default_factory=Counter)
+    dropped: Counter[str] = field(default_factory=Counter)
 
     def add_corrupt(self, topic: str, error: object) -> None:
         self.corrupt[topic] += 1
@@ -63,6 +67,14 @@ class ReadReport:
     @property
     def ok(self) -> bool:
         return not (self.corrupt or self.truncated or self.damaged_chunks or self.notes)
+
+    def damage_line(self, verb: str) -> str:
+        """One line on the damaged chunks (``verb``: what became of them)."""
+        n = sum(self.dropped.values())
+        what = (f"holding {n} message(s) ({_per_topic(self.dropped)})" if self.dropped
+                else "their message counts not indexed")
+        return (f"{self.damaged_chunks} damaged chunk(s) {verb}: {self.damaged_bytes} bytes "
+                f"that do not match their CRC or do not decompress, {what}")
 
     def lines(self) -> list[str]:
         """One human-readable line per problem."""
@@ -73,10 +85,7 @@ class ReadReport:
                 "(messages there are lost unless recovered below)"
             )
         if self.damaged_chunks:
-            out.append(
-                f"{self.damaged_chunks} damaged chunk(s) (CRC or decompression error): whole "
-                "records kept up to the first bad one, their payloads unverified"
-            )
+            out.append(self.damage_line("left out"))
         if self.recovered:
             out.append(
                 f"{sum(self.recovered.values())} whole message(s) recovered from cut or damaged "
@@ -167,10 +176,16 @@ class LogReader(ABC):
             )
 
     def index_digests(self, topics: Iterable[str]) -> dict[str, str] | None:
-        """A digest (32 hex) per topic from the log's index alone, without reading the
-        messages; None when the format or the file has no index that can stand for its
-        content (then the caller digests :meth:`raw_messages`)."""
+        """A digest (32 hex) per topic from the bytes the log stores, found through its index
+        without decoding the messages; None when the format or the file has no index that can
+        stand for its content (then the caller digests :meth:`raw_messages`)."""
         return None
+
+    def verify(self) -> None:
+        """Check the whole log against the checksums its format stores where opening it did
+        not (an indexed MCAP's chunks): damage is a :class:`DamagedLogError` saying what it
+        holds (a ``recover`` read counts it in ``report`` instead)."""
+        return
 
     def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
         """(topic, log time ns, serialised bytes) of every message on ``topics`` (log order),
@@ -220,10 +235,16 @@ class MergedLogReader(LogReader):
             self.report.truncated |= r.report.truncated
             self.report.bytes_lost += r.report.bytes_lost
             self.report.damaged_chunks += r.report.damaged_chunks
+            self.report.damaged_bytes += r.report.damaged_bytes
+            self.report.dropped.update(r.report.dropped)
             self.report.notes.extend(r.report.notes)
             self.report.recovered.update(r.report.recovered)
             self.report.lost.update(r.report.lost)
             r.report = self.report
+
+    def verify(self) -> None:
+        for r in self._readers:
+            r.verify()
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
         spans = [s for r in self._readers if topic in r.topics and (s := r.topic_span(topic))]

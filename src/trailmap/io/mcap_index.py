@@ -7,11 +7,12 @@ from __future__ import annotations
 import heapq
 import os
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import IO, Any
 
 from trailmap.errors import DamagedLogError
+from trailmap.io.logbase import ReadReport
 from trailmap.io.typestore import _Channel
 
 _AHEAD = 4  # chunks read and decompressed ahead of the one being parsed
@@ -26,15 +27,16 @@ class _IndexedRead:
     _channels: dict[int, _Channel]
     _pools: set[ThreadPoolExecutor]
     paths: tuple[Any, ...]
+    _damage_message: Callable[[int, object], str]
 
     def index_digests(self, topics: Iterable[str]) -> dict[str, str] | None:
-        """Per-topic digests from the summary's chunk indexes, each chunk's CRC32 of its
-        uncompressed records and the message index entries (log time, offset in the chunk) of
-        the topic's messages: no chunk is decompressed. A change in any message of a topic
-        changes its chunk's CRC, so its digest (it also changes when another topic's message
-        in the same chunk does). None, for a full read instead, when the file is not indexed,
-        a chunk has no CRC (a writer may leave it 0) or the message indexes do not account
-        for every message the statistics count."""
+        """Per-topic digests of the bytes the file stores, without decompressing: each chunk record
+        that holds a message of the topic (the CRC32 of its bytes as stored, so of what a read will
+        decompress and check against the chunk's CRC, with the CRC its header claims) and the
+        topic's message index entries (log time, offset in the chunk). A damaged or changed chunk
+        changes the digest of every topic with a message in it, so a damaged file never keys like
+        the intact one. None, for a full read instead, when the file is not indexed or the message
+        indexes do not account for every message the statistics count."""
         import hashlib
 
         summary = self._summary
@@ -42,54 +44,76 @@ class _IndexedRead:
             return None
         wanted = set(topics)
         ids = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in wanted}
-        hashes = {t: hashlib.blake2b(b"mcap-index\0" + t.encode(), digest_size=16)
+        hashes = {t: hashlib.blake2b(b"mcap-chunks\0" + t.encode(), digest_size=16)
                   for t in wanted}
+        chunks = sorted((ci for ci in summary.chunk_indexes
+                         if any(cid in ids for cid in ci.message_index_offsets)),
+                        key=lambda c: c.chunk_start_offset)
         seen: Counter[int] = Counter()
-        with self.paths[0].open("rb") as f:  # own handle: the reader's may be mid-read
-            if not self._digest_chunks(f, summary, ids, hashes, seen):
-                return None
+        with self.paths[0].open("rb") as f, ThreadPoolExecutor(2) as pool:
+            fd = f.fileno()  # own handle: the reader's may be mid-read
+            for ci, digest in zip(chunks, pool.map(lambda c: _chunk_digest(fd, c), chunks),
+                                  strict=True):
+                if digest is None:
+                    return None
+                block = os.pread(fd, ci.message_index_length,
+                                 min(ci.message_index_offsets.values()))
+                for cid in sorted(c for c in ci.message_index_offsets if c in ids):
+                    entries = _index_entries(ci, block, cid)
+                    if entries is None:
+                        return None
+                    seen[cid] += len(entries) // 16
+                    h = hashes[ids[cid]]
+                    h.update(digest + len(entries).to_bytes(8, "little"))
+                    h.update(entries)
         counts = summary.statistics.channel_message_counts
         if any(seen[cid] != counts.get(cid, 0) for cid in ids):
             return None
         return {t: h.hexdigest() for t, h in hashes.items()}
 
-    @staticmethod
-    def _digest_chunks(f: IO[bytes], summary: Any, ids: dict[int, str], hashes: dict,
-                       seen: Counter[int]) -> bool:
-        """Feed each chunk's (size, CRC, message index entries) to the hashes of ``ids``'
-        topics; False when a chunk has no CRC or its records are not where the index says."""
-        import struct
+    def verify(self) -> None:
+        """Check every chunk against its CRC (decompressing it, in two threads); damage is a
+        :class:`DamagedLogError` that says how many chunks, bytes and messages per topic (from
+        the message indexes) it holds."""
+        summary = self._summary
+        if summary is None:
+            return
+        found = ReadReport()
+        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        with self.paths[0].open("rb") as f, ThreadPoolExecutor(2) as pool:
+            fd = f.fileno()
+            for ci, ok in zip(chunks, pool.map(lambda c: self._chunk_ok(fd, c), chunks),
+                              strict=True):
+                if ok:
+                    continue
+                found.damaged_chunks += 1
+                found.damaged_bytes += ci.chunk_length
+                if not ci.message_index_offsets:
+                    continue
+                block = os.pread(fd, ci.message_index_length,
+                                 min(ci.message_index_offsets.values()))
+                for cid in ci.message_index_offsets:
+                    entries = _index_entries(ci, block, cid)
+                    ch = summary.channels.get(cid)
+                    if entries is not None and ch is not None:
+                        found.dropped[ch.topic] += len(entries) // 16
+        if found.damaged_chunks:
+            raise DamagedLogError(
+                f"{self.paths[0]} is damaged ({found.damage_line('found')}); run again with "
+                "--recover to read the rest")
 
-        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            present = sorted(cid for cid in ci.message_index_offsets if cid in ids)
-            if not present:
-                continue
-            f.seek(ci.chunk_start_offset)
-            head = f.read(37)  # opcode, record length, start, end, uncompressed size, CRC
-            if len(head) < 37 or head[0] != 0x06:
-                return False
-            size, crc = struct.unpack_from("<QI", head, 25)
-            if crc == 0:
-                return False
-            f.seek(min(ci.message_index_offsets.values()))
-            block = f.read(ci.message_index_length)
-            for cid in present:
-                entries = _index_entries(ci, block, cid)
-                if entries is None:
-                    return False
-                n_bytes = len(entries)
-                seen[cid] += n_bytes // 16
-                h = hashes[ids[cid]]
-                h.update(struct.pack("<QIQ", size, crc, n_bytes))
-                h.update(entries)
+    def _chunk_ok(self, fd: int, ci: Any) -> bool:
+        try:
+            self._chunk_records(fd, ci)
+        except DamagedLogError:
+            return False
         return True
 
     def _indexed_records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
         """The messages of ``topics`` through the chunk and message indexes, in the order of
-        ``iter_messages`` (log time, then chunk offset, then position in the chunk): a chunk
-        is decompressed only up to the end of its last message of ``topics`` (the pose pass
-        over a log of images and scans decompresses about half its bytes) and only those
-        messages are parsed."""
+        ``iter_messages`` (log time, then chunk offset, then position in the chunk): every
+        chunk holding one of them is decompressed and checked against its CRC, and only the
+        messages of ``topics`` are parsed."""
         summary, fd = self._summary, self._file.fileno()
         ids = {cid for cid, ch in summary.channels.items() if ch.topic in topics}
         heap: list[tuple[int, int, int, Any]] = []
@@ -150,7 +174,7 @@ class _IndexedRead:
             entries.extend((int(t), int(o), cid) for t, o in pairs)
         if not entries:
             return []
-        records = self._chunk_prefix(fd, ci, max(o for _, o, _ in entries))
+        records = self._chunk_records(fd, ci)
         out = []
         for t, o, cid in entries:
             if o + 31 > len(records) or records[o] != 0x05:
@@ -164,40 +188,43 @@ class _IndexedRead:
             out.append((t, o, cid, bytes(records[o + 31:o + 9 + length])))
         return out
 
-    @staticmethod
-    def _chunk_prefix(fd: int, ci: Any, last: int) -> memoryview:
-        """A chunk's uncompressed records from the start through the record at offset
-        ``last`` (at least)."""
+    def _chunk_records(self, fd: int, ci: Any) -> memoryview:
+        """A chunk's uncompressed records, checked against the CRC32 its header stores (0: the
+        writer stored none); a mismatch or a stream that does not decompress to the size the
+        index gives is a :class:`DamagedLogError`."""
         import struct
+        import zlib
 
         raw = os.pread(fd, ci.chunk_length, ci.chunk_start_offset)
-        (n,) = struct.unpack_from("<I", raw, 37)
-        at = 41 + n + 8  # past the compression name and the records' length
-        data = memoryview(raw)[at:at + ci.compressed_size]
-        if ci.compression == "":
-            return data
-        if ci.compression != "zstd":
-            import lz4.frame
+        try:
+            crc, n = struct.unpack_from("<I", raw, 33)[0], struct.unpack_from("<I", raw, 37)[0]
+            at = 41 + n + 8  # past the compression name and the records' length
+            data = memoryview(raw)[at:at + ci.compressed_size]
+            if len(data) != ci.compressed_size:
+                raise ValueError("the chunk is shorter than its index says")
+            if ci.compression == "":
+                out: bytes | memoryview = data
+            elif ci.compression == "zstd":
+                import zstandard
 
-            return memoryview(lz4.frame.decompress(bytes(data)))
-        import zstandard
+                out = zstandard.ZstdDecompressor().decompress(
+                    data, max_output_size=ci.uncompressed_size)
+            elif ci.compression == "lz4":
+                import lz4.frame
 
-        dctx = zstandard.ZstdDecompressor()
-        if 2 * last >= ci.uncompressed_size:  # most of it: in one call
-            return memoryview(dctx.decompress(data, max_output_size=ci.uncompressed_size))
-        out = bytearray()
-        with dctx.stream_reader(data, read_across_frames=False) as r:
-            for need in (last + 9, None):  # the last record's header, then its body
-                if need is None:
-                    if len(out) < last + 9:
-                        break
-                    need = last + 9 + struct.unpack_from("<Q", out, last + 1)[0]
-                while len(out) < need:
-                    piece = r.read(need - len(out))
-                    if not piece:
-                        break
-                    out += piece
+                out = lz4.frame.decompress(bytes(data))
+            else:
+                raise ValueError(f"unknown compression {ci.compression!r}")
+            if len(out) != ci.uncompressed_size:
+                raise ValueError("decompressed size differs from the index")
+            if crc and zlib.crc32(out) != crc:
+                raise ValueError("CRC mismatch")
+        except DamagedLogError:
+            raise
+        except Exception as exc:
+            raise DamagedLogError(self._damage_message(ci.chunk_start_offset, exc)) from None
         return memoryview(out)
+
 
 
 def _index_entries(ci: Any, block: bytes, cid: int) -> bytes | None:
@@ -212,3 +239,15 @@ def _index_entries(ci: Any, block: bytes, cid: int) -> bytes | None:
     (n_bytes,) = struct.unpack_from("<I", block, at + 11)
     entries = block[at + 15:at + 15 + n_bytes]
     return entries if len(entries) == n_bytes and n_bytes % 16 == 0 else None
+
+
+def _chunk_digest(fd: int, ci: Any) -> bytes | None:
+    """Chunk ``ci``'s record as stored, reduced to its length, the CRC32 of its uncompressed
+    records its header gives and the CRC32 of its bytes as stored (a byte changed anywhere in
+    it changes the last); None when it is not a whole Chunk record where the index says."""
+    import zlib
+
+    raw = os.pread(fd, ci.chunk_length, ci.chunk_start_offset)
+    if len(raw) != ci.chunk_length or not raw or raw[0] != 0x06:
+        return None
+    return raw[33:37] + zlib.crc32(raw).to_bytes(4, "little") + len(raw).to_bytes(8, "little")

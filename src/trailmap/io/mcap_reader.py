@@ -12,7 +12,7 @@ from typing import IO, Any
 from trailmap.errors import DamagedLogError, InputError
 from trailmap.io.logbase import LogFormat, LogReader, Message, _topic_table
 from trailmap.io.mcap_index import _IndexedRead
-from trailmap.io.recovery import _cut_chunk_records, _decompress_prefix, _whole_records
+from trailmap.io.recovery import _cut_chunk_records
 from trailmap.io.typestore import _Channel, _TypeResolver
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -21,9 +21,11 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 class McapLogReader(_IndexedRead, LogReader):
     """A standalone MCAP file read with the ``mcap`` library.
 
-    Indexed files are read chunk by chunk in log-time order (``iter_messages``); files without
-    summary, and any file with ``recover=True``, are read linearly in file order, skipping
-    damaged chunks and stopping at a truncation (both reported).
+    Indexed files are read chunk by chunk in log-time order through the indexes; files
+    without summary, and any file with ``recover=True``, are read linearly in file order.
+    Every chunk read is checked against its CRC (of its uncompressed records): a mismatch is a
+    :class:`DamagedLogError`, and with ``recover=True`` the damaged chunk is dropped whole and
+    counted; a truncation stops the linear read (both reported).
     """
 
     format: LogFormat = "mcap"
@@ -40,10 +42,11 @@ class McapLogReader(_IndexedRead, LogReader):
         self._types = _TypeResolver()
         self._channels: dict[int, _Channel] = {}
         self._spans: dict[int, tuple[int, int]] = {}
-        self._damaged: set[int] = set()
         self._passed = False
+        self._recover = recover
+        self._summary_channels: dict[int, Any] | None = None
         try:
-            self._reader = make_reader(self._file)
+            self._reader = make_reader(self._file, validate_crcs=True)
             self.profile = self._reader.get_header().profile
         except Exception as exc:
             self._file.close()
@@ -72,12 +75,21 @@ class McapLogReader(_IndexedRead, LogReader):
             start = stats.message_start_time if stats.message_count else None
             end = stats.message_end_time if stats.message_count else None
         else:
-            counts, start, end = self._scan()
+            if summary is not None:
+                self._summary_channels = dict(summary.channels)
+            try:
+                counts, start, end = self._scan()
+            except BaseException:
+                self._file.close()
+                raise
             if summary is not None and summary.statistics is not None:
                 for cid, n in summary.statistics.channel_message_counts.items():
                     ch = summary.channels.get(cid)
-                    if ch is not None and n > counts.get(cid, 0):
-                        self.report.lost[ch.topic] += n - counts.get(cid, 0)
+                    if ch is None:
+                        continue
+                    missing = n - counts.get(cid, 0) - self.report.dropped.get(ch.topic, 0)
+                    if missing > 0:
+                        self.report.lost[ch.topic] += missing
         self.start_ns, self.end_ns = start, end
         self.topics = _topic_table(self._channels, counts)
 
@@ -119,15 +131,16 @@ class McapLogReader(_IndexedRead, LogReader):
         return first[2].log_time, last[2].log_time
 
     def _linear_records(self) -> Iterator[Any]:
-        """Records in file order; channels/schemas registered on the way. A damaged chunk
-        gives the whole records of its readable prefix; a truncation ends the pass after the
-        whole records of the cut chunk. Both are recorded in ``report`` (on the first pass)."""
-        from mcap.records import Channel, Chunk, Schema
+        """Records in file order; channels/schemas registered on the way. Every chunk is
+        checked against its CRC: a damaged one is a :class:`DamagedLogError`, or with
+        ``recover`` dropped whole (its bytes and, from the message indexes after it, its
+        messages per topic counted in ``report``). A truncation ends the pass after the whole
+        records of the cut chunk (no CRC can be checked for them), reported as recovered."""
+        from mcap.records import Channel, Chunk, MessageIndex, Schema
         from mcap.records import Message as McapMessage
         from mcap.stream_reader import StreamReader, breakup_chunk
 
         schemas: dict[int, Any] = {}
-        damaged: set[int] = self._damaged
         first_pass = not self._passed
         self._passed = True
 
@@ -143,12 +156,12 @@ class McapLogReader(_IndexedRead, LogReader):
                         )
                 else:
                     if salvaged and first_pass and isinstance(r, McapMessage):
-                        ch = self._channels.get(r.channel_id)
-                        self.report.recovered[ch.topic if ch else f"channel {r.channel_id}"] += 1
+                        self.report.recovered[self._topic_of(r.channel_id)] += 1
                     yield r
 
         with self.paths[0].open("rb") as f:  # own handle: passes may interleave
             records = StreamReader(f, emit_chunks=True).records
+            after_damage = False
             while True:
                 pos = f.tell()
                 try:
@@ -160,18 +173,36 @@ class McapLogReader(_IndexedRead, LogReader):
                     self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
                     yield from unpack(_cut_chunk_records(self.paths[0], pos), True)
                     return
+                if isinstance(rec, MessageIndex):
+                    if after_damage and first_pass:  # the index of a dropped chunk
+                        self.report.dropped[self._topic_of(rec.channel_id)] += len(rec.records)
+                    continue
+                after_damage = False
                 if isinstance(rec, Chunk):
                     try:
                         inner = breakup_chunk(rec, validate_crc=True)
-                        salvaged = False
-                    except Exception:
-                        damaged.add(pos)
-                        self.report.damaged_chunks = len(damaged)
-                        inner = _whole_records(_decompress_prefix(rec.compression, bytes(rec.data)))
-                        salvaged = True
+                    except Exception as exc:
+                        if not self._recover:
+                            raise DamagedLogError(self._damage_message(pos, exc)) from None
+                        after_damage = True
+                        if first_pass:
+                            self.report.damaged_chunks += 1
+                            self.report.damaged_bytes += f.tell() - pos
+                        continue
+                    yield from unpack(inner, False)
                 else:
-                    inner, salvaged = [rec], False
-                yield from unpack(inner, salvaged)
+                    yield from unpack([rec], False)
+
+    def _topic_of(self, cid: int) -> str:
+        """The topic of channel ``cid`` (from the summary when its Channel record is lost)."""
+        ch = self._channels.get(cid) or (self._summary_channels or {}).get(cid)
+        return ch.topic if ch is not None else f"channel {cid}"
+
+    def _damage_message(self, pos: int, exc: object) -> str:
+        why = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        return (f"{self.paths[0]} is damaged (the chunk at byte {pos} does not match its CRC "
+                f"or does not decompress: {why}); run again with --recover to drop the damaged "
+                "chunk and read the rest")
 
     def _records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
         """(channel, log time, serialised message) of ``topics`` in log order: through the

@@ -1,13 +1,16 @@
 """Cache keys: what a stage's output depends on, reduced to one digest.
 
 - The log's identity is a BLAKE2b digest per topic (:func:`topic_digests`), so a stage's key
-  changes when a topic it reads changes, and not when the file's name or its modification
-  time does. An indexed MCAP file is digested from its index (each chunk's CRC32 of its
-  records and the topic's message index entries: no chunk is decompressed, so a cold build
-  reads the log's messages once); other logs from the messages' log times and serialised
-  bytes, in a pass without decoding. The result is memoised under the cache root by each
-  file's (path, size, mtime, inode), so repeated runs on an unchanged file do not read it
-  again.
+  changes when a topic it reads changes, and not when the file's name or its modification time
+  does. An indexed MCAP file is digested from the bytes it stores (each chunk record holding the
+  topic, as stored, and the topic's message index entries: no chunk is decompressed, not
+  memoised); other logs from the messages' log times and serialised bytes as a read gives them
+  (every chunk checked against its CRC, a damaged one an error or, with ``--recover``, dropped),
+  in a pass without decoding. A damaged file thus never keys like the intact one, and a run that
+  finds damage keeps nothing it computed (``Pipeline.__exit__``). The result is memoised under
+  the cache root by each file's (path, size, mtime, ctime, inode) with a digest of its own
+  content, so repeated runs on an unchanged file do not read it again and a changed file (its
+  ctime changes even when its mtime is set back) or a damaged memo is never reused.
 - A config section enters as its canonical JSON (:func:`stage_key` of a pydantic model dump).
 - Each stage has a code version (``STAGE_VERSIONS`` in :mod:`trailmap.pipeline.stages`): a
   change in what a stage computes bumps it and invalidates that stage and everything after it.
@@ -59,35 +62,45 @@ def _stat_id(paths: Iterable[Path], recover: bool) -> str:
         files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
         for f in files:
             st = f.stat()
-            h.update(f"{f.resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_ino}\n".encode())
+            h.update(f"{f.resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_ctime_ns}|{st.st_ino}\n"
+                     .encode())
     return h.hexdigest()
+
+
+def _memo_check(stat_id: str, digests: Mapping[str, str]) -> str:
+    """Digest of a memo's content, stored with it: a memo that does not match is not used."""
+    body = json.dumps({"stat": stat_id, "digests": dict(digests)}, sort_keys=True)
+    return hashlib.blake2b(body.encode(), digest_size=16).hexdigest()
 
 
 def topic_digests(
     reader: LogReader, topics: Iterable[str], memo: Callable[[str], Path] | None, *,
     recover: bool = False,
 ) -> dict[str, str]:
-    """Digest (32 hex) of each topic's messages in ``reader``: from the MCAP index when it has
-    one (:meth:`LogReader.index_digests`), else BLAKE2b of the log times and bytes.
+    """Digest (32 hex) of each topic's messages in ``reader``: from an indexed MCAP's stored
+    chunks (:meth:`LogReader.index_digests`), else BLAKE2b of the log times and bytes read.
 
-    Topics are hashed in one pass; read digests are memoised at ``memo(name)``
+    Topics are hashed in one pass; digests are memoised at ``memo(name)``
     (``StageCache.memo_path``; None: not) by the log files' stat, and only missing topics are
     read.
     """
     wanted = sorted(set(topics))
-    memo_path = None
+    memo_path, stat_id = None, ""
     known: dict[str, str] = {}
     if memo is not None:
-        memo_path = memo(f"{_stat_id(reader.paths, recover)}.json")
+        stat_id = _stat_id(reader.paths, recover)
+        memo_path = memo(f"{stat_id}.json")
         try:
             data = json.loads(memo_path.read_text())
-            if isinstance(data, dict):
-                known = {k: v for k, v in data.items() if isinstance(v, str)}
+            if isinstance(data, dict) and isinstance(data.get("digests"), dict):
+                got = {k: v for k, v in data["digests"].items() if isinstance(v, str)}
+                if data.get("check") == _memo_check(stat_id, got):
+                    known = got
         except (OSError, ValueError):
             known = {}
     missing = [t for t in wanted if t not in known]
     if missing and (indexed := reader.index_digests(missing)) is not None:
-        known.update(indexed)
+        known.update(indexed)  # a read of the file's bytes without decompressing: not memoised
         missing = []
     if missing:
         hashes = {t: hashlib.blake2b(t.encode(), digest_size=16) for t in missing}
@@ -97,10 +110,11 @@ def topic_digests(
             h.update(len(data).to_bytes(8, "little"))
             h.update(data)
         known.update({t: h.hexdigest() for t, h in hashes.items()})
-        if memo_path is not None:
-            try:
-                memo_path.parent.mkdir(parents=True, exist_ok=True)
-                write_json(memo_path, {**known, "_paths": [os.fspath(p) for p in reader.paths]})
-            except OSError:
-                pass  # the memo is an optimisation only
+    if missing and memo_path is not None:
+        try:
+            memo_path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(memo_path, {"digests": known, "check": _memo_check(stat_id, known),
+                                   "paths": [os.fspath(p) for p in reader.paths]})
+        except OSError:
+            pass  # the memo is an optimisation only
     return {t: known[t] for t in wanted}

@@ -1,0 +1,204 @@
+"""Verified reads: damaged logs are refused or, with --recover, read without their damaged
+chunks; cache keys follow the bytes stored; bad inputs on the read side are one error line.
+
+``BAD_INPUTS`` lists "bad input -> one ``error:`` line, exit 2" cases as rows (a name, a
+function building the input under a folder and giving the CLI arguments, a pattern the
+message matches) for a table of such cases to take; :func:`test_bad_input_rows` runs them.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from tests.test_io_fixtures import ODOM, scenario, write_mcap
+from trailmap.errors import DamagedLogError
+from trailmap.io import inspect_log, open_log
+from trailmap.pipeline.keys import topic_digests
+
+SMALL = Path(__file__).resolve().parents[1] / "data" / "samples" / "small" / "trail_small.mcap"
+
+
+def _chunks(path: Path) -> list:
+    with path.open("rb") as f:
+        return sorted(make_reader(f).get_summary().chunk_indexes,
+                      key=lambda c: c.chunk_start_offset)
+
+
+def _chunk_topics(path: Path, ci) -> Counter[str]:
+    """Messages per topic in chunk ``ci`` (from the intact file's message indexes)."""
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        f.seek(ci.chunk_start_offset)
+        out: Counter[str] = Counter()
+        for cid in ci.message_index_offsets:
+            f.seek(ci.message_index_offsets[cid])
+            head = f.read(15)
+            (n_bytes,) = struct.unpack_from("<I", head, 11)
+            out[summary.channels[cid].topic] += n_bytes // 16
+    return out
+
+
+def flip_byte_in_chunk(src: Path, dst: Path, index: int, where: float = 0.5) -> object:
+    """Copy ``src`` to ``dst`` with one byte flipped inside the records of chunk ``index``
+    (at the fraction ``where`` of its compressed data); returns that chunk's index entry."""
+    ci = _chunks(src)[index]
+    data = bytearray(src.read_bytes())
+    (n,) = struct.unpack_from("<I", data, ci.chunk_start_offset + 37)
+    records = ci.chunk_start_offset + 41 + n + 8
+    pos = records + int(ci.compressed_size * where)
+    data[pos] ^= 0x40
+    dst.write_bytes(bytes(data))
+    return ci
+
+
+@pytest.fixture(scope="module")
+def intact(tmp_path_factory) -> Path:
+    ts, items = scenario(False, seconds=2.0)
+    folder = tmp_path_factory.mktemp("crc")
+    return write_mcap(folder / "intact.mcap", ts, items, chunk_size=32 * 1024,
+                      compression="none")
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_a_flipped_byte_in_a_chunk_is_a_damaged_log(tmp_path: Path, compression: str) -> None:
+    ts, items = scenario(False, seconds=2.0)
+    good = write_mcap(tmp_path / "good.mcap", ts, items, chunk_size=32 * 1024,
+                      compression=compression)
+    assert len(_chunks(good)) >= 4
+    bad = tmp_path / "bad.mcap"
+    flip_byte_in_chunk(good, bad, 2)
+    with open_log(bad) as r, pytest.raises(DamagedLogError, match=r"CRC.*--recover"):
+        list(r.messages())
+    with open_log(bad) as r, pytest.raises(DamagedLogError, match="--recover"):
+        list(r.raw_messages(list(r.topics)))
+
+
+def test_recover_drops_the_damaged_chunk_whole_and_counts_it(tmp_path: Path, intact) -> None:
+    bad = tmp_path / "bad.mcap"
+    ci = flip_byte_in_chunk(intact, bad, 2)
+    in_chunk = _chunk_topics(intact, ci)
+    assert in_chunk[ODOM] > 0
+    with open_log(intact) as r:
+        want = list(r.raw_messages(list(r.topics)))
+    with open_log(bad, recover=True) as r:
+        got = list(r.raw_messages(list(r.topics)))
+        rep = r.report
+        assert rep.damaged_chunks == 1
+        assert rep.damaged_bytes >= ci.chunk_length
+        assert rep.dropped == in_chunk
+        assert not rep.lost  # the dropped messages are not counted twice
+        assert sum(r.topics[t].count for t in r.topics) == len(want) - in_chunk.total()
+        line = next(x for x in rep.lines() if "damaged chunk" in x)
+        assert f"{in_chunk.total()} message(s)" in line and f"{ODOM} {in_chunk[ODOM]}" in line
+    # every kept message is byte for byte the intact one: nothing of the damaged chunk left
+    assert set(got) <= set(want)
+    assert Counter(t for t, _, _ in got) == Counter(t for t, _, _ in want) - in_chunk
+
+
+def test_info_reports_a_damaged_chunk(tmp_path: Path, intact) -> None:
+    bad = tmp_path / "bad.mcap"
+    ci = flip_byte_in_chunk(intact, bad, 1)
+    n = _chunk_topics(intact, ci).total()
+    with pytest.raises(DamagedLogError, match=rf"1 damaged chunk.*{n} message.*--recover"):
+        inspect_log(bad)
+    info = inspect_log(bad, recover=True)
+    line = next(w for w in info.warnings if "damaged chunk" in w)
+    assert f"{n} message(s)" in line
+    assert not any("damaged chunk" in w for w in inspect_log(intact).warnings)
+
+
+def test_damaged_and_intact_files_never_share_keys(tmp_path: Path, intact) -> None:
+    """Keys follow the bytes stored: the damaged copy keys differently for exactly the topics
+    with a message in the damaged chunk, and its recovered read differently again."""
+    bad = tmp_path / "bad.mcap"
+    ci = flip_byte_in_chunk(intact, bad, 2)
+    with open_log(intact) as r:
+        topics = sorted(r.topics)
+        good = topic_digests(r, topics, None)
+    with open_log(bad) as r:
+        damaged = topic_digests(r, topics, None)
+    in_chunk = set(_chunk_topics(intact, ci))
+    assert {t for t in topics if damaged[t] != good[t]} == in_chunk
+    with open_log(bad, recover=True) as r:
+        recovered = topic_digests(r, topics, None, recover=True)
+    assert all(recovered[t] not in (good[t], damaged[t]) for t in in_chunk)
+
+
+def test_a_changed_file_never_reuses_the_memo_of_its_digests(tmp_path: Path) -> None:
+    """A ROS1 bag (digested from its messages, memoised by the file's stat) changed in place
+    with its size and modification time kept: its ctime changed, so the memo is not reused;
+    nor is a memo whose content does not match its check."""
+    from tests.test_io_fixtures import store, write_ros1_bag
+
+    ts, items = scenario(True, "ros1", seconds=1.0)
+    path = write_ros1_bag(tmp_path / "log.bag", ts, items)
+    memo_dir = tmp_path / "memo"
+
+    def memo(name: str) -> Path:
+        return memo_dir / name
+
+    with open_log(path) as r:
+        topics = sorted(r.topics)
+        good = topic_digests(r, topics, memo)
+    assert len(list(memo_dir.iterdir())) == 1
+    odom = next(it for it in items if it.topic == ODOM)
+    payload = store(True).serialize_ros1(odom.msg, odom.msgtype)
+    data = bytearray(path.read_bytes())
+    at = data.find(payload)
+    assert at > 0
+    st = path.stat()
+    with path.open("r+b") as f:  # one byte of the pose changed in place, the mtime set back
+        f.seek(at + len(payload) - 9)
+        f.write(bytes([data[at + len(payload) - 9] ^ 0x01]))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert path.stat().st_size == st.st_size and path.stat().st_mtime_ns == st.st_mtime_ns
+    with open_log(path) as r:
+        changed = topic_digests(r, topics, memo)
+    assert {t for t in topics if changed[t] != good[t]} == {ODOM}
+    for f in memo_dir.iterdir():  # a memo edited to claim the old digest is not used
+        f.write_text(f.read_text().replace(changed[ODOM], good[ODOM]))
+    with open_log(path) as r:
+        assert topic_digests(r, topics, memo)[ODOM] == changed[ODOM]
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input -> one error line, exit 2
+
+
+Row = tuple[str, Callable[[Path], list[str]], str]
+
+
+def _damaged_small(folder: Path) -> list[str]:
+    bad = folder / "damaged.mcap"
+    flip_byte_in_chunk(SMALL, bad, 1)
+    return ["build-map", str(bad), "--out", str(folder / "map"), "--cache-dir",
+            str(folder / "cache")]
+
+
+BAD_INPUTS: list[Row] = [
+    ("damaged MCAP chunk", _damaged_small, r"damaged.*CRC.*--recover"),
+]
+
+
+@pytest.mark.parametrize("name,make,pattern", BAD_INPUTS, ids=[r[0] for r in BAD_INPUTS])
+def test_bad_input_rows(tmp_path: Path, name: str, make, pattern: str) -> None:
+    import re
+
+    from trailmap.cli import app
+
+    args = make(tmp_path)
+    res = CliRunner().invoke(app, args)
+    out = res.output.strip().splitlines()
+    assert res.exit_code == 2, res.output
+    assert len([x for x in out if x.startswith("error:")]) == 1, res.output
+    assert "Traceback" not in res.output
+    assert re.search(pattern, res.output), res.output
