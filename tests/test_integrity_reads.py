@@ -9,6 +9,7 @@ message matches) for a table of such cases to take; :func:`test_bad_input_rows` 
 from __future__ import annotations
 
 import os
+import shutil
 import struct
 from collections import Counter
 from collections.abc import Callable
@@ -170,6 +171,40 @@ def test_a_changed_file_never_reuses_the_memo_of_its_digests(tmp_path: Path) -> 
         assert topic_digests(r, topics, memo)[ODOM] == changed[ODOM]
 
 
+def _cut_sqlite_bag(folder: Path, frac: float = 0.75) -> Path:
+    from tests.test_io_recover_ros2 import _odometry_bag
+
+    bag = _odometry_bag(folder / "bag")
+    cut = folder / "cut"
+    shutil.copytree(bag, cut)
+    db = next(cut.glob("*.db3"))
+    data = db.read_bytes()
+    db.write_bytes(data[: int(len(data) * frac)])
+    return cut
+
+
+def test_a_cut_sqlite_bag_gives_back_every_readable_row(tmp_path: Path) -> None:
+    """Cut at 75 %: --recover yields every row that sqlite can read (each row asked for on
+    its own counts as the truth), the last good one before the cut included."""
+    import sqlite3
+
+    cut = _cut_sqlite_bag(tmp_path)
+    with open_log(cut, recover=True) as r:
+        got = [t for _, t, _ in r.raw_messages(["/odom"])]
+        readable = []
+        for rid in range(1, 401):
+            try:
+                row = r._db.execute("SELECT timestamp, data FROM messages WHERE id = ?",
+                                    (rid,)).fetchone()
+            except sqlite3.DatabaseError:
+                continue
+            if row is not None:
+                readable.append(row[0])
+        assert r.topics["/odom"].count == len(got)
+    assert 0.6 * 400 < len(got) < 400
+    assert got == readable
+
+
 # --------------------------------------------------------------------------------------------
 # Bad input -> one error line, exit 2
 
@@ -184,8 +219,13 @@ def _damaged_small(folder: Path) -> list[str]:
             str(folder / "cache")]
 
 
+def _cut_rosbag2(folder: Path) -> list[str]:
+    return ["info", str(_cut_sqlite_bag(folder))]
+
+
 BAD_INPUTS: list[Row] = [
     ("damaged MCAP chunk", _damaged_small, r"damaged.*CRC.*--recover"),
+    ("cut rosbag2", _cut_rosbag2, r"not a readable ROS2 bag.*--recover"),
 ]
 
 

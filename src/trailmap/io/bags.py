@@ -92,5 +92,7 @@ def _bag_error(paths: Sequence[Path], fmt: LogFormat, exc: Exception) -> str:
             f"{where} is not indexed (recording interrupted?); run again with --recover to "
             f"read its chunks, or run `rosbag reindex` on it ({text})"
         )
-    kind = "ROS1 bag" if fmt == "ros1" else "ROS2 bag"
-    return f"{where} is not a readable {kind} ({text})"
+    if fmt == "ros2":
+        return (f"{where} is not a readable ROS2 bag ({text}); if its recording was cut or its "
+                "storage damaged, run again with --recover to read its storage files directly")
+    return f"{where} is not a readable ROS1 bag ({text})"

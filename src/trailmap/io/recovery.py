@@ -288,7 +288,7 @@ class Ros2SqliteRecoveryReader(LogReader):
                        for tid, name, type_, ser in rows}
         counts: Counter[int] = Counter()
         lo = hi = None
-        for tid, t, _ in self._rows("SELECT topic_id, timestamp, NULL FROM messages", True):
+        for tid, t, _ in self._rows(False, True):
             counts[tid] += 1
             lo = t if lo is None else min(lo, t)
             hi = t if hi is None else max(hi, t)
@@ -336,27 +336,47 @@ class Ros2SqliteRecoveryReader(LogReader):
             f"{path.name}: sqlite storage cut at {size} bytes; read what its pages hold")
         return rows
 
-    def _rows(self, query: str, first: bool = False) -> Iterator[tuple[int, int, bytes]]:
+    def _rows(self, with_data: bool, first: bool = False) -> Iterator[tuple[int, int, Any]]:
+        """(topic id, timestamp ns, data or None) of the rows in stored (id) order, up to the
+        first row that cannot be read. sqlite3's cursor reads one row ahead, so a failing read
+        would hide the good row before it: after a failure the rows from the last one given
+        are fetched one by one until one fails."""
         import sqlite3
 
+        cols = "id, topic_id, timestamp, " + ("data" if with_data else "NULL")
+        last = None
         try:
-            for tid, t, data in self._db.execute(query):
+            for rid, tid, t, data in self._db.execute(f"SELECT {cols} FROM messages ORDER BY id"):
+                last = rid
                 yield int(tid), int(t), data
+            return
         except sqlite3.DatabaseError as exc:
-            if first:
-                self.report.truncated = True
-                self.report.notes.append(
-                    f"{self.paths[0].name}: sqlite storage damaged ({exc}); the rows before the "
-                    "damage were read")
+            error = exc
+        while True:
+            try:
+                row = self._db.execute(
+                    f"SELECT {cols} FROM messages WHERE id > ? ORDER BY id LIMIT 1",
+                    (-(2**63) if last is None else last,)).fetchone()
+            except sqlite3.DatabaseError:
+                break
+            if row is None:
+                return
+            last = row[0]
+            yield int(row[1]), int(row[2]), row[3]
+        if first:
+            self.report.truncated = True
+            self.report.notes.append(
+                f"{self.paths[0].name}: sqlite storage damaged ({error}); the rows before the "
+                "damage were read")
 
     def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
-        for tid, t, data in self._rows("SELECT topic_id, timestamp, data FROM messages"):
+        for tid, t, data in self._rows(True):
             ch = self._conns.get(tid)
             if ch is not None and ch.topic in topics:
                 yield ch.topic, t, bytes(data)
 
     def _iter(self, topics: set[str]) -> Iterator[Message]:
-        for tid, t, data in self._rows("SELECT topic_id, timestamp, data FROM messages"):
+        for tid, t, data in self._rows(True):
             ch = self._conns.get(tid)
             if ch is None or ch.topic not in topics or ch.decode is None:
                 continue
