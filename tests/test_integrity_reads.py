@@ -205,6 +205,24 @@ def test_a_cut_sqlite_bag_gives_back_every_readable_row(tmp_path: Path) -> None:
     assert got == readable
 
 
+def test_logs_given_together_must_follow_each_other(tmp_path: Path) -> None:
+    from trailmap.errors import InputError
+
+    ts, items = scenario(False, seconds=3.0)
+    half = len(items) // 2
+    a = write_mcap(tmp_path / "a.mcap", ts, items[:half])
+    b = write_mcap(tmp_path / "b.mcap", ts, items[half:])
+    with open_log([b, a]) as r:  # parts of one recording, in any order
+        assert r.message_count == len(items)
+    other = write_mcap(tmp_path / "other.mcap", ts, items)  # a second drive at the same time
+    with pytest.raises(InputError, match=r"a\.mcap and other\.mcap overlap in time.*one map"):
+        open_log([a, other])
+    ts1, items1 = scenario(True, "ros1", seconds=3.0)
+    c = write_mcap(tmp_path / "c.mcap", ts1, items1[half:], profile="ros1")
+    with open_log([a, c]) as r:  # a type's ROS1 and ROS2 names are one type
+        assert r.message_count == half + len(items1) - half
+
+
 # --------------------------------------------------------------------------------------------
 # Bad input -> one error line, exit 2
 
@@ -223,9 +241,17 @@ def _cut_rosbag2(folder: Path) -> list[str]:
     return ["info", str(_cut_sqlite_bag(folder))]
 
 
+def _two_drives(folder: Path) -> list[str]:
+    other = folder / "other.mcap"
+    shutil.copyfile(SMALL, other)
+    return ["build-map", str(SMALL), str(other), "--out", str(folder / "map"), "--cache-dir",
+            str(folder / "cache")]
+
+
 BAD_INPUTS: list[Row] = [
     ("damaged MCAP chunk", _damaged_small, r"damaged.*CRC.*--recover"),
     ("cut rosbag2", _cut_rosbag2, r"not a readable ROS2 bag.*--recover"),
+    ("two drives as one log", _two_drives, r"overlap in time.*one map per drive"),
 ]
 
 

@@ -69,6 +69,14 @@ class BagLogReader(LogReader):
         except Exception as exc:
             raise DamagedLogError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
 
+    def parts(self) -> list[tuple[str, int | None, int | None, dict[str, str]]]:
+        out = []
+        for path, sub in zip(self.paths, self._reader.readers, strict=True):
+            if sub.message_count:
+                types = {c.topic: c.msgtype for c in sub.connections if c.msgcount}
+                out.append((Path(path).name, sub.start_time, sub.end_time - 1, types))
+        return out
+
     def topic_span(self, topic: str) -> tuple[int, int] | None:
         if self.format != "ros1":
             return None

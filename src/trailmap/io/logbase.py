@@ -181,6 +181,12 @@ class LogReader(ABC):
         stand for its content (then the caller digests :meth:`raw_messages`)."""
         return None
 
+    def parts(self) -> list[tuple[str, int | None, int | None, dict[str, str]]]:
+        """(name, first and last log time ns, type of each topic) of each recording file this
+        reader stands for, to check that logs given together are parts of one recording."""
+        return [(self.name, self.start_ns, self.end_ns,
+                 {t: i.msgtype for t, i in self.topics.items() if i.count})]
+
     def verify(self) -> None:
         """Check the whole log against the checksums its format stores where opening it did
         not (an indexed MCAP's chunks): damage is a :class:`DamagedLogError` saying what it
@@ -245,6 +251,9 @@ class MergedLogReader(LogReader):
     def verify(self) -> None:
         for r in self._readers:
             r.verify()
+
+    def parts(self) -> list[tuple[str, int | None, int | None, dict[str, str]]]:
+        return [p for r in self._readers for p in r.parts()]
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
         spans = [s for r in self._readers if topic in r.topics and (s := r.topic_span(topic))]

@@ -38,6 +38,7 @@ __all__ = [
     "ReadReport",
     "TopicInfo",
     "add_tf_types",
+    "check_one_recording",
     "detect_format",
     "normalize_msgtype",
     "open_log",
@@ -151,8 +152,35 @@ def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False)
                 readers.extend(_ros2_recovering(found))
             else:
                 readers.append(BagLogReader(found, fmt))
+        reader = readers[0] if len(readers) == 1 else MergedLogReader(readers)
+        check_one_recording(reader)
     except BaseException:
         for r in readers:
             r.close()
         raise
-    return readers[0] if len(readers) == 1 else MergedLogReader(readers)
+    return reader
+
+
+#: Overlap in log time (ns) tolerated between consecutive parts of one recording.
+PART_OVERLAP_NS = 1_000_000_000
+
+
+def check_one_recording(reader: LogReader) -> None:
+    """Logs opened together must be parts of one recording: one after the other in log time
+    (overlapping by at most :data:`PART_OVERLAP_NS`) and a topic of the same name always of
+    the same type; else an :class:`InputError` naming the overlap or the topic."""
+    parts = sorted((p for p in reader.parts() if p[1] is not None and p[2] is not None),
+                   key=lambda p: (p[1], p[2]))
+    for i, (b, b0, b1, bt) in enumerate(parts[1:]):
+        a, _a0, a1, at = max(parts[:i + 1], key=lambda p: p[2])  # the latest end before b
+        if b0 < a1 - PART_OVERLAP_NS:
+            both = (min(a1, b1) - b0) * 1e-9
+            raise InputError(
+                f"{a} and {b} overlap in time ({both:.1f} s of {b} lie within {a}'s span): logs "
+                "given together must be parts of one recording, one after the other; give "
+                "each drive on its own (one map per drive)")
+        for topic in sorted(set(at) & set(bt)):
+            if at[topic] != bt[topic]:
+                raise InputError(
+                    f"{a} and {b} are not parts of one recording: topic {topic} is "
+                    f"{at[topic]} in one and {bt[topic]} in the other; give each log on its own")
