@@ -223,6 +223,66 @@ def test_logs_given_together_must_follow_each_other(tmp_path: Path) -> None:
         assert r.message_count == half + len(items1) - half
 
 
+def test_a_zero_by_zero_rgb_image_is_a_counted_corrupt_frame(tmp_path: Path) -> None:
+    """An RGB topic whose images are 0x0 (width, height and data empty): each is one corrupt
+    frame in the report, never a cv2 error."""
+    import numpy as np
+
+    from trailmap.io import (
+        CorruptMessage,
+        RGBDReport,
+        decode_rgb,
+        iter_rgbd_frames,
+        load_trajectory,
+        roles_for,
+    )
+
+    ts, items = scenario(False)
+    rgb_topic = next(it.topic for it in items if it.topic.endswith("image_rect_color"))
+    rgb = [it for it in items if it.topic == rgb_topic]
+    for it in rgb[:2]:
+        it.msg.width = it.msg.height = it.msg.step = 0
+        it.msg.data = np.zeros(0, np.uint8)
+    with pytest.raises(CorruptMessage, match="0x0"):
+        decode_rgb(rgb[0].msg)
+    path = write_mcap(tmp_path / "empty.mcap", ts, items)
+    with open_log(path) as r:
+        roles = roles_for(r)
+        traj, _ = load_trajectory(r, roles)
+        rep = RGBDReport()
+        frames = list(iter_rgbd_frames(r, roles, trajectory=traj, report=rep))
+    assert rep.corrupt == 2 and rep.frames == len(frames) == len(rgb) - 2
+
+
+def _fifo(folder: Path, name: str = "x.mcap") -> Path:
+    path = folder / name
+    os.mkfifo(path)
+    return path
+
+
+@pytest.mark.parametrize("command", ["info", "build-map"])
+@pytest.mark.parametrize("layout", ["file", "in a folder"])
+def test_a_fifo_is_refused_at_once(tmp_path: Path, command: str, layout: str) -> None:
+    """A named pipe called x.mcap (alone, or in a folder of logs) is refused before any open():
+    in a subprocess with a timeout, so a regression fails instead of hanging."""
+    import subprocess
+    import sys
+
+    if layout == "file":
+        target = _fifo(tmp_path)
+    else:
+        target = tmp_path / "logs"
+        target.mkdir()
+        shutil.copyfile(SMALL, target / "a.mcap")
+        _fifo(target, "b.mcap")
+    args = [command, str(target)] + (["--out", str(tmp_path / "m")] if command != "info" else [])
+    res = subprocess.run([sys.executable, "-m", "trailmap.cli", *args], capture_output=True,
+                         text=True, timeout=120, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "FIFO" in lines[0] and lines[0].startswith("error:"), res.stderr
+
+
 # --------------------------------------------------------------------------------------------
 # Bad input -> one error line, exit 2
 
@@ -248,10 +308,15 @@ def _two_drives(folder: Path) -> list[str]:
             str(folder / "cache")]
 
 
+def _fifo_log(folder: Path) -> list[str]:
+    return ["info", str(_fifo(folder))]
+
+
 BAD_INPUTS: list[Row] = [
     ("damaged MCAP chunk", _damaged_small, r"damaged.*CRC.*--recover"),
     ("cut rosbag2", _cut_rosbag2, r"not a readable ROS2 bag.*--recover"),
     ("two drives as one log", _two_drives, r"overlap in time.*one map per drive"),
+    ("a FIFO named x.mcap", _fifo_log, r"x\.mcap is a FIFO"),
 ]
 
 

@@ -254,6 +254,8 @@ def image_array(msg: Any) -> np.ndarray:
     code, ch = IMAGE_ENCODINGS[enc]
     dt = np.dtype((">" if msg.is_bigendian else "<") + code)
     h, w = int(msg.height), int(msg.width)
+    if h <= 0 or w <= 0:
+        raise CorruptMessage(f"{enc} image {w}x{h}: no pixels")
     row = w * ch * dt.itemsize
     step = int(msg.step) or row
     buf = _bytes(msg.data)

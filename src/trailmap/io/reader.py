@@ -50,6 +50,21 @@ def _magic(path: Path, n: int = 16) -> bytes:
         return f.read(n)
 
 
+def _regular(path: Path) -> Path:
+    """``path`` when it is a regular file; a FIFO, socket or device (whose open() could wait
+    forever) is an :class:`InputError`."""
+    import stat
+
+    mode = path.stat().st_mode
+    if not stat.S_ISREG(mode):
+        kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a socket"
+                if stat.S_ISSOCK(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+                else "not a regular file")
+        raise InputError(f"{path} is {kind}, not a log file: pass a recorded log file (copy "
+                         "the stream to a file first)")
+    return path
+
+
 def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
     """Guess a log's format from its path; returns the format and the files/folders to open.
 
@@ -60,7 +75,10 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
     if not p.exists():
         raise InputError(f"log not found: {p} (check the path)")
     if p.is_dir():
-        if (p / "metadata.yaml").is_file():
+        for f in sorted(p.glob("*.bag")) + sorted(p.glob("*.mcap")) + sorted(p.glob("*.db3")):
+            _regular(f)
+        if (p / "metadata.yaml").exists():
+            _regular(p / "metadata.yaml")
             return "ros2", [p]
         bags = sorted(p.glob("*.bag"))
         if bags:
@@ -74,6 +92,7 @@ def detect_format(path: Path | str) -> tuple[LogFormat, list[Path]]:
             f"{p} is a folder without metadata.yaml, .bag, .mcap or .db3 files: pass a log file "
             "or a ROS2 bag folder"
         )
+    _regular(p)
     if p.name == "metadata.yaml":
         return "ros2", [p.parent]
     head = _magic(p)
