@@ -284,6 +284,113 @@ def test_a_fifo_is_refused_at_once(tmp_path: Path, command: str, layout: str) ->
 
 
 # --------------------------------------------------------------------------------------------
+# Velodyne packets
+
+
+def velodyne_packets(product: int, n_packets: int = 80, seed: int = 0):
+    """Packets (N, 1206) uint8 of a VLP-16 (0x22, two firings of 16 lasers a block) or VLP-32C
+    (0x28, one firing of 32), strongest return, azimuth stepping a turn, random ranges 2-60 m,
+    and their host stamps (ns)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    step = 40 if product == 0x22 else 20  # 0.01 deg per block
+    unit = 0.002 if product == 0x22 else 0.004
+    tail = np.dtype([("usec", "<u4"), ("mode", "u1"), ("product", "u1")])
+    ret = np.dtype([("d", "<u2"), ("i", "u1")])
+    out = np.zeros((n_packets, 1206), np.uint8)
+    stamps = np.zeros(n_packets, np.int64)
+    for k in range(n_packets):
+        buf = bytearray()
+        for b in range(12):
+            returns = np.zeros(32, ret)
+            returns["d"] = np.round(rng.uniform(2.0, 60.0, 32) / unit)
+            returns["i"] = rng.integers(1, 255, 32)
+            az = ((k * 12 + b) * step) % 36000
+            buf += struct.pack("<HH", 0xEEFF, az) + returns.tobytes()
+        usec = k * 1327
+        buf += np.array([(usec, 0x37, product)], tail).tobytes()
+        assert len(buf) == 1206
+        out[k] = np.frombuffer(bytes(buf), np.uint8)
+        stamps[k] = 1_700_000_000_000_000_000 + usec * 1000
+    return stamps, out
+
+
+def _scan_msg(stamps, packets):
+    from types import SimpleNamespace as NS
+
+    header = NS(stamp=NS(sec=int(stamps[0] // 10**9), nanosec=int(stamps[0] % 10**9)),
+                frame_id="velodyne")
+    return NS(header=header, packets=[
+        NS(stamp=NS(sec=int(t // 10**9), nanosec=int(t % 10**9)), data=row)
+        for t, row in zip(stamps, packets, strict=True)])
+
+
+@pytest.mark.parametrize("product,model,calibration", [(0x22, "VLP16", "VLP-16.yml"),
+                                                       (0x28, "VLP32C", "VLP-32C.yml")])
+def test_vlp_packets_decode_with_the_ros_driver_calibration(product, model, calibration) -> None:
+    """By default (model detected, or given) the points are velodyne-decoder's own decoding
+    with its bundled ROS driver calibration file, not its built-in model table (which sits
+    millimetres off); a calibration file given as --lidar-model decodes with that file."""
+    import numpy as np
+    import velodyne_decoder as vd
+
+    from trailmap.io.velodyne import decode_velodyne_scan, lidar_model_name
+
+    stamps, packets = velodyne_packets(product)
+    msg = _scan_msg(stamps, packets)
+
+    def reference(calib) -> np.ndarray:
+        cfg = vd.Config()
+        cfg.min_range, cfg.max_range = 0.1, 250.0
+        cfg.model = vd.Model.__members__[model]
+        if calib is not None:
+            cfg.calibration = calib
+        vec = vd.PacketVector()
+        for t, row in zip(stamps, packets, strict=True):
+            vec.append(vd.VelodynePacket(t * 1e-9, row.tobytes()))
+        _times, pts = vd.ScanDecoder(cfg).decode(vec)
+        return np.asarray(pts, np.float32).reshape(-1, 8)
+
+    ros = reference(vd.get_bundled_calibration(calibration))
+    table = reference(None)
+    for given in (None, model):
+        scan = decode_velodyne_scan(msg, model=given)
+        assert len(scan.points) == len(ros) > 10_000
+        np.testing.assert_allclose(scan.points, ros[:, :3], atol=1e-6)
+        np.testing.assert_array_equal(scan.ring, ros[:, 6].astype(np.uint16))
+    off = np.linalg.norm(table[:, :3] - ros[:, :3], axis=1)
+    assert np.median(off) > 1e-3  # the built-in table is not what the ROS driver gives
+    # a calibration file of one's own: here the built-in table written out
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        own = Path(tmp) / "mine.yaml"
+        vd.Calibration.default_calibs[vd.Model.__members__[model]].write(str(own))
+        spec = lidar_model_name(str(own))
+        assert spec is not None and spec.startswith("calibration:")
+        mine = decode_velodyne_scan(msg, model=spec)
+        np.testing.assert_allclose(mine.points, reference(vd.Calibration.read(str(own)))[:, :3],
+                                   atol=1e-6)
+        assert np.median(np.linalg.norm(mine.points - ros[:, :3], axis=1)) > 1e-3
+
+
+def test_a_lidar_model_that_contradicts_the_packets_is_refused() -> None:
+    from trailmap.errors import InputError
+    from trailmap.io.velodyne import decode_velodyne_scan, lidar_model_name
+
+    stamps, packets = velodyne_packets(0x28)
+    msg = _scan_msg(stamps, packets)
+    with pytest.raises(InputError, match=r"--lidar-model VLP-16 contradicts the packets.*"
+                                         r"0x28 is a VLP-32C.*--lidar-model VLP-32C"):
+        decode_velodyne_scan(msg, model=lidar_model_name("VLP-16"))
+    assert len(decode_velodyne_scan(msg, model=lidar_model_name("VLP-32C")).points)
+    for bad in ("nope.yaml", __file__.replace(".py", ".yaml")):
+        with pytest.raises(InputError, match="no such calibration file"):
+            lidar_model_name(bad)
+
+
+# --------------------------------------------------------------------------------------------
 # Bad input -> one error line, exit 2
 
 
@@ -312,11 +419,45 @@ def _fifo_log(folder: Path) -> list[str]:
     return ["info", str(_fifo(folder))]
 
 
+def _packet_log(path: Path, product: int) -> Path:
+    """An MCAP with 3 VelodyneScan messages on /velodyne_packets (ROS 2 CDR)."""
+    import numpy as np
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.test_io_fixtures import Item
+    from trailmap.io.typestore import VELODYNE_SCAN, add_velodyne_types
+
+    ts = get_typestore(Stores.LATEST)
+    add_velodyne_types(ts)
+    scan_t, packet_t = ts.types[VELODYNE_SCAN], ts.types["velodyne_msgs/msg/VelodynePacket"]
+    header_t, time_t = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    items = []
+    for k in range(3):
+        stamps, packets = velodyne_packets(product, n_packets=20, seed=k)
+        stamps = stamps + k * 100_000_000
+
+        def t(ns: int):
+            return time_t(sec=int(ns // 10**9), nanosec=int(ns % 10**9))
+
+        msg = scan_t(header=header_t(stamp=t(stamps[0]), frame_id="velodyne"),
+                     packets=[packet_t(stamp=t(x), data=np.asarray(row, np.uint8))
+                              for x, row in zip(stamps, packets, strict=True)])
+        items.append(Item("/velodyne_packets", VELODYNE_SCAN, int(stamps[-1]), msg))
+    return write_mcap(path, ts, items)
+
+
+def _wrong_lidar_model(folder: Path) -> list[str]:
+    log = _packet_log(folder / "vlp32c.mcap", 0x28)
+    return ["info", str(log), "--lidar-model", "VLP-16"]
+
+
 BAD_INPUTS: list[Row] = [
     ("damaged MCAP chunk", _damaged_small, r"damaged.*CRC.*--recover"),
     ("cut rosbag2", _cut_rosbag2, r"not a readable ROS2 bag.*--recover"),
     ("two drives as one log", _two_drives, r"overlap in time.*one map per drive"),
     ("a FIFO named x.mcap", _fifo_log, r"x\.mcap is a FIFO"),
+    ("--lidar-model against the packets", _wrong_lidar_model,
+     r"--lidar-model VLP-16 contradicts the packets.*VLP-32C"),
 ]
 
 

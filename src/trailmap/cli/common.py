@@ -197,7 +197,8 @@ LidarModel = Annotated[
     str | None,
     typer.Option("--lidar-model", rich_help_panel=INPUTS,
                  help="LiDAR of raw velodyne_msgs/VelodyneScan packets, e.g. HDL-32E, VLP-16, "
-                 "VLP-32C (default: detected from the packets)"),
+                 "VLP-32C (default: detected from the packets), or a calibration file "
+                 "(.yaml, the ROS velodyne driver's format) for the detected model"),
 ]
 Recover = Annotated[
     bool,

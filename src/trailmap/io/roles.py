@@ -436,11 +436,25 @@ def roles_for(
     pose_source: str | PoseSpec | None = None,
     lidar_model: str | None = None,
 ) -> RoleAssignment:
-    """:func:`detect_roles` on an open log."""
-    return detect_roles(
+    """:func:`detect_roles` on an open log; a ``lidar_model`` that contradicts the product id
+    of the LiDAR's Velodyne packets is an :class:`InputError` here, before any work."""
+    from trailmap.io.decode import CorruptMessage
+    from trailmap.io.velodyne import VELODYNE_SCAN, check_model, packet_arrays
+
+    roles = detect_roles(
         reader.topics,
         overrides,
         log_name=reader.name,
         pose_source=pose_source,
         lidar_model=lidar_model,
     )
+    lidar = roles.get("lidar")
+    if roles.lidar_model and lidar and reader.topics[lidar].msgtype == VELODYNE_SCAN:
+        first = reader.first_message(lidar)
+        if first is not None:
+            try:
+                data = packet_arrays(first.msg)[1]
+            except CorruptMessage:
+                return roles
+            check_model(roles.lidar_model, data)
+    return roles

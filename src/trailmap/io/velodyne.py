@@ -3,9 +3,11 @@
 Many HDL-32E bags hold only the driver's packets (``/velodyne_packets``); the point cloud is
 made at replay time. Decoding uses ``velodyne-decoder`` (HDL-32E, VLP-16, VLP-32C, HDL-64E,
 VLS-128 and others; per-point time and ring), the model detected from the packets' factory
-bytes or given (``--lidar-model``). The HDL-32E uses the Velodyne ROS driver's calibration
-(``32db.yaml``: the data sheet's laser angles, no offsets), so clouds match what
-``velodyne_pointcloud`` makes from the same packets. The scan comes out as the PointCloud2 path
+bytes or given (``--lidar-model``; a model that contradicts the packets' product id is an
+error). The HDL-32E, VLP-16 and VLP-32C use the calibration the Velodyne ROS driver and nebula
+use (velodyne-decoder's bundled ``HDL-32E.yml``, ``VLP-16.yml``, ``VLP-32C.yml``), so clouds
+match what ``velodyne_pointcloud`` makes from the same packets; ``--lidar-model FILE.yaml``
+gives a calibration file of one's own. The scan comes out as the PointCloud2 path
 gives it: sensor frame, x forward, y left, z up (REP-103), float32 metres, intensity 0-255,
 ring 0 = lowest laser, time in s relative to the scan stamp.
 
@@ -55,7 +57,20 @@ LIDAR_MODELS: dict[str, str] = {
     "VLS-128": "VLS128",
     "ALPHA-PRIME": "AlphaPrime",
 }
-_CALIBRATIONS = {"HDL32E": "HDL-32E.yml"}  # ROS driver tables where they differ from built-ins
+#: velodyne-decoder's bundled calibration files used by default: the tables the ROS velodyne
+#: driver (velodyne_pointcloud's params/*.yaml) and nebula ship, where they differ from
+#: velodyne-decoder's built-in model tables (which add per-laser vertical offsets).
+_CALIBRATIONS = {"HDL32E": "HDL-32E.yml", "VLP16": "VLP-16.yml", "VLP32C": "VLP-32C.yml"}
+#: product id (the packet's last byte) -> the velodyne-decoder models that send it
+PRODUCT_IDS: dict[int, tuple[str, ...]] = {
+    0x21: ("HDL32E",),
+    0x22: ("VLP16", "PuckLite"),
+    0x24: ("PuckHiRes",),
+    0x28: ("VLP32C",),
+    0xA1: ("VLS128",),
+}
+#: prefix of a ``--lidar-model`` value that names a calibration file (see lidar_model_name)
+CALIBRATION_FILE = "calibration:"
 
 #: HDL-32E laser elevations (deg) in laser-id (firing) order: ids 0, 2, .. 30 are the lower
 #: half -30.67 .. -10.67, ids 1, 3, .. 31 the upper half -9.33 .. +10.67 (1.33 deg apart).
@@ -68,18 +83,68 @@ HDL32E_RING_OF_LASER = np.argsort(np.argsort(HDL32E_ELEVATIONS_DEG)).astype(np.u
 HDL32E_LASER_OF_RING = np.argsort(HDL32E_ELEVATIONS_DEG).astype(np.uint16)
 HDL32E_ELEVATIONS_BY_RING_DEG = tuple(float(v) for v in _BY_RING)
 def lidar_model_name(model: str | None) -> str | None:
-    """``--lidar-model`` value -> velodyne-decoder model name (None: detect from packets)."""
+    """``--lidar-model`` value -> velodyne-decoder model name (None: detect from packets).
+
+    A value that is a ``.yaml``/``.yml`` file is a calibration in the ROS velodyne driver's
+    format (laser angles and offsets): the model is then detected from the packets, and the
+    result is ``calibration:<absolute path>#<content digest>``.
+    """
     if model is None or not model.strip() or model.strip().lower() == "auto":
         return None
+    from trailmap.errors import InputError
+
+    if model.strip().lower().endswith((".yaml", ".yml")):
+        return _calibration_spec(model.strip())
     key = model.strip().upper().replace("_", "-").replace(" ", "-")
     key = {"HDL32E": "HDL-32E", "VLP16": "VLP-16", "VLP32C": "VLP-32C", "VLS128": "VLS-128"}.get(
         key, key
     )
     if key not in LIDAR_MODELS:
+        raise InputError(f"--lidar-model {model!r}: use auto, one of {', '.join(LIDAR_MODELS)} "
+                         "or a calibration file (.yaml)")
+    return LIDAR_MODELS[key]
+
+
+def _calibration_spec(name: str) -> str:
+    import hashlib
+    from pathlib import Path
+
+    from trailmap.errors import InputError
+
+    path = Path(name).expanduser()
+    if not path.is_file():
+        raise InputError(f"--lidar-model {name}: no such calibration file (give a file in the "
+                         "ROS velodyne driver's calibration format, or a model name)")
+    data = path.read_bytes()
+    try:
+        _vd().Calibration.from_string(data.decode())
+    except Exception as exc:
+        why = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"--lidar-model {name}: not a Velodyne calibration file ({why})"
+                         ) from None
+    digest = hashlib.blake2b(data, digest_size=8).hexdigest()
+    return f"{CALIBRATION_FILE}{path.resolve()}#{digest}"
+
+
+def model_label(name: str | None) -> str:
+    """``--lidar-model`` spelling of a velodyne-decoder model name."""
+    return next((k for k, v in LIDAR_MODELS.items() if v == name), name or "unknown")
+
+
+def check_model(model: str | None, data: np.ndarray) -> None:
+    """An :class:`~trailmap.errors.InputError` when the model given (velodyne-decoder name)
+    contradicts the product id of the packets ``data`` (N, 1206)."""
+    if model is None or model.startswith(CALIBRATION_FILE) or not len(data):
+        return
+    product = int(data[0, PACKET_SIZE - 1])
+    sent = PRODUCT_IDS.get(product)
+    if sent is not None and model not in sent:
         from trailmap.errors import InputError
 
-        raise InputError(f"--lidar-model {model!r}: use auto or one of {', '.join(LIDAR_MODELS)}")
-    return LIDAR_MODELS[key]
+        raise InputError(
+            f"--lidar-model {model_label(model)} contradicts the packets, whose product id "
+            f"0x{product:02x} is a {' or '.join(model_label(m) for m in sent)}: pass "
+            f"--lidar-model {model_label(sent[0])} or auto")
 
 
 def _vd() -> Any:
@@ -93,15 +158,19 @@ def _vd() -> Any:
 
 
 @lru_cache(maxsize=16)
-def _config(model: str | None) -> Any:
+def _config(model: str | None, calibration: str | None = None) -> Any:
+    """velodyne-decoder's config for ``model`` (None: its own detection) with the calibration
+    file ``calibration`` (a path) or, by default, the bundled ROS driver table of the model."""
     vd = _vd()
     cfg = vd.Config()
     cfg.min_range = 0.1
     cfg.max_range = 250.0
     if model is not None:
         cfg.model = vd.Model.__members__[model]
-        if model in _CALIBRATIONS:
-            cfg.calibration = vd.get_bundled_calibration(_CALIBRATIONS[model])
+    if calibration is not None:
+        cfg.calibration = vd.Calibration.read(calibration)
+    elif model in _CALIBRATIONS:
+        cfg.calibration = vd.get_bundled_calibration(_CALIBRATIONS[model])
     return cfg
 
 
@@ -124,13 +193,7 @@ def packet_arrays(msg: Any) -> tuple[np.ndarray, np.ndarray]:
 def detect_model(data: np.ndarray) -> str | None:
     """velodyne-decoder model name from a packet's factory bytes (None when unknown)."""
     product = int(data[0, PACKET_SIZE - 1]) if len(data) else 0
-    return {
-        0x21: "HDL32E",
-        0x22: "VLP16",
-        0x24: "PuckHiRes",
-        0x28: "VLP32C",
-        0xA1: "VLS128",
-    }.get(product)
+    return PRODUCT_IDS.get(product, (None,))[0]
 
 
 def decode_velodyne_scan(
@@ -138,19 +201,24 @@ def decode_velodyne_scan(
 ) -> LidarScan:
     """VelodyneScan -> :class:`LidarScan` (sensor frame, float32 m, ring, time s from ``stamp``).
 
-    ``stamp`` (ns) defaults to the header stamp; ``model`` is a velodyne-decoder model name
-    (see :func:`lidar_model_name`) or None to detect it from the packets.
+    ``stamp`` (ns) defaults to the header stamp; ``model`` is what :func:`lidar_model_name`
+    gives (a velodyne-decoder model name, a calibration file) or None to detect the model
+    from the packets. A model that contradicts the packets' product id is an InputError.
     """
     vd = _vd()
     if stamp is None:
         stamp = stamp_ns(msg.header)
     stamps, data = packet_arrays(msg)
+    check_model(model, data)
+    calibration = None
+    if model is not None and model.startswith(CALIBRATION_FILE):
+        calibration, model = model[len(CALIBRATION_FILE):].rsplit("#", 1)[0], None
     name = model or detect_model(data)  # None: velodyne-decoder's own detection
     vec = vd.PacketVector()
     for t, row in zip(stamps, data, strict=True):
         vec.append(vd.VelodynePacket(t * 1e-9, row.tobytes()))
     try:
-        times, pts = vd.ScanDecoder(_config(name)).decode(vec)
+        times, pts = vd.ScanDecoder(_config(name, calibration)).decode(vec)
     except Exception as exc:
         if name is None:
             raise UnsupportedMessage(
@@ -175,9 +243,7 @@ def decode_velodyne_scan(
 def velodyne_scan_info(msg: Any) -> tuple[str, int]:
     """(model name or ``"unknown"``, packets per message) of a VelodyneScan, for ``info``."""
     _stamps, data = packet_arrays(msg)
-    name = detect_model(data)
-    label = next((k for k, v in LIDAR_MODELS.items() if v == name), name or "unknown")
-    return label, len(data)
+    return model_label(detect_model(data)), len(data)
 
 
 # --------------------------------------------------------------------------------------------

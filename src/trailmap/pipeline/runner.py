@@ -385,7 +385,7 @@ class Pipeline:
             reader.close()
             raise
         return _Log(reader, roles, profile, digests, recover,
-                    {"pose_source": pose_source, "lidar_model": lidar_model}, memo)
+                    {"pose_source": pose_source, "lidar_model": roles.lidar_model}, memo)
 
     # ------------------------------------------------------------------------ the keys
     def _perception_key(self, lg: _Log) -> str:
