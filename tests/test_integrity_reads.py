@@ -105,6 +105,50 @@ def test_recover_drops_the_damaged_chunk_whole_and_counts_it(tmp_path: Path, int
     assert Counter(t for t, _, _ in got) == Counter(t for t, _, _ in want) - in_chunk
 
 
+def _rewrite_with_crcs(src: Path, dst: Path) -> None:
+    """``src`` (an MCAP rosbags wrote, chunk CRCs 0) written again with chunk CRCs, as
+    ``ros2 bag record``'s MCAP storage writes them."""
+    from mcap.writer import CompressionType, Writer
+
+    with src.open("rb") as f, dst.open("wb") as g:
+        r = make_reader(f)
+        w = Writer(g, chunk_size=32 * 1024, compression=CompressionType.ZSTD, enable_crcs=True)
+        w.start(profile=r.get_header().profile, library=r.get_header().library)
+        summary = r.get_summary()
+        sids = {i: w.register_schema(x.name, x.encoding, x.data)
+                for i, x in summary.schemas.items()}
+        cids = {i: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], c.metadata)
+                for i, c in summary.channels.items()}
+        for _schema, ch, m in r.iter_messages(log_time_order=False):
+            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        for md in r.iter_metadata():
+            w.add_metadata(md.name, md.metadata)
+        w.finish()
+
+
+def test_a_rosbag2_mcap_storage_chunk_is_checked_too(tmp_path: Path) -> None:
+    """rosbag2 with MCAP storage: a chunk that does not match its CRC is a damaged log (read
+    through rosbags, which checks the CRCs), and --recover drops that chunk whole."""
+    from tests.test_io_fixtures import write_ros2_bag
+
+    ts, items = scenario(False, seconds=2.0)
+    bag = write_ros2_bag(tmp_path / "bag", ts, items, "mcap")
+    storage = next(bag.glob("*.mcap"))
+    _rewrite_with_crcs(storage, tmp_path / "crc.mcap")
+    shutil.move(tmp_path / "crc.mcap", storage)
+    bad = tmp_path / "bad"
+    shutil.copytree(bag, bad)
+    ci = flip_byte_in_chunk(storage, next(bad.glob("*.mcap")), 1)
+    with open_log(bag) as r:
+        assert len(list(r.messages())) == len(items)
+    with open_log(bad) as r, pytest.raises(DamagedLogError, match=r"checksum.*--recover"):
+        list(r.messages())
+    lost = _chunk_topics(storage, ci)
+    with open_log(bad, recover=True) as r:
+        assert len(list(r.messages())) == len(items) - lost.total()
+        assert r.report.damaged_chunks == 1 and r.report.dropped == lost
+
+
 def test_info_reports_a_damaged_chunk(tmp_path: Path, intact) -> None:
     bad = tmp_path / "bad.mcap"
     ci = flip_byte_in_chunk(intact, bad, 1)
@@ -281,6 +325,55 @@ def test_a_fifo_is_refused_at_once(tmp_path: Path, command: str, layout: str) ->
     assert res.returncode == 2, res.stderr
     lines = [x for x in res.stderr.splitlines() if x.strip()]
     assert len(lines) == 1 and "FIFO" in lines[0] and lines[0].startswith("error:"), res.stderr
+
+
+def test_the_cache_never_serves_a_damaged_log_for_the_intact_one_or_back(tmp_path: Path) -> None:
+    """One cache for the small sample and a copy with one byte flipped in a chunk: the
+    recovered build of the copy is not served to the intact log, the intact build is not
+    served to the copy (which fails without --recover and leaves nothing in the cache), and
+    the intact log's own entries are served to it again."""
+    import re
+
+    import numpy as np
+
+    from trailmap.cli import app
+    from trailmap.io.mapfile import load_map
+
+    bad = tmp_path / "bad.mcap"
+    flip_byte_in_chunk(SMALL, bad, 1)
+    cache = tmp_path / "cache"
+
+    def build(log: Path, out: str, *extra: str):
+        res = CliRunner().invoke(app, ["build-map", str(log), "--segmenter", "labels", "--out",
+                                       str(tmp_path / out), "--cache-dir", str(cache), *extra])
+        return res, " ".join(res.output.split())
+
+    def served(text: str) -> bool:
+        """Whether the build's summary names anything taken from the cache."""
+        return re.search(r"from cache \S+ (?!nothing)", text) is not None or bool(
+            re.search(r"\d+ [\w -]+ from cache", text))
+
+    def entries() -> set[str]:
+        return {str(p.relative_to(cache)) for p in cache.rglob("*") if p.is_file()
+                and "logs" not in p.relative_to(cache).parts}
+
+    res, text = build(bad, "recovered", "--recover")
+    assert res.exit_code == 0, res.output
+    assert "1 damaged chunk(s) left out" in text and not served(text)
+    res, text = build(SMALL, "intact")
+    assert res.exit_code == 0, res.output
+    assert not served(text) and "damaged" not in text
+    before = entries()
+    res, text = build(bad, "refused")
+    assert res.exit_code == 2 and "is damaged" in text and "--recover" in text, res.output
+    assert not served(text) and entries() == before
+    res, text = build(SMALL, "again")
+    assert res.exit_code == 0 and "map: 1 map from cache" in text, res.output
+    a = load_map(tmp_path / "intact")
+    b = load_map(tmp_path / "again")
+    c = load_map(tmp_path / "recovered")
+    np.testing.assert_array_equal(a.points, b.points)
+    assert len(c.points) != len(a.points)
 
 
 # --------------------------------------------------------------------------------------------

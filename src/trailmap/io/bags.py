@@ -59,7 +59,7 @@ class BagLogReader(LogReader):
         except InputError:
             raise
         except Exception as exc:
-            raise DamagedLogError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+            raise DamagedLogError(_damaged(self.name, exc)) from None
 
     def _iter_raw(self, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
         conns = [c for t in sorted(topics) for c in self._connections[t]]
@@ -67,7 +67,7 @@ class BagLogReader(LogReader):
             for conn, log_time, raw in self._reader.messages(connections=conns):
                 yield conn.topic, log_time, bytes(raw)
         except Exception as exc:
-            raise DamagedLogError(f"{self.name} is damaged ({type(exc).__name__}: {exc})") from None
+            raise DamagedLogError(_damaged(self.name, exc)) from None
 
     def parts(self) -> list[tuple[str, int | None, int | None, dict[str, str]]]:
         out = []
@@ -104,3 +104,9 @@ def _bag_error(paths: Sequence[Path], fmt: LogFormat, exc: Exception) -> str:
         return (f"{where} is not a readable ROS2 bag ({text}); if its recording was cut or its "
                 "storage damaged, run again with --recover to read its storage files directly")
     return f"{where} is not a readable ROS1 bag ({text})"
+
+
+def _damaged(name: str, exc: Exception) -> str:
+    text = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else ""
+    return (f"{name} is damaged ({type(exc).__name__}: {text}); run again with --recover to "
+            "read its readable part")
