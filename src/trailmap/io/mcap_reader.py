@@ -200,9 +200,10 @@ class McapLogReader(_IndexedRead, LogReader):
 
     def _damage_message(self, pos: int, exc: object) -> str:
         why = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
-        return (f"{self.paths[0]} is damaged (the chunk at byte {pos} does not match its CRC "
-                f"or does not decompress: {why}); run again with --recover to drop the damaged "
-                "chunk and read the rest")
+        where = f"the chunk at byte {pos}" if pos >= 0 else "a chunk"
+        return (f"{self.paths[0]} is damaged ({where} does not match its CRC or does not "
+                f"decompress: {why}); run again with --recover to drop the damaged chunk and "
+                "read the rest")
 
     def _records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
         """(channel, log time, serialised message) of ``topics`` in log order: through the
@@ -220,10 +221,7 @@ class McapLogReader(_IndexedRead, LogReader):
             except InputError:
                 raise
             except Exception as exc:
-                raise DamagedLogError(
-                    f"{self.paths[0]} is damaged ({type(exc).__name__}: {exc}); run again with "
-                    "--recover to skip damaged chunks"
-                ) from None
+                raise DamagedLogError(self._damage_message(-1, exc)) from None
             return
         for rec in self._linear_records():
             if isinstance(rec, McapMessage):

@@ -146,11 +146,12 @@ def _ros1_recovering(paths: Sequence[Path]) -> list[LogReader]:
 def open_log(paths: Path | str | Sequence[Path | str], *, recover: bool = False) -> LogReader:
     """Open one log, or several merged by log time (e.g. split bags, several MCAP files).
 
-    ``recover=True`` reads what is readable of a truncated or damaged MCAP (every whole message
-    of a cut or damaged chunk included), of a ROS1 bag whose index is missing or cut and of a
-    rosbag2 folder (its MCAP or sqlite3 storage read directly), and reports the loss in
-    ``reader.report``. Raises :class:`InputError` for missing or
-    unreadable inputs.
+    ``recover=True`` reads what is readable of a truncated or damaged MCAP (damaged chunks
+    dropped whole, the whole messages of a chunk cut by the end of the file kept), of a ROS1
+    bag whose index is missing or cut and of a rosbag2 folder (its MCAP or sqlite3 storage
+    read directly), and reports the loss in ``reader.report``. Several logs must be parts of
+    one recording (:func:`check_one_recording`). Raises :class:`InputError` for missing,
+    unreadable or non-regular inputs.
     """
     items = [paths] if isinstance(paths, str | Path) else list(paths)
     if not items:
