@@ -567,3 +567,26 @@ def test_bad_input_rows(tmp_path: Path, name: str, make, pattern: str) -> None:
     assert len([x for x in out if x.startswith("error:")]) == 1, res.output
     assert "Traceback" not in res.output
     assert re.search(pattern, res.output), res.output
+
+
+def test_the_io_modules_import_one_another_without_a_cycle() -> None:
+    """Every import between trailmap.io modules, function-level ones included, forms no
+    cycle (the reader and the writer share io/typestore), and no io module is over ~600
+    lines."""
+    import ast
+    import graphlib
+
+    folder = Path(__file__).resolve().parents[1] / "src" / "trailmap" / "io"
+    graph: dict[str, set[str]] = {}
+    for path in folder.glob("*.py"):
+        if path.name == "__init__.py":
+            continue
+        text = path.read_text()
+        deps = set()
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("trailmap.io."):
+                deps.add(node.module.split(".")[2])
+        graph[path.stem] = deps
+        assert len(text.splitlines()) < 620, path.name
+    graphlib.TopologicalSorter(graph).prepare()  # raises CycleError on a cycle
+    assert "reader" not in graph["writer"] and "writer" not in graph["typestore"]
