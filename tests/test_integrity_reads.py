@@ -556,17 +556,21 @@ BAD_INPUTS: list[Row] = [
 
 @pytest.mark.parametrize("name,make,pattern", BAD_INPUTS, ids=[r[0] for r in BAD_INPUTS])
 def test_bad_input_rows(tmp_path: Path, name: str, make, pattern: str) -> None:
+    """Each row: exit 2, one ``error:`` line matching its pattern, no traceback, and nothing in
+    the folder changed (no output, no cache entry)."""
     import re
 
     from trailmap.cli import app
 
     args = make(tmp_path)
+    before = sorted((str(p), p.lstat().st_size) for p in tmp_path.rglob("*"))
     res = CliRunner().invoke(app, args)
     out = res.output.strip().splitlines()
     assert res.exit_code == 2, res.output
     assert len([x for x in out if x.startswith("error:")]) == 1, res.output
     assert "Traceback" not in res.output
-    assert re.search(pattern, res.output), res.output
+    assert re.search(pattern, " ".join(res.output.split())), res.output
+    assert sorted((str(p), p.lstat().st_size) for p in tmp_path.rglob("*")) == before
 
 
 def test_the_io_modules_import_one_another_without_a_cycle() -> None:
