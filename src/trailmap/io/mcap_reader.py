@@ -83,13 +83,13 @@ class McapLogReader(_IndexedRead, LogReader):
                 self._file.close()
                 raise
             if summary is not None and summary.statistics is not None:
+                claimed: Counter[str] = Counter()
                 for cid, n in summary.statistics.channel_message_counts.items():
-                    ch = summary.channels.get(cid)
-                    if ch is None:
-                        continue
-                    missing = n - counts.get(cid, 0) - self.report.dropped.get(ch.topic, 0)
-                    if missing > 0:
-                        self.report.lost[ch.topic] += missing
+                    if (ch := summary.channels.get(cid)) is not None:
+                        claimed[ch.topic] += n - counts.get(cid, 0)
+                for topic, n in claimed.items():  # neither read nor in a dropped chunk
+                    if n - self.report.dropped.get(topic, 0) > 0:
+                        self.report.lost[topic] += n - self.report.dropped.get(topic, 0)
         self.start_ns, self.end_ns = start, end
         self.topics = _topic_table(self._channels, counts)
 
@@ -114,7 +114,6 @@ class McapLogReader(_IndexedRead, LogReader):
         start = min((lo for lo, _ in spans.values()), default=None)
         end = max((hi for _, hi in spans.values()), default=None)
         return counts, start, end
-
 
     def topic_span(self, topic: str) -> tuple[int, int] | None:
         ids = [cid for cid, ch in self._channels.items() if ch.topic == topic]
