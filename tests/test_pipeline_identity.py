@@ -1,0 +1,163 @@
+"""The pipeline's outputs on the standard sample, pinned bit for bit: the map arrays of
+`build-map`, the terrain clouds of `terrain`, a plan and a small weight sweep on that map, and
+the cache key of every stage of that build.
+
+The digests were taken on the pipeline before its core was restructured into a declared stage
+graph, by running this module with ``TRAILMAP_PRINT_DIGESTS=1`` (it prints the digests it
+computes) on an x86-64 Linux machine with the shared venv, and pasted below; a change of the
+code that moves any of them is a change of results (or of a cache key: then a stage's version
+was bumped on purpose and the pin is updated with it). Perception uses the recording's
+ground-truth labels (``--segmenter labels``), so no torch kernel's CPU rounding enters.
+
+Array digests are SHA-256 over each array's dtype, shape and C-order bytes; the MCAP digest
+over every message's topic, log time and payload; the sweep's over its CSV rows without the
+measured planning time (``plan_time_s``, wall clock) and over ``table.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from trailmap.cli import app
+
+from .conftest import standard_sample
+
+runner = CliRunner()
+GOAL = ("-17.84", "-29.57", "0.69")  # a traversable map point far from the start (map frame, m)
+
+MAP_DIGESTS = {
+    "format": "7a9d73785b1af86bd20becad9de8c9bb4e7db77ec576c48e97a722126be2ed21",
+    "format_version": "0fee6c0ff2a1b8b11680404fc1af8c65d75db67679e7ac0414757e5f0ebd3cee",
+    "frame_id": "6dc049231e2fcee3dd3e0461e3ea21cbf6a6f01d05a612de12ad8a463a3fafbd",
+    "geometric_cost": "673811ed2edc7d48b466c3a94d02d264e4c82d930c5a113b928ae8e62416e73d",
+    "labels": "99aa5c71d41277ec2b30e8cd5c4789d93683b1798603aecdef12a956f0d09f67",
+    "observations": "0144bb036954b4b24778d978933171e78780f48a148cff5741e3457e8e07917b",
+    "points": "1e9ea676d88664da41574c0a54a5bb1da7157fde32f113450e5057d1e06e965d",
+    "semantic_cost": "fa9cd154c4423638acfad10f9489fae7349611bfeef77216ddf67bec1b93ea58",
+    "start": "e5cdd9f0b337df6bf308c8b0559d8ed973a1951a1e11ce5a64d2a39692cb0833",
+    "weight": "b11fa44f37321bde4ec3781b657e6997436f3cdbeb05e5c577f290e7789e5f09",
+}
+TERRAIN_DIGEST = "59915fc6f80c11745398ae574a214978471eec877ff44f8f157d67d45a893ff5"
+PLAN_DIGEST = "70952c5eeb51788cb4900dd527df7aa0f7463dbe5daec15f12ba6520ffd6a1ea"
+SWEEP_CSV_DIGEST = "86a724c7c97f3fa203e1af40ae911d7af6a7a3831d43d81f05b67884c4a82744"
+SWEEP_TABLE_DIGEST = "1a3782812dc25ef72852bb300f2a863737fd99cb13b92f3653afbb72cfd6aeb6"
+CACHE_KEYS = {
+    "perception": "3e2c7c424510b1ac896ed3434dc1655c",
+    "terrain": "a21d1a1ad49d749dd77989328ff3e9bf",
+    "fusion": "32fbd5b0e0a9cc99160b7fa495d82ec0",
+    "registration": "c3925909845c8311413cb1b871b2303d",
+    "map": "14a2b7315e91a93c39d6765f5e927f8e",
+}
+PLANNING_KEYS = [
+    "4c0ed27eaf2285874c4ae71c96bf1810efac57bf83ca9e2646a5a994e87f8825",
+    "8770f9918771e45389b9088458633bf4f71601b3d3c6710786cef1caf570881c",
+    "db008299f739b32dff32e5748c5361bb65bed31a1e8011d3bc07879c1f2e42db",
+]
+
+
+def _array_digest(a: np.ndarray) -> str:
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}|{a.shape}|".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _mcap_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            h.update(f"{channel.topic}|{message.log_time}|{len(message.data)}|".encode())
+            h.update(message.data)
+    return h.hexdigest()
+
+
+def _text_digest(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _invoke(*args: str) -> str:
+    result = runner.invoke(app, list(args))
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+@pytest.fixture(scope="module")
+def sample_runs(tmp_path_factory):
+    """build-map, terrain, plan and sweep-weights on trail_p1, once, in one stage cache."""
+    log = standard_sample("trail_p1.mcap")
+    root = tmp_path_factory.mktemp("identity")
+    cache = str(root / "cache")
+    _invoke("build-map", str(log), "--segmenter", "labels", "--out", str(root / "map"),
+            "--cache-dir", cache)
+    _invoke("terrain", str(log), "--out", str(root / "terrain.mcap"), "--cache-dir", cache)
+    _invoke("plan", "--map", str(root / "map"), "--goal", *GOAL, "--seed", "3",
+            "--iterations", "1500", "--out", str(root / "plan"), "--cache-dir", cache)
+    _invoke("sweep-weights", str(log), "--route", "path1", "--weights", "0,1", "--runs", "1",
+            "--iterations", "300", "--segmenter", "labels", "--out", str(root / "sweep"),
+            "--cache-dir", cache)
+    return root
+
+
+def _digests(root: Path) -> dict:
+    with np.load(root / "map" / "map.npz", allow_pickle=False) as z:
+        map_digests = {k: _array_digest(z[k]) for k in sorted(z.files)}
+    plan = json.loads((root / "plan" / "plan.json").read_text())
+    plan_arrays = {k: np.asarray(plan[k], np.float64)
+                   for k in ("waypoints", "send_times_s", "start", "goal")}
+    plan_digest = _text_digest(json.dumps(
+        {k: _array_digest(v) for k, v in plan_arrays.items()}, sort_keys=True))
+    with (root / "sweep" / "sweep.csv").open(newline="") as f:
+        rows = [{k: v for k, v in r.items() if k != "plan_time_s"} for r in csv.DictReader(f)]
+    assert plan["reached"] and all(r["reached"] == "True" and r["truth"] == "ground truth"
+                                   for r in rows)  # the pins are of real runs
+    build = json.loads((root / "map" / "build.json").read_text())
+    planning = sorted(p.name for p in (root / "cache" / "planning").iterdir())
+    return {
+        "map": map_digests,
+        "terrain": _mcap_digest(root / "terrain.mcap"),
+        "plan": plan_digest,
+        "sweep_csv": _text_digest(json.dumps(rows, sort_keys=True)),
+        "sweep_table": _text_digest((root / "sweep" / "table.md").read_text()),
+        "keys": build["cache"]["keys"],
+        "planning": planning,
+    }
+
+
+@pytest.fixture(scope="module")
+def digests(sample_runs):
+    d = _digests(sample_runs)
+    if os.environ.get("TRAILMAP_PRINT_DIGESTS"):
+        print(json.dumps(d, indent=1))
+    return d
+
+
+def test_map_arrays_are_bit_identical(digests):
+    assert digests["map"] == MAP_DIGESTS
+
+
+def test_terrain_clouds_are_bit_identical(digests):
+    assert digests["terrain"] == TERRAIN_DIGEST
+
+
+def test_plan_is_bit_identical(digests):
+    assert digests["plan"] == PLAN_DIGEST
+
+
+def test_sweep_tables_are_bit_identical(digests):
+    assert digests["sweep_csv"] == SWEEP_CSV_DIGEST
+    assert digests["sweep_table"] == SWEEP_TABLE_DIGEST
+
+
+def test_cache_keys_are_unchanged(digests):
+    """Keys change only where a stage's code version is bumped (then this pin with it)."""
+    assert digests["keys"] == CACHE_KEYS
+    assert digests["planning"] == PLANNING_KEYS
