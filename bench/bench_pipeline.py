@@ -130,7 +130,11 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
     kids = sum(pipe.worker_peak_rss_kb.values())  # each worker's own peak, added up
     result.write_text(json.dumps({
         "wall_s": wall, "cpu_s": cpu, "maxrss_kb": own, "children_maxrss_kb": kids,
-        "stage_seconds": pipe._stage_seconds(), "stage_cpu_seconds": pipe.stage_cpu_seconds(),
+        # (stage_seconds is public since the pipeline became a stage graph; the bench also
+        # runs against the commits before, for side-by-side timings)
+        "stage_seconds": (pipe.stage_seconds() if hasattr(pipe, "stage_seconds")
+                          else pipe._stage_seconds()),
+        "stage_cpu_seconds": pipe.stage_cpu_seconds(),
         "computed": {s: c.computed for s, c in pipe.counters.items()},
         "frames_read": res.report["frames_read"], "scans_read": res.report["scans_read"],
         "frames_used": res.report["frames_used"], "stamps": stamps.times,
@@ -255,7 +259,8 @@ def main() -> int:
             info = e.info()
             sizes[info.stage] = sizes.get(info.stage, 0) + info.size_bytes
         # the terrain rebuild added a second terrain / fusion / registration / map entry
-        per_min = {s: sizes.get(s, 0) / 1e6 / (seconds / 60.0) for s in STAGES}
+        per_min = {s: sizes.get(s, 0) / 1e6 / (seconds / 60.0) for s in STAGES
+                   if s != "planning"}  # a build prepares no planning map
         long, skipped = None, None
         if minutes > 0:
             shutil.rmtree(cache, ignore_errors=True)  # room for the long drive's cache

@@ -31,16 +31,17 @@ def load_frames(log: Path, n: int):
     camera extrinsic and the semantic-cloud params build-map would use."""
     from trailmap.config import load_config
     from trailmap.io.frames import iter_rgbd_frames
-    from trailmap.pipeline import Pipeline
-    from trailmap.pipeline.runner import PERCEPTION_TOPICS, TERRAIN_TOPICS
+    from trailmap.pipeline import GRAPH, Pipeline
+    from trailmap.pipeline.graph import semantic_cloud_params
+    from trailmap.pipeline.opened_log import open_run_log
 
     pipe = Pipeline(load_config(), cache=None)
-    lg = pipe._open(log, None, False, ("rgb", "depth", "lidar"),
-                    PERCEPTION_TOPICS + TERRAIN_TOPICS)
+    lg = open_run_log(pipe.ctx, log, None, False, ("rgb", "depth", "lidar"),
+                      GRAPH["perception"].topics + GRAPH["terrain"].topics)
     with lg.reader:
         traj = lg.trajectory
         cam = lg.extrinsic("camera", "zed2i_left_camera_optical_frame")
-        sc = pipe._semantic_cloud_params(lg.profile)
+        sc = semantic_cloud_params(pipe.config, lg.profile)
         pairs = []
         for frame in iter_rgbd_frames(lg.reader, lg.roles, trajectory=traj):
             if not bool(traj.covers([frame.stamp_ns])[0]):

@@ -53,7 +53,7 @@ def main() -> None:
             res = pipe.build_map(log, Path(tmp) / "map")
         prof.disable()
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        seconds, cpu_seconds = pipe._stage_seconds(), pipe.stage_cpu_seconds()
+        seconds, cpu_seconds = pipe.stage_seconds(), pipe.stage_cpu_seconds()
     frames, scans = res.report["frames_read"], res.report["scans_read"]
     print(f"{log.name}: {frames} RGB-D frames, {scans} scans; serial cold build under cProfile "
           f"{wall:.1f} s wall, {cpu:.1f} s CPU")

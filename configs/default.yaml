@@ -74,3 +74,8 @@ waypoints:
 follower:
   max_speed_mps: 1.0             # Husky A200
   max_yaw_rate_rps: 1.0
+
+sweep:                           # sweep-weights: the paper's Table I study
+  weights: [0.0, 0.25, 0.5, 0.75, 1.0]
+  runs: 5                        # seeds per weight
+  iterations: 6000               # RRT* samples per run (no time limit: repeatable)

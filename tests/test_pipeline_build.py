@@ -302,19 +302,19 @@ def test_an_error_beside_the_branches_stops_the_run(monkeypatch, where):
     hanging the branches."""
     import dataclasses
 
-    from trailmap.pipeline import runner
+    from trailmap.pipeline import stage_runs
 
     def boom(*a, **kw):
         raise RuntimeError(f"{where} failed")
 
     if where == "fusion":
-        monkeypatch.setattr(runner, "fuse_keyframe", boom)
+        monkeypatch.setattr(stage_runs, "fuse_keyframe", boom)
         match = "fusion failed"
     elif where == "registration":
-        monkeypatch.setattr(runner, "_without_cloud", boom)
+        monkeypatch.setattr(stage_runs, "without_cloud", boom)
         match = "registration failed"
     else:  # the stage in its process refuses a result without its scan sample
-        monkeypatch.setattr(runner, "_without_cloud",
+        monkeypatch.setattr(stage_runs, "without_cloud",
                             lambda r: dataclasses.replace(r, scan=None))
         match = "needs TerrainResult.scan"
     cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))

@@ -1,10 +1,9 @@
 """The pipeline's stage cache: re-weighting is free, a changed setting recomputes only what
-depends on it, a killed build resumes to the same map, damaged entries are detected, and the
-layering (stages never import config, pipeline or cli)."""
+depends on it, a killed build resumes to the same map, damaged entries are detected (the
+layering of the packages is tests/test_layering.py)."""
 
 from __future__ import annotations
 
-import ast
 import json
 import os
 import signal
@@ -20,10 +19,11 @@ from typer.testing import CliRunner
 from trailmap.cli import app
 from trailmap.config import PipelineConfig
 from trailmap.errors import DamagedLogError
-from trailmap.pipeline import STAGES, Pipeline, StageCache
+from trailmap.pipeline import Pipeline, StageCache
 from trailmap.pipeline.cache import CacheEntry
+from trailmap.pipeline.commands.build_map import BUILD_STAGES
 
-from .conftest import REPO, SAMPLES
+from .conftest import SAMPLES
 
 runner = CliRunner()
 SMALL = SAMPLES / "small" / "trail_small.mcap"
@@ -36,7 +36,7 @@ def _arrays(folder: Path) -> dict[str, np.ndarray]:
 
 
 def _computed(pipe: Pipeline) -> dict[str, int]:
-    return {s: pipe.counters[s].computed for s in STAGES}
+    return {s: pipe.counters[s].computed for s in BUILD_STAGES}
 
 
 def _build(cache: Path, out: Path, **cfg) -> Pipeline:
@@ -53,7 +53,7 @@ def test_reweighting_is_free_and_a_terrain_change_recomputes_downstream_only(tmp
 
     # only w changed: no perception, terrain, fusion, registration or map work
     warm = _build(cache, tmp_path / "b", fusion={"weight": 0.3})
-    assert _computed(warm) == dict.fromkeys(STAGES, 0)
+    assert _computed(warm) == dict.fromkeys(BUILD_STAGES, 0)
     assert warm.counters["perception"].cached == cold.counters["perception"].computed
     a, b = _arrays(tmp_path / "a"), _arrays(tmp_path / "b")
     for k in ("points", "semantic_cost", "geometric_cost", "labels", "observations"):
@@ -62,7 +62,7 @@ def test_reweighting_is_free_and_a_terrain_change_recomputes_downstream_only(tmp
 
     # a new semantic cost table: only the map stage
     table = _build(cache, tmp_path / "c", mapping={"semantic_cost": {"grass": 0.2}})
-    assert _computed(table) == {**dict.fromkeys(STAGES, 0), "map": 1}
+    assert _computed(table) == {**dict.fromkeys(BUILD_STAGES, 0), "map": 1}
     assert not np.array_equal(_arrays(tmp_path / "c")["semantic_cost"], a["semantic_cost"])
 
     # a terrain setting: terrain and everything downstream, never perception
@@ -77,7 +77,7 @@ def test_a_rebuild_takes_the_trajectory_from_the_cache(tmp_path, monkeypatch):
     """The odometry that the ground-truth report needs is read from the log once: a rebuild
     from the cache takes it from the memo (the same report), and a damaged memo is read
     again from the log."""
-    from trailmap.pipeline import runner
+    from trailmap.pipeline import opened_log
 
     cache = tmp_path / "cache"
     cold = Pipeline(PipelineConfig.model_validate(LABELS), cache=cache).build_map(SMALL, None)
@@ -88,7 +88,7 @@ def test_a_rebuild_takes_the_trajectory_from_the_cache(tmp_path, monkeypatch):
         raise AssertionError("the trajectory was read from the log again")
 
     with monkeypatch.context() as m:
-        m.setattr(runner, "load_trajectory", no_log_read)
+        m.setattr(opened_log, "load_trajectory", no_log_read)
         warm = Pipeline(PipelineConfig.model_validate({**LABELS, "fusion": {"weight": 0.3}}),
                         cache=cache).build_map(SMALL, None)
     assert warm.report["truth"]["odometry"] == cold.report["truth"]["odometry"]
@@ -205,7 +205,7 @@ def test_an_interrupted_registration_resumes_from_its_snapshot(tmp_path):
     there, continues from it: 12 registrations reused, the rest of the scans computed, the
     same map."""
     from trailmap.mapping.registration import RegistrationStage
-    from trailmap.pipeline.stages import decode_terrain
+    from trailmap.pipeline.codecs import decode_terrain
 
     cache = tmp_path / "cache"
     cfg = PipelineConfig.model_validate(LABELS)
@@ -293,7 +293,7 @@ def test_cli_shows_cache_hits_and_the_cache_command_lists_and_prunes(tmp_path):
 
     listing = runner.invoke(app, ["cache", "--cache-dir", str(cache)])
     assert listing.exit_code == 0, listing.output
-    for stage in STAGES:
+    for stage in BUILD_STAGES:
         assert stage in listing.output
     assert "trail_small.mcap" in listing.output
     pruned = runner.invoke(app, ["cache", "--cache-dir", str(cache), "--prune", "--stage",
@@ -320,26 +320,6 @@ def test_python_api_builds_the_sample_map_with_defaults(tmp_path):
     assert out.returncode == 0, out.stderr
     points, segmenter = out.stdout.split()
     assert int(points) > 3000 and segmenter.startswith("trailnet:")
-
-
-STAGE_PACKAGES = ("perception", "terrain", "mapping", "planning", "io")
-FORBIDDEN = ("trailmap.config", "trailmap.pipeline", "trailmap.cli")
-
-
-@pytest.mark.parametrize("package", STAGE_PACKAGES)
-def test_stage_packages_never_import_config_pipeline_or_cli(package):
-    bad = []
-    for path in sorted((REPO / "src" / "trailmap" / package).rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                names = [node.module]
-            for name in names:
-                if any(name == f or name.startswith(f + ".") for f in FORBIDDEN):
-                    bad.append(f"{path.relative_to(REPO)}:{node.lineno} imports {name}")
-    assert not bad, "\n".join(bad)
 
 
 def test_version_prints_without_a_command():

@@ -217,7 +217,7 @@ def test_registration_of_sweeps_needs_them():
 def test_float32_clouds_are_the_results_as_the_cache_gives_them_back():
     """``float32_clouds`` (the result sent from the LiDAR branch's process) equals the float64
     result through the cache codec: same float32 points and heights, same Cg."""
-    from trailmap.pipeline.stages import decode_terrain, encode_terrain
+    from trailmap.pipeline.codecs import decode_terrain, encode_terrain
     from trailmap.terrain.stage import TerrainStage
 
     traj = trajectory()

@@ -50,6 +50,17 @@ class FusionConfig(BaseModel):
     weight: float = Field(DEFAULT_WEIGHT, ge=0.0, le=1.0)
 
 
+class SweepConfig(BaseModel):
+    """The weight study (``trailmap sweep-weights``): weights w in [0, 1], runs (seeds) per
+    weight, RRT* samples per run (an iteration limit and no time limit: repeatable)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    weights: tuple[float, ...] = Field((0.0, 0.25, 0.5, 0.75, 1.0), min_length=1)
+    runs: int = Field(5, ge=1)
+    iterations: int = Field(6000, ge=100)
+
+
 class PipelineConfig(BaseModel):
     """All settings of a trailmap run."""
 
@@ -66,6 +77,7 @@ class PipelineConfig(BaseModel):
     planner: PlannerParams = PlannerParams()
     waypoints: WaypointParams = WaypointParams()
     follower: FollowerParams = FollowerParams()
+    sweep: SweepConfig = SweepConfig()
 
     @model_validator(mode="before")
     @classmethod

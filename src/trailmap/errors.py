@@ -20,3 +20,25 @@ class DamagedLogError(InputError):
 
 class ConfigError(TrailmapError):
     """An invalid configuration value or file."""
+
+
+class ConfigKeyError(InputError):
+    """A value a run cannot use, named by its config key: ``template`` writes each key as
+    ``{section.key}`` (e.g. ``"{planner.max_iterations} 0: must be at least 1"``). ``str()``
+    gives the keys as they are; a front end gives them its own names with :meth:`render`
+    (the CLI: its flags)."""
+
+    _KEY = r"\{([a-z_]+(?:\.[a-z_]+)*)\}"
+
+    def __init__(self, template: str) -> None:
+        import re
+
+        self.template = template
+        self.keys = tuple(re.findall(self._KEY, template))
+        super().__init__(self.render({}))
+
+    def render(self, names: dict[str, str]) -> str:
+        """The message with each key replaced by ``names[key]`` (the key itself when absent)."""
+        import re
+
+        return re.sub(self._KEY, lambda m: names.get(m.group(1), m.group(1)), self.template)

@@ -68,3 +68,19 @@ def voxel_means(points: np.ndarray, voxel_size: float) -> np.ndarray:
     inv = inv.reshape(-1)
     sums = np.stack([np.bincount(inv, weights=pts[:, i]) for i in range(3)], axis=1)
     return sums / cnt[:, None]
+
+
+def resample_path(path: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points along the polyline every ``ds`` metres, its vertices kept: (arc (M,), pts (M, 3))."""
+    p = np.asarray(path, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+        raise ValueError("path must be a non-empty (K, 3) array")
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    keep = np.r_[True, seg > 1e-9]
+    p = p[keep]
+    s_v = np.r_[0.0, np.cumsum(seg[seg > 1e-9])]
+    if len(p) == 1:
+        return np.zeros(1), p.copy()
+    s = np.union1d(np.arange(0.0, s_v[-1], ds), s_v)
+    pts = np.stack([np.interp(s, s_v, p[:, i]) for i in range(3)], axis=1)
+    return s, pts

@@ -17,7 +17,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer's own click
 from typer.core import TyperGroup
 
-from trailmap.errors import TrailmapError
+from trailmap.errors import ConfigKeyError, TrailmapError
 
 # torch's OpenMP threads spin while idle by default; on a shared few-core machine that slows
 # everything else (and torch itself) down. Set before torch is imported.
@@ -72,6 +72,23 @@ console = Console(stderr=True)
 out = Console()
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
+
+# the flag that sets each config key (or argument of the core) that an error of the core names
+CONFIG_FLAGS = {
+    "force": "--force",
+    "segmenter.backend": "--segmenter",
+    "segmenter.model": "--model",
+    "fusion.weight": "--weight",
+    "planner.seed": "--seed",
+    "planner.max_iterations": "--iterations",
+    "planner.time_budget_s": "--time-budget",
+    "sweep.weights": "--weights",
+    "sweep.runs": "--runs",
+    "sweep.iterations": "--iterations",
+    "sweep.route": "--route",
+    "sweep.start": "--start",
+    "sweep.goal": "--goal",
+}
 DEFAULT_WORLD = REPO_ROOT / "configs" / "worlds" / "trail_park.yaml"
 
 
@@ -138,6 +155,9 @@ def _run_command(fn, args, kwargs):
 
     try:
         return fn(*args, **kwargs)
+    except ConfigKeyError as exc:
+        _error_line(exc.render(CONFIG_FLAGS))
+        raise typer.Exit(exc.exit_code) from None
     except TrailmapError as exc:
         _error_line(str(exc))
         raise typer.Exit(exc.exit_code) from None

@@ -155,11 +155,13 @@ def sweep_weights(
                              "map folder")
     ],
     weights: Annotated[
-        str, typer.Option(rich_help_panel=SETTINGS,
-                          help="comma-separated fusion weights w in [0, 1]")
-    ] = "0,0.25,0.5,0.75,1",
-    runs: Annotated[int, typer.Option(min=1, rich_help_panel=SETTINGS,
-                                      help="runs (seeds) per weight")] = 5,
+        str | None, typer.Option(rich_help_panel=SETTINGS,
+                                 help="comma-separated fusion weights w in [0, 1] (default: "
+                                 "the config's sweep.weights)")
+    ] = None,
+    runs: Annotated[int | None, typer.Option(min=1, rich_help_panel=SETTINGS,
+                                             help="runs (seeds) per weight (default: the "
+                                             "config's sweep.runs)")] = None,
     route: Annotated[
         str | None, typer.Option(rich_help_panel=INPUTS, help="a route of the recording's "
                                  "simulated world (start and goal: its ends), e.g. path1")
@@ -179,9 +181,10 @@ def sweep_weights(
     seed: Annotated[int | None, typer.Option(rich_help_panel=SETTINGS, help="seed of the first "
                                              "run (default: 0, from the config)")] = None,
     iterations: Annotated[
-        int, typer.Option(min=100, rich_help_panel=SETTINGS,
-                          help="RRT* samples per run (no time limit: repeatable)")
-    ] = 6000,
+        int | None, typer.Option(min=100, rich_help_panel=SETTINGS,
+                                 help="RRT* samples per run (no time limit: repeatable; "
+                                 "default: the config's sweep.iterations)")
+    ] = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", rich_help_panel=OUTPUTS,
                                           help="sweep folder to write")] = Path("out/sweep"),
     overwrite: Overwrite = False,
@@ -196,7 +199,7 @@ def sweep_weights(
 ) -> None:
     """The paper's Table I study: plan and drive at each weight w, several seeds each."""
     try:
-        ws = [float(w) for w in weights.split(",") if w.strip()]
+        ws = None if weights is None else [float(w) for w in weights.split(",") if w.strip()]
     except ValueError:
         raise TrailmapError(f"--weights {weights!r}: give numbers, e.g. 0,0.5,1") from None
     cfg = _config(config, segmenter__backend=segmenter)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from trailmap.errors import InputError
+from trailmap.evaluation.ground_truth import find_truth
 from trailmap.evaluation.trajectory import evaluate_trajectory, surface_error
 from trailmap.types import Trajectory
 
@@ -36,13 +36,7 @@ __all__ = ["BuildTruth", "class_accuracy", "evaluate_build", "find_build_truth"]
 def find_build_truth(log: str | Path | Sequence[Path]):
     """The ground truth of a simulator recording (the first log of several), or None when the
     log has none (a real recording)."""
-    from trailmap.sim.truth import load_ground_truth
-
-    first = Path(log[0] if isinstance(log, list | tuple) else log)
-    try:
-        return load_ground_truth(first)
-    except InputError:
-        return None
+    return find_truth(log)
 
 
 def _finite(value: Any) -> Any:

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from trailmap.classes import TrailClass
-from trailmap.planning.follower import resample_path
+from trailmap.geometry import resample_path
 from trailmap.sim.truth import OBSTACLE_CLASSES, TruthRaster
 
 __all__ = [

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trailmap.records import TerrainResult
 from trailmap.sim.truth import GROUND_CLASSES, OBSTACLE_CLASSES, GroundTruth
-from trailmap.terrain.stage import TerrainResult
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 from trailmap.geometry import apply, invert
 from trailmap.mapping.global_map import VoxelPoints, voxel_keys, voxel_means
 from trailmap.mapping.params import RegistrationParams
-from trailmap.terrain.stage import ScanSample, TerrainResult
+from trailmap.records import ScanSample, TerrainResult
 
 __all__ = [
     "Registration",

@@ -9,8 +9,9 @@
   file's (path, size, mtime, inode), so repeated runs on an unchanged file do not read it
   again.
 - A config section enters as its canonical JSON (:func:`stage_key` of a pydantic model dump).
-- Each stage has a code version (``STAGE_VERSIONS`` in :mod:`trailmap.pipeline.stages`): a
-  change in what a stage computes bumps it and invalidates that stage and everything after it.
+- Each stage has a code version (its declaration in :mod:`trailmap.pipeline.graph`): a change
+  in what a stage computes bumps it and invalidates that stage and everything after it, as
+  every stage's key holds the keys of the stages it reads (:func:`graph_keys`).
 """
 
 from __future__ import annotations
@@ -20,12 +21,16 @@ import json
 import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from trailmap.fileio import write_json
 from trailmap.io import LogReader
 
-__all__ = ["stage_key", "topic_digests"]
+if TYPE_CHECKING:
+    from trailmap.config import PipelineConfig
+    from trailmap.pipeline.graph import KeyInputs, StageGraph
+
+__all__ = ["graph_keys", "stage_key", "topic_digests"]
 
 
 def _canonical(value: Any) -> Any:
@@ -50,6 +55,24 @@ def stage_key(stage: str, version: int, **parts: Any) -> str:
         sort_keys=True, separators=(",", ":"), default=str,
     )
     return hashlib.blake2b(body.encode(), digest_size=16).hexdigest()
+
+
+def graph_keys(graph: StageGraph, config: PipelineConfig, inputs: KeyInputs,
+               stages: Iterable[str]) -> dict[str, str]:
+    """The key of each of ``stages`` and of every stage upstream of them (graph order): its
+    name, code version, declared key parts of ``config`` and ``inputs``, and the keys of the
+    stages it reads. A content-keyed stage (no ``key_parts``) has no key here."""
+    wanted = set(stages)
+    for decl in reversed(graph.stages):
+        if decl.name in wanted:
+            wanted.update(decl.upstream)
+    keys: dict[str, str] = {}
+    for decl in graph.stages:
+        if decl.name not in wanted or decl.key_parts is None:
+            continue
+        parts = {**decl.key_parts(config, inputs), **{u: keys[u] for u in decl.upstream}}
+        keys[decl.name] = stage_key(decl.name, decl.version, **parts)
+    return keys
 
 
 def _stat_id(paths: Iterable[Path], recover: bool) -> str:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trailmap.geometry import resample_path
 from trailmap.planning.params import FollowerParams
 
 __all__ = ["FollowerResult", "arc_lengths", "follow_path", "resample_path", "segment_offsets"]
@@ -64,22 +65,6 @@ def segment_offsets(
     ex = points_xy[None, :, 0] - t * segments_xy[:, 0:1]
     ey = points_xy[None, :, 1] - t * segments_xy[:, 1:2]
     return t, ex, ey
-
-
-def resample_path(path: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points along the polyline every ``ds`` metres, its vertices kept: (arc (M,), pts (M, 3))."""
-    p = np.asarray(path, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
-        raise ValueError("path must be a non-empty (K, 3) array")
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    keep = np.r_[True, seg > 1e-9]
-    p = p[keep]
-    s_v = np.r_[0.0, np.cumsum(seg[seg > 1e-9])]
-    if len(p) == 1:
-        return np.zeros(1), p.copy()
-    s = np.union1d(np.arange(0.0, s_v[-1], ds), s_v)
-    pts = np.stack([np.interp(s, s_v, p[:, i]) for i in range(3)], axis=1)
-    return s, pts
 
 
 def follow_path(

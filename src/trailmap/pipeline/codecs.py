@@ -1,19 +1,6 @@
-"""The pipeline's stages as the cache sees them: names, order, code versions, chunk sizes and
-the codecs that turn each stage's typed output into numpy arrays and back (no pickle).
-
-Stage order (each depends on the ones before it that it names)::
-
-    perception (RGB-D frames -> semantic clouds, map frame)      reads rgb, depth, camera_info,
-                                                                 odometry, tf
-    terrain    (LiDAR scans -> terrain clouds with height, Cg)   reads lidar, odometry, tf
-    fusion     (perception x terrain -> fused points: labels, Cg)
-    registration (every scan's terrain result -> corrections)
-    map        (fused points x corrections x Cs table -> global voxel map)
-
-The fusion weight w is applied at output time only: T(w) = 1 − (w·Cs + (1 − w)·Cg) from the
-map's Cs and Cg, so no stage depends on it. Cs comes from the class labels and the cost table
-in the map stage, so a new cost table redoes only the map stage.
-"""
+"""The codecs of the pipeline's stages: each stage's typed output as numpy arrays and back (no
+pickle), as the stage cache stores them. Which stage uses which codec is declared in
+:mod:`trailmap.pipeline.graph`."""
 
 from __future__ import annotations
 
@@ -25,40 +12,26 @@ from typing import Any
 import numpy as np
 
 from trailmap.mapping.registration import Registration
+from trailmap.records import TerrainResult
 from trailmap.terrain.cost import geometric_cost
 from trailmap.terrain.params import CostParams
-from trailmap.terrain.stage import TerrainResult
 from trailmap.types import SemanticCloud, TerrainCloud, TraversabilityMap
 
 __all__ = [
-    "DOWNSTREAM",
-    "STAGES",
-    "STAGE_VERSIONS",
     "FusedKeyframe",
+    "decode_fusion",
     "decode_map",
     "decode_perception",
+    "decode_prepared_map",
     "decode_registrations",
     "decode_terrain",
+    "encode_fusion",
     "encode_map",
     "encode_perception",
+    "encode_prepared_map",
     "encode_registrations",
     "encode_terrain",
 ]
-
-STAGES = ("perception", "terrain", "fusion", "registration", "map")
-# bump a stage's number when what it computes changes: its entries (and those downstream,
-# whose keys contain its key) are then recomputed
-STAGE_VERSIONS = {"perception": 2, "terrain": 3, "fusion": 1, "registration": 5, "map": 1}
-DOWNSTREAM = {
-    "perception": ("perception", "fusion", "map"),
-    "terrain": ("terrain", "fusion", "registration", "map"),
-    "fusion": ("fusion", "map"),
-    "registration": ("registration", "map"),
-    "map": ("map",),
-}
-CHUNK_ITEMS = {"perception": 32, "terrain": 32, "fusion": 64, "registration": 256, "map": 1}
-ITEM_UNITS = {"perception": "RGB-D frames", "terrain": "scans", "fusion": "keyframes",
-              "registration": "scans", "map": "map"}  # fmt: skip
 
 
 def _pack(items: Sequence[dict[str, Any]], ragged: Iterable[str]) -> dict[str, np.ndarray]:
@@ -217,3 +190,15 @@ def decode_map(arrays: dict[str, np.ndarray], weight: float) -> tuple[Traversabi
         frame_id=str(arrays["frame_id"]), start=None if start.size == 0 else start,
     )  # fmt: skip
     return tmap, json.loads(str(arrays["stats"]))
+
+
+# -------------------------------------------------------------------------------- planning
+def encode_prepared_map(pmap) -> dict[str, np.ndarray]:
+    """A :class:`~trailmap.planning.rrt_star.PreparedMap` as its own arrays."""
+    return pmap.to_arrays()
+
+
+def decode_prepared_map(arrays: dict[str, np.ndarray]):
+    from trailmap.planning.rrt_star import PreparedMap
+
+    return PreparedMap.from_arrays(arrays)

@@ -1,0 +1,237 @@
+"""The threads of the local executor: a :class:`Branch` feeds one stage from a thread of its
+own (the camera and the LiDAR branch of build-map side by side), and a :class:`Join` runs fusion
+and registration of a cold build beside the branches."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from trailmap.mapping.fusion import pair_keyframes
+from trailmap.mapping.registration import Registration, RegistrationStage
+from trailmap.pipeline.chunked import ChunkedRun, feed_decoded
+from trailmap.pipeline.context import RunContext
+from trailmap.pipeline.opened_log import OpenedLog
+from trailmap.pipeline.progress import StageProgress
+from trailmap.pipeline.stage_runs import fusion_run, registration_finish, registration_run
+from trailmap.records import TerrainResult
+from trailmap.runtime import StageProcess
+
+__all__ = ["Branch", "Join"]
+
+
+class Branch:
+    """One stage fed from its own thread: the camera branch (segmentation, semantic cloud) and
+    the LiDAR branch (deskew, terrain analysis) of build-map run side by side, both cores busy
+    (torch and OpenCV release the GIL in their kernels; the terrain stage itself runs in a
+    process of its own, a :class:`StageProcess`, as much of its numpy work holds the GIL in
+    short steps that the other threads would stall). Items arrive in log order
+    through a bounded queue, so the stage sees exactly the sequence of a serial run and its
+    results are identical. With ``decodes`` the items are encoded sensor frames, decoded here.
+    An error in the branch stops the read at the next item."""
+
+    _END = object()
+
+    def __init__(self, stage: str, run: ChunkedRun, progress: StageProgress,
+                 depth: int = 8, *, decodes: bool = False) -> None:
+        import queue
+        import threading
+
+        self.stage, self.run, self.progress, self.decodes = stage, run, progress, decodes
+        self.seconds = self.cpu_seconds = 0.0  # wall and this thread's CPU in the stage
+        self.error: BaseException | None = None
+        self.stopping = False
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._thread = threading.Thread(target=self._work, name=f"trailmap-{stage}", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._END:
+                return
+            if self.error is not None or self.stopping:
+                continue  # drain
+            try:
+                t0, c0 = time.perf_counter(), time.thread_time()
+                if self.decodes:
+                    fed = feed_decoded(self.run, item)
+                else:
+                    self.run.feed(item)
+                    fed = True
+                self.seconds += time.perf_counter() - t0
+                self.cpu_seconds += time.thread_time() - c0
+                if fed:
+                    self.progress.advance(self.stage)
+            except BaseException as exc:  # re-raised in the reading thread
+                self.error = exc
+
+    def put(self, item: Any) -> None:
+        self.raise_error()
+        self._queue.put(item)
+
+    def raise_error(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> None:
+        """Let the branch finish its queue (or drop it when the read was interrupted)."""
+        import sys
+
+        self.stopping = sys.exc_info()[0] is not None
+        self._queue.put(self._END)
+        self._thread.join()
+
+
+class Join:
+    """Fusion and registration of a cold build, beside the sensor branches: each semantic
+    cloud and terrain result a branch computes is also handed here and turned into the form
+    the cache gives back (encoded and decoded, so the results are those of a build that reads
+    them from the cache). A fusion thread pairs them in stamp order (``pair_keyframes``) and
+    fuses each pair; every terrain result also goes to a registration thread (a
+    :class:`Branch`) whose stage runs in a process of its own (Open3D's normal estimation
+    and voxel grid hold the GIL for their whole call). Both stages write their cache entries
+    as they go, so a killed build resumes from them as from any other.
+
+    The queues from the branches are bounded well above how far one branch can run ahead of
+    the other (the reader feeds both in log order through queues of 8), so the fusion thread,
+    waiting for the other stream, never blocks a branch; after an error or the end of its
+    pairs it drains both queues to their end."""
+
+    _END = object()
+
+    def __init__(self, ctx: RunContext, keys: dict[str, str], lg: OpenedLog,
+                 depth: int = 64) -> None:
+        import queue
+
+        self.ctx, self.keys, self.lg = ctx, keys, lg
+        self.attached = False
+        self.error: BaseException | None = None
+        self.stopping = False
+        self.dropped: dict[str, int] = {}
+        self.fusion_summary: dict[str, Any] = {}
+        self._frames: queue.Queue = queue.Queue(maxsize=depth)
+        self._clouds: queue.Queue = queue.Queue(maxsize=depth)
+        self._ended: set[int] = set()
+        self._thread = None
+        self._registration: Branch | None = None
+        self._reg_run: ChunkedRun | None = None
+        # each item through the cache codec, as a later run reads it (in the fusion thread)
+        self._frame_roundtrip: Callable[[Any], Any] | None = None
+        self._cloud_roundtrip: Callable[[Any], Any] | None = None
+        # registration in a process of its own (started now: its imports overlap the
+        # trajectory's read), off the GIL that the LiDAR branch needs; see StageProcess
+        self._worker: StageProcess | None = StageProcess(
+            "trailmap-registration", preload=("trailmap.mapping.registration",)
+        ).build(RegistrationStage, ctx.config.mapping.registration)
+
+    def attach(self, runs: dict[str, ChunkedRun]) -> None:
+        """Tap the perception and terrain runs' outputs and start the threads."""
+        import threading
+
+        ctx, log_name, graph = self.ctx, self.lg.reader.name, self.ctx.graph
+        cost = ctx.config.terrain.cost
+        f_entry, chunks, names = ctx.entry("fusion", self.keys["fusion"], log_name)
+        self._feed, self._finish = fusion_run(ctx, f_entry, chunks, names)
+        r_entry, chunks, names = ctx.entry("registration", self.keys["registration"],
+                                           log_name)
+        self._reg_entry = r_entry
+        self._reg_run = registration_run(ctx, r_entry, chunks, names, self._worker)
+        info = self.lg.reader.topics.get(self.lg.roles["rgb"])
+        ctx.progress.start("fusion", info.count if info else None, graph["fusion"].unit)
+        ctx.progress.start("registration", None, graph["registration"].unit)
+        self._registration = Branch("registration", self._reg_run, ctx.progress, depth=256)
+        perception, terrain = graph["perception"].codec, graph["terrain"].codec
+
+        def tap(run: ChunkedRun, out: Any) -> None:
+            compute = run.compute
+
+            def computed(item: Any) -> Any:
+                result = compute(item)
+                if result is not None:
+                    out.put(result)
+                return result
+
+            run.compute = computed
+
+        def roundtrip_terrain(r: TerrainResult) -> TerrainResult:
+            return terrain.decode(terrain.encode([r]), cost)[0]
+
+        tap(runs["perception"], self._frames)
+        tap(runs["terrain"], self._clouds)
+        tap(runs["terrain"], self._registration)  # every scan, as the cache will give it
+        if ctx.config.mapping.registration.source != "scan":
+            register = self._reg_run.compute
+            self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
+        # else registration reads the stamp, the sensor pose and the scan sample, which the
+        # cache stores as they are (int64, float64, float32): the roundtrip (9 ms of CPU a
+        # scan, almost all of it the terrain cloud) would give them back unchanged
+        self._frame_roundtrip = lambda c: perception.decode(perception.encode([c]))[0]
+        self._cloud_roundtrip = roundtrip_terrain
+        self._thread = threading.Thread(target=self._work, name="trailmap-fusion", daemon=True)
+        self._thread.start()
+        self.attached = True
+
+    def _stream(self, q, roundtrip: Callable[[Any], Any] | None = None) -> Iterator[Any]:
+        while True:
+            item = q.get()
+            if item is self._END:
+                self._ended.add(id(q))
+                return
+            yield item if roundtrip is None else roundtrip(item)
+
+    def _work(self) -> None:
+        max_dt = self.ctx.config.mapping.association.max_pair_dt_s
+        roundtrip = self._cloud_roundtrip
+        last: tuple[Any, Any] = (None, None)  # the last cloud paired, as the cache gives it
+        try:
+            # clouds are paired by stamp as computed and only the paired ones roundtripped
+            # (with keyframes, 3 in 10 of them)
+            for frame, cloud in pair_keyframes(self._stream(self._frames, self._frame_roundtrip),
+                                               self._stream(self._clouds), max_dt,
+                                               self.dropped):
+                if self.stopping:
+                    break
+                if last[0] is not cloud:
+                    last = (cloud, roundtrip(cloud))
+                self._feed((frame, last[1]))
+        except BaseException as exc:  # re-raised in the reading thread
+            self.error = exc
+        for q in (self._frames, self._clouds):
+            if id(q) not in self._ended:
+                for _ in self._stream(q):
+                    pass
+
+    def close(self) -> None:
+        """The branches are done (or stopped): end both streams and wait for the threads."""
+        import sys
+
+        if not self.attached:
+            return
+        self.stopping = sys.exc_info()[0] is not None
+        self._frames.put(self._END)
+        self._clouds.put(self._END)
+        self._thread.join()
+        self._registration.close()
+        self.release()
+
+    def release(self) -> None:
+        """End the registration worker (idempotent; also when the join never attached)."""
+        if self._worker is not None:
+            self.ctx.close_worker("registration", self._worker)
+            self._worker = None
+
+    def raise_error(self) -> None:
+        if self.error is not None:
+            raise self.error
+        self._registration.raise_error()
+
+    def finish(self) -> None:
+        """Store what is left and the summaries (after :meth:`close`, without error)."""
+        self.raise_error()
+        self.fusion_summary = self._finish(self.dropped)
+        self._regs = registration_finish(self.ctx, self._reg_run, self._reg_entry)
+
+    def registrations(self) -> dict[int, Registration]:
+        return self._regs
