@@ -145,3 +145,30 @@ def test_the_pipeline_finds_ground_truth_through_the_evaluation_interface(monkey
     sim_truth = ground_truth.find_truth(SMALL)
     with pytest.raises(Exception, match="unknown route 'nope'"):
         ground_truth.route_polyline(sim_truth, "nope")
+
+
+def test_commands_run_the_graph_through_the_executor_given(tmp_path):
+    """Another executor plugs in through Pipeline(executor=...): here one that hands every
+    call on to the local one and records them."""
+    from trailmap.pipeline import LocalExecutor
+
+    class Recording:
+        def __init__(self) -> None:
+            self.local, self.calls = LocalExecutor(), []
+
+        def prepare(self, ctx, stages):
+            self.calls.append(("prepare", tuple(stages)))
+            self.local.prepare(ctx, stages)
+
+        def run(self, ctx, log, keys, stages, *, deskew=None):
+            self.calls.append(("run", tuple(stages), tuple(keys)))
+            return self.local.run(ctx, log, keys, stages, deskew=deskew)
+
+    executor = Recording()
+    with Pipeline(CFG, cache=tmp_path / "cache", executor=executor) as pipe:
+        built = pipe.build_map(SMALL, None)
+        pipe.terrain(SMALL, None, truth=False)
+    assert executor.calls == [("prepare", BUILD), ("run", BUILD, BUILD),
+                              ("prepare", ("terrain",)), ("run", ("terrain",), ("terrain",))]
+    assert len(built.map) > 3000
+    assert pipe.counters["terrain"].cached == 50  # the terrain run took the build's entry

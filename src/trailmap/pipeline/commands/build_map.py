@@ -37,7 +37,8 @@ def build_map(
     (None: compute and return it without writing). Needs the camera (rgb, depth), the
     LiDAR and a pose source (``pose_source``: see ``trailmap.io.POSE_SOURCE_HELP``; default
     auto); a log without one raises a one-line InputError naming what is missing.
-    ``lidar_model`` names the LiDAR of a packet-only log (default: from the packets)."""
+    ``lidar_model`` names the LiDAR of a packet-only log (default: from the packets);
+    ``executor`` runs the stage graph (default: a :class:`LocalExecutor`)."""
     from trailmap.io.reader import detect_format
 
     t_start = time.perf_counter()

@@ -1,15 +1,11 @@
 """``trailmap sweep-weights``: the paper's Table I study on one map, as one command.
 
 For each weight w and run k: plan at w with seed ``seed + k`` (an iteration limit, no time
-limit, so a run's result does not depend on the machine or on ``--jobs``), drive the plan
-with the follower model and measure it (:mod:`trailmap.evaluation.sweep`). The map comes from
-the pipeline (its cache) when a log is given, so a sweep never re-runs segmentation, terrain
-analysis or ICP; the prepared planning map of each w is cached too. Runs go to local worker
-processes (``jobs``). Outputs (one folder, swapped into place as a whole): ``sweep.csv`` (one
-row per run), ``table.md`` (Table I's layout), ``sweep.json`` (every figure, seeds, versions
-and the config), ``metrics.png`` (each metric against w with error bars, the paper's values
-beside ours where the route is one of its two) and ``paths.png`` (the map with every driven
-path coloured by w).
+limit, so a run's result does not depend on the machine or on the number of jobs), drive the
+plan with the follower model and measure it (:mod:`trailmap.evaluation.sweep`). The map comes
+from the pipeline (its cache) when a log is given, so a sweep never re-runs segmentation,
+terrain analysis or ICP; the prepared planning map of each w is cached too. Runs go to local
+worker processes (``jobs``); the outputs are written by :mod:`trailmap.pipeline.sweep_folder`.
 """
 
 from __future__ import annotations

@@ -36,7 +36,8 @@ def terrain(
     executor: Executor | None = None,
 ) -> TerrainRun:
     """The terrain stage alone; the terrain clouds written to ``out`` (MCAP) when given.
-    With ``truth`` and a recording with ground truth, the figures against it."""
+    With ``truth`` and a recording with ground truth, the figures against it. ``executor`` runs
+    the stage graph (default: a :class:`~trailmap.pipeline.executor.LocalExecutor`)."""
     cfg = ctx.config
     decl = ctx.graph["terrain"]
     if out is not None:
