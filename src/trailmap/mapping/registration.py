@@ -41,7 +41,7 @@ from trailmap.mapping.icp import (
     twist_to_step,
 )
 from trailmap.mapping.params import RegistrationParams
-from trailmap.terrain.stage import ScanSample, TerrainResult
+from trailmap.records import ScanSample, TerrainResult
 
 __all__ = [
     "Registration",

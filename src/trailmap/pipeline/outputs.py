@@ -65,7 +65,7 @@ from trailmap.io.writer import (
 from trailmap.planning.follower import arc_lengths
 from trailmap.planning.render import render_plan, render_plan_png
 from trailmap.planning.stage import PlanOutcome
-from trailmap.terrain.stage import TerrainResult
+from trailmap.records import TerrainResult
 from trailmap.types import Trajectory, TraversabilityMap
 
 __all__ = [
