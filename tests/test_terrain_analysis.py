@@ -16,17 +16,12 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial import cKDTree
 
-from trailmap.terrain.analysis import (
-    _LEAF_MASK,
-    TerrainAnalyzer,
-    _keys_of,
-    _sort_leaves,
-    cell_index,
-    ground_elevation,
-    no_data_edges,
-)
+from tests.terrain_node_reference import NodeReference, agreement
+from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.cost import fraction_above_per_cell
 from trailmap.terrain.params import TerrainParams
+from trailmap.terrain.planar import cell_index, ground_elevation, no_data_edges
+from trailmap.terrain.store import _LEAF_MASK, _keys_of, _sort_leaves
 
 SENSOR_Z = 0.75
 DT_NS = 100_000_000  # 10 Hz
@@ -513,15 +508,21 @@ def _tr(off):
     return t
 
 
-@pytest.mark.parametrize("offset", [(7.0, -3.0, 10.0), (500000.0, 4400000.0, 300.0)])
+BASE_OFFSET = (2.0, 3.0, 0.0)
+
+
+@pytest.mark.parametrize("offset", [(7.0, 5.0, 10.0), (500000.0, 4400000.0, 300.0)])
 def test_translation_invariance(offset):
+    # Whole-metre translations between starts on the same side of the map origin, more than
+    # 1 m from it per axis: the bucket array starts at the map origin and rolls to the first
+    # pose (as the node's), so it then sits at the same place relative to the drive.
     # (Surfaces lying exactly on a 5 cm leaf boundary would flip leaves on rounding noise;
     # the box faces are placed off the boundaries, as real surfaces are.)
-    base = _moving_scene_outputs((0.0, 0.0, 0.0))
-    moved = _moving_scene_outputs(offset)
+    base = _moving_scene_outputs(BASE_OFFSET)
+    moved = _moving_scene_outputs(tuple(np.add(BASE_OFFSET, offset)))
     assert len(base) > 5000
     assert abs(len(moved) - len(base)) <= 0.005 * len(base)
-    dist, idx = cKDTree(moved.points - offset).query(base.points)
+    dist, idx = cKDTree(moved.points - np.asarray(offset)).query(base.points)
     ok = (dist < 1e-3) & (np.abs(moved.height[idx] - base.height) < 1e-3)
     assert ok.mean() >= 0.995
     assert np.max(base.height) > 0.3  # the box is part of the comparison
@@ -548,10 +549,10 @@ def _first_ns_rounding(sign: int, start_ns: int = 2_000_000_001) -> int:
 
 
 @pytest.mark.parametrize("sign", [1, -1])
-def test_cmu_compat_maintenance_timer_is_float32(sign):
+def test_maintenance_timer_is_float32(sign):
     # A sparse bucket (3 points a scan, never count-triggered) is maintained by its timer
     # alone: t - last >= voxel_time_update_thre. The node keeps the last maintenance time
-    # (terrainVoxelUpdateTime) as float, so in cmu_compat the timer is rounded to float32
+    # (terrainVoxelUpdateTime) as float, so the timer is rounded to float32 (in both modes)
     # and the bucket is maintained a scan earlier or later than with a float64 timer.
     thr = LAUNCH.voxel_time_update_thre
     ns_a = _first_ns_rounding(sign)  # first maintenance (t_a >= thr since the start)
@@ -565,7 +566,8 @@ def test_cmu_compat_maintenance_timer_is_float32(sign):
               ns_a + 500_000_000, ns_a + 1_000_000_000, ns_a + 1_500_000_000, ns_b,
               ns_b + 100_000_000]  # fmt: skip
     pts = np.array([[2.325, 1.325, 0.0], [2.425, 1.325, 0.0], [2.325, 1.425, 0.0]])  # 3 leaves
-    for compat, rule in ((False, rule64), (True, rule32)):
+    rule = rule32
+    for compat in (False, True):
         an = TerrainAnalyzer(LAUNCH.model_copy(update={"cmu_compat": compat}))
         stored = []
         for ns in stamps:
@@ -576,6 +578,8 @@ def test_cmu_compat_maintenance_timer_is_float32(sign):
         assert stored[5:8] == [6, 9, 12]
         assert stored[8] == (3 if rule else 15)
         assert stored[9] == (6 if rule else 3)  # maintained at t_b or at the scan after
+
+
 def test_no_data_obstacles():
     params = LAUNCH.model_copy(update={"no_data_obstacle": True})
     rng = np.random.default_rng(17)
@@ -668,113 +672,13 @@ def test_time_reversal_and_pose_jump_reset_state():
     assert np.allclose(an.origin, [50.0, 0.0, 1.0])
 
 
-# ---------------------------------------------------- literal per-bucket reference transcription
-def _cidx(d, s, h):
-    """terrain.md §2 index convention, scalar: trunc((d + s/2)/s) + h, minus 1 if d + s/2 < 0."""
-    q = (d + s / 2) / s
-    return int(q) + h - (1 if d + s / 2 < 0 else 0)
-
-
-class _Reference:
-    """terrain.md §4-§6 transcribed literally (lists per bucket, loops), launch defaults."""
-
-    def __init__(self, p: TerrainParams, origin) -> None:
-        self.p, self.o = p, [float(c) for c in origin]
-        self.b = [[[] for _ in range(21)] for _ in range(21)]
-        self.cnt = [[0] * 21 for _ in range(21)]
-        self.last = [[0.0] * 21 for _ in range(21)]
-        self.sx = self.sy = 0
-        self.t0 = None
-
-    def process(self, pts, vpos, stamp):
-        p, o = self.p, self.o
-        lo, hi = p.min_rel_z, p.max_rel_z
-        v = [float(vpos[a]) - o[a] for a in range(3)]
-        self.t0 = stamp if self.t0 is None else self.t0
-        t = (stamp - self.t0) * 1e-9
-        scan = []
-        for x, y, z in (np.asarray(pts, float) - np.asarray(o)).tolist():
-            r = math.hypot(x - v[0], y - v[1])
-            if r < 11 and lo - 0.2 * r < z - v[2] < hi + 0.2 * r:
-                scan.append((x, y, z, t))
-        while v[0] - self.sx < -1:
-            self.b = [[[] for _ in range(21)], *self.b[:-1]]
-            self.sx -= 1
-        while v[0] - self.sx > 1:
-            self.b = [*self.b[1:], [[] for _ in range(21)]]
-            self.sx += 1
-        while v[1] - self.sy < -1:
-            self.b = [[[], *row[:-1]] for row in self.b]
-            self.sy -= 1
-        while v[1] - self.sy > 1:
-            self.b = [[*row[1:], []] for row in self.b]
-            self.sy += 1
-        for q in scan:
-            i, j = _cidx(q[0] - v[0], 1.0, 10), _cidx(q[1] - v[1], 1.0, 10)
-            if 0 <= i < 21 and 0 <= j < 21:
-                self.b[i][j].append(q)
-                self.cnt[i][j] += 1
-        for i in range(21):
-            for j in range(21):
-                if self.cnt[i][j] < 100 and t - self.last[i][j] < 2.0:
-                    continue
-                leaves = {}
-                for q in self.b[i][j]:
-                    key = tuple(math.floor((q[a] + o[a]) * 20.0) for a in range(3))
-                    leaves.setdefault(key, []).append(q)
-                kept = []
-                for group in leaves.values():
-                    q = tuple(sum(c) / len(group) for c in zip(*group, strict=True))
-                    r = math.hypot(q[0] - v[0], q[1] - v[1])
-                    if (lo - 0.2 * r < q[2] - v[2] < hi + 0.2 * r) and (t - q[3] < 2.0 or r < 4.0):
-                        kept.append(q)
-                self.b[i][j] = kept
-                self.cnt[i][j] = 0
-                self.last[i][j] = t
-        work = [q for i in range(5, 16) for j in range(5, 16) for q in self.b[i][j]]
-        samples = [[[] for _ in range(51)] for _ in range(51)]
-        dyn = [[0] * 51 for _ in range(51)]
-        for q in work:
-            k, ll = _cidx(q[0] - v[0], 0.2, 25), _cidx(q[1] - v[1], 0.2, 25)
-            dx, dy, dz = q[0] - v[0], q[1] - v[1], q[2] - v[2]
-            if lo < dz < hi:
-                for a in (-1, 0, 1):
-                    for c in (-1, 0, 1):
-                        if 0 <= k + a < 51 and 0 <= ll + c < 51:
-                            samples[k + a][ll + c].append(q[2])
-            if 0 <= k < 51 and 0 <= ll < 51:
-                r = math.hypot(dx, dy)
-                if r > 0.3:
-                    if math.degrees(math.atan2(dz + 0.5, r)) > 0.0:
-                        beta = math.degrees(math.atan2(dz, r))  # identity attitude
-                        if -16 < beta < 16 or abs(dz) < 0.2:
-                            dyn[k][ll] += 1
-                else:
-                    dyn[k][ll] += 1
-        for q in scan:
-            k, ll = _cidx(q[0] - v[0], 0.2, 25), _cidx(q[1] - v[1], 0.2, 25)
-            r = math.hypot(q[0] - v[0], q[1] - v[1])
-            if 0 <= k < 51 and 0 <= ll < 51 and math.atan2(q[2] - v[2] + 0.5, r) > 0:
-                dyn[k][ll] = 0
-        out = []
-        for q in work:
-            k, ll = _cidx(q[0] - v[0], 0.2, 25), _cidx(q[1] - v[1], 0.2, 25)
-            if not (lo < q[2] - v[2] < hi and 0 <= k < 51 and 0 <= ll < 51):
-                continue
-            if dyn[k][ll] >= 1 or len(samples[k][ll]) < 10:
-                continue
-            h = abs(q[2] - min(samples[k][ll]))
-            if 0 <= h < 1.5:
-                out.append((q[0] + o[0], q[1] + o[1], q[2] + o[2], h))
-        return np.array(out).reshape(-1, 4)
-
-
-def test_matches_literal_reference_transcription():
+# ------------------------------------------------------------ parity with a model of the node
+def test_matches_node_reference():
     # A sparse moving scene (buckets both count- and time-maintained, grid roll-over, a
     # disappearing obstacle for the dynamic-obstacle passes) through both implementations.
     rng = np.random.default_rng(31)
     an = TerrainAnalyzer(LAUNCH)
-    ref = None
+    ref = NodeReference(LAUNCH)
     tallest = []
     for f in range(24):  # t = 0 .. 2.3 s: count-, then time-triggered maintenance
         x, y = 0.07 * f, -0.05 * f  # rolls the grid in +x and -y
@@ -783,8 +687,7 @@ def test_matches_literal_reference_transcription():
             pts = np.concatenate([pts, box(rng, (2.1, 0.3, 0.0), (2.5, 0.8, 0.9), density=100.0)])
         vp = (x, y, SENSOR_Z + 0.1 * np.sin(x) + 0.04 * y)
         out = an.process(pts, pose(*vp), f * DT_NS)
-        ref = ref or _Reference(LAUNCH, an.origin)
-        expect = ref.process(pts, vp, f * DT_NS)
+        expect = ref.process(pts, pose(*vp), f * DT_NS)
         assert len(out) == len(expect)
         if len(expect):
             dist, idx = cKDTree(out.points).query(expect[:, :3])
@@ -793,3 +696,58 @@ def test_matches_literal_reference_transcription():
         tallest.append(out.height.max(initial=0.0))
     assert len(out) > 300 and an.grid_shift == (1, -1)
     assert min(tallest[3:12]) > 0.5 and max(tallest[14:]) < 0.5  # box seen, then cleared
+
+
+# Rock faces off the 5 cm leaf lattice (a face exactly on a leaf border splits on rounding).
+ROCKS = [
+    ((2.31, -1.12, -0.1), (2.87, -0.41, 0.35)),
+    ((5.22, 1.43, -0.1), (5.88, 2.61, 0.6)),
+    ((8.71, -3.62, -0.1), (9.53, -2.19, 0.45)),
+    ((12.42, 3.11, -0.1), (13.04, 4.38, 0.3)),
+]
+
+
+def _relief(u, w):
+    return 0.3 * np.sin(0.4 * u) * np.cos(0.3 * w) + 0.05 * np.sin(2.1 * u + 1.3 * w)
+
+
+def _drive_scans(start, heading_deg, step, frames, seed=41):
+    """Scans of a drive from ``start`` (x, y) along ``heading_deg``, ``step`` m per scan at
+    10 Hz over relief ground and rocks (placed relative to the start), sensor 0.75 m up."""
+    rng = np.random.default_rng(seed)
+    c, s = math.cos(math.radians(heading_deg)), math.sin(math.radians(heading_deg))
+    o = np.array([start[0], start[1], 0.0])
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    for f in range(frames):
+        u = step * f  # distance along the drive
+        pts = [ground(rng, 60.0, 9.0, center=(u, 0.0), height=_relief)]
+        for lo, hi in ROCKS:
+            if abs(lo[0] - u) < 12.0 or abs(hi[0] - u) < 12.0:
+                q = box(rng, lo, hi, density=400.0)
+                q[:, 2] += _relief(q[:, 0], q[:, 1])
+                pts.append(q)
+        world = np.concatenate(pts) @ rot.T + o
+        p = pose(*(rot @ (u, 0.0, float(_relief(u, 0.0)) + SENSOR_Z) + o))
+        p[:3, :3] = rot
+        yield world, p, f * DT_NS
+
+
+@pytest.mark.parametrize("step", [0.1, 0.5, 1.0])
+@pytest.mark.parametrize(
+    ("start", "heading_deg"),
+    [((0.0, 0.0), 0.0), ((60.7, -40.6), 0.0), ((-1000.7, 1000.6), 180.0), ((25.6, 14.7), 63.0)],
+)
+def test_default_mode_agrees_with_the_node_on_moving_drives(start, heading_deg, step):
+    # The default mode against the node model, from the origin and from starts 60 m and
+    # 1.4 km away (the bucket array starts at the map origin and rolls to the first pose, as
+    # the node's): >= 99 % of the points agree on every frame.
+    an = TerrainAnalyzer(LAUNCH)
+    ref = NodeReference(LAUNCH)
+    shares, sizes = [], []
+    for pts, p, ns in _drive_scans(start, heading_deg, step, 30):
+        out = an.process(pts, p, ns)
+        expect = ref.process(pts, p, ns)
+        shares.append(agreement(out.points, out.height, expect[:, :3], expect[:, 3]))
+        sizes.append(len(expect))
+    assert min(sizes) > 3000 and not an.n_resets
+    assert min(shares) >= 0.99, f"worst frame {min(shares):.4f} (frame {np.argmin(shares)})"

@@ -48,7 +48,7 @@ __all__ = [
 STAGES = ("perception", "terrain", "fusion", "registration", "map")
 # bump a stage's number when what it computes changes: its entries (and those downstream,
 # whose keys contain its key) are then recomputed
-STAGE_VERSIONS = {"perception": 2, "terrain": 3, "fusion": 1, "registration": 5, "map": 1}
+STAGE_VERSIONS = {"perception": 2, "terrain": 4, "fusion": 1, "registration": 5, "map": 1}
 DOWNSTREAM = {
     "perception": ("perception", "fusion", "map"),
     "terrain": ("terrain", "fusion", "registration", "map"),

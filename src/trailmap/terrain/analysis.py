@@ -6,18 +6,11 @@ of its stored, 5 cm down-sampled points with their height above the locally esti
 (metres, the ROS node's ``intensity``). Frames: REP-103 (x forward, y left, z up); all grids are
 aligned with the map axes; all "relative z" values are relative to the sensor origin.
 
-State is held in flat (4, M) arrays (x, y, z in a local frame, observation time): one for raw
-points of buckets not yet maintained since they arrived, with each point's bucket slot
-(i * 21 + j), and one for down-sampled points, sorted by their leaf key (slot, then 5 cm leaf).
-The 21 x 21 bucket array itself is only the per-slot counters/timers and the integer grid
-shift; there are no per-bucket or per-point Python loops. Maintenance is incremental: a stored
-point is its own leaf's mean, so only the leaves that receive raw points are averaged again
-(found by binary search in the sorted keys); the rest are only checked against the crop band,
-the decay and clearing. A leaf's mean sums its stored point first, then its raw points in
-arrival order (as the reference transcription in the tests does), so the result does not
-depend on the sort; the raw points are grouped by one ``np.sort`` of their keys packed with
-their index (see :func:`_sort_leaves`), and the stored points of a bucket are one run of the
-sorted keys (the gather and the maintenance take runs, not masks).
+The stored points live in :class:`~trailmap.terrain.store.BucketStore` (flat arrays of raw
+and down-sampled points, incremental maintenance); the 21 x 21 bucket array itself is only the
+per-slot counters/timers and the integer grid shift kept here; the per-scan planar step
+(samples, ground, dynamic obstacles, output) is :class:`~trailmap.terrain.planar.PlanarAnalysis`.
+There are no per-bucket or per-point Python loops.
 
 Decisions on the subtleties of terrain.md §11 (and a few more):
 
@@ -27,11 +20,11 @@ Decisions on the subtleties of terrain.md §11 (and a few more):
 2. Bucket binning vs. the shifted array: replicated exactly. Points are binned relative to the
    exact vehicle position at insertion, buckets are identified by ``slot + shift`` (world bucket
    coordinates), the shift follows the C++ ``while`` loops (evaluated in closed form) and rows
-   or columns leaving the 21 x 21 array are dropped. The grid start differs by mode: by default
-   the array centre starts at the local origin (below), so results are *exactly* invariant to
-   whole-metre translations of world and trajectory; with ``cmu_compat`` it starts at the map
-   origin and is rolled to the first pose as the C++ node does (then the grid edge beyond
-   ~3.5 m depends on the absolute position, as in the original).
+   or columns leaving the 21 x 21 array are dropped. As in the node, the array centre starts
+   at the map origin and is rolled to the first pose, whatever that is: which scans roll the
+   array, and so the gathered region's edge beyond ~3.5 m, depend on the absolute position
+   (the results are invariant to whole-metre translations between starts on the same side
+   of the origin, more than one bucket from it per axis).
 3. Down-sampling (PCL ``VoxelGrid`` semantics) averages x, y, z *and* the observation time per
    5 cm leaf; it is applied per bucket (the stored point and the raw points of a leaf each
    count once, as when PCL filters the bucket cloud); decay, crop band and clearing are
@@ -40,12 +33,16 @@ Decisions on the subtleties of terrain.md §11 (and a few more):
    ``floor(map coordinate / leaf)`` (world-aligned, as in PCL), computed from the local
    coordinates plus the origin; a mean keeps its leaf's key (PCL would recompute the leaf from
    the mean, which differs only where rounding puts a mean exactly on a leaf border).
-4. Precision: everything is float64 around a local origin = the first pose's x, y, z rounded to
-   whole metres (UTM-sized coordinates are fine), and the ground is a true minimum. With
-   ``cmu_compat`` the float32 *storage* effects are reproduced: points and pose quantised to
-   float32 in map coordinates, float32 observation times, the 1000 m sentinel of the
-   min-ground search (absolute ground z >= 1000 m -> ground 0, nothing is output) and the
-   map-origin grid start. Intermediate arithmetic stays float64 (not a bit-exact emulation).
+4. Precision: positions are float64 around a local origin = the first pose's x, y, z rounded
+   to whole metres (UTM-sized coordinates are fine), and the ground is a true minimum. Times
+   are stored as the node stores them, in float32: the observation times (also their leaf
+   means) and the buckets' last-maintenance times, so that decay and time-triggered
+   maintenance fall on the same scans as in the node (with stamps 0.1 s apart, t - t_obs and
+   t - last hit the 2 s thresholds exactly, where a float64 time would decide otherwise).
+   With ``cmu_compat`` the node's float32 *positions* and its sentinel are reproduced as
+   well: points and pose quantised to float32 in map coordinates, float32 leaf indices, the
+   1000 m sentinel of the min-ground search (absolute ground z >= 1000 m -> ground 0, nothing
+   is output). Intermediate arithmetic stays float64 (not a bit-exact emulation).
 5. The crop / maintenance band widens with distance (dis_ratio_z), the sample / output band does
    not: replicated (points stored between the two bands are never output).
 6. Output = stored down-sampled points (several per 0.2 m cell), plus optional no-data points;
@@ -68,104 +65,15 @@ replaces ``clearing_dis`` for later requests, like ``/map_clearing``); a sensor 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from trailmap.geometry import transform_from_rpy
 from trailmap.terrain.params import TerrainParams
+from trailmap.terrain.planar import PlanarAnalysis, PlanarGrid, cell_index
+from trailmap.terrain.store import BucketStore
 from trailmap.types import TerrainCloud
 
-_SENTINEL_Z = 1000.0  # min-ground search start value of the C++ node (cmu_compat)
-_LEAF_BITS = 14  # bits per axis of a leaf index in a leaf key (kept modulo 2**14)
-_LEAF_MASK = (1 << _LEAF_BITS) - 1
-_SLOT_SHIFT = 3 * _LEAF_BITS  # leaf key = slot << 42 | leaf z, y, x
-
-
-@dataclass(frozen=True)
-class PlanarGrid:
-    """Per-scan diagnostics on the vehicle-centred planar grid (planar_voxel_width² cells).
-
-    ``counts``: z samples in each cell's 3x3 neighbourhood; ``ground``: ground elevation
-    (absolute map z, m); ``dyn``: dynamic-obstacle counters; ``vehicle``: sensor position
-    (map, m) the grid is centred on; cell (k, l) centre = vehicle_xy + ((k, l) - half) * size.
-    """
-
-    counts: np.ndarray
-    ground: np.ndarray
-    dyn: np.ndarray
-    vehicle: np.ndarray
-    cell_size: float
-
-
-def cell_index(d: np.ndarray, size: float, half: int) -> np.ndarray:
-    """C++ cell index of horizontal offsets ``d`` (m) for cells of ``size`` and half-width ``half``.
-
-    ``trunc((d + size/2) / size) + half``, minus one if ``d + size/2 < 0``.
-    """
-    x = np.asarray(d, dtype=np.float64) + 0.5 * size
-    if size != 1.0:
-        x /= size
-    f = np.floor(x)
-    idx = f.astype(np.int64)
-    idx += half
-    exact = x == f
-    if exact.any():
-        idx -= exact & (x < 0)
-    return idx
-
-
-def ground_from_grouped(
-    z_sorted: np.ndarray, starts: np.ndarray, counts: np.ndarray, params: TerrainParams
-) -> np.ndarray:
-    """Ground elevation per cell from samples grouped by cell and sorted ascending within.
-
-    ``starts``/``counts`` give each cell's slice of ``z_sorted``; cells need ``counts >= 1``.
-    Quantile mode: sample ``int(quantile_z * n)`` (clamped), capped at min + max_ground_lift
-    when limit_ground_lift; min mode: the minimum.
-    """
-    zmin = z_sorted[starts]
-    if not params.use_sorting:
-        return zmin.copy()
-    q = np.floor(params.quantile_z * counts).astype(np.int64)
-    q = np.clip(q, 0, counts - 1)
-    g = z_sorted[starts + q]
-    if params.limit_ground_lift:
-        g = np.minimum(g, zmin + params.max_ground_lift)
-    return g
-
-
-def ground_elevation(samples, params: TerrainParams) -> float:
-    """Ground elevation (m) of one planar cell from its z samples (terrain.md §5.7)."""
-    z = np.sort(np.asarray(samples, dtype=np.float64).reshape(-1))
-    if len(z) == 0:
-        raise ValueError("a cell needs at least one sample")
-    return float(ground_from_grouped(z, np.array([0]), np.array([len(z)]), params)[0])
-
-
-def no_data_edges(unsupported: np.ndarray, skip_num: int) -> np.ndarray:
-    """Edge values of the no-data cells (terrain.md §8), in-place row-major erosion."""
-    edge = unsupported.astype(np.int64)
-    if skip_num <= 0 or not unsupported.any():
-        return edge
-    n0, n1 = edge.shape
-    e = edge.tolist()
-    marked = [tuple(ij) for ij in np.argwhere(unsupported).tolist()]
-    for _ in range(skip_num):
-        for i, j in marked:
-            v = e[i][j]
-            smaller = False
-            for a in range(max(i - 1, 0), min(i + 2, n0)):
-                row = e[a]
-                for b in range(max(j - 1, 0), min(j + 2, n1)):
-                    if row[b] < v:
-                        smaller = True
-                        break
-                if smaller:
-                    break
-            if not smaller:
-                e[i][j] = v + 1
-    return np.asarray(e, dtype=np.int64)
+__all__ = ["PlanarGrid", "TerrainAnalyzer"]
 
 
 def _as_pose(sensor_pose) -> np.ndarray:
@@ -179,32 +87,12 @@ def _as_pose(sensor_pose) -> np.ndarray:
     raise ValueError("sensor_pose must be a 4x4 transform or (x, y, z, roll, pitch, yaw)")
 
 
-def _box3_sum(a: np.ndarray) -> np.ndarray:
-    """3x3 neighbourhood sum of a (n+2, n+2) padded array -> (n, n)."""
-    n = a.shape[0] - 2
-    out = np.zeros((n, n), dtype=a.dtype)
-    for da in range(3):
-        for db in range(3):
-            out += a[da : da + n, db : db + n]
-    return out
-
-
-def _box3_min(a: np.ndarray) -> np.ndarray:
-    """3x3 neighbourhood minimum of a (n+2, n+2) padded array -> (n, n)."""
-    n = a.shape[0] - 2
-    out = a[0:n, 0:n].copy()
-    for da in range(3):
-        for db in range(3):
-            if da or db:
-                np.minimum(out, a[da : da + n, db : db + n], out=out)
-    return out
-
-
 class TerrainAnalyzer:
     """Stateful terrain analysis: call :meth:`process` once per scan, in time order.
 
-    Stored points are kept as (4, M) arrays of x, y, z (local frame, m) and observation time
-    (s since the first scan), with the bucket slot (i * 21 + j) of each point.
+    The stored points are a :class:`BucketStore` (local frame: map minus :attr:`origin`); the
+    analyser keeps the grid shift, the per-slot counters and timers, the time base, the
+    clearing and no-data state, and runs :class:`PlanarAnalysis` on the gathered points.
     """
 
     def __init__(self, params: TerrainParams | None = None, frame_id: str = "map") -> None:
@@ -213,20 +101,9 @@ class TerrainAnalyzer:
         p = self.params
         self._W = p.terrain_voxel_width
         self._hw = p.terrain_half_width
-        self._PW = p.planar_voxel_width
-        self._ph = p.planar_half_width
-        self._inv_leaf = 1.0 / p.scan_voxel_size
-        si, sj = np.divmod(np.arange(self._W * self._W), self._W)
-        g = p.gather_half_width
-        self._central = (np.abs(si - self._hw) <= g) & (np.abs(sj - self._hw) <= g)
-        self._gw = g
-        # First slot of each row of the central block; slot boundaries in the leaf keys.
-        self._central_rows = np.arange(self._hw - g, self._hw + g + 1) * self._W + self._hw - g
-        self._slot_starts = np.arange(self._W * self._W + 1, dtype=np.int64) << _SLOT_SHIFT
+        self._store = BucketStore(p)
+        self._planar = PlanarAnalysis(p)
         self._clearing_dis = p.clearing_dis
-        # Dynamic-obstacle angle tests as slopes (§6): elevation, vertical field of view.
-        self._tan_dy_obs = np.tan(np.radians(p.min_dy_obs_angle))
-        self._tan_vfov = np.tan(np.radians([p.min_dy_obs_vfov, p.max_dy_obs_vfov]))
         self.n_resets = 0
         self.last_reset = False
         self.last_reset_reason: str | None = None
@@ -239,12 +116,7 @@ class TerrainAnalyzer:
         n = self._W * self._W
         self._origin: np.ndarray | None = None
         self._shift = np.zeros(2, dtype=np.int64)
-        # Raw points of buckets not maintained since they arrived (arrival order) with their
-        # bucket slot, and down-sampled points sorted by their leaf key (slot, then leaf).
-        self._R = np.empty((4, 0))
-        self._Rslot = np.empty(0, dtype=np.int64)
-        self._D = np.empty((4, 0))
-        self._Dkey = np.empty(0, dtype=np.int64)
+        self._store.clear()
         self._insert_count = np.zeros(n, dtype=np.int64)
         self._last_maint = np.zeros(n)
         self._init_stamp: int | None = None
@@ -254,14 +126,16 @@ class TerrainAnalyzer:
         self._nd_state = 0
         self._nd_xy = np.zeros(2)
 
-    _STATE_ARRAYS = ("_shift", "_R", "_Rslot", "_D", "_Dkey", "_insert_count", "_last_maint",
-                     "_nd_xy")  # fmt: skip
+    _STATE_ARRAYS = ("_shift", "_insert_count", "_last_maint", "_nd_xy")
+    _STORE_ARRAYS = (("_R", "R"), ("_Rslot", "Rslot"), ("_D", "D"), ("_Dkey", "Dkey"))
     _STATE_OPTIONAL = ("_origin", "_last_pos", "_init_stamp", "_last_stamp")
 
     def state(self) -> dict[str, np.ndarray]:
         """Everything :meth:`process` carries from one scan to the next, as numpy arrays:
         :meth:`restore` on a fresh analyser with the same params continues bit-identically."""
         out = {k: np.array(getattr(self, k), copy=True) for k in self._STATE_ARRAYS}
+        for k, a in self._STORE_ARRAYS:
+            out[k] = np.array(getattr(self._store, a), copy=True)
         for k in self._STATE_OPTIONAL:
             v = getattr(self, k)
             out[k] = np.array([] if v is None else v, dtype=np.float64 if k in (
@@ -274,6 +148,8 @@ class TerrainAnalyzer:
         """Continue from a :meth:`state` snapshot."""
         for k in self._STATE_ARRAYS:
             setattr(self, k, np.array(state[k], copy=True))
+        for k, a in self._STORE_ARRAYS:
+            setattr(self._store, a, np.array(state[k], copy=True))
         for k in self._STATE_OPTIONAL:
             v = np.asarray(state[k])
             if v.size == 0:
@@ -304,7 +180,7 @@ class TerrainAnalyzer:
         """All stored points (map frame, m) and their observation times (s since first scan)."""
         if self._origin is None:
             return np.empty((0, 3)), np.empty(0)
-        s = np.concatenate([self._R, self._D], axis=1)
+        s = self._store.points()
         return s[:3].T + self._origin, s[3].copy()
 
     def request_clearing(self, radius: float | None = None) -> None:
@@ -317,12 +193,9 @@ class TerrainAnalyzer:
     def _init_origin(self, pos: np.ndarray) -> None:
         self._origin = np.round(pos)
         s = self.params.terrain_voxel_size
-        if self.params.cmu_compat:
-            # The C++ array starts centred on the map origin and rolls to the first pose.
-            glob = self._rolled(pos[:2], np.zeros(2, dtype=np.int64))
-            self._shift = glob - np.round(self._origin[:2] / s).astype(np.int64)
-        else:
-            self._shift = np.zeros(2, dtype=np.int64)
+        # The array starts centred on the map origin and rolls to the first pose (as the node).
+        glob = self._rolled(pos[:2], np.zeros(2, dtype=np.int64))
+        self._shift = glob - np.round(self._origin[:2] / s).astype(np.int64)
 
     def _rolled(self, v: np.ndarray, shift: np.ndarray) -> np.ndarray:
         """Shift after the C++ roll loops (closed form): |v - shift * size| <= size per axis."""
@@ -400,7 +273,7 @@ class TerrainAnalyzer:
         if self._init_stamp is None:
             self._init_stamp = stamp_ns
         t = (stamp_ns - self._init_stamp) * 1e-9
-        t_store = float(np.float32(t)) if p.cmu_compat else t
+        t_store = float(np.float32(t))  # the node stores it in the float intensity field
 
         # §4 crop. Local coordinates = map - origin (exact for whole-metre origins at map
         # scale); offsets from the sensor d = local - v give r and dz.
@@ -420,7 +293,7 @@ class TerrainAnalyzer:
         scan_high = None
         if p.clear_dy_obs:
             rk = np.compress(keep, r)
-            rk *= self._tan_dy_obs
+            rk *= self._planar.tan_dy_obs
             scan_high = np.compress(scan_d[2] - p.min_dy_obs_rel_z > rk, scan_d, axis=1)
             del rk
 
@@ -430,8 +303,7 @@ class TerrainAnalyzer:
         delta = new_shift - self._shift
         self._shift = new_shift
         if delta.any():
-            self._R, self._Rslot = _shift(self._R, self._Rslot, delta, W)
-            self._D, self._Dkey = _shift(self._D, self._Dkey, delta, W, _SLOT_SHIFT)
+            self._store.roll(delta)
 
         # §5.2 insert the cropped scan, binned relative to the exact vehicle position.
         vs = p.terrain_voxel_size
@@ -454,509 +326,17 @@ class TerrainAnalyzer:
         )
         if self._clearing_pending:
             maint[:] = True
-        self._maintain(scan, scan_slot, t_store, t, v, maint)
+        clearing = self._clearing_dis if self._clearing_pending else None
+        self._store.maintain(scan, scan_slot, t_store, t, v, maint, origin, clearing)
         self._insert_count[maint] = 0
-        # The node keeps terrainVoxelUpdateTime as float: in cmu_compat the timer is rounded
-        # to float32 (the elapsed time is then evaluated in float64, as in the C++ expression).
-        self._last_maint[maint] = np.float32(t) if p.cmu_compat else t
+        # The node keeps terrainVoxelUpdateTime as float: the timer is rounded to float32 (the
+        # elapsed time is then evaluated in float64, as in the C++ expression).
+        self._last_maint[maint] = np.float32(t)
 
-        # §5.4 gather the central 11 x 11 buckets (stored points: 11 runs of slots each).
-        parts = [np.compress(self._central[self._Rslot], self._R[:3], axis=1)]
-        b = self._slot_bounds(self._Dkey)
-        lo, hi = b[self._central_rows], b[self._central_rows + 2 * self._gw + 1]
-        parts += [self._D[:3, i:j] for i, j in zip(lo.tolist(), hi.tolist(), strict=True)]
-        work = np.concatenate(parts, axis=1)
-
-        out_xyz, out_h = self._planar(work, v, rot, scan_high, origin)
+        # §5.4 gather the central 11 x 11 buckets; §5.5-§5.9 the planar analysis.
+        work = self._store.gather()
+        out_xyz, out_h, self.last_grid = self._planar.run(
+            work, v, rot, scan_high, origin, self._nd_state == 2
+        )
         self._clearing_pending = False
         return TerrainCloud(stamp_ns=stamp_ns, frame_id=self.frame_id, points=out_xyz, height=out_h)
-
-    # ----------------------------------------------------------------------- maintenance
-    def _slot_bounds(self, key: np.ndarray) -> np.ndarray:
-        """(W*W + 1,) start of each slot's run in the sorted leaf keys ``key`` (and the end)."""
-        return np.searchsorted(key, self._slot_starts)
-
-    def _maintain(
-        self,
-        scan: np.ndarray,
-        scan_slot: np.ndarray,
-        t_store: float,
-        t: float,
-        v: np.ndarray,
-        maint: np.ndarray,
-    ) -> None:
-        """Insert the scan; down-sample, crop, decay and clear the maintained buckets (§5.3).
-
-        ``scan``: (3, n) cropped points (local frame), ``scan_slot`` their bucket slot (W * W:
-        outside the array, dropped), ``t_store`` their observation time as stored.
-
-        Down-sampling (PCL ``VoxelGrid`` per bucket) is incremental: the stored points are
-        already one per (slot, leaf), so only the leaves that receive raw points are averaged
-        (the stored point first, then the raw points in arrival order, each with weight one, as
-        PCL averages the bucket cloud); every other stored point is its own leaf's mean and stays
-        as it is.
-        """
-        p = self.params
-        # Raw points of the maintained buckets; the others keep theirs (old first, then new).
-        # The maintained ones are averaged at once: x, y, z in ``raw`` (old raw points, then
-        # the scan's); their times are the old points' and the scan's ``t_store``.
-        old_m, old_keep, old_slot_m, old_slot_keep = _split(self._R, self._Rslot, maint)
-        ext = np.append(maint, False)  # slot W * W: outside the array
-        in_m = ext.take(scan_slot)
-        ext[:-1] = ~maint
-        in_rest = ext.take(scan_slot)
-        n_o = 0 if old_m is None else old_m.shape[1]
-        k_m = int(np.count_nonzero(in_m))
-        raw = np.empty((3, n_o + k_m))
-        if n_o:
-            raw[:, :n_o] = old_m[:3]
-        if k_m:
-            for row in range(3):
-                np.compress(in_m, scan[row], out=raw[row, n_o:])
-        e1 = np.empty(0, dtype=np.int64)
-        raw_slot = _cat(old_slot_m, scan_slot[in_m] if k_m else None, e1)
-        k_r = int(np.count_nonzero(in_rest))
-        new_keep = None
-        if k_r:
-            new_keep = np.empty((4, k_r))
-            np.compress(in_rest, scan, axis=1, out=new_keep[:3])
-            new_keep[3] = t_store
-        self._R = _cat(old_keep, new_keep, np.empty((4, 0)))
-        self._Rslot = _cat(old_slot_keep, scan_slot[in_rest] if k_r else None, e1)
-        del in_m, in_rest
-        D, Dkey = self._D, self._Dkey
-
-        # Leaves of the raw points, grouped; a group's stored point (if any) by binary search.
-        n_raw = raw.shape[1]
-        if n_raw:
-            leaf = _leaf_index(raw, self._inv_leaf, self._origin, p.cmu_compat)
-            order, first = _sort_leaves(raw_slot, leaf, self._W * self._W)
-            starts = np.flatnonzero(first)
-            g = len(starts)
-            at = order[starts]
-            ukey = _keys_of(raw_slot.take(at), np.take(leaf, at, axis=1))  # ascending
-            gid = np.cumsum(first, dtype=np.int64)
-            gid -= 1
-            group = np.empty(n_raw, dtype=np.int64)
-            group[order] = gid  # each raw point's group (in arrival order)
-            del order, first, gid, leaf, at
-            pos = np.searchsorted(Dkey, ukey)
-            if len(Dkey):
-                hit = Dkey.take(np.minimum(pos, len(Dkey) - 1)) == ukey
-            else:
-                hit = np.zeros(g, dtype=bool)
-            hit_group = np.flatnonzero(hit)
-            hit_pos = pos[hit_group]
-            # Means per leaf, summed in the bucket cloud's order: the stored point, then the
-            # raw points in arrival order (np.add.at adds in index order).
-            cnt = np.diff(np.append(starts, n_raw)).astype(np.float64)
-            cnt[hit_group] += 1.0
-            means = np.zeros((4, g))
-            for row in range(4):
-                m = means[row]
-                if len(hit_group):
-                    m[hit_group] = D[row].take(hit_pos)
-                # in index order, after the stored point
-                if row < 3:
-                    np.add.at(m, group, raw[row])
-                else:
-                    if n_o:
-                        np.add.at(m, group[:n_o], old_m[3])
-                    if k_m:
-                        np.add.at(m, group[n_o:], t_store)
-                m /= cnt
-                if len(hit_group):
-                    D[row, hit_pos] = m.take(hit_group)
-            del group
-            fresh = np.flatnonzero(~hit)
-            new_pts = np.take(means, fresh, axis=1)
-            new_key = ukey.take(fresh)
-            new_pos = pos.take(fresh)
-        else:
-            new_pts = np.empty((4, 0))
-            new_key = np.empty(0, dtype=np.int64)
-            new_pos = np.empty(0, dtype=np.int64)
-
-        # Crop band, decay and clearing of the maintained stored points and the new leaves.
-        runs = np.diff(self._slot_bounds(Dkey))
-        mslot = np.repeat(maint, runs)  # stored points of the maintained buckets
-        n_m = int(np.count_nonzero(mslot))
-        if 2 * n_m >= len(Dkey):  # mostly maintained: evaluate all, keep the others
-            keep = self._kept(D, t, v)
-            if n_m < len(Dkey):
-                keep |= ~mslot
-        else:
-            keep = np.ones(len(Dkey), dtype=bool)
-            if n_m:
-                idx = np.flatnonzero(mslot)
-                keep[idx] = self._kept(np.take(D, idx, axis=1), t, v)
-        keep_new = self._kept(new_pts, t, v)
-        if not keep_new.all():
-            new_pts = np.compress(keep_new, new_pts, axis=1)
-            new_key, new_pos = new_key[keep_new], new_pos[keep_new]
-        if not keep.all() or len(new_key):
-            D, Dkey = _merge_sorted(D, Dkey, keep, new_pts, new_key, new_pos)
-        self._D, self._Dkey = D, Dkey
-
-    def _kept(self, a: np.ndarray, t: float, v: np.ndarray) -> np.ndarray:
-        """Stored points (4, n) that survive the crop band, the decay and a pending clearing."""
-        p = self.params
-        r = a[0] - v[0]
-        r *= r
-        dy = a[1] - v[1]
-        dy *= dy
-        r += dy
-        np.sqrt(r, out=r)
-        dz = a[2] - v[2]
-        keep = dz > p.min_rel_z - p.dis_ratio_z * r
-        keep &= dz < p.max_rel_z + p.dis_ratio_z * r
-        dt = np.subtract(t, a[3], out=dy)
-        keep &= (dt < p.decay_time) | (r < p.no_decay_dis)
-        if self._clearing_pending:
-            keep &= r >= self._clearing_dis
-        return keep
-
-    # ------------------------------------------------------------------- planar analysis
-    def _planar(
-        self,
-        work: np.ndarray,
-        v: np.ndarray,
-        rot: np.ndarray,
-        scan_high: np.ndarray | None,
-        origin: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Planar samples, dynamic obstacles, ground, output and no-data points (§5.5-§5.9).
-
-        ``work``: (3, n) gathered points (local frame); ``scan_high``: (3, m) offsets from the
-        sensor of the cropped scan's points above the dynamic-obstacle angle (None: no check).
-        """
-        p = self.params
-        PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
-        # Points are indexed on the grid padded by one cell: (k + 1) * pad + l + 1 for
-        # -1 <= k, l <= PW (a cell's 3x3 neighbourhood reaches the pad), n_pad for the rest.
-        pad = PW + 2
-        n_pad = pad * pad
-        d = work - v[:, None]
-        k = cell_index(d[0], ps, ph)
-        ll = cell_index(d[1], ps, ph)
-        inpad = (k >= -1) & (k <= PW)
-        inpad &= ll >= -1
-        inpad &= ll <= PW
-        k += 1
-        k *= pad
-        k += ll
-        k += 1
-        pidx = np.where(inpad, k, n_pad)
-        inband = d[2] > p.min_rel_z
-        inband &= d[2] < p.max_rel_z
-        del k, inpad
-        sample = np.where(inband, pidx, n_pad)
-
-        # §5.5 + §5.7: samples of each cell's 3x3 neighbourhood and the ground elevation.
-        counts = _box3_sum(np.bincount(sample, minlength=n_pad + 1)[:n_pad].reshape(pad, pad))
-        if not p.use_sorting:
-            own_min = np.full(n_pad + 1, np.inf)
-            np.minimum.at(own_min, sample, work[2])
-            ground = _box3_min(own_min[:n_pad].reshape(pad, pad))
-        else:
-            sm = sample < n_pad
-            pk, pl = np.divmod(sample[sm], pad)
-            ground = self._quantile_ground(work[2, sm], pk - 1, pl - 1)
-        del sample
-        ground = np.where(counts > 0, ground, -origin[2])  # no samples: ground z = 0 (never used)
-        if p.cmu_compat and not p.use_sorting:
-            ground = np.where(ground + origin[2] >= _SENTINEL_Z, -origin[2], ground)
-
-        # §5.6 dynamic-obstacle counters.
-        dyn = np.zeros((PW, PW))
-        if p.clear_dy_obs:
-            dyn = self._dyn_counters(d, pidx, rot, scan_high)
-
-        # §5.8 output: points in the band, in cells with enough samples and no dynamic obstacle
-        # (look-up tables on the padded grid; the pad and the bin n_pad never pass).
-        ok_lut = np.zeros(n_pad + 1, dtype=bool)
-        ok_cells = counts >= p.min_block_point_num
-        if p.clear_dy_obs:
-            ok_cells &= dyn < p.min_dy_obs_point_num
-        ok_lut[:n_pad].reshape(pad, pad)[1:-1, 1:-1] = ok_cells
-        ground_lut = np.zeros(n_pad + 1)
-        ground_lut[:n_pad].reshape(pad, pad)[1:-1, 1:-1] = ground
-        ok = ok_lut.take(pidx)
-        ok &= inband
-        idx = np.flatnonzero(ok)
-        h = work[2].take(idx)
-        h -= ground_lut.take(pidx.take(idx))
-        if p.consider_drop:
-            np.abs(h, out=h)
-        ok = (h >= 0) & (h < p.vehicle_height)
-        out_xyz = np.take(work, idx[ok], axis=1).T + origin
-        out_h = h[ok]
-
-        # §5.9 no-data obstacles.
-        if p.no_data_obstacle and self._nd_state == 2:
-            edge = no_data_edges(counts < p.min_block_point_num, p.no_data_block_skip_num)
-            kk, lc = np.nonzero(edge > p.no_data_block_skip_num)
-            if len(kk):
-                cx = v[0] + (kk - ph) * ps
-                cy = v[1] + (lc - ph) * ps
-                off = np.array([[-0.05, -0.05], [-0.05, 0.05], [0.05, -0.05], [0.05, 0.05]])
-                nd = np.empty((len(kk), 4, 3))
-                nd[:, :, 0] = cx[:, None] + off[:, 0]
-                nd[:, :, 1] = cy[:, None] + off[:, 1]
-                nd[:, :, 2] = v[2]
-                out_xyz = np.concatenate([out_xyz, nd.reshape(-1, 3) + origin])
-                out_h = np.concatenate([out_h, np.full(4 * len(kk), p.vehicle_height)])
-
-        self.last_grid = PlanarGrid(
-            counts=counts,
-            ground=ground + origin[2],
-            dyn=dyn,
-            vehicle=v + origin,
-            cell_size=ps,
-        )
-        return out_xyz, out_h
-
-    def _quantile_ground(self, zs: np.ndarray, k: np.ndarray, ll: np.ndarray) -> np.ndarray:
-        """Quantile ground per cell from the 3x3-dilated samples (sorting mode)."""
-        PW = self._PW
-        ground = np.zeros(PW * PW)
-        if len(zs) == 0:
-            return ground.reshape(PW, PW)
-        o = np.argsort(zs, kind="stable")
-        zs, k, ll = zs[o], k[o], ll[o]
-        tk = (k[:, None] + np.array([-1, -1, -1, 0, 0, 0, 1, 1, 1])).reshape(-1)
-        tl = (ll[:, None] + np.array([-1, 0, 1, -1, 0, 1, -1, 0, 1])).reshape(-1)
-        ing = (tk >= 0) & (tk < PW) & (tl >= 0) & (tl < PW)
-        tcell = (tk[ing] * PW + tl[ing]).astype(np.int16 if PW * PW < 32768 else np.int64)
-        zrep = np.repeat(zs, 9)[ing]
-        o2 = np.argsort(tcell, kind="stable")  # radix sort; z stays ascending within a cell
-        z_sorted = zrep[o2]
-        cnt = np.bincount(tcell, minlength=PW * PW)
-        starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        nz = cnt > 0
-        ground[nz] = ground_from_grouped(z_sorted, starts[nz], cnt[nz], self.params)
-        return ground.reshape(PW, PW)
-
-    def _dyn_counters(
-        self,
-        d: np.ndarray,
-        pidx: np.ndarray,
-        rot: np.ndarray,
-        scan_high: np.ndarray | None,
-    ) -> np.ndarray:
-        """(PW, PW) dynamic-obstacle counters per planar cell (terrain.md §6, passes A and B).
-
-        ``d``: (3, n) offsets from the sensor (map axes) of the gathered points, ``pidx`` their
-        cell on the padded grid (see :meth:`_planar`; pad cells and the bin beyond count
-        nowhere); ``scan_high``: offsets of the current scan's points above the angle
-        min_dy_obs_angle (pass B).
-        The angle tests ``atan2(y, x) > theta`` (x >= 0, |theta| < 90 deg) are evaluated as
-        ``y > x * tan(theta)``.
-        """
-        p = self.params
-        PW, ph, ps = self._PW, self._ph, p.planar_voxel_size
-        pad = PW + 2
-        tan_a = self._tan_dy_obs
-        tan_lo, tan_hi = self._tan_vfov
-        r = d[0] * d[0]
-        r += d[1] * d[1]
-        np.sqrt(r, out=r)
-        far = r > p.min_dy_obs_dis
-        # alpha > min_dy_obs_angle: elevation seen from min_dy_obs_rel_z below the sensor.
-        r *= tan_a
-        cand = d[2] - p.min_dy_obs_rel_z > r
-        cand &= far
-        cand = np.flatnonzero(cand)
-        # Sensor-frame z and horizontal norm of R^T v (undo yaw, then pitch, then roll).
-        dc = np.take(d, cand, axis=1)
-        zs = rot[0, 2] * dc[0] + rot[1, 2] * dc[1] + rot[2, 2] * dc[2]
-        hs = np.sqrt(np.maximum(np.einsum("ij,ij->j", dc, dc) - zs * zs, 0.0))
-        inview = ((zs > hs * tan_lo) & (zs < hs * tan_hi)) | (np.abs(zs) < p.abs_dy_obs_rel_z_thre)
-        incr = np.zeros(d.shape[1])
-        incr[cand] = inview
-        incr[~far] = p.min_dy_obs_point_num
-        dyn = np.bincount(pidx, weights=incr, minlength=pad * pad + 1)[: pad * pad]
-        dyn = dyn.reshape(pad, pad)[1:-1, 1:-1].copy()
-        # Pass B: cells in which the current scan sees something above min_dy_obs_rel_z.
-        if scan_high is not None and scan_high.shape[1]:
-            k = cell_index(scan_high[0], ps, ph)
-            ll = cell_index(scan_high[1], ps, ph)
-            ing = (k >= 0) & (k < PW) & (ll >= 0) & (ll < PW)
-            dyn[k[ing], ll[ing]] = 0.0
-        return dyn
-
-
-def _split(
-    a: np.ndarray, slot: np.ndarray, maint: np.ndarray
-) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-    """Columns of ``a`` (and their ``slot``) in maintained slots and the rest (None: none)."""
-    if len(slot) == 0:
-        return None, None, None, None
-    m = maint.take(slot)
-    n_m = int(np.count_nonzero(m))
-    if n_m == len(slot):
-        return a, None, slot, None
-    if n_m == 0:
-        return None, a, None, slot
-    rest = ~m
-    return np.compress(m, a, axis=1), np.compress(rest, a, axis=1), slot[m], slot[rest]
-
-
-def _cat(a: np.ndarray | None, b: np.ndarray | None, empty: np.ndarray) -> np.ndarray:
-    """``a`` and ``b`` joined along their last axis (None: absent; both absent: ``empty``)."""
-    if a is None or b is None:
-        if a is None and b is None:
-            return empty
-        return a if b is None else b
-    return np.concatenate([a, b], axis=-1)
-
-
-def _shift(
-    a: np.ndarray, ids: np.ndarray, delta: np.ndarray, w: int, slot_shift: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Move contents by the grid shift ``delta``; drop those that leave the array.
-
-    ``ids``: each column's slot (``slot_shift`` 0) or leaf key (slot in the bits above
-    ``slot_shift``). Slots that stay inside all move by the same offset, so sorted ids stay
-    sorted.
-    """
-    if len(ids) == 0:
-        return a, ids
-    slot = ids >> slot_shift
-    si = slot // w - delta[0]
-    sj = slot % w - delta[1]
-    inside = (si >= 0) & (si < w)
-    inside &= sj >= 0
-    inside &= sj < w
-    moved = ids[inside]
-    moved -= (int(delta[0]) * w + int(delta[1])) << slot_shift
-    return np.compress(inside, a, axis=1), moved
-
-
-def _leaf_index(
-    a: np.ndarray, inv_leaf: float, origin: np.ndarray | None = None, float32: bool = False
-) -> np.ndarray:
-    """(3, K) leaf indices of (4, K) local points, relative and modulo 2**14 (int64).
-
-    Leaf index ``floor(map_coord * inv_leaf)`` per axis with map_coord = local + ``origin``
-    (world-aligned leaves; in float32 when ``float32``, like PCL), taken relative to the
-    origin's leaf minus 2**13 and kept modulo 2**14: unique within a bucket, whose points
-    span a few metres (the parameters are checked for it), and without a wrap within
-    2**13 leaves (409.6 m at 5 cm) of the origin (the sort of :func:`_sort_leaves` is fastest
-    without one; a wrap is handled).
-    """
-    o = np.zeros(3) if origin is None else origin
-    f = a[:3] + o[:, None]
-    if float32:
-        f = (f.astype(np.float32) * np.float32(inv_leaf)).astype(np.float64)
-    else:
-        f *= inv_leaf
-    np.floor(f, out=f)
-    leaf = f.astype(np.int64)
-    base = np.floor(o * inv_leaf).astype(np.int64) - (1 << (_LEAF_BITS - 1))
-    leaf -= base[:, None]
-    leaf &= _LEAF_MASK
-    return leaf
-
-
-def _keys_of(slot: np.ndarray, leaf: np.ndarray) -> np.ndarray:
-    """Leaf key ``slot << 42 | leaf z, y, x (14 bits each)`` of slots and (3, K) leaf indices.
-
-    Within a slot, keys order leaves by z, y, x as PCL does (up to the modulo wrap).
-    """
-    key = slot << _SLOT_SHIFT
-    key |= leaf[2] << (2 * _LEAF_BITS)
-    key |= leaf[1] << _LEAF_BITS
-    key |= leaf[0]
-    return key
-
-
-def _compact_axis(c: np.ndarray) -> tuple[np.ndarray, int]:
-    """Order-preserving compaction of one axis of leaf indices (0 .. 2**14 - 1): ``c`` minus
-    its minimum, or, where the values straddle the modulo wrap (indices on both sides of a
-    multiple of 2**14 * leaf), the two clusters [0, A] and [B, 2**14) moved together.
-    Returns the compacted values (int64) and their maximum."""
-    lo, hi = int(c.min()), int(c.max())
-    half = 1 << (_LEAF_BITS - 1)
-    if hi - lo < half:
-        return c - lo, hi - lo
-    high = c >= half
-    a_max = int(np.max(c, where=~high, initial=0))
-    b_min = int(np.min(c, where=high, initial=_LEAF_MASK))
-    gap = b_min - a_max - 1
-    out = c - high * gap if gap > 0 else c.copy()
-    return out, int(out.max())
-
-
-def _sort_leaves(slot: np.ndarray, leaf: np.ndarray, n_slots: int) -> tuple[np.ndarray, np.ndarray]:
-    """Stable order of points by leaf key (:func:`_keys_of`) and the group starts in it.
-
-    Returns ``order`` (points sorted by key, ties in index order) and ``first`` (True where a
-    new key starts in the sorted sequence). The keys are re-packed for the sort: each leaf
-    axis compacted (:func:`_compact_axis`, order-preserving) in as many bits as its span
-    needs, then the point index, so that one ``np.sort`` of int64 (much faster than
-    ``argsort``) gives both the order and the groups. Where that does not fit 63 bits, a
-    stable ``argsort`` of the keys is used.
-    """
-    n = len(slot)
-    comp = [_compact_axis(leaf[ax]) for ax in range(3)]
-    bits = [int(m).bit_length() for _, m in comp]
-    sbits = max(n_slots - 1, 1).bit_length()
-    ibits = max(n - 1, 1).bit_length()
-    if sbits + sum(bits) + ibits > 63:
-        key = _keys_of(slot, leaf)
-        order = np.argsort(key, kind="stable")
-        sk = key.take(order)
-        first = np.empty(n, dtype=bool)
-        first[0] = True
-        np.not_equal(sk[1:], sk[:-1], out=first[1:])
-        return order, first
-    packed = slot.copy()
-    for ax in (2, 1, 0):  # z, y, x
-        packed <<= bits[ax]
-        packed |= comp[ax][0]
-    del comp
-    packed <<= ibits
-    packed |= np.arange(n, dtype=np.int64)
-    packed.sort()
-    order = packed & ((1 << ibits) - 1)
-    packed >>= ibits
-    first = np.empty(n, dtype=bool)
-    first[0] = True
-    np.not_equal(packed[1:], packed[:-1], out=first[1:])
-    return order, first
-
-
-def _merge_sorted(
-    a: np.ndarray,
-    key: np.ndarray,
-    keep: np.ndarray,
-    b: np.ndarray,
-    bkey: np.ndarray,
-    pos: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Columns of ``a`` where ``keep``, with columns ``b`` inserted before positions ``pos``.
-
-    ``key``/``bkey`` are the columns' sort keys (``bkey`` ascending, ``pos`` from a
-    searchsorted in ``key``), so the result stays sorted.
-    """
-    k = len(bkey)
-    if k == 0:
-        return np.compress(keep, a, axis=1), key[keep]
-    # Destination of b's columns: kept columns of a before pos, plus the earlier b columns.
-    kept_before = np.cumsum(keep, dtype=np.int64)
-    m = int(kept_before[-1]) if len(kept_before) else 0
-    dst_b = np.zeros(k, dtype=np.int64) if m == 0 else np.where(
-        pos > 0, kept_before.take(np.maximum(pos - 1, 0)), 0)
-    dst_b += np.arange(k)
-    is_a = np.ones(m + k, dtype=bool)
-    is_a[dst_b] = False
-    out = np.empty((a.shape[0], m + k), dtype=a.dtype)
-    for row in range(a.shape[0]):
-        o = out[row]
-        o[is_a] = np.compress(keep, a[row])
-        o[dst_b] = b[row]
-    okey = np.empty(m + k, dtype=key.dtype)
-    okey[is_a] = key[keep]
-    okey[dst_b] = bkey
-    return out, okey

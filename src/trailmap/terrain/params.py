@@ -90,8 +90,9 @@ class TerrainParams(BaseModel):
     # Project extras.
     cmu_compat: bool = Field(
         False,
-        description="float32 storage of points/pose/times, the 1000 m min-ground sentinel and "
-        "the map-origin grid start of the C++ node",
+        description="the C++ node's float32 points, pose and leaf indices and its 1000 m "
+        "min-ground sentinel (times are float32 and the grid starts at the map origin in "
+        "both modes)",
     )
     max_pose_jump_m: float | None = Field(
         20.0, gt=0.0, description="m; a larger sensor jump between scans resets the state"
