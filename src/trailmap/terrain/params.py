@@ -114,7 +114,7 @@ class TerrainParams(BaseModel):
             raise ValueError("min_rel_z must be below max_rel_z")
         if self.min_dy_obs_vfov >= self.max_dy_obs_vfov:
             raise ValueError("min_dy_obs_vfov must be below max_dy_obs_vfov")
-        # Leaf indices are kept modulo 2**14 per axis within a bucket (terrain.analysis): the
+        # Leaf indices are kept modulo 2**14 per axis within a bucket (terrain.store): the
         # points of one bucket must span fewer leaves than that.
         band = self.max_rel_z - self.min_rel_z + 3.0 * self.dis_ratio_z * self.crop_radius
         span = max(3.0 * self.terrain_voxel_size, band + 50.0)

@@ -125,7 +125,6 @@ def _box3_min(a: np.ndarray) -> np.ndarray:
     return out
 
 
-
 class PlanarAnalysis:
     """The per-scan planar step (§5.5-§5.9): :meth:`run` on the gathered points of one scan."""
 
