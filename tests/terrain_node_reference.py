@@ -87,10 +87,14 @@ class NodeReference:
         bi = cxx_index(scan[:, 0] - vx, 1.0, HW)
         bj = cxx_index(scan[:, 1] - vy, 1.0, HW)
         inside = (bi >= 0) & (bi < W) & (bj >= 0) & (bj < W)
-        for i, j in set(zip(bi[inside].tolist(), bj[inside].tolist(), strict=True)):
-            sel = inside & (bi == i) & (bj == j)
-            b[i][j] = np.concatenate([b[i][j], scan[sel]])
-            self.count[i, j] += int(sel.sum())
+        slot = (bi * W + bj)[inside]
+        order = np.argsort(slot, kind="stable")  # arrival order within a bucket
+        grouped = scan[inside][order]
+        slots, first, n_new = np.unique(slot[order], return_index=True, return_counts=True)
+        for sl, f, n in zip(slots.tolist(), first.tolist(), n_new.tolist(), strict=True):
+            i, j = divmod(sl, W)
+            b[i][j] = np.concatenate([b[i][j], grouped[f : f + n]])
+            self.count[i, j] += n
         # §5.3 maintenance: down-sample, crop band, decay.
         inv = 1.0 / p.scan_voxel_size
         for i in range(W):
@@ -102,7 +106,10 @@ class NodeReference:
                 q = b[i][j]
                 if len(q):
                     leaf = np.floor(q[:, :3] * inv).astype(np.int64)
-                    _, grp = np.unique(leaf, axis=0, return_inverse=True)
+                    leaf -= leaf.min(axis=0)
+                    span = leaf.max(axis=0) + 1
+                    key = (leaf[:, 0] * span[1] + leaf[:, 1]) * span[2] + leaf[:, 2]
+                    _, grp = np.unique(key, return_inverse=True)
                     grp = grp.reshape(-1)
                     n = np.bincount(grp).astype(np.float64)
                     q = np.column_stack([np.bincount(grp, q[:, c]) / n for c in range(4)])
@@ -172,8 +179,12 @@ def agreement(a_xyz, a_h, b_xyz, b_h, tol_m: float = 1e-3, tol_h: float = 1e-3) 
         return 1.0
     if min(len(a_xyz), len(b_xyz)) == 0:
         return 0.0
-    da, ia = cKDTree(b_xyz).query(a_xyz)  # a -> nearest b
-    _, ib = cKDTree(a_xyz).query(b_xyz)  # b -> nearest a
-    mutual = ib[ia] == np.arange(len(a_xyz))
-    ok = mutual & (da < tol_m) & (np.abs(np.asarray(a_h) - np.asarray(b_h)[ia]) < tol_h)
+    fast = {"balanced_tree": False, "compact_nodes": False}
+    da, ia = cKDTree(b_xyz, **fast).query(a_xyz, distance_upper_bound=tol_m)  # a -> nearest b
+    _, ib = cKDTree(a_xyz, **fast).query(b_xyz, distance_upper_bound=tol_m)  # b -> nearest a
+    near = np.flatnonzero(da < tol_m)  # (no neighbour within tol_m: index len(b))
+    ia = ia[near]
+    mutual = ib[ia] == near
+    close_h = np.abs(np.asarray(a_h)[near] - np.asarray(b_h)[ia]) < tol_h
+    ok = mutual & close_h
     return float(np.count_nonzero(ok)) / n
