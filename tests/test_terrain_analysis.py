@@ -3,7 +3,9 @@
 Scenes are dense point sets sampled afresh every frame on the surfaces a LiDAR returns from
 (ground z = 0 except under objects, object tops and sides; no occlusion shadows), sensor at
 z = 0.75 m, identity attitude, 10 Hz, >= 20 frames, seeded RNG. "Output" = the last frame.
-Expected values marked "measured" in terrain.md §12 are asserted with tolerances.
+Expected values marked "measured" in terrain.md §12 are asserted with tolerances. At the end,
+parity with a model of the node written from the specification (tests/terrain_node_reference.py)
+on drives that start at and far from the map origin.
 """
 
 from __future__ import annotations

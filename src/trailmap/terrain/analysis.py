@@ -73,8 +73,6 @@ from trailmap.terrain.planar import PlanarAnalysis, PlanarGrid, cell_index
 from trailmap.terrain.store import BucketStore
 from trailmap.types import TerrainCloud
 
-__all__ = ["PlanarGrid", "TerrainAnalyzer"]
-
 
 def _as_pose(sensor_pose) -> np.ndarray:
     p = np.asarray(sensor_pose, dtype=np.float64)
