@@ -90,8 +90,9 @@ class TerrainParams(BaseModel):
     # Project extras.
     cmu_compat: bool = Field(
         False,
-        description="float32 storage of points/pose/times, the 1000 m min-ground sentinel and "
-        "the map-origin grid start of the C++ node",
+        description="the C++ node's float32 points, pose and leaf indices and its 1000 m "
+        "min-ground sentinel (times are float32 and the grid starts at the map origin in "
+        "both modes)",
     )
     max_pose_jump_m: float | None = Field(
         20.0, gt=0.0, description="m; a larger sensor jump between scans resets the state"
@@ -113,7 +114,7 @@ class TerrainParams(BaseModel):
             raise ValueError("min_rel_z must be below max_rel_z")
         if self.min_dy_obs_vfov >= self.max_dy_obs_vfov:
             raise ValueError("min_dy_obs_vfov must be below max_dy_obs_vfov")
-        # Leaf indices are kept modulo 2**14 per axis within a bucket (terrain.analysis): the
+        # Leaf indices are kept modulo 2**14 per axis within a bucket (terrain.store): the
         # points of one bucket must span fewer leaves than that.
         band = self.max_rel_z - self.min_rel_z + 3.0 * self.dis_ratio_z * self.crop_radius
         span = max(3.0 * self.terrain_voxel_size, band + 50.0)
