@@ -2,6 +2,11 @@
 # Every target installs what it needs, so each works alone on a fresh machine.
 
 PYTHON ?= python3
+# exact versions of every package (constraints.txt: the CPU torch build the figures and pinned
+# digests were taken with); PIP_EXTRA adds pip options, e.g. an index serving that torch build
+CONSTRAINTS := constraints.txt
+PIP_EXTRA ?=
+PIP_INSTALL = $(BIN)/pip install -q -c $(CONSTRAINTS) $(PIP_EXTRA)
 VENV := .venv
 BIN := $(VENV)/bin
 TRAILMAP := $(BIN)/trailmap
@@ -11,7 +16,7 @@ SIM_SOURCES := $(wildcard src/trailmap/sim/*.py) src/trailmap/io/writer.py src/t
 	configs/worlds/trail_park.yaml configs/sim/default.yaml configs/robots/husky_hdl32e_zed2i.yaml
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup setup-yolo samples demo test lint bench bench-long sweep small-sample model model-standard clean-samples clean help
+.PHONY: setup setup-yolo samples demo test lint docs bench bench-long sweep small-sample model model-standard clean-samples clean help
 
 help:
 	@echo "make demo     run trailmap on the shipped sample recording"
@@ -22,19 +27,20 @@ help:
 	@echo "make bench-long  only build-map's bench, 60 s and 10-minute drives (part of make bench)"
 	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
+	@echo "make docs     regenerate docs/cli.md (the CLI reference) from the CLI"
 	@echo "make model    train the shipped model's recipe (many worlds), evaluate on held-out worlds (long)"
 	@echo "make model-standard  train the previous recipe (the standard park only; long)"
 
 # -- environment ------------------------------------------------------------------------------
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml $(CONSTRAINTS)
 	@# open3d needs libusb-1.0 at import time
 	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { $(SUDO) apt-get update -qq && \
 		$(SUDO) apt-get install -y -qq libusb-1.0-0 libgomp1; }
 	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev,onnx]'
+	$(PIP_INSTALL) -e '.[dev,onnx]'
 	@touch $@
 
 # The yolo backend's own environment (ultralytics on torch 2.14.1 + torchvision 0.29.1), built
@@ -63,7 +69,7 @@ $(SAMPLES)/.standard: $(VENV)/.installed $(SIM_SOURCES)
 # The small committed recording (regenerate rarely: each regeneration grows the history).
 small-sample: $(VENV)/.installed
 	$(TRAILMAP) simulate --route path1 --seed 11 --duration 5 \
-		--sim-config configs/sim/small.yaml --out $(SMALL) --overwrite
+		--sim-config small --out $(SMALL) --overwrite
 
 # The shipped segmentation model: trained by train-seg on datasets exported by the simulator
 # (seeds distinct from the sample recordings'), evaluated on held-out simulated frames.
@@ -136,28 +142,32 @@ clean-samples:
 # -- the two commands of the README -----------------------------------------------------------
 demo: $(VENV)/.installed
 	$(TRAILMAP) info $(SMALL)
-	$(TRAILMAP) eval-seg $(SMALL) --model $(MODEL) --every 2
+	$(TRAILMAP) eval-seg $(SMALL) --every 2
 	$(TRAILMAP) terrain $(SMALL) --out out/demo/terrain.mcap --overwrite
-	$(TRAILMAP) build-map $(SMALL) --model $(MODEL) --config configs/sparse_lidar.yaml \
-		--out out/demo/map --overwrite
+	$(TRAILMAP) build-map $(SMALL) --config sparse_lidar --out out/demo/map --overwrite
 	$(TRAILMAP) plan --map out/demo/map --goal -35.0 -37.6 2.0 --out out/demo/plan --overwrite
 	@echo "demo outputs in out/demo/: terrain.mcap, map/ (map.mcap, map.ply, map.png),"
 	@echo "plan/ (plan.mcap, plan.png); open the .mcap files in Foxglove"
 
+# The suite includes tests/test_wheel_install.py: the built wheel installed into a fresh venv
+# (as pip, pipx or uv install it) runs every command from a folder outside the checkout.
 test: $(VENV)/.installed $(SAMPLES)/.standard
 	$(BIN)/pytest -q
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check src tests bench
 
+docs: $(VENV)/.installed
+	$(TRAILMAP) cli-reference > docs/cli.md
+
 bench: $(VENV)/.installed $(SAMPLES)/.standard
-	$(BIN)/pip install -q -e '.[dev,bench]'
+	$(PIP_INSTALL) -e '.[dev,bench]'
 	$(BIN)/python bench/run.py
 
 # build-map's bench alone: the 60 s recording and a 10-minute drive (time per frame in its first
 # and last minute, peak RSS); make bench runs it too
 bench-long: $(VENV)/.installed
-	$(BIN)/pip install -q -e '.[dev,bench]'
+	$(PIP_INSTALL) -e '.[dev,bench]'
 	$(BIN)/python bench/bench_pipeline.py --minutes 10
 
 clean:

@@ -1,6 +1,7 @@
-"""The pipeline configuration: one YAML file (``configs/default.yaml``) validated into typed
-sections. Every section's defaults are the paper's (or CMU's launch) values; a user's file only
-needs the keys it changes. Stage modules own their parameter models; this module composes them.
+"""The pipeline configuration: one YAML file (the shipped ``default``, ``configs/default.yaml``)
+validated into typed sections. Every section's defaults are the paper's (or CMU's launch)
+values; a user's file only needs the keys it changes. Stage modules own their parameter
+models; this module composes them.
 """
 
 from __future__ import annotations
@@ -15,13 +16,14 @@ from trailmap.errors import ConfigError
 from trailmap.mapping.params import MappingParams
 from trailmap.perception.params import SegmenterParams, SemanticCloudParams, TrainParams
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
+from trailmap.resources import resolve, shipped, shipped_model
 from trailmap.robot import DEFAULT_PROFILE
 from trailmap.terrain.params import TerrainParams
 from trailmap.types import DEFAULT_WEIGHT
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CONFIG = REPO_ROOT / "configs" / "default.yaml"
-DEFAULT_MODEL = REPO_ROOT / "data" / "samples" / "models" / "trailnet.pt"
+DEFAULT_CONFIG = shipped("config", "default")
+"""The shipped default config (``trailmap config show`` prints it merged with a user's file)."""
+DEFAULT_MODEL = shipped_model()
 """The shipped trailnet model: the segmenter's model when the config names none."""
 
 
@@ -105,9 +107,26 @@ class PipelineConfig(BaseModel):
 
 
 def load_config(path: str | Path | None = None) -> PipelineConfig:
-    """Load a pipeline config (None: ``configs/default.yaml``) with one-line errors."""
-    path = DEFAULT_CONFIG if path is None else Path(path)
+    """Load a pipeline config: a YAML file, a shipped config's name (e.g. ``sparse_lidar``) or
+    None (the shipped ``default``), with one-line errors."""
+    path = DEFAULT_CONFIG if path is None else resolve("config", path)
     try:
         return PipelineConfig.model_validate(load_yaml(path))
     except ValidationError as exc:
         raise ConfigError(validation_message(path, exc)) from None
+
+
+def effective_yaml(path: str | Path | None = None, section: str | None = None) -> str:
+    """The effective config of ``path`` (see :func:`load_config`) as YAML with every key: a
+    file a user can start from. The shipped model shows as ``model: null`` (what selects it)."""
+    import yaml
+
+    cfg = load_config(path)
+    data = cfg.model_dump(mode="json")
+    if cfg.segmenter.model is not None and Path(cfg.segmenter.model) == DEFAULT_MODEL:
+        data["segmenter"]["model"] = None
+    if section is not None:
+        data = {section: data[section]}
+    source = "the shipped default" if path is None else str(path)
+    head = f"# trailmap pipeline config: {source}, merged with the defaults\n"
+    return head + yaml.safe_dump(data, sort_keys=False, allow_unicode=True)

@@ -1,4 +1,4 @@
-"""Robot profiles: footprint, height and sensor extrinsics (configs/robots/*.yaml).
+"""Robot profiles: footprint, height and sensor extrinsics (shipped: configs/robots/*.yaml).
 
 A profile supplies base_link -> sensor transforms when a log has no TF for a sensor, the robot's
 height for the semantic cloud's height filter and the footprint for planning and simulation.
@@ -14,8 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
 from trailmap.geometry import transform_from_rpy
+from trailmap.resources import resolve
 
-PROFILE_DIR = Path(__file__).resolve().parents[2] / "configs" / "robots"
 DEFAULT_PROFILE = "husky_hdl32e_zed2i"
 
 # optical frame axes (z forward, x right, y down) expressed in a camera body frame (REP-103)
@@ -71,10 +71,8 @@ class RobotProfile(BaseModel):
 
 
 def load_profile(name_or_path: str | Path = DEFAULT_PROFILE) -> RobotProfile:
-    """Load a profile by name (from configs/robots/) or by path."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = PROFILE_DIR / f"{name_or_path}.yaml"
+    """Load a profile from a YAML file or by a shipped profile's name."""
+    path = resolve("robot", name_or_path)
     data = load_yaml(path)
     try:
         return RobotProfile.model_validate(data)

@@ -5,7 +5,7 @@ summary (:mod:`~trailmap.cli.common` holds the app, the error path and the share
 one module per group of commands).
 """
 
-from trailmap.cli import logs, maps, plans, segmentation  # noqa: F401  (registers the commands)
+from trailmap.cli import configs, logs, maps, plans, reference, segmentation  # noqa: F401  (registers the commands)
 from trailmap.cli.common import app
 
 __all__ = ["app", "main"]

@@ -14,8 +14,7 @@ from typing import Annotated, Any, ClassVar
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer's own click
-from typer.core import TyperGroup
+from typer.core import TyperCommand, TyperGroup
 
 from trailmap.errors import TrailmapError
 
@@ -24,20 +23,44 @@ from trailmap.errors import TrailmapError
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+def _flags_without_type(params: list) -> list:
+    """``params`` with on/off flags shown without a value placeholder (``--recover``, not
+    ``--recover <bool>``) in the help."""
+    for param in params:
+        if getattr(param, "is_flag", False):
+            param.display_type_rich = _no_type
+    return params
+
+
+def _no_type(ctx: Any) -> None:
+    return None
+
+
+class _Command(TyperCommand):
+    """A command whose help shows flags without a value placeholder."""
+
+    def get_params(self, ctx: Any) -> list:
+        return _flags_without_type(super().get_params(ctx))
+
+
 class _Group(TyperGroup):
     """The command group with the CLI's one error path for usage mistakes: click's usage errors
     (unknown option, bad value, missing argument) become one ``error:`` line naming the
     command's ``--help``, exit code 2, instead of a boxed panel. A ``--help`` with no command
     prints the help."""
 
+    def get_params(self, ctx: Any) -> list:
+        return _flags_without_type(super().get_params(ctx))
+
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
              **extra: Any) -> Any:
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
-        except NoArgsIsHelpError as exc:
-            typer.echo(exc.ctx.get_help() if exc.ctx else "", err=True)
-            code = 2
-        except ClickException as exc:  # UsageError, BadParameter, FileError ...
+        except typer.TyperException as exc:  # click's UsageError, BadParameter, FileError ...
+            if type(exc).__name__ == "NoArgsIsHelpError":  # typer's own test (no public name)
+                if exc.format_message():  # the help text; a rich help is printed already
+                    typer.echo(exc.format_message(), err=True)
+                raise SystemExit(2) from None
             _error_line(_usage_line(exc))
             code = exc.exit_code if exc.exit_code else 2
         except typer.Abort:
@@ -52,7 +75,7 @@ class _Group(TyperGroup):
         sys.exit(code)
 
 
-def _usage_line(exc: ClickException) -> str:
+def _usage_line(exc: typer.TyperException) -> str:
     """``<what> (see `trailmap CMD --help`)`` for a click error, on one line."""
     what = " ".join(exc.format_message().split()).rstrip(".")
     ctx = getattr(exc, "ctx", None)
@@ -60,19 +83,31 @@ def _usage_line(exc: ClickException) -> str:
     return f"{what} (see `{where} --help`)"
 
 
-app = typer.Typer(
+class CommandApp(typer.Typer):
+    """A typer app (the CLI or a group of its commands) with the CLI's group and command
+    classes: one error path, flags shown without a value placeholder."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("cls", _Group)
+        kwargs.setdefault("no_args_is_help", True)
+        kwargs.setdefault("add_completion", False)
+        kwargs.setdefault("pretty_exceptions_enable", False)
+        super().__init__(**kwargs)
+
+    def command(self, *args: Any, **kwargs: Any):
+        kwargs.setdefault("cls", _Command)
+        return super().command(*args, **kwargs)
+
+
+app = CommandApp(
     name="trailmap",
-    cls=_Group,
     help="Traversability maps and safe waypoints from recorded hiking-trail robot logs.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
 )
 console = Console(stderr=True)
 out = Console()
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
-DEFAULT_WORLD = REPO_ROOT / "configs" / "worlds" / "trail_park.yaml"
+DEFAULT_WORLD = "trail_park"
+"""The shipped world of ``trailmap simulate`` (a name; see :mod:`trailmap.resources`)."""
 
 
 def _print_version(value: bool) -> None:
@@ -174,30 +209,78 @@ def _error_line(text: str) -> None:
 # Help panels: every command groups its options the same way.
 INPUTS, TOPICS, SETTINGS, OUTPUTS, CACHE = "Inputs", "Topics", "Stage settings", "Outputs", "Cache"
 
+def field_default(model: type, name: str) -> Any:
+    """The default of a pydantic model's field, for a help text (the one place it is set)."""
+    return model.model_fields[name].default
+
+
+def field_choices(model: type, name: str) -> tuple[str, ...]:
+    """The values a pydantic model's Literal field accepts (None of an optional left out)."""
+    from typing import Literal, get_args, get_origin
+
+    def values(tp: Any) -> tuple[str, ...]:
+        if get_origin(tp) is Literal:
+            return tuple(str(v) for v in get_args(tp))
+        return tuple(v for arg in get_args(tp) for v in values(arg))
+
+    return values(model.model_fields[name].annotation)
+
+
+def choice_type(values: tuple[str, ...]) -> Any:
+    """A Literal of ``values``: typer checks it and the help lists the choices."""
+    from typing import Literal
+
+    return Literal[values]
+
+
+def shipped_help(kind: str, what: str, default: str | None = None) -> str:
+    """Help of an option that takes a YAML file or a shipped name (:mod:`trailmap.resources`)."""
+    from trailmap.resources import shipped_names
+
+    names = ", ".join(shipped_names(kind))  # type: ignore[arg-type]
+    tail = f" (default: {default})" if default else ""
+    return f"{what}: a YAML file or a shipped name: {names}{tail}"
+
+
 # Topic-role overrides shared by every command that reads a log (see trailmap.io.roles).
-def _topic(flag: str, what: str) -> typer.models.OptionInfo:
-    return typer.Option(flag, rich_help_panel=TOPICS, help=f"{what} (default: detected)")
+def _topic(role: str, what: str) -> typer.models.OptionInfo:
+    from trailmap.io.roles import ROLE_FLAGS, ROLE_TYPES
+
+    types = " or ".join(sorted(t.rsplit("/", 1)[-1] for t in ROLE_TYPES[role]))
+    return typer.Option(ROLE_FLAGS[role], rich_help_panel=TOPICS,
+                        help=f"{what} topic, {types} (default: detected)")
 
 
-LidarTopic = Annotated[str | None, _topic("--lidar-topic", "PointCloud2 topic")]
-RgbTopic = Annotated[str | None, _topic("--rgb-topic", "RGB image topic")]
-DepthTopic = Annotated[str | None, _topic("--depth-topic", "depth image topic")]
-CameraInfoTopic = Annotated[str | None, _topic("--camera-info-topic", "RGB CameraInfo topic")]
-DepthInfoTopic = Annotated[str | None, _topic("--depth-info-topic", "depth CameraInfo topic")]
-OdometryTopic = Annotated[str | None, _topic("--odometry-topic", "nav_msgs/Odometry topic")]
-LabelsTopic = Annotated[str | None, _topic("--labels-topic", "ground-truth class image topic")]
+LidarTopic = Annotated[str | None, _topic("lidar", "LiDAR")]
+RgbTopic = Annotated[str | None, _topic("rgb", "RGB image")]
+DepthTopic = Annotated[str | None, _topic("depth", "depth image")]
+CameraInfoTopic = Annotated[str | None, _topic("camera_info", "RGB camera info")]
+DepthInfoTopic = Annotated[str | None, _topic("depth_info", "depth camera info")]
+OdometryTopic = Annotated[str | None, _topic("odometry", "odometry (robot pose)")]
+LabelsTopic = Annotated[str | None, _topic("labels", "ground-truth class image")]
+def _pose_source_help() -> str:
+    from trailmap.io.roles import POSE_SOURCE_HELP
+
+    return (f"where the robot poses come from: {POSE_SOURCE_HELP} (default: auto, the first "
+            "of Odometry, TF, PoseStamped, PoseWithCovarianceStamped)")
+
+
 PoseSource = Annotated[
-    str | None,
-    typer.Option("--pose-source", rich_help_panel=INPUTS,
-                 help="where the robot poses come from: auto (default; Odometry, then TF, then "
-                 "PoseStamped / PoseWithCovarianceStamped), a topic, tf, or tf:PARENT:CHILD "
-                 "(e.g. tf:odom:base_link)"),
+    str | None, typer.Option("--pose-source", rich_help_panel=INPUTS, help=_pose_source_help()),
 ]
+
+
+def _lidar_models() -> str:
+    from trailmap.io.velodyne import LIDAR_MODELS
+
+    return ", ".join(LIDAR_MODELS)
+
+
 LidarModel = Annotated[
     str | None,
     typer.Option("--lidar-model", rich_help_panel=INPUTS,
-                 help="LiDAR of raw velodyne_msgs/VelodyneScan packets, e.g. HDL-32E, VLP-16, "
-                 "VLP-32C (default: detected from the packets)"),
+                 help="LiDAR of raw velodyne_msgs/VelodyneScan packets: auto or one of "
+                 f"{_lidar_models()} (default: detected from the packets)"),
 ]
 Recover = Annotated[
     bool,
@@ -296,9 +379,9 @@ NoCache = Annotated[
     bool, typer.Option("--no-cache", rich_help_panel=CACHE, help="keep no stage cache for this run")
 ]
 ConfigFile = Annotated[
-    Path | None,
+    str | None,
     typer.Option("--config", rich_help_panel=SETTINGS,
-                 help="pipeline config YAML (default: configs/default.yaml)"),
+                 help=shipped_help("config", "pipeline config", "default")),
 ]
 Overwrite = Annotated[
     bool,
@@ -398,7 +481,7 @@ def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, 
     return Pipeline(cfg, cache=root, force=force or (), progress=progress, overwrite=overwrite)
 
 
-def _config(path: Path | None, **options):
+def _config(path: str | Path | None, **options):
     from trailmap.config import load_config
 
     return load_config(path).with_options(**options)

@@ -29,11 +29,17 @@ from trailmap.cli.common import (
     console,
     out,
     progress_bar,
+    shipped_help,
     topic_overrides,
     user_errors,
 )
 from trailmap.errors import TrailmapError
+from trailmap.io.reader import LogFormat
 from trailmap.robot import DEFAULT_PROFILE
+
+Robot = Annotated[str, typer.Option(
+    rich_help_panel=INPUTS, help=shipped_help("robot", "robot profile (sensor extrinsics where "
+                                              "the log has no TF, footprint)"))]
 
 
 @app.command(epilog="Example: trailmap simulate --route path1 --seed 1 --duration 25 "
@@ -52,8 +58,8 @@ def simulate(
         typer.Option(rich_help_panel=OUTPUTS, help="also export RGB frames + labels as a YOLO "
                      "segmentation dataset here (a new folder or an earlier export)"),
     ] = None,
-    world: Annotated[Path, typer.Option(rich_help_panel=INPUTS, help="world YAML")] = (
-        DEFAULT_WORLD),
+    world: Annotated[str, typer.Option(rich_help_panel=INPUTS,
+                                       help=shipped_help("world", "world"))] = DEFAULT_WORLD,
     world_seed: Annotated[
         int | None,
         typer.Option(rich_help_panel=INPUTS, min=0,
@@ -62,12 +68,11 @@ def simulate(
     ] = None,
     route: Annotated[str, typer.Option(rich_help_panel=INPUTS,
                                        help="route of the world to drive")] = "path1",
-    robot: Annotated[str, typer.Option(rich_help_panel=INPUTS,
-                                       help="robot profile name or YAML")] = DEFAULT_PROFILE,
+    robot: Robot = DEFAULT_PROFILE,
     sim_config: Annotated[
-        Path | None,
+        str | None,
         typer.Option("--sim-config", rich_help_panel=INPUTS,
-                     help="YAML with sensor/drive settings (default: configs/sim/default.yaml)"),
+                     help=shipped_help("sim", "sensor and drive settings", "default")),
     ] = None,
     seed: Annotated[int, typer.Option(rich_help_panel=SETTINGS,
                                       help="seed of the sensor noise, wander and drift")] = 0,
@@ -76,9 +81,9 @@ def simulate(
                                    help="seconds to drive (default: the whole route)")
     ] = None,
     fmt: Annotated[
-        str | None,
+        LogFormat | None,
         typer.Option("--format", rich_help_panel=OUTPUTS,
-                     help="mcap | ros1 | ros2 (default: from each --out path)"),
+                     help="log format (default: from each --out path)"),
     ] = None,
     lidar_packets: Annotated[
         bool,
@@ -102,8 +107,6 @@ def simulate(
     from trailmap.sim.record import simulate as run_simulation
     from trailmap.sim.world import build_world, generate_world
 
-    if fmt is not None and fmt not in ("mcap", "ros1", "ros2"):
-        raise TrailmapError(f"--format {fmt!r}: use mcap, ros1 or ros2")
     out_paths = out_paths or []
     if not out_paths and dataset is None:
         raise TrailmapError("nothing to write: give --out FILE (and/or --dataset DIR)")
@@ -179,14 +182,14 @@ def info(
     odometry_topic: OdometryTopic = None,
     labels_topic: LabelsTopic = None,
     recover: Recover = False,
-    robot: Annotated[str, typer.Option(rich_help_panel=INPUTS,
-                                       help="robot profile for missing TF")] = DEFAULT_PROFILE,
+    robot: Robot = DEFAULT_PROFILE,
     pose_source: PoseSource = None,
     lidar_model: LidarModel = None,
     as_json: Annotated[
         bool,
         typer.Option("--json", rich_help_panel=OUTPUTS, help="print the whole report as JSON "
-                     "(schema: src/trailmap/data/info.schema.json)"),
+                     "(its JSON schema: trailmap.io.info_schema(), shipped as "
+                     "trailmap/data/info.schema.json)"),
     ] = False,
 ) -> None:
     """Topics, rates, detected roles, encodings, pose coverage and warnings of a log."""

@@ -31,13 +31,22 @@ from trailmap.cli.common import (
     _pipeline,
     _Progress,
     app,
+    choice_type,
     console,
+    field_choices,
+    field_default,
     out,
     topic_overrides,
     user_errors,
 )
+from trailmap.config import FusionConfig
 from trailmap.errors import TrailmapError
-from trailmap.types import DEFAULT_WEIGHT
+from trailmap.mapping.params import RegistrationParams
+from trailmap.perception.params import SegmenterParams
+
+BACKENDS = field_choices(SegmenterParams, "backend")
+REGISTRATIONS = ("off", *(e.replace("_", "-") for e in field_choices(RegistrationParams,
+                                                                      "estimator")))
 
 
 @app.command(epilog="Example: trailmap terrain run.mcap --out out/run/terrain.mcap")
@@ -110,21 +119,24 @@ def build_map(
     weight: Annotated[
         float | None,
         typer.Option(min=0.0, max=1.0, rich_help_panel=SETTINGS,
-                     help=f"semantic weight w stored with the map (default: {DEFAULT_WEIGHT:g})"),
+                     help="semantic weight w stored with the map (default: "
+                     f"{field_default(FusionConfig, 'weight'):g})"),
     ] = None,
     segmenter: Annotated[
-        str | None,
-        typer.Option(rich_help_panel=SETTINGS, help="trailnet | labels (ground-truth label "
-                     "topic) | yolo | onnx (default: trailnet)"),
+        choice_type(BACKENDS) | None,
+        typer.Option(rich_help_panel=SETTINGS, help="segmenter backend; labels: the log's "
+                     "ground-truth label topic (default: "
+                     f"{field_default(SegmenterParams, 'backend')})"),
     ] = None,
     model: Annotated[
         Path | None, typer.Option(rich_help_panel=SETTINGS,
                                   help="segmentation model (default: the shipped trailnet.pt)")
     ] = None,
     registration: Annotated[
-        str | None,
-        typer.Option(rich_help_panel=SETTINGS, help="off | point-to-point (the paper's) | "
-                     "point-to-plane | gicp (default: point-to-plane)"),
+        choice_type(REGISTRATIONS) | None,
+        typer.Option(rich_help_panel=SETTINGS, help="scan-to-map ICP; point-to-point is the "
+                     "paper's (default: "
+                     f"{field_default(RegistrationParams, 'estimator').replace('_', '-')})"),
     ] = None,
     lidar_topic: LidarTopic = None,
     rgb_topic: RgbTopic = None,
@@ -164,12 +176,9 @@ def _registration_options(choice: str | None) -> dict:
     """``--registration`` as config overrides (``mapping.registration.enabled/estimator``)."""
     if choice is None:
         return {}
-    name = choice.strip().lower().replace("-", "_")
+    name = choice.replace("-", "_")
     if name == "off":
         return {"mapping__registration__enabled": False}
-    if name not in ("point_to_point", "point_to_plane", "gicp"):
-        raise TrailmapError(f"--registration {choice}: use off, point-to-point, "
-                            "point-to-plane or gicp")
     return {"mapping__registration__enabled": True, "mapping__registration__estimator": name}
 
 

@@ -21,11 +21,17 @@ from trailmap.cli.common import (
     _pipeline,
     _Progress,
     app,
+    choice_type,
     console,
+    field_choices,
+    field_default,
     out,
+    shipped_help,
     user_errors,
 )
 from trailmap.errors import TrailmapError
+from trailmap.perception.params import SegmenterParams
+from trailmap.planning.params import PlannerParams
 
 
 @app.command(epilog="Example: trailmap plan --map out/map --goal -35.0 -37.6 2.0")
@@ -53,7 +59,8 @@ def plan(
     ] = None,
     seed: Annotated[
         int | None, typer.Option(rich_help_panel=SETTINGS,
-                                 help="seed of the RRT* sampler (default: 0, from the config)")
+                                 help="seed of the RRT* sampler (default: the config's "
+                                 f"planner.seed, {field_default(PlannerParams, 'seed')})")
     ] = None,
     out_dir: Annotated[
         Path | None,
@@ -64,18 +71,22 @@ def plan(
     time_budget: Annotated[
         float | None,
         typer.Option("--time-budget", min=0.001, rich_help_panel=SETTINGS,
-                     help="search time limit in s (default: 10, from the config; none when only "
+                     help="search time limit in s (default: the config's planner.time_budget_s, "
+                     f"{field_default(PlannerParams, 'time_budget_s'):g}; none when only "
                      "--iterations is given)"),
     ] = None,
     iterations: Annotated[
         int | None,
-        typer.Option(min=1, rich_help_panel=SETTINGS, help="sample limit (default: 100000, "
-                     "from the config); alone it gives a repeatable plan"),
+        typer.Option(min=1, rich_help_panel=SETTINGS, help="sample limit (default: the "
+                     "config's planner.max_iterations, "
+                     f"{field_default(PlannerParams, 'max_iterations')}); alone it gives a "
+                     "repeatable plan"),
     ] = None,
     config: Annotated[
-        Path | None,
-        typer.Option(rich_help_panel=SETTINGS, help="pipeline config YAML (planner, waypoints "
-                     "and follower sections; default: configs/default.yaml)"),
+        str | None,
+        typer.Option(rich_help_panel=SETTINGS,
+                     help=shipped_help("config", "pipeline config (its planner, waypoints and "
+                                       "follower sections)", "default")),
     ] = None,
     cache_dir: CacheDir = None,
     no_cache: NoCache = False,
@@ -176,8 +187,9 @@ def sweep_weights(
     ] = None,
     jobs: Annotated[int, typer.Option(min=1, rich_help_panel=SETTINGS,
                                       help="local worker processes")] = 1,
-    seed: Annotated[int | None, typer.Option(rich_help_panel=SETTINGS, help="seed of the first "
-                                             "run (default: 0, from the config)")] = None,
+    seed: Annotated[int | None, typer.Option(
+        rich_help_panel=SETTINGS, help="seed of the first run (default: the config's "
+        f"planner.seed, {field_default(PlannerParams, 'seed')})")] = None,
     iterations: Annotated[
         int, typer.Option(min=100, rich_help_panel=SETTINGS,
                           help="RRT* samples per run (no time limit: repeatable)")
@@ -187,8 +199,9 @@ def sweep_weights(
     overwrite: Overwrite = False,
     config: ConfigFile = None,
     segmenter: Annotated[
-        str | None, typer.Option(rich_help_panel=SETTINGS, help="segmenter for a recording's "
-                                 "map (default: trailnet)")
+        choice_type(field_choices(SegmenterParams, "backend")) | None,
+        typer.Option(rich_help_panel=SETTINGS, help="segmenter for a recording's map "
+                     f"(default: {field_default(SegmenterParams, 'backend')})")
     ] = None,
     recover: Recover = False,
     cache_dir: CacheDir = None,

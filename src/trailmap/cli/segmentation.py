@@ -18,17 +18,24 @@ from trailmap.cli.common import (
     Recover,
     RgbTopic,
     app,
+    choice_type,
     console,
+    field_choices,
+    field_default,
     out,
     progress_bar,
+    shipped_help,
     topic_overrides,
     user_errors,
 )
 from trailmap.errors import TrailmapError
+from trailmap.perception.params import SegmenterParams, TrainParams
+
+DEFAULT_BACKEND = field_default(SegmenterParams, "backend")
 
 
 @app.command("train-seg", epilog="Example: trailmap train-seg data/datasets/sim_train "
-             "--config configs/train/trailnet.yaml --out trailnet.pt")
+             "--config trailnet --out trailnet.pt")
 @user_errors
 def train_seg(
     dataset: Annotated[
@@ -39,19 +46,22 @@ def train_seg(
         Path("trailnet.pt")
     ),
     overwrite: Overwrite = False,
-    epochs: Annotated[int | None, typer.Option(min=1, rich_help_panel=SETTINGS,
-                                               help="training epochs (default: 12)")] = None,
-    batch_size: Annotated[int | None, typer.Option(min=1, rich_help_panel=SETTINGS,
-                                                   help="images per step (default: 8)")] = None,
-    seed: Annotated[int | None, typer.Option(rich_help_panel=SETTINGS,
-                                             help="seed (default: 0)")] = None,
+    epochs: Annotated[int | None, typer.Option(
+        min=1, rich_help_panel=SETTINGS,
+        help=f"training epochs (default: {field_default(TrainParams, 'epochs')})")] = None,
+    batch_size: Annotated[int | None, typer.Option(
+        min=1, rich_help_panel=SETTINGS,
+        help=f"images per step (default: {field_default(TrainParams, 'batch_size')})")] = None,
+    seed: Annotated[int | None, typer.Option(
+        rich_help_panel=SETTINGS,
+        help=f"seed (default: {field_default(TrainParams, 'seed')})")] = None,
     resume: Annotated[bool, typer.Option(rich_help_panel=SETTINGS,
                                          help="continue from <out>.state.pt")] = False,
     config: Annotated[
-        Path | None,
+        str | None,
         typer.Option(rich_help_panel=SETTINGS,
-                     help="YAML with training settings (the `train:` keys of "
-                     "configs/default.yaml)"),
+                     help=shipped_help("train", "training settings (the train: section of a "
+                                       "pipeline config)")),
     ] = None,
 ) -> None:
     """Train the trailnet segmentation network on a YOLO segmentation dataset."""
@@ -71,7 +81,9 @@ def train_seg(
     check_output(out_model, "model checkpoint", folder=False, overwrite=overwrite,
                  same_kind=_is_checkpoint)
 
-    values = load_yaml(config).get("train", {}) if config else {}
+    from trailmap.resources import resolve
+
+    values = load_yaml(resolve("train", config)).get("train", {}) if config else {}
     values.update(
         {
             k: v
@@ -141,8 +153,9 @@ def eval_seg(
         typer.Option(rich_help_panel=SETTINGS, help="model: trailnet .pt, YOLO .pt or .onnx "
                      "(default: the shipped trailnet)"),
     ] = None,
-    backend: Annotated[str, typer.Option(rich_help_panel=SETTINGS,
-                                         help="trailnet | labels | yolo | onnx")] = "trailnet",
+    backend: Annotated[choice_type(field_choices(SegmenterParams, "backend")),
+                       typer.Option(rich_help_panel=SETTINGS, help="segmenter backend")] = (
+        DEFAULT_BACKEND),
     split: Annotated[str, typer.Option(rich_help_panel=INPUTS,
                                        help="dataset split: train | val | test | all")] = "test",
     every: Annotated[int, typer.Option(min=1, rich_help_panel=INPUTS,

@@ -22,7 +22,6 @@ import platform
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
-from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from trailmap import __version__
 from trailmap.errors import InputError, TrailmapError
+from trailmap.evaluation.plots import sweep_metrics_png
 from trailmap.evaluation.sweep import (
     PAPER_TABLE_I,
     DriveJudge,
@@ -186,62 +186,6 @@ def _colour(i: int) -> tuple[int, int, int]:
     return _W_COLOURS[i % len(_W_COLOURS)]
 
 
-def _metrics_png(path: Path, summaries: Sequence[SweepSummary], route: str) -> None:
-    """Three panels (time, distance, on-trail share against w) with ±1 std error bars; the
-    paper's means as hollow squares where it has this route."""
-    import cv2
-
-    panel_w, panel_h, pad = 360, 300, 50
-    img = np.full((panel_h + 2 * pad, 3 * (panel_w + pad) + pad, 3), 255, np.uint8)
-    paper = PAPER_TABLE_I.get(route)
-    names = (("time_s", "time to traverse (s)"), ("distance_m", "distance (m)"),
-             ("on_trail_pct", "on trail (%)"))
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    for p, (metric, title) in enumerate(names):
-        x0 = pad + p * (panel_w + pad)
-        vals = [(s.weight, s.mean[metric], s.std[metric]) for s in summaries
-                if s.mean[metric] is not None]
-        ys = [m + sd for _, m, sd in vals] + [m - sd for _, m, sd in vals]
-        if paper:
-            ys += [v[p] for v in paper.values()]
-        lo, hi = (min(ys), max(ys)) if ys else (0.0, 1.0)
-        span = hi - lo or 1.0
-        lo, hi = lo - 0.1 * span, hi + 0.1 * span
-
-        def px(w: float, v: float, x0: int = x0, lo: float = lo, hi: float = hi) -> tuple:
-            return (int(x0 + 20 + w * (panel_w - 40)),
-                    int(pad + panel_h - (v - lo) / (hi - lo) * panel_h))
-
-        cv2.rectangle(img, (x0, pad), (x0 + panel_w, pad + panel_h), (0, 0, 0), 1)
-        cv2.putText(img, title, (x0, pad - 12), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-        for w in (0.0, 0.25, 0.5, 0.75, 1.0):
-            x, _ = px(w, lo)
-            cv2.putText(img, f"{w:g}", (x - 10, pad + panel_h + 18), font, 0.4, (0, 0, 0), 1)
-        for v in (lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo)):
-            _, y = px(0, v)
-            cv2.putText(img, f"{v:.0f}", (x0 + 2, y), font, 0.35, (90, 90, 90), 1)
-        cv2.putText(img, "w", (x0 + panel_w // 2, pad + panel_h + 38), font, 0.45, (0, 0, 0), 1)
-        if paper:
-            for w, v in paper.items():
-                x, y = px(w, v[p])
-                cv2.rectangle(img, (x - 5, y - 5), (x + 5, y + 5), (60, 60, 200), 1)
-        pts = []
-        for w, m, sd in vals:
-            x, y = px(w, m)
-            _, ya = px(w, m + sd)
-            _, yb = px(w, m - sd)
-            cv2.line(img, (x, ya), (x, yb), (0, 0, 0), 1)
-            cv2.line(img, (x - 4, ya), (x + 4, ya), (0, 0, 0), 1)
-            cv2.line(img, (x - 4, yb), (x + 4, yb), (0, 0, 0), 1)
-            cv2.circle(img, (x, y), 4, (200, 90, 0), -1)
-            pts.append((x, y))
-        for a, b in pairwise(pts):
-            cv2.line(img, a, b, (200, 90, 0), 1, cv2.LINE_AA)
-    legend = f"{route}: ours (mean +- std)" + ("; squares: the paper's Table I" if paper else "")
-    cv2.putText(img, legend, (pad, img.shape[0] - 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    _png(path, img)
-
-
 def _paths_png(path: Path, tmap: TraversabilityMap, runs: Sequence[SweepRun],
                spec: SweepSpec) -> None:
     """Top-down map (T at the map's w) with every driven path coloured by its w, a legend
@@ -306,7 +250,8 @@ def write_sweep_folder(out_dir: Path, runs: list[SweepRun], tmap: Traversability
             "summaries": [asdict(s) for s in summaries],
             "config": config.model_dump(mode="json"), **extra,
         }))
-        _metrics_png(tmp / "metrics.png", summaries, spec.route)
+        (tmp / "metrics.png").write_bytes(
+            sweep_metrics_png(summaries, spec.route, PAPER_TABLE_I.get(spec.route)))
         _paths_png(tmp / "paths.png", tmap, runs, spec)
 
     outputs.write_staged(out_dir, "sweep", write, overwrite)

@@ -24,6 +24,7 @@ from pydantic import (
 from trailmap.classes import CLASS_NAMES
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
+from trailmap.resources import resolve
 
 
 class _Model(BaseModel):
@@ -383,7 +384,8 @@ class SimConfig(_Model):
 
 
 def load_world(path: str | Path) -> WorldConfig:
-    """Load and validate a world YAML file."""
+    """Load and validate a world: a YAML file or a shipped world's name (``trail_park``)."""
+    path = resolve("world", path)
     data = load_yaml(path)
     try:
         return WorldConfig.model_validate(data)
