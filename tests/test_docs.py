@@ -102,3 +102,24 @@ def test_the_readme_is_a_front_door():
 def test_the_cli_reference_is_current():
     page = (REPO / "docs" / "cli.md").read_text()
     assert page == cli_markdown(), "docs/cli.md is stale: run `make docs`"
+
+
+def test_make_bench_rewrites_the_tables_of_the_performance_page(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_run", REPO / "bench" / "run.py")
+    run = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run)
+    page = tmp_path / "performance.md"
+    page.write_text((REPO / "docs" / "performance.md").read_text())
+    result = {"figures": [{"metric": "cold build", "value": 50.0, "unit": "s", "target": "≥ 1",
+                           "ok": True}]}
+    assert run.update_docs(page, {"pipeline": result, "nothing": result}, "2-core X") == [
+        "pipeline"]
+    text = page.read_text()
+    block = text.split("<!-- bench:pipeline -->\n")[1].split("<!-- /bench:pipeline -->")[0]
+    assert block == ("Measured on a 2-core X by `make bench`:\n\n| figure | value | target | met |"
+                     "\n| --- | --- | --- | --- |\n| cold build | 50.0 s | ≥ 1 | yes |\n")
+    assert "<!-- bench:planner -->" in text  # the other tables stay
+    names = set(re.findall(r"<!-- bench:(\w+) -->", text))
+    assert names == {p.stem.removeprefix("bench_") for p in (REPO / "bench").glob("bench_*.py")}
