@@ -38,12 +38,10 @@ def test_shipped_model_on_a_world_it_never_saw(tmp_path):
 
     from trailmap.cli import app
 
-    from .conftest import REPO
-
     out = tmp_path / "heldout_world"
     result = CliRunner().invoke(app, [
         "simulate", "--world-seed", "2002", "--route", "path2", "--seed", "20022",
-        "--sim-config", str(REPO / "configs" / "train" / "dataset_sim.yaml"),
+        "--sim-config", "dataset_sim",
         "--dataset", str(out)])
     assert result.exit_code == 0, result.output
     segmenter = make_segmenter(SegmenterParams(model=DEFAULT_MODEL))
