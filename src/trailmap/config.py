@@ -127,6 +127,6 @@ def effective_yaml(path: str | Path | None = None, section: str | None = None) -
         data["segmenter"]["model"] = None
     if section is not None:
         data = {section: data[section]}
-    source = "the shipped default" if path is None else str(path)
-    head = f"# trailmap pipeline config: {source}, merged with the defaults\n"
+    source = "the defaults" if path is None else f"{path}, merged with the defaults"
+    head = f"# trailmap pipeline config: {source}\n"
     return head + yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
