@@ -50,12 +50,20 @@ def _value(param: Any, ctx: Any) -> str:
     if getattr(param, "is_flag", False):
         return ""
     text = param.display_type(ctx).strip("<>")
+    many = text.startswith("list[") and text.endswith("]")
+    if many:
+        text = text[5:-1].lower()
+    text = text.removesuffix(" range")
     lo, hi = getattr(param, "min", None), getattr(param, "max", None)
-    if lo is not None or hi is not None:
-        text += " in " + ("[" if lo is not None else "(-inf") + (f"{lo:g}" if lo is not None
-                                                                  else "")
-        text += ", " + (f"{hi:g}]" if hi is not None else "inf)")
-    if getattr(param, "multiple", False):
+    if lo is not None and hi is not None:
+        text += f" in [{lo:g}, {hi:g}]"
+    elif lo is not None:
+        text += f" ≥ {lo:g}"
+    elif hi is not None:
+        text += f" ≤ {hi:g}"
+    if param.param_type_name == "argument" and many:
+        text += ", one or more"
+    elif many or getattr(param, "multiple", False):
         text += ", repeatable"
     return _cell(text)
 
@@ -71,7 +79,10 @@ def _names(param: Any) -> str:
 
 def _command(path: str, cmd: Any, parent: Any) -> list[str]:
     ctx = typer.Context(cmd, info_name=path.split()[-1], parent=parent)
-    usage = " ".join(cmd.collect_usage_pieces(ctx))
+    args = [p for p in cmd.params if p.param_type_name == "argument"]
+    usage = " ".join(["[OPTIONS]"] + [
+        f"{(p.metavar or p.name).upper()}{'...' if p.nargs == -1 else ''}" if p.required
+        else f"[{(p.metavar or p.name).upper()}]" for p in args])
     lines = [f"## {path}", "", _cell(cmd.help or ""), "", f"`{path} {usage}`", ""]
     params = [p for p in cmd.get_params(ctx) if not getattr(p, "hidden", False)
               and p.name != "help"]
