@@ -209,6 +209,7 @@ def _error_line(text: str) -> None:
 # Help panels: every command groups its options the same way.
 INPUTS, TOPICS, SETTINGS, OUTPUTS, CACHE = "Inputs", "Topics", "Stage settings", "Outputs", "Cache"
 
+
 def field_default(model: type, name: str) -> Any:
     """The default of a pydantic model's field, for a help text (the one place it is set)."""
     return model.model_fields[name].default
@@ -258,6 +259,8 @@ CameraInfoTopic = Annotated[str | None, _topic("camera_info", "RGB camera info")
 DepthInfoTopic = Annotated[str | None, _topic("depth_info", "depth camera info")]
 OdometryTopic = Annotated[str | None, _topic("odometry", "odometry (robot pose)")]
 LabelsTopic = Annotated[str | None, _topic("labels", "ground-truth class image")]
+
+
 def _pose_source_help() -> str:
     from trailmap.io.roles import POSE_SOURCE_HELP
 
