@@ -19,6 +19,14 @@ Every command, argument and option of `trailmap`, generated from the CLI itself 
 `trailmap COMMAND --help` prints the same, grouped into panels. Options that take a file
 of the package (`--config`, `--robot`, `--world`, `--sim-config`) also take a shipped name,
 see [inputs](inputs.md#configs-robots-and-worlds).
+
+**Exit codes.** 0 done; 2 a mistake in the input (a missing or damaged file, a wrong topic, an
+unknown option or route, a bad config value, an unusable output path), told as one line on
+stderr, `error: <what> (<what to do>)`, before any work starts where it can be known then; 3 a
+goal the planner cannot reach (the partial plan is written); 130 Ctrl-C and 143 SIGTERM, both
+after discarding the unfinished outputs; 1 a bug in trailmap, with its Python traceback.
+With stderr not a terminal (a file, nohup, CI), progress is a plain line per stage every 10 s
+(done/total, rate).
 """
 
 
