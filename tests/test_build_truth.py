@@ -161,7 +161,7 @@ def test_sparse_sweeps_are_told_and_the_sparse_config_keeps_odometry_s_accuracy(
     sigma = report["icp"]["median_sigma"]
     assert max(sigma["x_m"], sigma["y_m"]) > 0.003
     assert any("sparse sweeps" in n for n in report["notes"])
-    assert "configs/sparse_lidar.yaml" in " ".join(output.split())
+    assert "--config sparse_lidar " in " ".join(output.split())
     default_ape = report["truth"]["registered"]["ape_translation_m"]["mean"]
 
     sparse = REPO / "configs" / "sparse_lidar.yaml"

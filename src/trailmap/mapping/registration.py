@@ -326,6 +326,6 @@ def sparse_sweep_warnings(
         f"ICP's median σ in x / y is {1000 * max(xy):.1f} mm (full-rate sweeps: about 2 mm) "
         f"while the registration takes its step there whole (icp_sigma_xy_m {assumed:g} m): "
         "sparse sweeps let ICP's noise into the trajectory; build with --config "
-        "configs/sparse_lidar.yaml (or mapping.registration.icp_sigma_xy_m: 0.03, "
+        "sparse_lidar (or mapping.registration.icp_sigma_xy_m: 0.03, "
         "icp_sigma_yaw_deg: 0.3) or --registration off"
     ]

@@ -40,7 +40,7 @@ def _command(fn: Callable, *, takes_executor: bool = False) -> Callable:
 class Pipeline:
     """Runs trailmap's stages with a stage cache.
 
-    ``config``: the pipeline config (default: ``configs/default.yaml``); ``cache``: a
+    ``config``: the pipeline config (default: the shipped ``default``); ``cache``: a
     :class:`StageCache`, a folder, or None for a throwaway cache (nothing kept);
     ``force``: stages to recompute (with everything downstream) even when cached;
     ``progress``: a :class:`StageProgress` sink; ``chunk_items``: items per cache chunk for
