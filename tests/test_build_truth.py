@@ -83,8 +83,9 @@ def test_registration_is_chosen_on_the_command_line(tmp_path, option, estimator)
 def test_a_bad_registration_choice_is_one_line(tmp_path):
     result = runner.invoke(app, ["build-map", str(SMALL), "--registration", "icp", "--out",
                                  str(tmp_path / "m"), "--no-cache"])
-    assert result.exit_code != 0
-    assert "--registration icp" in result.output and "point-to-plane" in result.output
+    assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1
+    assert "'--registration'" in result.output and "'icp'" in result.output
+    assert "point-to-plane" in result.output and "Value error" not in result.output
     assert "Traceback" not in result.output
 
 

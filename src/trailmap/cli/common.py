@@ -77,7 +77,8 @@ class _Group(TyperGroup):
 
 def _usage_line(exc: typer.TyperException) -> str:
     """``<what> (see `trailmap CMD --help`)`` for a click error, on one line."""
-    what = " ".join(exc.format_message().split()).rstrip(".")
+    # typer reports a Literal option's bad value through pydantic ("Value error, ...")
+    what = " ".join(exc.format_message().split()).rstrip(".").replace("Value error, ", "")
     ctx = getattr(exc, "ctx", None)
     where = ctx.command_path if ctx is not None else "trailmap"
     return f"{what} (see `{where} --help`)"
