@@ -81,7 +81,7 @@ def test_a_rebuild_takes_the_trajectory_from_the_cache(tmp_path, monkeypatch):
 
     cache = tmp_path / "cache"
     cold = Pipeline(PipelineConfig.model_validate(LABELS), cache=cache).build_map(SMALL, None)
-    memos = list((cache / "logs").glob("*.trajectory.npz"))
+    memos = list((cache / "logs").glob("*.trajectory.*.npz"))  # <key>.trajectory.<sha>.npz
     assert len(memos) == 1
 
     def no_log_read(*a, **kw):
@@ -93,11 +93,15 @@ def test_a_rebuild_takes_the_trajectory_from_the_cache(tmp_path, monkeypatch):
                         cache=cache).build_map(SMALL, None)
     assert warm.report["truth"]["odometry"] == cold.report["truth"]["odometry"]
 
-    memos[0].write_bytes(b"not an npz")
-    again = Pipeline(PipelineConfig.model_validate({**LABELS, "fusion": {"weight": 0.4}}),
-                     cache=cache).build_map(SMALL, None)
-    assert again.report["truth"]["odometry"] == cold.report["truth"]["odometry"]
-    assert memos[0].read_bytes()[:2] == b"PK"  # rewritten
+    good = memos[0].read_bytes()
+    flipped = bytearray(good)
+    flipped[len(flipped) // 2] ^= 0x01  # one flipped byte (a BadZipFile or wrong numbers)
+    for n, damaged in enumerate((b"not an npz", bytes(flipped), good[: len(good) // 2])):
+        memos[0].write_bytes(damaged)
+        cfg = PipelineConfig.model_validate({**LABELS, "fusion": {"weight": 0.4 + n / 10}})
+        again = Pipeline(cfg, cache=cache).build_map(SMALL, None)
+        assert again.report["truth"]["odometry"] == cold.report["truth"]["odometry"]
+        assert memos[0].read_bytes() == good  # verified, found damaged, rewritten
 
 
 def _chunks(cache: Path, stage: str) -> list[Path]:
@@ -265,7 +269,7 @@ def test_a_damaged_log_discards_what_its_run_created_and_nothing_else(tmp_path):
         memo.write_bytes(b"memo")
         pipe.cache.entry("terrain", "old").write_chunk(1, {"x": np.arange(2)})  # resumed
         raise DamagedLogError("b.mcap is damaged")
-    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["terrain"]
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [".lock", "terrain"]
     assert [p.name for p in (tmp_path / "cache" / "terrain").iterdir()] == ["old"]
     assert len(old.chunk_files()) == 2  # the resumed entry keeps what was added to it
     with Pipeline(PipelineConfig(), cache=cache.root) as pipe:  # any other error: all kept

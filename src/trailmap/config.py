@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
@@ -16,6 +16,7 @@ from trailmap.mapping.params import MappingParams
 from trailmap.perception.params import SegmenterParams, SemanticCloudParams, TrainParams
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.robot import DEFAULT_PROFILE
+from trailmap.settings import Settings
 from trailmap.terrain.params import TerrainParams
 from trailmap.types import DEFAULT_WEIGHT
 
@@ -25,10 +26,8 @@ DEFAULT_MODEL = REPO_ROOT / "data" / "samples" / "models" / "trailnet.pt"
 """The shipped trailnet model: the segmenter's model when the config names none."""
 
 
-class TopicsConfig(BaseModel):
+class TopicsConfig(Settings):
     """Topic per role; unset roles are detected from message types and names."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     lidar: str | None = None
     rgb: str | None = None
@@ -42,18 +41,14 @@ class TopicsConfig(BaseModel):
         return {k: v for k, v in self.model_dump().items() if v}
 
 
-class FusionConfig(BaseModel):
+class FusionConfig(Settings):
     """Fusion C = w·Cs + (1 − w)·Cg; the field test used w = 0.75."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     weight: float = Field(DEFAULT_WEIGHT, ge=0.0, le=1.0)
 
 
-class PipelineConfig(BaseModel):
+class PipelineConfig(Settings):
     """All settings of a trailmap run."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     robot: str = DEFAULT_PROFILE
     topics: TopicsConfig = TopicsConfig()

@@ -9,11 +9,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
 from trailmap.geometry import transform_from_rpy
+from trailmap.settings import Settings
 
 PROFILE_DIR = Path(__file__).resolve().parents[2] / "configs" / "robots"
 DEFAULT_PROFILE = "husky_hdl32e_zed2i"
@@ -22,9 +23,7 @@ DEFAULT_PROFILE = "husky_hdl32e_zed2i"
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
-class Extrinsic(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
+class Extrinsic(Settings):
     translation: tuple[float, float, float]
     rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
     optical: bool = False
@@ -38,10 +37,8 @@ class Extrinsic(BaseModel):
         return t
 
 
-class RobotProfile(BaseModel):
+class RobotProfile(Settings):
     """A wheeled robot and its sensors; lengths in metres, extrinsics relative to base_link."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str
     base_frame: str = "base_link"
@@ -52,7 +49,7 @@ class RobotProfile(BaseModel):
     track: float = Field(gt=0)
     max_speed: float = Field(1.0, gt=0)
     max_yaw_rate: float = Field(1.0, gt=0)
-    sensors: dict[str, Extrinsic] = {}
+    sensors: dict[str, Extrinsic] = Field(default_factory=dict)
 
     def extrinsic(self, frame_id: str) -> np.ndarray:
         """base_link <- ``frame_id`` from the profile, or a ConfigError naming the frame."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -258,6 +259,9 @@ def cache_cmd(
 
     if stage is not None and stage not in STAGES:
         raise TrailmapError(f"--stage {stage}: use one of {', '.join(STAGES)}")
+    if older_than is not None and not (math.isfinite(older_than) and older_than >= 0):
+        raise TrailmapError(f"--older-than {older_than}: give a number of days, 0 or more "
+                            "(e.g. --older-than 30)")
     root = cache_dir or StageCache.default_root(Path.cwd() / "x")
     cache = StageCache(root)
     if prune:

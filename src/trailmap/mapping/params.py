@@ -9,13 +9,14 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from trailmap.classes import CLASS_NAMES, UNKNOWN
+from trailmap.settings import Settings
 
 
-class _Params(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _Params(Settings):
+    """A settings model of this module (see :class:`trailmap.settings.Settings`)."""
 
 
 class SemanticCostTable(_Params):

@@ -8,7 +8,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, Field, field_validator, model_validator
+
+from trailmap.settings import Settings
 
 BackendName = Literal["trailnet", "labels", "yolo", "onnx"]
 
@@ -23,8 +25,8 @@ def _check_size(v: tuple[int, int]) -> tuple[int, int]:
 InputSize = Annotated[tuple[int, int], AfterValidator(_check_size)]
 
 
-class _Params(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _Params(Settings):
+    """A settings model of this module (see :class:`trailmap.settings.Settings`)."""
 
 
 class SegmenterParams(_Params):

@@ -2,13 +2,22 @@
 
 Layout (one folder per entry, ``<root>/<stage>/<key>/``)::
 
-    info.json                    stage, log, inputs; written when the entry is started
+    info.json                    stage, log, inputs; written when the entry is started (with a
+                                 checksum of its own content)
     chunk-00000.<digest>.npz     items 0 .. n-1 of the stage's output (numpy arrays, no pickle)
     chunk-00001.<digest>.npz     ...
     state-00001.<digest>.npz     a stateful stage's state after chunk 1 (resume point; only the
                                  newest is kept, removed when the entry completes)
     manifest.json                written last: the entry is complete (chunk list, item count,
                                  the stage's report), with a checksum of its own content
+
+Memos of a log (``<root>/logs/``: its topic digests, its trajectory) carry the SHA-256 of
+their bytes in the name as well (:func:`write_memo`, :func:`read_memo`); one that does not match
+is removed and recomputed. A running build holds ``<root>/.lock`` shared; ``prune`` takes it
+exclusively, so it never removes what a build is writing. ``prune`` removes only what the
+cache made: an entry folder is recognised by its key-named folder and its own info.json or
+manifest (or, when those are damaged, by holding nothing but the cache's files), and symbolic
+links are removed as links, never followed.
 
 ``key`` is a BLAKE2b digest (hashlib, 128 bits) of everything the stage's output depends on:
 the log's identity (digests of the topics the stage reads), the exact config section, the
@@ -25,12 +34,16 @@ whole store is plain files that ``trailmap cache`` lists and prunes.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import shutil
+import stat
 import tempfile
 import time
 import weakref
@@ -41,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from trailmap.errors import InputError
 from trailmap.fileio import atomic_write_bytes
 
 __all__ = [
@@ -50,6 +64,10 @@ __all__ = [
     "EntryInfo",
     "StageCache",
     "digest_bytes",
+    "load_npz_memo",
+    "read_memo",
+    "save_npz_memo",
+    "write_memo",
 ]
 
 CACHE_ENV = "TRAILMAP_CACHE_DIR"
@@ -58,6 +76,11 @@ _CHUNK_RE = re.compile(r"^chunk-(\d{5})\.([0-9a-f]{16})\.npz$")
 _STATE_RE = re.compile(r"^state-(\d{5})\.([0-9a-f]{16})\.npz$")
 _MANIFEST = "manifest.json"
 _INFO = "info.json"
+_LOCK = ".lock"
+_STAGE_RE = re.compile(r"^[a-z][a-z_]*$")
+_KEY_RE = re.compile(r"^[0-9a-f]{32}$")
+_PARTIAL_RE = re.compile(r"^\..+\.\d+\.partial$")  # atomic_write_bytes' temporary name
+_MEMO_RE = re.compile(r"^[0-9a-f]{32}(\.[a-z]+)?\.[0-9a-f]{16}\.(json|npz)$")
 
 
 class CacheCorruption(Exception):
@@ -99,6 +122,78 @@ def _read_npz(path: Path, digest: str) -> dict[str, np.ndarray]:
 def _json_checksum(body: Mapping[str, Any]) -> str:
     text = json.dumps(body, sort_keys=True, separators=(",", ":"))
     return digest_bytes(text.encode())
+
+
+def _is_cache_file(name: str) -> bool:
+    """Whether ``name`` is the name of a file an entry folder holds."""
+    return (name in (_INFO, _MANIFEST) or bool(_CHUNK_RE.match(name) or _STATE_RE.match(name)
+                                               or _PARTIAL_RE.match(name)))
+
+
+# -- memos: one file per value, the digest of its bytes in its name ---------------------------
+def _memo_name(path: Path, digest: str) -> Path:
+    return path.with_name(f"{path.stem}.{digest}{path.suffix}")
+
+
+def _memo_versions(path: Path) -> list[Path]:
+    """The digest-named files of memo ``path`` (``<stem>.<digest>.<suffix>``) present."""
+    pattern = re.compile(re.escape(path.stem) + r"\.([0-9a-f]{16})" + re.escape(path.suffix) + "$")
+    try:
+        return [path.with_name(e.name) for e in os.scandir(path.parent) if pattern.match(e.name)]
+    except OSError:
+        return []
+
+
+def write_memo(path: str | os.PathLike, data: bytes) -> Path | None:
+    """Store ``data`` as memo ``path`` (written ``<stem>.<digest>.<suffix>``, atomically; other
+    versions removed); returns the file, or None when it could not be written (a memo is an
+    optimisation only)."""
+    path = Path(path)
+    target = _memo_name(path, digest_bytes(data))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(target, data)
+    except OSError:
+        return None
+    for old in _memo_versions(path):
+        if old != target:
+            old.unlink(missing_ok=True)
+    return target
+
+
+def read_memo(path: str | os.PathLike) -> bytes | None:
+    """The bytes of memo ``path`` when a version of it verifies; a damaged one is removed (so
+    the caller recomputes and rewrites it). None when there is none."""
+    path = Path(path)
+    for p in _memo_versions(path):
+        digest = p.name[len(path.stem) + 1:-len(path.suffix) or None][:16]
+        try:
+            if stat.S_ISREG(os.lstat(p).st_mode):
+                data = p.read_bytes()
+                if digest_bytes(data) == digest:
+                    return data
+        except OSError:
+            continue
+        with contextlib.suppress(OSError):
+            p.unlink()
+    return None
+
+
+def save_npz_memo(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path | None:
+    """:func:`write_memo` of ``arrays`` as an ``.npz``."""
+    return write_memo(path, npz_bytes(arrays))
+
+
+def load_npz_memo(path: str | os.PathLike) -> dict[str, np.ndarray] | None:
+    """The arrays of a verified ``.npz`` memo (None when absent, damaged or unparsable)."""
+    data = read_memo(path)
+    if data is None:
+        return None
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception:  # a verified file that numpy cannot read: recomputed
+        return None
 
 
 @dataclass(frozen=True)
@@ -162,12 +257,26 @@ class CacheEntry:
         return dict(m.get("summary", {})) if m else {}
 
     def info_json(self) -> dict[str, Any]:
-        """info.json as written by :meth:`start` ({} when absent or unreadable)."""
+        """info.json as written by :meth:`start` ({} when absent, unreadable or damaged)."""
         try:
             data = json.loads((self.path / _INFO).read_text())
         except (OSError, ValueError):
             return {}
-        return data if isinstance(data, dict) else {}
+        if not isinstance(data, dict) or data.pop("checksum", None) != _json_checksum(data):
+            return {}
+        return data
+
+    def is_own(self) -> bool:
+        """Whether this folder is an entry the cache made: its verified info.json or manifest
+        names this stage and key, or (both damaged) it holds only the cache's own files."""
+        for body in (self.manifest, self.info_json()):
+            if body and body.get("stage") == self.stage and body.get("key") == self.key:
+                return True
+        try:
+            names = [(e.name, e.is_file(follow_symlinks=False)) for e in os.scandir(self.path)]
+        except OSError:
+            return False
+        return bool(names) and all(is_file and _is_cache_file(name) for name, is_file in names)
 
     def chunk_files(self) -> list[tuple[int, Path, str]]:
         """(index, path, digest) of the chunk files present, by index."""
@@ -233,8 +342,11 @@ class CacheEntry:
         self.path.mkdir(parents=True, exist_ok=True)
         p = self.path / _INFO
         if not p.exists():
-            body = {"stage": self.stage, "key": self.key, "created": time.time(), **info}
-            atomic_write_bytes(p, (json.dumps(body, indent=1, default=str) + "\n").encode())
+            body = json.loads(json.dumps(
+                {"stage": self.stage, "key": self.key, "created": time.time(), **info},
+                default=str))
+            body["checksum"] = _json_checksum(body)
+            atomic_write_bytes(p, (json.dumps(body, indent=1) + "\n").encode())
 
     def write_chunk(self, index: int, arrays: Mapping[str, np.ndarray]) -> str:
         """Write chunk ``index`` atomically; returns its file name."""
@@ -289,9 +401,31 @@ class CacheEntry:
         shutil.rmtree(self.path, ignore_errors=True)
         self._manifest = None
 
+    def remove_own_files(self) -> int:
+        """Remove the cache's files of this entry (symbolic links as links) and then the folder
+        if nothing else is in it; returns the bytes removed. Anything else is left."""
+        size = 0
+        try:
+            items = list(os.scandir(self.path))
+        except OSError:
+            return 0
+        for e in items:
+            if _is_cache_file(e.name) and (e.is_file(follow_symlinks=False)
+                                           or e.is_symlink()):
+                try:
+                    size += e.stat(follow_symlinks=False).st_size
+                    os.unlink(e.path)
+                except FileNotFoundError:
+                    pass
+        with contextlib.suppress(OSError):  # not empty: something the cache did not make
+            self.path.rmdir()
+        self._manifest = None
+        return size
+
     def info(self) -> EntryInfo:
         meta = self.info_json()
-        files = [p for p in self.path.rglob("*") if p.is_file()] if self.path.is_dir() else []
+        files = ([p for p in self.path.iterdir() if p.is_file() and not p.is_symlink()]
+                 if self.path.is_dir() else [])
         m = self.manifest
         created = meta.get("created")
         if not isinstance(created, int | float):
@@ -319,6 +453,7 @@ class StageCache:
             root
         )
         self._created: list[Path] = []  # what this process created: see discard_created
+        self._lock_fd: int | None = None  # <root>/.lock, held shared while this cache is used
         # a throwaway cache goes at close, or when the object is collected / the process exits
         self._cleanup = (weakref.finalize(self, shutil.rmtree, self.root, ignore_errors=True)
                          if self.ephemeral else None)
@@ -334,13 +469,49 @@ class StageCache:
         return base / CACHE_DIR_NAME
 
     def entry(self, stage: str, key: str) -> CacheEntry:
+        self._hold()
         return CacheEntry(self.root / stage / key, stage, key, self._track)
 
     def memo_path(self, name: str) -> Path:
-        """``logs/<name>`` under the root: a memo of a log (its digests, its trajectory)."""
+        """``logs/<name>`` under the root: a memo of a log (its digests, its trajectory), read
+        and written with :func:`read_memo` / :func:`write_memo`."""
+        self._hold()
         path = self.root / "logs" / name
         self._track(path)
         return path
+
+    def _hold(self) -> None:
+        """Hold ``<root>/.lock`` shared from the first use on (``prune`` waits for no build)."""
+        if self._lock_fd is not None or self.ephemeral:
+            return
+        import fcntl
+
+        self._track(self.root / _LOCK)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.root / _LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError:
+            return  # the writes that follow say what is wrong with the folder
+        fcntl.flock(fd, fcntl.LOCK_SH)
+        self._lock_fd = fd
+
+    @contextlib.contextmanager
+    def exclusive(self) -> Iterator[None]:
+        """Hold ``<root>/.lock`` exclusively (InputError at once when a build holds it)."""
+        import fcntl
+
+        fd = os.open(self.root / _LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                    raise
+                raise InputError(f"{self.root}: a trailmap build is using this cache (prune "
+                                 "when it has finished)") from None
+            yield
+        finally:
+            os.close(fd)
 
     def _track(self, path: Path) -> None:
         """Remember the outermost missing folder or file on the way to ``path`` (about to be
@@ -356,39 +527,86 @@ class StageCache:
         them read a damaged log, so nothing in them can be reused (a repaired or ``--recover``
         read of it has other digests). Entries that existed before are left as they are."""
         for path in reversed(self._created):
-            if path.is_dir():
+            if path.name == _LOCK:
+                continue
+            if path.is_dir() and not path.is_symlink():
                 shutil.rmtree(path, ignore_errors=True)
             else:
                 path.unlink(missing_ok=True)
-        self._created.clear()
+                for memo in _memo_versions(path):
+                    memo.unlink(missing_ok=True)
+        self._created = [p for p in self._created if p.name == _LOCK]
+
+    @staticmethod
+    def _dirs(folder: Path, name_re: re.Pattern) -> list[Path]:
+        """The real sub-folders of ``folder`` (symbolic links never followed) named by
+        ``name_re``."""
+        try:
+            found = [Path(e.path) for e in os.scandir(folder)
+                     if name_re.match(e.name) and e.is_dir(follow_symlinks=False)]
+        except OSError:
+            return []
+        return sorted(found)
 
     def entries(self) -> list[CacheEntry]:
+        """The entries the cache made (:meth:`CacheEntry.is_own`), by stage and key."""
+        if self.root.is_symlink() or not self.root.is_dir():
+            return []
         out = []
-        if self.root.is_dir():
-            for stage_dir in sorted(p for p in self.root.iterdir() if p.is_dir()):
-                for d in sorted(p for p in stage_dir.iterdir() if p.is_dir()):
-                    out.append(CacheEntry(d, stage_dir.name, d.name))
+        for stage_dir in self._dirs(self.root, _STAGE_RE):
+            for d in self._dirs(stage_dir, _KEY_RE):
+                e = CacheEntry(d, stage_dir.name, d.name)
+                if e.is_own():
+                    out.append(e)
         return out
+
+    def memos(self) -> list[Path]:
+        """The memo files under ``logs/`` (regular files named like a memo)."""
+        folder = self.root / "logs"
+        if folder.is_symlink() or not folder.is_dir():
+            return []
+        return sorted(Path(e.path) for e in os.scandir(folder)
+                      if _MEMO_RE.match(e.name) and e.is_file(follow_symlinks=False))
 
     def prune(
         self, *, older_than_s: float | None = None, stage: str | None = None,
         incomplete_only: bool = False,
     ) -> tuple[int, int]:
-        """Remove the entries that match every given filter; returns (entries, bytes)."""
+        """Remove the entries that match every given filter (and, with no stage or
+        incomplete filter, the memos older than ``older_than_s``); returns (entries, bytes).
+        Only what the cache made is removed (see the module docstring); InputError while a
+        build uses the cache."""
+        if older_than_s is not None and not (math.isfinite(older_than_s) and older_than_s >= 0):
+            raise InputError(f"older than {older_than_s} s: give a finite age, 0 or more")
         n = size = 0
-        for e in self.entries():
-            info = e.info()
-            if stage is not None and info.stage != stage:
-                continue
-            if older_than_s is not None and info.age_s < older_than_s:
-                continue
-            if incomplete_only and info.complete:
-                continue
-            e.clear()
-            n += 1
-            size += info.size_bytes
+        if not self.entries() and not self.memos():
+            return n, size  # nothing of the cache's here: not even a lock file is made
+        with self.exclusive():
+            for e in self.entries():
+                info = e.info()
+                if stage is not None and info.stage != stage:
+                    continue
+                if older_than_s is not None and info.age_s < older_than_s:
+                    continue
+                if incomplete_only and info.complete:
+                    continue
+                size += e.remove_own_files()
+                n += 1
+            if stage is None and not incomplete_only:
+                now = time.time()
+                for p in self.memos():
+                    st = p.stat()
+                    if older_than_s is None or now - st.st_mtime >= older_than_s:
+                        p.unlink(missing_ok=True)
+                        size += st.st_size
+            for folder in [*self._dirs(self.root, _STAGE_RE)]:
+                with contextlib.suppress(OSError):  # only an empty one
+                    folder.rmdir()
         return n, size
 
     def close(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
         if self._cleanup is not None:
             self._cleanup()

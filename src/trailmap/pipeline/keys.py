@@ -7,7 +7,7 @@
   reads the log's messages once); other logs from the messages' log times and serialised
   bytes, in a pass without decoding. The result is memoised under the cache root by each
   file's (path, size, mtime, inode), so repeated runs on an unchanged file do not read it
-  again.
+  again (the memo carries its SHA-256 in its name: a damaged one is recomputed).
 - A config section enters as its canonical JSON (:func:`stage_key` of a pydantic model dump).
 - Each stage has a code version (``STAGE_VERSIONS`` in :mod:`trailmap.pipeline.stages`): a
   change in what a stage computes bumps it and invalidates that stage and everything after it.
@@ -22,8 +22,8 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from trailmap.fileio import write_json
 from trailmap.io import LogReader
+from trailmap.pipeline.cache import read_memo, write_memo
 
 __all__ = ["stage_key", "topic_digests"]
 
@@ -79,12 +79,13 @@ def topic_digests(
     known: dict[str, str] = {}
     if memo is not None:
         memo_path = memo(f"{_stat_id(reader.paths, recover)}.json")
+        raw = read_memo(memo_path)
         try:
-            data = json.loads(memo_path.read_text())
-            if isinstance(data, dict):
-                known = {k: v for k, v in data.items() if isinstance(v, str)}
-        except (OSError, ValueError):
-            known = {}
+            data = json.loads(raw) if raw is not None else {}
+        except ValueError:
+            data = {}
+        if isinstance(data, dict):
+            known = {k: v for k, v in data.items() if isinstance(v, str)}
     missing = [t for t in wanted if t not in known]
     if missing and (indexed := reader.index_digests(missing)) is not None:
         known.update(indexed)
@@ -98,9 +99,6 @@ def topic_digests(
             h.update(data)
         known.update({t: h.hexdigest() for t, h in hashes.items()})
         if memo_path is not None:
-            try:
-                memo_path.parent.mkdir(parents=True, exist_ok=True)
-                write_json(memo_path, {**known, "_paths": [os.fspath(p) for p in reader.paths]})
-            except OSError:
-                pass  # the memo is an optimisation only
+            body = {**known, "_paths": [os.fspath(p) for p in reader.paths]}
+            write_memo(memo_path, (json.dumps(body, indent=1) + "\n").encode())
     return {t: known[t] for t in wanted}

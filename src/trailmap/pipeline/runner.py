@@ -64,7 +64,13 @@ from trailmap.mapping.registration import (
     systematic_correction_warnings,
 )
 from trailmap.pipeline import outputs
-from trailmap.pipeline.cache import CacheCorruption, CacheEntry, StageCache, npz_bytes
+from trailmap.pipeline.cache import (
+    CacheCorruption,
+    CacheEntry,
+    StageCache,
+    load_npz_memo,
+    save_npz_memo,
+)
 from trailmap.pipeline.keys import stage_key, topic_digests
 from trailmap.pipeline.progress import StageProgress
 from trailmap.pipeline.stages import (
@@ -271,28 +277,24 @@ class _Log:
 
 
 def _load_trajectory_memo(path: Path) -> tuple[Trajectory, list[str]] | None:
-    """A memoised trajectory and its pose report lines (None when absent or unreadable)."""
+    """A memoised trajectory and its pose report lines (None when absent, damaged or
+    unreadable: see :func:`~trailmap.pipeline.cache.load_npz_memo`)."""
+    z = load_npz_memo(path)
+    if z is None:
+        return None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            traj = Trajectory(z["stamps_ns"], z["positions"], z["quaternions"],
-                              str(z["frame_id"]), str(z["child_frame_id"]))
-            return traj, [str(line) for line in z["lines"]]
-    except (OSError, ValueError, KeyError):
+        traj = Trajectory(z["stamps_ns"], z["positions"], z["quaternions"],
+                          str(z["frame_id"]), str(z["child_frame_id"]))
+        return traj, [str(line) for line in z["lines"]]
+    except (ValueError, KeyError):
         return None
 
 
 def _save_trajectory_memo(path: Path, traj: Trajectory, lines: list[str]) -> None:
-    from trailmap.fileio import atomic_write_bytes
-
-    data = npz_bytes({"stamps_ns": traj.stamps_ns, "positions": traj.positions,
-                      "quaternions": traj.quaternions, "frame_id": np.array(traj.frame_id),
-                      "child_frame_id": np.array(traj.child_frame_id),
-                      "lines": np.array(lines, dtype=str)})
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, data)
-    except OSError:
-        pass  # the memo is an optimisation only
+    save_npz_memo(path, {"stamps_ns": traj.stamps_ns, "positions": traj.positions,
+                         "quaternions": traj.quaternions, "frame_id": np.array(traj.frame_id),
+                         "child_frame_id": np.array(traj.child_frame_id),
+                         "lines": np.array(lines, dtype=str)})
 
 
 class Pipeline:

@@ -11,8 +11,6 @@ from typing import Literal
 
 import numpy as np
 from pydantic import (
-    BaseModel,
-    ConfigDict,
     Field,
     SerializerFunctionWrapHandler,
     ValidationError,
@@ -24,10 +22,11 @@ from pydantic import (
 from trailmap.classes import CLASS_NAMES
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
+from trailmap.settings import Settings
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _Model(Settings):
+    """A settings model of this module (see :class:`trailmap.settings.Settings`)."""
 
 
 class Hill(_Model):

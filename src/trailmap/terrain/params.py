@@ -19,7 +19,9 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from trailmap.settings import Settings
 
 PresetName = Literal["cmu_launch", "cmu_cxx"]
 
@@ -33,7 +35,7 @@ CMU_CXX_OVERRIDES: dict[str, Any] = {
 }
 
 
-class CostParams(BaseModel):
+class CostParams(Settings):
     """Mapping of the terrain height above ground ``h`` (m) to the geometric cost Cg in [0, 1].
 
     ``linear``: Cg = clip(h / threshold, 0, 1) (default; 0.1 m = the paper's "not traversable").
@@ -41,16 +43,12 @@ class CostParams(BaseModel):
     ``obstacleHeightThre``; 0.1 = the paper's rule).
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
     mode: Literal["linear", "step"] = "linear"
     threshold: float = Field(0.1, gt=0.0, description="m")
 
 
-class TerrainParams(BaseModel):
+class TerrainParams(Settings):
     """All parameters of ``terrainAnalysis`` (snake_case of the ROS names) plus project extras."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     preset: PresetName = "cmu_launch"
 
