@@ -5,8 +5,8 @@
 POINT: ``mid-write`` (after the first file lands in the staging folder, or the 5th message of
 a log file), ``before-move`` (just before the rename / folder exchange that puts TARGET in
 place) or ``after-move`` (just after it). SIGNAL: INT (Ctrl-C), TERM or KILL. The hooks wrap
-``os.replace``, ``os.rename``, trailmap's folder exchange and ``LogWriter.write`` of this
-process only; the command itself is the real CLI.
+``os.replace``, ``os.rename``, trailmap's exchange and no-replace rename and
+``LogWriter.write`` of this process only; the command itself is the real CLI.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ def main() -> None:
     import trailmap.fileio as fileio
 
     fileio._exchange = wrap(fileio._exchange)
+    fileio._rename_noreplace = wrap(fileio._rename_noreplace)
     from trailmap.io.writer import LogWriter
 
     write, count = LogWriter.write, [0]

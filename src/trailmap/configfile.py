@@ -125,7 +125,9 @@ def load_yaml(path: str | Path) -> dict:
 
 
 def validation_message(path: str | Path, exc: ValidationError) -> str:
-    """One line naming the first invalid field of a config file."""
-    err = exc.errors()[0]
+    """One line naming the first invalid field of a config file (of a value that may take
+    several forms, the form it came closest to: the deepest error)."""
+    errors = exc.errors()
+    err = max(errors, key=lambda e: (len(e["loc"]), -errors.index(e)))
     loc = ".".join(str(x) for x in err["loc"]) or "(top level)"
     return f"{path}: invalid value at {loc}: {err['msg']}"

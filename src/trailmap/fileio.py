@@ -1,12 +1,23 @@
 """Atomic file writes: a temporary file next to the target, then ``os.replace``, so a reader
-never sees a half-written file and an interrupted run leaves the old one (or none)."""
+never sees a half-written file and an interrupted run leaves the old one (or none).
+
+Command outputs (:func:`check_output` at the start, :func:`place_output` at the end) land
+only where nothing else appeared: the check remembers what was at the output path (nothing, or
+the files it may replace), and the final move is an atomic rename that fails when anything
+appeared since (``renameat2`` with ``RENAME_NOREPLACE``), or an atomic exchange whose displaced
+side is verified to be what the check saw (and exchanged back when it is not). Either way the
+new output is then kept beside the target (``NAME.new``, ``STEM.new.SUFFIX``) and the command
+says so; what appeared is left as it is. :func:`check_not_input` refuses an output that is (or
+holds, or lies inside) one of the command's inputs.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import os
-from collections.abc import Callable
+import stat
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -14,11 +25,99 @@ from trailmap.errors import InputError
 
 __all__ = [
     "atomic_write_bytes",
+    "check_not_input",
     "check_output",
+    "forget_checks",
+    "place_output",
     "strict_json",
     "swap_folder_into_place",
     "write_json",
 ]
+
+_STAGING_EXTRA = 24
+"""Bytes a staging or temporary name adds to an output's name (``.NAME.XXXXXXXX.partial``)."""
+
+_ABSENT = ("absent",)
+_seen: dict[str, tuple] = {}  # output path -> what check_output saw there (see place_output)
+
+
+def _key(path: Path) -> str:
+    return os.path.abspath(path)
+
+
+def _state(path: Path) -> tuple:
+    """What is at ``path``, to tell later whether anything changed: nothing, or the file
+    (device, inode, size, mtime), or the folder and every entry below it (symbolic links not
+    followed)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return _ABSENT
+    if not stat.S_ISDIR(st.st_mode):
+        return ("file", st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+    below = []
+    for root, dirs, files in os.walk(path):
+        for name in dirs + files:
+            p = os.path.join(root, name)
+            try:
+                s = os.lstat(p)
+            except FileNotFoundError:
+                continue
+            below.append((os.path.relpath(p, path), s.st_ino, s.st_size, s.st_mtime_ns))
+    return ("folder", st.st_dev, st.st_ino, tuple(sorted(below)))
+
+
+def forget_checks() -> None:
+    """Forget what :func:`check_output` saw (a new command starts)."""
+    _seen.clear()
+
+
+def _changed_since_check(path: Path, option: str) -> None:
+    """InputError when ``path`` is not what an earlier check of this command saw."""
+    seen = _seen.get(_key(path))
+    if seen is not None and _state(path) != seen:
+        _seen.pop(_key(path), None)
+        raise InputError(f"{path}: changed since this command started (something else "
+                         f"appeared there; it was left as it is; choose another {option} or "
+                         "run again)")
+
+
+def check_not_input(outputs: Iterable[str | os.PathLike | None],
+                    inputs: Iterable[str | os.PathLike | None], option: str = "--out") -> None:
+    """InputError when an output path is an input path (the same file, by resolved path or
+    inode), lies inside an input folder, or is a folder holding an input: an output never
+    replaces or changes what the command reads."""
+    ins = []
+    for p in inputs:
+        if p is None:
+            continue
+        p = Path(p)
+        try:
+            st = os.stat(p)
+        except OSError:
+            st = None
+        ins.append((p, Path(os.path.realpath(p)), st))
+    for o in outputs:
+        if o is None:
+            continue
+        o = Path(o)
+        real = Path(os.path.realpath(o))
+        try:
+            ost = os.stat(o)
+        except OSError:
+            ost = None
+        for p, preal, st in ins:
+            same = real == preal or (ost is not None and st is not None
+                                     and (ost.st_dev, ost.st_ino) == (st.st_dev, st.st_ino))
+            if same:
+                raise InputError(f"{o}: is the input {p}; an output never replaces what the "
+                                 f"command reads (choose another {option})")
+            if preal.is_relative_to(real):
+                raise InputError(f"{o}: holds the input {p}; an output never replaces what the "
+                                 f"command reads (choose another {option})")
+            if st is not None and stat.S_ISDIR(st.st_mode) and real.is_relative_to(preal):
+                raise InputError(f"{o}: lies inside the input folder {p}; an output never "
+                                 f"changes what the command reads (choose another {option})")
 
 
 def check_output(
@@ -34,13 +133,17 @@ def check_output(
     written. A command never deletes or replaces what it did not make: an existing path is
     replaced only when it is a trailmap ``kind`` output (``same_kind(path)``; an empty folder
     always may be filled) and ``overwrite`` is set. The nearest existing parent must be a
-    writable folder. Returns the path."""
+    writable folder, and the name short enough for its staging name. What is at the path is
+    remembered for :func:`place_output`; a second check in the same command refuses a path
+    that changed since the first. Returns the path."""
     path = Path(path)
+    _changed_since_check(path, option)
     if path.exists() or path.is_symlink():
         if path.is_symlink():
             raise InputError(f"{path}: is a symbolic link; give the real path with {option}")
         if folder and not path.is_dir():
-            raise InputError(f"{path}: exists and is a file, not a {kind} folder "
+            what = kind if kind.endswith("folder") else f"{kind} folder"
+            raise InputError(f"{path}: exists and is a file, not a {what} "
                              f"(choose another {option})")
         if not folder and path.is_dir():
             raise InputError(f"{path}: exists and is a folder, not a {kind} "
@@ -60,6 +163,17 @@ def check_output(
         raise InputError(f"{path}: {probe} is a file, not a folder (choose another {option})")
     if not _can_create_in(probe):
         raise InputError(f"{path}: {probe} is not writable (choose another {option})")
+    try:
+        name_max = os.pathconf(probe, "PC_NAME_MAX")
+        path_max = os.pathconf(probe, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        name_max, path_max = 255, 4096
+    if len(os.fsencode(path.name)) + _STAGING_EXTRA > name_max:
+        raise InputError(f"{path}: the name is too long (at most "
+                         f"{name_max - _STAGING_EXTRA} bytes here; choose a shorter {option})")
+    if len(os.fsencode(os.path.abspath(path))) + _STAGING_EXTRA >= path_max:
+        raise InputError(f"{path}: the path is too long (choose a shorter {option})")
+    _seen.setdefault(_key(path), _state(path))
     return path
 
 
@@ -130,27 +244,105 @@ def _exchange(a: Path, b: Path) -> bool:
     return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
 
 
-def swap_folder_into_place(staged: str | os.PathLike, target: str | os.PathLike) -> None:
-    """Move the finished folder ``staged`` to ``target`` (a sibling), replacing an existing
-    ``target`` folder: with an atomic exchange where the system has one, so a reader (or an
-    interruption) sees the old folder or the new one, never neither; the old one is removed
-    afterwards."""
+def _rename_noreplace(src: Path, dst: Path) -> bool:
+    """Rename ``src`` to ``dst`` in one step unless ``dst`` exists (False then): Linux
+    renameat2 RENAME_NOREPLACE, else a hard link (files) or a checked rename (folders)."""
+    import ctypes
+    import errno
+
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        fn = None
+    if fn is not None:
+        at_fdcwd, rename_noreplace = -100, 1
+        if fn(at_fdcwd, os.fsencode(src), at_fdcwd, os.fsencode(dst), rename_noreplace) == 0:
+            return True
+        err = ctypes.get_errno()
+        if err == errno.EEXIST:
+            return False
+        if err not in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+            raise OSError(err, os.strerror(err), str(dst))
+    if src.is_dir():
+        if os.path.lexists(dst):
+            return False
+        os.rename(src, dst)
+        return True
+    try:
+        os.link(src, dst)
+    except FileExistsError:
+        return False
+    os.unlink(src)
+    return True
+
+
+def _remove(path: Path) -> None:
     import shutil
+
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def _keep_beside(staged: Path, target: Path, kind: str) -> InputError:
+    """Move ``staged`` to a free sibling of ``target`` (``NAME.new``, ``NAME.new2``, … before
+    a file's suffix) and return the error that says where it is."""
+    stem, suffix = (target.name, "") if staged.is_dir() else (target.stem, target.suffix)
+    for n in range(1, 1000):
+        kept = target.with_name(f"{stem}.new{n if n > 1 else ''}{suffix}")
+        if _rename_noreplace(staged, kept):
+            return InputError(f"{target}: something else appeared there while this command ran "
+                              f"and was left as it is; the new {kind} is {kept} (move it "
+                              "into place yourself)")
+    return InputError(f"{target}: something else appeared there while this command ran; the "
+                      f"new {kind} is at {staged}")
+
+
+def place_output(staged: str | os.PathLike, target: str | os.PathLike,
+                 kind: str = "output") -> Path:
+    """Move the finished ``staged`` file or folder to ``target`` (a sibling) in one step,
+    replacing what :func:`check_output` saw there (nothing, when it did not check: what is
+    there now). When anything else is at ``target`` by then, it is left as it is, the new
+    output is kept beside it and an InputError says where. An atomic exchange where the system
+    has one, so a reader (or an interruption) sees the old output or the new one; the old one
+    is removed afterwards. Returns ``target``."""
+    staged, target = Path(staged), Path(target)
+    seen = _seen.pop(_key(target), None)
+    if seen is None:
+        seen = _state(target)
+    if seen == _ABSENT:
+        if not _rename_noreplace(staged, target):
+            raise _keep_beside(staged, target, kind)
+        return target
+    if _state(target) != seen:
+        raise _keep_beside(staged, target, kind)
+    if _exchange(staged, target):
+        if _state(staged) != seen:  # changed in the instant before the exchange: undo it
+            _exchange(staged, target)
+            raise _keep_beside(staged, target, kind)
+        _remove(staged)  # now holds the old output
+        return target
     import tempfile
 
-    staged, target = Path(staged), Path(target)
-    if not target.exists():
-        os.rename(staged, target)
-        return
-    if _exchange(staged, target):
-        shutil.rmtree(staged, ignore_errors=True)  # now holds the old folder
-        return
     old = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=target.parent))
     old.rmdir()
     os.rename(target, old)
+    if _state(old) != seen:  # changed in the instant before the rename: put it back
+        if not _rename_noreplace(old, target):
+            raise InputError(f"{target}: something else appeared there while this command "
+                             f"ran; what was there is now {old}, the new {kind} {staged}")
+        raise _keep_beside(staged, target, kind)
     try:
         os.rename(staged, target)
     except BaseException:
         os.rename(old, target)
         raise
-    shutil.rmtree(old, ignore_errors=True)
+    _remove(old)
+    return target
+
+
+def swap_folder_into_place(staged: str | os.PathLike, target: str | os.PathLike,
+                           kind: str = "folder") -> None:
+    """Move the finished folder ``staged`` to ``target``: :func:`place_output`."""
+    place_output(staged, target, kind)

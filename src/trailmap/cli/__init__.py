@@ -5,8 +5,28 @@ summary (:mod:`~trailmap.cli.common` holds the app, the error path and the share
 one module per group of commands).
 """
 
-from trailmap.cli import logs, maps, plans, segmentation  # noqa: F401  (registers the commands)
-from trailmap.cli.common import app
+import os as _os
+import signal as _signal
+import threading as _threading
+
+
+def _interrupted_while_loading(signum, frame) -> None:
+    """Ctrl-C before the command runs (the CLI's imports take a second or two): nothing was
+    written yet; exit 130 without a traceback."""
+    _os.write(2, b"interrupted\n")
+    _os._exit(130)
+
+
+_loading = _threading.current_thread() is _threading.main_thread() and (
+    _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler)
+if _loading:
+    _signal.signal(_signal.SIGINT, _interrupted_while_loading)
+try:
+    from trailmap.cli import logs, maps, plans, segmentation  # noqa: F401  (the commands)
+    from trailmap.cli.common import app
+finally:
+    if _loading:
+        _signal.signal(_signal.SIGINT, _signal.default_int_handler)
 
 __all__ = ["app", "main"]
 

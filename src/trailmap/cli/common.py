@@ -136,6 +136,9 @@ def _run_command(fn, args, kwargs):
     """``fn(*args, **kwargs)`` with user mistakes and interrupts turned into exit codes."""
     from pydantic import ValidationError
 
+    from trailmap.fileio import forget_checks
+
+    forget_checks()  # what earlier commands of this process saw at their outputs
     try:
         return fn(*args, **kwargs)
     except TrailmapError as exc:
@@ -160,10 +163,18 @@ def _run_command(fn, args, kwargs):
         _error_line(f"{where}{what} (check the path and its permissions)")
         raise typer.Exit(2) from None
     except KeyboardInterrupt as exc:
-        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
-        console.print(f"[yellow]{what}[/]: unfinished outputs were discarded",
-                      highlight=False)
-        raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
+        _interrupted(exc)
+    except ImportError as exc:  # Ctrl-C inside an extension module's initialisation
+        cause = exc.__cause__ or exc.__context__
+        if not isinstance(cause, KeyboardInterrupt):
+            raise
+        _interrupted(cause)
+
+
+def _interrupted(exc: KeyboardInterrupt) -> None:
+    what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+    console.print(f"[yellow]{what}[/]: unfinished outputs were discarded", highlight=False)
+    raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
 
 
 def _error_line(text: str) -> None:
@@ -388,6 +399,51 @@ class _Progress:
             self.bar.update(task, total=t.completed)
             if not self.live:
                 self._plain(stage, force=True)
+
+
+MAX_COORDINATE_M = 1e6
+"""Largest |x|, |y|, |z| of a goal or start given on the command line (m): 1000 km from the
+map's origin, beyond any recorded trail."""
+
+
+def check_point(option: str, xyz: tuple[float, float, float] | None) -> None:
+    """TrailmapError unless ``xyz`` is a finite point within :data:`MAX_COORDINATE_M`."""
+    import math
+
+    if xyz is not None and not all(math.isfinite(v) and abs(v) <= MAX_COORDINATE_M
+                                   for v in xyz):
+        raise TrailmapError(f"{option} {' '.join(f'{v:g}' for v in xyz)}: give a finite point "
+                            f"in the map frame (metres, each coordinate within "
+                            f"±{MAX_COORDINATE_M:g})")
+
+
+def check_jobs(jobs: int) -> int:
+    """TrailmapError for more worker processes than this process may run on CPUs."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cpus = max(1, cpus or 1)
+    if jobs > cpus:
+        raise TrailmapError(f"--jobs {jobs}: at most {cpus} here (the CPUs available to "
+                            f"trailmap; give --jobs {cpus} or fewer)")
+    return jobs
+
+
+def check_paths(outputs: list[Path | None], inputs: list[Path | str | None], *,
+                cache_dir: Path | None = None, no_cache: bool = True,
+                cache_beside: Path | None = None) -> None:
+    """Before any work: no output is (or holds, or lies inside) an input, and the stage cache
+    (``cache_dir``, else its default beside ``cache_beside``) is not inside an output."""
+    from trailmap.fileio import check_not_input
+    from trailmap.pipeline import StageCache
+
+    check_not_input(outputs, inputs)
+    if no_cache:
+        return
+    root = Path(os.path.realpath(cache_dir or StageCache.default_root(cache_beside)))
+    for o in outputs:
+        if o is not None and root.is_relative_to(os.path.realpath(o)):
+            raise TrailmapError(f"--cache-dir {cache_dir or root}: inside the output {o}, "
+                                "which is replaced as a whole (give a cache folder outside "
+                                "--out)")
 
 
 def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, force, progress,

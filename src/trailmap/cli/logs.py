@@ -26,6 +26,7 @@ from trailmap.cli.common import (
     Recover,
     RgbTopic,
     app,
+    check_paths,
     console,
     out,
     progress_bar,
@@ -110,6 +111,7 @@ def simulate(
     if fmt is not None and len(out_paths) > 1:
         raise TrailmapError("--format applies to a single --out; name each output by extension")
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
+    check_paths([*out_paths, dataset], [world, sim_config, robot if Path(robot).exists() else None])
     check_simulation_outputs(outputs, dataset, overwrite=overwrite)
     world_cfg = load_world(world)
     if world_seed is not None:

@@ -32,6 +32,7 @@ from trailmap.cli.common import (
     _pipeline,
     _Progress,
     app,
+    check_paths,
     console,
     out,
     topic_overrides,
@@ -72,8 +73,10 @@ def terrain(
     force: Force = None,
 ) -> None:
     """CMU terrain analysis of the LiDAR scans only: terrain clouds (height above ground)."""
-    cfg = _config(config)
     out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
+    check_paths([out_path], [*logs, config], cache_dir=cache_dir, no_cache=no_cache,
+                cache_beside=out_path)
+    cfg = _config(config)
     overrides = topic_overrides(lidar=lidar_topic, odometry=odometry_topic)
     with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
                                             progress, overwrite) as pipe:
@@ -142,6 +145,8 @@ def build_map(
     force: Force = None,
 ) -> None:
     """Fuse semantics and terrain geometry of a log into one global traversability map."""
+    check_paths([out_dir], [*logs, config, model], cache_dir=cache_dir, no_cache=no_cache,
+                cache_beside=out_dir)
     cfg = _config(config, fusion__weight=weight, segmenter__backend=segmenter,
                   segmenter__model=model, **_registration_options(registration))
     overrides = topic_overrides(

@@ -21,6 +21,9 @@ from trailmap.cli.common import (
     _pipeline,
     _Progress,
     app,
+    check_jobs,
+    check_paths,
+    check_point,
     console,
     out,
     user_errors,
@@ -83,6 +86,9 @@ def plan(
     """Plan waypoints from the start to a goal on a traversability map (RRT*), with MCAP + PNG."""
     from trailmap.planning.stage import GoalUnreachableError, unreachable_message
 
+    check_point("--goal", goal)
+    check_point("--start", start)
+    check_paths([out_dir], [map_dir, config])
     limits: dict[str, object] = {"planner__seed": seed}
     if iterations is not None:
         limits["planner__max_iterations"] = iterations
@@ -195,6 +201,11 @@ def sweep_weights(
     no_cache: NoCache = False,
 ) -> None:
     """The paper's Table I study: plan and drive at each weight w, several seeds each."""
+    check_point("--goal", goal)
+    check_point("--start", start)
+    check_jobs(jobs)
+    check_paths([out_dir], [log_or_map, config], cache_dir=cache_dir, no_cache=no_cache,
+                cache_beside=out_dir)
     try:
         ws = [float(w) for w in weights.split(",") if w.strip()]
     except ValueError:

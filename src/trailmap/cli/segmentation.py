@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -18,6 +19,7 @@ from trailmap.cli.common import (
     Recover,
     RgbTopic,
     app,
+    check_paths,
     console,
     out,
     progress_bar,
@@ -68,6 +70,7 @@ def train_seg(
         raise TrailmapError(f"{dataset}: dataset not found (give a YOLO segmentation export "
                             "folder with data.yaml)")
     find_data_yaml(dataset)
+    check_paths([out_model], [dataset, config])
     check_output(out_model, "model checkpoint", folder=False, overwrite=overwrite,
                  same_kind=_is_checkpoint)
 
@@ -155,7 +158,7 @@ def eval_seg(
     overwrite: Overwrite = False,
 ) -> None:
     """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data."""
-    from trailmap.fileio import check_output, write_json
+    from trailmap.fileio import check_output, place_output, write_json
     from trailmap.io import open_log
 
     if not data.exists():
@@ -165,6 +168,7 @@ def eval_seg(
         raise TrailmapError("--backend labels: eval-seg would compare the label images with "
                             "themselves; evaluate trailnet, yolo or onnx")
     if json_out is not None:
+        check_paths([json_out], [data, model])
         check_output(json_out, "metrics file", folder=False, overwrite=overwrite,
                      same_kind=_is_metrics_json, option="--json")
     from trailmap.config import load_config
@@ -203,8 +207,13 @@ def eval_seg(
     for line in reader.report.lines() if reader is not None else ():
         console.print(f"[yellow]note:[/] {line}", highlight=False)
     if json_out:
-        write_json(json_out, {"data": str(data), "split": split, "model": str(model),
-                              "backend": backend, **metrics.as_dict()})
+        staged = json_out.with_name(f".{json_out.name}.{os.getpid()}.partial")
+        try:
+            write_json(staged, {"data": str(data), "split": split, "model": str(model),
+                                "backend": backend, **metrics.as_dict()})
+            place_output(staged, json_out, "metrics file")
+        finally:
+            staged.unlink(missing_ok=True)
         out.print(f"metrics written to {json_out}")
 
 

@@ -27,7 +27,7 @@ from rosbags.typesys.store import Typestore
 
 from trailmap import __version__
 from trailmap.errors import InputError
-from trailmap.fileio import check_output, swap_folder_into_place
+from trailmap.fileio import check_output, place_output
 from trailmap.geometry import quaternion_of
 from trailmap.io.reader import LogFormat, add_tf_types
 
@@ -111,6 +111,9 @@ def is_log_output(path: Path, fmt: LogFormat) -> bool:
         return False
 
 
+_KIND_NAMES = {"mcap": "MCAP file", "ros1": "ROS1 bag", "ros2": "rosbag2 folder"}
+
+
 def check_output_log(path: str | os.PathLike, fmt: LogFormat | None = None, *,
                      overwrite: bool = False) -> Path:
     """Refuse (InputError) a log output that may not be written, before any work: an existing
@@ -118,8 +121,7 @@ def check_output_log(path: str | os.PathLike, fmt: LogFormat | None = None, *,
     file parent (:func:`trailmap.fileio.check_output`)."""
     path = Path(path)
     fmt = fmt or format_from_path(path)
-    names = {"mcap": "MCAP file", "ros1": "ROS1 bag", "ros2": "rosbag2 folder"}
-    return check_output(path, names[fmt], folder=fmt == "ros2",
+    return check_output(path, _KIND_NAMES[fmt], folder=fmt == "ros2",
                         same_kind=lambda p: is_log_output(p, fmt), overwrite=overwrite)
 
 
@@ -304,7 +306,8 @@ class LogWriter:
     topic, its message type (e.g. ``sensor_msgs/msg/Image``), the log time in ns and the message
     as a dict (see :func:`build_message`). An existing ``path`` is replaced only when it is a
     log of the same format and ``overwrite`` is set (:func:`check_output_log`), and only when
-    the new one is complete (one rename or folder exchange).
+    the new one is complete (one rename or exchange, :func:`trailmap.fileio.place_output`:
+    when something else appeared at ``path`` meanwhile, the new log is kept beside it).
     """
 
     def __init__(self, path: str | os.PathLike, fmt: LogFormat | None = None, *,
@@ -418,11 +421,10 @@ class LogWriter:
             self._stream.close()
         else:
             self._bag.close()
-        if self.format == "ros2":
-            swap_folder_into_place(self._target, self.path)
-        else:
-            os.replace(self._target, self.path)
-        shutil.rmtree(self._tmp, ignore_errors=True)
+        try:
+            place_output(self._target, self.path, _KIND_NAMES[self.format])
+        finally:
+            shutil.rmtree(self._tmp, ignore_errors=True)
         return self.path
 
     def abort(self) -> None:

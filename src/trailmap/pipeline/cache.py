@@ -469,29 +469,38 @@ class StageCache:
         return base / CACHE_DIR_NAME
 
     def entry(self, stage: str, key: str) -> CacheEntry:
-        self._hold()
-        return CacheEntry(self.root / stage / key, stage, key, self._track)
+        self._hold(create=False)
+        return CacheEntry(self.root / stage / key, stage, key, self._creating)
+
+    def _creating(self, path: Path) -> None:
+        """An entry folder is about to be created: remember it, hold the lock."""
+        self._track(path)
+        self._hold(create=True)
 
     def memo_path(self, name: str) -> Path:
         """``logs/<name>`` under the root: a memo of a log (its digests, its trajectory), read
         and written with :func:`read_memo` / :func:`write_memo`."""
-        self._hold()
+        self._hold(create=False)
         path = self.root / "logs" / name
         self._track(path)
         return path
 
-    def _hold(self) -> None:
-        """Hold ``<root>/.lock`` shared from the first use on (``prune`` waits for no build)."""
+    def _hold(self, create: bool) -> None:
+        """Hold ``<root>/.lock`` shared from now on (``prune`` waits for no build), creating
+        it (and the root) only with ``create``: a run that writes nothing leaves no trace."""
         if self._lock_fd is not None or self.ephemeral:
             return
         import fcntl
 
-        self._track(self.root / _LOCK)
+        flags = os.O_RDWR | os.O_NOFOLLOW
         try:
-            self.root.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.root / _LOCK, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            if create:
+                self._track(self.root / _LOCK)
+                self.root.mkdir(parents=True, exist_ok=True)
+                flags |= os.O_CREAT
+            fd = os.open(self.root / _LOCK, flags, 0o644)
         except OSError:
-            return  # the writes that follow say what is wrong with the folder
+            return  # absent (nothing written yet), or the writes that follow say what is wrong
         fcntl.flock(fd, fcntl.LOCK_SH)
         self._lock_fd = fd
 

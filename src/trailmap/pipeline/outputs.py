@@ -1,10 +1,11 @@
 """What the pipeline writes: map folders, terrain MCAPs and plan folders, each atomically.
 
 Every output is built under a temporary sibling (``.NAME.*.partial``) and swapped into place
-as a whole (:func:`trailmap.fileio.swap_folder_into_place`), so an interrupted command leaves
-the old output or the new complete one, never a mix. An existing output is replaced only when
-it is an output of the same kind (or an empty folder); anything else is refused before any
-work starts (:func:`check_output_folder`).
+as a whole (:func:`trailmap.fileio.place_output`), so an interrupted command leaves the old
+output or the new complete one, never a mix; when something else appeared at the output path
+while the command ran, it is left as it is and the new output is kept beside it. An existing
+output is replaced only when it is an output of the same kind (or an empty folder); anything
+else is refused before any work starts (:func:`check_output_folder`).
 
 Map folder (``trailmap build-map``): map.npz, map.ply, map.mcap, meta.json
 (:mod:`trailmap.io.mapfile`), map.png (classes), map_traversability.png (T at the run's w),
@@ -45,7 +46,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from trailmap.fileio import check_output, strict_json, swap_folder_into_place, write_json
+from trailmap.fileio import check_output, place_output, strict_json, write_json
 from trailmap.io.mapfile import (
     MAP_TOPIC,
     NPZ_NAME,
@@ -124,7 +125,7 @@ def write_staged(folder: str | os.PathLike, kind: str, write: Callable[[Path], N
     tmp = staging_folder(folder)
     try:
         write(tmp)
-        swap_folder_into_place(tmp, folder)
+        place_output(tmp, folder, f"{kind} folder")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -577,11 +577,10 @@ def check_simulation_outputs(outputs: Sequence[Output], dataset_dir: Path | None
                              overwrite: bool = False) -> None:
     """InputError (one line) for a log output or ground-truth folder that may not be written
     (see :func:`trailmap.io.writer.check_output_log`), or a dataset folder that is neither new,
-    empty nor a YOLO segmentation dataset (frames are added to one)."""
+    empty nor an earlier export of this simulator (frames are added to one)."""
     if dataset_dir is not None:
         check_output(dataset_dir, "YOLO segmentation dataset", folder=True,
-                     same_kind=lambda p: (p / "data.yaml").is_file(), overwrite=True,
-                     option="--dataset")
+                     same_kind=DatasetExporter.is_export, overwrite=True, option="--dataset")
     for o in outputs:
         check_output_log(o.path, o.format, overwrite=overwrite)
         check_output(ground_truth_dir(o.path), "ground-truth folder", folder=True,
@@ -597,6 +596,31 @@ class DatasetExporter:
     """
 
     SPLITS = ("train", "valid", "test")
+    MARK = "trailmap_export"  # the data.yaml key that marks this exporter's datasets
+
+    @classmethod
+    def is_export(cls, root: Path) -> bool:
+        """Whether ``root`` is an earlier export: its data.yaml has :attr:`MARK`, or (written
+        before the mark) exactly this exporter's classes and split folders."""
+        from trailmap.configfile import load_yaml
+        from trailmap.errors import TrailmapError
+
+        try:
+            data = load_yaml(root / "data.yaml")
+        except TrailmapError:
+            return False
+        return data.get(cls.MARK) is not None or {k: data.get(k) for k in cls._data()} == (
+            cls._data())
+
+    @staticmethod
+    def _data() -> dict:
+        return {
+            "train": "../train/images",
+            "val": "../valid/images",
+            "test": "../test/images",
+            "nc": NUM_CLASSES,
+            "names": list(CLASS_NAMES),
+        }
 
     def __init__(self, root: Path, prefix: str) -> None:
         self.root = Path(root)
@@ -661,13 +685,7 @@ class DatasetExporter:
         self.count += 1
 
     def close(self) -> int:
-        data = {
-            "train": "../train/images",
-            "val": "../valid/images",
-            "test": "../test/images",
-            "nc": NUM_CLASSES,
-            "names": list(CLASS_NAMES),
-        }
+        data = {**self._data(), self.MARK: "trailmap simulate"}
         tmp = self.root / ".data.yaml.tmp"
         tmp.write_text(yaml.safe_dump(data, sort_keys=False))
         os.replace(tmp, self.root / "data.yaml")

@@ -408,19 +408,30 @@ class CameraRenderer:
         threads: int = 1,
     ) -> None:
         import multiprocessing as mp
+        import signal
 
         ctx = mp.get_context("spawn")
         self._workers = []
-        for k, child_seed in enumerate(seed.spawn(workers)):
-            requests, results = ctx.Queue(), ctx.Queue(maxsize=lookahead + 1)
-            process = ctx.Process(
-                target=_camera_worker,
-                name=f"trailmap-camera-{k}",
-                args=(world, cfg, child_seed, requests, results, threads),
-                daemon=True,
-            )
-            process.start()
-            self._workers.append((process, requests, results))
+        # the workers start with Ctrl-C blocked (the mask is inherited): SIGINT goes to the whole
+        # process group, and only this process handles it (it ends the workers); a Ctrl-C
+        # meanwhile is delivered here once the workers are started
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, set())
+        try:
+            for k, child_seed in enumerate(seed.spawn(workers)):
+                requests, results = ctx.Queue(), ctx.Queue(maxsize=lookahead + 1)
+                # (blocked after the queues: starting multiprocessing's resource tracker for
+                # them unblocks SIGINT)
+                signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+                process = ctx.Process(
+                    target=_camera_worker,
+                    name=f"trailmap-camera-{k}",
+                    args=(world, cfg, child_seed, requests, results, threads),
+                    daemon=True,
+                )
+                process.start()
+                self._workers.append((process, requests, results))
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         self._pending: list[tuple[int, np.ndarray, float]] = []
         self._submitted = 0
         self._sent = 0
