@@ -344,11 +344,11 @@ def test_simulate_adds_only_to_its_own_exports(tmp_path):
 
 
 # -- Ctrl-C -------------------------------------------------------------------------------------
-@pytest.mark.parametrize("delay_s", [0.3, 1.5, 3.0])
+@pytest.mark.parametrize("delay_s", [0.3, 1.5, 3.0, 4.0])
 def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, delay_s):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) while simulate imports,
-    builds the world or starts its camera workers: no traceback from it or from the workers,
-    no output left."""
+    builds the world or starts its camera workers: exit 130, no traceback from it or from the
+    workers, no crash in the interpreter's shutdown, no output left."""
     import time
 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"),
@@ -362,4 +362,6 @@ def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, delay_s
     err = err.decode()
     assert "Traceback" not in err and "Error" not in err, err
     assert "interrupted" in err, err
+    if delay_s >= 3.0:  # in the world's build: once a segmentation fault in the shutdown
+        assert p.returncode == 130, err
     assert not list(tmp_path.iterdir())

@@ -9,6 +9,7 @@ ground truth is a top-down raster of class and height.
 from __future__ import annotations
 
 import itertools
+import os
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -425,7 +426,22 @@ class _TrailIndex:
         self.tree = cKDTree(self.xy)
 
     def query(self, xy: np.ndarray):
-        d, i = self.tree.query(xy, workers=-1)
+        """Nearest samples of ``xy`` ((n, 2), m), in chunks on a thread per CPU. The threads
+        are an executor's, not ``query(workers=-1)``'s: a Ctrl-C waits for the running chunks
+        (a fraction of a second) instead of leaving threads on a tree that the interpreter's
+        shutdown frees under them (a segmentation fault)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        xy = np.asarray(xy, dtype=np.float64)
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        n = max(1, min(cpus, len(xy) // 50_000))
+        if n == 1:
+            d, i = self.tree.query(xy)
+        else:
+            with ThreadPoolExecutor(n, thread_name_prefix="trailmap-trail-index") as pool:
+                parts = list(pool.map(self.tree.query, np.array_split(xy, n)))
+            d = np.concatenate([p[0] for p in parts])
+            i = np.concatenate([p[1] for p in parts])
         return d, self.width[i], self.rough[i]
 
 
