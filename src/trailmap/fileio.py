@@ -67,9 +67,13 @@ def _state(path: Path) -> tuple:
     return ("folder", st.st_dev, st.st_ino, tuple(sorted(below)))
 
 
-def forget_checks() -> None:
-    """Forget what :func:`check_output` saw (a new command starts)."""
-    _seen.clear()
+def forget_checks(path: str | os.PathLike | None = None) -> None:
+    """Forget what :func:`check_output` saw at ``path`` (its output was abandoned), or
+    everywhere (None: a new command starts)."""
+    if path is None:
+        _seen.clear()
+    else:
+        _seen.pop(_key(Path(path)), None)
 
 
 def _changed_since_check(path: Path, option: str) -> None:

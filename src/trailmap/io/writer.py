@@ -27,7 +27,7 @@ from rosbags.typesys.store import Typestore
 
 from trailmap import __version__
 from trailmap.errors import InputError
-from trailmap.fileio import check_output, place_output
+from trailmap.fileio import check_output, forget_checks, place_output
 from trailmap.geometry import quaternion_of
 from trailmap.io.reader import LogFormat, add_tf_types
 
@@ -429,6 +429,7 @@ class LogWriter:
 
     def abort(self) -> None:
         """Drop the partial output."""
+        forget_checks(self.path)
         try:
             if self.format == "mcap":
                 self._stream.close()

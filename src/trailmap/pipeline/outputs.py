@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from trailmap.fileio import check_output, place_output, strict_json, write_json
+from trailmap.fileio import check_output, forget_checks, place_output, strict_json, write_json
 from trailmap.io.mapfile import (
     MAP_TOPIC,
     NPZ_NAME,
@@ -127,6 +127,7 @@ def write_staged(folder: str | os.PathLike, kind: str, write: Callable[[Path], N
         write(tmp)
         place_output(tmp, folder, f"{kind} folder")
     except BaseException:
+        forget_checks(folder)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
