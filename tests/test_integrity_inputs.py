@@ -233,6 +233,23 @@ def test_prune_waits_for_no_running_build(tmp_path):
     assert not entry.path.exists()
 
 
+def test_info_json_carries_a_checksum(tmp_path):
+    """An entry's info.json verifies its own content: a changed value makes it unreadable (the
+    entry is still the cache's by its manifest); one without a checksum (written before it
+    had one) is read as it is."""
+    cache = StageCache(tmp_path / "c")
+    e = _entry(cache, "terrain", "a" * 32)
+    assert e.info_json()["log"] == "x.mcap"
+    info = e.path / "info.json"
+    body = json.loads(info.read_text())
+    info.write_text(json.dumps({**body, "log": "y.mcap"}))
+    assert e.info_json() == {} and e.is_own()
+    body.pop("checksum")
+    info.write_text(json.dumps(body))
+    assert e.info_json()["log"] == "x.mcap"
+    cache.close()
+
+
 def test_a_damaged_topic_digest_memo_is_recomputed(tmp_path):
     """The topic-digest memo carries its SHA-256 in its name; a flipped byte in it is found,
     the digests are computed again from the log (the same ones) and the memo rewritten."""

@@ -80,7 +80,8 @@ _LOCK = ".lock"
 _STAGE_RE = re.compile(r"^[a-z][a-z_]*$")
 _KEY_RE = re.compile(r"^[0-9a-f]{32}$")
 _PARTIAL_RE = re.compile(r"^\..+\.\d+\.partial$")  # atomic_write_bytes' temporary name
-_MEMO_RE = re.compile(r"^[0-9a-f]{32}(\.[a-z]+)?\.[0-9a-f]{16}\.(json|npz)$")
+# a memo: <32 hex>[.<kind>].<digest>.<json|npz> (without the digest: written before memos had one)
+_MEMO_RE = re.compile(r"^[0-9a-f]{32}(\.[a-z]+)?(\.[0-9a-f]{16})?\.(json|npz)$")
 
 
 class CacheCorruption(Exception):
@@ -257,14 +258,16 @@ class CacheEntry:
         return dict(m.get("summary", {})) if m else {}
 
     def info_json(self) -> dict[str, Any]:
-        """info.json as written by :meth:`start` ({} when absent, unreadable or damaged)."""
+        """info.json as written by :meth:`start` ({} when absent, unreadable or damaged; one
+        written before info.json had a checksum is taken as it is)."""
         try:
             data = json.loads((self.path / _INFO).read_text())
         except (OSError, ValueError):
             return {}
-        if not isinstance(data, dict) or data.pop("checksum", None) != _json_checksum(data):
+        if not isinstance(data, dict):
             return {}
-        return data
+        checksum = data.pop("checksum", None)
+        return data if checksum in (None, _json_checksum(data)) else {}
 
     def is_own(self) -> bool:
         """Whether this folder is an entry the cache made: its verified info.json or manifest
