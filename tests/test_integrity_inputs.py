@@ -342,6 +342,26 @@ def test_a_file_made_at_a_log_output_while_writing_is_kept(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap", "run.new.mcap"]
 
 
+def test_a_file_made_at_a_checkpoint_output_while_training_is_kept(tmp_path):
+    """save_checkpoint after the command's start check: a file that appeared at the path
+    meanwhile stays, the checkpoint is written beside it (``model.new.pt``)."""
+    import torch
+
+    from trailmap.fileio import check_output, forget_checks
+    from trailmap.perception.trailnet import save_checkpoint
+
+    path = tmp_path / "model.pt"
+    forget_checks()
+    check_output(path, "model checkpoint", folder=False, same_kind=lambda p: False)
+    path.write_text("the user's notes\n")
+    with pytest.raises(InputError, match=r"model\.new\.pt"):
+        save_checkpoint({"state_dict": {"w": torch.zeros(2)}}, path)
+    assert path.read_text() == "the user's notes\n"
+    ckpt = torch.load(tmp_path / "model.new.pt", map_location="cpu", weights_only=True)
+    assert torch.equal(ckpt["state_dict"]["w"], torch.zeros(2))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.new.pt", "model.pt"]
+
+
 def test_simulate_adds_only_to_its_own_exports(tmp_path):
     """An export's data.yaml is marked; an earlier export (before the mark: the same classes
     and splits) is recognised too; a user's dataset is not."""

@@ -265,8 +265,18 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
 
 
 def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> Path:
-    """Write a checkpoint dict atomically."""
-    return atomic_torch_save(ckpt, path)
+    """Write a checkpoint dict atomically, put in place by
+    :func:`trailmap.fileio.place_output` (a file that appeared at ``path`` since the command
+    checked it is left as it is, and the checkpoint kept beside it)."""
+    from trailmap.fileio import place_output
+
+    path = Path(path)
+    staged = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    try:
+        atomic_torch_save(ckpt, staged)
+        return place_output(staged, path, "model checkpoint")
+    finally:
+        staged.unlink(missing_ok=True)
 
 
 def _looks_like_torch_file(path: Path) -> bool:
