@@ -120,8 +120,6 @@ CASES = [
                         "0"], "--start inf 0 0"),
     ("sweep-goal-huge", ["sweep-weights", "m", "--start", "0", "0", "0", "--goal", "-1e300",
                          "0", "0"], "give a finite point"),
-    ("sweep-jobs", ["sweep-weights", "m", "--start", "0", "0", "0", "--goal", "1", "1", "1",
-                    "--jobs", "1000"], "--jobs 1000: at most"),
     ("prune-older-than-nan", ["cache", "--prune", "--older-than", "nan", "--cache-dir", "."],
      "--older-than nan"),
     ("prune-older-than-inf", ["cache", "--prune", "--older-than", "inf", "--cache-dir", "."],
@@ -171,6 +169,17 @@ def test_bad_input_is_one_error_line_before_any_work(inputs, argv, expect):
     assert expect in lines[0], text
     assert "folder folder" not in lines[0]
     assert _state(inputs) == before, f"files changed: {text}"
+
+
+def test_jobs_are_capped_at_the_cpus_available(capsys):
+    """``--jobs 1000`` starts as many worker processes as there are CPUs to run them, and says
+    so; a number within that is kept."""
+    from trailmap.cli.common import check_jobs
+
+    cpus = len(os.sched_getaffinity(0))
+    assert check_jobs(1000) == cpus
+    assert f"--jobs 1000: {cpus} CPUs available here" in capsys.readouterr().err
+    assert check_jobs(1) == 1 and "note" not in capsys.readouterr().err
 
 
 # -- the cache: prune ---------------------------------------------------------------------------

@@ -418,13 +418,14 @@ def check_point(option: str, xyz: tuple[float, float, float] | None) -> None:
 
 
 def check_jobs(jobs: int) -> int:
-    """TrailmapError for more worker processes than this process may run on CPUs."""
+    """``jobs`` capped at the CPUs this process may run on, with a note when it is (the results
+    do not depend on the number of worker processes)."""
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     cpus = max(1, cpus or 1)
     if jobs > cpus:
-        raise TrailmapError(f"--jobs {jobs}: at most {cpus} here (the CPUs available to "
-                            f"trailmap; give --jobs {cpus} or fewer)")
-    return jobs
+        console.print(f"[yellow]note:[/] --jobs {jobs}: {cpus} CPUs available here; running "
+                      f"{cpus} worker processes", highlight=False)
+    return min(jobs, cpus)
 
 
 def check_paths(outputs: list[Path | None], inputs: list[Path | str | None], *,

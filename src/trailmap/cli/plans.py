@@ -203,7 +203,7 @@ def sweep_weights(
     """The paper's Table I study: plan and drive at each weight w, several seeds each."""
     check_point("--goal", goal)
     check_point("--start", start)
-    check_jobs(jobs)
+    jobs = check_jobs(jobs)
     check_paths([out_dir], [log_or_map, config], cache_dir=cache_dir, no_cache=no_cache,
                 cache_beside=out_dir)
     try:
