@@ -407,7 +407,9 @@ def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, delay_s
     _, err = p.communicate(timeout=300)
     err = err.decode()
     assert "Traceback" not in err and "Error" not in err, err
-    assert "interrupted" in err, err
+    # (or, on a slow start, the signal came before the interpreter's own handler: killed by it
+    # with nothing printed)
+    assert "interrupted" in err or (p.returncode == -signal.SIGINT and not err.strip()), err
     if delay_s >= 3.0:  # in the world's build: once a segmentation fault in the shutdown
         assert p.returncode == 130, err
     assert not list(tmp_path.iterdir())
