@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from trailmap.configfile import load_yaml, validation_message
 from trailmap.errors import ConfigError
@@ -18,6 +18,7 @@ from trailmap.perception.params import SegmenterParams, SemanticCloudParams, Tra
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
 from trailmap.resources import resolve, shipped, shipped_model
 from trailmap.robot import DEFAULT_PROFILE
+from trailmap.settings import Settings
 from trailmap.terrain.params import TerrainParams
 from trailmap.types import DEFAULT_WEIGHT
 
@@ -27,10 +28,8 @@ DEFAULT_MODEL = shipped_model()
 """The shipped trailnet model: the segmenter's model when the config names none."""
 
 
-class TopicsConfig(BaseModel):
+class TopicsConfig(Settings):
     """Topic per role; unset roles are detected from message types and names."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     lidar: str | None = None
     rgb: str | None = None
@@ -44,29 +43,23 @@ class TopicsConfig(BaseModel):
         return {k: v for k, v in self.model_dump().items() if v}
 
 
-class FusionConfig(BaseModel):
+class FusionConfig(Settings):
     """Fusion C = w·Cs + (1 − w)·Cg; the field test used w = 0.75."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     weight: float = Field(DEFAULT_WEIGHT, ge=0.0, le=1.0)
 
 
-class SweepConfig(BaseModel):
+class SweepConfig(Settings):
     """The weight study (``trailmap sweep-weights``): weights w in [0, 1], runs (seeds) per
     weight, RRT* samples per run (an iteration limit and no time limit: repeatable)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     weights: tuple[float, ...] = Field((0.0, 0.25, 0.5, 0.75, 1.0), min_length=1)
     runs: int = Field(5, ge=1)
     iterations: int = Field(6000, ge=100)
 
 
-class PipelineConfig(BaseModel):
+class PipelineConfig(Settings):
     """All settings of a trailmap run."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     robot: str = DEFAULT_PROFILE
     topics: TopicsConfig = TopicsConfig()

@@ -26,6 +26,7 @@ from trailmap.cli.common import (
     Recover,
     RgbTopic,
     app,
+    check_paths,
     console,
     out,
     progress_bar,
@@ -114,6 +115,9 @@ def simulate(
     if fmt is not None and len(out_paths) > 1:
         raise TrailmapError("--format applies to a single --out; name each output by extension")
     outputs = [Output(p, fmt or format_from_path(p)) for p in out_paths]
+    # inputs given as files (a shipped name is no path of the user's)
+    given = [p for p in (world, sim_config, robot) if p is not None and Path(p).exists()]
+    check_paths([*out_paths, dataset], given)
     check_simulation_outputs(outputs, dataset, overwrite=overwrite)
     world_cfg = load_world(world)
     if world_seed is not None:

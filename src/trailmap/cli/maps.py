@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -31,6 +32,7 @@ from trailmap.cli.common import (
     _pipeline,
     _Progress,
     app,
+    check_paths,
     choice_type,
     console,
     field_choices,
@@ -80,8 +82,10 @@ def terrain(
     force: Force = None,
 ) -> None:
     """CMU terrain analysis of the LiDAR scans only: terrain clouds (height above ground)."""
-    cfg = _config(config)
     out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
+    check_paths([out_path], [*logs, config], cache_dir=cache_dir, no_cache=no_cache,
+                cache_beside=out_path)
+    cfg = _config(config)
     overrides = topic_overrides(lidar=lidar_topic, odometry=odometry_topic)
     with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
                                             progress, overwrite) as pipe:
@@ -153,6 +157,8 @@ def build_map(
     force: Force = None,
 ) -> None:
     """Fuse semantics and terrain geometry of a log into one global traversability map."""
+    check_paths([out_dir], [*logs, config, model], cache_dir=cache_dir, no_cache=no_cache,
+                cache_beside=out_dir)
     cfg = _config(config, fusion__weight=weight, segmenter__backend=segmenter,
                   segmenter__model=model, **_registration_options(registration))
     overrides = topic_overrides(
@@ -267,6 +273,9 @@ def cache_cmd(
 
     if stage is not None and stage not in STAGES:
         raise TrailmapError(f"--stage {stage}: use one of {', '.join(STAGES)}")
+    if older_than is not None and not (math.isfinite(older_than) and older_than >= 0):
+        raise TrailmapError(f"--older-than {older_than}: give a number of days, 0 or more "
+                            "(e.g. --older-than 30)")
     root = cache_dir or StageCache.default_root(Path.cwd() / "x")
     cache = StageCache(root)
     if prune:

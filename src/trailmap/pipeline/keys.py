@@ -8,9 +8,10 @@
   (every chunk checked against its CRC, a damaged one an error or, with ``--recover``, dropped),
   in a pass without decoding. A damaged file thus never keys like the intact one, and a run that
   finds damage keeps nothing it computed (``Pipeline.__exit__``). The result is memoised under
-  the cache root by each file's (path, size, mtime, ctime, inode) with a digest of its own
-  content, so repeated runs on an unchanged file do not read it again and a changed file (its
-  ctime changes even when its mtime is set back) or a damaged memo is never reused.
+  the cache root by each file's (path, size, mtime, ctime, inode), the memo carrying the
+  SHA-256 of its content in its name, so repeated runs on an unchanged file do not read it
+  again and a changed file (its ctime changes even when its mtime is set back) or a damaged
+  memo is never reused.
 - A config section enters as its canonical JSON (:func:`stage_key` of a pydantic model dump).
 - Each stage has a code version (its declaration in :mod:`trailmap.pipeline.graph`): a change
   in what a stage computes bumps it and invalidates that stage and everything after it, as
@@ -26,8 +27,8 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from trailmap.fileio import write_json
 from trailmap.io import LogReader
+from trailmap.pipeline.cache import read_memo, write_memo
 
 if TYPE_CHECKING:
     from trailmap.config import PipelineConfig
@@ -90,12 +91,6 @@ def _stat_id(paths: Iterable[Path], recover: bool) -> str:
     return h.hexdigest()
 
 
-def _memo_check(stat_id: str, digests: Mapping[str, str]) -> str:
-    """Digest of a memo's content, stored with it: a memo that does not match is not used."""
-    body = json.dumps({"stat": stat_id, "digests": dict(digests)}, sort_keys=True)
-    return hashlib.blake2b(body.encode(), digest_size=16).hexdigest()
-
-
 def topic_digests(
     reader: LogReader, topics: Iterable[str], memo: Callable[[str], Path] | None, *,
     recover: bool = False,
@@ -108,19 +103,17 @@ def topic_digests(
     read.
     """
     wanted = sorted(set(topics))
-    memo_path, stat_id = None, ""
+    memo_path = None
     known: dict[str, str] = {}
     if memo is not None:
-        stat_id = _stat_id(reader.paths, recover)
-        memo_path = memo(f"{stat_id}.json")
+        memo_path = memo(f"{_stat_id(reader.paths, recover)}.json")
+        raw = read_memo(memo_path)
         try:
-            data = json.loads(memo_path.read_text())
-            if isinstance(data, dict) and isinstance(data.get("digests"), dict):
-                got = {k: v for k, v in data["digests"].items() if isinstance(v, str)}
-                if data.get("check") == _memo_check(stat_id, got):
-                    known = got
-        except (OSError, ValueError):
-            known = {}
+            data = json.loads(raw) if raw is not None else {}
+        except ValueError:
+            data = {}
+        if isinstance(data, dict):
+            known = {k: v for k, v in data.items() if isinstance(v, str)}
     missing = [t for t in wanted if t not in known]
     if missing and (indexed := reader.index_digests(missing)) is not None:
         known.update(indexed)  # a read of the file's bytes without decompressing: not memoised
@@ -134,10 +127,6 @@ def topic_digests(
             h.update(data)
         known.update({t: h.hexdigest() for t, h in hashes.items()})
     if missing and memo_path is not None:
-        try:
-            memo_path.parent.mkdir(parents=True, exist_ok=True)
-            write_json(memo_path, {"digests": known, "check": _memo_check(stat_id, known),
-                                   "paths": [os.fspath(p) for p in reader.paths]})
-        except OSError:
-            pass  # the memo is an optimisation only
+        body = {**known, "_paths": [os.fspath(p) for p in reader.paths]}
+        write_memo(memo_path, (json.dumps(body, indent=1) + "\n").encode())
     return {t: known[t] for t in wanted}

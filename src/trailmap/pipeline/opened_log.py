@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from trailmap.errors import ConfigKeyError, InputError
-from trailmap.fileio import atomic_write_bytes
 from trailmap.io import (
     LogReader,
     load_tf,
@@ -22,7 +21,7 @@ from trailmap.io import (
     roles_for,
     sensor_frame,
 )
-from trailmap.pipeline.cache import npz_bytes
+from trailmap.pipeline.cache import load_npz_memo, save_npz_memo
 from trailmap.pipeline.context import RunContext
 from trailmap.pipeline.graph import KeyInputs
 from trailmap.pipeline.keys import stage_key, topic_digests
@@ -137,23 +136,21 @@ def open_run_log(ctx: RunContext, log, overrides: Mapping[str, str] | None, reco
 
 
 def _load_trajectory_memo(path: Path) -> tuple[Trajectory, list[str]] | None:
-    """A memoised trajectory and its pose report lines (None when absent or unreadable)."""
+    """A memoised trajectory and its pose report lines (None when absent, damaged or
+    unreadable: see :func:`~trailmap.pipeline.cache.load_npz_memo`)."""
+    z = load_npz_memo(path)
+    if z is None:
+        return None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            traj = Trajectory(z["stamps_ns"], z["positions"], z["quaternions"],
-                              str(z["frame_id"]), str(z["child_frame_id"]))
-            return traj, [str(line) for line in z["lines"]]
-    except (OSError, ValueError, KeyError):
+        traj = Trajectory(z["stamps_ns"], z["positions"], z["quaternions"],
+                          str(z["frame_id"]), str(z["child_frame_id"]))
+        return traj, [str(line) for line in z["lines"]]
+    except (ValueError, KeyError):
         return None
 
 
 def _save_trajectory_memo(path: Path, traj: Trajectory, lines: list[str]) -> None:
-    data = npz_bytes({"stamps_ns": traj.stamps_ns, "positions": traj.positions,
-                      "quaternions": traj.quaternions, "frame_id": np.array(traj.frame_id),
-                      "child_frame_id": np.array(traj.child_frame_id),
-                      "lines": np.array(lines, dtype=str)})
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, data)
-    except OSError:
-        pass  # the memo is an optimisation only
+    save_npz_memo(path, {"stamps_ns": traj.stamps_ns, "positions": traj.positions,
+                         "quaternions": traj.quaternions, "frame_id": np.array(traj.frame_id),
+                         "child_frame_id": np.array(traj.child_frame_id),
+                         "lines": np.array(lines, dtype=str)})

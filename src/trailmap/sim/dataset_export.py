@@ -21,6 +21,31 @@ class DatasetExporter:
     """
 
     SPLITS = ("train", "valid", "test")
+    MARK = "trailmap_export"  # the data.yaml key that marks this exporter's datasets
+
+    @classmethod
+    def is_export(cls, root: Path) -> bool:
+        """Whether ``root`` is an earlier export: its data.yaml has :attr:`MARK`, or (written
+        before the mark) exactly this exporter's classes and split folders."""
+        from trailmap.configfile import load_yaml
+        from trailmap.errors import TrailmapError
+
+        try:
+            data = load_yaml(root / "data.yaml")
+        except TrailmapError:
+            return False
+        return data.get(cls.MARK) is not None or {k: data.get(k) for k in cls._data()} == (
+            cls._data())
+
+    @staticmethod
+    def _data() -> dict:
+        return {
+            "train": "../train/images",
+            "val": "../valid/images",
+            "test": "../test/images",
+            "nc": NUM_CLASSES,
+            "names": list(CLASS_NAMES),
+        }
 
     def __init__(self, root: Path, prefix: str) -> None:
         self.root = Path(root)
@@ -85,13 +110,7 @@ class DatasetExporter:
         self.count += 1
 
     def close(self) -> int:
-        data = {
-            "train": "../train/images",
-            "val": "../valid/images",
-            "test": "../test/images",
-            "nc": NUM_CLASSES,
-            "names": list(CLASS_NAMES),
-        }
+        data = {**self._data(), self.MARK: "trailmap simulate"}
         tmp = self.root / ".data.yaml.tmp"
         tmp.write_text(yaml.safe_dump(data, sort_keys=False))
         os.replace(tmp, self.root / "data.yaml")

@@ -331,11 +331,10 @@ def check_simulation_outputs(outputs: Sequence[Output], dataset_dir: Path | None
                              overwrite: bool = False) -> None:
     """InputError (one line) for a log output or ground-truth folder that may not be written
     (see :func:`trailmap.io.writer.check_output_log`), or a dataset folder that is neither new,
-    empty nor a YOLO segmentation dataset (frames are added to one)."""
+    empty nor an earlier export of this simulator (frames are added to one)."""
     if dataset_dir is not None:
         check_output(dataset_dir, "YOLO segmentation dataset", folder=True,
-                     same_kind=lambda p: (p / "data.yaml").is_file(), overwrite=True,
-                     option="--dataset")
+                     same_kind=DatasetExporter.is_export, overwrite=True, option="--dataset")
     for o in outputs:
         check_output_log(o.path, o.format, overwrite=overwrite)
         check_output(ground_truth_dir(o.path), "ground-truth folder", folder=True,

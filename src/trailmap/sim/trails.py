@@ -6,6 +6,7 @@ points, resampled every ``TRAIL_SPACING`` m; a route is its trails' centre lines
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -133,6 +134,21 @@ class TrailIndex:
         self.tree = cKDTree(self.xy)
 
     def query(self, xy: np.ndarray):
-        d, i = self.tree.query(xy, workers=-1)
+        """Nearest samples of ``xy`` ((n, 2), m), in chunks on a thread per CPU. The threads
+        are an executor's, not ``query(workers=-1)``'s: a Ctrl-C waits for the running chunks
+        (a fraction of a second) instead of leaving threads on a tree that the interpreter's
+        shutdown frees under them (a segmentation fault)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        xy = np.asarray(xy, dtype=np.float64)
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        n = max(1, min(cpus, len(xy) // 50_000))
+        if n == 1:
+            d, i = self.tree.query(xy)
+        else:
+            with ThreadPoolExecutor(n, thread_name_prefix="trailmap-trail-index") as pool:
+                parts = list(pool.map(self.tree.query, np.array_split(xy, n)))
+            d = np.concatenate([p[0] for p in parts])
+            i = np.concatenate([p[1] for p in parts])
         return d, self.width[i], self.rough[i]
 
