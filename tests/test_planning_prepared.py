@@ -209,6 +209,30 @@ def test_convergence_window_grows_with_the_search():
     assert res.iterations == ref_iter + max(300, ref_iter)
 
 
+def test_a_covered_small_map_stops_soon_at_the_cost_of_the_fixed_window():
+    pts = grid(16.0, 0.5)
+    t = np.where(np.hypot(pts[:, 0] - 9.0, pts[:, 1] - 7.0) < 2.5, 0.0, 0.6)  # grass, a rock
+    base = params(max_iterations=60_000, convergence_window=20_000)
+    pmap = prepare_map(pts, t, base)
+    fixed = plan_on_map(pmap, (1, 1), (15, 15), base.model_copy(
+        update={"convergence_pool_factor": 0.0}))
+    quick = plan_on_map(pmap, (1, 1), (15, 15), base)
+    assert fixed.stop_reason == quick.stop_reason == "converged"
+    last = quick.cost_history[-1][1]
+    assert fixed.iterations >= 20_000 and quick.iterations < fixed.iterations / 2
+    assert quick.iterations - last >= base.convergence_min_window
+    steps = [h[1:] for h in quick.cost_history]  # (iteration, cost): the same search
+    assert quick.cost == fixed.cost and steps == [h[1:] for h in fixed.cost_history][
+        : len(steps)]
+    assert fixed.cost_history[-1][1] < quick.iterations  # nothing cheaper came later
+    # it stopped with the tree holding most points of the informed set
+    focal = np.linalg.norm(pmap.points - quick.start, axis=1)
+    focal += np.linalg.norm(pmap.points - quick.goal, axis=1)
+    informed = np.flatnonzero(pmap.usable & (focal <= quick.cost))
+    share = np.isin(informed, quick.tree_indices).mean()
+    assert share >= base.convergence_coverage
+
+
 def test_time_budget_counts_preparation_and_is_used_up():
     pts = grid(40.0, 0.25)
     t = field_t(pts)

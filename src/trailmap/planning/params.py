@@ -121,6 +121,27 @@ class PlannerParams(_Frozen):
     convergence_ratio: float = Field(
         1.0, ge=0, description="Window growth with the search (see convergence_window)."
     )
+    convergence_pool_factor: float = Field(
+        3.0,
+        ge=0,
+        description=(
+            "Once the tree covers the informed set (convergence_coverage of its points are "
+            "vertices), the window shrinks to this many samples per point of that set (at "
+            "least convergence_min_window, at most convergence_window; still at least "
+            "convergence_ratio x the iteration of the last fall): a tree that holds the whole "
+            "set only rewires, and a plateau over several samples per point is its optimum. "
+            "0: off (the fixed window only)."
+        ),
+    )
+    convergence_coverage: float = Field(
+        0.9,
+        gt=0,
+        le=1,
+        description="Share of the informed set's points in the tree that counts as covered.",
+    )
+    convergence_min_window: int = Field(
+        1000, ge=1, description="Shortest window on a covered informed set (iterations)."
+    )
     convergence_rel_tol: float = Field(1e-3, ge=0, description="Relative cost change (see above).")
     stall_iterations: int | None = Field(
         20_000,

@@ -1266,6 +1266,21 @@ class _Search:
             pmap.free_measure, params.rrt_dimension, params.rewire_factor
         )
 
+    def _covered_window(self, n_pool: int) -> float:
+        """Convergence window (iterations) once the tree covers a sample pool of ``n_pool``
+        points: convergence_pool_factor samples per point, within [convergence_min_window,
+        convergence_window]; inf when that rule is off."""
+        p = self.p
+        if p.convergence_window is None or p.convergence_pool_factor <= 0:
+            return math.inf
+        w = max(p.convergence_min_window, p.convergence_pool_factor * n_pool)
+        return min(p.convergence_window, w)
+
+    def _covers(self, pool: np.ndarray) -> bool:
+        """Whether the tree holds convergence_coverage of the pool's points."""
+        need = self.p.convergence_coverage * len(pool)
+        return int(np.count_nonzero(self.in_tree[pool])) >= need
+
     def _tube(self, kd_xy: cKDTree, radius: float, weights: np.ndarray) -> np.ndarray:
         """Map points within ``radius`` (horizontally) of the best path, with weight > 0."""
         path = self.pmap.points[self.tree.midx[self.tree.branch(self.goal_vertex)]]
@@ -1402,6 +1417,9 @@ class _Search:
         stall = p.stall_iterations or math.inf
         rel_tol = p.convergence_rel_tol
         ref_cost, ref_iter = math.inf, 0
+        pool = np.flatnonzero(weights > 0)  # the points the samples come from
+        cov_window = self._covered_window(len(pool))
+        cov_next = 0  # iteration of the next coverage test
         last_add = 0
         best = math.inf
         it = 0
@@ -1413,13 +1431,16 @@ class _Search:
             if now >= deadline:
                 self.stop_reason = "time"
                 break
-            if (
-                window is not None
-                and best < math.inf
-                and (it - ref_iter >= max(window, ratio * ref_iter))
-            ):
-                self.stop_reason = "converged"
-                break
+            if window is not None and best < math.inf:
+                still = it - ref_iter
+                if still >= max(window, ratio * ref_iter):
+                    self.stop_reason = "converged"
+                    break
+                if still >= max(cov_window, ratio * ref_iter) and it >= cov_next:
+                    if self._covers(pool):
+                        self.stop_reason = "converged"
+                        break
+                    cov_next = it + max(256, len(pool) // 4)
             if it - last_add >= stall:
                 self.stop_reason = "stalled"
                 break
@@ -1529,10 +1550,12 @@ class _Search:
                         if focal is None:
                             focal = np.linalg.norm(pts - pts[self.start_index], axis=1)
                             focal += np.linalg.norm(pts - goal_pt, axis=1)
-                        pool = np.flatnonzero((focal <= best) & (weights > 0))
-                        if len(pool):
-                            sampler.set_pool(pool)
+                        informed = np.flatnonzero((focal <= best) & (weights > 0))
+                        if len(informed):
+                            sampler.set_pool(informed)
                             informed_cost = best
+                            pool = informed
+                            cov_window = self._covered_window(len(pool))
                     if p.trail_bias > 0 and sampler.trail_mask is None:  # from the first path
                         sampler.set_trail(trail_points(weights, p.trail_quantile), p.trail_bias)
                     if retube:
