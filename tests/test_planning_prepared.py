@@ -199,7 +199,8 @@ def test_pluggable_edge_validator_is_obeyed():
 def test_convergence_window_grows_with_the_search():
     pts = grid(40.0, 0.5)
     t = field_t(pts)
-    p = params(max_iterations=60_000, convergence_window=300, convergence_rel_tol=1e-3)
+    p = params(max_iterations=60_000, convergence_window=300, convergence_rel_tol=1e-3,
+               continuous_refine=False)
     res = plan_path(pts, t, (2, 2), (38, 38), p)
     assert res.stop_reason == "converged"
     ref_cost, ref_iter = np.inf, 0  # replay the rule on the history
@@ -212,7 +213,7 @@ def test_convergence_window_grows_with_the_search():
 def test_a_covered_small_map_stops_soon_at_the_cost_of_the_fixed_window():
     pts = grid(16.0, 0.5)
     t = np.where(np.hypot(pts[:, 0] - 9.0, pts[:, 1] - 7.0) < 2.5, 0.0, 0.6)  # grass, a rock
-    base = params(max_iterations=60_000, convergence_window=20_000)
+    base = params(max_iterations=60_000, convergence_window=20_000, continuous_refine=False)
     pmap = prepare_map(pts, t, base)
     fixed = plan_on_map(pmap, (1, 1), (15, 15), base.model_copy(
         update={"convergence_pool_factor": 0.0}))
@@ -233,15 +234,20 @@ def test_a_covered_small_map_stops_soon_at_the_cost_of_the_fixed_window():
     assert share >= base.convergence_coverage
 
 
-def test_time_budget_counts_preparation_and_is_used_up():
+@pytest.mark.parametrize("refine", [False, True])
+def test_time_budget_counts_preparation_and_is_used_up(refine):
     pts = grid(40.0, 0.25)
     t = field_t(pts)
-    p = PlannerParams(max_iterations=None, convergence_window=None, time_budget_s=0.6)
+    p = PlannerParams(
+        max_iterations=None, convergence_window=None, time_budget_s=0.6, continuous_refine=refine
+    )
     res = plan_path(pts, t, (2, 2), (38, 38), p)
     assert res.stop_reason == "time"
     assert res.timing.prepare_s > 0
     assert res.timing.total_s == pytest.approx(res.timing.prepare_s + res.timing.search_s)
-    assert 0.6 <= res.timing.total_s < 1.6  # not early; the 5 % figure is in the benchmark
+    # not early (the search leaves the refinement its share); the 5 % figure is in the bench
+    share = p.refine_budget_share if refine else 0.0
+    assert 0.6 * (1.0 - share) <= res.timing.total_s < 1.6
 
 
 def test_prepared_map_key_follows_content_and_preparation_settings():

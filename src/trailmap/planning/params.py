@@ -195,6 +195,27 @@ class PlannerParams(_Frozen):
             "the quantile count only when nothing lies above it)."
         ),
     )
+    continuous_refine: bool = Field(
+        True,
+        description=(
+            "Refine the best path below the map-point lattice: shortcuts and continuous "
+            "vertex moves, each vertex taking the height and T of its nearest planning point, "
+            "on the same edge cost, step boundary and edge check "
+            "(:mod:`trailmap.planning.refine`). Run on the path at the first solution and "
+            "whenever the search's iteration count has doubled since the last time, and on "
+            "the final path; a cheaper refined path is the plan. False: vertices are map "
+            "points only (the paper)."
+        ),
+    )
+    refine_budget_share: float = Field(
+        0.05,
+        ge=0,
+        lt=1,
+        description=(
+            "Share of time_budget_s kept for refining the final path: the search stops that "
+            "much earlier when the clock stops it."
+        ),
+    )
     rewire_factor: float = Field(
         1.1, gt=0, description="Multiplies the RRT* gamma computed from the free-space measure."
     )
@@ -231,11 +252,12 @@ class PlannerParams(_Frozen):
     @classmethod
     def paper_literal(cls, **overrides) -> PlannerParams:
         """The paper read literally: far samples discarded, edges checked at their nodes only,
-        samples proportional to T without a trail share."""
+        samples proportional to T without a trail share, vertices on map points only."""
         values = {
             "reject_far_samples": True,
             "edge_check": "nodes",
             "trail_bias": 0.0,
+            "continuous_refine": False,
             **overrides,
         }
         return cls(**values)

@@ -1,0 +1,161 @@
+"""Edge costs (paper form) and the vectorised edge check on a prepared map (map frame, m)."""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from trailmap.planning.follower import segment_offsets
+from trailmap.planning.params import PlannerParams
+from trailmap.planning.prepared import PreparedMap
+from trailmap.planning.results import PlanningError
+
+
+def edge_costs(
+    d: np.ndarray,
+    t_a: np.ndarray,
+    t_b: np.ndarray,
+    weight: float,
+    form: str = "paper",
+) -> np.ndarray:
+    """Edge costs for lengths ``d`` (m) between nodes with traversability ``t_a``, ``t_b``.
+
+    'paper': d + W / mean(T), and d alone when both ends have T = 1.
+    'per_metre': d * (1 + W * (1 / mean(T) - 1)).
+    """
+    d = np.asarray(d, dtype=np.float64)
+    mean_t = np.maximum(0.5 * (np.asarray(t_a) + np.asarray(t_b)), 1e-9)
+    if form == "paper":
+        both_one = (np.asarray(t_a) >= 1.0) & (np.asarray(t_b) >= 1.0)
+        return np.where(both_one, d, d + weight / mean_t)
+    if form == "per_metre":
+        return d * (1.0 + weight * (1.0 / mean_t - 1.0))
+    raise ValueError(f"unknown cost form {form!r}")
+
+
+class EdgeValidator(Protocol):
+    """Anything that says which edges are valid: ``check_from(a, b)`` takes a point ``a`` (3,)
+    and end points ``b`` (k, 3) (map frame, m) and returns (k,) bools. Both end points are
+    usable planning points. Pass one to :func:`plan_on_map` to replace the default
+    :class:`EdgeChecker`; to add a rule to it, call the default's ``check_from`` inside."""
+
+    def check_from(self, a: np.ndarray, b: np.ndarray) -> np.ndarray: ...
+
+
+class EdgeChecker:
+    """Vectorised edge validity on a :class:`PreparedMap` (map frame, metres).
+
+    'segment': an edge is valid when no obstacle point lies within ``pmap.clearance_m`` of it
+    (horizontal distance, inside the vertical corridor around the edge) and every point sampled
+    along it every ``max_gap_m / 4`` lies within ``max_gap_m / 2`` of a map point (no unmapped
+    gap). 'nodes': always valid (the end nodes are usable map points by construction).
+
+    Exact answers, fast: the map's :class:`EdgeRaster` holds, per cell, a lower bound on the
+    distance to the nearest obstacle and a height interval that is certainly within reach of a
+    map point. Samples the raster clears need no k-d tree query; only the rest are queried.
+    All settings come from the prepared map (``params`` is accepted for compatibility only).
+    """
+
+    def __init__(self, pmap: PreparedMap, params: PlannerParams | None = None) -> None:
+        self.pmap = pmap
+        s = pmap.settings
+        self.segment = s["edge_check"] == "segment"
+        self.hw = pmap.clearance_m
+        self.below = s["corridor_below_m"]
+        self.above = s["corridor_above_m"]
+        self.gap_radius = 0.5 * pmap.max_gap_m
+        self.step = 0.25 * pmap.max_gap_m
+        self.need_clear = self.hw + 0.5 * self.step
+        r = pmap.raster
+        if self.segment:
+            if r is None:
+                raise PlanningError("the prepared map has no edge raster: prepare it again")
+            self.h, self.inv_h, self.origin, self.shape = r.h, 1.0 / r.h, r.origin, r.shape
+            self.clear_ok = None if r.clear_lb is None else r.clear_lb >= self.need_clear
+            self.cov_lo, self.cov_hi = r.cov_lo, r.cov_hi
+            self.near_point = r.near_point
+            self.cell_max = np.array([r.shape[1] - 1, r.shape[0] - 1], dtype=np.intp)
+
+    def _exact_obstacle(self, a: np.ndarray, seg: np.ndarray, l_max: float) -> np.ndarray:
+        """Rows of ``seg`` (edges from ``a``) with an obstacle point in the robot corridor."""
+        cand = self.pmap.obstacle_kd.query_ball_point(a[:2], l_max + self.hw)
+        if not cand:
+            return np.zeros(len(seg), dtype=bool)
+        idx = np.asarray(cand, dtype=np.intp)
+        rel = self.pmap.obstacle_xy[idx] - a[:2]
+        t, ex, ey = segment_offsets(rel, seg[:, :2])
+        dz = (self.pmap.obstacle_z[idx] - a[2])[None, :] - t * seg[:, 2:3]
+        hit = (ex * ex + ey * ey <= self.hw * self.hw) & (dz >= -self.below) & (dz <= self.above)
+        return hit.any(axis=1)
+
+    def check_from(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        *,
+        on_map: bool = False,
+        obstacles: bool = True,
+        gaps: bool = True,
+    ) -> np.ndarray:
+        """Validity (k,) of the k edges from point ``a`` (3,) to each row of ``b`` (k, 3).
+
+        ``on_map=True`` promises that all end points lie within the map's horizontal bounds
+        (true for edges between map points), which skips the bounds test. ``obstacles`` /
+        ``gaps`` False leave that half of the check out (for diagnostics).
+        """
+        k = len(b)
+        valid = np.ones(k, dtype=bool)
+        if not self.segment or k == 0:
+            return valid
+        seg = b - a
+        l_max = math.sqrt(float(np.einsum("ij,ij->i", seg, seg).max()))
+        ns = max(1, math.ceil(l_max / self.step))
+        frac = np.arange(ns + 1, dtype=np.float64) / ns
+        samples = a + frac[None, :, None] * seg[:, None, :]  # (k, ns + 1, 3)
+        cell = (samples[..., :2] - self.origin) * self.inv_h
+        ny, nx = self.shape
+        inside = None
+        if not on_map:
+            inside = (cell[..., 0] >= 0) & (cell[..., 0] < nx) & (cell[..., 1] >= 0)
+            inside &= cell[..., 1] < ny
+            if inside.all():
+                inside = None
+            else:
+                np.clip(cell[..., 0], 0, nx - 1, out=cell[..., 0])
+                np.clip(cell[..., 1], 0, ny - 1, out=cell[..., 1])
+        g = cell.astype(np.intp)  # truncation = floor for the non-negative cells
+        np.minimum(g, self.cell_max, out=g)
+        flat = g[..., 1] * nx + g[..., 0]
+        if obstacles and self.clear_ok is not None:
+            fast = self.clear_ok[flat]
+            if inside is not None:
+                fast &= inside
+            fast = fast.all(axis=1)
+            if not fast.all():
+                rows = np.flatnonzero(~fast)
+                valid[rows[self._exact_obstacle(a, seg[rows], l_max)]] = False
+        if not gaps:
+            return valid
+        z = samples[..., 2]
+        sure = (z >= self.cov_lo[flat]) & (z <= self.cov_hi[flat])
+        if inside is not None:
+            sure &= inside
+        sure[~valid] = True
+        if not sure.all():
+            r, c = np.nonzero(~sure)
+            q = samples[r, c]
+            if self.near_point is not None:  # the point of the nearest occupied cell
+                dq = q - self.pmap.points[self.near_point[flat[r, c]]]
+                far = np.einsum("ij,ij->i", dq, dq) > self.gap_radius * self.gap_radius
+                r, q = r[far], q[far]
+            if len(r):
+                dist, _ = self.pmap.kd.query(q, distance_upper_bound=self.gap_radius)
+                valid[r[~np.isfinite(dist)]] = False
+        return valid
+
+    def check(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Validity of the single edge a -> b."""
+        return bool(self.check_from(np.asarray(a, float), np.asarray(b, float)[None, :])[0])
+
