@@ -66,6 +66,71 @@ def rewire_branch(tree: _Tree, points: np.ndarray, branch: np.ndarray, check, p)
             tree.reparent(v, int(branch[cand[i]]), float(c[i]))
 
 
+class _Focus:
+    """Where the samples come from once a path exists (the informed set, the trail and the
+    tube around the best path, see :class:`PlannerParams`), and the convergence window that
+    follows the size of the informed set and the tree's coverage of it."""
+
+    def __init__(self, pmap: PreparedMap, p: PlannerParams, s_idx: int, g_idx: int, rng) -> None:
+        self.pmap, self.p = pmap, p
+        self.s_idx, self.g_idx = s_idx, g_idx
+        self.weights = np.where(pmap.usable, pmap.traversability, 0.0)
+        self.sampler = _Sampler(self.weights, g_idx, p.goal_bias, p.sample_batch, rng)
+        self.focal: np.ndarray | None = None  # |x - start| + |x - goal| per map point
+        self.informed_cost = math.inf
+        self.tube_cost = math.inf
+        self.tube_r = p.path_tube_m or p.step_m
+        self.pool = np.flatnonzero(self.weights > 0)  # the points the samples come from
+        self.window = self._covered_window()
+        self.next_test = 0  # iteration of the next coverage test
+
+    def _covered_window(self) -> float:
+        """Convergence window (iterations) once the tree covers the pool: convergence_pool_factor
+        samples per pool point, within [convergence_min_window, convergence_window]; inf when
+        that rule is off."""
+        p = self.p
+        if p.convergence_window is None or p.convergence_pool_factor <= 0:
+            return math.inf
+        w = max(p.convergence_min_window, p.convergence_pool_factor * len(self.pool))
+        return min(p.convergence_window, w)
+
+    def covered(self, in_tree: np.ndarray, it: int) -> bool:
+        """Whether the tree holds convergence_coverage of the pool's points (tested at most
+        every quarter pool size of iterations)."""
+        if it < self.next_test:
+            return False
+        need = self.p.convergence_coverage * len(self.pool)
+        if int(np.count_nonzero(in_tree[self.pool])) >= need:
+            return True
+        self.next_test = it + max(256, len(self.pool) // 4)
+        return False
+
+    def wants_tube(self, cost: float) -> bool:
+        """Whether a path of ``cost`` is cheap enough to rebuild the tube around."""
+        return self.p.path_bias > 0 and cost < self.tube_cost * (1.0 - _INFORMED_REBUILD)
+
+    def update(self, best: float, path: np.ndarray | None) -> None:
+        """A new best lattice cost ``best``; ``path`` (K, 3) to rebuild the tube around."""
+        p, pts, sampler = self.p, self.pmap.points, self.sampler
+        if p.informed and best < self.informed_cost * (1.0 - _INFORMED_REBUILD):
+            if self.focal is None:
+                self.focal = np.linalg.norm(pts - pts[self.s_idx], axis=1)
+                self.focal += np.linalg.norm(pts - pts[self.g_idx], axis=1)
+            informed = np.flatnonzero((self.focal <= best) & (self.weights > 0))
+            if len(informed):
+                sampler.set_pool(informed)
+                self.informed_cost = best
+                self.pool = informed
+                self.window = self._covered_window()
+        if p.trail_bias > 0 and sampler.trail_mask is None:  # from the first path
+            sampler.set_trail(trail_points(self.weights, p.trail_quantile), p.trail_bias)
+        if path is not None:
+            tube = path_tube(self.pmap.kd_xy, path, self.tube_r, self.weights)
+            if len(tube):
+                sampler.set_tube(tube, p.path_bias)
+                self.tube_cost = best
+
+
 class _Search:
     """One RRT* run; see :func:`plan_path`."""
 
@@ -108,21 +173,6 @@ class _Search:
         self.gamma = params.gamma_m or rrt_radius_gamma(
             pmap.free_measure, params.rrt_dimension, params.rewire_factor
         )
-
-    def _covered_window(self, n_pool: int) -> float:
-        """Convergence window (iterations) once the tree covers a sample pool of ``n_pool``
-        points: convergence_pool_factor samples per point, within [convergence_min_window,
-        convergence_window]; inf when that rule is off."""
-        p = self.p
-        if p.convergence_window is None or p.convergence_pool_factor <= 0:
-            return math.inf
-        w = max(p.convergence_min_window, p.convergence_pool_factor * n_pool)
-        return min(p.convergence_window, w)
-
-    def _covers(self, pool: np.ndarray) -> bool:
-        """Whether the tree holds convergence_coverage of the pool's points."""
-        need = self.p.convergence_coverage * len(pool)
-        return int(np.count_nonzero(self.in_tree[pool])) >= need
 
     def best_path(self) -> tuple[np.ndarray, np.ndarray, float]:
         """The cheapest path found: points (K, 3), planning-point indices (K,), cost."""
@@ -248,13 +298,8 @@ class _Search:
                 self.on_improve(0.0, pts[[g_idx]].copy(), time.perf_counter() - self.t_begin)
             return
 
-        rng = np.random.default_rng(p.seed)
-        weights = np.where(usable, tmap, 0.0)
-        sampler = _Sampler(weights, g_idx, p.goal_bias, p.sample_batch, rng)
-        focal = None  # |x - start| + |x - goal| per map point, for the informed set
-        informed_cost = math.inf
-        tube_cost = math.inf
-        tube_r = p.path_tube_m or step
+        focus = _Focus(self.pmap, p, self.start_index, g_idx, np.random.default_rng(p.seed))
+        sampler = focus.sampler
         max_it = p.max_iterations or math.inf
         deadline = math.inf
         if p.time_budget_s is not None:  # the search leaves a share for the final refinement
@@ -265,9 +310,6 @@ class _Search:
         stall = p.stall_iterations or math.inf
         rel_tol = p.convergence_rel_tol
         ref_cost, ref_iter = math.inf, 0
-        pool = np.flatnonzero(weights > 0)  # the points the samples come from
-        cov_window = self._covered_window(len(pool))
-        cov_next = 0  # iteration of the next coverage test
         last_add = 0
         best = math.inf
         it = 0
@@ -284,11 +326,9 @@ class _Search:
                 if still >= max(window, ratio * ref_iter):
                     self.stop_reason = "converged"
                     break
-                if still >= max(cov_window, ratio * ref_iter) and it >= cov_next:
-                    if self._covers(pool):
-                        self.stop_reason = "converged"
-                        break
-                    cov_next = it + max(256, len(pool) // 4)
+                if still >= max(focus.window, ratio * ref_iter) and focus.covered(in_tree, it):
+                    self.stop_reason = "converged"
+                    break
             if it - last_add >= stall:
                 self.stop_reason = "stalled"
                 break
@@ -383,7 +423,7 @@ class _Search:
             if self.goal_vertex >= 0:
                 c_now = float(tree.cost[self.goal_vertex])
                 if c_now < best - 1e-12:
-                    retube = p.path_bias > 0 and c_now < tube_cost * (1.0 - _INFORMED_REBUILD)
+                    retube = focus.wants_tube(c_now)
                     if retube:  # rewire along the new path before reporting it
                         rewire_branch(tree, pts, tree.branch(self.goal_vertex), check, p)
                         c_now = float(tree.cost[self.goal_vertex])
@@ -396,23 +436,7 @@ class _Search:
                         self.refine_next = 2 * it
                     if best < ref_cost * (1.0 - rel_tol):
                         ref_cost, ref_iter = best, it
-                    if p.informed and best < informed_cost * (1.0 - _INFORMED_REBUILD):
-                        if focal is None:
-                            focal = np.linalg.norm(pts - pts[self.start_index], axis=1)
-                            focal += np.linalg.norm(pts - goal_pt, axis=1)
-                        informed = np.flatnonzero((focal <= best) & (weights > 0))
-                        if len(informed):
-                            sampler.set_pool(informed)
-                            informed_cost = best
-                            pool = informed
-                            cov_window = self._covered_window(len(pool))
-                    if p.trail_bias > 0 and sampler.trail_mask is None:  # from the first path
-                        sampler.set_trail(trail_points(weights, p.trail_quantile), p.trail_bias)
-                    if retube:
-                        branch = pts[tree.midx[tree.branch(self.goal_vertex)]]
-                        tube = path_tube(self.pmap.kd_xy, branch, tube_r, weights)
-                        if len(tube):
-                            sampler.set_tube(tube, p.path_bias)
-                            tube_cost = best
+                    branch = pts[tree.midx[tree.branch(self.goal_vertex)]] if retube else None
+                    focus.update(best, branch)
                     self.report(time.perf_counter() - t0, it)
         self.iterations = it
