@@ -1,37 +1,38 @@
-"""Benchmark trailmap's RRT* against OMPL's RRT* on a suite of generated trail fields.
+"""Benchmark trailmap's RRT* against OMPL's asymptotically optimal planners on trail fields.
 
 Usage::
 
-    .venv/bin/python bench/bench_planner.py --calibrate   # best-known costs, OMPL tuning
+    .venv/bin/python bench/bench_planner.py --calibrate          # lattice optima (Dijkstra)
     .venv/bin/python bench/bench_planner.py [--quick] [--fields a,b] [--seeds N]
+    .venv/bin/python bench/bench_planner.py --stop-rule [--quick]  # the stop rule, no OMPL
 
-Writes bench/results/planner.json (with a ``figures`` list) and bench/results/planner.md (the
-table for the README); ``--calibrate`` writes bench/data/planner_best_costs.json.
+``--quick`` is the reduced set (two fields, two seeds, short budgets, a small OMPL sweep) for
+a loaded machine; without it the full set (six fields, ten seeds, 20 s, the full sweep), which
+wants a quiet machine. Writes bench/results/planner.json (with a ``figures`` list) and
+bench/results/planner.md (the table); ``--calibrate`` writes bench/data/planner_best_costs.json.
 
 Fields (bench/planner_fields.py): jittered point grids of spacing 0.1, 0.25, 0.5 and 1 m, 20 m
-to 300 m across, with winding, zigzag, switchback and straight trails (T = 1), grass
-(T = 0.55), rough patches (T = 0.3) and 12 to 160 impassable disks (T = 0), start and goal at
-5 % and 95 % of the diagonal. Planner settings per field: step (OMPL's range), W, goal bias
-0.05; everything else is trailmap's defaults (voxel 0.25 m, derived gap and clearance).
+to 300 m across (up to 361,201 points), with winding, zigzag, switchback and straight trails
+(T = 1), grass (T = 0.55), rough patches (T = 0.3) and 12 to 160 impassable disks (T = 0),
+start and goal at 5 % and 95 % of the diagonal. Settings per field: step (OMPL's range bound),
+W, goal bias 0.05; everything else trailmap's defaults (voxel 0.25 m, derived gap and
+clearance, continuous refinement on).
 
-Both planners get the same prepared map, edge cost (trailmap.planning.rrt_star.edge_costs,
-paper form) and segment check (EdgeChecker, as OMPL's MotionValidator). OMPL plans in 2-D
-(x, y) over the map's bounding box with its own uniform sampler (its Python bindings expose no
-state-sampler allocator); a state's z and T are those of the nearest map point, and a state is
-valid when that point is within max_gap / 2 and usable. Its neighbour mode (k-nearest or
-radius) and rewire factor are tuned per field in ``--calibrate`` (one run per setting, the
-setting with the lowest final cost kept).
+The problem is the same for both (bench/ompl_peer.py): states on the mapped ground, motions at
+most a step long, trailmap's segment check and edge cost; OMPL plans in (x, y) with its own
+uniform sampler and a precomputed-raster validity checker and motion validator (exact: what the
+raster cannot settle goes to trailmap's EdgeChecker). Map preparation counts for both: every
+history starts with the field's preparation time (trailmap's prepare_map; OMPL: the same plus
+its lookup grids). OMPL's range (x step) and rewire factor, with k-nearest or radius
+neighbours, are chosen per field and planner by a sweep (several seeds per setting, the lowest
+median cost at the sweep's budget wins), then every planner runs interleaved with trailmap,
+seed by seed.
 
-Best-known cost per field (``--calibrate``): the least of an exact Dijkstra search on the graph
-of usable planning points joined by every valid edge up to the step (the limit of trailmap's
-search; on fields with more than 60 000 usable points a spread subset of them, which still
-gives a feasible path), long trailmap runs, and the OMPL tuning runs. A bench run that finds a
-cheaper path uses it (and says so).
-
-Printed per field (medians over seeds): time to within 10 % of the best-known cost, success
-(within 10 %) within 1, 2 and 5 s, cost at 5 s, for both planners; then whether trailmap's median
-time-to-10 % is below 0.5 x OMPL's and its median cost at 5 s at most OMPL's. Times are search
-times on the shared prepared map (its preparation time is reported per field, once).
+Printed per field and planner (medians over seeds): time to within 10 % of the best-known
+cost, success within 1, 2 and 5 s, cost at 5 s and at the longest budget, iterations, CPU share
+(process time / wall time: below 1 on a loaded machine); the best cost any OMPL run reached
+(its continuous optimum so far) beside the lattice optimum. The verdict compares trailmap
+with the best OMPL planner on the field: time to 10 % < 0.5x, costs at 5 s and at the end <=.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from scipy.sparse.csgraph import dijkstra
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from ompl_peer import PLANNERS, LeanGrid, run_ompl
 from planner_fields import FIELDS, Field, make_field
 from trailmap.planning.params import PlannerParams
 from trailmap.planning.rrt_star import (
@@ -66,8 +68,26 @@ BENCH = Path(__file__).resolve().parent
 BEST_FILE = BENCH / "data" / "planner_best_costs.json"
 CHECK_TIMES = (1.0, 2.0, 5.0)
 TOLERANCE = 0.10
-OMPL_TUNING = ((True, 0.1), (True, 1.1), (False, 0.3), (False, 1.1))
 DIJKSTRA_MAX_POINTS = 60_000
+FULL = {
+    "fields": [f.name for f in FIELDS],
+    "seeds": 10,
+    "horizon": 20.0,
+    "planners": PLANNERS,
+    # (range as a share of the step, rewire factor, k-nearest)
+    "sweep": [(r, w, k) for r in (1.0, 0.5) for w in (0.1, 0.5, 1.1, 2.0) for k in (True, False)],
+    "sweep_seeds": 3,
+    "sweep_horizon": 8.0,
+}
+QUICK = {
+    "fields": ["forest-100m-0.5", "survey-200m-1"],
+    "seeds": 2,
+    "horizon": 6.0,
+    "planners": ("RRTstar", "InformedRRTstar", "BITstar"),
+    "sweep": [(1.0, 0.1, False), (1.0, 1.1, False)],
+    "sweep_seeds": 2,
+    "sweep_horizon": 3.0,
+}
 
 
 def field_params(f: Field, horizon: float | None) -> PlannerParams:
@@ -102,15 +122,16 @@ def time_to(history: list[tuple[float, float]], target: float) -> float:
     return math.inf
 
 
-def summarise(rs: list[dict], target: float) -> dict:
-    """Medians over runs of the time to ``target``, success counts and cost at 5 s."""
+def summarise(rs: list[dict], target: float, horizon: float) -> dict:
+    """Medians over runs: time to ``target``, success counts, costs at 5 s and at the end."""
     times = [time_to(r["history"], target) for r in rs]
     out = {"time_to_10pct_s": _median(times)}
     for t in CHECK_TIMES:
         out[f"success_{t:g}s"] = sum(x <= t for x in times)
     out["cost_at_5s"] = _median([cost_at(r["history"], 5.0) for r in rs])
-    out["final_cost"] = _median([r["final"] for r in rs])
+    out["cost_at_end"] = _median([cost_at(r["history"], horizon) for r in rs])
     out["iterations"] = _median([r["iterations"] for r in rs])
+    out["cpu_share"] = _median([r["cpu_share"] for r in rs])
     return out
 
 
@@ -137,111 +158,47 @@ def _finite(v):
 # planners
 
 
-def run_trailmap(pmap, f: Field, params: PlannerParams, seed: int, horizon: float) -> dict:
-    p = params.model_copy(update={"seed": seed, "time_budget_s": horizon})
+def run_trailmap(pmap, f: Field, params: PlannerParams, seed: int, horizon: float,
+                 offset: float) -> dict:
+    """One trailmap run with ``horizon`` seconds in all (``offset``: the preparation time)."""
+    p = params.model_copy(update={"seed": seed, "time_budget_s": max(horizon - offset, 0.01)})
+    t0, c0 = time.perf_counter(), time.process_time()
     res = plan_on_map(pmap, f.start, f.goal, p)
+    wall = time.perf_counter() - t0
     return {
-        "history": [(s, c) for s, _, c in res.cost_history],
+        "history": [(offset + s, c) for s, _, c in res.cost_history],
         "iterations": res.iterations,
         "final": res.cost if res.reached else math.inf,
+        "cpu_share": (time.process_time() - c0) / max(wall, 1e-9),
     }
 
 
-class OmplProblem:
-    """OMPL RRT* in (x, y) on a prepared planning map with trailmap's cost and edge check."""
-
-    def __init__(self, pmap, f: Field, params: PlannerParams) -> None:
-        from ompl import base as ob
-
-        self.ob = ob
-        self.pmap = pmap
-        self.f = f
-        self.params = params
-        self.checker = EdgeChecker(pmap)
-        lo = pmap.points.min(axis=0)
-        hi = pmap.points.max(axis=0)
-        self.space = ob.RealVectorStateSpace(2)
-        bounds = ob.RealVectorBounds(2)
-        for i in range(2):
-            bounds.setLow(i, float(lo[i]))
-            bounds.setHigh(i, float(hi[i]))
-        self.space.setBounds(bounds)
-
-    def run(self, seed: int, horizon: float, rewire: float, k_nearest: bool) -> dict:
-        """One RRT* run for ``horizon`` seconds, its best cost read every 0.1 s."""
-        ob = self.ob
-        from ompl import geometric as og
-
-        pmap, checker, params = self.pmap, self.checker, self.params
-        kd_xy, usable, tmap, pts = pmap.kd_xy, pmap.usable, pmap.traversability, pmap.points
-        radius = 0.5 * pmap.max_gap_m
-        weight, form = params.traversability_weight, params.cost_form
-
-        def lift(s):  # (x, y) state -> map point index, 3-D point
-            d, j = kd_xy.query((s[0], s[1]))
-            return d, j, np.array((s[0], s[1], pts[j, 2]))
-
-        def valid(s) -> bool:
-            d, j, _ = lift(s)
-            return bool(d <= radius and usable[j])
-
-        si = ob.SpaceInformation(self.space)
-        si.setStateValidityChecker(valid)
-
-        class Motion(ob.MotionValidator):
-            def checkMotion(self, s1, s2, *args):
-                if not valid(s2):
-                    return False
-                return checker.check(lift(s1)[2], lift(s2)[2])
-
-        class Objective(ob.OptimizationObjective):
-            def stateCost(self, s):
-                return ob.Cost(0.0)
-
-            def motionCost(self, s1, s2):
-                _, ja, a = lift(s1)
-                _, jb, b = lift(s2)
-                d = float(np.linalg.norm(b - a))
-                return ob.Cost(float(edge_costs(d, tmap[ja], tmap[jb], weight, form)))
-
-        motion = Motion(si)
-        si.setMotionValidator(motion)
-        si.setup()
-        pdef = ob.ProblemDefinition(si)
-        start = si.allocState()
-        goal = si.allocState()
-        s_pt = pts[pmap.kd_xy.query(self.f.start)[1]]
-        g_pt = pts[pmap.kd_xy.query(self.f.goal)[1]]
-        for i in range(2):
-            start[i] = float(s_pt[i])
-            goal[i] = float(g_pt[i])
-        pdef.setStartAndGoalStates(start, goal, 0.05)
-        objective = Objective(si)
-        pdef.setOptimizationObjective(objective)
-        planner = og.RRTstar(si)
-        planner.setRange(params.step_m)
-        planner.setGoalBias(params.goal_bias)
-        planner.setRewireFactor(rewire)
-        planner.setKNearest(k_nearest)
-        planner.setProblemDefinition(pdef)
-        planner.setup()
-        history: list[tuple[float, float]] = []
-        t0 = time.perf_counter()
-        elapsed = 0.0
-        while elapsed < horizon:
-            planner.solve(min(0.1, horizon - elapsed))
-            elapsed = time.perf_counter() - t0
-            c = planner.bestCost().value()
-            if math.isfinite(c) and (not history or c < history[-1][1] - 1e-12):
-                history.append((elapsed, c))
-        iterations = planner.numIterations()
-        final = history[-1][1] if history else math.inf
-        del planner, pdef, objective, motion, si  # keep the bindings alive until here
-        return {"history": history, "iterations": iterations, "final": final}
+def _ends(pmap, f: Field) -> tuple[np.ndarray, np.ndarray]:
+    """trailmap's snapped start and goal (x, y), for OMPL too."""
+    pts = pmap.points
+    return pts[pmap.kd_xy.query(f.start)[1], :2], pts[pmap.kd_xy.query(f.goal)[1], :2]
 
 
-def _setting_key(k_nearest: bool, rewire: float) -> str:
-    return f"{'k-nearest' if k_nearest else 'radius'}, rewire {rewire}"
+def sweep(grid, f: Field, planner: str, cfg: dict, offset: float) -> tuple[dict, dict]:
+    """The OMPL setting with the lowest median cost at the sweep's budget, and all medians."""
+    a, b = _ends(grid.pmap, f)
+    medians = {}
+    for share, rewire, k_nearest in cfg["sweep"]:
+        if planner == "BITstar" and share != cfg["sweep"][0][0]:
+            continue  # BIT* has no range
+        finals = [
+            run_ompl(grid, a, b, planner, offset, cfg["sweep_horizon"], share * f.step_m,
+                     rewire, k_nearest)["final"]
+            for _ in range(cfg["sweep_seeds"])
+        ]
+        medians[_setting_key(share, rewire, k_nearest)] = _median(finals)
+    best = min(medians, key=medians.get)
+    share, rewire, k_nearest = next(s for s in cfg["sweep"] if _setting_key(*s) == best)
+    return {"range_share": share, "rewire": rewire, "k_nearest": k_nearest}, medians
+
+
+def _setting_key(share: float, rewire: float, k_nearest: bool) -> str:
+    return f"range {share:g} step, rewire {rewire:g}, {'k-nearest' if k_nearest else 'radius'}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,48 +239,6 @@ def dijkstra_cost(pmap, f: Field, params: PlannerParams) -> tuple[float, int]:
     dst = int(np.searchsorted(nodes, g_idx))
     dist = dijkstra(graph, directed=False, indices=src)
     return float(dist[dst]), len(nodes)
-
-
-def calibrate(fields, horizon: float, long_s: float, have_ompl: bool) -> dict:
-    data = json.loads(BEST_FILE.read_text()) if BEST_FILE.exists() else {}
-    for f in fields:
-        points, trav = make_field(f)
-        params = field_params(f, None)
-        pmap = prepare_map(points, trav, params)
-        entry: dict = {"points": len(points), "planning_points": len(pmap)}
-        t = time.perf_counter()
-        exact, n_nodes = dijkstra_cost(pmap, f, params)
-        entry["dijkstra"] = {
-            "cost": exact,
-            "nodes": n_nodes,
-            "exact": n_nodes >= int(pmap.usable.sum()),
-            "seconds": time.perf_counter() - t,
-        }
-        print(
-            f"{f.name}: Dijkstra {_fmt(exact)} on {n_nodes} nodes "
-            f"({entry['dijkstra']['seconds']:.0f} s)",
-            flush=True,
-        )
-        longs = [run_trailmap(pmap, f, params, 900 + s, long_s)["final"] for s in range(2)]
-        entry["trailmap_long_runs"] = {"seconds": long_s, "costs": longs}
-        print(f"  trailmap {long_s:.0f} s runs: {[_fmt(c) for c in longs]}", flush=True)
-        candidates = [exact, *longs]
-        if have_ompl:
-            problem = OmplProblem(pmap, f, params)
-            tuning = {}
-            for k_nearest, rf in OMPL_TUNING:
-                r = problem.run(500, horizon, rf, k_nearest)
-                tuning[_setting_key(k_nearest, rf)] = r["final"]
-                candidates.append(r["final"])
-                print(f"  OMPL {_setting_key(k_nearest, rf)}: {_fmt(r['final'])}", flush=True)
-            best_setting = min(OMPL_TUNING, key=lambda kr: tuning[_setting_key(*kr)])
-            entry["ompl_tuning"] = {"horizon_s": horizon, "final_costs": tuning}
-            entry["ompl_setting"] = {"k_nearest": best_setting[0], "rewire": best_setting[1]}
-        entry["best_known_cost"] = min(candidates)
-        data[f.name] = entry
-        BEST_FILE.parent.mkdir(parents=True, exist_ok=True)
-        BEST_FILE.write_text(json.dumps(_finite(data), indent=1))
-    return data
 
 
 # --------------------------------------------------------------------------------------------
@@ -379,29 +294,176 @@ def prep_figures() -> list[dict]:
     return figs
 
 
+
+
+def calibrate(fields) -> dict:
+    """The lattice optimum (Dijkstra) per field, kept in BEST_FILE as the best-known cost
+    until a run finds a cheaper path (continuous paths can beat it)."""
+    data = json.loads(BEST_FILE.read_text()) if BEST_FILE.exists() else {}
+    for f in fields:
+        points, trav = make_field(f)
+        params = field_params(f, None)
+        pmap = prepare_map(points, trav, params)
+        t = time.perf_counter()
+        exact, n_nodes = dijkstra_cost(pmap, f, params)
+        entry = data.get(f.name, {})
+        entry.update({"points": len(points), "planning_points": len(pmap)})
+        entry["dijkstra"] = {
+            "cost": exact,
+            "nodes": n_nodes,
+            "exact": n_nodes >= int(pmap.usable.sum()),
+            "seconds": time.perf_counter() - t,
+        }
+        entry["best_known_cost"] = min(exact, entry.get("best_known_cost") or math.inf)
+        print(f"{f.name}: Dijkstra {_fmt(exact)} on {n_nodes} nodes", flush=True)
+        data[f.name] = entry
+        BEST_FILE.parent.mkdir(parents=True, exist_ok=True)
+        BEST_FILE.write_text(json.dumps(_finite(data), indent=1))
+    return data
+
+
+# --------------------------------------------------------------------------------------------
+# the stop rule
+
+
+def stop_rule(fields, iterations: int, seeds: int) -> list[dict]:
+    """trailmap's default stop rule against the fixed window alone (convergence_pool_factor
+    0), iteration-bounded (deterministic): the same cost on fields the tree cannot cover, a
+    shorter search where it can."""
+    rows = []
+    for f in fields:
+        pts, t = make_field(f)
+        base = PlannerParams(step_m=f.step_m, traversability_weight=f.weight,
+                             max_iterations=iterations, time_budget_s=None)
+        pmap = prepare_map(pts, t, base)
+        for seed in range(seeds):
+            row = {"field": f.name, "seed": seed}
+            for label, factor in (("fixed", 0.0), ("scaled", base.convergence_pool_factor)):
+                p = base.model_copy(update={"seed": seed, "convergence_pool_factor": factor})
+                t0 = time.perf_counter()
+                r = plan_on_map(pmap, f.start, f.goal, p)
+                row[label] = {"cost": r.cost, "iterations": r.iterations,
+                              "stop": r.stop_reason, "seconds": time.perf_counter() - t0}
+            print(
+                f"{f.name} seed {seed}: "
+                + " | ".join(
+                    f"{k} {row[k]['cost']:.2f} after {row[k]['iterations']} it "
+                    f"({row[k]['stop']}, {row[k]['seconds']:.1f} s)" for k in ("fixed", "scaled")
+                ),
+                flush=True,
+            )
+            rows.append(row)
+    return rows
+
+
 # --------------------------------------------------------------------------------------------
 # main
 
 
+def _select(cfg: dict, args) -> tuple[Field, ...] | None:
+    names = args.fields.split(",") if args.fields else cfg["fields"]
+    fields = tuple(f for f in FIELDS if f.name in names)
+    if not fields:
+        print(f"no such field; fields: {', '.join(f.name for f in FIELDS)}")
+        return None
+    return fields
+
+
+def bench_field(f: Field, cfg: dict, best_data: dict, have_ompl: bool) -> dict:
+    points, trav = make_field(f)
+    horizon = cfg["horizon"]
+    params = field_params(f, horizon)
+    t0 = time.perf_counter()
+    pmap = prepare_map(points, trav, params)
+    t_prep = time.perf_counter() - t0
+    print(f"\n{f.name}: {len(points)} points -> {len(pmap)} planning points, prepared in "
+          f"{t_prep:.2f} s; {cfg['seeds']} seeds x {horizon:g} s", flush=True)
+    runs: dict[str, list[dict]] = {"trailmap": []}
+    settings, sweeps = {}, {}
+    if have_ompl:
+        grid = LeanGrid(pmap, params)
+        o_prep = t_prep + grid.build_s
+        print(f"  OMPL lookup grids {grid.nx} x {grid.ny} in {grid.build_s:.2f} s", flush=True)
+        for name in cfg["planners"]:
+            settings[name], sweeps[name] = sweep(grid, f, name, cfg, o_prep)
+            runs[name] = []
+            print(f"  sweep {name}: {_setting_key(*settings[name].values())} "
+                  f"({', '.join(f'{k}: {_fmt(v)}' for k, v in sweeps[name].items())})",
+                  flush=True)
+        a, b = _ends(pmap, f)
+    for seed in range(cfg["seeds"]):  # interleaved, seed by seed
+        runs["trailmap"].append(run_trailmap(pmap, f, params, seed, horizon, t_prep))
+        for name in settings:
+            s = settings[name]
+            runs[name].append(run_ompl(grid, a, b, name, o_prep, horizon - o_prep,
+                                       s["range_share"] * f.step_m, s["rewire"],
+                                       s["k_nearest"]))
+    cal = best_data.get(f.name, {})
+    lattice = (cal.get("dijkstra") or {}).get("cost") or math.inf
+    found = min(r["final"] for rs in runs.values() for r in rs)
+    best = min(cal.get("best_known_cost") or math.inf, found)
+    summary = {name: summarise(rs, (1 + TOLERANCE) * best, horizon) for name, rs in runs.items()}
+    ompl_best = min((r["final"] for n, rs in runs.items() if n != "trailmap" for r in rs),
+                    default=math.inf)
+    out = {
+        "points": len(points), "planning_points": len(pmap), "prepare_s": t_prep,
+        "best_known_cost": best, "lattice_optimum": lattice, "ompl_best_cost": ompl_best,
+        "ompl_settings": settings, "ompl_sweep": sweeps, "summary": summary,
+        "verdict": _verdict(summary, horizon), "runs": runs,
+    }
+    _print_field(f.name, out)
+    return out
+
+
+def _verdict(summary: dict, horizon: float) -> dict:
+    peers = {k: v for k, v in summary.items() if k != "trailmap"}
+    if not peers:
+        return {}
+    a = summary["trailmap"]
+    fastest = min(peers, key=lambda k: peers[k]["time_to_10pct_s"])
+    t_b = peers[fastest]["time_to_10pct_s"]
+    bound = not math.isfinite(t_b)
+    t_ref = horizon if bound else t_b
+    c5 = min(v["cost_at_5s"] for v in peers.values())
+    ce = min(v["cost_at_end"] for v in peers.values())
+    return {
+        "fastest_peer": fastest,
+        "time_ratio": a["time_to_10pct_s"] / t_ref,
+        "time_ratio_is_bound": bound,
+        "time_ok": a["time_to_10pct_s"] < 0.5 * t_ref,
+        "cost_5s_ratio": a["cost_at_5s"] / c5 if math.isfinite(c5) else 0.0,
+        "cost_end_ratio": a["cost_at_end"] / ce if math.isfinite(ce) else 0.0,
+        "cost_ok": a["cost_at_5s"] <= c5 and a["cost_at_end"] <= ce,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="3 seeds, 6 s per run")
-    ap.add_argument("--calibrate", action="store_true", help="best-known costs, OMPL tuning")
+    ap.add_argument("--quick", action="store_true", help="the reduced set (loaded machine)")
+    ap.add_argument("--calibrate", action="store_true", help="lattice optima (Dijkstra)")
+    ap.add_argument("--stop-rule", action="store_true", help="the stop rule against the fixed "
+                    "window, iteration-bounded, trailmap only")
     ap.add_argument("--fields", default=None, help="comma-separated field names")
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--horizon", type=float, default=None, help="seconds per run")
-    ap.add_argument("--long", type=float, default=30.0, help="calibration run length (s)")
+    ap.add_argument("--no-prep-figures", action="store_true")
     ap.add_argument("--out", type=Path, default=BENCH / "results/planner.json")
     args = ap.parse_args(argv)
-    seeds = args.seeds or (3 if args.quick else 10)
-    horizon = args.horizon or (6.0 if args.quick else 10.0)
-    fields = FIELDS
-    if args.fields:
-        want = set(args.fields.split(","))
-        fields = tuple(f for f in FIELDS if f.name in want)
-        if not fields:
-            print(f"no such field; fields: {', '.join(f.name for f in FIELDS)}")
-            return 2
+    cfg = dict(QUICK if args.quick else FULL)
+    if args.seeds:
+        cfg["seeds"] = args.seeds
+    if args.horizon:
+        cfg["horizon"] = args.horizon
+    fields = _select(cfg, args)
+    if fields is None:
+        return 2
+    if args.stop_rule:
+        stop_rule(fields, 30_000 if args.quick else 100_000, cfg["seeds"])
+        return 0
+    if args.calibrate:
+        calibrate(fields)
+        print(f"wrote {BEST_FILE}")
+        return 0
     try:
         from ompl import util as ou
 
@@ -411,101 +473,28 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError as exc:  # reported, not hidden
         print(f"OMPL not importable ({exc}): pip install -e '.[bench]'; trailmap alone")
         have_ompl = False
-
-    if args.calibrate:
-        calibrate(fields, horizon, args.long, have_ompl)
-        print(f"wrote {BEST_FILE}")
-        return 0
-    if not BEST_FILE.exists():
-        print(f"{BEST_FILE} missing: run bench/bench_planner.py --calibrate first")
-        return 2
-    best_data = json.loads(BEST_FILE.read_text())
-
-    figures = prep_figures()
-    results: dict = {}
-    for f in fields:
-        cal = best_data.get(f.name)
-        if cal is None:
-            print(f"{f.name}: not calibrated, skipped (run --calibrate --fields {f.name})")
+    best_data = json.loads(BEST_FILE.read_text()) if BEST_FILE.exists() else {}
+    figures = [] if args.no_prep_figures else prep_figures()
+    results = {f.name: bench_field(f, cfg, best_data, have_ompl) for f in fields}
+    for name, r in results.items():
+        v = r["verdict"]
+        if not v:
             continue
-        points, trav = make_field(f)
-        params = field_params(f, horizon)
-        t0 = time.perf_counter()
-        pmap = prepare_map(points, trav, params)
-        t_prep = time.perf_counter() - t0
-        print(
-            f"\n{f.name}: {len(points)} points -> {len(pmap)} planning points, "
-            f"prepared in {t_prep:.2f} s; {seeds} seeds x {horizon:g} s",
-            flush=True,
-        )
-        runs = {"trailmap": [run_trailmap(pmap, f, params, s, horizon) for s in range(seeds)]}
-        setting = cal.get("ompl_setting")
-        if have_ompl and setting:
-            problem = OmplProblem(pmap, f, params)
-            runs["ompl"] = [
-                problem.run(s, horizon, setting["rewire"], setting["k_nearest"])
-                for s in range(seeds)
-            ]
-        best = cal["best_known_cost"]
-        found = min(r["final"] for rs in runs.values() for r in rs)
-        improved = found < best
-        best = min(best, found)
-        target = (1.0 + TOLERANCE) * best
-        summary = {name: summarise(rs, target) for name, rs in runs.items()}
-        verdict = {}
-        if "ompl" in summary:
-            a, b = summary["trailmap"], summary["ompl"]
-            t_b = b["time_to_10pct_s"]
-            verdict = {
-                "time_ratio": a["time_to_10pct_s"] / (t_b if math.isfinite(t_b) else horizon),
-                "time_ratio_is_bound": not math.isfinite(t_b),
-                # OMPL never within 10 %: its time is only known to exceed the horizon, so
-                # the target counts as met only if trailmap took less than half the horizon
-                "time_ok": a["time_to_10pct_s"] < 0.5 * (t_b if math.isfinite(t_b) else horizon),
-                "cost_ok": a["cost_at_5s"] <= b["cost_at_5s"],
-            }
-        results[f.name] = {
-            "points": len(points),
-            "planning_points": len(pmap),
-            "prepare_s": t_prep,
-            "best_known_cost": best,
-            "best_known_improved_here": improved,
-            "ompl_setting": setting,
-            "summary": summary,
-            "verdict": verdict,
-            "runs": runs,
-        }
-        _print_field(f.name, best, summary, verdict, improved, setting)
-        if verdict:
-            figures.append(
-                {
-                    "metric": f"{f.name}.time_to_10pct_ratio",
-                    "value": round(verdict["time_ratio"], 3),
-                    "unit": "x OMPL" + (" (bound)" if verdict["time_ratio_is_bound"] else ""),
-                    "target": "< 0.5",
-                    "ok": verdict["time_ok"],
-                }
-            )
-            figures.append(
-                {
-                    "metric": f"{f.name}.cost_at_5s_ratio",
-                    "value": round(
-                        summary["trailmap"]["cost_at_5s"] / summary["ompl"]["cost_at_5s"], 3
-                    )
-                    if math.isfinite(summary["ompl"]["cost_at_5s"])
-                    else 0.0,
-                    "unit": "x OMPL",
-                    "target": "<= 1",
-                    "ok": verdict["cost_ok"],
-                }
-            )
-    md = _markdown(results, seeds, horizon)
+        figures.append({"metric": f"{name}.time_to_10pct_ratio",
+                        "value": round(v["time_ratio"], 3),
+                        "unit": "x " + v["fastest_peer"] + (" (bound)" if v[
+                            "time_ratio_is_bound"] else ""),
+                        "target": "< 0.5", "ok": v["time_ok"]})
+        figures.append({"metric": f"{name}.cost_ratios_5s_end",
+                        "value": [round(v["cost_5s_ratio"], 3), round(v["cost_end_ratio"], 3)],
+                        "unit": "x best OMPL", "target": "<= 1", "ok": v["cost_ok"]})
+    md = _markdown(results, cfg)
     print("\n" + md)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     out = {
         "figures": figures,
-        "seeds": seeds,
-        "horizon_s": horizon,
+        "config": {k: v for k, v in cfg.items()},
+        "quick": args.quick,
         "fields": results,
         "machine": {
             "python": sys.version.split()[0],
@@ -521,49 +510,49 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _print_field(name, best, summary, verdict, improved, setting) -> None:
-    note = " (found in this run)" if improved else ""
-    print(f"  best known {best:.1f}{note}; 10 % target {(1 + TOLERANCE) * best:.1f}")
-    for planner, s in summary.items():
+def _print_field(name: str, r: dict) -> None:
+    best = r["best_known_cost"]
+    print(f"  best known {best:.2f} (lattice optimum {_fmt(r['lattice_optimum'], 2)}, best "
+          f"OMPL run {_fmt(r['ompl_best_cost'], 2)}); 10 % target {(1 + TOLERANCE) * best:.2f}")
+    for planner, s in r["summary"].items():
         print(
-            f"  {planner:<9} t10 {_fmt(s['time_to_10pct_s'], 2):>6} s  success 1/2/5 s "
+            f"  {planner:<15} t10 {_fmt(s['time_to_10pct_s'], 2):>6} s  success 1/2/5 s "
             f"{s['success_1s']}/{s['success_2s']}/{s['success_5s']}  cost@5s "
-            f"{_fmt(s['cost_at_5s'])}  it {s['iterations']:.0f}"
+            f"{_fmt(s['cost_at_5s'], 2)}  cost@end {_fmt(s['cost_at_end'], 2)}  "
+            f"it {s['iterations']:.0f}  cpu {100 * s['cpu_share']:.0f} %"
         )
-    if verdict:
-        t = "met" if verdict["time_ok"] else "NOT met"
-        c = "met" if verdict["cost_ok"] else "NOT met"
-        bound = " (OMPL never got there: bound)" if verdict["time_ratio_is_bound"] else ""
+    v = r["verdict"]
+    if v:
         print(
-            f"  time-to-10 % ratio {verdict['time_ratio']:.2f}{bound} (< 0.5: {t}); "
-            f"cost at 5 s <= OMPL's: {c} "
-            f"(OMPL {_setting_key(setting['k_nearest'], setting['rewire'])})"
+            f"  vs {v['fastest_peer']}: t10 ratio {v['time_ratio']:.2f}"
+            f"{' (bound)' if v['time_ratio_is_bound'] else ''} (< 0.5: "
+            f"{'met' if v['time_ok'] else 'NOT met'}); cost ratios at 5 s / end "
+            f"{v['cost_5s_ratio']:.3f} / {v['cost_end_ratio']:.3f} (<= 1: "
+            f"{'met' if v['cost_ok'] else 'NOT met'})"
         )
 
 
-def _markdown(results: dict, seeds: int, horizon: float) -> str:
+def _markdown(results: dict, cfg: dict) -> str:
+    h = cfg["horizon"]
     lines = [
-        f"Medians over {seeds} seeds, {horizon:g} s per run; {os.cpu_count()} cores, "
-        f"load average {os.getloadavg()[0]:.1f} at the end.",
+        f"Medians over {cfg['seeds']} seeds, {h:g} s per run (preparation included), "
+        f"interleaved; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the "
+        "end; CPU share = process time / wall time.",
         "",
-        "| field | points | planner | time to 10 % (s) | success 1/2/5 s | cost at 5 s | "
-        "targets (t10 < 0.5x OMPL, cost <= OMPL) |",
-        "|---|---|---|---|---|---|---|",
+        f"| field | points | planner (setting) | time to 10 % (s) | success 1/2/5 s | "
+        f"cost at 5 s | cost at {h:g} s | CPU share | best known / lattice optimum |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
-        v = r["verdict"]
         for planner, s in r["summary"].items():
-            tgt = ""
-            if planner == "trailmap" and v:
-                tgt = (
-                    f"{'met' if v['time_ok'] else 'NOT met'} ({v['time_ratio']:.2f}x"
-                    f"{', bound' if v['time_ratio_is_bound'] else ''}), "
-                    f"{'met' if v['cost_ok'] else 'NOT met'}"
-                )
+            setting = r["ompl_settings"].get(planner)
+            label = planner if setting is None else f"{planner} ({_setting_key(*setting.values())})"
             lines.append(
-                f"| {name} | {r['points']} | {planner} | {_fmt(s['time_to_10pct_s'], 2)} | "
-                f"{s['success_1s']}/{s['success_2s']}/{s['success_5s']} of {seeds} | "
-                f"{_fmt(s['cost_at_5s'])} (best {r['best_known_cost']:.1f}) | {tgt} |"
+                f"| {name} | {r['points']} | {label} | {_fmt(s['time_to_10pct_s'], 2)} | "
+                f"{s['success_1s']}/{s['success_2s']}/{s['success_5s']} of {cfg['seeds']} | "
+                f"{_fmt(s['cost_at_5s'], 2)} | {_fmt(s['cost_at_end'], 2)} | "
+                f"{100 * s['cpu_share']:.0f} % | {r['best_known_cost']:.2f} / "
+                f"{_fmt(r['lattice_optimum'], 2)} |"
             )
     return "\n".join(lines)
 
