@@ -7,8 +7,8 @@ Usage::
     .venv/bin/python bench/bench_planner.py --stop-rule [--quick]  # the stop rule, no OMPL
 
 ``--quick`` is the reduced set (two fields, two seeds, short budgets, a small OMPL sweep) for
-a loaded machine; without it the full set (six fields, ten seeds, 20 s, the full sweep), which
-wants a quiet machine. Writes bench/results/planner.json (with a ``figures`` list) and
+a loaded machine; without it the full set (six fields, ten seeds, 20 s, the full sweep; about
+3 h), which wants a quiet machine. Writes bench/results/planner.json (with a ``figures`` list) and
 bench/results/planner.md (the table); ``--calibrate`` writes bench/data/planner_best_costs.json.
 
 Fields (bench/planner_fields.py): jittered point grids of spacing 0.1, 0.25, 0.5 and 1 m, 20 m
@@ -75,16 +75,16 @@ FULL = {
     "horizon": 20.0,
     "planners": PLANNERS,
     # (range as a share of the step, rewire factor, k-nearest)
-    "sweep": [(r, w, k) for r in (1.0, 0.5) for w in (0.1, 0.5, 1.1, 2.0) for k in (True, False)],
+    "sweep": [(r, w, k) for r in (1.0, 0.5) for w in (0.1, 0.5, 1.1) for k in (True, False)],
     "sweep_seeds": 3,
-    "sweep_horizon": 8.0,
+    "sweep_horizon": 6.0,
 }
 QUICK = {
     "fields": ["forest-100m-0.5", "survey-200m-1"],
     "seeds": 2,
     "horizon": 6.0,
     "planners": ("RRTstar", "InformedRRTstar", "BITstar"),
-    "sweep": [(1.0, 0.1, False), (1.0, 1.1, False)],
+    "sweep": [(1.0, 0.1, False), (1.0, 1.1, True)],
     "sweep_seeds": 2,
     "sweep_horizon": 3.0,
 }
@@ -192,7 +192,7 @@ def sweep(grid, f: Field, planner: str, cfg: dict, offset: float) -> tuple[dict,
             for _ in range(cfg["sweep_seeds"])
         ]
         medians[_setting_key(share, rewire, k_nearest)] = _median(finals)
-    best = min(medians, key=medians.get)
+    best = min(medians, key=medians.get)  # the first setting when none found a path
     share, rewire, k_nearest = next(s for s in cfg["sweep"] if _setting_key(*s) == best)
     return {"range_share": share, "rewire": rewire, "k_nearest": k_nearest}, medians
 
@@ -431,8 +431,8 @@ def _verdict(summary: dict, horizon: float) -> dict:
         "time_ratio": a["time_to_10pct_s"] / t_ref,
         "time_ratio_is_bound": bound,
         "time_ok": a["time_to_10pct_s"] < 0.5 * t_ref,
-        "cost_5s_ratio": a["cost_at_5s"] / c5 if math.isfinite(c5) else 0.0,
-        "cost_end_ratio": a["cost_at_end"] / ce if math.isfinite(ce) else 0.0,
+        "cost_5s_ratio": a["cost_at_5s"] / c5 if math.isfinite(c5) else math.nan,
+        "cost_end_ratio": a["cost_at_end"] / ce if math.isfinite(ce) else math.nan,
         "cost_ok": a["cost_at_5s"] <= c5 and a["cost_at_end"] <= ce,
     }
 

@@ -24,6 +24,11 @@ import numpy as np
 
 from trailmap.planning.edges import EdgeChecker
 
+RANGE_SLACK = 0.97
+"""OMPL's range is a horizontal (state-space) distance and trailmap's step boundary a 3-D one:
+the range is this share of the step, so that an extension on the fields' slopes stays within
+the step (the motion validator rejects longer motions)."""
+
 PLANNERS = ("RRTstar", "InformedRRTstar", "SORRTstar", "BITstar")
 """The asymptotically optimal planners the bindings offer for this problem (AIT* and ABIT*
 are not in the ompl 2.0 Python bindings)."""
@@ -102,7 +107,8 @@ def run_ompl(grid: LeanGrid, start, goal, planner: str, seed_offset: float, hori
     """One run of an OMPL planner for ``horizon`` seconds; its best cost read every 0.1 s.
 
     Times in the returned history count from the start of this call plus ``seed_offset``
-    (the preparation time, added by the caller). ``range_m`` is the RRT family's range.
+    (the preparation time, added by the caller). ``range_m`` is the RRT family's range
+    (times :data:`RANGE_SLACK`).
     """
     from ompl import base as ob
     from ompl import geometric as og
@@ -139,7 +145,7 @@ def run_ompl(grid: LeanGrid, start, goal, planner: str, seed_offset: float, hori
     pdef.setOptimizationObjective(objective)
     pl = getattr(og, planner)(si)
     if hasattr(pl, "setRange") and range_m:
-        pl.setRange(range_m)
+        pl.setRange(RANGE_SLACK * range_m)
     if hasattr(pl, "setGoalBias"):
         pl.setGoalBias(grid.params.goal_bias)
     pl.setRewireFactor(rewire)

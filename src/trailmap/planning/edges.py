@@ -38,7 +38,9 @@ def edge_costs(
 class EdgeValidator(Protocol):
     """Anything that says which edges are valid: ``check_from(a, b)`` takes a point ``a`` (3,)
     and end points ``b`` (k, 3) (map frame, m) and returns (k,) bools. Both end points are
-    usable planning points. Pass one to :func:`plan_on_map` to replace the default
+    usable planning points, or, in the continuous refinement of the path
+    (``continuous_refine``), positions on the mapped ground at the height of their
+    horizontally nearest planning point. Pass one to :func:`plan_on_map` to replace the default
     :class:`EdgeChecker`; to add a rule to it, call the default's ``check_from`` inside."""
 
     def check_from(self, a: np.ndarray, b: np.ndarray) -> np.ndarray: ...

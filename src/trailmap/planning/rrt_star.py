@@ -31,6 +31,14 @@ own set: once a path exists, ``trail_bias`` of the samples come from the trail (
 highest T) and ``path_bias`` of the rest from a tube around the best path. Until then the
 samples explore the whole map.
 :meth:`PlannerParams.paper_literal` turns the trail share off.
+
+The best path is refined below the map-point lattice (:mod:`trailmap.planning.refine`,
+``continuous_refine``): its vertices may leave the map points for positions on the mapped
+ground, on the same cost and checks. The search stops on convergence once the cost has not
+fallen for a window that shrinks to a few samples per point of the informed set when the tree
+covers that set (see ``convergence_pool_factor``). The parts live in :mod:`.prepared`,
+:mod:`.edges`, :mod:`.snap`, :mod:`.tree`, :mod:`.search` and :mod:`.refine`; this module holds
+the entry points. docs/planner.md describes the planner and its benchmark.
 """
 
 from __future__ import annotations
