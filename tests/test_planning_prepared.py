@@ -230,7 +230,8 @@ def test_a_covered_small_map_stops_soon_at_the_cost_of_the_fixed_window():
     focal = np.linalg.norm(pmap.points - quick.start, axis=1)
     focal += np.linalg.norm(pmap.points - quick.goal, axis=1)
     informed = np.flatnonzero(pmap.usable & (focal <= quick.cost))
-    share = np.isin(informed, quick.tree_indices).mean()
+    w = pmap.traversability[informed]  # the share of the sampling measure (T) in the tree
+    share = w[np.isin(informed, quick.tree_indices)].sum() / w.sum()
     assert share >= base.convergence_coverage
 
 

@@ -125,9 +125,10 @@ class PlannerParams(_Frozen):
         3.0,
         ge=0,
         description=(
-            "Once the tree covers the informed set (convergence_coverage of its points are "
-            "vertices), the window shrinks to this many samples per point of that set (at "
-            "least convergence_min_window, at most convergence_window; still at least "
+            "Once the tree covers the informed set (vertices hold convergence_coverage of its "
+            "points' T, the measure the samples are drawn from), the window shrinks to "
+            "this many samples per point of that set (at least convergence_min_window, at "
+            "most convergence_window; still at least "
             "convergence_ratio x the iteration of the last fall): a tree that holds the whole "
             "set only rewires, and a plateau over several samples per point is its optimum. "
             "0: off (the fixed window only)."
@@ -137,7 +138,7 @@ class PlannerParams(_Frozen):
         0.9,
         gt=0,
         le=1,
-        description="Share of the informed set's points in the tree that counts as covered.",
+        description="Share of the informed set's T held by tree vertices that counts as covered.",
     )
     convergence_min_window: int = Field(
         1000, ge=1, description="Shortest window on a covered informed set (iterations)."

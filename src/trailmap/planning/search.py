@@ -95,12 +95,12 @@ class _Focus:
         return min(p.convergence_window, w)
 
     def covered(self, in_tree: np.ndarray, it: int) -> bool:
-        """Whether the tree holds convergence_coverage of the pool's points (tested at most
-        every quarter pool size of iterations)."""
+        """Whether the tree's vertices hold convergence_coverage of the pool's T (tested at
+        most every quarter pool size of iterations)."""
         if it < self.next_test:
             return False
-        need = self.p.convergence_coverage * len(self.pool)
-        if int(np.count_nonzero(in_tree[self.pool])) >= need:
+        w = self.weights[self.pool]  # coverage in the sampling measure (proportional to T)
+        if float(w[in_tree[self.pool]].sum()) >= self.p.convergence_coverage * float(w.sum()):
             return True
         self.next_test = it + max(256, len(self.pool) // 4)
         return False
