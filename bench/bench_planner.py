@@ -197,6 +197,11 @@ def sweep(grid, f: Field, planner: str, cfg: dict, offset: float) -> tuple[dict,
     return {"range_share": share, "rewire": rewire, "k_nearest": k_nearest}, medians
 
 
+def _label(planner: str, setting: dict) -> str:
+    key = _setting_key(*setting.values())
+    return key.split(", ", 1)[1] if planner == "BITstar" else key  # BIT* has no range
+
+
 def _setting_key(share: float, rewire: float, k_nearest: bool) -> str:
     return f"range {share:g} step, rewire {rewire:g}, {'k-nearest' if k_nearest else 'radius'}"
 
@@ -387,7 +392,7 @@ def bench_field(f: Field, cfg: dict, best_data: dict, have_ompl: bool) -> dict:
         for name in cfg["planners"]:
             settings[name], sweeps[name] = sweep(grid, f, name, cfg, o_prep)
             runs[name] = []
-            print(f"  sweep {name}: {_setting_key(*settings[name].values())} "
+            print(f"  sweep {name}: {_label(name, settings[name])} "
                   f"({', '.join(f'{k}: {_fmt(v)}' for k, v in sweeps[name].items())})",
                   flush=True)
         a, b = _ends(pmap, f)
@@ -546,7 +551,7 @@ def _markdown(results: dict, cfg: dict) -> str:
     for name, r in results.items():
         for planner, s in r["summary"].items():
             setting = r["ompl_settings"].get(planner)
-            label = planner if setting is None else f"{planner} ({_setting_key(*setting.values())})"
+            label = planner if setting is None else f"{planner} ({_label(planner, setting)})"
             lines.append(
                 f"| {name} | {r['points']} | {label} | {_fmt(s['time_to_10pct_s'], 2)} | "
                 f"{s['success_1s']}/{s['success_2s']}/{s['success_5s']} of {cfg['seeds']} | "

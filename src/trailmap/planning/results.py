@@ -62,7 +62,10 @@ class PlanResult:
 
     ``path`` (K, 3) runs from the snapped start to the snapped goal, or, when ``reached`` is
     False, to the tree vertex closest to the goal (the best partial path). ``path_indices`` index
-    the planning map (``map_points``, the voxel-downsampled copy the search ran on). The tree is
+    the planning map (``map_points``, the voxel-downsampled copy the search ran on): the path's
+    vertices themselves, or, for a path refined below the lattice (``continuous_refine``), the
+    planning points they lift to (horizontally nearest; the vertex has its height and T;
+    ``cost`` is then the refined path's). The tree (always on planning points) is
     ``tree_vertices`` (M, 3) with ``tree_parents`` (M,) (-1 at the root, vertex 0 = start) and
     ``tree_indices`` (M,) into the planning map, ``tree_costs`` (M,) the cost-to-come of each
     vertex. ``cost_history`` lists (seconds since the search began, iteration, best cost) at
