@@ -213,8 +213,9 @@ class PlannerParams(_Frozen):
         ge=0,
         lt=1,
         description=(
-            "Share of time_budget_s kept for refining the final path: the search stops that "
-            "much earlier when the clock stops it."
+            "Most of time_budget_s kept for refining the final path: when the clock stops "
+            "the search, it stops early by about three times the last in-search refinement's "
+            "time, at most this share of the budget."
         ),
     )
     rewire_factor: float = Field(

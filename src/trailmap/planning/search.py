@@ -20,6 +20,8 @@ _LAZY_FIRST = 4  # otherwise: the cheapest parents first, plus possible rewires
 _INFORMED_REBUILD = 0.02  # rebuild the informed sample set after a 2 % cost fall
 _ROUNDS_IN_SEARCH = 4  # refinement rounds on a path during the search
 _ROUNDS_FINAL = 12  # and on the final path
+_RESERVE_FACTOR = 3.0  # the final refinement is estimated at this many in-search ones
+_RESERVE_EXTRA_S = 0.005
 
 ImproveCallback = Callable[[float, np.ndarray, float], None]
 """``on_improve(cost, path, t)``: the new best cost, its path (K, 3) (map frame, m; a copy) and
@@ -170,6 +172,8 @@ class _Search:
         self.refined: RefinedPath | None = None  # the cheapest refined path so far
         self.refined_branch: np.ndarray | None = None  # the lattice path it came from
         self.refine_next = 0  # iteration of the next in-search refinement
+        self.reserve = 0.0  # seconds of the time budget kept for the final refinement
+        self.unrefined = False  # whether the best lattice path has changed since refined
         self.gamma = params.gamma_m or rrt_radius_gamma(
             pmap.free_measure, params.rrt_dimension, params.rewire_factor
         )
@@ -196,13 +200,19 @@ class _Search:
     def refine(self, deadline: float, rounds: int) -> None:
         """Refine the current best lattice path (unless done already); keep it if cheaper."""
         branch = self.tree.midx[self.tree.branch(self.goal_vertex)]
+        self.unrefined = False
         if self.refined_branch is not None and np.array_equal(branch, self.refined_branch):
             return
         p = self.p
+        t0 = time.perf_counter()
         r = refine_path(
             self.pmap, self.check_off, branch, p.step_m, p.traversability_weight, p.cost_form,
             deadline=deadline, max_rounds=rounds,
         )
+        if p.time_budget_s is not None and rounds < _ROUNDS_FINAL:  # the final one's estimate
+            took = time.perf_counter() - t0
+            limit = p.refine_budget_share * p.time_budget_s
+            self.reserve = min(limit, _RESERVE_FACTOR * took + _RESERVE_EXTRA_S)
         self.refined_branch = branch
         if self.refined is None or r.cost < self.refined.cost:
             self.refined = r
@@ -301,10 +311,9 @@ class _Search:
         focus = _Focus(self.pmap, p, self.start_index, g_idx, np.random.default_rng(p.seed))
         sampler = focus.sampler
         max_it = p.max_iterations or math.inf
-        deadline = math.inf
-        if p.time_budget_s is not None:  # the search leaves a share for the final refinement
-            share = p.refine_budget_share if p.continuous_refine else 0.0
-            deadline = self.t_begin + p.time_budget_s * (1.0 - share)
+        deadline = math.inf  # the search stops self.reserve before it (final refinement)
+        if p.time_budget_s is not None:
+            deadline = self.t_begin + p.time_budget_s
         window = p.convergence_window
         ratio = p.convergence_ratio
         stall = p.stall_iterations or math.inf
@@ -318,7 +327,7 @@ class _Search:
                 self.stop_reason = "iterations"
                 break
             now = time.perf_counter()
-            if now >= deadline:
+            if now >= deadline - (self.reserve if self.unrefined else 0.0):
                 self.stop_reason = "time"
                 break
             if window is not None and best < math.inf:
@@ -431,8 +440,9 @@ class _Search:
                     el = time.perf_counter() - t0
                     if self.first_solution_s is None:
                         self.first_solution_s = el
+                    self.unrefined = p.continuous_refine
                     if p.continuous_refine and it >= self.refine_next:
-                        self.refine(deadline, _ROUNDS_IN_SEARCH)
+                        self.refine(deadline - self.reserve, _ROUNDS_IN_SEARCH)
                         self.refine_next = 2 * it
                     if best < ref_cost * (1.0 - rel_tol):
                         ref_cost, ref_iter = best, it
