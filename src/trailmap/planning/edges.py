@@ -26,10 +26,10 @@ def edge_costs(
     'per_metre': d * (1 + W * (1 / mean(T) - 1)).
     """
     d = np.asarray(d, dtype=np.float64)
-    t_a, t_b = np.asarray(t_a), np.asarray(t_b)
-    mean_t = np.maximum(0.5 * (t_a + t_b), 1e-9)
+    mean_t = np.maximum(0.5 * (np.asarray(t_a) + np.asarray(t_b)), 1e-9)
     if form == "paper":
-        return np.where((t_a >= 1.0) & (t_b >= 1.0), d, d + weight / mean_t)
+        both_one = (np.asarray(t_a) >= 1.0) & (np.asarray(t_b) >= 1.0)
+        return np.where(both_one, d, d + weight / mean_t)
     if form == "per_metre":
         return d * (1.0 + weight * (1.0 / mean_t - 1.0))
     raise ValueError(f"unknown cost form {form!r}")
@@ -79,11 +79,6 @@ class EdgeChecker:
             self.cov_lo, self.cov_hi = r.cov_lo, r.cov_hi
             self.near_point = r.near_point
             self.cell_max = np.array([r.shape[1] - 1, r.shape[0] - 1], dtype=np.intp)
-            # both halves at once: a sample inside [sure_lo, sure_hi] of its cell is clear of
-            # obstacles and certainly covered (empty intervals where the cell is not clear)
-            clear = np.ones(len(r.cov_lo), bool) if self.clear_ok is None else self.clear_ok
-            self.sure_lo = np.where(clear, r.cov_lo, np.inf)
-            self.sure_hi = np.where(clear, r.cov_hi, -np.inf)
 
     def _exact_obstacle(self, a: np.ndarray, seg: np.ndarray, l_max: float) -> np.ndarray:
         """Rows of ``seg`` (edges from ``a``) with an obstacle point in the robot corridor."""
@@ -135,10 +130,6 @@ class EdgeChecker:
         g = cell.astype(np.intp)  # truncation = floor for the non-negative cells
         np.minimum(g, self.cell_max, out=g)
         flat = g[..., 1] * nx + g[..., 0]
-        if obstacles and gaps and inside is None:  # the usual case, all settled at once
-            z = samples[..., 2]
-            if ((z >= self.sure_lo[flat]) & (z <= self.sure_hi[flat])).all():
-                return valid
         if obstacles and self.clear_ok is not None:
             fast = self.clear_ok[flat]
             if inside is not None:

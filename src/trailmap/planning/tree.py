@@ -58,20 +58,16 @@ class _GrowingIndex:
         return best_i, best_d
 
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
-        """Ids of the points within ``radius`` (at most ``cell_m``) of ``q`` (cell by cell, in
-        the order they were added within a cell)."""
+        """Ids of the points within ``radius`` (at most ``cell_m``) of ``q`` (ascending)."""
         ix = math.floor(q[0] * self.inv_cell)
         iy = math.floor(q[1] * self.inv_cell)
-        get = self.grid.get
+        grid = self.grid
         ids: list[int] = []
-        for key in (
-            (ix - 1, iy - 1), (ix - 1, iy), (ix - 1, iy + 1),
-            (ix, iy - 1), (ix, iy), (ix, iy + 1),
-            (ix + 1, iy - 1), (ix + 1, iy), (ix + 1, iy + 1),
-        ):
-            cell = get(key)
-            if cell is not None:
-                ids += cell
+        for cx in (ix - 1, ix, ix + 1):
+            for cy in (iy - 1, iy, iy + 1):
+                cell = grid.get((cx, cy))
+                if cell is not None:
+                    ids += cell
         if not ids:
             return np.empty(0, dtype=np.intp)
         cand = np.array(ids, dtype=np.intp)
