@@ -309,7 +309,8 @@ def test_trail_share_finds_the_trail_route_sooner():
     t = np.where(trail, 1.0, 0.55)
     costs = {}
     for share in (0.0, 0.25):
-        p = params(max_iterations=1200, step_m=5.0, traversability_weight=2.0, trail_bias=share)
+        p = params(max_iterations=1200, step_m=5.0, traversability_weight=2.0, trail_bias=share,
+                   continuous_refine=False)  # the search's own paths
         pm = prepare_map(pts, t, p)
         seeds = [p.model_copy(update={"seed": s}) for s in range(7)]
         runs = [plan_on_map(pm, (5, 3), (95, 3), q) for q in seeds]

@@ -11,6 +11,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from trailmap.planning import EdgeChecker, PlannerParams, plan_on_map, prepare_map
 from trailmap.planning.edges import edge_costs
+from trailmap.planning.refine import refine_path
 
 
 def grid(size, spacing):
@@ -113,3 +114,16 @@ def test_refinement_is_deterministic_and_the_paper_reading_stays_on_the_points()
     pmap = prepare_map(pts, t, lit)
     res = plan_on_map(pmap, (0.5, 0.5), (13.5, 13.5), lit)
     np.testing.assert_array_equal(res.path, pmap.points[res.path_indices])
+
+
+def test_the_corridor_search_never_costs_more_and_keeps_the_rules(runs):
+    pmap, p, _, off = runs
+    checker = EdgeChecker(pmap)
+    args = (pmap, checker.check_from, off.path_indices, p.step_m, p.traversability_weight)
+    local = refine_path(*args, corridor=False)
+    wide = refine_path(*args)
+    assert wide.cost <= local.cost + 1e-9 and local.cost < off.cost
+    path = wide.points
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() <= p.step_m + 1e-9
+    assert all(checker.check(a, b) for a, b in itertools.pairwise(path))
+    np.testing.assert_array_equal(pmap.kd_xy.query(path[:, :2])[1], wide.near)

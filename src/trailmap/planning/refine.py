@@ -7,15 +7,20 @@ when that point is usable and lies within ``max_gap_m / 2`` (the map supports it
 keep the search's rules: at most ``step_m`` long, the paper's edge cost on the lifted
 end points, and the same edge check.
 
-Two moves alternate until neither lowers the cost or the deadline comes:
+Three moves, until none lowers the cost or the deadline comes:
 
 * **shortcut**: the cheapest subsequence of the path's vertices (dynamic programming over all
   pairs within the step whose edge is valid), which drops detours and needless vertices;
 * **vertex moves**: every interior vertex, in two interleaved halves, tries positions around
   it (eight directions at a shrinking radius, and towards the chord of its neighbours) and
-  takes the cheapest whose two edges are valid.
+  takes the cheapest whose two edges are valid; each round of moves is followed by a shortcut;
+* **corridor**: once the moves have settled, the cheapest path through candidate states
+  around the path (stations along it, at most ``corridor_stations``, each with lateral
+  offsets of up to four point spacings, joined forwards by valid edges within the step;
+  dynamic programming in station order), then moves again. It re-threads the path where the
+  best vertices lie farther apart than single moves reach (e.g. chords between trail points).
 
-Costs never rise: a move or shortcut is taken only when it lowers the cost.
+Costs never rise: a move, shortcut or corridor path is taken only when it lowers the cost.
 """
 
 from __future__ import annotations
@@ -26,8 +31,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from trailmap.planning.edges import edge_costs
+from trailmap.planning.follower import resample_path
 
 __all__ = ["RefinedPath", "refine_path"]
 
@@ -38,6 +45,8 @@ _CHORD = np.array([0.25, 0.5, 1.0])  # fractions of the way to the neighbours' c
 _SHORTCUT_BACK = 64  # earlier vertices a vertex may connect to in the shortcut
 _TRY = 3  # cheapest candidates per vertex whose edges are checked
 _MIN_RADIUS = 0.02  # m: smallest move radius tried
+_OFFSETS = np.array([-4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0])  # corridor offsets (x spacing)
+_TRY_BATCH = 8  # corridor edges into a state checked per call
 
 
 @dataclass(frozen=True)
@@ -106,6 +115,61 @@ def _shortcut(pts, tv, near, check, step, weight, form):
     return pts[keep], tv[keep], near[keep]
 
 
+def _corridor(pts, tv, near, lift, check, step, weight, form, spacing, deadline, stations):
+    """Cheapest path through a corridor of candidate states around the path: stations every
+    ``ds`` along it with lateral offsets, joined forwards by valid edges of at most ``step``
+    (dynamic programming in station order; each station's edges checked cheapest first).
+    None when the deadline passes first."""
+    total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    ds = max(spacing, 0.25 * step, total / stations)
+    _, st = resample_path(pts, ds)
+    m = len(st)
+    tan = np.gradient(st[:, :2], axis=0)
+    tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
+    nrm = np.c_[-tan[:, 1], tan[:, 0]]
+    offs = _OFFSETS * spacing
+    xy = (st[:, None, :2] + offs[None, :, None] * nrm[:, None, :]).reshape(-1, 2)
+    station = np.repeat(np.arange(m), len(offs))
+    q, tq, jq, ok = lift(xy)
+    ends = (station == 0) | (station == m - 1)
+    ok &= ~ends
+    zero = int(np.flatnonzero(offs == 0.0)[0])
+    for s_i, v in ((0, 0), (m - 1, -1)):  # the start and the goal stay as they are
+        i = s_i * len(offs) + zero
+        q[i], tq[i], jq[i], ok[i] = pts[v], tv[v], near[v], True
+    keep = np.flatnonzero(ok)
+    q, tq, jq, station = q[keep], tq[keep], jq[keep], station[keep]
+    n = len(q)
+    best = np.full(n, np.inf)
+    prev = np.full(n, -1, dtype=np.intp)
+    best[0] = 0.0
+    preds = cKDTree(q).query_ball_point(q, step + 1e-9)
+    for v in range(1, n):
+        if v % 64 == 0 and time.perf_counter() >= deadline:
+            return None
+        u = np.asarray(preds[v], dtype=np.intp)
+        u = u[(station[u] < station[v]) & np.isfinite(best[u])]
+        if not len(u):
+            continue
+        d = np.linalg.norm(q[u] - q[v], axis=1)
+        c = best[u] + edge_costs(d, tq[u], tq[v], weight, form)
+        order = np.argsort(c, kind="stable")
+        for lo in range(0, len(order), _TRY_BATCH):
+            sel = order[lo : lo + _TRY_BATCH]
+            valid = check(q[v], q[u[sel]])
+            if valid.any():
+                i = sel[int(np.argmax(valid))]
+                best[v], prev[v] = c[i], u[i]
+                break
+    if not np.isfinite(best[-1]):
+        return None
+    path = [n - 1]
+    while path[-1] > 0:
+        path.append(int(prev[path[-1]]))
+    path = np.asarray(path[::-1], dtype=np.intp)
+    return q[path], tq[path], jq[path], float(best[-1])
+
+
 def refine_path(
     pmap,
     check: Callable[[np.ndarray, np.ndarray], np.ndarray],
@@ -116,6 +180,8 @@ def refine_path(
     *,
     deadline: float = math.inf,
     max_rounds: int = 12,
+    corridor: bool = True,
+    corridor_stations: int = 600,
 ) -> RefinedPath:
     """Refine the path through the planning points ``path_indices`` (see the module).
 
@@ -128,22 +194,39 @@ def refine_path(
     tv = pmap.traversability[idx].copy()
     near = idx.copy()
     lift = _Lift(pmap)
+    args = (lift, check, step_m, weight, form)
     pts, tv, near = _shortcut(pts, tv, near, check, step_m, weight, form)
-    radius = 0.5 * pmap.spacing_m
+    pts, tv, near, moves = _polish(pts, tv, near, args, pmap.spacing_m, deadline, max_rounds)
+    if corridor and corridor_stations > 1 and len(pts) > 2 and time.perf_counter() < deadline:
+        got = _corridor(pts, tv, near, *args, pmap.spacing_m, deadline, corridor_stations)
+        if got is not None and got[3] < _path_cost(pts, tv, weight, form) - 1e-9:
+            pts, tv, near, more = _polish(*got[:3], args, pmap.spacing_m, deadline, max_rounds)
+            moves += more
+    return RefinedPath(pts, tv, near, _path_cost(pts, tv, weight, form), moves)
+
+
+def _polish(pts, tv, near, args, spacing, deadline, max_rounds):
+    """Vertex moves at a shrinking radius, each round of moves followed by a shortcut."""
+    lift, check, step, weight, form = args
+    radius = 0.5 * spacing
     moves = 0
     for _ in range(max_rounds):
         if len(pts) <= 2 or radius < _MIN_RADIUS or time.perf_counter() >= deadline:
             break
         moved = 0
         for half in (1, 2):
-            moved += _move_half(pts, tv, near, half, radius, lift, check, step_m, weight, form)
+            moved += _move_half(pts, tv, near, half, radius, lift, check, step, weight, form)
         moves += moved
         if moved:
-            pts, tv, near = _shortcut(pts, tv, near, check, step_m, weight, form)
+            pts, tv, near = _shortcut(pts, tv, near, check, step, weight, form)
         else:
             radius *= 0.5
+    return pts, tv, near, moves
+
+
+def _path_cost(pts, tv, weight, form) -> float:
     seg = _edge_cost(pts[:-1], pts[1:], tv[:-1], tv[1:], weight, form)
-    return RefinedPath(pts, tv, near, float(seg.sum()) if len(seg) else 0.0, moves)
+    return float(seg.sum()) if len(seg) else 0.0
 
 
 def _move_half(pts, tv, near, first, radius, lift, check, step, weight, form) -> int:

@@ -18,8 +18,8 @@ from trailmap.planning.tree import _GrowingIndex, _Sampler, _Tree, trail_points
 _LAZY_MIN = 6  # neighbourhoods up to this size are checked in one batch
 _LAZY_FIRST = 4  # otherwise: the cheapest parents first, plus possible rewires
 _INFORMED_REBUILD = 0.02  # rebuild the informed sample set after a 2 % cost fall
-_ROUNDS_IN_SEARCH = 4  # refinement rounds on a path during the search
-_ROUNDS_FINAL = 12  # and on the final path
+_IN_SEARCH = (4, 120)  # refinement rounds and corridor stations on a path during the search
+_FINAL = (12, 600)  # and on the final path
 _RESERVE_FACTOR = 3.0  # the final refinement is estimated at this many in-search ones
 _RESERVE_EXTRA_S = 0.005
 
@@ -197,7 +197,7 @@ class _Search:
         if self.on_improve is not None:
             self.on_improve(cost, path.copy(), time.perf_counter() - self.t_begin)
 
-    def refine(self, deadline: float, rounds: int) -> None:
+    def refine(self, deadline: float, rounds: int, stations: int) -> None:
         """Refine the current best lattice path (unless done already); keep it if cheaper."""
         branch = self.tree.midx[self.tree.branch(self.goal_vertex)]
         self.unrefined = False
@@ -207,9 +207,9 @@ class _Search:
         t0 = time.perf_counter()
         r = refine_path(
             self.pmap, self.check_off, branch, p.step_m, p.traversability_weight, p.cost_form,
-            deadline=deadline, max_rounds=rounds,
+            deadline=deadline, max_rounds=rounds, corridor_stations=stations,
         )
-        if p.time_budget_s is not None and rounds < _ROUNDS_FINAL:  # the final one's estimate
+        if p.time_budget_s is not None and rounds < _FINAL[0]:  # the final one's estimate
             took = time.perf_counter() - t0
             limit = p.refine_budget_share * p.time_budget_s
             self.reserve = min(limit, _RESERVE_FACTOR * took + _RESERVE_EXTRA_S)
@@ -222,7 +222,7 @@ class _Search:
         if not self.p.continuous_refine or self.goal_vertex < 0 or self.goal_vertex == 0:
             return
         b = self.p.time_budget_s
-        self.refine(self.t_begin + b if b is not None else math.inf, _ROUNDS_FINAL)
+        self.refine(self.t_begin + b if b is not None else math.inf, *_FINAL)
         self.report(time.perf_counter() - t0, self.iterations)
 
     def _rewire_at(self, map_index: int, gamma: float, inv_d: float) -> bool:
@@ -442,7 +442,7 @@ class _Search:
                         self.first_solution_s = el
                     self.unrefined = p.continuous_refine
                     if p.continuous_refine and it >= self.refine_next:
-                        self.refine(deadline - self.reserve, _ROUNDS_IN_SEARCH)
+                        self.refine(deadline - self.reserve, *_IN_SEARCH)
                         self.refine_next = 2 * it
                     if best < ref_cost * (1.0 - rel_tol):
                         ref_cost, ref_iter = best, it
