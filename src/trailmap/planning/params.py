@@ -199,13 +199,13 @@ class PlannerParams(_Frozen):
     continuous_refine: bool = Field(
         True,
         description=(
-            "Refine the best path below the map-point lattice: shortcuts and continuous "
-            "vertex moves, each vertex taking the height and T of its nearest planning point, "
-            "on the same edge cost, step boundary and edge check "
-            "(:mod:`trailmap.planning.refine`). Run on the path at the first solution and "
-            "whenever the search's iteration count has doubled since the last time, and on "
-            "the final path; a cheaper refined path is the plan. False: vertices are map "
-            "points only (the paper)."
+            "Refine the best path below the map-point lattice: shortcuts, continuous "
+            "vertex moves and a corridor search, each vertex taking the height and T of its "
+            "nearest planning point, on the same edge cost, step boundary and edge check "
+            "(:mod:`trailmap.planning.refine`). Run whenever the search's iteration count "
+            "has doubled since the first solution or the last run, and on the final path; "
+            "a cheaper refined path is the plan. False: vertices are map points only (the "
+            "paper)."
         ),
     )
     refine_budget_share: float = Field(

@@ -171,7 +171,7 @@ class _Search:
         self.reported = math.inf  # the best cost reported (lattice or refined)
         self.refined: RefinedPath | None = None  # the cheapest refined path so far
         self.refined_branch: np.ndarray | None = None  # the lattice path it came from
-        self.refine_next = 0  # iteration of the next in-search refinement
+        self.refine_next = 0  # iteration of the next in-search refinement (doubling)
         self.reserve = 0.0  # seconds of the time budget kept for the final refinement
         self.unrefined = False  # whether the best lattice path has changed since refined
         self.gamma = params.gamma_m or rrt_radius_gamma(
@@ -438,8 +438,9 @@ class _Search:
                         c_now = float(tree.cost[self.goal_vertex])
                     best = c_now
                     el = time.perf_counter() - t0
-                    if self.first_solution_s is None:
+                    if self.first_solution_s is None:  # refined once the search has doubled
                         self.first_solution_s = el
+                        self.refine_next = 2 * it
                     self.unrefined = p.continuous_refine
                     if p.continuous_refine and it >= self.refine_next:
                         self.refine(deadline - self.reserve, *_IN_SEARCH)
