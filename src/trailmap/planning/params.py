@@ -18,12 +18,14 @@ class _Frozen(BaseModel):
 
 
 class PlannerParams(_Frozen):
-    """Traversability-biased RRT* (paper §III-D) with this project's two fixed departures.
+    """Traversability-biased RRT* (paper §III-D) with this project's departures.
 
-    Departures from a literal reading (both switchable, see :meth:`paper_literal`):
+    Departures from a literal reading (all switchable, see :meth:`paper_literal`):
     a sample farther than ``step_m`` from the tree is steered towards (extend by ``step_m`` and
-    snap to the nearest map point) instead of being discarded, and every edge is checked along its
-    length (``edge_check="segment"``) rather than only at its two end nodes.
+    snap to the nearest map point) instead of being discarded, every edge is checked along its
+    length (``edge_check="segment"``) rather than only at its two end nodes, a share of the
+    samples comes from the trail (``trail_bias``), and the path is refined below the map-point
+    lattice (``continuous_refine``). docs/planner.md describes them and the stop rule.
     """
 
     step_m: float = Field(2.0, gt=0, description="Step boundary: longest tree edge (m).")
