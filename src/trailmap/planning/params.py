@@ -20,12 +20,14 @@ class _Frozen(Settings):
 
 
 class PlannerParams(_Frozen):
-    """Traversability-biased RRT* (paper §III-D) with this project's two fixed departures.
+    """Traversability-biased RRT* (paper §III-D) with this project's departures.
 
-    Departures from a literal reading (both switchable, see :meth:`paper_literal`):
+    Departures from a literal reading (all switchable, see :meth:`paper_literal`):
     a sample farther than ``step_m`` from the tree is steered towards (extend by ``step_m`` and
-    snap to the nearest map point) instead of being discarded, and every edge is checked along its
-    length (``edge_check="segment"``) rather than only at its two end nodes.
+    snap to the nearest map point) instead of being discarded, every edge is checked along its
+    length (``edge_check="segment"``) rather than only at its two end nodes, a share of the
+    samples comes from the trail (``trail_bias``), and the path is refined below the map-point
+    lattice (``continuous_refine``). docs/planner.md describes them and the stop rule.
     """
 
     step_m: float = Field(2.0, gt=0, description="Step boundary: longest tree edge (m).")
@@ -123,6 +125,28 @@ class PlannerParams(_Frozen):
     convergence_ratio: float = Field(
         1.0, ge=0, description="Window growth with the search (see convergence_window)."
     )
+    convergence_pool_factor: float = Field(
+        3.0,
+        ge=0,
+        description=(
+            "Once the tree covers the informed set (vertices hold convergence_coverage of its "
+            "points' T, the measure the samples are drawn from), the window shrinks to "
+            "this many samples per point of that set (at least convergence_min_window, at "
+            "most convergence_window; still at least "
+            "convergence_ratio x the iteration of the last fall): a tree that holds the whole "
+            "set only rewires, and a plateau over several samples per point is its optimum. "
+            "0: off (the fixed window only)."
+        ),
+    )
+    convergence_coverage: float = Field(
+        0.9,
+        gt=0,
+        le=1,
+        description="Share of the informed set's T held by tree vertices that counts as covered.",
+    )
+    convergence_min_window: int = Field(
+        1000, ge=1, description="Shortest window on a covered informed set (iterations)."
+    )
     convergence_rel_tol: float = Field(1e-3, ge=0, description="Relative cost change (see above).")
     stall_iterations: int | None = Field(
         20_000,
@@ -176,6 +200,28 @@ class PlannerParams(_Frozen):
             "the quantile count only when nothing lies above it)."
         ),
     )
+    continuous_refine: bool = Field(
+        True,
+        description=(
+            "Refine the best path below the map-point lattice: shortcuts, continuous "
+            "vertex moves and a corridor search, each vertex taking the height and T of its "
+            "nearest planning point, on the same edge cost, step boundary and edge check "
+            "(:mod:`trailmap.planning.refine`). Run whenever the search's iteration count "
+            "has doubled since the first solution or the last run, and on the final path; "
+            "a cheaper refined path is the plan. False: vertices are map points only (the "
+            "paper)."
+        ),
+    )
+    refine_budget_share: float = Field(
+        0.05,
+        ge=0,
+        lt=1,
+        description=(
+            "Most of time_budget_s kept for refining the final path: when the clock stops "
+            "the search, it stops early by about three times the last in-search refinement's "
+            "time, at most this share of the budget."
+        ),
+    )
     rewire_factor: float = Field(
         1.1, gt=0, description="Multiplies the RRT* gamma computed from the free-space measure."
     )
@@ -212,11 +258,12 @@ class PlannerParams(_Frozen):
     @classmethod
     def paper_literal(cls, **overrides) -> PlannerParams:
         """The paper read literally: far samples discarded, edges checked at their nodes only,
-        samples proportional to T without a trail share."""
+        samples proportional to T without a trail share, vertices on map points only."""
         values = {
             "reject_far_samples": True,
             "edge_check": "nodes",
             "trail_bias": 0.0,
+            "continuous_refine": False,
             **overrides,
         }
         return cls(**values)
