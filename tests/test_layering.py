@@ -32,7 +32,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = SRC / "trailmap"
 
 BASE = ("trailmap", "errors", "types", "classes", "geometry", "fileio", "configfile",
-        "runtime", "records", "robot", "resources")  # fmt: skip
+        "runtime", "records", "robot", "resources", "settings")  # fmt: skip
 STAGES = ("perception", "terrain", "mapping", "planning", "evaluation")
 LAYER = {**dict.fromkeys(BASE, 0), "io": 1, "sim": 2, **dict.fromkeys(STAGES, 3),
          "config": 4, "pipeline": 5, "cli": 6}  # fmt: skip

@@ -12,7 +12,7 @@ Layout (one folder per entry, ``<root>/<stage>/<key>/``)::
                                  the stage's report), with a checksum of its own content
 
 Memos of a log (``<root>/logs/``: its topic digests, its trajectory) carry the SHA-256 of
-their bytes in the name as well (:func:`write_memo`, :func:`read_memo`); one that does not match
+their bytes in the name as well (:mod:`trailmap.pipeline.memo`); one that does not match
 is removed and recomputed. A running build holds ``<root>/.lock`` shared; ``prune`` takes it
 exclusively, so it never removes what a build is writing. ``prune`` removes only what the
 cache made: an entry folder is recognised by its key-named folder and its own info.json or
@@ -22,10 +22,10 @@ links are removed as links, never followed.
 ``key`` is a BLAKE2b digest (hashlib, 128 bits) of everything the stage's output depends on:
 the log's identity (digests of the topics the stage reads), the exact config section, the
 model's fingerprint and a per-stage code version (see :mod:`trailmap.pipeline.keys`).
-``digest`` is the BLAKE2b-64 of the chunk file's bytes: a flipped byte or a truncated file is
-detected when the chunk is read, reported, and the stage recomputed from the last good chunk.
-Every file is written to a temporary name and renamed into place, so a killed process leaves
-whole chunks only; a rerun continues after the last complete chunk.
+``digest`` is the first 64 bits of the SHA-256 of the chunk file's bytes: a flipped byte or a
+truncated file is detected when the chunk is read, reported, and the stage recomputed from the
+last good chunk. Every file is written to a temporary name and renamed into place, so a killed
+process leaves whole chunks only; a rerun continues after the last complete chunk.
 
 The format is deliberately small (numpy's ``.npz`` for arrays, JSON for metadata, ``hashlib``
 for digests): no pickle is ever loaded, entries can be inspected with numpy alone, and the
@@ -36,14 +36,12 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import hashlib
 import io
 import json
 import math
 import os
 import re
 import shutil
-import stat
 import tempfile
 import time
 import weakref
@@ -56,6 +54,7 @@ import numpy as np
 
 from trailmap.errors import InputError
 from trailmap.fileio import atomic_write_bytes
+from trailmap.pipeline.memo import digest_bytes, memo_versions, npz_bytes
 
 __all__ = [
     "CACHE_ENV",
@@ -63,11 +62,6 @@ __all__ = [
     "CacheEntry",
     "EntryInfo",
     "StageCache",
-    "digest_bytes",
-    "load_npz_memo",
-    "read_memo",
-    "save_npz_memo",
-    "write_memo",
 ]
 
 CACHE_ENV = "TRAILMAP_CACHE_DIR"
@@ -93,19 +87,6 @@ class CacheCorruption(Exception):
         self.why = why
 
 
-def digest_bytes(data: bytes, size: int = 8) -> str:
-    """Hex digest of ``data`` (the first ``size`` bytes of its SHA-256: the hash that CPUs
-    accelerate, 2-3x BLAKE2b's speed here on the cache's gigabytes per minute of log)."""
-    return hashlib.sha256(data).hexdigest()[:2 * size]
-
-
-def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
-    """``arrays`` as the bytes of an uncompressed ``.npz`` file."""
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    return buf.getvalue()
-
-
 def _read_npz(path: Path, digest: str) -> dict[str, np.ndarray]:
     try:
         data = path.read_bytes()
@@ -129,72 +110,6 @@ def _is_cache_file(name: str) -> bool:
     """Whether ``name`` is the name of a file an entry folder holds."""
     return (name in (_INFO, _MANIFEST) or bool(_CHUNK_RE.match(name) or _STATE_RE.match(name)
                                                or _PARTIAL_RE.match(name)))
-
-
-# -- memos: one file per value, the digest of its bytes in its name ---------------------------
-def _memo_name(path: Path, digest: str) -> Path:
-    return path.with_name(f"{path.stem}.{digest}{path.suffix}")
-
-
-def _memo_versions(path: Path) -> list[Path]:
-    """The digest-named files of memo ``path`` (``<stem>.<digest>.<suffix>``) present."""
-    pattern = re.compile(re.escape(path.stem) + r"\.([0-9a-f]{16})" + re.escape(path.suffix) + "$")
-    try:
-        return [path.with_name(e.name) for e in os.scandir(path.parent) if pattern.match(e.name)]
-    except OSError:
-        return []
-
-
-def write_memo(path: str | os.PathLike, data: bytes) -> Path | None:
-    """Store ``data`` as memo ``path`` (written ``<stem>.<digest>.<suffix>``, atomically; other
-    versions removed); returns the file, or None when it could not be written (a memo is an
-    optimisation only)."""
-    path = Path(path)
-    target = _memo_name(path, digest_bytes(data))
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(target, data)
-    except OSError:
-        return None
-    for old in _memo_versions(path):
-        if old != target:
-            old.unlink(missing_ok=True)
-    return target
-
-
-def read_memo(path: str | os.PathLike) -> bytes | None:
-    """The bytes of memo ``path`` when a version of it verifies; a damaged one is removed (so
-    the caller recomputes and rewrites it). None when there is none."""
-    path = Path(path)
-    for p in _memo_versions(path):
-        digest = p.name[len(path.stem) + 1:-len(path.suffix) or None][:16]
-        try:
-            if stat.S_ISREG(os.lstat(p).st_mode):
-                data = p.read_bytes()
-                if digest_bytes(data) == digest:
-                    return data
-        except OSError:
-            continue
-        with contextlib.suppress(OSError):
-            p.unlink()
-    return None
-
-
-def save_npz_memo(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> Path | None:
-    """:func:`write_memo` of ``arrays`` as an ``.npz``."""
-    return write_memo(path, npz_bytes(arrays))
-
-
-def load_npz_memo(path: str | os.PathLike) -> dict[str, np.ndarray] | None:
-    """The arrays of a verified ``.npz`` memo (None when absent, damaged or unparsable)."""
-    data = read_memo(path)
-    if data is None:
-        return None
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except Exception:  # a verified file that numpy cannot read: recomputed
-        return None
 
 
 @dataclass(frozen=True)
@@ -545,7 +460,7 @@ class StageCache:
                 shutil.rmtree(path, ignore_errors=True)
             else:
                 path.unlink(missing_ok=True)
-                for memo in _memo_versions(path):
+                for memo in memo_versions(path):
                     memo.unlink(missing_ok=True)
         self._created = [p for p in self._created if p.name == _LOCK]
 

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from trailmap.io import LogReader
-from trailmap.pipeline.cache import read_memo, write_memo
+from trailmap.pipeline.memo import read_memo, write_memo
 
 if TYPE_CHECKING:
     from trailmap.config import PipelineConfig

@@ -21,10 +21,10 @@ from trailmap.io import (
     roles_for,
     sensor_frame,
 )
-from trailmap.pipeline.cache import load_npz_memo, save_npz_memo
 from trailmap.pipeline.context import RunContext
 from trailmap.pipeline.graph import KeyInputs
 from trailmap.pipeline.keys import stage_key, topic_digests
+from trailmap.pipeline.memo import load_npz_memo, save_npz_memo
 from trailmap.robot import RobotProfile, load_profile
 from trailmap.types import Trajectory
 
@@ -137,7 +137,7 @@ def open_run_log(ctx: RunContext, log, overrides: Mapping[str, str] | None, reco
 
 def _load_trajectory_memo(path: Path) -> tuple[Trajectory, list[str]] | None:
     """A memoised trajectory and its pose report lines (None when absent, damaged or
-    unreadable: see :func:`~trailmap.pipeline.cache.load_npz_memo`)."""
+    unreadable: see :func:`~trailmap.pipeline.memo.load_npz_memo`)."""
     z = load_npz_memo(path)
     if z is None:
         return None
