@@ -1,7 +1,7 @@
 """The import graph of src/trailmap (every import statement, those inside functions and under
 ``TYPE_CHECKING`` included, read from the AST): no cycle between modules, no import upward
-across the layers, no stage package importing another, and the pipeline package in small
-modules.
+across the layers, no stage package importing another, the pipeline package in small
+modules, and no private name used outside the module that owns it.
 
 Layers, low to high (a module imports only its own package and lower layers)::
 
@@ -181,3 +181,49 @@ def test_the_pipeline_is_in_small_modules():
                 big.append(f"{path.name}: class {node.name} "
                            f"{node.end_lineno - node.lineno} lines")
     assert not big, big
+
+
+# Private attributes of third-party objects that trailmap reads (torch's module table and
+# batch-norm base class, os._exit).
+LIBRARY_PRIVATE = {"_modules", "_BatchNorm", "_exit"}
+
+
+def _private_uses(module: str, path: Path) -> list[str]:
+    """Private names this module takes from another: ``from x import _name``, and ``obj._name``
+    (``obj`` not ``self``/``cls``) where the module itself defines no ``_name``."""
+    tree = ast.parse(path.read_text(), str(path))
+    own = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            own.add(node.name)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            own.add(node.attr)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            own.add(node.id)
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            own.add(node.target.id)
+    bad = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            for a in node.names:
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    bad.append(f"{module}:{node.lineno} imports {a.name}")
+        elif (isinstance(node, ast.Attribute) and node.attr.startswith("_")
+              and not node.attr.startswith("__") and node.attr not in own
+              and node.attr not in LIBRARY_PRIVATE
+              and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))):
+            bad.append(f"{module}:{node.lineno} uses {ast.unparse(node)}")
+    return bad
+
+
+def test_no_private_name_crosses_modules():
+    """A name another module uses has a public form in its owning module."""
+    bad = [b for p in sorted(PACKAGE.rglob("*.py")) for b in _private_uses(_module_name(p), p)]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_private_name_rule_can_fail(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text("from trailmap.io.x import _hidden\n\ndef f(reader):\n"
+                    "    return reader._check(1)\n")
+    assert len(_private_uses("m", path)) == 2

@@ -276,12 +276,12 @@ def test_trail_points_are_the_top_quantile_or_the_ties_at_it():
 
 
 def test_trail_share_of_samples_and_only_inside_the_pool():
-    from trailmap.planning.rrt_star import _Sampler, trail_points
+    from trailmap.planning.rrt_star import Sampler, trail_points
 
     rng = np.random.default_rng(0)
     w = np.r_[np.full(970, 0.55), np.full(30, 1.0)]  # trail: 3 % of the points
     trail = trail_points(w, 0.85)
-    s = _Sampler(w, goal=0, bias=0.0, batch=4096, rng=rng)
+    s = Sampler(w, goal=0, bias=0.0, batch=4096, rng=rng)
     plain = np.array([s.next() for _ in range(20000)])
     s.set_trail(trail, 0.25)
     biased = np.array([s.next() for _ in range(20000)])

@@ -434,7 +434,7 @@ Force = Annotated[
 ]
 
 
-class _Progress:
+class CliProgress:
     """One progress line per stage (rich bars on a terminal, periodic plain lines otherwise)."""
 
     def __init__(self) -> None:
@@ -554,7 +554,7 @@ def check_paths(outputs: list[Path | None], inputs: list[Path | str | None], *,
                                 "--out)")
 
 
-def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, force, progress,
+def open_pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, force, progress,
               overwrite: bool = False):
     from trailmap.pipeline import Pipeline, StageCache
 
@@ -562,7 +562,7 @@ def _pipeline(cfg, output: Path | None, cache_dir: Path | None, no_cache: bool, 
     return Pipeline(cfg, cache=root, force=force or (), progress=progress, overwrite=overwrite)
 
 
-def _config(path: str | Path | None, **options):
+def load_cli_config(path: str | Path | None, **options):
     from trailmap.config import load_config
 
     return load_config(path).with_options(**options)

@@ -15,6 +15,7 @@ from trailmap.cli.common import (
     SETTINGS,
     CacheDir,
     CameraInfoTopic,
+    CliProgress,
     ConfigFile,
     DepthInfoTopic,
     DepthTopic,
@@ -28,15 +29,14 @@ from trailmap.cli.common import (
     PoseSource,
     Recover,
     RgbTopic,
-    _config,
-    _pipeline,
-    _Progress,
     app,
     check_paths,
     choice_type,
     console,
     field_choices,
     field_default,
+    load_cli_config,
+    open_pipeline,
     out,
     topic_overrides,
     user_errors,
@@ -85,9 +85,9 @@ def terrain(
     out_path = out_path or Path("out") / logs[0].stem / "terrain.mcap"
     check_paths([out_path], [*logs, config], cache_dir=cache_dir, no_cache=no_cache,
                 cache_beside=out_path)
-    cfg = _config(config)
+    cfg = load_cli_config(config)
     overrides = topic_overrides(lidar=lidar_topic, odometry=odometry_topic)
-    with _Progress() as progress, _pipeline(cfg, out_path, cache_dir, no_cache, force,
+    with CliProgress() as progress, open_pipeline(cfg, out_path, cache_dir, no_cache, force,
                                             progress, overwrite) as pipe:
         run = pipe.terrain(logs if len(logs) > 1 else logs[0], out_path, overrides=overrides,
                            deskew=deskew, recover=recover, truth=truth,
@@ -100,7 +100,7 @@ def terrain(
         f"above {run.threshold} m"
     )
     for line in run.notes:
-        if line not in _Progress.printed:
+        if line not in CliProgress.printed:
             console.print(f"[yellow]note:[/] {line}", highlight=False)
     for line in run.truth_lines:
         out.print(f"ground truth: {line}")
@@ -159,7 +159,7 @@ def build_map(
     """Fuse semantics and terrain geometry of a log into one global traversability map."""
     check_paths([out_dir], [*logs, config, model], cache_dir=cache_dir, no_cache=no_cache,
                 cache_beside=out_dir)
-    cfg = _config(config, fusion__weight=weight, segmenter__backend=segmenter,
+    cfg = load_cli_config(config, fusion__weight=weight, segmenter__backend=segmenter,
                   segmenter__model=model, **_registration_options(registration))
     overrides = topic_overrides(
         lidar=lidar_topic,
@@ -170,7 +170,7 @@ def build_map(
         odometry=odometry_topic,
         labels=labels_topic,
     )
-    with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, force,
+    with CliProgress() as progress, open_pipeline(cfg, out_dir, cache_dir, no_cache, force,
                                             progress, overwrite) as pipe:
         result = pipe.build_map(logs if len(logs) > 1 else logs[0], out_dir,
                                 overrides=overrides, recover=recover,
@@ -243,7 +243,7 @@ def _print_build(result) -> None:
         table.add_row(name, value)
     out.print(table)
     for line in result.notes:
-        if line not in _Progress.printed:
+        if line not in CliProgress.printed:
             console.print(f"[yellow]note:[/] {line}", highlight=False)
     for line in (r.get("truth") or {}).get("lines", []):
         out.print(f"ground truth: {line}", highlight=False)

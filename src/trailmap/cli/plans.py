@@ -13,13 +13,11 @@ from trailmap.cli.common import (
     OUTPUTS,
     SETTINGS,
     CacheDir,
+    CliProgress,
     ConfigFile,
     NoCache,
     Overwrite,
     Recover,
-    _config,
-    _pipeline,
-    _Progress,
     app,
     check_jobs,
     check_paths,
@@ -28,6 +26,8 @@ from trailmap.cli.common import (
     console,
     field_choices,
     field_default,
+    load_cli_config,
+    open_pipeline,
     out,
     shipped_help,
     user_errors,
@@ -103,7 +103,7 @@ def plan(
     limits: dict[str, object] = {"planner__seed": seed}
     if iterations is not None:
         limits["planner__max_iterations"] = iterations
-    cfg = _config(config, **limits)
+    cfg = load_cli_config(config, **limits)
     if iterations is not None:  # an iteration limit alone has no time limit
         cfg = cfg.model_copy(update={"planner": cfg.planner.model_copy(
             update={"time_budget_s": time_budget})})
@@ -123,7 +123,7 @@ def plan(
             else:
                 console.print(text, highlight=False)
 
-    with console.status(f"loading the map {map_dir}") as status, _pipeline(
+    with console.status(f"loading the map {map_dir}") as status, open_pipeline(
         cfg, map_dir, cache_dir, no_cache, None, None, overwrite
     ) as pipe:
         outcome, paths = pipe.plan(map_dir, goal, start, weight, out_dir,
@@ -226,8 +226,8 @@ def sweep_weights(
         ws = None if weights is None else [float(w) for w in weights.split(",") if w.strip()]
     except ValueError:
         raise TrailmapError(f"--weights {weights!r}: give numbers, e.g. 0,0.5,1") from None
-    cfg = _config(config, segmenter__backend=segmenter)
-    with _Progress() as progress, _pipeline(cfg, out_dir, cache_dir, no_cache, None,
+    cfg = load_cli_config(config, segmenter__backend=segmenter)
+    with CliProgress() as progress, open_pipeline(cfg, out_dir, cache_dir, no_cache, None,
                                             progress, overwrite) as pipe:
         def tick(done: int, total: int) -> None:  # the bar starts with the first run
             if "sweep" not in progress.tasks:

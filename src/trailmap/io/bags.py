@@ -8,7 +8,7 @@ from typing import Any
 
 from trailmap.errors import DamagedLogError, InputError
 from trailmap.io.logbase import LogFormat, LogReader, Message, TopicInfo
-from trailmap.io.typestore import _borrow_type, add_tf_types
+from trailmap.io.typestore import add_tf_types, borrow_type
 
 
 class BagLogReader(LogReader):
@@ -36,7 +36,7 @@ class BagLogReader(LogReader):
         for name, conns in sorted(self._connections.items()):
             msgtype = conns[0].msgtype
             if msgtype not in store.fielddefs:
-                _borrow_type(store, default, msgtype)
+                borrow_type(store, default, msgtype)
             ok = msgtype in store.fielddefs
             enc = "ros1" if fmt == "ros1" else "cdr"
             count = sum(max(c.msgcount, 0) for c in conns)

@@ -18,7 +18,7 @@ from trailmap.io.typestore import LogFormat
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from trailmap.io.typestore import _Channel
+    from trailmap.io.typestore import ChannelInfo
 
 
 @dataclass(frozen=True)
@@ -145,7 +145,7 @@ class LogReader(ABC):
         else:
             wanted = set(topics)
             for topic in sorted(wanted):
-                self._check_topic(topic)
+                self.check_topic(topic)
         if not wanted:
             return iter(())
         return self._iter(wanted)
@@ -164,7 +164,7 @@ class LogReader(ABC):
         """First and last log time (ns) of ``topic`` when the format indexes them cheaply."""
         return None
 
-    def _check_topic(self, topic: str) -> None:
+    def check_topic(self, topic: str) -> None:
         info = self.topics.get(topic)
         if info is None:
             known = ", ".join(sorted(self.topics)[:12]) or "none"
@@ -287,7 +287,7 @@ def _merge_info(prev: TopicInfo | None, info: TopicInfo) -> TopicInfo:
     )
 
 
-def _topic_table(channels: dict[int, _Channel], counts: Counter[int]) -> dict[str, TopicInfo]:
+def topic_table(channels: dict[int, ChannelInfo], counts: Counter[int]) -> dict[str, TopicInfo]:
     topics: dict[str, TopicInfo] = {}
     for cid, ch in sorted(channels.items()):
         info = TopicInfo(

@@ -13,18 +13,18 @@ from typing import IO, Any
 
 from trailmap.errors import DamagedLogError
 from trailmap.io.logbase import ReadReport
-from trailmap.io.typestore import _Channel
+from trailmap.io.typestore import ChannelInfo
 
 _AHEAD = 4  # chunks read and decompressed ahead of the one being parsed
 
 
-class _IndexedRead:
+class IndexedRead:
     """Index-driven reads of :class:`McapLogReader` (``self._summary``, ``self._file``,
     ``self._channels``, ``self._pools``, ``self.paths`` are the reader's)."""
 
     _summary: Any
     _file: IO[bytes]
-    _channels: dict[int, _Channel]
+    _channels: dict[int, ChannelInfo]
     _pools: set[ThreadPoolExecutor]
     paths: tuple[Any, ...]
     _damage_message: Callable[[int, object], str]
@@ -109,7 +109,7 @@ class _IndexedRead:
             return False
         return True
 
-    def _indexed_records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
+    def _indexed_records(self, topics: set[str]) -> Iterator[tuple[ChannelInfo, int, bytes]]:
         """The messages of ``topics`` through the chunk and message indexes, in the order of
         ``iter_messages`` (log time, then chunk offset, then position in the chunk): every
         chunk holding one of them is decompressed and checked against its CRC, and only the

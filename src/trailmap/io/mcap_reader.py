@@ -10,15 +10,15 @@ from pathlib import Path
 from typing import IO, Any
 
 from trailmap.errors import DamagedLogError, InputError
-from trailmap.io.logbase import LogFormat, LogReader, Message, _topic_table
-from trailmap.io.mcap_index import _IndexedRead
-from trailmap.io.recovery import _cut_chunk_records
-from trailmap.io.typestore import _Channel, _TypeResolver
+from trailmap.io.logbase import LogFormat, LogReader, Message, topic_table
+from trailmap.io.mcap_index import IndexedRead
+from trailmap.io.recovery import cut_chunk_records
+from trailmap.io.typestore import ChannelInfo, TypeResolver
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-class McapLogReader(_IndexedRead, LogReader):
+class McapLogReader(IndexedRead, LogReader):
     """A standalone MCAP file read with the ``mcap`` library.
 
     Indexed files are read chunk by chunk in log-time order through the indexes; files
@@ -39,8 +39,8 @@ class McapLogReader(_IndexedRead, LogReader):
         self._file: IO[bytes] = path.open("rb")
         self._size = path.stat().st_size
         self._pools: set[ThreadPoolExecutor] = set()  # read-ahead threads, joined by close()
-        self._types = _TypeResolver()
-        self._channels: dict[int, _Channel] = {}
+        self._types = TypeResolver()
+        self._channels: dict[int, ChannelInfo] = {}
         self._spans: dict[int, tuple[int, int]] = {}
         self._passed = False
         self._recover = recover
@@ -91,7 +91,7 @@ class McapLogReader(_IndexedRead, LogReader):
                     if n - self.report.dropped.get(topic, 0) > 0:
                         self.report.lost[topic] += n - self.report.dropped.get(topic, 0)
         self.start_ns, self.end_ns = start, end
-        self.topics = _topic_table(self._channels, counts)
+        self.topics = topic_table(self._channels, counts)
 
     def _read_summary(self) -> tuple[Any, str]:
         try:
@@ -170,7 +170,7 @@ class McapLogReader(_IndexedRead, LogReader):
                 except Exception:
                     self.report.truncated = True
                     self.report.bytes_lost = max(self.report.bytes_lost, self._size - pos)
-                    yield from unpack(_cut_chunk_records(self.paths[0], pos), True)
+                    yield from unpack(cut_chunk_records(self.paths[0], pos), True)
                     return
                 if isinstance(rec, MessageIndex):
                     if after_damage and first_pass:  # the index of a dropped chunk
@@ -204,7 +204,7 @@ class McapLogReader(_IndexedRead, LogReader):
                 f"decompress: {why}); run again with --recover to drop the damaged chunk and "
                 "read the rest")
 
-    def _records(self, topics: set[str]) -> Iterator[tuple[_Channel, int, bytes]]:
+    def _records(self, topics: set[str]) -> Iterator[tuple[ChannelInfo, int, bytes]]:
         """(channel, log time, serialised message) of ``topics`` in log order: through the
         index, or read linearly (``recover``)."""
         from mcap.records import Message as McapMessage
@@ -239,7 +239,7 @@ class McapLogReader(_IndexedRead, LogReader):
         for ch, log_time, data in self._records(topics):
             yield ch.topic, log_time, data
 
-    def _decode(self, ch: _Channel, log_time: int, data: bytes) -> Message | None:
+    def _decode(self, ch: ChannelInfo, log_time: int, data: bytes) -> Message | None:
         assert ch.decode is not None
         try:
             return Message(ch.topic, ch.msgtype, log_time, ch.decode(data))

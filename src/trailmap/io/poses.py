@@ -565,7 +565,7 @@ def load_trajectory(
         if info is not None and info.msgtype in TF_TYPES:
             raise InputError(f"{topic} is a TF topic: pass --pose-source tf:PARENT:CHILD")
         if info is None or info.msgtype not in POSE_TYPES:
-            reader._check_topic(topic)  # absent / undecodable: its own message
+            reader.check_topic(topic)  # absent / undecodable: its own message
             raise InputError(
                 f"--pose-source {topic}: it is a {info.msgtype if info else '?'} in "
                 f"{reader.name}; a pose source is Odometry, PoseStamped or "

@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from trailmap.errors import InputError
-from trailmap.io.logbase import LogFormat, LogReader, Message, _topic_table
-from trailmap.io.typestore import _Channel, _Ros1Schema, _TypeResolver
+from trailmap.io.logbase import LogFormat, LogReader, Message, topic_table
+from trailmap.io.typestore import ChannelInfo, Ros1Schema, TypeResolver
 
 ROSBAG_MAGIC = b"#ROSBAG V2.0"
 SQLITE_MAGIC = b"SQLite format 3\x00"
@@ -72,7 +72,7 @@ def _whole_records(data: bytes) -> list[Any]:
     return out
 
 
-def _cut_chunk_records(path: Path, pos: int) -> list[Any]:
+def cut_chunk_records(path: Path, pos: int) -> list[Any]:
     """Whole records of a Chunk record cut off at the end of the file at byte ``pos``."""
     import struct
 
@@ -145,8 +145,8 @@ class Ros1RecoveryReader(LogReader):
         super().__init__()
         self.paths = (path,)
         self._size = path.stat().st_size
-        self._types = _TypeResolver()
-        self._conns: dict[int, _Channel] = {}
+        self._types = TypeResolver()
+        self._conns: dict[int, ChannelInfo] = {}
         self._passed = False
         self.report.notes.append(
             f"{path.name}: index missing or cut, read linearly (`rosbag reindex` rebuilds it)"
@@ -160,7 +160,7 @@ class Ros1RecoveryReader(LogReader):
         self._spans = spans
         self.start_ns = min((lo for lo, _ in spans.values()), default=None)
         self.end_ns = max((hi for _, hi in spans.values()), default=None)
-        self.topics = _topic_table(self._conns, counts)
+        self.topics = topic_table(self._conns, counts)
 
     def _connection(self, head: dict[str, bytes], data: bytes) -> None:
         import struct
@@ -171,7 +171,7 @@ class Ros1RecoveryReader(LogReader):
         topic = head.get("topic", b"").decode()
         fields = _ros1_header(data)
         name = fields.get("type", b"?").decode()
-        schema = _Ros1Schema(name, fields.get("message_definition", b""))
+        schema = Ros1Schema(name, fields.get("message_definition", b""))
         self._conns[cid] = self._types.channel(topic, "ros1", schema)
 
     def _records(self) -> Iterator[tuple[int, int, bytes]]:
@@ -276,7 +276,7 @@ class Ros2SqliteRecoveryReader(LogReader):
 
         super().__init__()
         self.paths = (path,)
-        self._types = _TypeResolver()
+        self._types = TypeResolver()
         self._copy: Path | None = None
         try:
             self._db = sqlite3.connect(f"file:{path}?mode=ro&immutable=1", uri=True)
@@ -284,7 +284,7 @@ class Ros2SqliteRecoveryReader(LogReader):
         except sqlite3.DatabaseError:
             rows = self._open_cut_copy(path)
         self._conns = {int(tid): self._types.channel(name, "cdr" if ser == "cdr" else ser,
-                                                     _Ros1Schema(type_, b"", "ros2msg"))
+                                                     Ros1Schema(type_, b"", "ros2msg"))
                        for tid, name, type_, ser in rows}
         counts: Counter[int] = Counter()
         lo = hi = None
@@ -293,7 +293,7 @@ class Ros2SqliteRecoveryReader(LogReader):
             lo = t if lo is None else min(lo, t)
             hi = t if hi is None else max(hi, t)
         self.start_ns, self.end_ns = lo, hi
-        self.topics = _topic_table(self._conns, counts)
+        self.topics = topic_table(self._conns, counts)
 
     def _topics(self) -> list[tuple]:
         return self._db.execute(

@@ -53,7 +53,7 @@ def normalize_msgtype(name: str) -> str:
 
 
 @dataclass
-class _Channel:
+class ChannelInfo:
     topic: str
     msgtype: str
     encoding: str
@@ -61,7 +61,7 @@ class _Channel:
     reason: str = ""
 
 
-class _TypeResolver:
+class TypeResolver:
     """Builds per-channel deserialisers from MCAP schemas and rosbags' default typestores."""
 
     def __init__(self) -> None:
@@ -75,27 +75,27 @@ class _TypeResolver:
         add_tf_types(self._stores["cdr"])
         self._private: dict[tuple[str, str, bytes], Any] = {}
 
-    def channel(self, topic: str, encoding: str, schema: Any | None) -> _Channel:
+    def channel(self, topic: str, encoding: str, schema: Any | None) -> ChannelInfo:
         name = normalize_msgtype(schema.name) if schema is not None else "?"
         if encoding not in self._stores:
-            return _Channel(topic, name, encoding, None, f"message encoding {encoding!r}")
+            return ChannelInfo(topic, name, encoding, None, f"message encoding {encoding!r}")
         if schema is None:
-            return _Channel(topic, name, encoding, None, "no schema")
+            return ChannelInfo(topic, name, encoding, None, "no schema")
         store = self._stores[encoding]
         data = bytes(schema.data)
         if data:
             try:
                 types = _parse_schema(schema.encoding, data.decode(), name)
             except Exception as exc:
-                return _Channel(topic, name, encoding, None, f"bad schema: {exc}"[:120])
+                return ChannelInfo(topic, name, encoding, None, f"bad schema: {exc}"[:120])
             if types is None:
-                return _Channel(topic, name, encoding, None, f"schema {schema.encoding!r}")
+                return ChannelInfo(topic, name, encoding, None, f"schema {schema.encoding!r}")
             store = self._register(encoding, name, data, types)
         elif name not in store.fielddefs:
-            return _Channel(topic, name, encoding, None, "unknown type, no message definition")
+            return ChannelInfo(topic, name, encoding, None, "unknown type, no message definition")
         if encoding == "cdr":
-            return _Channel(topic, name, encoding, lambda raw: store.deserialize_cdr(raw, name))
-        return _Channel(topic, name, encoding, lambda raw: store.deserialize_ros1(raw, name))
+            return ChannelInfo(topic, name, encoding, lambda raw: store.deserialize_cdr(raw, name))
+        return ChannelInfo(topic, name, encoding, lambda raw: store.deserialize_ros1(raw, name))
 
     def _register(self, encoding: str, name: str, data: bytes, types: dict) -> Any:
         from rosbags.typesys import Stores, TypesysError, get_typestore
@@ -132,14 +132,14 @@ def _parse_schema(encoding: str, text: str, name: str) -> dict | None:
 
 
 @dataclass(frozen=True)
-class _Ros1Schema:
+class Ros1Schema:
     name: str
     data: bytes
     encoding: str = "ros1msg"
 
 
 
-def _borrow_type(store: Any, default: Any, msgtype: str) -> None:
+def borrow_type(store: Any, default: Any, msgtype: str) -> None:
     """Register ``msgtype`` (and what it nests) from ``default`` into ``store`` if known there."""
     if msgtype not in default.fielddefs:
         return

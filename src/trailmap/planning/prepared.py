@@ -28,7 +28,7 @@ KD_OPTIONS = {"balanced_tree": False, "compact_nodes": False}  # 2x faster build
 # map preparation
 
 
-def _prep_key(params: PlannerParams) -> dict:
+def prep_key(params: PlannerParams) -> dict:
     """The settings a :class:`PreparedMap` depends on (a prepared map serves only these)."""
     return {
         "voxel_size_m": params.voxel_size_m,
@@ -117,7 +117,7 @@ class PreparedMap:
 
     def matches(self, params: PlannerParams) -> bool:
         """Whether this map was prepared with ``params``' preparation settings."""
-        return self.settings == _prep_key(params)
+        return self.settings == prep_key(params)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Plain numpy arrays (no object arrays: ``np.savez`` / ``np.load`` without pickle)."""
@@ -212,7 +212,7 @@ def prepared_map_key(
         a = np.ascontiguousarray(a)
         h.update(f"{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
-    h.update(json.dumps(_prep_key(params), sort_keys=True).encode())
+    h.update(json.dumps(prep_key(params), sort_keys=True).encode())
     h.update(b"prepared-map-v2")
     return h.hexdigest()
 
@@ -390,7 +390,7 @@ def prepare_map(
         free_measure=float(measure),
         max_gap_m=float(max_gap),
         clearance_m=float(clearance),
-        settings=_prep_key(params),
+        settings=prep_key(params),
         raster=raster,
         kd_xy=kd_xy,
         obstacle_kd=okd,

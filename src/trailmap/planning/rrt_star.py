@@ -52,11 +52,11 @@ from trailmap.planning.params import PlannerParams
 from trailmap.planning.prepared import (
     EdgeRaster,
     PreparedMap,
-    _prep_key,
     covered_area,
     derived_clearance,
     derived_max_gap,
     measure_spacing,
+    prep_key,
     prepare_map,
     prepared_map_key,
     rrt_radius_gamma,
@@ -73,9 +73,9 @@ from trailmap.planning.results import (
     StartInObstacleError,
     StartOffMapError,
 )
-from trailmap.planning.search import ImproveCallback, _Search
-from trailmap.planning.snap import _probe_start, _snap
-from trailmap.planning.tree import _GrowingIndex, _Sampler, _Tree, trail_points
+from trailmap.planning.search import ImproveCallback, RrtSearch
+from trailmap.planning.snap import probe_start, snap_to_map
+from trailmap.planning.tree import GrowingIndex, RrtTree, Sampler, trail_points
 
 PlanningMap = PreparedMap  # the former name
 
@@ -86,6 +86,7 @@ __all__ = [
     "EmptyMapError",
     "GoalInObstacleError",
     "GoalOffMapError",
+    "GrowingIndex",
     "ImproveCallback",
     "NoValidEdgeError",
     "PlanResult",
@@ -93,11 +94,10 @@ __all__ = [
     "PlanningError",
     "PlanningMap",
     "PreparedMap",
+    "RrtTree",
+    "Sampler",
     "StartInObstacleError",
     "StartOffMapError",
-    "_GrowingIndex",
-    "_Sampler",
-    "_Tree",
     "covered_area",
     "derived_clearance",
     "derived_max_gap",
@@ -166,7 +166,7 @@ def plan_on_map(
     t_begin = time.perf_counter() if started_at is None else started_at
     params = params or PlannerParams()
     if not pmap.matches(params):
-        have, want = pmap.settings, _prep_key(params)
+        have, want = pmap.settings, prep_key(params)
         diff = ", ".join(f"{k} {have[k]} -> {want[k]}" for k in want if have.get(k) != want[k])
         raise PlanningError(
             f"the prepared map was made with other settings ({diff}): prepare it "
@@ -174,12 +174,12 @@ def plan_on_map(
         )
     if validator is None:
         validator = EdgeChecker(pmap)
-    s_idx, s_snap = _snap(pmap, start, params.snap_tolerance_m, "start")
-    g_idx, g_snap = _snap(pmap, goal, params.snap_tolerance_m, "goal")
+    s_idx, s_snap = snap_to_map(pmap, start, params.snap_tolerance_m, "start")
+    g_idx, g_snap = snap_to_map(pmap, goal, params.snap_tolerance_m, "goal")
     if s_idx != g_idx:
-        _probe_start(pmap, validator, s_idx, params)
+        probe_start(pmap, validator, s_idx, params)
     t_search = time.perf_counter()
-    search = _Search(pmap, validator, params, s_idx, g_idx, on_improve, t_begin)
+    search = RrtSearch(pmap, validator, params, s_idx, g_idx, on_improve, t_begin)
     search.run(t_search)
     search.finish(t_search)
     t_end = time.perf_counter()

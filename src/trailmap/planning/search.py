@@ -13,7 +13,7 @@ from trailmap.planning.edges import EdgeChecker, EdgeValidator, edge_costs
 from trailmap.planning.params import PlannerParams
 from trailmap.planning.prepared import PreparedMap, rrt_radius_gamma
 from trailmap.planning.refine import RefinedPath, refine_path
-from trailmap.planning.tree import _GrowingIndex, _Sampler, _Tree, trail_points
+from trailmap.planning.tree import GrowingIndex, RrtTree, Sampler, trail_points
 
 _LAZY_MIN = 6  # neighbourhoods up to this size are checked in one batch
 _LAZY_FIRST = 4  # otherwise: the cheapest parents first, plus possible rewires
@@ -42,7 +42,7 @@ def path_tube(kd_xy: cKDTree, path: np.ndarray, radius: float, weights: np.ndarr
     return idx[weights[idx] > 0]
 
 
-def rewire_branch(tree: _Tree, points: np.ndarray, branch: np.ndarray, check, p) -> None:
+def rewire_branch(tree: RrtTree, points: np.ndarray, branch: np.ndarray, check, p) -> None:
     """Rewire along a branch (the best path): each vertex takes the cheapest earlier vertex of
     the branch within the step as its parent when that edge is valid (a cascade RRT*'s local
     rewiring misses, as ancestors got cheaper after their descendants were wired)."""
@@ -77,7 +77,7 @@ class _Focus:
         self.pmap, self.p = pmap, p
         self.s_idx, self.g_idx = s_idx, g_idx
         self.weights = np.where(pmap.usable, pmap.traversability, 0.0)
-        self.sampler = _Sampler(self.weights, g_idx, p.goal_bias, p.sample_batch, rng)
+        self.sampler = Sampler(self.weights, g_idx, p.goal_bias, p.sample_batch, rng)
         self.focal: np.ndarray | None = None  # |x - start| + |x - goal| per map point
         self.informed_cost = math.inf
         self.tube_cost = math.inf
@@ -133,7 +133,7 @@ class _Focus:
                 self.tube_cost = best
 
 
-class _Search:
+class RrtSearch:
     """One RRT* run; see :func:`plan_path`."""
 
     def __init__(
@@ -159,8 +159,8 @@ class _Search:
         self.on_improve = on_improve
         self.t_begin = t_begin
         cap = min(len(pmap), (params.max_iterations or 100_000) + 2)
-        self.tree = _Tree(cap)
-        self.index = _GrowingIndex(cap, params.step_m)
+        self.tree = RrtTree(cap)
+        self.index = GrowingIndex(cap, params.step_m)
         self.in_tree = np.zeros(len(pmap), dtype=bool)
         self.vert_of = np.full(len(pmap), -1, dtype=np.int64)
         self.goal_vertex = -1

@@ -25,7 +25,7 @@ def _where(q: np.ndarray) -> str:
     return "(" + ", ".join(f"{v:.2f}" for v in q) + ")"
 
 
-def _snap(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
+def snap_to_map(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
     q = np.asarray(query, dtype=np.float64).ravel()
     if q.shape not in ((2,), (3,)) or not np.isfinite(q).all():
         raise PlanningError(f"{what} must be finite (x, y) or (x, y, z) in the map frame")
@@ -78,7 +78,7 @@ def _snap(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
     return int(ok[j]), float(d[j])
 
 
-def _probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams) -> None:
+def probe_start(pmap: PreparedMap, validator, s_idx: int, params: PlannerParams) -> None:
     """Raise :class:`NoValidEdgeError` (saying why) if no edge out of the start is valid."""
     a = pmap.points[s_idx]
     nb = np.asarray(pmap.kd.query_ball_point(a, params.step_m), dtype=np.intp)

@@ -12,7 +12,7 @@ from trailmap.planning.prepared import KD_OPTIONS
 _KD_REBUILD_MIN = 256
 
 
-class _GrowingIndex:
+class GrowingIndex:
     """Nearest / radius queries over a growing point set. Nearest: a k-d tree over the points
     present at the last rebuild plus brute force over the ones added since (rebuilt
     geometrically). Radius queries up to ``cell_m`` (the RRT* radius never exceeds the step):
@@ -79,7 +79,7 @@ class _GrowingIndex:
 # the planner
 
 
-class _Tree:
+class RrtTree:
     """Vertex arrays of the RRT* tree with subtree-cost propagation on rewiring."""
 
     def __init__(self, capacity: int) -> None:
@@ -145,7 +145,7 @@ def trail_points(weights: np.ndarray, quantile: float) -> np.ndarray:
     return mask
 
 
-class _Sampler:
+class Sampler:
     """Map-point indices drawn with probability proportional to ``weights`` (T on usable
     points, 0 elsewhere) from a pool (all points, or the informed set), in vectorised batches;
     with probability ``tube_bias`` from a second pool (the tube around the best path), with
