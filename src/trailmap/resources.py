@@ -69,12 +69,13 @@ def shipped(kind: Kind, name: str) -> Path:
 
 
 def resolve(kind: Kind, name_or_path: str | Path) -> Path:
-    """A user's file when ``name_or_path`` names an existing file, else the shipped file of that
-    name; a path that exists nowhere is a ConfigError saying both."""
+    """A user's file when ``name_or_path`` names something that exists (a folder or a FIFO is
+    the loader's to refuse, naming what it is), else the shipped file of that name; a path that
+    exists nowhere is a ConfigError saying both."""
     path = Path(name_or_path)
-    if path.is_file():
-        return path
     text = str(name_or_path)
+    if path.is_file() or (path.exists() and text not in shipped_names(kind)):
+        return path
     if "/" in text or "\\" in text or (path.suffix and path.suffix not in _SUFFIXES):
         known = ", ".join(shipped_names(kind)) or "none"
         raise ConfigError(f"{path}: {_WHAT[kind]} file not found (check the path, or name a "
