@@ -183,3 +183,31 @@ def test_an_interrupted_command_leaves_the_old_output_or_a_complete_new_one(
         assert left == [], left  # Ctrl-C and SIGTERM clean the staging up
     else:
         assert all(".partial" in n or n.endswith(".old") for n in left), left
+
+
+def test_a_signal_during_a_native_import_waits_for_the_import_to_finish():
+    """Ctrl-C while an extension module initialises is acted on once the step is done: the
+    interrupted call completes, then the handler in place raises (an interrupt inside a
+    library's init leaves it half set up)."""
+    from importlib.machinery import ExtensionFileLoader
+
+    import trailmap.cli  # noqa: F401  (installs the deferral for every extension import)
+    from trailmap.runtime import _deferring
+
+    assert getattr(ExtensionFileLoader, "_trailmap_deferring", False)
+    done = []
+
+    def init() -> str:
+        os.kill(os.getpid(), signal.SIGINT)
+        done.append(signal.getsignal(signal.SIGINT))
+        return "ready"
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _deferring(init)()
+        assert len(done) == 1  # the call ran to its end first
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert _deferring(lambda: "ok")() == "ok"  # nothing left pending
+    finally:
+        signal.signal(signal.SIGINT, previous)

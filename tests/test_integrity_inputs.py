@@ -390,7 +390,7 @@ def test_simulate_adds_only_to_its_own_exports(tmp_path):
 
 
 # -- Ctrl-C -------------------------------------------------------------------------------------
-@pytest.mark.parametrize("delay_s", [0.3, 1.5, 3.0, 4.0])
+@pytest.mark.parametrize("delay_s", [0.3, 1.0, 1.5, 2.0, 3.0, 4.0])
 def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, delay_s):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) while simulate imports,
     builds the world or starts its camera workers: exit 130, no traceback from it or from the
@@ -407,9 +407,10 @@ def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, delay_s
     _, err = p.communicate(timeout=300)
     err = err.decode()
     assert "Traceback" not in err and "Error" not in err, err
-    # (or, on a slow start, the signal came before the interpreter's own handler: killed by it
-    # with nothing printed)
-    assert "interrupted" in err or (p.returncode == -signal.SIGINT and not err.strip()), err
-    if delay_s >= 3.0:  # in the world's build: once a segmentation fault in the shutdown
-        assert p.returncode == 130, err
+    # exit 130 whenever the interpreter was running (a Ctrl-C inside a native library's
+    # initialisation once left Open3D half set up, and its exit-time leak check exit 1)
+    if p.returncode == -signal.SIGINT:  # before the interpreter's own handler: nothing ran
+        assert delay_s < 1.0 and not err.strip(), err
+    else:
+        assert p.returncode == 130 and "interrupted" in err, (p.returncode, err)
     assert not list(tmp_path.iterdir())

@@ -43,6 +43,73 @@ def tune_allocator() -> bool:
     return ok
 
 
+_DEFERRED_SIGNALS = ("SIGINT", "SIGTERM")
+_deferral = {"depth": 0, "pending": [], "previous": {}}
+
+
+def _record_signal(signum: int, frame: Any) -> None:
+    _deferral["pending"].append(signum)
+
+
+def _deferring(call: Callable) -> Callable:
+    """``call`` run with Ctrl-C and SIGTERM held back until it returns: a signal that arrives
+    meanwhile goes to the handler that was in place, once ``call`` is done (or failed)."""
+    import functools
+
+    @functools.wraps(call)
+    def deferred(*args: Any, **kwargs: Any) -> Any:
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return call(*args, **kwargs)  # handlers run in the main thread only
+        if _deferral["depth"] == 0:
+            _deferral["previous"] = {
+                sig: signal.signal(sig, _record_signal)
+                for sig in (getattr(signal, name) for name in _DEFERRED_SIGNALS)}
+        _deferral["depth"] += 1
+        try:
+            return call(*args, **kwargs)
+        finally:
+            _deferral["depth"] -= 1
+            if _deferral["depth"] == 0:
+                _deliver_deferred()
+
+    return deferred
+
+
+def _deliver_deferred() -> None:
+    """Put the handlers back and hand them the signals that came meanwhile."""
+    import os
+    import signal
+
+    previous, pending = _deferral["previous"], _deferral["pending"]
+    _deferral["previous"], _deferral["pending"] = {}, []
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+    for sig in dict.fromkeys(pending):
+        handler = previous.get(sig)
+        if callable(handler):
+            handler(sig, None)
+        elif handler == signal.SIG_DFL:
+            os.kill(os.getpid(), sig)
+
+
+def defer_signals_in_native_imports() -> None:
+    """Let every extension module (Open3D, torch, scipy ...) finish its initialisation before a
+    Ctrl-C or SIGTERM is acted on. An interrupt raised inside an extension's init leaves that
+    library half set up: Open3D then counts its unreleased allocations as leaks when the process
+    exits and ends it with exit code 1, whatever code the program exited with. Idempotent; the
+    signal arrives as usual right after the import step that was running."""
+    from importlib.machinery import ExtensionFileLoader
+
+    if getattr(ExtensionFileLoader, "_trailmap_deferring", False):
+        return
+    ExtensionFileLoader.create_module = _deferring(ExtensionFileLoader.create_module)
+    ExtensionFileLoader.exec_module = _deferring(ExtensionFileLoader.exec_module)
+    ExtensionFileLoader._trailmap_deferring = True
+
+
 def die_with_parent() -> bool:
     """Make this (worker) process end when its parent does, even when the parent is killed
     with SIGKILL and cannot stop it (Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; a no-op

@@ -22,6 +22,9 @@ _loading = _threading.current_thread() is _threading.main_thread() and (
 if _loading:
     _signal.signal(_signal.SIGINT, _interrupted_while_loading)
 try:
+    from trailmap.runtime import defer_signals_in_native_imports
+
+    defer_signals_in_native_imports()  # the commands import Open3D, torch ... when they run
     from trailmap.cli import (  # noqa: F401  (the commands)
         configs,
         logs,

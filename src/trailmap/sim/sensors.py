@@ -430,8 +430,13 @@ class CameraRenderer:
                 )
                 process.start()
                 self._workers.append((process, requests, results))
-        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a Ctrl-C held back lands here
+        except BaseException:
+            # the started workers may still be reading their queues from the pipe: they end
+            # before this process exits (and removes the queues' semaphores under them)
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            self.close()
+            raise
         self._pending: list[tuple[int, np.ndarray, float]] = []
         self._submitted = 0
         self._sent = 0
