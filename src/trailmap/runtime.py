@@ -8,9 +8,11 @@ instead (about 1 ms per HDL-32E scan of terrain analysis, measured with bench/be
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
-from collections.abc import Callable
+import functools
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from trailmap.errors import TrailmapError
@@ -51,29 +53,38 @@ def _record_signal(signum: int, frame: Any) -> None:
     _deferral["pending"].append(signum)
 
 
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Ctrl-C and SIGTERM held back while the block runs: a signal that arrives meanwhile goes
+    to the handler that was in place once the block is done (or failed). Unlike a blocked
+    signal mask this also holds back a signal that another thread of the process received.
+    Nests; a no-op outside the main thread (handlers run there only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    if _deferral["depth"] == 0:
+        _deferral["previous"] = {
+            sig: signal.signal(sig, _record_signal)
+            for sig in (getattr(signal, name) for name in _DEFERRED_SIGNALS)}
+    _deferral["depth"] += 1
+    try:
+        yield
+    finally:
+        _deferral["depth"] -= 1
+        if _deferral["depth"] == 0:
+            _deliver_deferred()
+
+
 def _deferring(call: Callable) -> Callable:
-    """``call`` run with Ctrl-C and SIGTERM held back until it returns: a signal that arrives
-    meanwhile goes to the handler that was in place, once ``call`` is done (or failed)."""
-    import functools
+    """``call`` run with :func:`signals_deferred`."""
 
     @functools.wraps(call)
     def deferred(*args: Any, **kwargs: Any) -> Any:
-        import signal
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            return call(*args, **kwargs)  # handlers run in the main thread only
-        if _deferral["depth"] == 0:
-            _deferral["previous"] = {
-                sig: signal.signal(sig, _record_signal)
-                for sig in (getattr(signal, name) for name in _DEFERRED_SIGNALS)}
-        _deferral["depth"] += 1
-        try:
+        with signals_deferred():
             return call(*args, **kwargs)
-        finally:
-            _deferral["depth"] -= 1
-            if _deferral["depth"] == 0:
-                _deliver_deferred()
 
     return deferred
 

@@ -410,31 +410,35 @@ class CameraRenderer:
         import multiprocessing as mp
         import signal
 
+        from trailmap.runtime import signals_deferred
+
         ctx = mp.get_context("spawn")
         self._workers = []
         # the workers start with Ctrl-C blocked (the mask is inherited): SIGINT goes to the whole
-        # process group, and only this process handles it (it ends the workers); a Ctrl-C
-        # meanwhile is delivered here once the workers are started
+        # process group, and only this process handles it (it ends the workers). A Ctrl-C or
+        # SIGTERM meanwhile (another thread of this process may take it) is acted on once every
+        # worker is started and known here, so that close() waits for them: a worker still
+        # reading its queues from the pipe when this process exits finds their semaphores gone
         mask = signal.pthread_sigmask(signal.SIG_BLOCK, set())
         try:
-            for k, child_seed in enumerate(seed.spawn(workers)):
-                requests, results = ctx.Queue(), ctx.Queue(maxsize=lookahead + 1)
-                # (blocked after the queues: starting multiprocessing's resource tracker for
-                # them unblocks SIGINT)
-                signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-                process = ctx.Process(
-                    target=_camera_worker,
-                    name=f"trailmap-camera-{k}",
-                    args=(world, cfg, child_seed, requests, results, threads),
-                    daemon=True,
-                )
-                process.start()
-                self._workers.append((process, requests, results))
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a Ctrl-C held back lands here
+            with signals_deferred():
+                try:
+                    for k, child_seed in enumerate(seed.spawn(workers)):
+                        requests, results = ctx.Queue(), ctx.Queue(maxsize=lookahead + 1)
+                        # (blocked after the queues: starting multiprocessing's resource
+                        # tracker for them unblocks SIGINT)
+                        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+                        process = ctx.Process(
+                            target=_camera_worker,
+                            name=f"trailmap-camera-{k}",
+                            args=(world, cfg, child_seed, requests, results, threads),
+                            daemon=True,
+                        )
+                        process.start()
+                        self._workers.append((process, requests, results))
+                finally:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         except BaseException:
-            # the started workers may still be reading their queues from the pipe: they end
-            # before this process exits (and removes the queues' semaphores under them)
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             self.close()
             raise
         self._pending: list[tuple[int, np.ndarray, float]] = []
