@@ -390,27 +390,35 @@ def test_simulate_adds_only_to_its_own_exports(tmp_path):
 
 
 # -- Ctrl-C -------------------------------------------------------------------------------------
-@pytest.mark.parametrize("delay_s", [0.3, 1.0, 1.5, 2.0, 3.0, 4.0])
-def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, delay_s):
-    """Ctrl-C (SIGINT to the process group, as a terminal sends it) while simulate imports,
-    builds the world or starts its camera workers: exit 130, no traceback from it or from the
-    workers, no crash in the interpreter's shutdown, no output left."""
+INTERRUPTS = [("SIGINT", d) for d in (0.3, 1.0, 1.5, 2.0, 3.0, 4.0)] + [
+    ("SIGTERM", d) for d in (1.0, 2.0, 3.0)]
+
+
+@pytest.mark.parametrize("sig,delay_s", INTERRUPTS)
+def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, sig, delay_s):
+    """Ctrl-C or SIGTERM (to the process group, as a terminal or a service manager sends it)
+    while simulate imports, builds the world or starts its camera workers: exit 130 (143), no
+    traceback from it or from the workers, no crash in the interpreter's shutdown, no output
+    left."""
     import time
 
+    signum = getattr(signal, sig)
+    code, line = (130, "interrupted") if sig == "SIGINT" else (143, "terminated")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"),
                                                         os.environ.get("PYTHONPATH", "")])}
     p = subprocess.Popen([sys.executable, "-m", "trailmap.cli", "simulate", "--duration", "5",
                           "--out", "run.mcap"], cwd=tmp_path, env=env, start_new_session=True,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     time.sleep(delay_s)
-    os.killpg(p.pid, signal.SIGINT)
+    os.killpg(p.pid, signum)
     _, err = p.communicate(timeout=300)
     err = err.decode()
     assert "Traceback" not in err and "Error" not in err, err
-    # exit 130 whenever the interpreter was running (a Ctrl-C inside a native library's
-    # initialisation once left Open3D half set up, and its exit-time leak check exit 1)
-    if p.returncode == -signal.SIGINT:  # before the interpreter's own handler: nothing ran
+    # the exit code whenever the interpreter was running (an interrupt inside a native
+    # library's initialisation once left Open3D half set up, and its exit-time leak check
+    # exit 1)
+    if p.returncode == -signum:  # before the interpreter's own handler: nothing ran
         assert delay_s < 1.0 and not err.strip(), err
     else:
-        assert p.returncode == 130 and "interrupted" in err, (p.returncode, err)
+        assert p.returncode == code and line in err, (p.returncode, err)
     assert not list(tmp_path.iterdir())

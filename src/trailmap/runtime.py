@@ -54,11 +54,12 @@ def _record_signal(signum: int, frame: Any) -> None:
 
 
 @contextlib.contextmanager
-def signals_deferred() -> Iterator[None]:
-    """Ctrl-C and SIGTERM held back while the block runs: a signal that arrives meanwhile goes
-    to the handler that was in place once the block is done (or failed). Unlike a blocked
-    signal mask this also holds back a signal that another thread of the process received.
-    Nests; a no-op outside the main thread (handlers run there only)."""
+def signals_deferred(names: tuple[str, ...] = _DEFERRED_SIGNALS) -> Iterator[None]:
+    """The signals ``names`` (Ctrl-C and SIGTERM) held back while the block runs: one that
+    arrives meanwhile goes to the handler that was in place once the block is done (or
+    failed). Unlike a blocked signal mask this also holds back a signal that another thread of
+    the process received. Nests (the outermost block's ``names`` apply); a no-op outside the
+    main thread (handlers run there only)."""
     import signal
     import threading
 
@@ -68,7 +69,7 @@ def signals_deferred() -> Iterator[None]:
     if _deferral["depth"] == 0:
         _deferral["previous"] = {
             sig: signal.signal(sig, _record_signal)
-            for sig in (getattr(signal, name) for name in _DEFERRED_SIGNALS)}
+            for sig in (getattr(signal, name) for name in names)}
     _deferral["depth"] += 1
     try:
         yield

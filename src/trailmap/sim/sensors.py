@@ -415,13 +415,14 @@ class CameraRenderer:
         ctx = mp.get_context("spawn")
         self._workers = []
         # the workers start with Ctrl-C blocked (the mask is inherited): SIGINT goes to the whole
-        # process group, and only this process handles it (it ends the workers). A Ctrl-C or
-        # SIGTERM meanwhile (another thread of this process may take it) is acted on once every
-        # worker is started and known here, so that close() waits for them: a worker still
-        # reading its queues from the pipe when this process exits finds their semaphores gone
+        # process group, and only this process handles it (it ends the workers). A Ctrl-C
+        # meanwhile (another thread of this process may take it) is acted on once every worker
+        # is started and known here, so that close() waits for them: a worker still reading its
+        # queues from the pipe when this process exits finds their semaphores gone. (SIGTERM is
+        # not held back: a worker it ends stops reading that pipe, and the write to it blocks.)
         mask = signal.pthread_sigmask(signal.SIG_BLOCK, set())
         try:
-            with signals_deferred():
+            with signals_deferred(("SIGINT",)):
                 try:
                     for k, child_seed in enumerate(seed.spawn(workers)):
                         requests, results = ctx.Queue(), ctx.Queue(maxsize=lookahead + 1)
