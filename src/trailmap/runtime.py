@@ -8,9 +8,11 @@ instead (about 1 ms per HDL-32E scan of terrain analysis, measured with bench/be
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
-from collections.abc import Callable
+import functools
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from trailmap.errors import TrailmapError
@@ -41,6 +43,83 @@ def tune_allocator() -> bool:
     ok &= bool(mallopt(_M_TOP_PAD, 64 * 1024 * 1024))
     _tuned = ok
     return ok
+
+
+_DEFERRED_SIGNALS = ("SIGINT", "SIGTERM")
+_deferral = {"depth": 0, "pending": [], "previous": {}}
+
+
+def _record_signal(signum: int, frame: Any) -> None:
+    _deferral["pending"].append(signum)
+
+
+@contextlib.contextmanager
+def signals_deferred(names: tuple[str, ...] = _DEFERRED_SIGNALS) -> Iterator[None]:
+    """The signals ``names`` (Ctrl-C and SIGTERM) held back while the block runs: one that
+    arrives meanwhile goes to the handler that was in place once the block is done (or
+    failed). Unlike a blocked signal mask this also holds back a signal that another thread of
+    the process received. Nests (the outermost block's ``names`` apply); a no-op outside the
+    main thread (handlers run there only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    if _deferral["depth"] == 0:
+        _deferral["previous"] = {
+            sig: signal.signal(sig, _record_signal)
+            for sig in (getattr(signal, name) for name in names)}
+    _deferral["depth"] += 1
+    try:
+        yield
+    finally:
+        _deferral["depth"] -= 1
+        if _deferral["depth"] == 0:
+            _deliver_deferred()
+
+
+def _deferring(call: Callable) -> Callable:
+    """``call`` run with :func:`signals_deferred`."""
+
+    @functools.wraps(call)
+    def deferred(*args: Any, **kwargs: Any) -> Any:
+        with signals_deferred():
+            return call(*args, **kwargs)
+
+    return deferred
+
+
+def _deliver_deferred() -> None:
+    """Put the handlers back and hand them the signals that came meanwhile."""
+    import os
+    import signal
+
+    previous, pending = _deferral["previous"], _deferral["pending"]
+    _deferral["previous"], _deferral["pending"] = {}, []
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+    for sig in dict.fromkeys(pending):
+        handler = previous.get(sig)
+        if callable(handler):
+            handler(sig, None)
+        elif handler == signal.SIG_DFL:
+            os.kill(os.getpid(), sig)
+
+
+def defer_signals_in_native_imports() -> None:
+    """Let every extension module (Open3D, torch, scipy ...) finish its initialisation before a
+    Ctrl-C or SIGTERM is acted on. An interrupt raised inside an extension's init leaves that
+    library half set up: Open3D then counts its unreleased allocations as leaks when the process
+    exits and ends it with exit code 1, whatever code the program exited with. Idempotent; the
+    signal arrives as usual right after the import step that was running."""
+    from importlib.machinery import ExtensionFileLoader
+
+    if getattr(ExtensionFileLoader, "_trailmap_deferring", False):
+        return
+    ExtensionFileLoader.create_module = _deferring(ExtensionFileLoader.create_module)
+    ExtensionFileLoader.exec_module = _deferring(ExtensionFileLoader.exec_module)
+    ExtensionFileLoader._trailmap_deferring = True
 
 
 def die_with_parent() -> bool:
