@@ -211,3 +211,42 @@ def test_a_signal_during_a_native_import_waits_for_the_import_to_finish():
         assert _deferring(lambda: "ok")() == "ok"  # nothing left pending
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.parametrize("exc", ["interrupt", "terminate"])
+def test_an_interrupt_lost_in_a_callback_is_sent_again(exc):
+    """A Ctrl-C or SIGTERM whose exception is raised inside a weakref callback (which Python
+    can only report as unraisable) is sent to the process again, so the command still stops;
+    other unraisable exceptions go to the hook before it."""
+    import gc
+    import weakref
+
+    from trailmap.cli.common import Terminated, _resend_lost_interrupt
+
+    sig = signal.SIGINT if exc == "interrupt" else signal.SIGTERM
+    raised = Terminated if exc == "terminate" else KeyboardInterrupt
+    seen, passed_on = [], []
+    previous = signal.signal(sig, lambda s, _f: seen.append(s))
+    hook = sys.unraisablehook
+    sys.unraisablehook = _resend_lost_interrupt(passed_on.append)
+    try:
+        class Thing:
+            pass
+
+        def callback(_ref, error=raised) -> None:
+            raise error()
+
+        thing = Thing()
+        ref = weakref.ref(thing, callback)
+        del thing
+        gc.collect()
+        assert ref() is None
+        assert seen == [sig] and passed_on == []
+        keep = weakref.ref(other := Thing(), lambda _r: 1 / 0)
+        del other
+        gc.collect()
+        assert keep() is None and len(passed_on) == 1
+        assert isinstance(passed_on[0].exc_value, ZeroDivisionError)
+    finally:
+        sys.unraisablehook = hook
+        signal.signal(sig, previous)

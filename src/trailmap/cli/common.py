@@ -158,6 +158,23 @@ def _terminate(signum: int, frame: Any) -> None:
     raise Terminated()
 
 
+def _resend_lost_interrupt(hook):
+    """A ``sys.unraisablehook`` that sends a Ctrl-C or SIGTERM to this process again when its
+    exception was raised where Python cannot propagate it (a weakref callback or finalizer the
+    garbage collector ran) and would otherwise be printed and lost; the handler runs again at
+    the main thread's next step. Anything else goes to ``hook``."""
+    import signal
+
+    def unraisable(info) -> None:
+        if isinstance(info.exc_value, KeyboardInterrupt):
+            signal.raise_signal(signal.SIGTERM if isinstance(info.exc_value, Terminated)
+                                else signal.SIGINT)
+            return
+        hook(info)
+
+    return unraisable
+
+
 def user_errors(fn):
     """The error path of every command: a user mistake (TrailmapError, a pydantic validation
     error of a value, an OS error naming a file) becomes one ``error:`` line on stderr and exit
@@ -170,13 +187,16 @@ def user_errors(fn):
         import threading
 
         previous = None
+        hook = sys.unraisablehook
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGTERM, _terminate)
+            sys.unraisablehook = _resend_lost_interrupt(hook)
         try:
             return _run_command(fn, args, kwargs)
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
+            sys.unraisablehook = hook
 
     return wrapper
 

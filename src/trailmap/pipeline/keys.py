@@ -3,8 +3,8 @@
 - The log's identity is a BLAKE2b digest per topic (:func:`topic_digests`), so a stage's key
   changes when a topic it reads changes, and not when the file's name or its modification time
   does. An indexed MCAP file is digested from the bytes it stores (each chunk record holding the
-  topic, as stored, and the topic's message index entries: no chunk is decompressed, not
-  memoised); other logs from the messages' log times and serialised bytes as a read gives them
+  topic, as stored, and the topic's message index entries: no chunk is decompressed); other
+  logs from the messages' log times and serialised bytes as a read gives them
   (every chunk checked against its CRC, a damaged one an error or, with ``--recover``, dropped),
   in a pass without decoding. A damaged file thus never keys like the intact one, and a run that
   finds damage keeps nothing it computed (``Pipeline.__exit__``). The result is memoised under
@@ -115,8 +115,9 @@ def topic_digests(
         if isinstance(data, dict):
             known = {k: v for k, v in data.items() if isinstance(v, str)}
     missing = [t for t in wanted if t not in known]
+    computed = bool(missing)
     if missing and (indexed := reader.index_digests(missing)) is not None:
-        known.update(indexed)  # a read of the file's bytes without decompressing: not memoised
+        known.update(indexed)  # a read of the stored bytes, without decompressing
         missing = []
     if missing:
         hashes = {t: hashlib.blake2b(t.encode(), digest_size=16) for t in missing}
@@ -126,7 +127,7 @@ def topic_digests(
             h.update(len(data).to_bytes(8, "little"))
             h.update(data)
         known.update({t: h.hexdigest() for t, h in hashes.items()})
-    if missing and memo_path is not None:
+    if computed and memo_path is not None:
         body = {**known, "_paths": [os.fspath(p) for p in reader.paths]}
         write_memo(memo_path, (json.dumps(body, indent=1) + "\n").encode())
     return {t: known[t] for t in wanted}
