@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -93,14 +94,15 @@ def _stat_id(paths: Iterable[Path], recover: bool) -> str:
 
 def topic_digests(
     reader: LogReader, topics: Iterable[str], memo: Callable[[str], Path] | None, *,
-    recover: bool = False,
+    recover: bool = False, held: list[Callable[[], Any]] | None = None,
 ) -> dict[str, str]:
     """Digest (32 hex) of each topic's messages in ``reader``: from an indexed MCAP's stored
     chunks (:meth:`LogReader.index_digests`), else BLAKE2b of the log times and bytes read.
 
     Topics are hashed in one pass; digests are memoised at ``memo(name)``
     (``StageCache.memo_path``; None: not) by the log files' stat, and only missing topics are
-    read.
+    read. ``held``: a new memo is not written but its write appended there (the run writes it
+    once nothing can fail before its cache is written, e.g. a bad model).
     """
     wanted = sorted(set(topics))
     memo_path = None
@@ -129,5 +131,9 @@ def topic_digests(
         known.update({t: h.hexdigest() for t, h in hashes.items()})
     if computed and memo_path is not None:
         body = {**known, "_paths": [os.fspath(p) for p in reader.paths]}
-        write_memo(memo_path, (json.dumps(body, indent=1) + "\n").encode())
+        data = (json.dumps(body, indent=1) + "\n").encode()
+        if held is None:
+            write_memo(memo_path, data)
+        else:
+            held.append(functools.partial(write_memo, memo_path, data))
     return {t: known[t] for t in wanted}

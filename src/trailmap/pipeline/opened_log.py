@@ -5,7 +5,7 @@ sensor extrinsics."""
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,8 @@ class OpenedLog:
     recover: bool
     source: dict[str, Any]
     memo: Callable[[str], Path] | None = None  # StageCache.memo_path (None: no memo)
-    hold_memo: bool = False  # keep a new trajectory memo unwritten until save_memo()
+    hold_memo: bool = False  # keep new memos unwritten until save_memo()
+    held: list[Callable[[], Any]] = field(default_factory=list)  # memo writes not yet made
     _trajectory: tuple[Trajectory, list[str]] | None = None
     _unsaved: Path | None = None
     _tf: Any = None
@@ -78,13 +79,16 @@ class OpenedLog:
                                                base_frame=self.profile.base_frame)
                 self._trajectory = (traj, report.lines())
                 self._unsaved = memo
-                if not self.hold_memo:
-                    self.save_memo()
+        if not self.hold_memo:
+            self.save_memo()
         return self._trajectory[0]
 
     def save_memo(self) -> None:
-        """Write the trajectory memo held back by ``hold_memo`` (if any)."""
+        """Write the memos held back (the topic digests', the trajectory's; see ``hold_memo``)."""
         self.hold_memo = False
+        for write in self.held:
+            write()
+        self.held.clear()
         if self._unsaved is not None and self._trajectory is not None:
             _save_trajectory_memo(self._unsaved, *self._trajectory)
             self._unsaved = None
@@ -127,12 +131,14 @@ def open_run_log(ctx: RunContext, log, overrides: Mapping[str, str] | None, reco
         topics = [t for r in topic_roles if (t := roles.get(r))]
         topics += [t for t, info in reader.topics.items() if info.msgtype in POSE_TYPES]
         memo = None if ctx.cache.ephemeral else ctx.cache.memo_path
-        digests = topic_digests(reader, topics, memo, recover=recover)
+        held: list[Callable[[], Any]] = []  # written with the trajectory's memo
+        digests = topic_digests(reader, topics, memo, recover=recover, held=held)
     except BaseException:
         reader.close()
         raise
     return OpenedLog(reader, roles, profile, digests, recover,
-                     {"pose_source": pose_source, "lidar_model": roles.lidar_model}, memo)
+                     {"pose_source": pose_source, "lidar_model": roles.lidar_model}, memo,
+                     held=held)
 
 
 def _load_trajectory_memo(path: Path) -> tuple[Trajectory, list[str]] | None:
