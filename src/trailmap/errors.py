@@ -18,6 +18,13 @@ class DamagedLogError(InputError):
     what a run computed from it is discarded, and ``--recover`` reads what is left."""
 
 
+class TasksFailedError(TrailmapError):
+    """Some tasks of a batch failed (each said with its reason); the others' outputs are
+    written."""
+
+    exit_code = 1
+
+
 class ConfigError(TrailmapError):
     """An invalid configuration value or file."""
 

@@ -201,3 +201,17 @@ class TraversabilityMap:
         w = self.weight if weight is None else float(weight)
         cost = w * self.semantic_cost + (1.0 - w) * self.geometric_cost
         return np.clip(1.0 - cost, 0.0, 1.0)
+
+    def digest(self) -> str:
+        """SHA-256 (hex) of the map's content: each array's dtype, shape and bytes, the
+        weight, the frame and the start pose (equal for equal maps, whatever wrote them)."""
+        import hashlib
+
+        h = hashlib.sha256(f"{self.weight!r}|{self.frame_id}|".encode())
+        for a in (self.points, self.semantic_cost, self.geometric_cost, self.labels,
+                  self.observations, self.start):
+            if a is not None:
+                a = np.ascontiguousarray(a)
+                h.update(f"{a.dtype.str}|{a.shape}|".encode())
+                h.update(a.tobytes())
+        return h.hexdigest()

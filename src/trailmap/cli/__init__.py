@@ -38,6 +38,7 @@ try:
 
     defer_signals_in_native_imports()  # the commands import Open3D, torch ... when they run
     from trailmap.cli import (  # noqa: F401  (the commands)
+        batches,
         configs,
         logs,
         maps,

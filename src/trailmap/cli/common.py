@@ -259,6 +259,7 @@ def _error_line(text: str) -> None:
 
 # Help panels: every command groups its options the same way.
 INPUTS, TOPICS, SETTINGS, OUTPUTS, CACHE = "Inputs", "Topics", "Stage settings", "Outputs", "Cache"
+WHERE = "Where it runs"
 
 
 def field_default(model: type, name: str) -> Any:
@@ -422,6 +423,35 @@ def progress_bar() -> Progress:
 
 
 # -- the pipeline commands ---------------------------------------------------------------------
+Jobs = Annotated[int, typer.Option(min=1, rich_help_panel=WHERE,
+                                    help="local worker processes (--executor local)")]
+ExecutorName = Annotated[
+    choice_type(("local", "ray")),
+    typer.Option("--executor", rich_help_panel=WHERE,
+                 help="where the tasks run: local (--jobs processes here) or ray (a Ray "
+                 "cluster; needs trailmap\\[ray])"),
+]
+RayAddress = Annotated[
+    str | None,
+    typer.Option("--ray-address", metavar="HOST:PORT", rich_help_panel=WHERE,
+                 help="the Ray head (default: $RAY_ADDRESS, else a Ray instance started here "
+                 "for the command)"),
+]
+
+
+def open_task_pool(executor: str, jobs: int, ray_address: str | None,
+                   cpus_per_task: float = 1.0):
+    """The task pool of ``--executor`` (connected and checked before any work)."""
+    from trailmap.pipeline.pools import open_pool
+
+    if executor != "ray" and ray_address is not None:
+        raise TrailmapError("--ray-address: only with --executor ray")
+    if executor == "ray":
+        console.print("connecting to Ray" + (f" at {ray_address}" if ray_address else "")
+                      + " ...", highlight=False)
+    return open_pool(executor, jobs, ray_address, cpus_per_task)
+
+
 CacheDir = Annotated[
     Path | None,
     typer.Option(

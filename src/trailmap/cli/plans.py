@@ -15,8 +15,11 @@ from trailmap.cli.common import (
     CacheDir,
     CliProgress,
     ConfigFile,
+    ExecutorName,
+    Jobs,
     NoCache,
     Overwrite,
+    RayAddress,
     Recover,
     app,
     check_jobs,
@@ -28,6 +31,7 @@ from trailmap.cli.common import (
     field_default,
     load_cli_config,
     open_pipeline,
+    open_task_pool,
     out,
     shipped_help,
     user_errors,
@@ -168,8 +172,9 @@ def plan(
 @user_errors
 def sweep_weights(
     log_or_map: Annotated[
-        Path, typer.Argument(help="a recording (its map is built or taken from the cache) or a "
-                             "map folder")
+        list[Path], typer.Argument(help="recording(s) (each map built or taken from the cache) "
+                                   "or map folder(s); with several, a table per recording and "
+                                   "a combined one")
     ],
     weights: Annotated[
         str | None, typer.Option(rich_help_panel=SETTINGS,
@@ -193,8 +198,9 @@ def sweep_weights(
         typer.Option("--goal", metavar="X Y Z", rich_help_panel=INPUTS,
                      help="goal in the map frame (m)"),
     ] = None,
-    jobs: Annotated[int, typer.Option(min=1, rich_help_panel=SETTINGS,
-                                      help="local worker processes")] = 1,
+    jobs: Jobs = 1,
+    executor: ExecutorName = "local",
+    ray_address: RayAddress = None,
     seed: Annotated[int | None, typer.Option(
         rich_help_panel=SETTINGS, help="seed of the first run (default: the config's "
         f"planner.seed, {field_default(PlannerParams, 'seed')})")] = None,
@@ -219,8 +225,8 @@ def sweep_weights(
     """The paper's Table I study: plan and drive at each weight w, several seeds each."""
     check_point("--goal", goal)
     check_point("--start", start)
-    jobs = check_jobs(jobs)
-    check_paths([out_dir], [log_or_map, config], cache_dir=cache_dir, no_cache=no_cache,
+    jobs = check_jobs(jobs) if executor == "local" else jobs
+    check_paths([out_dir], [*log_or_map, config], cache_dir=cache_dir, no_cache=no_cache,
                 cache_beside=out_dir)
     try:
         ws = None if weights is None else [float(w) for w in weights.split(",") if w.strip()]
@@ -234,9 +240,14 @@ def sweep_weights(
                 progress.start("sweep", total, "runs")
             progress.advance("sweep")
 
-        result = pipe.sweep(log_or_map, out_dir, weights=ws, runs=runs, route=route,
-                            start=start, goal=goal, seed=seed, iterations=iterations,
-                            jobs=jobs, progress=tick, recover=recover)
+        pool = open_task_pool(executor, jobs, ray_address)
+        try:
+            result = pipe.sweep(log_or_map[0] if len(log_or_map) == 1 else log_or_map,
+                                out_dir, weights=ws, runs=runs, route=route, start=start,
+                                goal=goal, seed=seed, iterations=iterations, pool=pool,
+                                progress=tick, recover=recover)
+        finally:
+            pool.close()
         progress.done("sweep")
     table = Table(title=f"weight sweep ({result.runs[0].truth or 'map labels'})",
                   show_edge=False)

@@ -14,10 +14,13 @@ Layout (one folder per entry, ``<root>/<stage>/<key>/``)::
 Memos of a log (``<root>/logs/``: its topic digests, its trajectory) carry the SHA-256 of
 their bytes in the name as well (:mod:`trailmap.pipeline.memo`); one that does not match
 is removed and recomputed. A running build holds ``<root>/.lock`` shared; ``prune`` takes it
-exclusively, so it never removes what a build is writing. ``prune`` removes only what the
-cache made: an entry folder is recognised by its key-named folder and its own info.json or
-manifest (or, when those are damaged, by holding nothing but the cache's files), and symbolic
-links are removed as links, never followed.
+exclusively, so it never removes what a build is writing. A process that writes an entry holds
+its writer lock, ``<root>/locks/<stage>.<key>.lock`` (``flock``, exclusive): two processes (on
+one machine, or on several sharing the cache folder) that build the same log wait for each
+other instead of writing one entry together, and the second reads what the first wrote.
+``prune`` removes only what the cache made: an entry folder is recognised by its key-named
+folder and its own info.json or manifest (or, when those are damaged, by holding nothing but
+the cache's files), and symbolic links are removed as links, never followed.
 
 ``key`` is a BLAKE2b digest (hashlib, 128 bits) of everything the stage's output depends on:
 the log's identity (digests of the topics the stage reads), the exact config section, the
@@ -71,6 +74,7 @@ _STATE_RE = re.compile(r"^state-(\d{5})\.([0-9a-f]{16})\.npz$")
 _MANIFEST = "manifest.json"
 _INFO = "info.json"
 _LOCK = ".lock"
+_LOCKS = "locks"  # <root>/locks/<stage>.<key>.lock: an entry's writer lock
 _STAGE_RE = re.compile(r"^[a-z][a-z_]*$")
 _KEY_RE = re.compile(r"^[0-9a-f]{32}$")
 _PARTIAL_RE = re.compile(r"^\..+\.\d+\.partial$")  # atomic_write_bytes' temporary name
@@ -440,6 +444,33 @@ class StageCache:
         finally:
             os.close(fd)
 
+    @contextlib.contextmanager
+    def writing(self, stage: str, key: str,
+                on_wait: Callable[[], None] | None = None) -> Iterator[None]:
+        """Hold the writer lock of the entry ``stage``/``key`` (see the module docstring),
+        waiting for the process that holds it; ``on_wait`` is called first when one does. A
+        throwaway cache is this process's own: no lock."""
+        if self.ephemeral:
+            yield
+            return
+        import fcntl
+
+        self._hold(create=True)
+        folder = self.root / _LOCKS
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(folder / f"{stage}.{key}.lock", os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW,
+                     0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                if on_wait is not None:
+                    on_wait()
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)
+
     def _track(self, path: Path) -> None:
         """Remember the outermost missing folder or file on the way to ``path`` (about to be
         created)."""
@@ -518,6 +549,7 @@ class StageCache:
                 if incomplete_only and info.complete:
                     continue
                 size += e.remove_own_files()
+                (self.root / _LOCKS / f"{info.stage}.{info.key}.lock").unlink(missing_ok=True)
                 n += 1
             if stage is None and not incomplete_only:
                 now = time.time()
@@ -526,7 +558,7 @@ class StageCache:
                     if older_than_s is None or now - st.st_mtime >= older_than_s:
                         p.unlink(missing_ok=True)
                         size += st.st_size
-            for folder in [*self._dirs(self.root, _STAGE_RE)]:
+            for folder in [*self._dirs(self.root, _STAGE_RE)]:  # locks/ too, when empty
                 with contextlib.suppress(OSError):  # only an empty one
                     folder.rmdir()
         return n, size

@@ -8,8 +8,8 @@ from __future__ import annotations
 import os
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,6 +106,19 @@ class RunContext:
         size = self.chunk_items or self.graph[stage].chunk_items
         entry.start({"log": log_name, "chunk_items": size})
         return entry, count, [p.name for p, _d in good]
+
+    @contextmanager
+    def writing(self, keys: dict[str, str], stages: Iterable[str]) -> Iterator[None]:
+        """Hold the writer locks of the entries of ``stages`` (in the graph's order, so that
+        processes building the same log never wait for each other in a cycle) while a run
+        may write them; a wait for another process is said in the notes."""
+        with ExitStack() as stack:
+            for stage in (s for s in self.graph.names if s in set(stages)):
+                stack.enter_context(self.cache.writing(
+                    stage, keys[stage], on_wait=lambda s=stage: self.note(
+                        f"cache: another process is writing this log's {s} entry; waiting "
+                        "for it (then reading what it wrote)")))
+            yield
 
     def done(self, stage: str, key: str) -> CacheEntry | None:
         """The complete entry of ``stage``/``key`` that this run may read (None: none, or the

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -104,7 +104,28 @@ TERRAIN_TOPIC = "/terrain_map"
 _LINE_STRIP, _LINE_LIST, _SPHERE_LIST, _SPHERE, _TEXT = 4, 5, 7, 2, 9
 _ADD = 0
 
-_KIND_MARKER = {"map": NPZ_NAME, "plan": PLAN_JSON, "sweep": "sweep.json"}
+_KIND_MARKER = {"map": NPZ_NAME, "plan": PLAN_JSON, "sweep": "sweep.json",
+                "batch": "batch.json"}
+
+
+def folder_names(paths: Sequence[str | os.PathLike], reserved: Collection[str] = ()
+                 ) -> list[str]:
+    """An output folder name per input (a batch's logs, a sweep's recordings): its file name
+    without the suffix (a folder's name); where two share it, with the suffix (``run-bag``),
+    then with the parent folder's name, then a counter; never one of ``reserved``."""
+    paths = [Path(p) for p in paths]
+    stems = [p.stem if p.suffix in (".mcap", ".bag", ".npz") else p.name for p in paths]
+    tagged = [f"{s}-{p.suffix[1:]}" if s != p.name else s
+              for p, s in zip(paths, stems, strict=True)]
+    names: list[str] = []
+    for p, stem, tag in zip(paths, stems, tagged, strict=True):
+        name = (stem if stems.count(stem) == 1 else tag if tagged.count(tag) == 1
+                else f"{p.resolve().parent.name}-{tag}")
+        k, base = 2, name
+        while name in names or name in reserved:
+            name, k = f"{base}-{k}", k + 1
+        names.append(name)
+    return names
 
 
 def check_output_folder(folder: str | os.PathLike, kind: str, overwrite: bool = False) -> Path:

@@ -311,20 +311,21 @@ def prepared_map(ctx: RunContext, points, traversability, params, labels):
 
     decl = ctx.graph["planning"]
     key = prepared_map_key(points, traversability, params, labels)
-    entry = ctx.cache.entry("planning", key)
     counter = ctx.counters["planning"]
-    if entry.complete and "planning" not in ctx.force:
-        try:
-            pmap = decl.codec.decode(next(entry.iter_chunks()))
-            counter.cached += 1
-            return pmap
-        except CacheCorruption as exc:
-            ctx.damaged("planning", exc.path, exc.why)
-    pmap = prepare_map(points, traversability, params, labels)
-    counter.computed += 1
-    entry.clear()
-    entry.start({"log": "map"})
-    entry.finish([entry.write_chunk(0, decl.codec.encode(pmap))], 1, {})
+    with ctx.writing({"planning": key}, ("planning",)):  # sweep workers share the entries
+        entry = ctx.cache.entry("planning", key)
+        if entry.complete and "planning" not in ctx.force:
+            try:
+                pmap = decl.codec.decode(next(entry.iter_chunks()))
+                counter.cached += 1
+                return pmap
+            except CacheCorruption as exc:
+                ctx.damaged("planning", exc.path, exc.why)
+        pmap = prepare_map(points, traversability, params, labels)
+        counter.computed += 1
+        entry.clear()
+        entry.start({"log": "map"})
+        entry.finish([entry.write_chunk(0, decl.codec.encode(pmap))], 1, {})
     return pmap
 
 

@@ -2,7 +2,10 @@
 ``sweep.csv`` (one row per run), ``table.md`` (Table I's layout), ``sweep.json`` (every figure,
 seeds, versions and the config), ``metrics.png`` (each metric against w with error bars, the
 paper's values beside ours where the route is one of its two) and ``paths.png`` (the map with
-every driven path coloured by w)."""
+every driven path coloured by w). A sweep over several recordings writes one such folder per
+recording, named after it, and beside them the combined ``table.md`` (Table I's layout with a
+column group per recording, then all recordings pooled), ``sweep.csv`` (every run, with its
+recording) and ``sweep.json``."""
 
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ import io
 import math
 import platform
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +31,7 @@ from trailmap.evaluation.sweep import (
 )
 from trailmap.types import TraversabilityMap
 
-__all__ = ["SweepResult", "write_sweep_folder"]
+__all__ = ["SweepResult", "write_sweep_folder", "write_sweeps_folder"]
 
 
 @dataclass(frozen=True)
@@ -136,3 +139,46 @@ def write_sweep_folder(out_dir: Path, runs: list[SweepRun], tmap: Traversability
 
     outputs.write_staged(out_dir, "sweep", write, overwrite)
     return SweepResult(runs, summaries, table, [out_dir / n for n in names])
+
+
+def write_sweeps_folder(out_dir: Path, items: Sequence[tuple[str, str, TraversabilityMap, Any,
+                                                             list[SweepRun]]],
+                        config, extra: dict[str, Any], overwrite: bool = False) -> SweepResult:
+    """The folder of a sweep over several recordings (see the module docstring), in one atomic
+    swap; ``items``: (name, recording or map path, map, spec, runs) per recording. Returns the
+    combined result (each run's ``route`` is its recording's name)."""
+    from trailmap.fileio import write_json
+    from trailmap.pipeline import outputs
+
+    combined = [replace(r, route=name) for name, _src, _m, _spec, runs in items for r in runs]
+    summaries = summarise(combined)
+    pooled = summarise(replace(r, route="all") for r in combined)
+    table = markdown_table(summaries)
+    names = ["sweep.csv", "table.md", "sweep.json"]
+
+    def write(tmp: Path) -> None:
+        for name, source, tmap, spec, runs in items:
+            write_sweep_folder(tmp / name, runs, tmap, spec, config,
+                               {"log_or_map": source, **extra})
+        rows = [{"recording": name, **r.row()}
+                for name, _src, _m, _spec, runs in items for r in runs]
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+        (tmp / "sweep.csv").write_text(buf.getvalue())
+        (tmp / "table.md").write_text(
+            f"# weight sweep over {len(items)} recordings (a column group per recording)\n\n"
+            f"{table}\n## all recordings pooled\n\n{markdown_table(pooled)}")
+        write_json(tmp / "sweep.json", outputs.strict_json({
+            "trailmap_version": __version__, "python": platform.python_version(),
+            "recordings": {name: {"log_or_map": src, "spec": asdict(spec)}
+                           for name, src, _m, spec, _r in items},
+            "runs": rows, "summaries": [asdict(s) for s in summaries],
+            "pooled": [asdict(s) for s in pooled],
+            "config": config.model_dump(mode="json"), **extra,
+        }))
+
+    outputs.write_staged(out_dir, "sweep", write, overwrite)
+    return SweepResult(combined, summaries, table,
+                       [out_dir / n for n in names] + [out_dir / n for n, *_r in items])

@@ -58,7 +58,8 @@ def build_map(
                       pose_source, lidar_model)
     with lg.reader:
         keys = graph_keys(ctx.graph, cfg, lg.key_inputs(None), BUILD_STAGES)
-        run = executor.run(ctx, lg, keys, BUILD_STAGES)
+        with ctx.writing(keys, BUILD_STAGES):
+            run = executor.run(ctx, lg, keys, BUILD_STAGES)
         odometry = lg.trajectory if truth is not None else None
     regs, tmap, stats = run.registrations, run.map, run.map_stats
     assert regs is not None and tmap is not None and stats is not None and run.fusion
@@ -68,6 +69,7 @@ def build_map(
     report, keyframes = build_report(ctx, lg, run.summaries, run.fusion, regs, tmap, stats)
     # fusion and registration ran beside the sensor branches (a cold build) or after them
     report["fusion_beside_branches"] = run.fusion_beside_branches
+    report["duration_s"] = lg.reader.duration_s  # the log's span (s)
     report["truth"] = None
     if truth is not None:  # against the ground truth
         with ctx.clock.stage("truth"):

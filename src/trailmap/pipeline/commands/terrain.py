@@ -48,7 +48,9 @@ def terrain(
                       lidar_model)
     with lg.reader:
         keys = graph_keys(ctx.graph, cfg, lg.key_inputs(deskew), ("terrain",))
-        summary = executor.run(ctx, lg, keys, ("terrain",), deskew=deskew).summaries["terrain"]
+        with ctx.writing(keys, ("terrain",)):
+            run = executor.run(ctx, lg, keys, ("terrain",), deskew=deskew)
+        summary = run.summaries["terrain"]
         trajectory = lg.trajectory
     entry = ctx.cache.entry("terrain", keys["terrain"])
     threshold = cfg.terrain.cost.threshold
