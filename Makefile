@@ -40,7 +40,7 @@ $(VENV)/.installed: pyproject.toml $(CONSTRAINTS)
 		$(SUDO) apt-get install -y -qq libusb-1.0-0 libgomp1; }
 	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(PIP_INSTALL) -e '.[dev,onnx]'
+	$(PIP_INSTALL) -e '.[dev,onnx,ray]'
 	@touch $@
 
 # The yolo backend's own environment (ultralytics on torch 2.14.1 + torchvision 0.29.1), built

@@ -50,3 +50,16 @@ def tiny_recording(tmp_path_factory, tiny_world, robot):
         tiny_world, SimConfig(), robot, "tiny", 4, 1.2, outputs, dataset_dir=root / "dataset"
     )
     return root, summary
+
+
+def pytest_collection_modifyitems(config, items):
+    """The Ray cluster tests run only inside the network namespace that
+    tests/test_ray.py's launcher makes (it runs them there); elsewhere they are deselected."""
+    import os
+
+    if os.environ.get("TRAILMAP_TEST_NETNS") == "1":
+        return
+    keep = [i for i in items if i.get_closest_marker("ray_cluster") is None]
+    if len(keep) != len(items):
+        config.hook.pytest_deselected(items=[i for i in items if i not in keep])
+        items[:] = keep

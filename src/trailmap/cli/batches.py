@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from trailmap.cli.common import (
@@ -78,7 +79,8 @@ def batch(
             def on_row(row, done: int, total: int) -> None:
                 bar.advance(task)
                 if row.status == "failed":
-                    console.print(f"[yellow]note:[/] {row.name}: failed ({row.reason})",
+                    console.print(f"[yellow]note:[/] {escape(row.name)}: failed "
+                                  f"({escape(row.reason)})",
                                   highlight=False)
 
             result = run_batch(cfg, logs, out_dir, pool=pool, cache_root=root,
@@ -87,7 +89,8 @@ def batch(
         pool.close()
     table = Table(title=f"batch of {len(result.rows)} logs ({result.executor}, "
                   f"{result.wall_s:.1f} s)", show_edge=False)
-    for col in ("log", "status", "duration s", "map points", "APE m", "classes %", "wall s"):
+    table.add_column("log", overflow="fold")
+    for col in ("status", "duration s", "map points", "APE m", "classes %", "wall s"):
         table.add_column(col, justify="right")
     for r in result.rows:
         table.add_row(

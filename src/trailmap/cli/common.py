@@ -253,7 +253,9 @@ def _interrupted(exc: KeyboardInterrupt) -> None:
 
 
 def _error_line(text: str) -> None:
-    console.print(f"[bold red]error:[/] {' '.join(text.split())}", highlight=False,
+    from rich.markup import escape
+
+    console.print(f"[bold red]error:[/] {escape(' '.join(text.split()))}", highlight=False,
                   soft_wrap=True)
 
 
@@ -547,7 +549,9 @@ class CliProgress:
 
     def note(self, text: str) -> None:
         self.printed.add(text)
-        console.print(f"[yellow]note:[/] {text}", highlight=False, soft_wrap=True)
+        from rich.markup import escape
+
+        console.print(f"[yellow]note:[/] {escape(text)}", highlight=False, soft_wrap=True)
 
     def done(self, stage: str) -> None:
         task = self.tasks.get(stage)
