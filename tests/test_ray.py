@@ -173,7 +173,7 @@ def test_a_node_removed_mid_batch_has_its_task_run_again(cluster, local_batch, t
     assert all(r["status"] == "pending" for r in rows), rows
     cluster.remove_node(nodes[0])  # kills its raylet and its workers
     try:
-        stdout, stderr = proc.communicate(timeout=900)
+        _stdout, stderr = proc.communicate(timeout=900)
         assert proc.returncode == 0, stderr
         done = _rows(out)
         for name, row in done.items():
