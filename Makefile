@@ -161,13 +161,13 @@ docs: $(VENV)/.installed
 	$(TRAILMAP) cli-reference > docs/cli.md
 
 bench: $(VENV)/.installed $(SAMPLES)/.standard
-	$(PIP_INSTALL) -e '.[dev,bench]'
+	$(PIP_INSTALL) -e '.[dev,onnx,ray,bench]'
 	$(BIN)/python bench/run.py
 
 # build-map's bench alone: the 60 s recording and a 10-minute drive (time per frame in its first
 # and last minute, peak RSS); make bench runs it too
 bench-long: $(VENV)/.installed
-	$(PIP_INSTALL) -e '.[dev,bench]'
+	$(PIP_INSTALL) -e '.[dev,onnx,ray,bench]'
 	$(BIN)/python bench/bench_pipeline.py --minutes 10
 
 clean:

@@ -246,3 +246,20 @@ def test_output_folder_names_are_unique_and_say_which_log():
                          reserved=("batch.json",))
     assert names == ["run-mcap", "run-bag", "b-x-mcap", "c-x-mcap", "ros2_run",
                      "batch.json-2"]
+
+
+def test_the_python_api_batch_shares_the_pipelines_cache(tmp_path):
+    from trailmap.config import load_config
+    from trailmap.pipeline import Pipeline
+    from trailmap.pipeline.pools import LocalPool
+
+    cfg = load_config(None).with_options(segmenter__backend="labels")
+    seen = []
+    with Pipeline(cfg, cache=tmp_path / "cache") as pipe:
+        result = pipe.batch([SMALL], tmp_path / "out", pool=LocalPool(1),
+                            on_row=lambda row, done, total: seen.append((row.name, done, total)))
+        built = pipe.build_map(SMALL, None)
+    assert [r.status for r in result.rows] == ["built"] and not result.failed
+    assert seen == [("trail_small", 1, 1)]
+    assert result.rows[0].map_digest == built.map.digest()
+    assert all(c.computed == 0 for c in built.counters.values())  # the batch's cache entries

@@ -11,6 +11,7 @@ from pathlib import Path
 from trailmap.config import PipelineConfig
 from trailmap.errors import DamagedLogError
 from trailmap.pipeline.cache import StageCache
+from trailmap.pipeline.commands import batch as _batch
 from trailmap.pipeline.commands import build_map as _build
 from trailmap.pipeline.commands import plan as _plan
 from trailmap.pipeline.commands import sweep as _sweep
@@ -119,6 +120,13 @@ class Pipeline:
     terrain = _command(_terrain.terrain, takes_executor=True)
     plan = _command(_plan.plan)
     sweep = _command(_sweep.sweep, takes_executor=True)
+
+    def batch(self, logs, out_dir, **kwargs):
+        """``trailmap batch``: a map folder per log in ``out_dir`` with this pipeline's
+        config, sharing its cache folder (keywords: ``pool``, ``cpus_per_log``, ``recover``,
+        ``on_row``; see :func:`trailmap.pipeline.commands.batch.batch`)."""
+        root = None if self.cache.ephemeral else self.cache.root
+        return _batch.batch(self.ctx.config, logs, out_dir, cache_root=root, **kwargs)
 
     def prepared_map(self, points, traversability, params, labels):
         """The planner's prepared map through the cache (stage ``planning``)."""

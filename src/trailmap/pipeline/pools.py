@@ -35,9 +35,12 @@ class TaskPool(Protocol):
 
     def map(self, fn: Callable[[T], R], tasks: Sequence[T], *,
             setup: Callable[..., None] | None = None, setup_args: tuple = (),
-            on_result: Callable[[int, R], None] | None = None) -> list[R]:
+            on_result: Callable[[int, R], None] | None = None,
+            on_error: Callable[[int, BaseException], R] | None = None) -> list[R]:
         """``[fn(t) for t in tasks]``, run by the pool's workers; ``on_result(i, r)`` as each
-        result arrives (in the order they finish)."""
+        result arrives (in the order they finish). A task that raises, or whose worker dies
+        (on Ray: after its retries), gives ``on_error(i, exc)`` as its result; without
+        ``on_error`` the map raises."""
         ...
 
     def close(self) -> None:
@@ -61,13 +64,18 @@ class LocalPool:
         self.label = ("this process" if self.workers == 1
                       else f"{self.workers} local processes")
 
-    def map(self, fn, tasks, *, setup=None, setup_args=(), on_result=None):
+    def map(self, fn, tasks, *, setup=None, setup_args=(), on_result=None, on_error=None):
         if self.workers == 1 or len(tasks) <= 1:
             if setup is not None:
                 setup(*setup_args)
             out = []
             for i, task in enumerate(tasks):
-                out.append(fn(task))
+                try:
+                    out.append(fn(task))
+                except Exception as exc:
+                    if on_error is None:
+                        raise
+                    out.append(on_error(i, exc))
                 if on_result is not None:
                     on_result(i, out[-1])
             return out
@@ -77,7 +85,12 @@ class LocalPool:
             futures = {ex.submit(fn, task): i for i, task in enumerate(tasks)}
             for fut in as_completed(futures):
                 i = futures[fut]
-                results[i] = fut.result()
+                try:
+                    results[i] = fut.result()
+                except Exception as exc:  # the task raised, or its process died
+                    if on_error is None:
+                        raise
+                    results[i] = on_error(i, exc)
                 if on_result is not None:
                     on_result(i, results[i])
         return results

@@ -91,7 +91,7 @@ class RayPool:
         self.label = (f"ray {ray.get_runtime_context().gcs_address} ({len(nodes)} node"
                       f"{'s' if len(nodes) != 1 else ''}, {cpus:g} CPUs)")
 
-    def map(self, fn, tasks, *, setup=None, setup_args=(), on_result=None):
+    def map(self, fn, tasks, *, setup=None, setup_args=(), on_result=None, on_error=None):
         ray = self._ray
         remote = ray.remote(num_cpus=self.cpus_per_task, max_retries=self.max_retries)(
             _run_task)
@@ -101,21 +101,33 @@ class RayPool:
         index = {ref: i for i, ref in enumerate(refs)}
         results: list[Any] = [None] * len(tasks)
         pending = list(refs)
-        try:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                for ref in done:
-                    i = index[ref]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = index[ref]
+                try:
                     results[i] = ray.get(ref)
-                    if on_result is not None:
-                        on_result(i, results[i])
-        except ray.exceptions.RayError as exc:
-            for ref in pending:
-                ray.cancel(ref, force=True)
-            line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise TrailmapError(f"ray: a task failed after {self.max_retries} retries "
-                                f"({type(exc).__name__}: {line})") from None
+                except ray.exceptions.RayError as exc:
+                    if on_error is None:
+                        for other in pending:
+                            ray.cancel(other, force=True)
+                        raise TrailmapError(f"ray: a task failed ({self._why(exc)})") from None
+                    results[i] = on_error(i, exc)
+                if on_result is not None:
+                    on_result(i, results[i])
         return results
+
+    def _why(self, exc: BaseException) -> str:
+        """One line for a task's failure: a worker or node that died (after the retries), or
+        the exception the task raised."""
+        errors = self._ray.exceptions
+        died = (errors.WorkerCrashedError, errors.NodeDiedError, errors.LocalRayletDiedError)
+        if isinstance(exc, errors.RayTaskError) and exc.cause is not None:
+            exc = exc.cause
+        text = str(exc).strip()
+        line = text.splitlines()[0] if text else ""
+        after = f" after {self.max_retries} retries" if isinstance(exc, died) else ""
+        return f"{type(exc).__name__}{after}: {line}"
 
     def close(self) -> None:
         if self._ray.is_initialized():

@@ -204,7 +204,13 @@ def batch(
         if on_row is not None:
             on_row(row, done, len(rows))
 
-    rows = list(pool.map(build_one, tasks, on_result=arrived))
+    def lost(i: int, exc: BaseException) -> BatchRow:  # its worker died (after any retries)
+        line = _first_line(str(exc))
+        return replace(rows[i], status="failed",
+                       reason=f"its worker died ({type(exc).__name__}{': ' if line else ''}"
+                              f"{line[:200]})")
+
+    rows = list(pool.map(build_one, tasks, on_result=arrived, on_error=lost))
     wall = time.perf_counter() - t0
     files = write_summary(out, rows, pool.label, {**extra, "finished": True, "wall_s": wall})
     return BatchResult(rows, pool.label, wall, files)
