@@ -7,7 +7,8 @@ no traffic leaves it).
 fresh HOME holding a new Ray authentication token, and fails unless every one of them passed.
 Inside, a module fixture starts the head and a second node (``ray.cluster_utils.Cluster``, one
 CPU each) and the tests run the CLI against its address, as a user would: a reduced sweep and a
-batch of three sample logs give the tables and maps of a local run; a node removed mid-batch
+batch of three sample logs give the tables and maps of a local run; two tasks of one log build
+it once into the shared cache; a node removed mid-batch
 (by its handle) has its task run again elsewhere and the maps stay identical; an unreachable
 address and a missing token are one ``error:`` line each, exit 2, before any work.
 """
@@ -130,6 +131,30 @@ def test_a_batch_on_ray_gives_the_maps_of_a_local_batch(cluster, local_batch, tm
     assert data["executor"].startswith("ray 127.0.0.1:") and "2 nodes" in data["executor"]
     pids = {row["host"] for row in rows.values()}
     assert len(pids) >= 2  # the tasks ran in more than one worker
+
+
+@cluster_test
+def test_two_tasks_of_one_log_on_the_cluster_share_its_cache_entries(cluster, tmp_path):
+    """The same recording twice (two paths, the same bytes): both tasks run at once on the
+    two nodes; one builds, the other waits for its writer locks and reads what it wrote."""
+    from trailmap.pipeline.cache import StageCache
+
+    copy = tmp_path / "copy" / SMALL.name
+    copy.parent.mkdir()
+    shutil.copy(SMALL, copy)
+    cache = tmp_path / "cache"
+    r = _cli("batch", str(SMALL), str(copy), "--out", str(tmp_path / "out"), "--executor",
+             "ray", "--ray-address", cluster.address, "--cache-dir", str(cache))
+    assert r.returncode == 0, r.stderr
+    rows = list(_rows(tmp_path / "out").values())
+    assert sorted(row["status"] for row in rows) == ["built", "cached"]
+    assert rows[0]["map_digest"] == rows[1]["map_digest"]
+    assert rows[0]["host"] != rows[1]["host"]
+    entries = StageCache(cache).entries()
+    assert sorted(e.stage for e in entries) == sorted(
+        ["perception", "terrain", "fusion", "registration", "map"])
+    for e in entries:
+        assert e.complete and e.good_prefix()[0] == len(e.manifest["chunks"]), e.path
 
 
 @cluster_test
