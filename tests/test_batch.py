@@ -263,3 +263,32 @@ def test_the_python_api_batch_shares_the_pipelines_cache(tmp_path):
     assert seen == [("trail_small", 1, 1)]
     assert result.rows[0].map_digest == built.map.digest()
     assert all(c.computed == 0 for c in built.counters.values())  # the batch's cache entries
+
+
+def test_ctrl_c_ends_a_batch_and_its_workers_and_a_rerun_continues(tmp_path):
+    """Ctrl-C while two processes build: the command ends at once (130) with its workers;
+    the rerun continues each log from the chunks already in the cache."""
+    logs = [str(standard_sample("trail_p1.mcap")), str(standard_sample("trail_p2.mcap"))]
+    args = [*TRAILMAP, "batch", *logs, "--jobs", "2", "--out", str(tmp_path / "out"),
+            "--cache-dir", str(tmp_path / "cache")]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 300
+    while len({p.parent for p in (tmp_path / "cache").glob("terrain/*/state-*.npz")}) < 2:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert time.monotonic() - t0 < 20 and "Traceback" not in err
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):  # no process of the batch is left
+        os.killpg(proc.pid, 0)
+    rows = json.loads((tmp_path / "out" / "batch.json").read_text())["rows"]
+    assert [r["status"] for r in rows] == ["pending", "pending"]
+    again = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    for name in ("trail_p1", "trail_p2"):
+        counters = json.loads((tmp_path / "out" / name / "build.json").read_text())["counters"]
+        assert counters["terrain"]["cached"] > 0 and counters["terrain"]["computed"] > 0, name

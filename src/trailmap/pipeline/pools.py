@@ -48,12 +48,31 @@ class TaskPool(Protocol):
 
 
 def _init_local_worker(setup: Callable[..., None] | None, args: tuple) -> None:
-    """A local worker process: ends with its parent, then runs the pool's setup."""
+    """A local worker process: ends with its parent and leaves Ctrl-C to it (the parent ends
+    the workers), then runs the pool's setup."""
+    import signal
+
     from trailmap.runtime import die_with_parent
 
     die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if setup is not None:
         setup(*args)
+
+
+def _end_workers(ex: ProcessPoolExecutor) -> None:
+    """Stop a pool at once (Ctrl-C, an error): cancel what has not started and end the
+    running workers (what they wrote to the cache is whole chunks; a rerun continues)."""
+    terminate = getattr(ex, "terminate_workers", None)  # Python >= 3.14
+    if terminate is not None:
+        terminate()
+        return
+    procs = list((getattr(ex, "_processes", None) or {}).values())  # shutdown forgets them
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(5.0)
 
 
 class LocalPool:
@@ -80,8 +99,9 @@ class LocalPool:
                     on_result(i, out[-1])
             return out
         results: list[Any] = [None] * len(tasks)
-        with ProcessPoolExecutor(min(self.workers, len(tasks)), initializer=_init_local_worker,
-                                 initargs=(setup, setup_args)) as ex:
+        ex = ProcessPoolExecutor(min(self.workers, len(tasks)), initializer=_init_local_worker,
+                                 initargs=(setup, setup_args))
+        try:
             futures = {ex.submit(fn, task): i for i, task in enumerate(tasks)}
             for fut in as_completed(futures):
                 i = futures[fut]
@@ -93,6 +113,10 @@ class LocalPool:
                     results[i] = on_error(i, exc)
                 if on_result is not None:
                     on_result(i, results[i])
+        except BaseException:
+            _end_workers(ex)
+            raise
+        ex.shutdown()
         return results
 
     def close(self) -> None:
