@@ -24,7 +24,7 @@ help:
 	@echo "make setup-yolo  the Ultralytics environment of the yolo backend (~6 GB, cached)"
 	@echo "make samples  generate the standard sample recordings into $(SAMPLES)/"
 	@echo "make bench    run the benchmarks (prints figures, writes bench/results/*.json)"
-	@echo "make bench-long  only build-map's bench, 60 s and 10-minute drives (part of make bench)"
+	@echo "make bench-long  only build-map's bench, 60 s and 10-minute drives (MINUTES=60: an hour)"
 	@echo "make sweep    the paper's Table I weight study on both routes (long)"
 	@echo "make lint     ruff"
 	@echo "make docs     regenerate docs/cli.md (the CLI reference) from the CLI"
@@ -164,11 +164,13 @@ bench: $(VENV)/.installed $(SAMPLES)/.standard
 	$(PIP_INSTALL) -e '.[dev,onnx,ray,bench]'
 	$(BIN)/python bench/run.py
 
-# build-map's bench alone: the 60 s recording and a 10-minute drive (time per frame in its first
-# and last minute, peak RSS); make bench runs it too
+# build-map's bench alone: the 60 s recording and a MINUTES-minute drive (default 10; time per
+# frame in its first and last minute, peak RSS, cache size); make bench runs it too.
+# `make bench-long MINUTES=60`: the hour-long drive (about 96 GB of recording on disk)
+MINUTES ?= 10
 bench-long: $(VENV)/.installed
 	$(PIP_INSTALL) -e '.[dev,onnx,ray,bench]'
-	$(BIN)/python bench/bench_pipeline.py --minutes 10
+	$(BIN)/python bench/bench_pipeline.py --minutes $(MINUTES)
 
 clean:
 	rm -rf out bench/results .pytest_cache .ruff_cache
