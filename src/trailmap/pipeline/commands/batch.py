@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+from trailmap.config import PipelineConfig
 from trailmap.errors import InputError, TrailmapError
 from trailmap.fileio import atomic_write_bytes
 from trailmap.pipeline import outputs
@@ -49,7 +50,7 @@ class BatchTask:
     name: str
     log: str
     out_dir: str
-    config: Any
+    config: PipelineConfig
     cache_root: str | None
     parallel: bool
     recover: bool = False
@@ -159,7 +160,7 @@ def write_summary(out: Path, rows: Sequence[BatchRow], executor: str,
 
 
 def batch(
-    config,
+    config: PipelineConfig,
     logs: Sequence[str | Path],
     out_dir: str | Path,
     *,
