@@ -38,7 +38,7 @@ MAP_DIGESTS = {
     "format": "7a9d73785b1af86bd20becad9de8c9bb4e7db77ec576c48e97a722126be2ed21",
     "format_version": "0fee6c0ff2a1b8b11680404fc1af8c65d75db67679e7ac0414757e5f0ebd3cee",
     "frame_id": "6dc049231e2fcee3dd3e0461e3ea21cbf6a6f01d05a612de12ad8a463a3fafbd",
-    "geometric_cost": "6592d7346fd5fa83f1c9f7e452e29909e44ecbb27966e914fefd88e701fce8cc",
+    "geometric_cost": "5227bf8b21eacc106d36a9c8517deb91cefa57a9dec39dfc7400111e4b8f8404",
     "labels": "d5f6e5e3aad840a2a4b5a5792aedf72bf81caf00a9ea88aa96e74838889161a0",
     "observations": "183ebf86b28efcb075a69528220cd04ea4c8df9dfc3ada2ac6b4ac087bf6d278",
     "points": "3b75051144f84397a5d93e2045b2071cefbe0621117fa80ed0ef3451e8348897",
@@ -46,21 +46,21 @@ MAP_DIGESTS = {
     "start": "e5cdd9f0b337df6bf308c8b0559d8ed973a1951a1e11ce5a64d2a39692cb0833",
     "weight": "b11fa44f37321bde4ec3781b657e6997436f3cdbeb05e5c577f290e7789e5f09",
 }
-TERRAIN_DIGEST = "185537f6a7abda410d300b1f4c2d715cde786c5975f667a67d655f328664da58"
-PLAN_DIGEST = "2f51eafbde3176b50c46c33c4bede31d1828738bc4f09863ef22986054a2ec62"
-SWEEP_CSV_DIGEST = "2908d3189bf77aad5792ad46b7fa798dae97a8151d42105f74971c39610ff17a"
-SWEEP_TABLE_DIGEST = "45d713f354938ea0e90e52dd02dab0bc0ab03c12f7841c2f44f2b3faa6b33e70"
+TERRAIN_DIGEST = "461704130a64755dca8f7284c9819f9e00d0bdcfb869ee0d04d245474da0027d"
+PLAN_DIGEST = "c838eadde8735fa11baeee62deef36b7f2b273e3aff305dac148d6d0e5cfe4cb"
+SWEEP_CSV_DIGEST = "04027f027100dbf7cc166d679bf90bdb0e35b837591223e3361c31b6156de0cb"
+SWEEP_TABLE_DIGEST = "c935f62742199b4d70ac6254b16f505334aadd173f1db89710a174d94075fbe7"
 CACHE_KEYS = {
     "perception": "e54079fa2ff59b91113f640c37f02a16",
-    "terrain": "fc7a616617b2242008c3061951bf8470",
-    "fusion": "248aea353f6e06f7f12d79e582ce37f0",
-    "registration": "e42a2504a878e6c51ac0bf39b67d971d",
-    "map": "2df6c1210acabad780024969aee50656",
+    "terrain": "68fdf1181934a010e5a10c549bf675b3",
+    "fusion": "8e266a49087406c9855942bdbded0659",
+    "registration": "d57a652c10801aef74f81ab969a6bbac",
+    "map": "00f39ccfd4b9c807ffcae4e9e4e4d356",
 }
 PLANNING_KEYS = [
-    "44a2978d125c418dedf6e9f27f0bdee3cefea1a186ffdce22cb7cda7288ca8f3",
+    "488df7fcbdac61704a34b950df744469073e92f53834e17433fc8a03d8500382",
     "5fdf5b43dd7c804f6257758a84414d40c440829eaa2f5a0292a1ea676244e0f5",
-    "e0dde518aaa5b4ebc347123d7a093c0593bbfe9a89b5ffbb7c091bcfdb63fc7e",
+    "9d332275f821f13558e5801212349c2f231f4de8296ebcf0867024654ab187e5",
 ]
 
 

@@ -214,23 +214,32 @@ def test_registration_of_sweeps_needs_them():
         RegistrationParams(source_min_range_m=30.0)
 
 
-def test_float32_clouds_are_the_results_as_the_cache_gives_them_back():
-    """``float32_clouds`` (the result sent from the LiDAR branch's process) equals the float64
-    result through the cache codec: same float32 points and heights, same Cg."""
+def test_results_through_the_cache_codec():
+    """The stage's results through the cache codec: the points as float32 (bit for bit what
+    a float32 copy gives), the heights the nearest whole millimetre (within 0.5 mm of the
+    analyser's), Cg from the stored heights, the scan sample as it is; a chunk of results
+    decodes to what each alone gives, and a decoded result encodes to itself."""
     from trailmap.pipeline.codecs import decode_terrain, encode_terrain
-    from trailmap.terrain.stage import TerrainStage
+    from trailmap.terrain.stage import ScanSample, TerrainStage
 
     traj = trajectory()
     params = TerrainParams()
-    wide, narrow = (TerrainStage(traj, T_BASE_SENSOR, params, float32_clouds=f)
-                    for f in (False, True))
-    for scan in scans(traj, 6, np.random.default_rng(1)):
-        a, b = wide.process(scan), narrow.process(scan)
-        assert a.cloud.points.dtype == np.float64 and b.cloud.points.dtype == np.float32
-        back = decode_terrain(encode_terrain([a]), params.cost)[0]
-        assert np.array_equal(back.cloud.points, b.cloud.points)
-        assert np.array_equal(back.cloud.height, b.cloud.height)
-        assert np.array_equal(back.cost, b.cost) and len(b.cost) > 1000
-        assert encode_terrain([a]).keys() == encode_terrain([b]).keys()
-        assert all(np.array_equal(x, y) for x, y in zip(
-            encode_terrain([a]).values(), encode_terrain([b]).values(), strict=True))
+    stage = TerrainStage(traj, T_BASE_SENSOR, params, scan_sample=ScanSample(0.25, 0.5, 30.0))
+    results = [stage.process(scan) for scan in scans(traj, 6, np.random.default_rng(1))]
+    chunk = decode_terrain(encode_terrain(results), params.cost)
+    for a, b in zip(results, chunk, strict=True):
+        assert len(b.cloud) == len(a.cloud) > 1000
+        assert np.array_equal(b.cloud.points, a.cloud.points.astype(np.float32))
+        assert b.cloud.points.dtype == np.float64
+        assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
+        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
+        assert np.array_equal(b.cost, geometric_cost(b.cloud.height, params.cost))
+        assert np.array_equal(b.scan, a.scan) and b.scan.dtype == np.float32 and len(b.scan)
+        assert np.array_equal(b.sensor_pose, a.sensor_pose) and b.stamp_ns == a.stamp_ns
+        alone = decode_terrain(encode_terrain([a]), params.cost)[0]
+        assert np.array_equal(alone.cloud.points, b.cloud.points)
+        assert np.array_equal(alone.cloud.height, b.cloud.height)
+    again = decode_terrain(encode_terrain(chunk), params.cost)
+    assert all(np.array_equal(x.cloud.points, y.cloud.points)
+               and np.array_equal(x.cloud.height, y.cloud.height)
+               for x, y in zip(again, chunk, strict=True))

@@ -268,7 +268,8 @@ def cache_cmd(
         bool, typer.Option("--incomplete", help="only unfinished entries (interrupted runs)")
     ] = False,
 ) -> None:
-    """List the stage cache's entries (stage, log, items, size, age) or prune them."""
+    """List the stage cache's entries (stage, log, items, size, size per minute of log, age)
+    and each stage's total, or prune them."""
     from trailmap.pipeline import STAGES, StageCache
 
     if stage is not None and stage not in STAGES:
@@ -283,23 +284,26 @@ def cache_cmd(
                               stage=stage, incomplete_only=incomplete)
         out.print(f"removed {n} entries ({size / 1e6:.1f} MB) from {root}")
         return
-    cols = ("stage", "key", "log", "items", "state", "size", "age")
+    cols = ("stage", "key", "log", "items", "state", "size", "per log-min", "age")
     rows = []
     total = 0
-    for e in cache.entries():
-        i = e.info()
-        if (stage and i.stage != stage) or (incomplete and i.complete):
-            continue
+    infos = [i for i in (e.info() for e in cache.entries())
+             if not ((stage and i.stage != stage) or (incomplete and i.complete))]
+    per_stage = _per_log_minute(infos)
+    for i in infos:
         total += i.size_bytes
         age = i.age_s
+        per_min = i.bytes_per_log_minute
         rows.append((i.stage, i.key[:12], i.log, str(i.items),
                      "complete" if i.complete else f"partial ({i.chunks} chunks)",
                      f"{i.size_bytes / 1e6:.1f} MB",
+                     "-" if per_min is None else f"{per_min / 1e6:.1f} MB",
                      f"{age / 86400:.1f} d" if age > 86400 else f"{age / 3600:.1f} h"))
     if out.is_terminal:
         table = Table(title=f"stage cache {root}", show_edge=False)
         for col in cols:
-            table.add_column(col, justify="right" if col in ("items", "size", "age") else "left")
+            table.add_column(col, justify="right" if col in ("items", "size", "per log-min", "age")
+                             else "left")
         for row in rows:
             table.add_row(*row)
         out.print(table)
@@ -307,4 +311,21 @@ def cache_cmd(
         print("\t".join(cols))
         for row in rows:
             print("\t".join(row))
+    for name, (size, per_min) in per_stage.items():
+        rate = "" if per_min is None else f", {per_min / 1e6:.1f} MB per log-minute"
+        out.print(f"{name}: {size / 1e6:.1f} MB{rate}", highlight=False)
     out.print(f"{total / 1e6:.1f} MB in {root}")
+
+
+def _per_log_minute(infos) -> dict[str, tuple[int, float | None]]:
+    """Each stage's (bytes, bytes per minute of log): the stage's entries with a known log
+    duration, their bytes over their logs' minutes (an entry per log and setting counted once
+    each; None when no entry knows its log's duration)."""
+    out: dict[str, tuple[int, float | None]] = {}
+    for name in dict.fromkeys(i.stage for i in infos):
+        mine = [i for i in infos if i.stage == name]
+        timed = [i for i in mine if i.log_s]
+        minutes = sum(i.log_s for i in timed) / 60.0
+        out[name] = (sum(i.size_bytes for i in mine),
+                     sum(i.size_bytes for i in timed) / minutes if timed else None)
+    return out

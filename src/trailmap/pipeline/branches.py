@@ -132,10 +132,11 @@ class Join:
 
         ctx, log_name, graph = self.ctx, self.lg.reader.name, self.ctx.graph
         cost = ctx.config.terrain.cost
-        f_entry, chunks, names = ctx.entry("fusion", self.keys["fusion"], log_name)
+        log_s = self.lg.reader.duration_s
+        f_entry, chunks, names = ctx.entry("fusion", self.keys["fusion"], log_name, log_s)
         self._feed, self._finish = fusion_run(ctx, f_entry, chunks, names)
         r_entry, chunks, names = ctx.entry("registration", self.keys["registration"],
-                                           log_name)
+                                           log_name, log_s)
         self._reg_entry = r_entry
         self._reg_run = registration_run(ctx, r_entry, chunks, names, self._worker)
         info = self.lg.reader.topics.get(self.lg.roles["rgb"])

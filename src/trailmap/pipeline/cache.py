@@ -114,7 +114,8 @@ def _is_cache_file(name: str) -> bool:
 
 @dataclass(frozen=True)
 class EntryInfo:
-    """One cache entry as ``trailmap cache`` lists it."""
+    """One cache entry as ``trailmap cache`` lists it; ``log_s``: the log's duration (s; None
+    for an entry written before it was kept, or not made from a log)."""
 
     stage: str
     key: str
@@ -125,6 +126,12 @@ class EntryInfo:
     size_bytes: int
     created: float
     path: Path
+    log_s: float | None = None
+
+    @property
+    def bytes_per_log_minute(self) -> float | None:
+        """The entry's size per minute of its log (None without a known duration)."""
+        return self.size_bytes * 60.0 / self.log_s if self.log_s else None
 
     @property
     def age_s(self) -> float:
@@ -358,6 +365,7 @@ class CacheEntry:
             size_bytes=sum(p.stat().st_size for p in files),
             created=float(created),
             path=self.path,
+            log_s=float(log_s) if isinstance(log_s := meta.get("log_s"), int | float) else None,
         )
 
 

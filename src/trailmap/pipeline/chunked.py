@@ -5,6 +5,7 @@ interrupted run resumes after the last complete chunk with the same results."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -23,14 +24,18 @@ class ChunkedRun:
     a result) are already in the cache: they are passed over without computing. ``state``
     (stateful stages) is snapshotted after each chunk so that a resumed run can continue.
     ``summary`` values may be callables, evaluated at :meth:`finish`. ``chunk_items``: the
-    stage's chunk size for a new entry (a resumed one keeps its own).
+    stage's chunk size for a new entry (a resumed one keeps its own). ``background``: encode
+    and write each chunk (and the state snapshot taken with it, in that order) in a thread of
+    its own while the next chunk's items are computed, one chunk at a time (for a codec whose
+    encoding costs more than a copy; an error there is raised at the next chunk or at
+    :meth:`finish`).
     """
 
     def __init__(self, entry: CacheEntry, stage: str, chunks: int, names: list[str],
                  compute: Callable[[Any], Any], counts: Callable[[Any], bool],
                  encode: Callable[[list], dict], *, chunk_items: int,
                  state: Callable[[], dict[str, np.ndarray]] | None = None,
-                 summary: dict[str, Any] | None = None) -> None:
+                 summary: dict[str, Any] | None = None, background: bool = False) -> None:
         self.entry, self.stage = entry, stage
         self.size = int(entry.info_json().get("chunk_items") or chunk_items)
         self.skip = chunks * self.size
@@ -39,6 +44,8 @@ class ChunkedRun:
         self.compute, self.counts, self.encode, self.state = compute, counts, encode, state
         self.summary = dict(summary or {})
         self.buf: list[Any] = []
+        self._writer = ThreadPoolExecutor(1, f"trailmap-{stage}-store") if background else None
+        self._pending: Future | None = None
 
     def feed(self, item: Any) -> None:
         if self.skip:
@@ -56,11 +63,35 @@ class ChunkedRun:
     def _flush(self) -> None:
         if not self.buf:
             return
+        self._wait()
         index = len(self.names)
-        self.names.append(self.entry.write_chunk(index, self.encode(self.buf)))
-        self.buf = []
-        if self.state is not None:
-            self.entry.write_state(index, self.state())
+        buf, self.buf = self.buf, []
+        state = None if self.state is None else self.state()
+        self.names.append("")  # named when written
+        if self._writer is None:
+            self._store(index, buf, state)
+        else:
+            self._pending = self._writer.submit(self._store, index, buf, state)
+
+    def _store(self, index: int, buf: list, state: dict[str, np.ndarray] | None) -> None:
+        self.names[index] = self.entry.write_chunk(index, self.encode(buf))
+        if state is not None:
+            self.entry.write_state(index, state)
+
+    def _wait(self) -> None:
+        """Wait for the chunk being written in the background (raising its error)."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
+
+    def close(self) -> None:
+        """Wait for a chunk being written and end the writing thread (idempotent)."""
+        try:
+            self._wait()
+        finally:
+            if self._writer is not None:
+                self._writer.shutdown()
+                self._writer = None
 
     def finish(self, extra: dict[str, Any]) -> dict[str, Any]:
         if self.skip:
@@ -68,6 +99,7 @@ class ChunkedRun:
                 f"the {self.stage} cache entry holds more items than this log gives; "
                 f"rerun with {{force}} {self.stage}"
             )
+        self.close()
         if self.buf:
             index = len(self.names)
             self.names.append(self.entry.write_chunk(index, self.encode(self.buf)))

@@ -5,16 +5,19 @@ pickle), as the stage cache stores them. Which stage uses which codec is declare
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
+import zstandard
 
 from trailmap.mapping.registration import Registration
+from trailmap.pipeline.memo import npz_bytes
 from trailmap.records import TerrainResult
 from trailmap.terrain.cost import geometric_cost
-from trailmap.terrain.params import CostParams
+from trailmap.terrain.params import CostParams, TerrainParams
 from trailmap.types import SemanticCloud, TerrainCloud, TraversabilityMap
 
 __all__ = [
@@ -78,36 +81,196 @@ def decode_perception(arrays: dict[str, np.ndarray], frame_id: str = "map"
 
 
 # --------------------------------------------------------------------------------- terrain
+_MM_PER_M = 1000  # the terrain cloud's heights are stored as integer millimetres
+_ZSTD_LEVEL = 3
+_FAR_M = 8192.0  # beyond it on an axis, a cloud's points are stored relative to its sensor
+_ORIGIN_STEP_M = 1024.0
+# the ground cells that predict the heights: the analyser's planar cell (any size decodes
+# exactly; this one predicts nearly every height)
+_HEIGHT_CELL_M = TerrainParams.model_fields["planar_voxel_size"].default
+_TERRAIN_PAYLOAD = "terrain_zstd_npz"
+
+
+def _shuffled(a: np.ndarray) -> np.ndarray:
+    """The bytes of ``a`` grouped by their place in an element (all first bytes, then all
+    second bytes, ...): (itemsize, n) uint8, which zstd compresses far better for numbers
+    of similar magnitude."""
+    a = np.ascontiguousarray(a).reshape(-1)
+    return np.ascontiguousarray(a.view(np.uint8).reshape(len(a), a.dtype.itemsize).T)
+
+
+def _unshuffled(b: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    return np.ascontiguousarray(b.T).view(dtype).reshape(-1)
+
+
+def _narrow_int(a: np.ndarray) -> np.ndarray:
+    """``a`` (integers) in the narrowest of int16 / int32 / int64 that holds its values."""
+    if len(a) == 0:
+        return a.astype(np.int16)
+    lo, hi = int(a.min()), int(a.max())
+    for dt in (np.int16, np.int32):
+        info = np.iinfo(dt)
+        if info.min <= lo and hi <= info.max:
+            return a.astype(dt)
+    return a.astype(np.int64)
+
+
+def _mm(values: np.ndarray) -> np.ndarray:
+    """Metres -> the nearest integer millimetres (int64)."""
+    return np.rint(np.asarray(values, dtype=np.float64) * _MM_PER_M).astype(np.int64)
+
+
+def _point_pool(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pool (M, 3) float32: the distinct rows of ``points`` (N, 3 float32) in order of first
+    appearance, index (N,) of each row in the pool). Rows are told apart by their bits: sorted
+    by a 64-bit mix of them, each run of equal mixes checked for equal bits (a run that is not
+    is sorted again by the bits themselves)."""
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+    bits = np.ascontiguousarray(points).view(np.uint32).astype(np.uint64)
+    xy = bits[:, 0] << np.uint64(32) | bits[:, 1]
+    with np.errstate(over="ignore"):
+        mix = xy * np.uint64(0x9E3779B97F4A7C15) + bits[:, 2]
+    order = np.argsort(mix)
+    xs, zs = xy[order], bits[order, 2]
+    same = (xs[1:] == xs[:-1]) & (zs[1:] == zs[:-1])
+    if not np.array_equal(same, mix[order][1:] == mix[order][:-1]):  # a mix shared by two rows
+        order = np.lexsort((bits[:, 2], xy))
+        xs, zs = xy[order], bits[order, 2]
+        same = (xs[1:] == xs[:-1]) & (zs[1:] == zs[:-1])
+    new = np.r_[True, ~same]
+    group = np.cumsum(new) - 1
+    first = np.minimum.reduceat(order, np.flatnonzero(new))  # each row group's first row
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    index = np.empty(len(order), np.int64)
+    index[order] = rank[group]
+    return points[np.sort(first)], index
+
+
+def _height_cells(points: np.ndarray, sid: np.ndarray, poses: np.ndarray, cell_m: float,
+                  extent: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's cell of a horizontal grid of ``cell_m`` squares centred on its cloud's
+    sensor (the analyser's planar cells, up to where a border falls), numbered across the
+    chunk's per-cloud grids: (cell (N,), each grid's lowest cell (n, 2), its size (n, 2)).
+    ``extent``: the grids' (lowest cells, sizes) as stored (None: those that hold the points).
+    ``points`` (N, 3) float64 map frame; ``sid`` (N,) their cloud; ``poses`` (n, 4, 4)."""
+    c = np.floor((points[:, :2] - poses[sid, :2, 3]) / cell_m + 0.5).astype(np.int64)
+    n = len(poses)
+    if extent is None:  # sid is ascending: each cloud's points are one run
+        lo = np.zeros((n, 2), np.int64)
+        size = np.zeros((n, 2), np.int64)
+        count = np.bincount(sid, minlength=n)
+        used = count > 0
+        if used.any():
+            starts = (np.cumsum(count) - count)[used]
+            lo[used] = np.minimum.reduceat(c, starts, axis=0)
+            size[used] = np.maximum.reduceat(c, starts, axis=0) - lo[used] + 1
+    else:
+        lo, size = extent
+    start = np.cumsum(size[:, 0] * size[:, 1]) - size[:, 0] * size[:, 1]
+    rel = c - lo[sid]
+    return start[sid] + rel[:, 0] * size[sid, 1] + rel[:, 1], lo, size
+
+
+def _predicted_mm(z: np.ndarray, ground: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """The height a point's cell ground predicts (integer mm): |z - ground|."""
+    return np.rint(np.abs(z - ground[cell].astype(np.float64)) * _MM_PER_M).astype(np.int64)
+
+
+def _cloud_origin(sensor_pose: np.ndarray) -> np.ndarray:
+    """Where a terrain cloud's float32 points are measured from (map frame, m): the map origin
+    while the sensor is within ``_FAR_M`` of it on every axis (float32 there: under 0.5 mm),
+    else the sensor's position rounded to whole ``_ORIGIN_STEP_M`` (a few hundredths of a
+    millimetre at any distance)."""
+    pos = np.asarray(sensor_pose, np.float64)[:3, 3]
+    if np.all(np.abs(pos) < _FAR_M):
+        return np.zeros(3)
+    return np.rint(pos / _ORIGIN_STEP_M) * _ORIGIN_STEP_M
+
+
 def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
-    """Terrain results: points and heights as float32 (sub-0.1 mm at 1 km from the origin),
-    the sensor pose, flags and counts, and the registration's scan sample (float32 voxel
-    means; ``has_scan`` false where the result kept none). Cg is not stored: it is
-    ``geometric_cost`` of the height with the stage's own cost parameters, recomputed on
-    decoding."""
-    return _pack([
-        {"stamp_ns": np.int64(r.stamp_ns), "sensor_pose": np.asarray(r.sensor_pose, np.float64),
-         "deskewed": np.bool_(r.deskewed), "reset": np.bool_(r.reset),
-         "n_points": np.int64(r.n_points),
-         "points": np.asarray(r.cloud.points, np.float32).reshape(-1, 3),
-         "height": np.asarray(r.cloud.height, np.float32),
-         "has_scan": np.bool_(r.scan is not None),
-         "scan": (np.zeros((0, 3), np.float32) if r.scan is None
-                  else np.asarray(r.scan, np.float32).reshape(-1, 3))}
-        for r in results
-    ], ragged=("points", "height", "scan"))  # fmt: skip
+    """Terrain results of one chunk, compact (docs/cache.md): the terrain clouds' points as
+    float32 (map frame: sub-0.1 mm at 1 km from the origin, 0.25 mm at 5 km; beyond 8 km from
+    it relative to a whole-kilometre origin near the sensor, :func:`_cloud_origin`), each
+    distinct float32 point once per chunk (a pool in order of first appearance) and each cloud
+    as the deltas of its points' pool indices; heights as the nearest integer millimetres
+    (stored as the residuals of a per-cell ground, almost all zero); the sensor pose, flags and
+    counts;
+    the registration's scan sample as it is (float32 voxel means; ``has_scan`` false where
+    the result kept none). Everything in one zstd-compressed ``.npz`` (a uint8 array). Cg is
+    not stored: it is ``geometric_cost`` of the height with the stage's own cost parameters,
+    recomputed on decoding. What decoding gives does not depend on the chunk a result is in,
+    and a decoded result encodes to the same arrays."""
+    origins = np.array([_cloud_origin(r.sensor_pose) for r in results]).reshape(-1, 3)
+    clouds = [(np.asarray(r.cloud.points, np.float64).reshape(-1, 3) - o).astype(np.float32)
+              for r, o in zip(results, origins, strict=True)]
+    n = np.array([len(c) for c in clouds], np.int64)
+    sid = np.repeat(np.arange(len(results)), n)
+    pool, index = _point_pool(np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32))
+    delta = np.diff(index, prepend=0)
+    heights = (np.concatenate([np.asarray(r.cloud.height, np.float64).reshape(-1)
+                               for r in results]) if results else np.zeros(0))
+    poses = np.array([np.asarray(r.sensor_pose, np.float64) for r in results]).reshape(-1, 4, 4)
+    if not (np.isfinite(heights).all() and all(np.isfinite(c).all() for c in clouds)):
+        raise ValueError("terrain cloud points and heights must be finite to be stored")
+    # heights as the residuals of a per-cell ground: the highest z - height in the cell (the
+    # ground itself where a point lies on or above it, lower where one lies below it)
+    p64 = (np.concatenate(clouds).astype(np.float64) + origins[sid] if clouds
+           else np.zeros((0, 3)))  # the points as decoded
+    cell, lo, size = _height_cells(p64, sid, poses, _HEIGHT_CELL_M)
+    top = np.full(int((size[:, 0] * size[:, 1]).sum()), -np.inf)
+    np.maximum.at(top, cell, p64[:, 2] - heights)
+    ground = np.where(np.isfinite(top), top, 0.0).astype(np.float32)
+    residual = _narrow_int(_mm(heights) - _predicted_mm(p64[:, 2], ground, cell))
+    scans = [np.zeros((0, 3), np.float32) if r.scan is None
+             else np.asarray(r.scan, np.float32).reshape(-1, 3) for r in results]
+    inner = {
+        "stamp_ns": np.array([r.stamp_ns for r in results], np.int64),
+        "sensor_pose": poses, "origin": origins,
+        "deskewed": np.array([r.deskewed for r in results], bool),
+        "reset": np.array([r.reset for r in results], bool),
+        "n_points": np.array([r.n_points for r in results], np.int64),
+        "has_scan": np.array([r.scan is not None for r in results], bool),
+        "points__n": n, "pool": _shuffled(pool.T), "index_delta": _narrow_int(delta),
+        "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
+        "ground": _shuffled(ground), "height_residual_mm": residual,
+        "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
+        "scan__n": np.array([len(s) for s in scans], np.int64),
+    }  # fmt: skip
+    blob = zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(npz_bytes(inner))
+    return {_TERRAIN_PAYLOAD: np.frombuffer(blob, np.uint8)}
 
 
 def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: str = "map"
                    ) -> list[TerrainResult]:
+    raw = zstandard.ZstdDecompressor().decompress(arrays[_TERRAIN_PAYLOAD].tobytes())
+    with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    n, ns, poses = a["points__n"], a["scan__n"], a["sensor_pose"]
+    if len(n) == 0:
+        return []
+    pool = _unshuffled(a["pool"], np.dtype(np.float32)).reshape(3, -1).T.astype(np.float64)
+    sid = np.repeat(np.arange(len(n)), n)
+    points = pool[np.cumsum(a["index_delta"], dtype=np.int64)] + a["origin"][sid]
+    cell, _lo, _size = _height_cells(points, sid, poses,
+                                     float(a["height_cell_m"]),
+                                     (a["ground_lo"], a["ground_size"]))
+    ground = _unshuffled(a["ground"], np.dtype(np.float32))
+    height = (_predicted_mm(points[:, 2], ground, cell) + a["height_residual_mm"]) / _MM_PER_M
+    scan = _unshuffled(a["scan"], np.dtype(np.float32)).reshape(3, -1).T
+    cut, cut_s = np.cumsum(n)[:-1], np.cumsum(ns)[:-1]
     out = []
-    for r in _unpack(arrays):
-        pts = r["points"].astype(np.float64)
-        h = r["height"].astype(np.float64)
+    for i, (p, h, c, s) in enumerate(zip(np.split(points, cut), np.split(height, cut),
+                                         np.split(geometric_cost(height, cost), cut),
+                                         np.split(scan, cut_s), strict=True)):
+        stamp = int(a["stamp_ns"][i])
         out.append(TerrainResult(
-            stamp_ns=int(r["stamp_ns"]), cloud=TerrainCloud(int(r["stamp_ns"]), frame_id, pts, h),
-            cost=geometric_cost(h, cost), sensor_pose=r["sensor_pose"],
-            deskewed=bool(r["deskewed"]), reset=bool(r["reset"]), n_points=int(r["n_points"]),
-            scan=r["scan"] if bool(r["has_scan"]) else None,
+            stamp_ns=stamp, cloud=TerrainCloud(stamp, frame_id, p, h), cost=c,
+            sensor_pose=poses[i], deskewed=bool(a["deskewed"][i]), reset=bool(a["reset"][i]),
+            n_points=int(a["n_points"][i]),
+            scan=np.ascontiguousarray(s) if bool(a["has_scan"][i]) else None,
         ))  # fmt: skip
     return out
 

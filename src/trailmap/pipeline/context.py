@@ -90,9 +90,12 @@ class RunContext:
         self.note(f"cache: {stage} entry damaged ({path.name}: {why}); recomputing it")
 
     # ---------------------------------------------------------------------- entries
-    def entry(self, stage: str, key: str, log_name: str) -> tuple[CacheEntry, int, list[str]]:
+    def entry(self, stage: str, key: str, log_name: str, log_s: float | None = None
+              ) -> tuple[CacheEntry, int, list[str]]:
         """The entry of ``stage``/``key`` to write: reset when forced; else its verified chunk
-        prefix. Returns (entry, chunks to keep, their file names)."""
+        prefix. ``log_s``: the log's duration (s, kept in the entry's info for the sizes per
+        log-minute that ``trailmap cache`` shows). Returns (entry, chunks to keep, their file
+        names)."""
         entry = self.cache.entry(stage, key)
         if stage in self.force:
             entry.clear()
@@ -104,7 +107,10 @@ class RunContext:
             self.damaged(stage, problem.path, problem.why)
             entry.truncate(count)
         size = self.chunk_items or self.graph[stage].chunk_items
-        entry.start({"log": log_name, "chunk_items": size})
+        info: dict[str, Any] = {"log": log_name, "chunk_items": size}
+        if log_s is not None:
+            info["log_s"] = round(float(log_s), 3)
+        entry.start(info)
         return entry, count, [p.name for p, _d in good]
 
     def done(self, stage: str, key: str) -> CacheEntry | None:

@@ -135,19 +135,20 @@ class LocalExecutor:
             for stage, worker in self._workers.items():
                 ctx.close_worker(stage, worker)
             self._workers.clear()
-        name = log.reader.name
+        name, log_s = log.reader.name, log.reader.duration_s
         if join is not None and join.attached:
             out.fusion, out.registrations = join.fusion_summary, join.registrations()
             out.fusion_beside_branches = True
         else:
             p_entry = ctx.cache.entry("perception", keys["perception"])
             t_entry = ctx.cache.entry("terrain", keys["terrain"])
-            out.fusion = fusion_from_cache(ctx, keys["fusion"], p_entry, t_entry, name)
+            out.fusion = fusion_from_cache(ctx, keys["fusion"], p_entry, t_entry, name,
+                                           log_s)
             out.registrations = registration_from_cache(ctx, keys["registration"], t_entry,
-                                                        name)
+                                                        name, log_s)
         if "map" in stages:
             out.map, out.map_stats = global_map(ctx, keys["map"], keys["fusion"],
-                                                out.registrations, out.summaries, name)
+                                                out.registrations, out.summaries, name, log_s)
         return out
 
     # ------------------------------------------------------------------------- cache
@@ -203,7 +204,8 @@ class LocalExecutor:
             _ = lg.trajectory
             self._segmenter = self._segmenter.result()
             lg.save_memo()
-        todo = {stage: self.ctx.entry(stage, keys[stage], lg.reader.name) for stage in pending}
+        todo = {stage: self.ctx.entry(stage, keys[stage], lg.reader.name, lg.reader.duration_s)
+                for stage in pending}
         trajectory = lg.trajectory
         runs: dict[str, ChunkedRun] = {}
         if "perception" in todo:

@@ -239,7 +239,7 @@ GRAPH = StageGraph([
         topics=_PERCEPTION_TOPICS, config=("segmenter", "semantic_cloud", "robot"),
         key_parts=_perception_parts, chunk_items=32, chunked=True),
     StageDecl(
-        "terrain", 4, "LiDAR scans -> terrain clouds with height and Cg, scan samples",
+        "terrain", 5, "LiDAR scans -> terrain clouds with height and Cg, scan samples",
         Codec(codecs.encode_terrain, codecs.decode_terrain), "scans",
         topics=_TERRAIN_TOPICS, config=("terrain", "mapping.registration", "robot"),
         key_parts=_terrain_parts, chunk_items=32, chunked=True, stateful=True),

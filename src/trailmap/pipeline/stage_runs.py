@@ -89,10 +89,7 @@ def terrain_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
     trajectory = lg.trajectory
     ext = lg.extrinsic("lidar", "velodyne")
     args = (trajectory, ext.transform, ctx.config.terrain, deskew, scan_sample(ctx.config))
-    # from the worker, the clouds come as the cache stores them (float32): a third of the
-    # bytes through the pipe, the same chunks and the same roundtripped results
-    stage: Any = (worker.build(TerrainStage, *args, True) if worker
-                  else TerrainStage(*args))
+    stage: Any = worker.build(TerrainStage, *args) if worker else TerrainStage(*args)
     counter = ctx.counters["terrain"]
 
     def report() -> StageReport:
@@ -123,11 +120,12 @@ def terrain_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
     return ChunkedRun(entry, "terrain", chunks, names, compute, covered, decl.codec.encode,
                       chunk_items=decl.chunk_items, state=snapshot_state,
                       summary={"extrinsic": ext.source, "lidar_topic": lg.roles["lidar"],
-                                "report": lambda: dataclasses.asdict(report())})
+                                "report": lambda: dataclasses.asdict(report())},
+                      background=True)  # its codec sorts each chunk's points: beside the stage
 
 
 def fusion_from_cache(ctx: RunContext, key: str, p_entry: CacheEntry, t_entry: CacheEntry,
-                      log_name: str) -> dict[str, Any]:
+                      log_name: str, log_s: float | None = None) -> dict[str, Any]:
     """The fusion stage over the perception and terrain entries (its own entry when complete);
     returns its summary: pair each semantic cloud with the terrain cloud nearest in time and
     associate."""
@@ -135,7 +133,7 @@ def fusion_from_cache(ctx: RunContext, key: str, p_entry: CacheEntry, t_entry: C
     if done is not None:
         ctx.take_cached("fusion", done)
         return done.summary
-    entry, chunks, names = ctx.entry("fusion", key, log_name)
+    entry, chunks, names = ctx.entry("fusion", key, log_name, log_s)
     cost = ctx.config.terrain.cost
     dropped: dict[str, int] = {}
     perception = ctx.read_entry(p_entry, ctx.graph["perception"].codec.decode)
@@ -192,8 +190,8 @@ def fusion_run(ctx: RunContext, entry: CacheEntry, chunks: int, names: list[str]
     return feed, finish
 
 
-def registration_from_cache(ctx: RunContext, key: str, t_entry: CacheEntry, log_name: str
-                            ) -> dict[int, Registration]:
+def registration_from_cache(ctx: RunContext, key: str, t_entry: CacheEntry, log_name: str,
+                            log_s: float | None = None) -> dict[int, Registration]:
     """The registration stage over the terrain entry (its own entry when complete); returns
     every scan's registration by stamp."""
     decl = ctx.graph["registration"]
@@ -203,7 +201,7 @@ def registration_from_cache(ctx: RunContext, key: str, t_entry: CacheEntry, log_
         ctx.counters["registration"].cached += len(regs)
         ctx.progress.cached("registration", len(regs), decl.unit)
         return {r.stamp_ns: r for r in regs}
-    entry, chunks, names = ctx.entry("registration", key, log_name)
+    entry, chunks, names = ctx.entry("registration", key, log_name, log_s)
     cost = ctx.config.terrain.cost
     clouds = ctx.read_entry(t_entry, lambda a: ctx.graph["terrain"].codec.decode(a, cost))
     ctx.progress.start("registration", int(t_entry.manifest["items"]), decl.unit)
@@ -257,7 +255,7 @@ def registration_finish(ctx: RunContext, run: ChunkedRun, entry: CacheEntry
 
 
 def global_map(ctx: RunContext, key: str, fusion_key: str, regs: dict[int, Registration],
-               sensor: dict[str, dict[str, Any]], log_name: str
+               sensor: dict[str, dict[str, Any]], log_name: str, log_s: float | None = None
                ) -> tuple[TraversabilityMap, dict[str, Any]]:
     """The map stage: every fused keyframe, moved by its scan's correction, into the global
     voxel map (Cs from the labels and the cost table); returns the map at the config's w and
@@ -274,7 +272,7 @@ def global_map(ctx: RunContext, key: str, fusion_key: str, regs: dict[int, Regis
             return decl.codec.decode(arrays, w)
         except CacheCorruption as exc:
             ctx.damaged("map", exc.path, exc.why)
-    entry, _chunks, _names = ctx.entry("map", key, log_name)
+    entry, _chunks, _names = ctx.entry("map", key, log_name, log_s)
     entry.truncate(0)
     f_entry = ctx.cache.entry("fusion", fusion_key)
     ctx.progress.start("map", int(f_entry.manifest["items"]), ctx.graph["fusion"].unit)

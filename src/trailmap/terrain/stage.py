@@ -24,7 +24,7 @@ from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.cost import geometric_cost
 from trailmap.terrain.deskew import deskew_scan, sensor_pose_at
 from trailmap.terrain.params import TerrainParams
-from trailmap.types import LidarScan, TerrainCloud, Trajectory
+from trailmap.types import LidarScan, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -71,11 +71,9 @@ class TerrainStage:
     (4x4). ``deskew``: None (auto) or True = de-skew every scan that has per-point times and
     count/notice those that have none (they use the pose at the stamp); False = never de-skew.
     ``scan_sample``: keep each scan's voxel means in the result (``TerrainResult.scan``, the
-    registration source); None: do not. ``float32_clouds``: the result's terrain cloud as
-    float32 points and heights (sub-0.1 mm at 1 km from the origin; what the stage cache
-    stores) with Cg from those heights: a result a third of the size, for one sent between
-    processes. :attr:`report` holds the counts. :meth:`state` / :meth:`restore` carry the
-    analyser's state across processes (the stage cache resumes from them).
+    registration source); None: do not. :attr:`report` holds the counts. :meth:`state` /
+    :meth:`restore` carry the analyser's state across processes (the stage cache resumes from
+    them).
     """
 
     def __init__(
@@ -85,11 +83,9 @@ class TerrainStage:
         params: TerrainParams | None = None,
         deskew: bool | None = None,
         scan_sample: ScanSample | None = None,
-        float32_clouds: bool = False,
     ) -> None:
         self.params = params or TerrainParams()
         self.scan_sample = scan_sample
-        self.float32_clouds = float32_clouds
         self.trajectory = trajectory
         self.t_bs = np.asarray(T_base_sensor, dtype=np.float64)
         if self.t_bs.shape != (4, 4):
@@ -149,11 +145,6 @@ class TerrainStage:
         else:
             pts_map = apply(pose, pts)
         cloud = analyzer.process(pts_map, pose, stamp)
-        height = cloud.height
-        if self.float32_clouds:
-            cloud = TerrainCloud(cloud.stamp_ns, cloud.frame_id,
-                                 cloud.points.astype(np.float32), cloud.height.astype(np.float32))
-            height = cloud.height.astype(np.float64)
         if analyzer.last_reset:
             report.resets += 1
             report.notice(f"terrain state reset ({analyzer.last_reset_reason}) at stamp {stamp}")
@@ -163,7 +154,7 @@ class TerrainStage:
         return TerrainResult(
             stamp_ns=stamp,
             cloud=cloud,
-            cost=geometric_cost(height, params.cost),
+            cost=geometric_cost(cloud.height, params.cost),
             sensor_pose=pose,
             deskewed=bool(use_time and len(pts)),
             reset=analyzer.last_reset,

@@ -1,0 +1,162 @@
+"""The terrain stage's cache codec: what it gives back, how far from the origin it holds, what
+it costs on disk, and the map it leads to against a copy of the clouds in float32."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from trailmap.config import PipelineConfig
+from trailmap.pipeline import Pipeline, StageCache
+from trailmap.pipeline.codecs import _pack, _unpack, decode_terrain, encode_terrain
+from trailmap.pipeline.graph import GRAPH, Codec
+from trailmap.records import TerrainResult
+from trailmap.terrain.cost import geometric_cost
+from trailmap.terrain.params import CostParams
+from trailmap.types import TerrainCloud
+
+from .conftest import SAMPLES
+
+SMALL = SAMPLES / "small" / "trail_small.mcap"
+LABELS = {"segmenter": {"backend": "labels"}}
+
+
+def _results(offset, n=5, seed=3) -> list[TerrainResult]:
+    """``n`` rolling clouds (each shares most points with the one before, as the analyser's
+    do) around a sensor at ``offset`` (map frame, m), with heights above a sloped ground."""
+    rng = np.random.default_rng(seed)
+    offset = np.asarray(offset, np.float64)
+    base = rng.uniform([-6, -6, -0.3], [6, 6, 0.4], (4000, 3))
+    out = []
+    for i in range(n):
+        keep = rng.random(len(base)) < 0.9
+        fresh = rng.uniform([-6, -6, -0.3], [6, 6, 0.4], (400, 3))
+        pts = np.concatenate([base[keep], fresh]) + offset
+        ground = 0.02 * (pts[:, 0] - offset[0])
+        h = np.abs(pts[:, 2] - offset[2] - ground) + rng.uniform(0, 1e-4, len(pts))
+        pose = np.eye(4)
+        pose[:3, 3] = offset + np.array([0.1 * i, 0.0, 0.8])
+        scan = rng.uniform(-20, 20, (300, 3)).astype(np.float32) + offset.astype(np.float32)
+        out.append(TerrainResult(1000 + i, TerrainCloud(1000 + i, "map", pts, h),
+                                 geometric_cost(h), pose, True, i == 0, len(pts) + 7,
+                                 None if i == 2 else scan))
+        base = np.concatenate([base[keep], fresh])
+    return out
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (5000.0, -5000.0, 120.0),
+                                    (512_345.6, 5_412_345.2, 310.0)])
+def test_round_trip_within_half_a_millimetre_at_any_distance(offset):
+    """Points within 0.5 mm of the analyser's (bit for bit its float32 copy within 8 km of
+    the map origin), heights the nearest whole millimetre, the rest as it was; a chunk
+    decodes each result as it alone does, and decoding what it decoded gives it again."""
+    results = _results(offset)
+    cost = CostParams()
+    back = decode_terrain(encode_terrain(results), cost)
+    assert len(back) == len(results)
+    for a, b in zip(results, back, strict=True):
+        err = np.abs(b.cloud.points - a.cloud.points).max()
+        assert err <= 0.0005, err
+        if max(map(abs, offset)) < 8000:
+            assert np.array_equal(b.cloud.points, a.cloud.points.astype(np.float32))
+        assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
+        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
+        assert np.array_equal(b.cost, geometric_cost(b.cloud.height, cost))
+        assert (b.stamp_ns, b.deskewed, b.reset, b.n_points) == (
+            a.stamp_ns, a.deskewed, a.reset, a.n_points)
+        assert np.array_equal(b.sensor_pose, a.sensor_pose)
+        assert (b.scan is None) == (a.scan is None)
+        if a.scan is not None:
+            assert np.array_equal(b.scan, a.scan) and b.scan.dtype == np.float32
+        alone = decode_terrain(encode_terrain([a]), cost)[0]
+        assert np.array_equal(alone.cloud.points, b.cloud.points)
+        assert np.array_equal(alone.cloud.height, b.cloud.height)
+    again = decode_terrain(encode_terrain(back), cost)
+    for a, b in zip(again, back, strict=True):
+        assert np.array_equal(a.cloud.points, b.cloud.points)
+        assert np.array_equal(a.cloud.height, b.cloud.height)
+
+
+def test_empty_clouds_and_an_empty_chunk_round_trip():
+    empty = dataclasses.replace(_results((0, 0, 0), n=1)[0],
+                                cloud=TerrainCloud(5, "map", np.zeros((0, 3)), np.zeros(0)),
+                                cost=np.zeros(0), scan=None)
+    full = _results((0, 0, 0), n=1)[0]
+    back = decode_terrain(encode_terrain([empty, full, empty]), CostParams())
+    assert [len(r.cloud) for r in back] == [0, len(full.cloud), 0]
+    assert decode_terrain(encode_terrain([]), CostParams()) == []
+    with pytest.raises(ValueError, match="finite"):
+        bad = full.cloud.height.copy()
+        bad[3] = np.nan
+        encode_terrain([dataclasses.replace(full, cloud=TerrainCloud(
+            full.stamp_ns, "map", full.cloud.points, bad))])
+
+
+# the codec the stage used before (float32 copies of every cloud, stacked, uncompressed), as
+# the reference of the size and map tests
+def _float32_encode(results):
+    return _pack([
+        {"stamp_ns": np.int64(r.stamp_ns), "sensor_pose": np.asarray(r.sensor_pose),
+         "deskewed": np.bool_(r.deskewed), "reset": np.bool_(r.reset),
+         "n_points": np.int64(r.n_points),
+         "points": np.asarray(r.cloud.points, np.float32).reshape(-1, 3),
+         "height": np.asarray(r.cloud.height, np.float32),
+         "has_scan": np.bool_(r.scan is not None),
+         "scan": np.zeros((0, 3), np.float32) if r.scan is None else r.scan}
+        for r in results], ragged=("points", "height", "scan"))  # fmt: skip
+
+
+def _float32_decode(arrays, cost, frame_id="map"):
+    out = []
+    for r in _unpack(arrays):
+        h = r["height"].astype(np.float64)
+        out.append(TerrainResult(
+            int(r["stamp_ns"]), TerrainCloud(int(r["stamp_ns"]), frame_id,
+                                             r["points"].astype(np.float64), h),
+            geometric_cost(h, cost), r["sensor_pose"], bool(r["deskewed"]), bool(r["reset"]),
+            int(r["n_points"]), r["scan"] if bool(r["has_scan"]) else None))
+    return out
+
+
+def _build(tmp_path, name, graph=GRAPH):
+    cfg = PipelineConfig.model_validate(LABELS)
+    cache = tmp_path / f"cache-{name}"
+    Pipeline(cfg, cache=cache, graph=graph).build_map(SMALL, tmp_path / name)
+    with np.load(tmp_path / name / "map.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    entries = {e.stage: e for e in StageCache(cache).entries()}
+    return arrays, entries
+
+
+def test_the_map_is_the_float32_clouds_map_but_for_cg_within_the_height_step(tmp_path):
+    """The sample's map with the compact terrain cache against one with float32 copies of
+    every cloud: the same voxels, labels, observations and Cs bit for bit (the points are the
+    same float32 values); Cg per voxel within 0.5 mm / threshold (the heights' rounding to
+    whole millimetres, linear cost); and the terrain entry a small part of the float32 one's
+    size (every cloud point stored in 16 bytes there)."""
+    float32 = GRAPH.with_stage(dataclasses.replace(
+        GRAPH["terrain"], codec=Codec(_float32_encode, _float32_decode)))
+    a, compact = _build(tmp_path, "compact")
+    b, reference = _build(tmp_path, "float32", float32)
+    assert a.keys() == b.keys()
+    for k in a:
+        if k != "geometric_cost":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    cost = PipelineConfig().terrain.cost
+    assert cost.mode == "linear"
+    ga, gb = a["geometric_cost"], b["geometric_cost"]
+    np.testing.assert_array_equal(np.isfinite(ga), np.isfinite(gb))
+    fin = np.isfinite(ga)
+    step = 0.0005 / cost.threshold
+    assert np.abs(ga[fin] - gb[fin]).max() <= step + 1e-12
+    assert np.abs(ga[fin] - gb[fin]).max() > 0  # the rounding does show
+
+    points = sum(len(r.cloud) for arrays in reference["terrain"].iter_chunks()
+                 for r in _float32_decode(arrays, cost))
+    size_compact = compact["terrain"].info().size_bytes
+    size_float32 = reference["terrain"].info().size_bytes
+    assert size_float32 > 16 * points  # what the float32 codec costs
+    assert size_compact < 2.5 * points  # bytes per cloud point (of every scan)
+    assert size_compact * 6 < size_float32
