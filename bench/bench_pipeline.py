@@ -251,6 +251,7 @@ def main() -> int:
     try:
         measured = _cold(log, cache, work / "cold", options)
         cold_s = measured["wall_s"]
+        one_build = sum(e.info().size_bytes for e in StageCache(cache).entries())
         warm_s, warm = _build(log, cache, work / "warm", fusion__weight=0.5, **options)
         terr_s, terr = _build(log, cache, work / "terrain", terrain__cost__threshold=0.15,
                               **options)
@@ -272,6 +273,9 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",
                                                             "registration"))
+    log_per_min = log.stat().st_size / 1e6 / (seconds / 60.0)
+    cache_per_min = one_build / 1e6 / (seconds / 60.0)
+    all_per_min = sum(per_min.values())
     ratio = warm_s / cold_s
     figures = [
         {"metric": "log length", "value": seconds, "unit": "s"},
@@ -293,6 +297,14 @@ def main() -> int:
         *({"metric": f"cache size per minute of log: {s} (2 entries: terrain..map)"
            if s != "perception" else f"cache size per minute of log: {s}",
            "value": round(v, 1), "unit": "MB/min"} for s, v in per_min.items()),
+        {"metric": "log size per minute of log", "value": round(log_per_min, 1),
+         "unit": "MB/min"},
+        {"metric": "cache size per minute of log: one build (perception..map)",
+         "value": round(cache_per_min, 1), "unit": "MB/min"},
+        {"metric": "cache / log size: one build", "value": round(cache_per_min / log_per_min, 4),
+         "target": "<= 0.10", "ok": cache_per_min <= 0.10 * log_per_min},
+        {"metric": "cache / log size: after the three builds (two terrain..map entries)",
+         "value": round(all_per_min / log_per_min, 4)},
         {"metric": "cold stage seconds", "value": measured["stage_seconds"]},
     ]
     if long is not None:

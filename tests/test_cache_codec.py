@@ -1,5 +1,6 @@
 """The terrain stage's cache codec: what it gives back, how far from the origin it holds, what
-it costs on disk, and the map it leads to against a copy of the clouds in float32."""
+it costs on disk, and the map it leads to against the float32 copies of the clouds that the
+stage cache stored before (the tolerance of docs/cache.md)."""
 
 from __future__ import annotations
 
@@ -49,18 +50,17 @@ def _results(offset, n=5, seed=3) -> list[TerrainResult]:
 @pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (5000.0, -5000.0, 120.0),
                                     (512_345.6, 5_412_345.2, 310.0)])
 def test_round_trip_within_half_a_millimetre_at_any_distance(offset):
-    """Points within 0.5 mm of the analyser's (bit for bit its float32 copy within 8 km of
-    the map origin), heights the nearest whole millimetre, the rest as it was; a chunk
-    decodes each result as it alone does, and decoding what it decoded gives it again."""
+    """Points and heights the nearest whole millimetre of the analyser's (within 0.5 mm, at
+    any distance from the map origin), the rest as it was; a chunk decodes each result as it
+    alone does, and decoding what it decoded gives it again."""
     results = _results(offset)
     cost = CostParams()
     back = decode_terrain(encode_terrain(results), cost)
     assert len(back) == len(results)
     for a, b in zip(results, back, strict=True):
         err = np.abs(b.cloud.points - a.cloud.points).max()
-        assert err <= 0.0005, err
-        if max(map(abs, offset)) < 8000:
-            assert np.array_equal(b.cloud.points, a.cloud.points.astype(np.float32))
+        assert err <= 0.0005 + 1e-9, err
+        assert np.array_equal(np.rint(b.cloud.points * 1000), np.rint(a.cloud.points * 1000))
         assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
         assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
         assert np.array_equal(b.cost, geometric_cost(b.cloud.height, cost))
@@ -130,33 +130,40 @@ def _build(tmp_path, name, graph=GRAPH):
     return arrays, entries
 
 
-def test_the_map_is_the_float32_clouds_map_but_for_cg_within_the_height_step(tmp_path):
+def test_the_map_is_within_the_stated_tolerance_of_the_float32_clouds_map(tmp_path):
     """The sample's map with the compact terrain cache against one with float32 copies of
-    every cloud: the same voxels, labels, observations and Cs bit for bit (the points are the
-    same float32 values); Cg per voxel within 0.5 mm / threshold (the heights' rounding to
-    whole millimetres, linear cost); and the terrain entry a small part of the float32 one's
-    size (every cloud point stored in 16 bytes there)."""
+    every cloud (the codec before): the tolerance docs/cache.md states. The voxels that only
+    one map has are at most 0.1 % of them; in the others labels, observations and Cs are equal
+    in at least 99.9 %, unknown Cg (NaN) in the same voxels; |delta Cg| at most 0.005 on
+    average and 0.05 at the 99th percentile (the nearest terrain point of a fused point may
+    change with a point moved by up to 0.5 mm). And the terrain entry a small part of the
+    float32 one's size (which stores each cloud point of every scan in 16 bytes)."""
     float32 = GRAPH.with_stage(dataclasses.replace(
         GRAPH["terrain"], codec=Codec(_float32_encode, _float32_decode)))
     a, compact = _build(tmp_path, "compact")
     b, reference = _build(tmp_path, "float32", float32)
     assert a.keys() == b.keys()
-    for k in a:
-        if k != "geometric_cost":
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    cost = PipelineConfig().terrain.cost
-    assert cost.mode == "linear"
-    ga, gb = a["geometric_cost"], b["geometric_cost"]
+    for k in ("format", "format_version", "frame_id", "start", "weight"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    where_a = {tuple(p): i for i, p in enumerate(a["points"].tolist())}
+    pairs = np.array([(where_a[p], j) for j, p in enumerate(map(tuple, b["points"].tolist()))
+                      if p in where_a])
+    ia, ib = pairs.T
+    only = len(a["points"]) + len(b["points"]) - 2 * len(pairs)
+    assert only <= 0.001 * len(b["points"]) and len(pairs) > 1000
+    for k in ("labels", "observations", "semantic_cost"):
+        assert np.count_nonzero(a[k][ia] != b[k][ib]) <= 0.001 * len(pairs), k
+    ga, gb = a["geometric_cost"][ia], b["geometric_cost"][ib]
     np.testing.assert_array_equal(np.isfinite(ga), np.isfinite(gb))
-    fin = np.isfinite(ga)
-    step = 0.0005 / cost.threshold
-    assert np.abs(ga[fin] - gb[fin]).max() <= step + 1e-12
-    assert np.abs(ga[fin] - gb[fin]).max() > 0  # the rounding does show
+    d = np.abs(ga - gb)[np.isfinite(ga)]
+    assert d.mean() <= 0.005 and np.quantile(d, 0.99) <= 0.05
+    assert d.max() > 0  # the rounding does show
 
+    cost = PipelineConfig().terrain.cost
     points = sum(len(r.cloud) for arrays in reference["terrain"].iter_chunks()
                  for r in _float32_decode(arrays, cost))
     size_compact = compact["terrain"].info().size_bytes
     size_float32 = reference["terrain"].info().size_bytes
     assert size_float32 > 16 * points  # what the float32 codec costs
-    assert size_compact < 2.5 * points  # bytes per cloud point (of every scan)
-    assert size_compact * 6 < size_float32
+    assert size_compact < 2.0 * points  # bytes per cloud point (of every scan)
+    assert size_compact * 8 < size_float32

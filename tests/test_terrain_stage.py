@@ -215,10 +215,10 @@ def test_registration_of_sweeps_needs_them():
 
 
 def test_results_through_the_cache_codec():
-    """The stage's results through the cache codec: the points as float32 (bit for bit what
-    a float32 copy gives), the heights the nearest whole millimetre (within 0.5 mm of the
-    analyser's), Cg from the stored heights, the scan sample as it is; a chunk of results
-    decodes to what each alone gives, and a decoded result encodes to itself."""
+    """The stage's results through the cache codec: points and heights the nearest whole
+    millimetre (within 0.5 mm of the analyser's), Cg from the stored heights, the scan sample
+    as it is; a chunk of results decodes to what each alone gives, and a decoded result
+    encodes to itself."""
     from trailmap.pipeline.codecs import decode_terrain, encode_terrain
     from trailmap.terrain.stage import ScanSample, TerrainStage
 
@@ -229,8 +229,8 @@ def test_results_through_the_cache_codec():
     chunk = decode_terrain(encode_terrain(results), params.cost)
     for a, b in zip(results, chunk, strict=True):
         assert len(b.cloud) == len(a.cloud) > 1000
-        assert np.array_equal(b.cloud.points, a.cloud.points.astype(np.float32))
-        assert b.cloud.points.dtype == np.float64
+        assert np.array_equal(np.rint(b.cloud.points * 1000), np.rint(a.cloud.points * 1000))
+        assert np.abs(b.cloud.points - a.cloud.points).max() <= 0.0005 + 1e-12
         assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
         assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
         assert np.array_equal(b.cost, geometric_cost(b.cloud.height, params.cost))

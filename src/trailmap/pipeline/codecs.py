@@ -81,10 +81,8 @@ def decode_perception(arrays: dict[str, np.ndarray], frame_id: str = "map"
 
 
 # --------------------------------------------------------------------------------- terrain
-_MM_PER_M = 1000  # the terrain cloud's heights are stored as integer millimetres
+_MM_PER_M = 1000  # terrain clouds are stored in integer millimetres
 _ZSTD_LEVEL = 3
-_FAR_M = 8192.0  # beyond it on an axis, a cloud's points are stored relative to its sensor
-_ORIGIN_STEP_M = 1024.0
 # the ground cells that predict the heights: the analyser's planar cell (any size decodes
 # exactly; this one predicts nearly every height)
 _HEIGHT_CELL_M = TerrainParams.model_fields["planar_voxel_size"].default
@@ -120,24 +118,23 @@ def _mm(values: np.ndarray) -> np.ndarray:
     return np.rint(np.asarray(values, dtype=np.float64) * _MM_PER_M).astype(np.int64)
 
 
-def _point_pool(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(pool (M, 3) float32: the distinct rows of ``points`` (N, 3 float32) in order of first
-    appearance, index (N,) of each row in the pool). Rows are told apart by their bits: sorted
-    by a 64-bit mix of them, each run of equal mixes checked for equal bits (a run that is not
-    is sorted again by the bits themselves)."""
-    if len(points) == 0:
-        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
-    bits = np.ascontiguousarray(points).view(np.uint32).astype(np.uint64)
-    xy = bits[:, 0] << np.uint64(32) | bits[:, 1]
+def _point_pool(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pool: the distinct rows of ``rows`` (N, k) in order of first appearance, index (N,) of
+    each row in the pool). Rows are told apart by their bits: sorted by a 64-bit mix of them,
+    each run of equal mixes checked for equal bits (should two rows share a mix, they are
+    sorted again by the bits themselves)."""
+    if len(rows) == 0:
+        return rows[:0], np.zeros(0, np.int64)
+    words = np.ascontiguousarray(rows).view(np.uint32).reshape(len(rows), -1).astype(np.uint64)
+    mix = np.zeros(len(rows), np.uint64)
     with np.errstate(over="ignore"):
-        mix = xy * np.uint64(0x9E3779B97F4A7C15) + bits[:, 2]
+        for w in words.T:
+            mix = mix * np.uint64(0x9E3779B97F4A7C15) + w
     order = np.argsort(mix)
-    xs, zs = xy[order], bits[order, 2]
-    same = (xs[1:] == xs[:-1]) & (zs[1:] == zs[:-1])
+    same = np.all(words[order[1:]] == words[order[:-1]], axis=1)
     if not np.array_equal(same, mix[order][1:] == mix[order][:-1]):  # a mix shared by two rows
-        order = np.lexsort((bits[:, 2], xy))
-        xs, zs = xy[order], bits[order, 2]
-        same = (xs[1:] == xs[:-1]) & (zs[1:] == zs[:-1])
+        order = np.lexsort(words.T[::-1])
+        same = np.all(words[order[1:]] == words[order[:-1]], axis=1)
     new = np.r_[True, ~same]
     group = np.cumsum(new) - 1
     first = np.minimum.reduceat(order, np.flatnonzero(new))  # each row group's first row
@@ -145,7 +142,7 @@ def _point_pool(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     rank[np.argsort(first)] = np.arange(len(first))
     index = np.empty(len(order), np.int64)
     index[order] = rank[group]
-    return points[np.sort(first)], index
+    return rows[np.sort(first)], index
 
 
 def _height_cells(points: np.ndarray, sid: np.ndarray, poses: np.ndarray, cell_m: float,
@@ -179,36 +176,25 @@ def _predicted_mm(z: np.ndarray, ground: np.ndarray, cell: np.ndarray) -> np.nda
     return np.rint(np.abs(z - ground[cell].astype(np.float64)) * _MM_PER_M).astype(np.int64)
 
 
-def _cloud_origin(sensor_pose: np.ndarray) -> np.ndarray:
-    """Where a terrain cloud's float32 points are measured from (map frame, m): the map origin
-    while the sensor is within ``_FAR_M`` of it on every axis (float32 there: under 0.5 mm),
-    else the sensor's position rounded to whole ``_ORIGIN_STEP_M`` (a few hundredths of a
-    millimetre at any distance)."""
-    pos = np.asarray(sensor_pose, np.float64)[:3, 3]
-    if np.all(np.abs(pos) < _FAR_M):
-        return np.zeros(3)
-    return np.rint(pos / _ORIGIN_STEP_M) * _ORIGIN_STEP_M
-
-
 def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     """Terrain results of one chunk, compact (docs/cache.md): the terrain clouds' points as
-    float32 (map frame: sub-0.1 mm at 1 km from the origin, 0.25 mm at 5 km; beyond 8 km from
-    it relative to a whole-kilometre origin near the sensor, :func:`_cloud_origin`), each
-    distinct float32 point once per chunk (a pool in order of first appearance) and each cloud
-    as the deltas of its points' pool indices; heights as the nearest integer millimetres
-    (stored as the residuals of a per-cell ground, almost all zero); the sensor pose, flags and
-    counts;
+    the nearest integer millimetres of the map frame (at any distance from its origin), each
+    distinct point once per chunk (a pool relative to the chunk's lowest corner, in order of
+    first appearance) and each cloud as the deltas of its points' pool indices; heights as the
+    nearest integer millimetres (stored as the residuals of a per-cell ground, almost all
+    zero); the sensor pose, flags and counts;
     the registration's scan sample as it is (float32 voxel means; ``has_scan`` false where
     the result kept none). Everything in one zstd-compressed ``.npz`` (a uint8 array). Cg is
     not stored: it is ``geometric_cost`` of the height with the stage's own cost parameters,
     recomputed on decoding. What decoding gives does not depend on the chunk a result is in,
     and a decoded result encodes to the same arrays."""
-    origins = np.array([_cloud_origin(r.sensor_pose) for r in results]).reshape(-1, 3)
-    clouds = [(np.asarray(r.cloud.points, np.float64).reshape(-1, 3) - o).astype(np.float32)
-              for r, o in zip(results, origins, strict=True)]
+    clouds = [np.asarray(r.cloud.points, np.float64).reshape(-1, 3) for r in results]
     n = np.array([len(c) for c in clouds], np.int64)
     sid = np.repeat(np.arange(len(results)), n)
-    pool, index = _point_pool(np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32))
+    q = _mm(np.concatenate(clouds)) if clouds else np.zeros((0, 3), np.int64)
+    origin = q.min(axis=0) if len(q) else np.zeros(3, np.int64)
+    rel = q - origin  # int32 unless the chunk spans more than 2,000 km
+    pool, index = _point_pool(rel.astype(np.int32 if rel.max(initial=0) < 2**31 else np.int64))
     delta = np.diff(index, prepend=0)
     heights = (np.concatenate([np.asarray(r.cloud.height, np.float64).reshape(-1)
                                for r in results]) if results else np.zeros(0))
@@ -217,8 +203,7 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
         raise ValueError("terrain cloud points and heights must be finite to be stored")
     # heights as the residuals of a per-cell ground: the highest z - height in the cell (the
     # ground itself where a point lies on or above it, lower where one lies below it)
-    p64 = (np.concatenate(clouds).astype(np.float64) + origins[sid] if clouds
-           else np.zeros((0, 3)))  # the points as decoded
+    p64 = q / _MM_PER_M  # the points as decoded
     cell, lo, size = _height_cells(p64, sid, poses, _HEIGHT_CELL_M)
     top = np.full(int((size[:, 0] * size[:, 1]).sum()), -np.inf)
     np.maximum.at(top, cell, p64[:, 2] - heights)
@@ -228,12 +213,13 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
              else np.asarray(r.scan, np.float32).reshape(-1, 3) for r in results]
     inner = {
         "stamp_ns": np.array([r.stamp_ns for r in results], np.int64),
-        "sensor_pose": poses, "origin": origins,
+        "sensor_pose": poses, "origin_mm": origin,
         "deskewed": np.array([r.deskewed for r in results], bool),
         "reset": np.array([r.reset for r in results], bool),
         "n_points": np.array([r.n_points for r in results], np.int64),
         "has_scan": np.array([r.scan is not None for r in results], bool),
-        "points__n": n, "pool": _shuffled(pool.T), "index_delta": _narrow_int(delta),
+        "points__n": n, "pool_mm": _shuffled(pool.T), "pool_dtype": np.array(pool.dtype.str),
+        "index_delta": _narrow_int(delta),
         "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
         "ground": _shuffled(ground), "height_residual_mm": residual,
         "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
@@ -251,9 +237,10 @@ def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: st
     n, ns, poses = a["points__n"], a["scan__n"], a["sensor_pose"]
     if len(n) == 0:
         return []
-    pool = _unshuffled(a["pool"], np.dtype(np.float32)).reshape(3, -1).T.astype(np.float64)
+    pool = _unshuffled(a["pool_mm"], np.dtype(str(a["pool_dtype"]))).reshape(3, -1).T
+    pool = pool.astype(np.int64)
     sid = np.repeat(np.arange(len(n)), n)
-    points = pool[np.cumsum(a["index_delta"], dtype=np.int64)] + a["origin"][sid]
+    points = (pool[np.cumsum(a["index_delta"], dtype=np.int64)] + a["origin_mm"]) / _MM_PER_M
     cell, _lo, _size = _height_cells(points, sid, poses,
                                      float(a["height_cell_m"]),
                                      (a["ground_lo"], a["ground_size"]))
