@@ -11,7 +11,13 @@ import pytest
 
 from trailmap.config import PipelineConfig
 from trailmap.pipeline import Pipeline, StageCache
-from trailmap.pipeline.codecs import _pack, _unpack, decode_terrain, encode_terrain
+from trailmap.pipeline.codecs import (
+    _pack,
+    _unpack,
+    decode_terrain,
+    encode_terrain,
+    terrain_as_stored,
+)
 from trailmap.pipeline.graph import GRAPH, Codec
 from trailmap.records import TerrainResult
 from trailmap.terrain.cost import geometric_cost
@@ -49,10 +55,10 @@ def _results(offset, n=5, seed=3) -> list[TerrainResult]:
 
 @pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (5000.0, -5000.0, 120.0),
                                     (512_345.6, 5_412_345.2, 310.0)])
-def test_round_trip_within_half_a_millimetre_at_any_distance(offset):
-    """Points and heights the nearest whole millimetre of the analyser's (within 0.5 mm, at
-    any distance from the map origin), the rest as it was; a chunk decodes each result as it
-    alone does, and decoding what it decoded gives it again."""
+def test_round_trip_to_the_millimetre_at_any_distance(offset):
+    """Points the nearest whole millimetre of the analyser's (within 0.5 mm, at any distance
+    from the map origin), heights whole millimetres within 1 mm, the rest as it was; a chunk
+    decodes each result as it alone does (and as ``terrain_as_stored`` gives it)."""
     results = _results(offset)
     cost = CostParams()
     back = decode_terrain(encode_terrain(results), cost)
@@ -61,8 +67,8 @@ def test_round_trip_within_half_a_millimetre_at_any_distance(offset):
         err = np.abs(b.cloud.points - a.cloud.points).max()
         assert err <= 0.0005 + 1e-9, err
         assert np.array_equal(np.rint(b.cloud.points * 1000), np.rint(a.cloud.points * 1000))
-        assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
-        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
+        assert np.array_equal(b.cloud.height * 1000, np.rint(b.cloud.height * 1000))
+        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.001 + 1e-12
         assert np.array_equal(b.cost, geometric_cost(b.cloud.height, cost))
         assert (b.stamp_ns, b.deskewed, b.reset, b.n_points) == (
             a.stamp_ns, a.deskewed, a.reset, a.n_points)
@@ -70,13 +76,12 @@ def test_round_trip_within_half_a_millimetre_at_any_distance(offset):
         assert (b.scan is None) == (a.scan is None)
         if a.scan is not None:
             assert np.array_equal(b.scan, a.scan) and b.scan.dtype == np.float32
-        alone = decode_terrain(encode_terrain([a]), cost)[0]
-        assert np.array_equal(alone.cloud.points, b.cloud.points)
-        assert np.array_equal(alone.cloud.height, b.cloud.height)
-    again = decode_terrain(encode_terrain(back), cost)
-    for a, b in zip(again, back, strict=True):
-        assert np.array_equal(a.cloud.points, b.cloud.points)
-        assert np.array_equal(a.cloud.height, b.cloud.height)
+        for alone in (decode_terrain(encode_terrain([a]), cost)[0], terrain_as_stored(a, cost)):
+            assert np.array_equal(alone.cloud.points, b.cloud.points)
+            assert np.array_equal(alone.cloud.height, b.cloud.height)
+            assert np.array_equal(alone.cost, b.cost)
+            assert np.array_equal(alone.sensor_pose, b.sensor_pose)
+            assert (alone.scan is None) == (b.scan is None)
 
 
 def test_empty_clouds_and_an_empty_chunk_round_trip():

@@ -157,6 +157,8 @@ class Join:
             run.compute = computed
 
         def roundtrip_terrain(r: TerrainResult) -> TerrainResult:
+            if terrain.as_stored is not None:
+                return terrain.as_stored(r, cost)
             return terrain.decode(terrain.encode([r]), cost)[0]
 
         tap(runs["perception"], self._frames)
@@ -166,8 +168,8 @@ class Join:
             register = self._reg_run.compute
             self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
         # else registration reads the stamp, the sensor pose and the scan sample, which the
-        # cache stores as they are (int64, float64, float32): the roundtrip (9 ms of CPU a
-        # scan, almost all of it the terrain cloud) would give them back unchanged
+        # cache stores as they are (int64, float64, float32): the roundtrip (most of its
+        # cost the terrain cloud) would give them back unchanged
         self._frame_roundtrip = lambda c: perception.decode(perception.encode([c]))[0]
         self._cloud_roundtrip = roundtrip_terrain
         self._thread = threading.Thread(target=self._work, name="trailmap-fusion", daemon=True)

@@ -34,6 +34,7 @@ __all__ = [
     "encode_prepared_map",
     "encode_registrations",
     "encode_terrain",
+    "terrain_as_stored",
 ]
 
 
@@ -87,6 +88,7 @@ _ZSTD_LEVEL = 3
 # exactly; this one predicts nearly every height)
 _HEIGHT_CELL_M = TerrainParams.model_fields["planar_voxel_size"].default
 _TERRAIN_PAYLOAD = "terrain_zstd_npz"
+_KEY_BITS = 21  # per axis in a pool key: chunks up to 2 km across (else a slower path)
 
 
 def _shuffled(a: np.ndarray) -> np.ndarray:
@@ -113,115 +115,144 @@ def _narrow_int(a: np.ndarray) -> np.ndarray:
     return a.astype(np.int64)
 
 
-def _mm(values: np.ndarray) -> np.ndarray:
+def _mm(values) -> np.ndarray:
     """Metres -> the nearest integer millimetres (int64)."""
     return np.rint(np.asarray(values, dtype=np.float64) * _MM_PER_M).astype(np.int64)
 
 
-def _point_pool(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(pool: the distinct rows of ``rows`` (N, k) in order of first appearance, index (N,) of
-    each row in the pool). Rows are told apart by their bits: sorted by a 64-bit mix of them,
-    each run of equal mixes checked for equal bits (should two rows share a mix, they are
-    sorted again by the bits themselves)."""
-    if len(rows) == 0:
-        return rows[:0], np.zeros(0, np.int64)
-    words = np.ascontiguousarray(rows).view(np.uint32).reshape(len(rows), -1).astype(np.uint64)
-    mix = np.zeros(len(rows), np.uint64)
-    with np.errstate(over="ignore"):
-        for w in words.T:
-            mix = mix * np.uint64(0x9E3779B97F4A7C15) + w
-    order = np.argsort(mix)
-    same = np.all(words[order[1:]] == words[order[:-1]], axis=1)
-    if not np.array_equal(same, mix[order][1:] == mix[order][:-1]):  # a mix shared by two rows
-        order = np.lexsort(words.T[::-1])
-        same = np.all(words[order[1:]] == words[order[:-1]], axis=1)
-    new = np.r_[True, ~same]
-    group = np.cumsum(new) - 1
-    first = np.minimum.reduceat(order, np.flatnonzero(new))  # each row group's first row
+def _point_pool(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pool: the distinct rows of ``rel`` (N, 3 int64, >= 0) in order of first appearance,
+    index (N,) of each row in the pool)."""
+    if len(rel) == 0:
+        return rel[:0], np.zeros(0, np.int64)
+    if rel.max() < 1 << _KEY_BITS:  # one int64 per row
+        key = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
+    else:
+        key = np.unique(rel, axis=0, return_inverse=True)[1].reshape(-1)
+    order = np.argsort(key)
+    sk = key[order]
+    new = np.empty(len(sk), bool)
+    new[0] = True
+    np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    first = np.minimum.reduceat(order, np.flatnonzero(new))  # each group's first row
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first)] = np.arange(len(first))
     index = np.empty(len(order), np.int64)
-    index[order] = rank[group]
-    return rows[np.sort(first)], index
+    index[order] = rank[np.cumsum(new) - 1]
+    return rel[np.sort(first)], index
 
 
-def _height_cells(points: np.ndarray, sid: np.ndarray, poses: np.ndarray, cell_m: float,
-                  extent: tuple[np.ndarray, np.ndarray] | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each point's cell of a horizontal grid of ``cell_m`` squares centred on its cloud's
-    sensor (the analyser's planar cells, up to where a border falls), numbered across the
-    chunk's per-cloud grids: (cell (N,), each grid's lowest cell (n, 2), its size (n, 2)).
-    ``extent``: the grids' (lowest cells, sizes) as stored (None: those that hold the points).
-    ``points`` (N, 3) float64 map frame; ``sid`` (N,) their cloud; ``poses`` (n, 4, 4)."""
-    c = np.floor((points[:, :2] - poses[sid, :2, 3]) / cell_m + 0.5).astype(np.int64)
-    n = len(poses)
-    if extent is None:  # sid is ascending: each cloud's points are one run
-        lo = np.zeros((n, 2), np.int64)
-        size = np.zeros((n, 2), np.int64)
-        count = np.bincount(sid, minlength=n)
-        used = count > 0
-        if used.any():
-            starts = (np.cumsum(count) - count)[used]
-            lo[used] = np.minimum.reduceat(c, starts, axis=0)
-            size[used] = np.maximum.reduceat(c, starts, axis=0) - lo[used] + 1
-    else:
-        lo, size = extent
-    start = np.cumsum(size[:, 0] * size[:, 1]) - size[:, 0] * size[:, 1]
-    rel = c - lo[sid]
-    return start[sid] + rel[:, 0] * size[sid, 1] + rel[:, 1], lo, size
+def _cells(points: np.ndarray, sensor: np.ndarray, cell_m: float) -> np.ndarray:
+    """(N, 2) cells of a horizontal grid of ``cell_m`` squares centred on the sensor (the
+    analyser's planar cells, up to where a border falls) of ``points`` (N, 3, map frame, m)."""
+    return np.floor((points[:, :2] - sensor[:2]) / cell_m + 0.5).astype(np.int64)
+
+
+def _numbered(c: np.ndarray, lo: np.ndarray, size: np.ndarray) -> np.ndarray:
+    return (c[:, 0] - lo[0]) * size[1] + (c[:, 1] - lo[1])
 
 
 def _predicted_mm(z: np.ndarray, ground: np.ndarray, cell: np.ndarray) -> np.ndarray:
-    """The height a point's cell ground predicts (integer mm): |z - ground|."""
-    return np.rint(np.abs(z - ground[cell].astype(np.float64)) * _MM_PER_M).astype(np.int64)
+    """The height (integer mm) of points at ``z`` (m) above their cell's ground: |z - ground|."""
+    return _mm(np.abs(z - ground[cell].astype(np.float64)))
+
+
+def _cloud_heights(points: np.ndarray, height: np.ndarray, q: np.ndarray, sensor: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A cloud's heights as stored: the ground of each cell (the highest z - height of the
+    analyser's points in it: the ground itself where a point lies on or above it, lower where
+    one lies below it), the height of each stored point (``q``, integer mm) above its cell's
+    ground, and where that is more than 1 mm from the analyser's height (a point that the
+    rounding moved into the next cell, say), the residual to the analyser's own to the mm.
+    Returns (lowest cell (2,), grid size (2,), ground (cells,) float32, residual (N,) int64,
+    height as stored (N,) integer mm)."""
+    c_true = _cells(points, sensor, _HEIGHT_CELL_M)
+    p = q / _MM_PER_M
+    c = _cells(p, sensor, _HEIGHT_CELL_M)
+    if len(c):
+        lo = np.minimum(c_true.min(axis=0), c.min(axis=0))
+        size = np.maximum(c_true.max(axis=0), c.max(axis=0)) - lo + 1
+    else:
+        lo, size = np.zeros(2, np.int64), np.zeros(2, np.int64)
+    top = np.full(int(size.prod()), -np.inf)
+    np.maximum.at(top, _numbered(c_true, lo, size), points[:, 2] - height)
+    ground = np.where(np.isfinite(top), top, 0.0).astype(np.float32)
+    pred = _predicted_mm(p[:, 2], ground, _numbered(c, lo, size))
+    residual = np.where(np.abs(pred - height * _MM_PER_M) <= 1.0, 0, _mm(height) - pred)
+    return lo, size, ground, residual, pred + residual
+
+
+def _terrain_parts(results: Sequence[TerrainResult]
+                   ) -> tuple[list[np.ndarray], list[np.ndarray], list[tuple]]:
+    """Each result's cloud points (integer mm), heights as stored (:func:`_cloud_heights`)."""
+    q, hq, parts = [], [], []
+    for r in results:
+        p = np.asarray(r.cloud.points, np.float64).reshape(-1, 3)
+        h = np.asarray(r.cloud.height, np.float64).reshape(-1)
+        if not (np.isfinite(p).all() and np.isfinite(h).all()):
+            raise ValueError("terrain cloud points and heights must be finite to be stored")
+        q.append(_mm(p))
+        *part, stored = _cloud_heights(p, h, q[-1], np.asarray(r.sensor_pose, np.float64)[:3, 3])
+        hq.append(stored)
+        parts.append(part)
+    return q, hq, parts
+
+
+def terrain_as_stored(result: TerrainResult, cost: CostParams) -> TerrainResult:
+    """``result`` as the terrain cache gives it back (what ``decode_terrain(encode_terrain(
+    [result]), cost)[0]`` gives, without the pool and the compression)."""
+    (q,), (hq,), _parts = _terrain_parts([result])
+    h = hq / _MM_PER_M
+    return TerrainResult(
+        stamp_ns=int(result.stamp_ns),
+        cloud=TerrainCloud(int(result.stamp_ns), result.cloud.frame_id, q / _MM_PER_M, h),
+        cost=geometric_cost(h, cost), sensor_pose=np.array(result.sensor_pose, np.float64),
+        deskewed=bool(result.deskewed), reset=bool(result.reset), n_points=int(result.n_points),
+        scan=None if result.scan is None
+        else np.array(result.scan, np.float32).reshape(-1, 3),
+    )  # fmt: skip
 
 
 def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     """Terrain results of one chunk, compact (docs/cache.md): the terrain clouds' points as
     the nearest integer millimetres of the map frame (at any distance from its origin), each
     distinct point once per chunk (a pool relative to the chunk's lowest corner, in order of
-    first appearance) and each cloud as the deltas of its points' pool indices; heights as the
-    nearest integer millimetres (stored as the residuals of a per-cell ground, almost all
-    zero); the sensor pose, flags and counts;
-    the registration's scan sample as it is (float32 voxel means; ``has_scan`` false where
-    the result kept none). Everything in one zstd-compressed ``.npz`` (a uint8 array). Cg is
-    not stored: it is ``geometric_cost`` of the height with the stage's own cost parameters,
-    recomputed on decoding. What decoding gives does not depend on the chunk a result is in,
-    and a decoded result encodes to the same arrays."""
-    clouds = [np.asarray(r.cloud.points, np.float64).reshape(-1, 3) for r in results]
-    n = np.array([len(c) for c in clouds], np.int64)
-    sid = np.repeat(np.arange(len(results)), n)
-    q = _mm(np.concatenate(clouds)) if clouds else np.zeros((0, 3), np.int64)
-    origin = q.min(axis=0) if len(q) else np.zeros(3, np.int64)
-    rel = q - origin  # int32 unless the chunk spans more than 2,000 km
-    pool, index = _point_pool(rel.astype(np.int32 if rel.max(initial=0) < 2**31 else np.int64))
-    delta = np.diff(index, prepend=0)
-    heights = (np.concatenate([np.asarray(r.cloud.height, np.float64).reshape(-1)
-                               for r in results]) if results else np.zeros(0))
+    first appearance) and each cloud as the deltas of its points' pool indices; heights in
+    integer millimetres within 1 mm of the analyser's (the stored point's height above a
+    per-cell ground, and residuals where that is not, almost all zero: :func:`_cloud_heights`);
+    the sensor pose, flags and counts; the registration's scan sample as it is (float32 voxel
+    means; ``has_scan`` false where the result kept none). Everything in one zstd-compressed
+    ``.npz`` (a uint8 array). Cg is not stored: it is ``geometric_cost`` of the height with
+    the stage's own cost parameters, recomputed on decoding. What decoding gives does not
+    depend on the chunk a result is in (:func:`terrain_as_stored`)."""
+    q, _hq, parts = _terrain_parts(results)
+    n = np.array([len(x) for x in q], np.int64)
     poses = np.array([np.asarray(r.sensor_pose, np.float64) for r in results]).reshape(-1, 4, 4)
-    if not (np.isfinite(heights).all() and all(np.isfinite(c).all() for c in clouds)):
-        raise ValueError("terrain cloud points and heights must be finite to be stored")
-    # heights as the residuals of a per-cell ground: the highest z - height in the cell (the
-    # ground itself where a point lies on or above it, lower where one lies below it)
-    p64 = q / _MM_PER_M  # the points as decoded
-    cell, lo, size = _height_cells(p64, sid, poses, _HEIGHT_CELL_M)
-    top = np.full(int((size[:, 0] * size[:, 1]).sum()), -np.inf)
-    np.maximum.at(top, cell, p64[:, 2] - heights)
-    ground = np.where(np.isfinite(top), top, 0.0).astype(np.float32)
-    residual = _narrow_int(_mm(heights) - _predicted_mm(p64[:, 2], ground, cell))
+    origin = (np.min([x.min(axis=0) for x in q if len(x)], axis=0) if n.any()
+              else np.zeros(3, np.int64))
+    pool, index = _point_pool(np.concatenate(q) - origin if n.any()
+                              else np.zeros((0, 3), np.int64))
+    pool = pool.astype(np.int32 if pool.max(initial=0) < 2**31 else np.int64)
+    lo = np.array([x[0] for x in parts], np.int64).reshape(-1, 2)
+    size = np.array([x[1] for x in parts], np.int64).reshape(-1, 2)
+    grounds = [x[2] for x in parts]
+    residuals = [x[3] for x in parts]
     scans = [np.zeros((0, 3), np.float32) if r.scan is None
              else np.asarray(r.scan, np.float32).reshape(-1, 3) for r in results]
     inner = {
         "stamp_ns": np.array([r.stamp_ns for r in results], np.int64),
-        "sensor_pose": poses, "origin_mm": origin,
+        "sensor_pose": poses,
         "deskewed": np.array([r.deskewed for r in results], bool),
         "reset": np.array([r.reset for r in results], bool),
         "n_points": np.array([r.n_points for r in results], np.int64),
         "has_scan": np.array([r.scan is not None for r in results], bool),
-        "points__n": n, "pool_mm": _shuffled(pool.T), "pool_dtype": np.array(pool.dtype.str),
-        "index_delta": _narrow_int(delta),
+        "points__n": n, "origin_mm": origin, "pool_mm": _shuffled(pool.T),
+        "pool_dtype": np.array(pool.dtype.str),
+        "index_delta": _narrow_int(np.diff(index, prepend=0)),
         "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
-        "ground": _shuffled(ground), "height_residual_mm": residual,
+        "ground": _shuffled(np.concatenate(grounds) if grounds else np.zeros(0, np.float32)),
+        "height_residual_mm": _narrow_int(np.concatenate(residuals) if residuals
+                                          else np.zeros(0, np.int64)),
         "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
         "scan__n": np.array([len(s) for s in scans], np.int64),
     }  # fmt: skip
@@ -235,29 +266,28 @@ def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: st
     with np.load(io.BytesIO(raw), allow_pickle=False) as z:
         a = {k: z[k] for k in z.files}
     n, ns, poses = a["points__n"], a["scan__n"], a["sensor_pose"]
-    if len(n) == 0:
-        return []
     pool = _unshuffled(a["pool_mm"], np.dtype(str(a["pool_dtype"]))).reshape(3, -1).T
-    pool = pool.astype(np.int64)
-    sid = np.repeat(np.arange(len(n)), n)
-    points = (pool[np.cumsum(a["index_delta"], dtype=np.int64)] + a["origin_mm"]) / _MM_PER_M
-    cell, _lo, _size = _height_cells(points, sid, poses,
-                                     float(a["height_cell_m"]),
-                                     (a["ground_lo"], a["ground_size"]))
+    index = np.cumsum(a["index_delta"], dtype=np.int64)
     ground = _unshuffled(a["ground"], np.dtype(np.float32))
-    height = (_predicted_mm(points[:, 2], ground, cell) + a["height_residual_mm"]) / _MM_PER_M
+    residual = a["height_residual_mm"]
     scan = _unshuffled(a["scan"], np.dtype(np.float32)).reshape(3, -1).T
-    cut, cut_s = np.cumsum(n)[:-1], np.cumsum(ns)[:-1]
+    cell_m, lo, size = float(a["height_cell_m"]), a["ground_lo"], a["ground_size"]
+    at = np.r_[0, np.cumsum(n)]
+    at_s = np.r_[0, np.cumsum(ns)]
+    at_g = np.r_[0, np.cumsum(size[:, 0] * size[:, 1])]
     out = []
-    for i, (p, h, c, s) in enumerate(zip(np.split(points, cut), np.split(height, cut),
-                                         np.split(geometric_cost(height, cost), cut),
-                                         np.split(scan, cut_s), strict=True)):
+    for i in range(len(n)):
         stamp = int(a["stamp_ns"][i])
+        p = (pool[index[at[i]:at[i + 1]]] + a["origin_mm"]) / _MM_PER_M
+        cell = _numbered(_cells(p, poses[i, :3, 3], cell_m), lo[i], size[i])
+        hq = _predicted_mm(p[:, 2], ground[at_g[i]:at_g[i + 1]], cell)
+        h = (hq + residual[at[i]:at[i + 1]]) / _MM_PER_M
         out.append(TerrainResult(
-            stamp_ns=stamp, cloud=TerrainCloud(stamp, frame_id, p, h), cost=c,
-            sensor_pose=poses[i], deskewed=bool(a["deskewed"][i]), reset=bool(a["reset"][i]),
+            stamp_ns=stamp, cloud=TerrainCloud(stamp, frame_id, p, h),
+            cost=geometric_cost(h, cost), sensor_pose=poses[i],
+            deskewed=bool(a["deskewed"][i]), reset=bool(a["reset"][i]),
             n_points=int(a["n_points"][i]),
-            scan=np.ascontiguousarray(s) if bool(a["has_scan"][i]) else None,
+            scan=scan[at_s[i]:at_s[i + 1]].copy() if bool(a["has_scan"][i]) else None,
         ))  # fmt: skip
     return out
 

@@ -44,10 +44,13 @@ __all__ = [
 @dataclass(frozen=True)
 class Codec:
     """A stage's output as arrays: ``encode(items, ...) -> {name: array}``, ``decode(arrays,
-    ...) -> items`` (the extra arguments are the stage's, e.g. terrain's cost parameters)."""
+    ...) -> items`` (the extra arguments are the stage's, e.g. terrain's cost parameters);
+    ``as_stored(item, ...)``: one item as ``decode(encode([item]))`` gives it, computed
+    directly (None: through the codec)."""
 
     encode: Callable[..., Any]
     decode: Callable[..., Any]
+    as_stored: Callable[..., Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -240,7 +243,7 @@ GRAPH = StageGraph([
         key_parts=_perception_parts, chunk_items=32, chunked=True),
     StageDecl(
         "terrain", 5, "LiDAR scans -> terrain clouds with height and Cg, scan samples",
-        Codec(codecs.encode_terrain, codecs.decode_terrain), "scans",
+        Codec(codecs.encode_terrain, codecs.decode_terrain, codecs.terrain_as_stored), "scans",
         topics=_TERRAIN_TOPICS, config=("terrain", "mapping.registration", "robot"),
         key_parts=_terrain_parts, chunk_items=32, chunked=True, stateful=True),
     StageDecl(
