@@ -57,7 +57,7 @@ def _results(offset, n=5, seed=3) -> list[TerrainResult]:
                                     (512_345.6, 5_412_345.2, 310.0)])
 def test_round_trip_to_the_millimetre_at_any_distance(offset):
     """Points the nearest whole millimetre of the analyser's (within 0.5 mm, at any distance
-    from the map origin), heights whole millimetres within 1 mm, the rest as it was; a chunk
+    from the map origin), heights the nearest whole millimetre, the rest as it was; a chunk
     decodes each result as it alone does (and as ``terrain_as_stored`` gives it)."""
     results = _results(offset)
     cost = CostParams()
@@ -67,8 +67,8 @@ def test_round_trip_to_the_millimetre_at_any_distance(offset):
         err = np.abs(b.cloud.points - a.cloud.points).max()
         assert err <= 0.0005 + 1e-9, err
         assert np.array_equal(np.rint(b.cloud.points * 1000), np.rint(a.cloud.points * 1000))
-        assert np.array_equal(b.cloud.height * 1000, np.rint(b.cloud.height * 1000))
-        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.001 + 1e-12
+        assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
+        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
         assert np.array_equal(b.cost, geometric_cost(b.cloud.height, cost))
         assert (b.stamp_ns, b.deskewed, b.reset, b.n_points) == (
             a.stamp_ns, a.deskewed, a.reset, a.n_points)

@@ -215,9 +215,9 @@ def test_registration_of_sweeps_needs_them():
 
 
 def test_results_through_the_cache_codec():
-    """The stage's results through the cache codec: points the nearest whole millimetre,
-    heights whole millimetres within 1 mm of the analyser's, Cg from the stored heights, the
-    scan sample as it is; a chunk of results decodes to what each alone gives."""
+    """The stage's results through the cache codec: points and heights the nearest whole
+    millimetre of the analyser's, Cg from the stored heights, the scan sample as it is; a
+    chunk of results decodes to what each alone gives."""
     from trailmap.pipeline.codecs import decode_terrain, encode_terrain, terrain_as_stored
     from trailmap.terrain.stage import ScanSample, TerrainStage
 
@@ -230,8 +230,8 @@ def test_results_through_the_cache_codec():
         assert len(b.cloud) == len(a.cloud) > 1000
         assert np.array_equal(np.rint(b.cloud.points * 1000), np.rint(a.cloud.points * 1000))
         assert np.abs(b.cloud.points - a.cloud.points).max() <= 0.0005 + 1e-12
-        assert np.array_equal(b.cloud.height * 1000, np.rint(b.cloud.height * 1000))
-        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.001 + 1e-12
+        assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
+        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
         assert np.array_equal(b.cost, geometric_cost(b.cloud.height, params.cost))
         assert np.array_equal(b.scan, a.scan) and b.scan.dtype == np.float32 and len(b.scan)
         assert np.array_equal(b.sensor_pose, a.sensor_pose) and b.stamp_ns == a.stamp_ns

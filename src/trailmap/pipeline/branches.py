@@ -14,7 +14,12 @@ from trailmap.pipeline.chunked import ChunkedRun, feed_decoded
 from trailmap.pipeline.context import RunContext
 from trailmap.pipeline.opened_log import OpenedLog
 from trailmap.pipeline.progress import StageProgress
-from trailmap.pipeline.stage_runs import fusion_run, registration_finish, registration_run
+from trailmap.pipeline.stage_runs import (
+    fusion_run,
+    registration_finish,
+    registration_run,
+    without_cloud,
+)
 from trailmap.records import TerrainResult
 from trailmap.runtime import StageProcess
 
@@ -145,13 +150,13 @@ class Join:
         self._registration = Branch("registration", self._reg_run, ctx.progress, depth=256)
         perception, terrain = graph["perception"].codec, graph["terrain"].codec
 
-        def tap(run: ChunkedRun, out: Any) -> None:
+        def tap(run: ChunkedRun, out: Any, view: Callable[[Any], Any] | None = None) -> None:
             compute = run.compute
 
             def computed(item: Any) -> Any:
                 result = compute(item)
                 if result is not None:
-                    out.put(result)
+                    out.put(result if view is None else view(result))
                 return result
 
             run.compute = computed
@@ -163,8 +168,11 @@ class Join:
 
         tap(runs["perception"], self._frames)
         tap(runs["terrain"], self._clouds)
-        tap(runs["terrain"], self._registration)  # every scan, as the cache will give it
-        if ctx.config.mapping.registration.source != "scan":
+        slim = ctx.config.mapping.registration.source == "scan"
+        # every scan, as the cache will give it (without its terrain cloud where registration
+        # reads the scan sample: the queue holds no clouds)
+        tap(runs["terrain"], self._registration, without_cloud if slim else None)
+        if not slim:
             register = self._reg_run.compute
             self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
         # else registration reads the stamp, the sensor pose and the scan sample, which the

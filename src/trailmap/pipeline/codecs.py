@@ -83,7 +83,7 @@ def decode_perception(arrays: dict[str, np.ndarray], frame_id: str = "map"
 
 # --------------------------------------------------------------------------------- terrain
 _MM_PER_M = 1000  # terrain clouds are stored in integer millimetres
-_ZSTD_LEVEL = 3
+_ZSTD_LEVEL = 5  # the sizes and costs of the levels: docs/cache.md
 # the ground cells that predict the heights: the analyser's planar cell (any size decodes
 # exactly; this one predicts nearly every height)
 _HEIGHT_CELL_M = TerrainParams.model_fields["planar_voxel_size"].default
@@ -104,15 +104,36 @@ def _unshuffled(b: np.ndarray, dtype: np.dtype) -> np.ndarray:
 
 
 def _narrow_int(a: np.ndarray) -> np.ndarray:
-    """``a`` (integers) in the narrowest of int16 / int32 / int64 that holds its values."""
+    """``a`` (integers) in the narrowest of int8 / int16 / int32 / int64 that holds its
+    values."""
     if len(a) == 0:
-        return a.astype(np.int16)
+        return a.astype(np.int8)
     lo, hi = int(a.min()), int(a.max())
-    for dt in (np.int16, np.int32):
+    for dt in (np.int8, np.int16, np.int32):
         info = np.iinfo(dt)
         if info.min <= lo and hi <= info.max:
             return a.astype(dt)
     return a.astype(np.int64)
+
+
+_TRITS = 3 ** np.arange(5)  # five values of -1, 0, 1 to a byte
+
+
+def _pack_small(r: np.ndarray) -> dict[str, np.ndarray]:
+    """Integers ``r``, mostly -1, 0 or 1: those five to a byte (base 3), the others by place
+    and value."""
+    t = np.clip(r, -1, 1) + 1
+    t = np.r_[t, np.zeros(-len(t) % 5, t.dtype)].reshape(-1, 5)
+    big = np.flatnonzero(np.abs(r) > 1)
+    return {"trits": (t @ _TRITS).astype(np.uint8), "big_at": _narrow_int(big),
+            "big": _narrow_int(r[big]), "n": np.int64(len(r))}
+
+
+def _unpack_small(a: dict[str, np.ndarray], prefix: str) -> np.ndarray:
+    trits = a[f"{prefix}trits"].astype(np.int64)
+    r = (trits[:, None] // _TRITS % 3 - 1).reshape(-1)[: int(a[f"{prefix}n"])]
+    r[a[f"{prefix}big_at"].astype(np.int64)] = a[f"{prefix}big"]
+    return r
 
 
 def _mm(values) -> np.ndarray:
@@ -159,11 +180,11 @@ def _predicted_mm(z: np.ndarray, ground: np.ndarray, cell: np.ndarray) -> np.nda
 
 def _cloud_heights(points: np.ndarray, height: np.ndarray, q: np.ndarray, sensor: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A cloud's heights as stored: the ground of each cell (the highest z - height of the
-    analyser's points in it: the ground itself where a point lies on or above it, lower where
-    one lies below it), the height of each stored point (``q``, integer mm) above its cell's
-    ground, and where that is more than 1 mm from the analyser's height (a point that the
-    rounding moved into the next cell, say), the residual to the analyser's own to the mm.
+    """A cloud's heights as stored: the nearest integer millimetres of the analyser's, as
+    the residuals of a prediction, the height of each stored point (``q``, integer mm) above
+    the ground of its cell (the highest z - height of the analyser's points in the cell: the
+    ground itself where a point lies on or above it, lower where one lies below it). The
+    residuals are -1, 0 or 1 but where the rounding moved a point into the next cell, say.
     Returns (lowest cell (2,), grid size (2,), ground (cells,) float32, residual (N,) int64,
     height as stored (N,) integer mm)."""
     c_true = _cells(points, sensor, _HEIGHT_CELL_M)
@@ -178,8 +199,8 @@ def _cloud_heights(points: np.ndarray, height: np.ndarray, q: np.ndarray, sensor
     np.maximum.at(top, _numbered(c_true, lo, size), points[:, 2] - height)
     ground = np.where(np.isfinite(top), top, 0.0).astype(np.float32)
     pred = _predicted_mm(p[:, 2], ground, _numbered(c, lo, size))
-    residual = np.where(np.abs(pred - height * _MM_PER_M) <= 1.0, 0, _mm(height) - pred)
-    return lo, size, ground, residual, pred + residual
+    stored = _mm(height)
+    return lo, size, ground, stored - pred, stored
 
 
 def _terrain_parts(results: Sequence[TerrainResult]
@@ -218,8 +239,8 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     the nearest integer millimetres of the map frame (at any distance from its origin), each
     distinct point once per chunk (a pool relative to the chunk's lowest corner, in order of
     first appearance) and each cloud as the deltas of its points' pool indices; heights in
-    integer millimetres within 1 mm of the analyser's (the stored point's height above a
-    per-cell ground, and residuals where that is not, almost all zero: :func:`_cloud_heights`);
+    the nearest integer millimetres (residuals of the stored point's height above a per-cell
+    ground, almost all -1, 0 or 1: :func:`_cloud_heights`);
     the sensor pose, flags and counts; the registration's scan sample as it is (float32 voxel
     means; ``has_scan`` false where the result kept none). Everything in one zstd-compressed
     ``.npz`` (a uint8 array). Cg is not stored: it is ``geometric_cost`` of the height with
@@ -251,8 +272,8 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
         "index_delta": _narrow_int(np.diff(index, prepend=0)),
         "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
         "ground": _shuffled(np.concatenate(grounds) if grounds else np.zeros(0, np.float32)),
-        "height_residual_mm": _narrow_int(np.concatenate(residuals) if residuals
-                                          else np.zeros(0, np.int64)),
+        **{f"height_residual_{k}": v for k, v in _pack_small(
+            np.concatenate(residuals) if residuals else np.zeros(0, np.int64)).items()},
         "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
         "scan__n": np.array([len(s) for s in scans], np.int64),
     }  # fmt: skip
@@ -269,7 +290,7 @@ def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: st
     pool = _unshuffled(a["pool_mm"], np.dtype(str(a["pool_dtype"]))).reshape(3, -1).T
     index = np.cumsum(a["index_delta"], dtype=np.int64)
     ground = _unshuffled(a["ground"], np.dtype(np.float32))
-    residual = a["height_residual_mm"]
+    residual = _unpack_small(a, "height_residual_")
     scan = _unshuffled(a["scan"], np.dtype(np.float32)).reshape(3, -1).T
     cell_m, lo, size = float(a["height_cell_m"]), a["ground_lo"], a["ground_size"]
     at = np.r_[0, np.cumsum(n)]
