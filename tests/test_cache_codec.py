@@ -172,3 +172,16 @@ def test_the_map_is_within_the_stated_tolerance_of_the_float32_clouds_map(tmp_pa
     assert size_float32 > 16 * points  # what the float32 codec costs
     assert size_compact < 2.0 * points  # bytes per cloud point (of every scan)
     assert size_compact * 8 < size_float32
+
+
+def test_a_chunk_wider_than_the_packed_keys_decodes_the_same(monkeypatch):
+    """A chunk spanning more than the packed pool keys hold (rows compared as rows)."""
+    from trailmap.pipeline import codecs
+
+    results = _results((5000.0, -5000.0, 120.0))
+    packed = decode_terrain(encode_terrain(results), CostParams())
+    monkeypatch.setattr(codecs, "_KEY_BITS", 4)
+    wide = decode_terrain(encode_terrain(results), CostParams())
+    for a, b in zip(packed, wide, strict=True):
+        assert np.array_equal(a.cloud.points, b.cloud.points)
+        assert np.array_equal(a.cloud.height, b.cloud.height)

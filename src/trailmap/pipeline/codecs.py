@@ -141,26 +141,50 @@ def _mm(values) -> np.ndarray:
     return np.rint(np.asarray(values, dtype=np.float64) * _MM_PER_M).astype(np.int64)
 
 
-def _point_pool(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(pool: the distinct rows of ``rel`` (N, 3 int64, >= 0) in order of first appearance,
-    index (N,) of each row in the pool)."""
-    if len(rel) == 0:
-        return rel[:0], np.zeros(0, np.int64)
-    if rel.max() < 1 << _KEY_BITS:  # one int64 per row
-        key = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
-    else:
-        key = np.unique(rel, axis=0, return_inverse=True)[1].reshape(-1)
+def _pool_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the first row of each distinct ``key`` (N,) in order of first appearance, index (N,)
+    of each row's key in that order)."""
+    if len(key) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     order = np.argsort(key)
     sk = key[order]
     new = np.empty(len(sk), bool)
     new[0] = True
     np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    del sk
     first = np.minimum.reduceat(order, np.flatnonzero(new))  # each group's first row
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first)] = np.arange(len(first))
     index = np.empty(len(order), np.int64)
     index[order] = rank[np.cumsum(new) - 1]
-    return rel[np.sort(first)], index
+    return np.sort(first), index
+
+
+def _point_pool(clouds: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray,
+                                                                      np.ndarray]:
+    """(origin (3,) int64: the chunk's lowest corner, pool (M, 3) int64: the distinct points
+    relative to it in order of first appearance, index (N,) of each point in the pool) of
+    ``clouds``: (sensor (3,) int64 mm, points (n, 3) integer mm relative to it) each."""
+    full = [(s, c) for s, c in clouds if len(c)]
+    if not full:
+        return np.zeros(3, np.int64), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    origin = np.min([s + c.min(axis=0) for s, c in full], axis=0)
+    span = int((np.max([s + c.max(axis=0) for s, c in full], axis=0) - origin).max())
+    if span >= 1 << _KEY_BITS:  # rows compared as rows
+        rel = np.concatenate([c + (s - origin) for s, c in full])
+        key = np.unique(rel, axis=0, return_inverse=True)[1].reshape(-1)
+        first, index = _pool_index(key)
+        return origin, rel[first], index
+    key = np.empty(sum(len(c) for _s, c in full), np.int64)  # one int64 per point
+    at = 0
+    for s, c in full:
+        rel = c + (s - origin)
+        key[at:at + len(c)] = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
+        at += len(c)
+    first, index = _pool_index(key)
+    k = key[first]
+    mask = (1 << _KEY_BITS) - 1
+    return origin, np.stack([k >> 2 * _KEY_BITS, k >> _KEY_BITS & mask, k & mask], 1), index
 
 
 def _cells(points: np.ndarray, sensor: np.ndarray, cell_m: float) -> np.ndarray:
@@ -203,26 +227,22 @@ def _cloud_heights(points: np.ndarray, height: np.ndarray, q: np.ndarray, sensor
     return lo, size, ground, stored - pred, stored
 
 
-def _terrain_parts(results: Sequence[TerrainResult]
-                   ) -> tuple[list[np.ndarray], list[np.ndarray], list[tuple]]:
-    """Each result's cloud points (integer mm), heights as stored (:func:`_cloud_heights`)."""
-    q, hq, parts = [], [], []
-    for r in results:
-        p = np.asarray(r.cloud.points, np.float64).reshape(-1, 3)
-        h = np.asarray(r.cloud.height, np.float64).reshape(-1)
-        if not (np.isfinite(p).all() and np.isfinite(h).all()):
-            raise ValueError("terrain cloud points and heights must be finite to be stored")
-        q.append(_mm(p))
-        *part, stored = _cloud_heights(p, h, q[-1], np.asarray(r.sensor_pose, np.float64)[:3, 3])
-        hq.append(stored)
-        parts.append(part)
-    return q, hq, parts
+def _terrain_parts(result: TerrainResult) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """A result's cloud points (integer mm), heights as stored and their parts
+    (:func:`_cloud_heights`)."""
+    p = np.asarray(result.cloud.points, np.float64).reshape(-1, 3)
+    h = np.asarray(result.cloud.height, np.float64).reshape(-1)
+    if not (np.isfinite(p).all() and np.isfinite(h).all()):
+        raise ValueError("terrain cloud points and heights must be finite to be stored")
+    q = _mm(p)
+    *part, stored = _cloud_heights(p, h, q, np.asarray(result.sensor_pose, np.float64)[:3, 3])
+    return q, stored, tuple(part)
 
 
 def terrain_as_stored(result: TerrainResult, cost: CostParams) -> TerrainResult:
     """``result`` as the terrain cache gives it back (what ``decode_terrain(encode_terrain(
     [result]), cost)[0]`` gives, without the pool and the compression)."""
-    (q,), (hq,), _parts = _terrain_parts([result])
+    q, hq, _parts = _terrain_parts(result)
     h = hq / _MM_PER_M
     return TerrainResult(
         stamp_ns=int(result.stamp_ns),
@@ -246,13 +266,19 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     ``.npz`` (a uint8 array). Cg is not stored: it is ``geometric_cost`` of the height with
     the stage's own cost parameters, recomputed on decoding. What decoding gives does not
     depend on the chunk a result is in (:func:`terrain_as_stored`)."""
-    q, _hq, parts = _terrain_parts(results)
-    n = np.array([len(x) for x in q], np.int64)
     poses = np.array([np.asarray(r.sensor_pose, np.float64) for r in results]).reshape(-1, 4, 4)
-    origin = (np.min([x.min(axis=0) for x in q if len(x)], axis=0) if n.any()
-              else np.zeros(3, np.int64))
-    pool, index = _point_pool(np.concatenate(q) - origin if n.any()
-                              else np.zeros((0, 3), np.int64))
+    clouds, parts = [], []  # the points relative to their sensor (int32 within 2,000 km)
+    for r, pose in zip(results, poses, strict=True):
+        q, _hq, part = _terrain_parts(r)
+        s = _mm(pose[:3, 3])
+        q -= s
+        fits = len(q) == 0 or np.abs(q).max() < 2**31
+        clouds.append((s, q.astype(np.int32) if fits else q))
+        parts.append(part)
+        del q
+    n = np.array([len(c) for _s, c in clouds], np.int64)
+    origin, pool, index = _point_pool(clouds)
+    del clouds
     pool = pool.astype(np.int32 if pool.max(initial=0) < 2**31 else np.int64)
     lo = np.array([x[0] for x in parts], np.int64).reshape(-1, 2)
     size = np.array([x[1] for x in parts], np.int64).reshape(-1, 2)
