@@ -240,3 +240,23 @@ def test_results_through_the_cache_codec():
             assert np.array_equal(alone.cloud.points, b.cloud.points)
             assert np.array_equal(alone.cloud.height, b.cloud.height)
             assert np.array_equal(alone.cost, b.cost)
+
+
+def test_millimetre_clouds_are_the_results_as_the_cache_gives_them_back():
+    """``millimetre_clouds`` (the result sent from the LiDAR branch's process: float32 near
+    the origin) gives the same results through the cache as the float64 result."""
+    from trailmap.pipeline.codecs import decode_terrain, encode_terrain, terrain_as_stored
+    from trailmap.terrain.stage import TerrainStage
+
+    traj = trajectory()
+    params = TerrainParams()
+    wide, narrow = (TerrainStage(traj, T_BASE_SENSOR, params, millimetre_clouds=f)
+                    for f in (False, True))
+    for scan in scans(traj, 4, np.random.default_rng(2)):
+        a, b = wide.process(scan), narrow.process(scan)
+        assert a.cloud.points.dtype == np.float64 and b.cloud.points.dtype == np.float32
+        x, y = (decode_terrain(encode_terrain([r]), params.cost)[0] for r in (a, b))
+        for stored in (y, terrain_as_stored(b, params.cost)):
+            assert np.array_equal(x.cloud.points, stored.cloud.points) and len(x.cloud) > 1000
+            assert np.array_equal(x.cloud.height, stored.cloud.height)
+            assert np.array_equal(x.cost, stored.cost)

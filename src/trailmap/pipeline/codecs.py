@@ -15,6 +15,7 @@ import zstandard
 
 from trailmap.mapping.registration import Registration
 from trailmap.pipeline.memo import npz_bytes
+from trailmap.records import MM_PER_M as _MM_PER_M
 from trailmap.records import TerrainResult
 from trailmap.terrain.cost import geometric_cost
 from trailmap.terrain.params import CostParams, TerrainParams
@@ -82,7 +83,6 @@ def decode_perception(arrays: dict[str, np.ndarray], frame_id: str = "map"
 
 
 # --------------------------------------------------------------------------------- terrain
-_MM_PER_M = 1000  # terrain clouds are stored in integer millimetres
 _ZSTD_LEVEL = 5  # the sizes and costs of the levels: docs/cache.md
 # the ground cells that predict the heights: the analyser's planar cell (any size decodes
 # exactly; this one predicts nearly every height)

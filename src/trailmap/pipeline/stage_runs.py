@@ -89,7 +89,9 @@ def terrain_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
     trajectory = lg.trajectory
     ext = lg.extrinsic("lidar", "velodyne")
     args = (trajectory, ext.transform, ctx.config.terrain, deskew, scan_sample(ctx.config))
-    stage: Any = worker.build(TerrainStage, *args) if worker else TerrainStage(*args)
+    # from the worker, the clouds come in whole millimetres as the cache keeps them (float32
+    # near the origin): half the bytes through the pipe and held here, the same results
+    stage: Any = worker.build(TerrainStage, *args, True) if worker else TerrainStage(*args)
     counter = ctx.counters["terrain"]
 
     def report() -> StageReport:

@@ -19,7 +19,7 @@ import numpy as np
 
 from trailmap.errors import InputError
 from trailmap.geometry import apply
-from trailmap.records import ScanSample, TerrainResult
+from trailmap.records import ScanSample, TerrainResult, millimetre_cloud
 from trailmap.terrain.analysis import TerrainAnalyzer
 from trailmap.terrain.cost import geometric_cost
 from trailmap.terrain.deskew import deskew_scan, sensor_pose_at
@@ -71,7 +71,10 @@ class TerrainStage:
     (4x4). ``deskew``: None (auto) or True = de-skew every scan that has per-point times and
     count/notice those that have none (they use the pose at the stamp); False = never de-skew.
     ``scan_sample``: keep each scan's voxel means in the result (``TerrainResult.scan``, the
-    registration source); None: do not. :attr:`report` holds the counts. :meth:`state` /
+    registration source); None: do not. ``millimetre_clouds``: the result's terrain cloud in
+    whole millimetres (:func:`~trailmap.records.millimetre_cloud`: what the stage cache
+    keeps, float32 where that holds them) with Cg from those heights, for a result sent
+    between processes. :attr:`report` holds the counts. :meth:`state` /
     :meth:`restore` carry the analyser's state across processes (the stage cache resumes from
     them).
     """
@@ -83,9 +86,11 @@ class TerrainStage:
         params: TerrainParams | None = None,
         deskew: bool | None = None,
         scan_sample: ScanSample | None = None,
+        millimetre_clouds: bool = False,
     ) -> None:
         self.params = params or TerrainParams()
         self.scan_sample = scan_sample
+        self.millimetre_clouds = millimetre_clouds
         self.trajectory = trajectory
         self.t_bs = np.asarray(T_base_sensor, dtype=np.float64)
         if self.t_bs.shape != (4, 4):
@@ -145,6 +150,8 @@ class TerrainStage:
         else:
             pts_map = apply(pose, pts)
         cloud = analyzer.process(pts_map, pose, stamp)
+        if self.millimetre_clouds:
+            cloud = millimetre_cloud(cloud)
         if analyzer.last_reset:
             report.resets += 1
             report.notice(f"terrain state reset ({analyzer.last_reset_reason}) at stamp {stamp}")
