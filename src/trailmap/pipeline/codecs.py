@@ -197,46 +197,43 @@ def _numbered(c: np.ndarray, lo: np.ndarray, size: np.ndarray) -> np.ndarray:
     return (c[:, 0] - lo[0]) * size[1] + (c[:, 1] - lo[1])
 
 
-def _predicted_mm(z: np.ndarray, ground: np.ndarray, cell: np.ndarray) -> np.ndarray:
-    """The height (integer mm) of points at ``z`` (m) above their cell's ground: |z - ground|."""
-    return _mm(np.abs(z - ground[cell].astype(np.float64)))
-
-
-def _cloud_heights(points: np.ndarray, height: np.ndarray, q: np.ndarray, sensor: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A cloud's heights as stored: the nearest integer millimetres of the analyser's, as
-    the residuals of a prediction, the height of each stored point (``q``, integer mm) above
-    the ground of its cell (the highest z - height of the analyser's points in the cell: the
-    ground itself where a point lies on or above it, lower where one lies below it). The
-    residuals are -1, 0 or 1 but where the rounding moved a point into the next cell, say.
-    Returns (lowest cell (2,), grid size (2,), ground (cells,) float32, residual (N,) int64,
-    height as stored (N,) integer mm)."""
-    c_true = _cells(points, sensor, _HEIGHT_CELL_M)
-    p = q / _MM_PER_M
-    c = _cells(p, sensor, _HEIGHT_CELL_M)
-    if len(c):
-        lo = np.minimum(c_true.min(axis=0), c.min(axis=0))
-        size = np.maximum(c_true.max(axis=0), c.max(axis=0)) - lo + 1
-    else:
-        lo, size = np.zeros(2, np.int64), np.zeros(2, np.int64)
-    top = np.full(int(size.prod()), -np.inf)
-    np.maximum.at(top, _numbered(c_true, lo, size), points[:, 2] - height)
-    ground = np.where(np.isfinite(top), top, 0.0).astype(np.float32)
-    pred = _predicted_mm(p[:, 2], ground, _numbered(c, lo, size))
-    stored = _mm(height)
-    return lo, size, ground, stored - pred, stored
+def _cloud_heights(q: np.ndarray, hq: np.ndarray, sensor: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A cloud's heights (``hq``, integer mm) as the residuals of a prediction from its
+    points (``q``, integer mm): the height above the ground of the point's cell, |z - ground|,
+    where the ground is the highest z - height in the cell (the analyser's heights are above
+    the ground of its own cell, so z - height is that ground to the millimetre, up or down by
+    the roundings; a point below the ground gives less), of the points not within a
+    millimetre of the cell's border (which the rounding may have moved out of the analyser's
+    cell) where the cell has any. The residuals are 0 or 1 but where a cell is not one of the
+    analyser's. Returns (lowest cell (2,), grid size (2,), ground (cells,) int64 mm,
+    residual (N,) int64)."""
+    x = (q[:, :2] / _MM_PER_M - sensor[:2]) / _HEIGHT_CELL_M + 0.5
+    c = np.floor(x).astype(np.int64)
+    lo = c.min(axis=0) if len(c) else np.zeros(2, np.int64)
+    size = c.max(axis=0) - lo + 1 if len(c) else np.zeros(2, np.int64)
+    cell = _numbered(c, lo, size)
+    x -= c
+    edge = 1.0 / (_HEIGHT_CELL_M * _MM_PER_M)  # a millimetre, in cells
+    inner = ((x > edge) & (x < 1.0 - edge)).all(axis=1)
+    g = q[:, 2] - hq
+    none = np.iinfo(np.int64).min
+    top, top_inner = np.full(int(size.prod()), none), np.full(int(size.prod()), none)
+    np.maximum.at(top, cell, g)
+    np.maximum.at(top_inner, cell[inner], g[inner])
+    ground = np.where(top_inner > none, top_inner, np.where(top > none, top, 0))
+    return lo, size, ground, hq - np.abs(q[:, 2] - ground[cell])
 
 
 def _terrain_parts(result: TerrainResult) -> tuple[np.ndarray, np.ndarray, tuple]:
-    """A result's cloud points (integer mm), heights as stored and their parts
+    """A result's cloud points and heights (integer mm) and the heights' parts as stored
     (:func:`_cloud_heights`)."""
     p = np.asarray(result.cloud.points, np.float64).reshape(-1, 3)
     h = np.asarray(result.cloud.height, np.float64).reshape(-1)
     if not (np.isfinite(p).all() and np.isfinite(h).all()):
         raise ValueError("terrain cloud points and heights must be finite to be stored")
-    q = _mm(p)
-    *part, stored = _cloud_heights(p, h, q, np.asarray(result.sensor_pose, np.float64)[:3, 3])
-    return q, stored, tuple(part)
+    q, hq = _mm(p), _mm(h)
+    return q, hq, _cloud_heights(q, hq, np.asarray(result.sensor_pose, np.float64)[:3, 3])
 
 
 def terrain_as_stored(result: TerrainResult, cost: CostParams) -> TerrainResult:
@@ -297,7 +294,7 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
         "pool_dtype": np.array(pool.dtype.str),
         "index_delta": _narrow_int(np.diff(index, prepend=0)),
         "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
-        "ground": _shuffled(np.concatenate(grounds) if grounds else np.zeros(0, np.float32)),
+        "ground_mm": _narrow_int(np.concatenate(grounds) if grounds else np.zeros(0, np.int64)),
         **{f"height_residual_{k}": v for k, v in _pack_small(
             np.concatenate(residuals) if residuals else np.zeros(0, np.int64)).items()},
         "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
@@ -315,7 +312,7 @@ def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: st
     n, ns, poses = a["points__n"], a["scan__n"], a["sensor_pose"]
     pool = _unshuffled(a["pool_mm"], np.dtype(str(a["pool_dtype"]))).reshape(3, -1).T
     index = np.cumsum(a["index_delta"], dtype=np.int64)
-    ground = _unshuffled(a["ground"], np.dtype(np.float32))
+    ground = a["ground_mm"].astype(np.int64)
     residual = _unpack_small(a, "height_residual_")
     scan = _unshuffled(a["scan"], np.dtype(np.float32)).reshape(3, -1).T
     cell_m, lo, size = float(a["height_cell_m"]), a["ground_lo"], a["ground_size"]
@@ -325,10 +322,11 @@ def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: st
     out = []
     for i in range(len(n)):
         stamp = int(a["stamp_ns"][i])
-        p = (pool[index[at[i]:at[i + 1]]] + a["origin_mm"]) / _MM_PER_M
+        q = pool[index[at[i]:at[i + 1]]] + a["origin_mm"]
+        p = q / _MM_PER_M
         cell = _numbered(_cells(p, poses[i, :3, 3], cell_m), lo[i], size[i])
-        hq = _predicted_mm(p[:, 2], ground[at_g[i]:at_g[i + 1]], cell)
-        h = (hq + residual[at[i]:at[i + 1]]) / _MM_PER_M
+        predicted = np.abs(q[:, 2] - ground[at_g[i]:at_g[i + 1]][cell])
+        h = (predicted + residual[at[i]:at[i + 1]]) / _MM_PER_M
         out.append(TerrainResult(
             stamp_ns=stamp, cloud=TerrainCloud(stamp, frame_id, p, h),
             cost=geometric_cost(h, cost), sensor_pose=poses[i],
