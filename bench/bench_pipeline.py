@@ -11,12 +11,13 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
   of the build's process plus each stage process's own: an upper bound);
 - the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
   zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
-  a changed terrain setting; the cache size per minute of log, per stage;
+  a changed terrain setting; the cache size per minute of log, per stage, and one build's
+  cache next to the log's own size per minute (target: at most a tenth of it);
 - a cold build of an M-minute drive (``--minutes``, 10 by default, 0 skips it): wall ms per
   RGB-D frame and per scan in its first and in its last minute (target: last within 20 % of
   first) and peak RSS (target <= 4 GB). Its recording takes about 1.5 GB of disk per minute
-  (generated once, 12 minutes on a fast 2-core machine) and its cache about 1.1 GB per minute
-  while it runs; with too little free disk the drive is skipped with a note saying how much
+  (generated once, 12 minutes on a fast 2-core machine) and its cache about 0.15 GB per
+  minute while it runs; with too little free disk the drive is skipped with a note saying how much
   it needs.
 
 Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
@@ -66,9 +67,9 @@ def _recording(seconds: float) -> Path:
 
 
 # disk per minute of drive, with a margin over what was measured (the 10-minute recording
-# 15.2 GB, one build's cache 1.1 GB a minute, almost all of it the terrain entry)
+# 15.2 GB, one build's cache 0.15 GB a minute, two thirds of it the terrain entry)
 RECORDING_GB_PER_MIN = 1.6
-CACHE_GB_PER_MIN = 1.2
+CACHE_GB_PER_MIN = 0.25
 
 
 def _short_of_disk(minutes: float, work: Path) -> str | None:

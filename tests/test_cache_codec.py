@@ -125,10 +125,10 @@ def _float32_decode(arrays, cost, frame_id="map"):
     return out
 
 
-def _build(tmp_path, name, graph=GRAPH):
+def _build(tmp_path, name, graph=GRAPH, parallel=True):
     cfg = PipelineConfig.model_validate(LABELS)
     cache = tmp_path / f"cache-{name}"
-    Pipeline(cfg, cache=cache, graph=graph).build_map(SMALL, tmp_path / name)
+    Pipeline(cfg, cache=cache, graph=graph, parallel=parallel).build_map(SMALL, tmp_path / name)
     with np.load(tmp_path / name / "map.npz") as z:
         arrays = {k: z[k] for k in z.files}
     entries = {e.stage: e for e in StageCache(cache).entries()}
@@ -146,7 +146,8 @@ def test_the_map_is_within_the_stated_tolerance_of_the_float32_clouds_map(tmp_pa
     float32 = GRAPH.with_stage(dataclasses.replace(
         GRAPH["terrain"], codec=Codec(_float32_encode, _float32_decode)))
     a, compact = _build(tmp_path, "compact")
-    b, reference = _build(tmp_path, "float32", float32)
+    # in one process: the terrain stage's own float64 clouds to the float32 codec
+    b, reference = _build(tmp_path, "float32", float32, parallel=False)
     assert a.keys() == b.keys()
     for k in ("format", "format_version", "frame_id", "start", "weight"):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
