@@ -214,23 +214,49 @@ def test_registration_of_sweeps_needs_them():
         RegistrationParams(source_min_range_m=30.0)
 
 
-def test_float32_clouds_are_the_results_as_the_cache_gives_them_back():
-    """``float32_clouds`` (the result sent from the LiDAR branch's process) equals the float64
-    result through the cache codec: same float32 points and heights, same Cg."""
-    from trailmap.pipeline.codecs import decode_terrain, encode_terrain
+def test_results_through_the_cache_codec():
+    """The stage's results through the cache codec: points and heights the nearest whole
+    millimetre of the analyser's, Cg from the stored heights, the scan sample as it is; a
+    chunk of results decodes to what each alone gives."""
+    from trailmap.pipeline.codecs import decode_terrain, encode_terrain, terrain_as_stored
+    from trailmap.terrain.stage import ScanSample, TerrainStage
+
+    traj = trajectory()
+    params = TerrainParams()
+    stage = TerrainStage(traj, T_BASE_SENSOR, params, scan_sample=ScanSample(0.25, 0.5, 30.0))
+    results = [stage.process(scan) for scan in scans(traj, 6, np.random.default_rng(1))]
+    chunk = decode_terrain(encode_terrain(results), params.cost)
+    for a, b in zip(results, chunk, strict=True):
+        assert len(b.cloud) == len(a.cloud) > 1000
+        assert np.array_equal(np.rint(b.cloud.points * 1000), np.rint(a.cloud.points * 1000))
+        assert np.abs(b.cloud.points - a.cloud.points).max() <= 0.0005 + 1e-12
+        assert np.array_equal(np.rint(b.cloud.height * 1000), np.rint(a.cloud.height * 1000))
+        assert np.abs(b.cloud.height - a.cloud.height).max() <= 0.0005 + 1e-12
+        assert np.array_equal(b.cost, geometric_cost(b.cloud.height, params.cost))
+        assert np.array_equal(b.scan, a.scan) and b.scan.dtype == np.float32 and len(b.scan)
+        assert np.array_equal(b.sensor_pose, a.sensor_pose) and b.stamp_ns == a.stamp_ns
+        for alone in (decode_terrain(encode_terrain([a]), params.cost)[0],
+                      terrain_as_stored(a, params.cost)):
+            assert np.array_equal(alone.cloud.points, b.cloud.points)
+            assert np.array_equal(alone.cloud.height, b.cloud.height)
+            assert np.array_equal(alone.cost, b.cost)
+
+
+def test_millimetre_clouds_are_the_results_as_the_cache_gives_them_back():
+    """``millimetre_clouds`` (the result sent from the LiDAR branch's process: float32 near
+    the origin) gives the same results through the cache as the float64 result."""
+    from trailmap.pipeline.codecs import decode_terrain, encode_terrain, terrain_as_stored
     from trailmap.terrain.stage import TerrainStage
 
     traj = trajectory()
     params = TerrainParams()
-    wide, narrow = (TerrainStage(traj, T_BASE_SENSOR, params, float32_clouds=f)
+    wide, narrow = (TerrainStage(traj, T_BASE_SENSOR, params, millimetre_clouds=f)
                     for f in (False, True))
-    for scan in scans(traj, 6, np.random.default_rng(1)):
+    for scan in scans(traj, 4, np.random.default_rng(2)):
         a, b = wide.process(scan), narrow.process(scan)
         assert a.cloud.points.dtype == np.float64 and b.cloud.points.dtype == np.float32
-        back = decode_terrain(encode_terrain([a]), params.cost)[0]
-        assert np.array_equal(back.cloud.points, b.cloud.points)
-        assert np.array_equal(back.cloud.height, b.cloud.height)
-        assert np.array_equal(back.cost, b.cost) and len(b.cost) > 1000
-        assert encode_terrain([a]).keys() == encode_terrain([b]).keys()
-        assert all(np.array_equal(x, y) for x, y in zip(
-            encode_terrain([a]).values(), encode_terrain([b]).values(), strict=True))
+        x, y = (decode_terrain(encode_terrain([r]), params.cost)[0] for r in (a, b))
+        for stored in (y, terrain_as_stored(b, params.cost)):
+            assert np.array_equal(x.cloud.points, stored.cloud.points) and len(x.cloud) > 1000
+            assert np.array_equal(x.cloud.height, stored.cloud.height)
+            assert np.array_equal(x.cost, stored.cost)

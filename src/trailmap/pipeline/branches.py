@@ -14,7 +14,12 @@ from trailmap.pipeline.chunked import ChunkedRun, feed_decoded
 from trailmap.pipeline.context import RunContext
 from trailmap.pipeline.opened_log import OpenedLog
 from trailmap.pipeline.progress import StageProgress
-from trailmap.pipeline.stage_runs import fusion_run, registration_finish, registration_run
+from trailmap.pipeline.stage_runs import (
+    fusion_run,
+    registration_finish,
+    registration_run,
+    without_cloud,
+)
 from trailmap.records import TerrainResult
 from trailmap.runtime import StageProcess
 
@@ -132,10 +137,11 @@ class Join:
 
         ctx, log_name, graph = self.ctx, self.lg.reader.name, self.ctx.graph
         cost = ctx.config.terrain.cost
-        f_entry, chunks, names = ctx.entry("fusion", self.keys["fusion"], log_name)
+        log_s = self.lg.reader.duration_s
+        f_entry, chunks, names = ctx.entry("fusion", self.keys["fusion"], log_name, log_s)
         self._feed, self._finish = fusion_run(ctx, f_entry, chunks, names)
         r_entry, chunks, names = ctx.entry("registration", self.keys["registration"],
-                                           log_name)
+                                           log_name, log_s)
         self._reg_entry = r_entry
         self._reg_run = registration_run(ctx, r_entry, chunks, names, self._worker)
         info = self.lg.reader.topics.get(self.lg.roles["rgb"])
@@ -144,29 +150,34 @@ class Join:
         self._registration = Branch("registration", self._reg_run, ctx.progress, depth=256)
         perception, terrain = graph["perception"].codec, graph["terrain"].codec
 
-        def tap(run: ChunkedRun, out: Any) -> None:
+        def tap(run: ChunkedRun, out: Any, view: Callable[[Any], Any] | None = None) -> None:
             compute = run.compute
 
             def computed(item: Any) -> Any:
                 result = compute(item)
                 if result is not None:
-                    out.put(result)
+                    out.put(result if view is None else view(result))
                 return result
 
             run.compute = computed
 
         def roundtrip_terrain(r: TerrainResult) -> TerrainResult:
+            if terrain.as_stored is not None:
+                return terrain.as_stored(r, cost)
             return terrain.decode(terrain.encode([r]), cost)[0]
 
         tap(runs["perception"], self._frames)
         tap(runs["terrain"], self._clouds)
-        tap(runs["terrain"], self._registration)  # every scan, as the cache will give it
-        if ctx.config.mapping.registration.source != "scan":
+        slim = ctx.config.mapping.registration.source == "scan"
+        # every scan, as the cache will give it (without its terrain cloud where registration
+        # reads the scan sample: the queue holds no clouds)
+        tap(runs["terrain"], self._registration, without_cloud if slim else None)
+        if not slim:
             register = self._reg_run.compute
             self._reg_run.compute = lambda r: register(roundtrip_terrain(r))
         # else registration reads the stamp, the sensor pose and the scan sample, which the
-        # cache stores as they are (int64, float64, float32): the roundtrip (9 ms of CPU a
-        # scan, almost all of it the terrain cloud) would give them back unchanged
+        # cache stores as they are (int64, float64, float32): the roundtrip (most of its
+        # cost the terrain cloud) would give them back unchanged
         self._frame_roundtrip = lambda c: perception.decode(perception.encode([c]))[0]
         self._cloud_roundtrip = roundtrip_terrain
         self._thread = threading.Thread(target=self._work, name="trailmap-fusion", daemon=True)

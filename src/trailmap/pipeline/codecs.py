@@ -5,16 +5,20 @@ pickle), as the stage cache stores them. Which stage uses which codec is declare
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
+import zstandard
 
 from trailmap.mapping.registration import Registration
+from trailmap.pipeline.memo import npz_bytes
+from trailmap.records import MM_PER_M as _MM_PER_M
 from trailmap.records import TerrainResult
 from trailmap.terrain.cost import geometric_cost
-from trailmap.terrain.params import CostParams
+from trailmap.terrain.params import CostParams, TerrainParams
 from trailmap.types import SemanticCloud, TerrainCloud, TraversabilityMap
 
 __all__ = [
@@ -31,6 +35,7 @@ __all__ = [
     "encode_prepared_map",
     "encode_registrations",
     "encode_terrain",
+    "terrain_as_stored",
 ]
 
 
@@ -78,36 +83,256 @@ def decode_perception(arrays: dict[str, np.ndarray], frame_id: str = "map"
 
 
 # --------------------------------------------------------------------------------- terrain
+_ZSTD_LEVEL = 5  # the sizes and costs of the levels: docs/cache.md
+# the ground cells that predict the heights: the analyser's planar cell (any size decodes
+# exactly; this one predicts nearly every height)
+_HEIGHT_CELL_M = TerrainParams.model_fields["planar_voxel_size"].default
+_TERRAIN_PAYLOAD = "terrain_zstd_npz"
+_KEY_BITS = 21  # per axis in a pool key: chunks up to 2 km across (else a slower path)
+
+
+def _shuffled(a: np.ndarray) -> np.ndarray:
+    """The bytes of ``a`` grouped by their place in an element (all first bytes, then all
+    second bytes, ...): (itemsize, n) uint8, which zstd compresses far better for numbers
+    of similar magnitude."""
+    a = np.ascontiguousarray(a).reshape(-1)
+    return np.ascontiguousarray(a.view(np.uint8).reshape(len(a), a.dtype.itemsize).T)
+
+
+def _unshuffled(b: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    return np.ascontiguousarray(b.T).view(dtype).reshape(-1)
+
+
+def _narrow_int(a: np.ndarray) -> np.ndarray:
+    """``a`` (integers) in the narrowest of int8 / int16 / int32 / int64 that holds its
+    values."""
+    if len(a) == 0:
+        return a.astype(np.int8)
+    lo, hi = int(a.min()), int(a.max())
+    for dt in (np.int8, np.int16, np.int32):
+        info = np.iinfo(dt)
+        if info.min <= lo and hi <= info.max:
+            return a.astype(dt)
+    return a.astype(np.int64)
+
+
+_TRITS = 3 ** np.arange(5)  # five values of -1, 0, 1 to a byte
+
+
+def _pack_small(r: np.ndarray) -> dict[str, np.ndarray]:
+    """Integers ``r``, mostly -1, 0 or 1: those five to a byte (base 3), the others by place
+    and value."""
+    t = np.clip(r, -1, 1) + 1
+    t = np.r_[t, np.zeros(-len(t) % 5, t.dtype)].reshape(-1, 5)
+    big = np.flatnonzero(np.abs(r) > 1)
+    return {"trits": (t @ _TRITS).astype(np.uint8), "big_at": _narrow_int(big),
+            "big": _narrow_int(r[big]), "n": np.int64(len(r))}
+
+
+def _unpack_small(a: dict[str, np.ndarray], prefix: str) -> np.ndarray:
+    trits = a[f"{prefix}trits"].astype(np.int64)
+    r = (trits[:, None] // _TRITS % 3 - 1).reshape(-1)[: int(a[f"{prefix}n"])]
+    r[a[f"{prefix}big_at"].astype(np.int64)] = a[f"{prefix}big"]
+    return r
+
+
+def _mm(values) -> np.ndarray:
+    """Metres -> the nearest integer millimetres (int64)."""
+    return np.rint(np.asarray(values, dtype=np.float64) * _MM_PER_M).astype(np.int64)
+
+
+def _pool_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the first row of each distinct ``key`` (N,) in order of first appearance, index (N,)
+    of each row's key in that order)."""
+    if len(key) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.argsort(key)
+    sk = key[order]
+    new = np.empty(len(sk), bool)
+    new[0] = True
+    np.not_equal(sk[1:], sk[:-1], out=new[1:])
+    del sk
+    first = np.minimum.reduceat(order, np.flatnonzero(new))  # each group's first row
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    index = np.empty(len(order), np.int64)
+    index[order] = rank[np.cumsum(new) - 1]
+    return np.sort(first), index
+
+
+def _point_pool(clouds: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray,
+                                                                      np.ndarray]:
+    """(origin (3,) int64: the chunk's lowest corner, pool (M, 3) int64: the distinct points
+    relative to it in order of first appearance, index (N,) of each point in the pool) of
+    ``clouds``: (sensor (3,) int64 mm, points (n, 3) integer mm relative to it) each."""
+    full = [(s, c) for s, c in clouds if len(c)]
+    if not full:
+        return np.zeros(3, np.int64), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    origin = np.min([s + c.min(axis=0) for s, c in full], axis=0)
+    span = int((np.max([s + c.max(axis=0) for s, c in full], axis=0) - origin).max())
+    if span >= 1 << _KEY_BITS:  # rows compared as rows
+        rel = np.concatenate([c + (s - origin) for s, c in full])
+        key = np.unique(rel, axis=0, return_inverse=True)[1].reshape(-1)
+        first, index = _pool_index(key)
+        return origin, rel[first], index
+    key = np.empty(sum(len(c) for _s, c in full), np.int64)  # one int64 per point
+    at = 0
+    for s, c in full:
+        rel = c + (s - origin)
+        key[at:at + len(c)] = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
+        at += len(c)
+    first, index = _pool_index(key)
+    k = key[first]
+    mask = (1 << _KEY_BITS) - 1
+    return origin, np.stack([k >> 2 * _KEY_BITS, k >> _KEY_BITS & mask, k & mask], 1), index
+
+
+def _cells(points: np.ndarray, sensor: np.ndarray, cell_m: float) -> np.ndarray:
+    """(N, 2) cells of a horizontal grid of ``cell_m`` squares centred on the sensor (the
+    analyser's planar cells, up to where a border falls) of ``points`` (N, 3, map frame, m)."""
+    return np.floor((points[:, :2] - sensor[:2]) / cell_m + 0.5).astype(np.int64)
+
+
+def _numbered(c: np.ndarray, lo: np.ndarray, size: np.ndarray) -> np.ndarray:
+    return (c[:, 0] - lo[0]) * size[1] + (c[:, 1] - lo[1])
+
+
+def _cloud_heights(q: np.ndarray, hq: np.ndarray, sensor: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A cloud's heights (``hq``, integer mm) as the residuals of a prediction from its
+    points (``q``, integer mm): the height above the ground of the point's cell, |z - ground|,
+    where the ground is the highest z - height in the cell (the analyser's heights are above
+    the ground of its own cell, so z - height is that ground to the millimetre, up or down by
+    the roundings; a point below the ground gives less), of the points not within a
+    millimetre of the cell's border (which the rounding may have moved out of the analyser's
+    cell) where the cell has any. The residuals are 0 or 1 but where a cell is not one of the
+    analyser's. Returns (lowest cell (2,), grid size (2,), ground (cells,) int64 mm,
+    residual (N,) int64)."""
+    x = (q[:, :2] / _MM_PER_M - sensor[:2]) / _HEIGHT_CELL_M + 0.5
+    c = np.floor(x).astype(np.int64)
+    lo = c.min(axis=0) if len(c) else np.zeros(2, np.int64)
+    size = c.max(axis=0) - lo + 1 if len(c) else np.zeros(2, np.int64)
+    cell = _numbered(c, lo, size)
+    x -= c
+    edge = 1.0 / (_HEIGHT_CELL_M * _MM_PER_M)  # a millimetre, in cells
+    inner = ((x > edge) & (x < 1.0 - edge)).all(axis=1)
+    g = q[:, 2] - hq
+    none = np.iinfo(np.int64).min
+    top, top_inner = np.full(int(size.prod()), none), np.full(int(size.prod()), none)
+    np.maximum.at(top, cell, g)
+    np.maximum.at(top_inner, cell[inner], g[inner])
+    ground = np.where(top_inner > none, top_inner, np.where(top > none, top, 0))
+    return lo, size, ground, hq - np.abs(q[:, 2] - ground[cell])
+
+
+def _terrain_parts(result: TerrainResult) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """A result's cloud points and heights (integer mm) and the heights' parts as stored
+    (:func:`_cloud_heights`)."""
+    p = np.asarray(result.cloud.points, np.float64).reshape(-1, 3)
+    h = np.asarray(result.cloud.height, np.float64).reshape(-1)
+    if not (np.isfinite(p).all() and np.isfinite(h).all()):
+        raise ValueError("terrain cloud points and heights must be finite to be stored")
+    q, hq = _mm(p), _mm(h)
+    return q, hq, _cloud_heights(q, hq, np.asarray(result.sensor_pose, np.float64)[:3, 3])
+
+
+def terrain_as_stored(result: TerrainResult, cost: CostParams) -> TerrainResult:
+    """``result`` as the terrain cache gives it back (what ``decode_terrain(encode_terrain(
+    [result]), cost)[0]`` gives, without the pool and the compression)."""
+    q, hq, _parts = _terrain_parts(result)
+    h = hq / _MM_PER_M
+    return TerrainResult(
+        stamp_ns=int(result.stamp_ns),
+        cloud=TerrainCloud(int(result.stamp_ns), result.cloud.frame_id, q / _MM_PER_M, h),
+        cost=geometric_cost(h, cost), sensor_pose=np.array(result.sensor_pose, np.float64),
+        deskewed=bool(result.deskewed), reset=bool(result.reset), n_points=int(result.n_points),
+        scan=None if result.scan is None
+        else np.array(result.scan, np.float32).reshape(-1, 3),
+    )  # fmt: skip
+
+
 def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
-    """Terrain results: points and heights as float32 (sub-0.1 mm at 1 km from the origin),
-    the sensor pose, flags and counts, and the registration's scan sample (float32 voxel
-    means; ``has_scan`` false where the result kept none). Cg is not stored: it is
-    ``geometric_cost`` of the height with the stage's own cost parameters, recomputed on
-    decoding."""
-    return _pack([
-        {"stamp_ns": np.int64(r.stamp_ns), "sensor_pose": np.asarray(r.sensor_pose, np.float64),
-         "deskewed": np.bool_(r.deskewed), "reset": np.bool_(r.reset),
-         "n_points": np.int64(r.n_points),
-         "points": np.asarray(r.cloud.points, np.float32).reshape(-1, 3),
-         "height": np.asarray(r.cloud.height, np.float32),
-         "has_scan": np.bool_(r.scan is not None),
-         "scan": (np.zeros((0, 3), np.float32) if r.scan is None
-                  else np.asarray(r.scan, np.float32).reshape(-1, 3))}
-        for r in results
-    ], ragged=("points", "height", "scan"))  # fmt: skip
+    """Terrain results of one chunk, compact (docs/cache.md): the terrain clouds' points as
+    the nearest integer millimetres of the map frame (at any distance from its origin), each
+    distinct point once per chunk (a pool relative to the chunk's lowest corner, in order of
+    first appearance) and each cloud as the deltas of its points' pool indices; heights in
+    the nearest integer millimetres (residuals of the stored point's height above a per-cell
+    ground, almost all -1, 0 or 1: :func:`_cloud_heights`);
+    the sensor pose, flags and counts; the registration's scan sample as it is (float32 voxel
+    means; ``has_scan`` false where the result kept none). Everything in one zstd-compressed
+    ``.npz`` (a uint8 array). Cg is not stored: it is ``geometric_cost`` of the height with
+    the stage's own cost parameters, recomputed on decoding. What decoding gives does not
+    depend on the chunk a result is in (:func:`terrain_as_stored`)."""
+    poses = np.array([np.asarray(r.sensor_pose, np.float64) for r in results]).reshape(-1, 4, 4)
+    clouds, parts = [], []  # the points relative to their sensor (int32 within 2,000 km)
+    for r, pose in zip(results, poses, strict=True):
+        q, _hq, part = _terrain_parts(r)
+        s = _mm(pose[:3, 3])
+        q -= s
+        fits = len(q) == 0 or np.abs(q).max() < 2**31
+        clouds.append((s, q.astype(np.int32) if fits else q))
+        parts.append(part)
+        del q
+    n = np.array([len(c) for _s, c in clouds], np.int64)
+    origin, pool, index = _point_pool(clouds)
+    del clouds
+    pool = pool.astype(np.int32 if pool.max(initial=0) < 2**31 else np.int64)
+    lo = np.array([x[0] for x in parts], np.int64).reshape(-1, 2)
+    size = np.array([x[1] for x in parts], np.int64).reshape(-1, 2)
+    grounds = [x[2] for x in parts]
+    residuals = [x[3] for x in parts]
+    scans = [np.zeros((0, 3), np.float32) if r.scan is None
+             else np.asarray(r.scan, np.float32).reshape(-1, 3) for r in results]
+    inner = {
+        "stamp_ns": np.array([r.stamp_ns for r in results], np.int64),
+        "sensor_pose": poses,
+        "deskewed": np.array([r.deskewed for r in results], bool),
+        "reset": np.array([r.reset for r in results], bool),
+        "n_points": np.array([r.n_points for r in results], np.int64),
+        "has_scan": np.array([r.scan is not None for r in results], bool),
+        "points__n": n, "origin_mm": origin, "pool_mm": _shuffled(pool.T),
+        "pool_dtype": np.array(pool.dtype.str),
+        "index_delta": _narrow_int(np.diff(index, prepend=0)),
+        "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
+        "ground_mm": _narrow_int(np.concatenate(grounds) if grounds else np.zeros(0, np.int64)),
+        **{f"height_residual_{k}": v for k, v in _pack_small(
+            np.concatenate(residuals) if residuals else np.zeros(0, np.int64)).items()},
+        "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
+        "scan__n": np.array([len(s) for s in scans], np.int64),
+    }  # fmt: skip
+    blob = zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(npz_bytes(inner))
+    return {_TERRAIN_PAYLOAD: np.frombuffer(blob, np.uint8)}
 
 
 def decode_terrain(arrays: dict[str, np.ndarray], cost: CostParams, frame_id: str = "map"
                    ) -> list[TerrainResult]:
+    raw = zstandard.ZstdDecompressor().decompress(arrays[_TERRAIN_PAYLOAD].tobytes())
+    with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    n, ns, poses = a["points__n"], a["scan__n"], a["sensor_pose"]
+    pool = _unshuffled(a["pool_mm"], np.dtype(str(a["pool_dtype"]))).reshape(3, -1).T
+    index = np.cumsum(a["index_delta"], dtype=np.int64)
+    ground = a["ground_mm"].astype(np.int64)
+    residual = _unpack_small(a, "height_residual_")
+    scan = _unshuffled(a["scan"], np.dtype(np.float32)).reshape(3, -1).T
+    cell_m, lo, size = float(a["height_cell_m"]), a["ground_lo"], a["ground_size"]
+    at = np.r_[0, np.cumsum(n)]
+    at_s = np.r_[0, np.cumsum(ns)]
+    at_g = np.r_[0, np.cumsum(size[:, 0] * size[:, 1])]
     out = []
-    for r in _unpack(arrays):
-        pts = r["points"].astype(np.float64)
-        h = r["height"].astype(np.float64)
+    for i in range(len(n)):
+        stamp = int(a["stamp_ns"][i])
+        q = pool[index[at[i]:at[i + 1]]] + a["origin_mm"]
+        p = q / _MM_PER_M
+        cell = _numbered(_cells(p, poses[i, :3, 3], cell_m), lo[i], size[i])
+        predicted = np.abs(q[:, 2] - ground[at_g[i]:at_g[i + 1]][cell])
+        h = (predicted + residual[at[i]:at[i + 1]]) / _MM_PER_M
         out.append(TerrainResult(
-            stamp_ns=int(r["stamp_ns"]), cloud=TerrainCloud(int(r["stamp_ns"]), frame_id, pts, h),
-            cost=geometric_cost(h, cost), sensor_pose=r["sensor_pose"],
-            deskewed=bool(r["deskewed"]), reset=bool(r["reset"]), n_points=int(r["n_points"]),
-            scan=r["scan"] if bool(r["has_scan"]) else None,
+            stamp_ns=stamp, cloud=TerrainCloud(stamp, frame_id, p, h),
+            cost=geometric_cost(h, cost), sensor_pose=poses[i],
+            deskewed=bool(a["deskewed"][i]), reset=bool(a["reset"][i]),
+            n_points=int(a["n_points"][i]),
+            scan=scan[at_s[i]:at_s[i + 1]].copy() if bool(a["has_scan"][i]) else None,
         ))  # fmt: skip
     return out
 
