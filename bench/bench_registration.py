@@ -16,7 +16,17 @@ the bench reports
   information, of all registered terrain clouds (each a rolling accumulation of seconds of
   scans placed by the drifting odometry, so it is smeared by the drift of its window whatever
   the registration does);
-* registration time per scan (ms, wall clock of ``run_registration_stage`` per cloud).
+* registration time per scan: the stage's wall clock per cloud (ms, ``run_registration_stage``,
+  with the voxel means, the map normals and the map update) and the matcher's CPU and wall
+  time per ICP run (``icp_refine``: the matcher itself, the correspondences, the degeneracy
+  projection and the checks; ms, one thread);
+* the 1-minute load average before and after each estimator (the machine is shared).
+
+Estimators: the Open3D ones (``point_to_plane`` is the default) and the other matchers of
+``RegistrationParams.matcher`` (small_gicp GICP / VGICP, KISS-ICP), each from the same odometry
+guess, source sample and target submap; all of them run on each recording one after the other
+in the same process, so their times are comparable (a matcher whose package is missing is
+left out with a note).
 
 Recordings: ``--recordings`` (files) or, by default, ``--generate``: the drift levels × routes ×
 durations below, simulated once into ``--data`` (minutes each on a small machine). The drift
@@ -25,25 +35,31 @@ random walks ×5 / ×20, the heading error integrated along the path (``yaw_abou
 heading bias of 0.5 / 2 deg/min. Cameras are reduced (64x36 at 1 Hz): the bench reads only the
 LiDAR and odometry.
 
-Usage: ``.venv/bin/python bench/bench_registration.py [--quick] [--recordings A.mcap ...]``;
-prints a table and writes ``bench/results/registration.json``.
+Usage: ``.venv/bin/python bench/bench_registration.py [--quick] [--recordings A.mcap ...]
+[--estimators NAME ...]``; prints a table (and a Markdown one per estimator and drive) and
+writes ``bench/results/registration.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from trailmap.evaluation.trajectory import evaluate_trajectory, lowest_per_cell, surface_error
+from trailmap.mapping import registration as registration_module
 from trailmap.mapping.global_map import VoxelPoints
+from trailmap.mapping.matchers import missing_package
 from trailmap.mapping.params import RegistrationParams
 from trailmap.mapping.registration import (
     run_registration_stage,
@@ -145,16 +161,41 @@ def load_terrain(recording: Path, cache_dir: Path) -> TerrainRun:
     return TerrainRun(recording.stem, results, base)
 
 
+@contextmanager
+def timed_matcher() -> Iterator[tuple[list[float], list[float]]]:
+    """CPU and wall seconds of each ``icp_refine`` call of the registration stage inside the
+    block (lists filled as it runs)."""
+    original = registration_module.icp_refine
+    cpu: list[float] = []
+    wall: list[float] = []
+
+    def timed(*args, **kwargs):
+        c, w = time.process_time(), time.perf_counter()
+        out = original(*args, **kwargs)
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+        return out
+
+    registration_module.icp_refine = timed
+    try:
+        yield cpu, wall
+    finally:
+        registration_module.icp_refine = original
+
+
 def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> dict:
     """Register ``run`` with ``params`` and evaluate against ``truth``."""
     corrections, times, regs = [], [], []
-    t_prev = time.perf_counter()
-    for reg in run_registration_stage(run.results, params):
-        now = time.perf_counter()
-        times.append(now - t_prev)
-        corrections.append(reg.correction)
-        regs.append(reg)
+    load_before = os.getloadavg()[0]
+    with timed_matcher() as (matcher_cpu, matcher_wall):
         t_prev = time.perf_counter()
+        for reg in run_registration_stage(run.results, params):
+            now = time.perf_counter()
+            times.append(now - t_prev)
+            corrections.append(reg.correction)
+            regs.append(reg)
+            t_prev = time.perf_counter()
+    load_after = os.getloadavg()[0]
     c = np.stack(corrections)
     poses = c @ run.base_poses
     stamps = np.array([r.stamp_ns for r in run.results], np.int64)
@@ -176,6 +217,10 @@ def evaluate(run: TerrainRun, truth, params: RegistrationParams, label: str) -> 
         "scans": len(regs),
         "ms_per_scan": 1000 * float(np.mean(ran)) if ran else 0.0,
         "ms_per_scan_p95": 1000 * float(np.percentile(ran, 95)) if ran else 0.0,
+        "matcher_cpu_ms": 1000 * float(np.mean(matcher_cpu)) if matcher_cpu else 0.0,
+        "matcher_wall_ms": 1000 * float(np.mean(matcher_wall)) if matcher_wall else 0.0,
+        "matcher_calls": len(matcher_cpu),
+        "load_1min": [round(load_before, 2), round(load_after, 2)],
         "warnings": systematic_correction_warnings(regs, run.base_poses),
         "lines": traj.lines() + surf.lines(),
     }
@@ -195,7 +240,41 @@ ESTIMATORS = {
     "point_to_point": RegistrationParams(estimator="point_to_point"),
     "point_to_plane": RegistrationParams(estimator="point_to_plane"),
     "gicp": RegistrationParams(estimator="gicp"),
+    # the other libraries, from the same guess, source and target as point_to_plane
+    "small_gicp_gicp": {"matcher": "small_gicp_gicp"},
+    "small_gicp_vgicp": {"matcher": "small_gicp_vgicp"},
+    "kiss_icp": {"matcher": "kiss_icp"},
 }
+LABELS = {"point_to_plane": "Open3D point-to-plane (default)",
+          "small_gicp_gicp": "small_gicp GICP", "small_gicp_vgicp": "small_gicp VGICP",
+          "kiss_icp": "KISS-ICP", "off": "odometry only"}
+
+
+def estimator_params(name: str) -> RegistrationParams | str:
+    """The parameters of estimator ``name``, or why it cannot run here (a missing package)."""
+    spec = ESTIMATORS[name]
+    if isinstance(spec, RegistrationParams):
+        return spec
+    reason = missing_package(spec["matcher"])
+    return reason if reason else RegistrationParams(**spec)
+
+
+def markdown(runs: dict[str, dict]) -> str:
+    """One Markdown row per drive and estimator: APE (m), surface median / p95 (cm), the
+    matcher's CPU ms per ICP run and the stage's wall ms per scan."""
+    lines = ["| drive | estimator | APE | surface median / p95 | matcher CPU per scan "
+             "| stage wall per scan |", "|---|---|---|---|---|---|"]
+    for drive, rows in runs.items():
+        name = drive.replace("_", " ", 1).replace("_", " s ×").replace("x", "", 1)
+        for est, r in rows.items():
+            ape = r["trajectory"]["ape_translation_m"]["mean"]
+            s = r["surface"]
+            cpu = f"{r['matcher_cpu_ms']:.1f} ms" if r["matcher_calls"] else ""
+            wall = f"{r['ms_per_scan']:.1f} ms" if r["matcher_calls"] else ""
+            lines.append(f"| {name} | {LABELS.get(est, est)} | {ape:.3f} m | "
+                         f"{100 * s['median_m']:.1f} / {100 * s['p95_m']:.1f} cm | {cpu} | "
+                         f"{wall} |")
+    return "\n".join(lines)
 
 
 def main() -> int:
@@ -205,8 +284,7 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=REPO / "out" / "bench_registration")
     ap.add_argument("--cache", type=Path, default=REPO / "out" / "bench_registration" / "cache")
     ap.add_argument("--estimators", nargs="*", choices=list(ESTIMATORS),
-                    default=["off", "point_to_point_paper", "point_to_plane_terrain",
-                             "point_to_point", "point_to_plane", "gicp"])
+                    default=list(ESTIMATORS))
     ap.add_argument("--out", type=Path, default=RESULTS / "registration.json")
     args = ap.parse_args()
 
@@ -218,13 +296,23 @@ def main() -> int:
         recordings = [generate(args.data, r, d, lv) for d in durations for lv in DRIFT
                       for r in routes]
     out: dict = {"machine": f"{platform.node()} ({platform.processor() or platform.machine()})",
-                 "note": "timings on a shared, loaded 2-core machine", "runs": {}, "figures": []}
+                 "cpus": os.cpu_count(), "load_1min_start": round(os.getloadavg()[0], 2),
+                 "note": "timings on a shared, loaded 2-core machine", "runs": {}, "figures": [],
+                 "skipped": {}}
+    params = {}
+    for name in args.estimators:
+        p = estimator_params(name)
+        if isinstance(p, str):
+            print(f"{name}: left out: {p}")
+            out["skipped"][name] = p
+        else:
+            params[name] = p
     for rec in recordings:
         truth = load_ground_truth(rec)
         run = load_terrain(rec, args.cache)
         rows = {}
-        for name in args.estimators:
-            rows[name] = evaluate(run, truth, ESTIMATORS[name], name)
+        for name, p in params.items():
+            rows[name] = evaluate(run, truth, p, name)
             r = rows[name]
             t, s, st = r["trajectory"], r["surface"], r["surface_terrain_clouds"]
             print(f"{rec.stem:>16} {name:>22}: APE {t['ape_translation_m']['mean']:.3f} m "
@@ -233,13 +321,20 @@ def main() -> int:
                   f"{t['rpe_translation_m']['mean']:.3f} m; surface median {s['median_m']:.3f}"
                   f" p95 {s['p95_m']:.3f} m (terrain clouds {st['median_m']:.3f} / "
                   f"{st['p95_m']:.3f}); {r['accepted']}/{r['scans']} accepted, "
-                  f"{r['ms_per_scan']:.1f} ms/scan", flush=True)
+                  f"{r['ms_per_scan']:.1f} ms/scan, matcher {r['matcher_cpu_ms']:.1f} CPU ms "
+                  f"/ {r['matcher_wall_ms']:.1f} wall ms; load {r['load_1min'][0]:.2f} → "
+                  f"{r['load_1min'][1]:.2f}", flush=True)
             for w in r["warnings"]:
                 print(f"{'':>34}warning: {w}")
         out["runs"][rec.stem] = rows
         out["figures"].extend(_figures(rec.stem, rows))
+        out["load_1min_end"] = round(os.getloadavg()[0], 2)
+        out["table_md"] = markdown(out["runs"])
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=1))  # after each recording: partial results
+    print(out.get("table_md", ""))
+    print(f"load average (1 min): {out['load_1min_start']} at the start, "
+          f"{out.get('load_1min_end')} at the end, {os.cpu_count()} CPUs")
     return 0
 
 
@@ -247,7 +342,8 @@ def _figures(name: str, rows: dict) -> list[dict]:
     """The issue's targets, per estimator against odometry only (``off``): drift-free (x1)
     surface median and p95 within +10 % of odometry's; drifted (x5, x20) APE (translation,
     mean) and surface median and p95 lowered by >= 30 %; time per scan <= 40 ms for the
-    default estimator (the others' times are information)."""
+    default estimator (the others' times are information); the matcher's CPU per ICP run
+    <= 10 ms for each."""
     if "off" not in rows:
         return []
     default = RegistrationParams().estimator
@@ -279,6 +375,9 @@ def _figures(name: str, rows: dict) -> list[dict]:
         figs.append({"metric": f"{name} {est} time per scan", "value": ms, "unit": "ms",
                      "target": "<= 40" if est == default else "(info)",
                      "ok": bool(ms <= 40) if est == default else None})
+        cpu = round(reg["matcher_cpu_ms"], 1)
+        figs.append({"metric": f"{name} {est} matcher CPU per scan", "value": cpu,
+                     "unit": "ms", "target": "<= 10", "ok": bool(cpu <= 10)})
     return figs
 
 

@@ -45,6 +45,8 @@ mapping:                         # build-map: association, ICP, global voxel map
   registration:                  # ICP of each keyframe's LiDAR sweep against the registered map
     enabled: true
     estimator: point_to_plane      # point_to_point (the paper's) | point_to_plane | gicp
+    matcher: open3d                # open3d (the estimator above) | small_gicp_gicp |
+                                   # small_gicp_vgicp | kiss_icp (the bench extra)
     source: scan                   # scan: the de-skewed sweep alone | terrain: the terrain cloud
     voxel_size_m: 0.4              # source and registration-map voxel means
     target_radius_m: 20.0        # global map near the robot used as the target

@@ -188,16 +188,21 @@ def _assert_same(a, b) -> None:
             np.testing.assert_array_equal(np.asarray(va), np.asarray(vb), err_msg=f.name)
 
 
-@pytest.mark.parametrize("estimator", ["point_to_plane", "gicp"])
-def test_registration_is_bit_for_bit_reproducible(sample_terrain, estimator):
+MATCHERS = ["small_gicp_gicp", "small_gicp_vgicp", "kiss_icp"]
+
+
+@pytest.mark.parametrize("setting", [{"estimator": "point_to_plane"}, {"estimator": "gicp"},
+                                     *({"matcher": m} for m in MATCHERS)])
+def test_registration_is_bit_for_bit_reproducible(sample_terrain, setting):
     """Open3D's parallel reductions would make two runs differ by ~1e-16 m per ICP call;
-    single-threaded, two runs on the same clouds give identical registrations, and a stage
-    restored from a snapshot (through npz bytes, as the cache stores it) continues exactly."""
+    single-threaded (every matcher), two runs on the same clouds give identical registrations,
+    and a stage restored from a snapshot (through npz bytes, as the cache stores it; with
+    KISS-ICP's adaptive threshold) continues exactly."""
     import io
 
     from trailmap.mapping.registration import RegistrationStage
 
-    params = RegistrationParams(estimator=estimator)
+    params = RegistrationParams(**setting)
     first = list(run_registration_stage(sample_terrain, params))
     second = list(run_registration_stage(sample_terrain, params))
     ran = [r for r in first if r.ran_icp]  # the keyframes: a sweep in between keeps its
@@ -262,3 +267,84 @@ def test_sparse_sweep_warning_only_where_the_gain_takes_a_noisy_step_whole():
     assert sparse_sweep_warnings(noisy, RegistrationParams(icp_sigma_xy_m=0.03)) == []
     assert sparse_sweep_warnings(noisy, RegistrationParams(enabled=False)) == []
     assert sparse_sweep_warnings(None, RegistrationParams()) == []
+
+
+@pytest.mark.parametrize("matcher", ["open3d", *MATCHERS])
+def test_each_matcher_recovers_a_known_offset_on_a_real_scan_pair(sample_terrain, matcher):
+    """Two consecutive sweeps of the small sample (map frame, 0.1 s apart, voxel means): the
+    second is registered onto the first as odometry placed it (correction C0: the pair's own
+    residual misalignment), and again after a known rigid offset of 12 cm and 1 deg of yaw
+    about the sensor; every matcher recovers the offset (C1 = C0 · offset) to within
+    2 cm at the sensor (and 0.3 deg)."""
+    from trailmap.mapping.global_map import voxel_means
+
+    params = RegistrationParams(matcher=matcher, min_constraint=0.0, voxel_size_m=0.2,
+                                max_iterations=100)
+    a, b = sample_terrain[20], sample_terrain[21]
+    sensor = b.sensor_pose[:3, 3]
+    about = np.eye(4)
+    about[:3, 3] = sensor
+    offset = about @ transform_from_rpy((0.1, -0.06, 0.03), 0.0, 0.0,
+                                        math.radians(1.0)) @ invert(about)
+    target = voxel_means(a.scan, params.voxel_size_m)
+    source = voxel_means(b.scan, params.voxel_size_m)
+    base = icp_refine(source, target, np.eye(4), params, centre=sensor)
+    reg = icp_refine(apply(invert(offset), source), target, np.eye(4), params, centre=sensor)
+    assert base.accepted and reg.accepted and reg.reason == "ok", reg.reason
+    assert base.correction_translation_m < 0.15  # the pair's own misalignment: centimetres
+    err = reg.correction @ invert(base.correction @ offset)
+    assert np.linalg.norm(apply(err, sensor[None])[0] - sensor) < 0.02  # at the sensor
+    assert rotation_deg(err) < 0.3
+    assert reg.fitness > 0.8 and np.isfinite(reg.rmse)
+
+
+def test_matcher_setting_is_validated(tmp_path):
+    from trailmap.config import load_config
+    from trailmap.errors import ConfigError
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("mapping:\n  registration:\n    matcher: kiss_icp\n")
+    assert load_config(cfg).mapping.registration.matcher == "kiss_icp"
+    assert RegistrationParams().matcher == "open3d"
+    cfg.write_text("mapping:\n  registration:\n    matcher: ndt\n")
+    with pytest.raises(ConfigError, match=r"mapping\.registration\.matcher"):
+        load_config(cfg)
+    cfg.write_text("mapping:\n  registration:\n    matcher_voxel_m: 0\n")
+    with pytest.raises(ConfigError, match=r"matcher_voxel_m"):
+        load_config(cfg)
+
+
+@pytest.mark.parametrize(("matcher", "dist"), [("small_gicp_vgicp", "small_gicp"),
+                                               ("kiss_icp", "kiss-icp")])
+def test_a_missing_matcher_package_is_one_error_line(tmp_path, monkeypatch, matcher, dist):
+    """Without the package (its import spec not found), choosing the matcher is one
+    ``error:`` line naming the extra to install, exit 2, no traceback; the other matchers and
+    the default still load."""
+    import importlib.util
+
+    from typer.testing import CliRunner
+
+    from trailmap.cli import app
+    from trailmap.mapping.matchers import MATCHER_PACKAGES, require
+
+    module = MATCHER_PACKAGES[matcher][0]
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == module else real(name, *a))
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"mapping:\n  registration:\n    matcher: {matcher}\n")
+    from .conftest import SAMPLES
+
+    res = CliRunner().invoke(app, ["build-map", str(SAMPLES / "small" / "trail_small.mcap"),
+                                   "--config", str(cfg),
+                                   "--out", str(tmp_path / "out")])
+    lines = res.output.strip().splitlines()
+    assert res.exit_code == 2, res.output
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.output
+    assert f"needs the {dist} package" in lines[0]
+    assert "trailmap[bench]" in lines[0] and "Traceback" not in res.output
+    from trailmap.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"trailmap\[bench\]"):
+        require(matcher)
+    assert RegistrationParams().matcher == "open3d"

@@ -253,7 +253,9 @@ def _interrupted(exc: KeyboardInterrupt) -> None:
 
 
 def _error_line(text: str) -> None:
-    console.print(f"[bold red]error:[/] {' '.join(text.split())}", highlight=False,
+    from rich.markup import escape  # the text is literal: 'trailmap[bench]' is no markup
+
+    console.print(f"[bold red]error:[/] {escape(' '.join(text.split()))}", highlight=False,
                   soft_wrap=True)
 
 

@@ -1,6 +1,9 @@
 """ICP estimators of the registration: one keyframe's source cloud refined onto a target cloud.
 
-Estimators (``RegistrationParams.estimator``): ``point_to_point`` (the paper's, Open3D
+Matchers (``RegistrationParams.matcher``): Open3D (default) or the libraries of
+:mod:`trailmap.mapping.matchers` (small_gicp GICP / VGICP, KISS-ICP), all from the same
+inputs to the same :class:`Registration`. Open3D's estimators
+(``RegistrationParams.estimator``): ``point_to_point`` (the paper's, Open3D
 ``registration_icp`` with E = 1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Open3D, with a
 robust kernel, against normals of the map) and ``gicp`` (Open3D
 ``registration_generalized_icp``). The terrain cloud is mostly ground: on open flat ground
@@ -256,41 +259,18 @@ def _project_step(initial: np.ndarray, result: np.ndarray, centre: np.ndarray,
     return out @ initial, int(keep_t.shape[1] + keep_r.shape[1]), share
 
 
-def icp_refine(
-    source: np.ndarray,
-    target: np.ndarray,
-    initial: np.ndarray | None = None,
-    params: RegistrationParams | None = None,
-    *,
-    stamp_ns: int = 0,
-    centre: np.ndarray | None = None,
-    target_normals: np.ndarray | None = None,
-) -> Registration:
-    """ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``initial`` (4x4, default identity)
-    with the estimator, degeneracy projection and plausibility checks of ``params``; rejected
-    → ``initial``. ``centre`` (3,): where correction sizes are measured and rotations are
-    taken about (the sensor; default: the source's mean), in the source's frame.
-    ``target_normals`` (M, 3): unit normals of ``target`` (default: estimated here)."""
+def _open3d_match(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, p: RegistrationParams,
+                  normals: np.ndarray | None) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """Open3D ICP (``p.estimator``) of ``src`` onto ``tgt`` (with unit ``normals``, needed by
+    point-to-plane) from ``init``: (4x4 result, fitness, inlier RMSE, (K, 2) correspondences
+    source index, target index)."""
     import open3d as o3d
 
-    p = params or RegistrationParams()
-    init = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64)
-    src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
-    tgt = np.asarray(target, dtype=np.float64).reshape(-1, 3)
-    src = src[np.isfinite(src).all(axis=1)]
-    ok = np.isfinite(tgt).all(axis=1)
-    tgt = tgt[ok]
-    if target_normals is not None:
-        target_normals = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)[ok]
-    if len(src) < p.min_points or len(tgt) < p.min_points:
-        return keep_initial(stamp_ns, init, "too few points", len(src), len(tgt), centre=centre)
     reg = o3d.pipelines.registration
     s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
     t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
-    need_normals = p.estimator == "point_to_plane" or p.min_constraint > 0
-    if need_normals:
-        t.normals = o3d.utility.Vector3dVector(
-            estimate_normals(tgt, p) if target_normals is None else target_normals)
+    if normals is not None:
+        t.normals = o3d.utility.Vector3dVector(normals)
     criteria = reg.ICPConvergenceCriteria(relative_fitness=p.convergence,
                                           relative_rmse=p.convergence,
                                           max_iteration=p.max_iterations)
@@ -306,19 +286,79 @@ def icp_refine(
             res = reg.registration_generalized_icp(
                 s, t, p.max_correspondence_m, init,
                 reg.TransformationEstimationForGeneralizedICP(1e-3, _kernel(p)), criteria)
-    icp = np.asarray(res.transformation, dtype=np.float64).copy()
-    fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+    corr = np.asarray(res.correspondence_set, dtype=np.int64).reshape(-1, 2)
+    return (np.asarray(res.transformation, dtype=np.float64).copy(), float(res.fitness),
+            float(res.inlier_rmse), corr)
+
+
+def _nearest_correspondences(src: np.ndarray, tgt: np.ndarray, result: np.ndarray,
+                             d_max: float) -> tuple[float, float, np.ndarray]:
+    """Open3D's fitness, inlier RMSE and correspondence set of ``result``, for a matcher that
+    reports none: each source point (moved by ``result``) paired with its nearest target point
+    within ``d_max`` (m)."""
+    if not np.isfinite(result).all():
+        return 0.0, 0.0, np.empty((0, 2), np.int64)
+    d, j = cKDTree(tgt).query(apply(result, src), k=1, distance_upper_bound=d_max)
+    ok = np.isfinite(d)
+    corr = np.c_[np.flatnonzero(ok), j[ok]].astype(np.int64)
+    rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else 0.0
+    return float(ok.mean()), rmse, corr
+
+
+def icp_refine(
+    source: np.ndarray,
+    target: np.ndarray,
+    initial: np.ndarray | None = None,
+    params: RegistrationParams | None = None,
+    *,
+    stamp_ns: int = 0,
+    centre: np.ndarray | None = None,
+    target_normals: np.ndarray | None = None,
+    kiss_sigma_m: float | None = None,
+) -> Registration:
+    """ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``initial`` (4x4, default identity)
+    with the matcher (``params.matcher``; Open3D: its ``estimator``), degeneracy projection and
+    plausibility checks of ``params``; rejected → ``initial``. ``centre`` (3,): where
+    correction sizes are measured and rotations are taken about (the sensor; default: the
+    source's mean), in the source's frame. ``target_normals`` (M, 3): unit normals of
+    ``target`` (default: estimated here). ``kiss_sigma_m``: the ``kiss_icp`` matcher's
+    adaptive threshold σ (m; default: :class:`~trailmap.mapping.matchers.KissThreshold`'s
+    initial one)."""
+    p = params or RegistrationParams()
+    init = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64)
+    src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
+    tgt = np.asarray(target, dtype=np.float64).reshape(-1, 3)
+    src = src[np.isfinite(src).all(axis=1)]
+    ok = np.isfinite(tgt).all(axis=1)
+    tgt = tgt[ok]
+    if target_normals is not None:
+        target_normals = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)[ok]
+    if len(src) < p.min_points or len(tgt) < p.min_points:
+        return keep_initial(stamp_ns, init, "too few points", len(src), len(tgt), centre=centre)
+    normals = None
+    if p.needs_normals:
+        normals = estimate_normals(tgt, p) if target_normals is None else target_normals
+    if p.matcher == "open3d":
+        icp, fitness, rmse, corr = _open3d_match(src, tgt, init, p, normals)
+    else:
+        from trailmap.mapping import matchers
+
+        if p.matcher == "kiss_icp":
+            sigma = (matchers.KissThreshold(p).sigma if kiss_sigma_m is None
+                     else kiss_sigma_m)
+            icp = matchers.kiss_icp_match(src, tgt, init, p, sigma)
+        else:
+            icp = matchers.small_gicp_match(src, tgt, init, p)
+        fitness, rmse, corr = _nearest_correspondences(src, tgt, icp, p.max_correspondence_m)
     centre = src.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64)
     dofs, share, sigma = 6, np.ones(6), np.full(6, np.inf)
-    if np.isfinite(icp).all() and need_normals:
-        corr = np.asarray(res.correspondence_set, dtype=np.int64).reshape(-1, 2)
-        if len(corr) >= p.min_points:
-            normals = np.asarray(t.normals)[corr[:, 1]]
-            pts = apply(icp, src[corr[:, 0]])
-            at = apply(init, centre[None])[0]
-            sigma = icp_sigma(pts, tgt[corr[:, 1]], normals, at)
-            if p.min_constraint > 0:
-                icp, dofs, share = _project_step(init, icp, at, pts, normals, p.min_constraint)
+    if np.isfinite(icp).all() and normals is not None and len(corr) >= p.min_points:
+        at_normals = normals[corr[:, 1]]
+        pts = apply(icp, src[corr[:, 0]])
+        at = apply(init, centre[None])[0]
+        sigma = icp_sigma(pts, tgt[corr[:, 1]], at_normals, at)
+        if p.min_constraint > 0:
+            icp, dofs, share = _project_step(init, icp, at, pts, at_normals, p.min_constraint)
     out = Registration(int(stamp_ns), icp, init.copy(), icp, fitness, rmse, True, "ok",
                        len(src), len(tgt), centre=centre, constrained=dofs, axes=share,
                        sigma=sigma)

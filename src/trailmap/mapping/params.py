@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from trailmap.classes import CLASS_NAMES, UNKNOWN
 from trailmap.settings import Settings
@@ -75,6 +75,14 @@ class RegistrationParams(_Params):
     ``estimator``: ``point_to_point`` (the paper's: Open3D ICP minimising
     1/N Σ |p_i − (R q_i + t)|²), ``point_to_plane`` (Σ ((R q_i + t − p_i)·n_i)² against the
     map's normals) or ``gicp`` (Open3D generalized ICP, plane-to-plane covariances).
+    ``matcher``: the library that refines the guess — ``open3d`` (the ``estimator`` above),
+    ``small_gicp_gicp`` / ``small_gicp_vgicp`` (small_gicp's GICP / VGICP, plane-to-plane
+    covariances of ``normal_max_nn`` neighbours, VGICP voxels of ``matcher_voxel_m``) or
+    ``kiss_icp`` (KISS-ICP's point-to-point ICP with its adaptive threshold against its voxel
+    hash map: voxels of ``matcher_voxel_m``, at most ``kiss_points_per_voxel`` points each);
+    all take the same source, target and odometry guess, and their results pass the same
+    degeneracy projection and checks (:mod:`trailmap.mapping.matchers`; small_gicp and kiss-icp
+    are the ``bench`` extra).
     ``source``: what is registered — ``scan``, the keyframe's de-skewed LiDAR sweep (voxel means
     at ``source_voxel_m`` of its points ``source_min_range_m`` to ``source_max_range_m`` from the
     sensor, kept by the terrain stage), or ``terrain``, the terrain analyser's rolling cloud.
@@ -118,6 +126,9 @@ class RegistrationParams(_Params):
 
     enabled: bool = True
     estimator: Literal["point_to_point", "point_to_plane", "gicp"] = "point_to_plane"
+    matcher: Literal["open3d", "small_gicp_gicp", "small_gicp_vgicp", "kiss_icp"] = "open3d"
+    matcher_voxel_m: float = Field(0.8, gt=0.0)
+    kiss_points_per_voxel: int = Field(20, ge=1)
     source: Literal["scan", "terrain"] = "scan"
     source_voxel_m: float = Field(0.2, gt=0.0)
     source_min_range_m: float = Field(1.0, ge=0.0)
@@ -155,6 +166,23 @@ class RegistrationParams(_Params):
     def sigma_yaw_deg(self) -> float:
         """σ of the gain in yaw (deg): ``icp_sigma_yaw_deg``, or ``icp_sigma_deg`` when None."""
         return self.icp_sigma_deg if self.icp_sigma_yaw_deg is None else self.icp_sigma_yaw_deg
+
+    @property
+    def needs_normals(self) -> bool:
+        """Whether the target's normals are needed: Open3D point-to-plane, or the degeneracy
+        projection (``min_constraint`` > 0)."""
+        return ((self.matcher == "open3d" and self.estimator == "point_to_plane")
+                or self.min_constraint > 0)
+
+    @field_validator("matcher")
+    @classmethod
+    def _matcher_installed(cls, value: str) -> str:
+        from trailmap.mapping.matchers import missing_package
+
+        reason = missing_package(value)
+        if reason is not None:
+            raise ValueError(reason)
+        return value
 
     @model_validator(mode="after")
     def _source_range(self) -> RegistrationParams:

@@ -40,6 +40,7 @@ from trailmap.mapping.icp import (
     step_to_twist,
     twist_to_step,
 )
+from trailmap.mapping.matchers import KissThreshold
 from trailmap.mapping.params import RegistrationParams
 from trailmap.records import ScanSample, TerrainResult
 
@@ -154,6 +155,7 @@ class RegistrationStage:
         self.reg_map = VoxelPoints(self.params.voxel_size_m)
         self.gain = _AdaptiveGain(self.params)
         self.normals = _NormalCache(self.params)
+        self.kiss = KissThreshold(self.params)  # the kiss_icp matcher's adaptive threshold
         self.prev: Registration | None = None
         self.keyframe: np.ndarray | None = None  # sensor pose (odometry) of the last ICP
 
@@ -193,13 +195,14 @@ class RegistrationStage:
         else:
             self.keyframe = sensor_pose
             at = apply(initial, sensor[None])[0]
-            if p.estimator == "point_to_plane" or p.min_constraint > 0:
+            if p.needs_normals:
                 target, target_normals = self.normals.target(self.reg_map, at, stamp)
             else:
                 target, target_normals = self.reg_map.within(at, p.target_radius_m), None
             reg = icp_refine(src, target, initial, p, stamp_ns=stamp, centre=sensor,
-                             target_normals=target_normals)
+                             target_normals=target_normals, kiss_sigma_m=self.kiss.sigma)
             if reg.accepted:
+                self.kiss.update(reg.step_translation_m, reg.step_rotation_deg)
                 reg = self.gain.update(reg)
         if p.enabled:
             self.reg_map.add(apply(reg.correction, src))
@@ -211,6 +214,8 @@ class RegistrationStage:
         out = {f"map.{k}": v for k, v in self.reg_map.state().items()}
         out.update({f"gain.{k}": v for k, v in self.gain.state().items()})
         out.update({f"normals.{k}": v for k, v in self.normals.state().items()})
+        if self.params.matcher == "kiss_icp":
+            out.update({f"kiss.{k}": v for k, v in self.kiss.state().items()})
         if self.keyframe is not None:
             out["keyframe"] = self.keyframe
         if self.prev is not None:
@@ -225,6 +230,7 @@ class RegistrationStage:
         self.reg_map.restore(part("map."))
         self.gain.restore(part("gain."))
         self.normals.restore(part("normals."))
+        self.kiss.restore(part("kiss."))
         self.keyframe = (np.asarray(state["keyframe"], np.float64).reshape(4, 4)
                          if "keyframe" in state else None)
         prev = part("prev.")
