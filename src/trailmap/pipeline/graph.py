@@ -222,6 +222,15 @@ def _terrain_parts(cfg: PipelineConfig, inputs: KeyInputs) -> dict[str, Any]:
             "deskew": inputs.deskew, "scan_sample": dataclasses.asdict(scan_sample(cfg))}
 
 
+def _registration_parts(cfg: PipelineConfig, _inputs: KeyInputs) -> dict[str, Any]:
+    """The registration settings; those of the other matchers do not enter with Open3D's
+    (they do not change its result, so such a build keys as before they existed)."""
+    reg = cfg.mapping.registration
+    unused = set() if reg.matcher != "open3d" else {
+        "matcher", "matcher_voxel_m", "kiss_points_per_voxel"}
+    return {"registration": reg.model_dump(mode="json", exclude=unused)}
+
+
 def _map_parts(cfg: PipelineConfig, inputs: KeyInputs) -> dict[str, Any]:
     mp = cfg.mapping
     return {"semantic_cost": mp.semantic_cost, "voxel_size_m": mp.voxel_size_m,
@@ -254,8 +263,7 @@ GRAPH = StageGraph([
         "registration", 5, "every scan's terrain result -> ICP corrections",
         Codec(codecs.encode_registrations, codecs.decode_registrations), "scans",
         upstream=("terrain",), config=("mapping.registration",),
-        key_parts=lambda cfg, _i: {"registration": cfg.mapping.registration},
-        chunk_items=256, chunked=True, stateful=True),
+        key_parts=_registration_parts, chunk_items=256, chunked=True, stateful=True),
     StageDecl(
         "map", 1, "fused keyframes x corrections x Cs table -> global voxel map",
         Codec(codecs.encode_map, codecs.decode_map), "map",
