@@ -8,7 +8,8 @@ every matcher (:mod:`trailmap.mapping.icp`).
 
 * ``small_gicp_gicp`` / ``small_gicp_vgicp``: small_gicp's GICP (k-d tree correspondences of
   per-point covariances) and VGICP (Gaussian voxel map of the target, voxel
-  ``matcher_voxel_m``), covariances from ``normal_max_nn`` neighbours, one thread (the sums are
+  ``matcher_voxel_m``), covariances from ``gicp_neighbors`` neighbours (small_gicp's
+  ``preprocess_points`` default: 10), one thread (the sums are
   then in a fixed order: reproducible bit for bit).
 * ``kiss_icp``: KISS-ICP's point-to-point ICP against its voxel hash map (voxel
   ``matcher_voxel_m``, built from the target submap) with its adaptive threshold σ
@@ -69,7 +70,7 @@ def small_gicp_match(source: np.ndarray, target: np.ndarray, initial: np.ndarray
     sg = require(p.matcher)
     src = sg.PointCloud(source)
     tgt = sg.PointCloud(target)
-    k = p.normal_max_nn
+    k = p.gicp_neighbors
     sg.estimate_covariances(src, num_neighbors=k, num_threads=1)
     common = dict(max_correspondence_distance=p.max_correspondence_m, num_threads=1,
                   max_iterations=p.max_iterations)

@@ -77,7 +77,7 @@ class RegistrationParams(_Params):
     map's normals) or ``gicp`` (Open3D generalized ICP, plane-to-plane covariances).
     ``matcher``: the library that refines the guess — ``open3d`` (the ``estimator`` above),
     ``small_gicp_gicp`` / ``small_gicp_vgicp`` (small_gicp's GICP / VGICP, plane-to-plane
-    covariances of ``normal_max_nn`` neighbours, VGICP voxels of ``matcher_voxel_m``) or
+    covariances of ``gicp_neighbors`` neighbours, VGICP voxels of ``matcher_voxel_m``) or
     ``kiss_icp`` (KISS-ICP's point-to-point ICP with its adaptive threshold against its voxel
     hash map: voxels of ``matcher_voxel_m``, at most ``kiss_points_per_voxel`` points each);
     all take the same source, target and odometry guess, and their results pass the same
@@ -128,6 +128,7 @@ class RegistrationParams(_Params):
     estimator: Literal["point_to_point", "point_to_plane", "gicp"] = "point_to_plane"
     matcher: Literal["open3d", "small_gicp_gicp", "small_gicp_vgicp", "kiss_icp"] = "open3d"
     matcher_voxel_m: float = Field(0.8, gt=0.0)
+    gicp_neighbors: int = Field(10, ge=5)
     kiss_points_per_voxel: int = Field(20, ge=1)
     source: Literal["scan", "terrain"] = "scan"
     source_voxel_m: float = Field(0.2, gt=0.0)

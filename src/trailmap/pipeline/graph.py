@@ -227,7 +227,7 @@ def _registration_parts(cfg: PipelineConfig, _inputs: KeyInputs) -> dict[str, An
     (they do not change its result, so such a build keys as before they existed)."""
     reg = cfg.mapping.registration
     unused = set() if reg.matcher != "open3d" else {
-        "matcher", "matcher_voxel_m", "kiss_points_per_voxel"}
+        "matcher", "matcher_voxel_m", "gicp_neighbors", "kiss_points_per_voxel"}
     return {"registration": reg.model_dump(mode="json", exclude=unused)}
 
 
