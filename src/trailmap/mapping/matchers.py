@@ -29,30 +29,10 @@ from types import ModuleType
 import numpy as np
 
 from trailmap.errors import ConfigError
-from trailmap.mapping.params import RegistrationParams
+from trailmap.mapping.params import MATCHER_PACKAGES, RegistrationParams, missing_package
 
 __all__ = ["MATCHER_PACKAGES", "KissThreshold", "kiss_icp_match", "missing_package",
            "require", "small_gicp_match"]
-
-# matcher -> (import name, distribution name)
-MATCHER_PACKAGES = {
-    "small_gicp_gicp": ("small_gicp", "small_gicp"),
-    "small_gicp_vgicp": ("small_gicp", "small_gicp"),
-    "kiss_icp": ("kiss_icp", "kiss-icp"),
-}
-
-
-def missing_package(matcher: str) -> str | None:
-    """The one-line reason ``matcher`` cannot run here (its package is not installed), or None
-    (found without importing it)."""
-    if matcher not in MATCHER_PACKAGES:
-        return None
-    module, dist = MATCHER_PACKAGES[matcher]
-    if importlib.util.find_spec(module) is not None:
-        return None
-    return (f"the {matcher} matcher needs the {dist} package, which is not installed "
-            f"(pip install 'trailmap[bench]', or mapping.registration.matcher: open3d)")
-
 
 def require(matcher: str) -> ModuleType:
     """The package of ``matcher``, imported; a :class:`ConfigError` naming what to install
@@ -124,15 +104,15 @@ def kiss_icp_match(source: np.ndarray, target: np.ndarray, initial: np.ndarray,
     ``initial``, correspondences within 3·``sigma`` (m), kernel ``sigma``; returns the 4x4
     result (map frame)."""
     require("kiss_icp")
-    from kiss_icp.pybind import kiss_icp_pybind as kiss
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration
 
-    voxels = kiss._VoxelHashMap(voxel_size=p.matcher_voxel_m,
-                                max_distance=p.target_radius_m + p.source_max_range_m,
-                                max_points_per_voxel=p.kiss_points_per_voxel)
-    voxels._add_points(kiss._Vector3dVector(target))
-    icp = kiss._Registration(max_num_iterations=p.max_iterations,
-                             convergence_criterion=p.convergence, max_num_threads=1)
-    out = icp._align_points_to_map(points=kiss._Vector3dVector(source), voxel_map=voxels,
-                                   initial_guess=initial,
-                                   max_correspondance_distance=3.0 * sigma, kernel=sigma)
+    voxels = VoxelHashMap(voxel_size=p.matcher_voxel_m,
+                          max_distance=p.target_radius_m + p.source_max_range_m,
+                          max_points_per_voxel=p.kiss_points_per_voxel)
+    voxels.add_points(target)
+    icp = Registration(max_num_iterations=p.max_iterations,
+                       convergence_criterion=p.convergence, max_num_threads=1)
+    out = icp.align_points_to_map(points=source, voxel_map=voxels, initial_guess=initial,
+                                  max_correspondance_distance=3.0 * sigma, kernel=sigma)
     return np.asarray(out, dtype=np.float64).copy()

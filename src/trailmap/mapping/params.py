@@ -6,6 +6,7 @@ Units: metres, seconds, degrees where a name says ``_deg``. Costs lie in [0, 1] 
 
 from __future__ import annotations
 
+import importlib.util
 from typing import Literal
 
 import numpy as np
@@ -63,6 +64,27 @@ class AssociationParams(_Params):
     max_pair_dt_s: float = Field(0.1, ge=0.0)
     unmatched: Literal["drop", "fill"] = "drop"
     unmatched_geometric_cost: float = Field(0.5, ge=0.0, le=1.0)
+
+
+# matcher -> (import name, distribution name)
+MATCHER_PACKAGES = {
+    "small_gicp_gicp": ("small_gicp", "small_gicp"),
+    "small_gicp_vgicp": ("small_gicp", "small_gicp"),
+    "kiss_icp": ("kiss_icp", "kiss-icp"),
+}
+
+
+def missing_package(matcher: str) -> str | None:
+    """The one-line reason ``matcher`` cannot run here (its package is not installed), or None
+    (found without importing it)."""
+    if matcher not in MATCHER_PACKAGES:
+        return None
+    module, dist = MATCHER_PACKAGES[matcher]
+    if importlib.util.find_spec(module) is not None:
+        return None
+    return (f"the {matcher} matcher needs the {dist} package, which is not installed "
+            f"(pip install 'trailmap[bench]', or mapping.registration.matcher: open3d)")
+
 
 
 class RegistrationParams(_Params):
@@ -178,8 +200,6 @@ class RegistrationParams(_Params):
     @field_validator("matcher")
     @classmethod
     def _matcher_installed(cls, value: str) -> str:
-        from trailmap.mapping.matchers import missing_package
-
         reason = missing_package(value)
         if reason is not None:
             raise ValueError(reason)
