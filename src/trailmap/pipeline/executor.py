@@ -5,8 +5,9 @@ is opened, so that slow set-up (a model's load, a worker's imports) overlaps the
 and trajectory reads. ``run(ctx, log, keys, stages, deskew=)`` then produces the outputs of
 ``stages`` (a prefix of :data:`~trailmap.pipeline.graph.GRAPH`'s sensor-to-map stages:
 ``("terrain",)`` for ``trailmap terrain``, all of perception ... map for ``build-map``) for
-the keys it is given, reading and writing the stage cache of ``ctx`` and counting in
-``ctx.counters``; it returns a :class:`GraphOutputs`. An executor decides only where and in
+the keys it is given, reading and writing the stage cache of ``ctx`` (holding the writer
+locks of those stages' entries, :meth:`RunContext.writing`, while it may write them) and
+counting in ``ctx.counters``; it returns a :class:`GraphOutputs`. An executor decides only where and in
 which order the stage runs of :mod:`trailmap.pipeline.stage_runs` are fed: the keys
 (:mod:`~trailmap.pipeline.keys`), the declarations (:mod:`~trailmap.pipeline.graph`), the
 codecs and the stages themselves are not its business, and the cache entries it writes are
@@ -113,8 +114,29 @@ class LocalExecutor:
 
     def run(self, ctx: RunContext, log: OpenedLog, keys: Mapping[str, str],
             stages: Collection[str], *, deskew: bool | None = None) -> GraphOutputs:
+        """The outputs of ``stages``, holding the writer locks of their entries (a build of
+        the same log in another process waits, then reads what this one wrote); a segmenter
+        that perception will need is loaded first, so that a bad model fails before the
+        cache is touched."""
         self.ctx = ctx
         keys = dict(keys)
+        if ("perception" in stages and isinstance(self._segmenter, Future)
+                and ctx.done("perception", keys["perception"]) is None):
+            self._load_segmenter(log)
+        with ctx.writing(keys, stages):
+            return self._run(log, keys, stages, deskew)
+
+    def _load_segmenter(self, lg: OpenedLog) -> None:
+        """Wait for the segmenter's load, reading the trajectory meanwhile (its memo is held
+        until the model is known to load, so a bad model leaves nothing in the cache)."""
+        lg.hold_memo = True
+        _ = lg.trajectory
+        self._segmenter = self._segmenter.result()
+        lg.save_memo()
+
+    def _run(self, log: OpenedLog, keys: dict[str, str], stages: Collection[str],
+             deskew: bool | None) -> GraphOutputs:
+        ctx = self.ctx
         sensor = tuple(s for s in ("perception", "terrain") if s in stages)
         out = GraphOutputs()
         self._verify_reads(keys, stages)
@@ -198,12 +220,7 @@ class LocalExecutor:
         if not pending:
             return summaries
         if "perception" in pending and isinstance(self._segmenter, Future):
-            # the trajectory is read while the model loads; a bad model is raised before
-            # anything is written to the cache
-            lg.hold_memo = True
-            _ = lg.trajectory
-            self._segmenter = self._segmenter.result()
-            lg.save_memo()
+            self._load_segmenter(lg)
         todo = {stage: self.ctx.entry(stage, keys[stage], lg.reader.name, lg.reader.duration_s)
                 for stage in pending}
         trajectory = lg.trajectory

@@ -58,8 +58,7 @@ def build_map(
                       pose_source, lidar_model)
     with lg.reader:
         keys = graph_keys(ctx.graph, cfg, lg.key_inputs(None), BUILD_STAGES)
-        with ctx.writing(keys, BUILD_STAGES):
-            run = executor.run(ctx, lg, keys, BUILD_STAGES)
+        run = executor.run(ctx, lg, keys, BUILD_STAGES)
         odometry = lg.trajectory if truth is not None else None
     regs, tmap, stats = run.registrations, run.map, run.map_stats
     assert regs is not None and tmap is not None and stats is not None and run.fusion

@@ -48,9 +48,7 @@ def terrain(
                       lidar_model)
     with lg.reader:
         keys = graph_keys(ctx.graph, cfg, lg.key_inputs(deskew), ("terrain",))
-        with ctx.writing(keys, ("terrain",)):
-            run = executor.run(ctx, lg, keys, ("terrain",), deskew=deskew)
-        summary = run.summaries["terrain"]
+        summary = executor.run(ctx, lg, keys, ("terrain",), deskew=deskew).summaries["terrain"]
         trajectory = lg.trajectory
     entry = ctx.cache.entry("terrain", keys["terrain"])
     threshold = cfg.terrain.cost.threshold
