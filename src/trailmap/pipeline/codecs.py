@@ -14,7 +14,6 @@ import numpy as np
 import zstandard
 
 from trailmap.mapping.registration import Registration
-from trailmap.pipeline.memo import npz_bytes
 from trailmap.records import MM_PER_M as _MM_PER_M
 from trailmap.records import TerrainResult
 from trailmap.terrain.cost import geometric_cost
@@ -112,21 +111,29 @@ def _narrow_int(a: np.ndarray) -> np.ndarray:
     for dt in (np.int8, np.int16, np.int32):
         info = np.iinfo(dt)
         if info.min <= lo and hi <= info.max:
-            return a.astype(dt)
-    return a.astype(np.int64)
+            return a.astype(dt, copy=False)
+    return a.astype(np.int64, copy=False)
 
 
 _TRITS = 3 ** np.arange(5)  # five values of -1, 0, 1 to a byte
 
 
-def _pack_small(r: np.ndarray) -> dict[str, np.ndarray]:
-    """Integers ``r``, mostly -1, 0 or 1: those five to a byte (base 3), the others by place
-    and value."""
-    t = np.clip(r, -1, 1) + 1
-    t = np.r_[t, np.zeros(-len(t) % 5, t.dtype)].reshape(-1, 5)
-    big = np.flatnonzero(np.abs(r) > 1)
-    return {"trits": (t @ _TRITS).astype(np.uint8), "big_at": _narrow_int(big),
-            "big": _narrow_int(r[big]), "n": np.int64(len(r))}
+def _pack_small(parts: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+    """Integers (``parts`` one after the other), mostly -1, 0 or 1: those five to a byte
+    (base 3), the others by place and value."""
+    n = sum(len(r) for r in parts)
+    t = np.zeros(n + (-n % 5), np.uint8)
+    big_at, big = [np.zeros(0, np.int64)], [np.zeros(0, np.int8)]
+    at = 0
+    for r in parts:
+        np.add(np.clip(r, -1, 1), 1, out=t[at:at + len(r)], casting="unsafe")
+        b = np.flatnonzero((r < -1) | (r > 1))
+        big_at.append(b + at)
+        big.append(r[b])
+        at += len(r)
+    return {"trits": (t.reshape(-1, 5) @ _TRITS).astype(np.uint8),
+            "big_at": _narrow_int(np.concatenate(big_at)),
+            "big": _narrow_int(np.concatenate(big)), "n": np.int64(n)}
 
 
 def _unpack_small(a: dict[str, np.ndarray], prefix: str) -> np.ndarray:
@@ -160,31 +167,63 @@ def _pool_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.sort(first), index
 
 
-def _point_pool(clouds: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray,
-                                                                      np.ndarray]:
-    """(origin (3,) int64: the chunk's lowest corner, pool (M, 3) int64: the distinct points
-    relative to it in order of first appearance, index (N,) of each point in the pool) of
-    ``clouds``: (sensor (3,) int64 mm, points (n, 3) integer mm relative to it) each."""
-    full = [(s, c) for s, c in clouds if len(c)]
-    if not full:
-        return np.zeros(3, np.int64), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
-    origin = np.min([s + c.min(axis=0) for s, c in full], axis=0)
-    span = int((np.max([s + c.max(axis=0) for s, c in full], axis=0) - origin).max())
-    if span >= 1 << _KEY_BITS:  # rows compared as rows
-        rel = np.concatenate([c + (s - origin) for s, c in full])
+class _Pool:
+    """The distinct points of a chunk's clouds in order of first appearance, built cloud by
+    cloud (no whole-chunk temporaries): :meth:`add` takes a cloud's points (n, 3) as integer
+    mm relative to the chunk's lowest corner and returns each point's index in the pool."""
+
+    def __init__(self) -> None:
+        self.keys = np.zeros(0, np.int64)  # the pool's packed keys, sorted
+        self.ids = np.zeros(0, np.int64)  # their pool indices
+        self.parts: list[np.ndarray] = []  # the pool's keys in order of first appearance
+        self.size = 0
+        self.rows: list[np.ndarray] = []  # chunks too wide for packed keys: the clouds as rows
+
+    def add(self, rel: np.ndarray, wide: bool) -> np.ndarray | None:
+        if wide:
+            self.rows.append(rel)
+            return None
+        key = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
+        order = np.argsort(key)
+        key = key[order]
+        pos = np.searchsorted(self.keys, key)  # the points already in the pool
+        hit = pos < len(self.keys)
+        hit[hit] = self.keys[pos[hit]] == key[hit]
+        index = np.empty(len(key), np.int64)  # of the sorted keys
+        index[hit] = self.ids[pos[hit]]
+        miss = np.flatnonzero(~hit)
+        if len(miss):  # the new points, numbered in order of first appearance
+            new = key[miss]
+            start = np.empty(len(new), bool)
+            start[0] = True
+            np.not_equal(new[1:], new[:-1], out=start[1:])
+            starts = np.flatnonzero(start)
+            appear = np.argsort(np.minimum.reduceat(order[miss], starts))
+            ids = np.empty(len(starts), np.int64)
+            ids[appear] = self.size + np.arange(len(starts))
+            index[miss] = ids[np.cumsum(start) - 1]
+            self.size += len(starts)
+            self.parts.append(new[starts][appear])
+            self.keys = np.insert(self.keys, pos[miss][starts], new[starts])
+            self.ids = np.insert(self.ids, pos[miss][starts], ids)
+        out = np.empty(len(key), np.int64)
+        out[order] = index
+        return out
+
+    def points(self) -> np.ndarray:
+        """(M, 3) int64: the pool's points relative to the chunk's corner."""
+        k = np.concatenate(self.parts) if self.parts else np.zeros(0, np.int64)
+        mask = (1 << _KEY_BITS) - 1
+        return np.stack([k >> 2 * _KEY_BITS, k >> _KEY_BITS & mask, k & mask], 1)
+
+    def wide(self) -> tuple[np.ndarray, np.ndarray]:
+        """(pool (M, 3), index (N,)) of the clouds added as rows."""
+        rel = np.concatenate(self.rows) if self.rows else np.zeros((0, 3), np.int64)
+        if len(rel) == 0:
+            return rel, np.zeros(0, np.int64)
         key = np.unique(rel, axis=0, return_inverse=True)[1].reshape(-1)
         first, index = _pool_index(key)
-        return origin, rel[first], index
-    key = np.empty(sum(len(c) for _s, c in full), np.int64)  # one int64 per point
-    at = 0
-    for s, c in full:
-        rel = c + (s - origin)
-        key[at:at + len(c)] = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
-        at += len(c)
-    first, index = _pool_index(key)
-    k = key[first]
-    mask = (1 << _KEY_BITS) - 1
-    return origin, np.stack([k >> 2 * _KEY_BITS, k >> _KEY_BITS & mask, k & mask], 1), index
+        return rel[first], index
 
 
 def _cells(points: np.ndarray, sensor: np.ndarray, cell_m: float) -> np.ndarray:
@@ -225,22 +264,21 @@ def _cloud_heights(q: np.ndarray, hq: np.ndarray, sensor: np.ndarray
     return lo, size, ground, hq - np.abs(q[:, 2] - ground[cell])
 
 
-def _terrain_parts(result: TerrainResult) -> tuple[np.ndarray, np.ndarray, tuple]:
-    """A result's cloud points and heights (integer mm) and the heights' parts as stored
-    (:func:`_cloud_heights`)."""
-    p = np.asarray(result.cloud.points, np.float64).reshape(-1, 3)
-    h = np.asarray(result.cloud.height, np.float64).reshape(-1)
+def _finite_cloud(result: TerrainResult) -> tuple[np.ndarray, np.ndarray]:
+    """A result's cloud points (n, 3) and heights (n,) as given (m), checked finite."""
+    p = np.asarray(result.cloud.points).reshape(-1, 3)
+    h = np.asarray(result.cloud.height).reshape(-1)
     if not (np.isfinite(p).all() and np.isfinite(h).all()):
         raise ValueError("terrain cloud points and heights must be finite to be stored")
-    q, hq = _mm(p), _mm(h)
-    return q, hq, _cloud_heights(q, hq, np.asarray(result.sensor_pose, np.float64)[:3, 3])
+    return p, h
 
 
 def terrain_as_stored(result: TerrainResult, cost: CostParams) -> TerrainResult:
     """``result`` as the terrain cache gives it back (what ``decode_terrain(encode_terrain(
     [result]), cost)[0]`` gives, without the pool and the compression)."""
-    q, hq, _parts = _terrain_parts(result)
-    h = hq / _MM_PER_M
+    p, h = _finite_cloud(result)
+    q = _mm(p)
+    h = _mm(h) / _MM_PER_M
     return TerrainResult(
         stamp_ns=int(result.stamp_ns),
         cloud=TerrainCloud(int(result.stamp_ns), result.cloud.frame_id, q / _MM_PER_M, h),
@@ -264,23 +302,40 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     the stage's own cost parameters, recomputed on decoding. What decoding gives does not
     depend on the chunk a result is in (:func:`terrain_as_stored`)."""
     poses = np.array([np.asarray(r.sensor_pose, np.float64) for r in results]).reshape(-1, 4, 4)
-    clouds, parts = [], []  # the points relative to their sensor (int32 within 2,000 km)
-    for r, pose in zip(results, poses, strict=True):
-        q, _hq, part = _terrain_parts(r)
-        s = _mm(pose[:3, 3])
-        q -= s
-        fits = len(q) == 0 or np.abs(q).max() < 2**31
-        clouds.append((s, q.astype(np.int32) if fits else q))
-        parts.append(part)
-        del q
-    n = np.array([len(c) for _s, c in clouds], np.int64)
-    origin, pool, index = _point_pool(clouds)
-    del clouds
-    pool = pool.astype(np.int32 if pool.max(initial=0) < 2**31 else np.int64)
-    lo = np.array([x[0] for x in parts], np.int64).reshape(-1, 2)
-    size = np.array([x[1] for x in parts], np.int64).reshape(-1, 2)
-    grounds = [x[2] for x in parts]
-    residuals = [x[3] for x in parts]
+    clouds = [_finite_cloud(r) for r in results]
+    full = [p for p, _h in clouds if len(p)]
+    origin = (np.min([_mm(p.min(axis=0)) for p in full], axis=0) if full
+              else np.zeros(3, np.int64))  # the chunk's lowest corner (mm)
+    top = np.max([_mm(p.max(axis=0)) for p in full], axis=0) if full else origin
+    wide = int((top - origin).max()) >= 1 << _KEY_BITS  # rows compared as rows
+    pool = _Pool()
+    n = np.array([len(p) for p, _h in clouds], np.int64)
+    lo, size = np.zeros((len(clouds), 2), np.int64), np.zeros((len(clouds), 2), np.int64)
+    grounds, residuals, deltas = [], [], []
+    last = 0  # the previous point's pool index
+    for i, ((p, h), pose) in enumerate(zip(clouds, poses, strict=True)):
+        q = _mm(p)
+        lo[i], size[i], ground, residual = _cloud_heights(q, _mm(h), pose[:3, 3])
+        grounds.append(ground)
+        residuals.append(_narrow_int(residual))
+        q -= origin
+        index = pool.add(q, wide)
+        if index is not None and len(index):
+            deltas.append(_narrow_int(np.diff(index, prepend=last)))
+            last = int(index[-1])
+        del q, index
+    del clouds, full
+    if wide:
+        points, index = pool.wide()
+        deltas = [np.diff(index, prepend=0)]
+    else:
+        points = pool.points()
+    del pool
+    pool_dtype = np.dtype(np.int32 if points.max(initial=0) < 2**31 else np.int64)
+    pool_mm = _shuffled(points.T.astype(pool_dtype))
+    del points
+    index_delta = _narrow_int(np.concatenate(deltas) if deltas else np.zeros(0, np.int64))
+    del deltas
     scans = [np.zeros((0, 3), np.float32) if r.scan is None
              else np.asarray(r.scan, np.float32).reshape(-1, 3) for r in results]
     inner = {
@@ -290,17 +345,19 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
         "reset": np.array([r.reset for r in results], bool),
         "n_points": np.array([r.n_points for r in results], np.int64),
         "has_scan": np.array([r.scan is not None for r in results], bool),
-        "points__n": n, "origin_mm": origin, "pool_mm": _shuffled(pool.T),
-        "pool_dtype": np.array(pool.dtype.str),
-        "index_delta": _narrow_int(np.diff(index, prepend=0)),
+        "points__n": n, "origin_mm": origin, "pool_mm": pool_mm,
+        "pool_dtype": np.array(pool_dtype.str), "index_delta": index_delta,
         "height_cell_m": np.float64(_HEIGHT_CELL_M), "ground_lo": lo, "ground_size": size,
         "ground_mm": _narrow_int(np.concatenate(grounds) if grounds else np.zeros(0, np.int64)),
-        **{f"height_residual_{k}": v for k, v in _pack_small(
-            np.concatenate(residuals) if residuals else np.zeros(0, np.int64)).items()},
+        **{f"height_residual_{k}": v for k, v in _pack_small(residuals).items()},
         "scan": _shuffled(np.concatenate(scans).T if scans else np.zeros((3, 0), np.float32)),
         "scan__n": np.array([len(s) for s in scans], np.int64),
     }  # fmt: skip
-    blob = zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(npz_bytes(inner))
+    del pool_mm, index_delta, grounds, residuals, scans
+    raw = io.BytesIO()  # the uncompressed .npz, compressed from its buffer (not a copy)
+    np.savez(raw, **inner)
+    del inner
+    blob = zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw.getbuffer())
     return {_TERRAIN_PAYLOAD: np.frombuffer(blob, np.uint8)}
 
 
