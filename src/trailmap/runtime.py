@@ -4,6 +4,8 @@ The stages allocate many large temporary arrays per scan or frame (several MB ea
 serves those with fresh ``mmap`` pages by default, so every scan pays for page faults on memory
 it just freed. Raising the mmap and trim thresholds makes such blocks come back from the heap
 instead (about 1 ms per HDL-32E scan of terrain analysis, measured with bench/bench_terrain.py).
+As each heap keeps what was freed in it, a process's threads share at most two heaps (glibc
+would give each busy thread one of its own).
 """
 
 from __future__ import annotations
@@ -20,13 +22,16 @@ from trailmap.errors import TrailmapError
 _M_TRIM_THRESHOLD = -1
 _M_TOP_PAD = -2
 _M_MMAP_THRESHOLD = -3
+_M_ARENA_MAX = -8
 _MMAP_THRESHOLD = 32 * 1024 * 1024  # glibc's largest allowed value on 64-bit
 _TRIM_THRESHOLD = 512 * 1024 * 1024
+_ARENA_MAX = 2  # heaps shared by the threads: each keeps the blocks freed in it
 _tuned = False
 
 
 def tune_allocator() -> bool:
-    """Keep large freed blocks in the heap for reuse (glibc only; a no-op elsewhere)."""
+    """Keep large freed blocks in the heap for reuse, in at most two heaps for all threads
+    (glibc only; a no-op elsewhere). Call before the threads start."""
     global _tuned
     if _tuned:
         return True
@@ -41,6 +46,7 @@ def tune_allocator() -> bool:
     ok = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD))
     ok &= bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
     ok &= bool(mallopt(_M_TOP_PAD, 64 * 1024 * 1024))
+    ok &= bool(mallopt(_M_ARENA_MAX, _ARENA_MAX))
     _tuned = ok
     return ok
 
