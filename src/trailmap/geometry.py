@@ -46,6 +46,13 @@ _BITS = 21
 _OFFSET = 1 << (_BITS - 1)  # voxel indices in [-2^20, 2^20): ±104 km at 0.1 m
 
 
+def column_range(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(each column's minimum, each column's maximum) of ``a`` (N, k), N > 0, one column at
+    a time (numpy's ``a.min(axis=0)`` over a few columns is many times slower)."""
+    cols = [a[:, k] for k in range(a.shape[1])]
+    return np.array([c.min() for c in cols]), np.array([c.max() for c in cols])
+
+
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Packed int64 key of the voxel ``floor(p / voxel_size)`` of each (N, 3) point (m)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)

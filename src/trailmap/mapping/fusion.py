@@ -20,7 +20,7 @@ from typing import Protocol, TypeVar
 import numpy as np
 from scipy.spatial import cKDTree
 
-from trailmap.geometry import apply
+from trailmap.geometry import apply, column_range
 from trailmap.mapping.params import AssociationParams, SemanticCostTable
 from trailmap.types import SemanticCloud, TerrainCloud
 
@@ -151,8 +151,12 @@ def fuse_keyframe(
     sem = np.asarray(semantic.points, dtype=np.float64).reshape(-1, 3)
     ter = np.asarray(terrain.points, dtype=np.float64).reshape(-1, 3)
     if len(sem):
-        lo, hi = sem.min(axis=0) - p.radius_m, sem.max(axis=0) + p.radius_m
-        near = np.flatnonzero(((ter >= lo) & (ter <= hi)).all(axis=1) & np.isfinite(cg_terrain))
+        lo, hi = column_range(sem)
+        inside = np.isfinite(cg_terrain)
+        for k in range(3):  # column by column: no (M, 3) temporaries
+            t = ter[:, k]
+            inside &= (t >= lo[k] - p.radius_m) & (t <= hi[k] + p.radius_m)
+        near = np.flatnonzero(inside)
     else:
         near = np.zeros(0, np.int64)
     idx, dist = associate(sem, cKDTree(ter[near]), p.radius_m)

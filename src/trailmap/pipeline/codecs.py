@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import zstandard
 
+from trailmap.geometry import column_range
 from trailmap.mapping.registration import Registration
 from trailmap.records import MM_PER_M as _MM_PER_M
 from trailmap.records import TerrainResult
@@ -148,13 +149,6 @@ def _mm(values) -> np.ndarray:
     return np.rint(np.asarray(values, dtype=np.float64) * _MM_PER_M).astype(np.int64)
 
 
-def _column_range(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(each column's minimum, each column's maximum) of ``a`` (N, k), N > 0: column by
-    column, many times faster than ``a.min(axis=0)`` on a few columns."""
-    cols = [a[:, k] for k in range(a.shape[1])]
-    return np.array([c.min() for c in cols]), np.array([c.max() for c in cols])
-
-
 def _pool_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(the first row of each distinct ``key`` (N,) in order of first appearance, index (N,)
     of each row's key in that order)."""
@@ -256,7 +250,7 @@ def _cloud_heights(q: np.ndarray, hq: np.ndarray, sensor: np.ndarray
     residual (N,) int64)."""
     x = (q[:, :2] / _MM_PER_M - sensor[:2]) / _HEIGHT_CELL_M + 0.5
     c = np.floor(x).astype(np.int64)
-    lo, hi = _column_range(c) if len(c) else (np.zeros(2, np.int64), np.full(2, -1))
+    lo, hi = column_range(c) if len(c) else (np.zeros(2, np.int64), np.full(2, -1))
     size = hi - lo + 1
     cell = _numbered(c, lo, size)
     x -= c
@@ -311,7 +305,7 @@ def encode_terrain(results: Sequence[TerrainResult]) -> dict[str, np.ndarray]:
     poses = np.array([np.asarray(r.sensor_pose, np.float64) for r in results]).reshape(-1, 4, 4)
     clouds = [_finite_cloud(r) for r in results]
     full = [p for p, _h in clouds if len(p)]
-    ranges = [_column_range(p) for p in full]
+    ranges = [column_range(p) for p in full]
     origin = (np.min([_mm(lo) for lo, _hi in ranges], axis=0) if full
               else np.zeros(3, np.int64))  # the chunk's lowest corner (mm)
     top = np.max([_mm(hi) for _lo, hi in ranges], axis=0) if full else origin
