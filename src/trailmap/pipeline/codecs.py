@@ -188,11 +188,10 @@ class _Pool:
         order = np.argsort(key)
         key = key[order]
         pos = np.searchsorted(self.keys, key)  # the points already in the pool
-        hit = pos < len(self.keys)
-        hit[hit] = self.keys[pos[hit]] == key[hit]
-        index = np.empty(len(key), np.int64)  # of the sorted keys
-        index[hit] = self.ids[pos[hit]]
-        miss = np.flatnonzero(~hit)
+        miss = np.flatnonzero(np.take(self.keys, pos, mode="clip") != key
+                              if len(self.keys) else np.ones(len(key), bool))
+        index = (np.take(self.ids, pos, mode="clip") if len(self.ids)
+                 else np.empty(len(key), np.int64))  # of the sorted keys
         if len(miss):  # the new points, numbered in order of first appearance
             new = key[miss]
             start = np.empty(len(new), bool)
