@@ -7,8 +7,8 @@ and trajectory reads. ``run(ctx, log, keys, stages, deskew=)`` then produces the
 ``("terrain",)`` for ``trailmap terrain``, all of perception ... map for ``build-map``) for
 the keys it is given, reading and writing the stage cache of ``ctx`` (holding the writer
 locks of those stages' entries, :meth:`RunContext.writing`, while it may write them) and
-counting in ``ctx.counters``; it returns a :class:`GraphOutputs`. An executor decides only where and in
-which order the stage runs of :mod:`trailmap.pipeline.stage_runs` are fed: the keys
+counting in ``ctx.counters``; it returns a :class:`GraphOutputs`. An executor decides only
+where and in which order the stage runs of :mod:`trailmap.pipeline.stage_runs` are fed: the keys
 (:mod:`~trailmap.pipeline.keys`), the declarations (:mod:`~trailmap.pipeline.graph`), the
 codecs and the stages themselves are not its business, and the cache entries it writes are
 the same whichever executor wrote them (so another executor, e.g. one that sends the chunks
