@@ -174,10 +174,10 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
         {"metric": f"{label}: cold build-map wall time", "value": round(m["wall_s"], 1),
          "unit": "s"},
         {"metric": f"{label}: real-time factor (log s / wall s)", "value": round(rtf, 3),
-         "target": ">= 1.0", "ok": rtf >= 1.0},
+         "target": ">= 2.0", "ok": rtf >= 2.0},
         {"metric": f"{label}: CPU-seconds per log-second (all threads)",
-         "value": round(per_log_s, 3), "unit": "CPU-s/s", "target": "<= 2 (2 cores)",
-         "ok": per_log_s <= 2.0},
+         "value": round(per_log_s, 3), "unit": "CPU-s/s", "target": "<= 0.7",
+         "ok": per_log_s <= 0.7},
     ]
     for stage, (ms, n) in _per_item_ms(m).items():
         f = {"metric": f"{label}: {stage} wall per item ({n} items)", "value": round(ms, 2),
@@ -194,8 +194,8 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
                         "value": round(1e3 * cpu.get(stage, 0.0) / n, 2),
                         "unit": units[stage].replace("ms", "CPU ms")})
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
-                    "value": round(rss_mb, 1), "unit": "MB", "target": "<= 4096",
-                    "ok": rss_mb <= 4096})
+                    "value": round(rss_mb, 1), "unit": "MB", "target": "<= 1536",
+                    "ok": rss_mb <= 1536})
     figures.append({"metric": f"{label}: load average (1 min) at the end",
                     "value": round(m["load_average"], 2), "unit": f"on {os.cpu_count()} CPUs"})
     return figures
@@ -221,7 +221,7 @@ def _long_figures(m: dict, seconds: float) -> list[dict]:
             {"metric": f"{label}: {stage} wall per item, last minute", "value": round(last, 2),
              "unit": unit},
             {"metric": f"{label}: {stage} last / first minute", "value": round(last / first, 3),
-             "target": "<= 1.2", "ok": last / first <= 1.2},
+             "target": "<= 1.1", "ok": last / first <= 1.1},
         ]
     return figures
 
