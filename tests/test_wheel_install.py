@@ -82,6 +82,14 @@ def test_every_command_runs_with_its_defaults_outside_the_checkout(installed):
     _run([tm, "sweep-weights", "trail_small.mcap", "--route", "path1", "--weights", "0,1",
           "--runs", "1", "--iterations", "500"], work, env)
     assert (work / "out" / "sweep" / "metrics.png").is_file()
+    _run([tm, "batch", "trail_small.mcap", "sim.mcap", "--jobs", "2"], work, env)
+    assert (work / "out" / "batch" / "trail_small" / "map.npz").is_file()
+    assert (work / "out" / "batch" / "sim" / "map.npz").is_file()
+    assert "| trail_small | cached |" in (work / "out" / "batch" / "batch.md").read_text()
+    no_ray = subprocess.run([tm, "batch", "trail_small.mcap", "--executor", "ray", "--out",
+                             "rb"], cwd=work, env=env, capture_output=True, text=True,
+                            timeout=300)  # the wheel alone, without its ray extra
+    assert no_ray.returncode == 2 and "pip install 'trailmap[ray]'" in no_ray.stderr
     text = _run([tm, "eval-seg", "trail_small.mcap"], work, env)
     assert "mIoU" in text
     shown = _run([tm, "config", "show", "--config", "sparse_lidar"], work, env)
