@@ -13,6 +13,7 @@ must be at the same paths on every node (a shared filesystem); see docs/distribu
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import uuid
 from collections.abc import Callable
@@ -61,6 +62,8 @@ class RayPool:
             raise InputError("--executor ray: Ray is not installed here (pip install "
                              "'trailmap[ray]')") from None
         self._ray = ray
+        flag = "--ray-address" if address else "$RAY_ADDRESS"  # checked like a given one
+        address = address or os.environ.get("RAY_ADDRESS") or None
         self.address = address
         self.cpus_per_task = float(cpus_per_task)
         self.max_retries = int(max_retries)
@@ -70,20 +73,20 @@ class RayPool:
                 socket.create_connection(where, timeout=CONNECT_TIMEOUT_S).close()
             except OSError as exc:
                 why = exc.strerror or type(exc).__name__
-                raise InputError(f"--ray-address {address}: no Ray head answers there ({why}); "
+                raise InputError(f"{flag} {address}: no Ray head answers there ({why}); "
                                  "start one (ray start --head) or give its HOST:PORT") from None
         try:
             ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False,
                      configure_logging=True, include_dashboard=False if address is None
                      else None)
         except ray.exceptions.AuthenticationError:
-            raise InputError(f"--ray-address {address}: the cluster wants its authentication "
+            raise InputError(f"{flag} {address}: the cluster wants its authentication "
                              "token and this machine has none (copy the output of `ray "
                              "get-auth-token` on the head to ~/.ray/auth_token here, or set "
                              "RAY_AUTH_TOKEN)") from None
         except (ConnectionError, RuntimeError, ValueError) as exc:
             line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise InputError(f"--ray-address {address}: cannot join the cluster ({line})") \
+            raise InputError(f"{flag} {address}: cannot join the cluster ({line})") \
                 from None
         nodes = [n for n in ray.nodes() if n.get("Alive")]
         cpus = float(ray.cluster_resources().get("CPU", 0.0))
