@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -292,3 +293,27 @@ def test_ctrl_c_ends_a_batch_and_its_workers_and_a_rerun_continues(tmp_path):
     for name in ("trail_p1", "trail_p2"):
         counters = json.loads((tmp_path / "out" / name / "build.json").read_text())["counters"]
         assert counters["terrain"]["cached"] > 0 and counters["terrain"]["computed"] > 0, name
+
+
+def test_a_batch_task_on_a_damaged_log_leaves_nothing_in_the_shared_cache(tmp_path,
+                                                                           monkeypatch):
+    """What a task's run wrote before its log turned out damaged is discarded, as build-map
+    does (the entry is keyed by the damaged bytes and could never be completed)."""
+    from trailmap.config import PipelineConfig
+    from trailmap.errors import DamagedLogError
+    from trailmap.pipeline.commands import batch as batch_mod
+
+    def damaged_midway(ctx, log, out_dir, **_kw):
+        entry = ctx.cache.entry("terrain", "0" * 32)
+        entry.start({"log": str(log)})
+        entry.write_chunk(0, {"x": np.arange(3)})
+        raise DamagedLogError(f"{log} is damaged (a chunk does not match its CRC)")
+
+    monkeypatch.setattr(batch_mod, "build_map", damaged_midway)
+    cache = tmp_path / "cache"
+    task = batch_mod.BatchTask("trail_small", str(SMALL), str(tmp_path / "out"),
+                               PipelineConfig(), str(cache), parallel=False)
+    row = batch_mod.build_one(task)
+    assert row.status == "failed" and "does not match its CRC" in row.reason
+    assert StageCache(cache).entries() == []
+    assert not (cache / "terrain").exists()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated
 
@@ -21,6 +20,7 @@ from trailmap.cli.common import (
     RayAddress,
     Recover,
     app,
+    available_cpus,
     check_jobs,
     check_paths,
     console,
@@ -62,8 +62,7 @@ def batch(
 
     if executor == "local":
         jobs = check_jobs(jobs)
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-        cpus_per_log = max(1, cpus // jobs)
+        cpus_per_log = max(1, available_cpus() // jobs)
     elif jobs != 1:
         raise TrailmapError("--jobs: only with --executor local (Ray places the tasks: see "
                             "--cpus-per-log)")

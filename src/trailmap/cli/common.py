@@ -578,11 +578,16 @@ def check_point(option: str, xyz: tuple[float, float, float] | None) -> None:
                             f"±{MAX_COORDINATE_M:g})")
 
 
+def available_cpus() -> int:
+    """The CPUs this process may run on."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, cpus or 1)
+
+
 def check_jobs(jobs: int) -> int:
     """``jobs`` capped at the CPUs this process may run on, with a note when it is (the results
     do not depend on the number of worker processes)."""
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    cpus = max(1, cpus or 1)
+    cpus = available_cpus()
     if jobs > cpus:
         console.print(f"[yellow]note:[/] --jobs {jobs}: {cpus} CPUs available here; running "
                       f"{cpus} worker processes", highlight=False)

@@ -9,7 +9,6 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from trailmap.config import PipelineConfig
-from trailmap.errors import DamagedLogError
 from trailmap.pipeline.cache import StageCache
 from trailmap.pipeline.commands import batch as _batch
 from trailmap.pipeline.commands import build_map as _build
@@ -103,9 +102,7 @@ class Pipeline:
         return self
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        if isinstance(exc, DamagedLogError):  # nothing computed from a damaged log is kept
-            self.cache.discard_created()
-        self.close()
+        self.cache.__exit__(exc_type, exc, tb)  # a damaged log's entries are discarded
 
     def stage_seconds(self) -> dict[str, float]:
         """Exclusive wall seconds per stage of the runs so far."""

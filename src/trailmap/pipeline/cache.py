@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from trailmap.errors import InputError
+from trailmap.errors import DamagedLogError, InputError
 from trailmap.fileio import atomic_write_bytes
 from trailmap.pipeline.memo import digest_bytes, memo_versions, npz_bytes
 
@@ -570,6 +570,16 @@ class StageCache:
                 with contextlib.suppress(OSError):  # only an empty one
                     folder.rmdir()
         return n, size
+
+    def __enter__(self) -> StageCache:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        """Close; after a damaged log's run, first discard what it created (nothing computed
+        from a damaged log is kept, :meth:`discard_created`)."""
+        if isinstance(exc, DamagedLogError):
+            self.discard_created()
+        self.close()
 
     def close(self) -> None:
         if self._lock_fd is not None:

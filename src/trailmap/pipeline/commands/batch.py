@@ -98,10 +98,10 @@ def build_one(task: BatchTask) -> BatchRow:
     built: the row says why."""
     t0 = time.perf_counter()
     row = BatchRow(task.name, task.log, host=f"{socket.gethostname()}:{os.getpid()}")
-    cache = StageCache(task.cache_root)
-    ctx = RunContext(task.config, cache, parallel=task.parallel, overwrite=True)
-    try:
-        result = build_map(ctx, task.log, task.out_dir, recover=task.recover)
+    try:  # as build-map: what a damaged log's run wrote to the cache is discarded
+        with StageCache(task.cache_root) as cache:
+            ctx = RunContext(task.config, cache, parallel=task.parallel, overwrite=True)
+            result = build_map(ctx, task.log, task.out_dir, recover=task.recover)
     except TrailmapError as exc:
         return replace(row, status="failed", reason=_first_line(str(exc)),
                        wall_s=time.perf_counter() - t0)
@@ -110,8 +110,6 @@ def build_one(task: BatchTask) -> BatchRow:
         return replace(row, status="failed", wall_s=time.perf_counter() - t0,
                        reason=f"internal error {type(exc).__name__}: {_first_line(str(exc))} "
                               f"({Path(where.filename).name}:{where.lineno})")
-    finally:
-        cache.close()
     rep = result.report
     truth = rep.get("truth") or {}
     ape = ((truth.get("registered") or {}).get("ape_translation_m") or {}).get("rmse")

@@ -36,7 +36,7 @@ from trailmap.pipeline.stage_runs import prepared_map
 from trailmap.pipeline.sweep_folder import SweepResult, write_sweep_folder, write_sweeps_folder
 from trailmap.types import TraversabilityMap
 
-__all__ = ["SweepSpec", "run_sweep", "run_sweeps", "sweep"]
+__all__ = ["SweepSpec", "run_sweeps", "sweep"]
 
 
 def check_weights(weights: Sequence[float]) -> None:
@@ -161,24 +161,6 @@ def run_sweeps(
     for task, run in zip(tasks, runs, strict=True):
         out[task[0]].append(run)
     return out
-
-
-def run_sweep(
-    tmap: TraversabilityMap,
-    config,
-    spec: SweepSpec,
-    *,
-    truth=None,
-    jobs: int = 1,
-    pool: TaskPool | None = None,
-    cache_root: str | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> list[SweepRun]:
-    """Every (w, run) of ``spec`` on ``tmap`` on ``pool`` (default: ``jobs`` local
-    processes); the order of the result is the task order, whatever the pool."""
-    runs = run_sweeps([("map", tmap, truth, spec)], config, pool=pool or LocalPool(jobs),
-                      cache_root=cache_root, progress=progress)
-    return runs["map"]
 
 
 def sweep(
