@@ -8,6 +8,7 @@ import yaml
 from rich.console import Console
 
 from trailmap.perception.metrics import (
+    SCARCE_SHARE,
     confusion_matrix,
     evaluate_dataset,
     evaluate_segmenter,
@@ -45,6 +46,33 @@ def test_false_positive_of_absent_class_counts():
     assert m.iou[6] == 0.0 and m.miou == pytest.approx((3 / 4 + 0) / 2)
     square = metrics_from_confusion(np.diag([5, 0, 5, 0, 0, 0, 0, 0]))
     assert square.miou == 1.0 and square.pixel_accuracy == 1.0
+
+
+def test_scarce_classes_are_flagged_and_left_out_of_the_second_miou():
+    n = 100_000
+    few = int(SCARCE_SHARE * n) - 1  # just under the share
+    conf = np.zeros((8, 8), np.int64)
+    conf[0, 0], conf[2, 2] = n // 2, n // 2 - few - 10
+    conf[7, 7], conf[7, 0] = 1, few - 1  # rough trail: `few` pixels, one found
+    conf[0, 4] = 10  # structure: none labelled, 10 predicted
+    m = metrics_from_confusion(conf)
+    assert m.scarce.tolist() == [False, True, False, True, True, True, True, True]
+    assert m.iou[4] == 0.0 and m.iou[7] < 0.05
+    assert m.miou < 0.6  # the four present classes, two of them near 0
+    assert m.miou_supported == pytest.approx(np.mean(m.iou[[0, 2]]))
+    d = m.as_dict()
+    assert d["scarce"][:2] == ["rock", "root"] and "rough_trail" in d["scarce"]
+    assert d["miou_supported"] == pytest.approx(m.miou_supported)
+    console = Console(width=100, record=True)
+    console.print(metrics_table(m))
+    text = console.export_text()
+    assert "rough_trail (scarce)" in text and "mIoU without scarce" in text
+    assert "grass (scarce)" not in text
+    conf[7, 7] = 1000  # enough pixels: no longer scarce
+    assert not metrics_from_confusion(conf).scarce[7]
+    plain = Console(width=100, record=True)
+    plain.print(metrics_table(metrics_from_confusion(np.diag([5, 5, 5, 5, 5, 5, 5, 5]))))
+    assert "scarce" not in plain.export_text()
 
 
 class ColourSegmenter(Segmenter):

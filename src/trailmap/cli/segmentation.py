@@ -170,7 +170,11 @@ def eval_seg(
                                                   help="also write the metrics as JSON")] = None,
     overwrite: Overwrite = False,
 ) -> None:
-    """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data."""
+    """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data.
+
+    A class with under 0.05 % of the labelled pixels is marked scarce (its IoU rests on a few
+    objects, or with none on false positives alone) and a second mIoU leaves such classes out.
+    """
     from trailmap.fileio import check_output, place_output, write_json
     from trailmap.io import open_log
 

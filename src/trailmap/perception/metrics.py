@@ -21,6 +21,11 @@ if TYPE_CHECKING:
 
     from trailmap.perception.segmenter import Segmenter
 
+# A class with fewer ground-truth pixels than this share of the labelled ones is "scarce": its
+# IoU rests on a few objects (or, with none, counts only false positives), so it says little
+# about the model; tables flag it and give the mIoU over the other classes beside the full one.
+SCARCE_SHARE = 5e-4
+
 
 def confusion_matrix(
     labels: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES
@@ -65,6 +70,17 @@ class SegMetrics:
         """Labelled ground-truth pixels per class."""
         return self.confusion.sum(axis=1)
 
+    @property
+    def scarce(self) -> np.ndarray:
+        """(C,) bool: classes with under ``SCARCE_SHARE`` of the labelled pixels (none included)."""
+        return self.support < SCARCE_SHARE * max(self.num_pixels, 1)
+
+    @property
+    def miou_supported(self) -> float:
+        """mIoU over the classes that are not :attr:`scarce` (NaN when all are)."""
+        keep = ~self.scarce & ~np.isnan(self.iou)
+        return float(self.iou[keep].mean()) if keep.any() else float("nan")
+
     def as_dict(self) -> dict:
         """Plain-Python summary (JSON-friendly; NaN IoU -> None)."""
         return {
@@ -77,6 +93,8 @@ class SegMetrics:
                 for n, v in zip(self.class_names, self.iou, strict=True)
             },
             "support": {n: int(s) for n, s in zip(self.class_names, self.support, strict=True)},
+            "scarce": [n for n, f in zip(self.class_names, self.scarce, strict=True) if f],
+            "miou_supported": None if np.isnan(self.miou_supported) else self.miou_supported,
         }
 
 
@@ -158,28 +176,42 @@ def evaluate_dataset(
 
 
 def metrics_table(metrics: SegMetrics, title: str = "segmentation") -> Table:
-    """A rich table: per-class IoU and pixel support, then mIoU and pixel accuracy."""
+    """A rich table: per-class IoU and pixel support, then mIoU and pixel accuracy; scarce
+    classes (:attr:`SegMetrics.scarce`) are marked and, when there are any, the mIoU over the
+    others follows."""
     from rich.table import Table
 
     table = Table(title=title)
     table.add_column("class")
     table.add_column("IoU %", justify="right")
     table.add_column("pixels", justify="right")
-    for name, iou, sup in zip(metrics.class_names, metrics.iou, metrics.support, strict=True):
-        table.add_row(name, "—" if np.isnan(iou) else f"{100 * iou:.1f}", f"{int(sup):,}")
-    miou = "—" if np.isnan(metrics.miou) else f"{100 * metrics.miou:.1f}"
-    acc = "—" if np.isnan(metrics.pixel_accuracy) else f"{100 * metrics.pixel_accuracy:.1f}"
+    rows = zip(metrics.class_names, metrics.iou, metrics.support, metrics.scarce, strict=True)
+    for name, iou, sup, few in rows:
+        table.add_row(f"{name} (scarce)" if few else name,
+                      "—" if np.isnan(iou) else f"{100 * iou:.1f}", f"{int(sup):,}",
+                      style="dim" if few else None)
     table.add_section()
-    table.add_row("mIoU", miou, f"{metrics.num_pixels:,}", style="bold")
-    table.add_row("pixel accuracy", acc, "", style="bold")
+    table.add_row("mIoU", _percent(metrics.miou), f"{metrics.num_pixels:,}", style="bold")
+    if metrics.scarce.any():
+        table.add_row("mIoU without scarce", _percent(metrics.miou_supported), "")
+    table.add_row("pixel accuracy", _percent(metrics.pixel_accuracy), "", style="bold")
     # unknown predictions on labelled pixels (abstentions)
     abst = int(metrics.confusion[:, -1].sum())
     if abst:
         table.add_row("predicted unknown", f"{100 * abst / max(metrics.num_pixels, 1):.1f}", "")
+    if metrics.scarce.any():
+        table.caption = (f"scarce: under {100 * SCARCE_SHARE:g} % of the labelled pixels; their "
+                         "IoU rests on a few objects (with none, on false positives only): "
+                         "evaluate more frames to judge them")
     return table
 
 
+def _percent(v: float) -> str:
+    return "—" if np.isnan(v) else f"{100 * v:.1f}"
+
+
 __all__ = [
+    "SCARCE_SHARE",
     "SegMetrics",
     "confusion_matrix",
     "evaluate_dataset",
