@@ -26,7 +26,7 @@ from trailmap.perception.trailnet import (
     make_checkpoint,
     save_checkpoint,
 )
-from trailmap.perception.train import augment, train_segmenter
+from trailmap.perception.train import augment, lovasz_softmax, train_segmenter
 from trailmap.types import CameraIntrinsics, RGBDFrame
 
 torch.set_num_threads(1)
@@ -190,6 +190,50 @@ def test_augment_noise_rotation_flip():
     flipped = [augment(img, half, np.random.default_rng(s), flip) for s in range(8)]
     assert any(np.array_equal(lb, half[:, ::-1]) for _, lb in flipped)
     assert all(np.array_equal(im[:, :, 0] == 200, lb == 1) for im, lb in flipped)
+
+
+def test_augment_hue_and_saturation_change_colours_not_labels():
+    rgb = np.zeros((20, 30, 3), np.uint8)
+    rgb[:, :15] = (40, 160, 60)  # green
+    rgb[:, 15:] = (128, 128, 128)  # grey: no saturation, so no hue to shift
+    lab = np.where(np.arange(30)[None, :] < 15, 0, 1).repeat(20, axis=0).astype(np.uint8)
+    plain = dict(rotation_deg=0, shear_deg=0, hflip=False, brightness=0, contrast=0,
+                 noise_fraction=0)
+    same, _ = augment(rgb, lab, np.random.default_rng(0), TrainParams(**plain))
+    assert np.array_equal(same, rgb)
+    hues = []
+    for seed in range(12):
+        a, la = augment(rgb, lab, np.random.default_rng(seed),
+                        TrainParams(**plain, hue=0.05, saturation=0.5))
+        assert np.array_equal(la, lab)
+        assert np.abs(a[:, 15:].astype(int) - 128).max() <= 1  # grey stays grey
+        h, s, _ = cv2.cvtColor(a[:1, :1], cv2.COLOR_RGB2HSV)[0, 0]
+        hues.append(int(h))
+        assert s <= 255
+    h0 = int(cv2.cvtColor(rgb[:1, :1], cv2.COLOR_RGB2HSV)[0, 0, 0])
+    assert max(abs(h - h0) for h in hues) <= round(0.05 * 180) + 1
+    assert len(set(hues)) > 3  # the green's hue moves
+
+
+def test_lovasz_softmax_is_one_minus_iou_on_hard_predictions():
+    rng = np.random.default_rng(3)
+    labels = rng.integers(0, 4, (2, 16, 20))
+    pred = labels.copy()
+    flip = rng.random(labels.shape) < 0.3
+    pred[flip] = rng.integers(0, 4, int(flip.sum()))
+    labels[0, :2] = 255  # ignored pixels
+    logits = torch.nn.functional.one_hot(torch.from_numpy(pred), 5).permute(0, 3, 1, 2) * 40.0
+    keep = labels != 255
+    ious = [((pred == c) & (labels == c) & keep).sum()
+            / (((pred == c) | (labels == c)) & keep).sum() for c in np.unique(labels[keep])]
+    got = float(lovasz_softmax(logits.float(), torch.from_numpy(labels)))
+    assert got == pytest.approx(1.0 - float(np.mean(ious)), abs=1e-5)
+    x = torch.zeros(1, 5, 4, 4, requires_grad=True)
+    y = torch.full((1, 4, 4), 2)
+    loss = lovasz_softmax(x, y)
+    loss.backward()
+    assert float(loss.detach()) > 0.5 and x.grad[0, 2].sum() < 0  # raising the true class lowers it
+    assert float(lovasz_softmax(x, torch.full((1, 4, 4), 255))) == 0.0
 
 
 @pytest.fixture()

@@ -421,3 +421,19 @@ def test_dataset_adds_frames_with_a_rare_class_in_view(tmp_path, tiny_world, rob
     assert all(seen["near"][k] for k in extra)  # each added frame shows the bench
     with pytest.raises(ValueError, match="unknown class 'bench'"):
         SimConfig(dataset_near={"classes": ["bench"]})
+
+
+def test_dataset_near_rules_add_up(tmp_path, tiny_world, robot):
+    structure = {"classes": ["structure"], "within_m": 8.0, "every": 2}
+    rock = {"classes": ["rock"], "within_m": 8.0, "every": 1}
+    stems = {}
+    for name, rules in (("structure", [structure]), ("rock", [rock]), ("both", [structure, rock])):
+        ds = tmp_path / name
+        simulate(tiny_world, SimConfig(dataset_every=40, dataset_near=rules), robot, "tiny", 4,
+                 3.0, [], dataset_dir=ds)
+        stems[name] = {p.stem for p in ds.glob("*/labels/*.txt")}
+    assert stems["structure"] != stems["rock"]
+    assert stems["both"] == stems["structure"] | stems["rock"]
+    assert SimConfig(dataset_near=structure).dataset_near == SimConfig(
+        dataset_near=[structure]).dataset_near
+    assert SimConfig(dataset_near=None).dataset_near == ()

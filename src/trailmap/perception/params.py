@@ -110,7 +110,11 @@ class TrainParams(_Params):
     The paper trained YOLOv8-seg for 100 epochs at batch 64 on a GPU; trailnet is far smaller and
     these defaults (40 epochs, batch 8, 384 x 224 input) fit a few-core CPU. Augmentation follows
     the paper: rotation +-13 deg, shear +-4 deg, salt-and-pepper noise on up to 0.18 % of pixels;
-    horizontal flip and brightness/contrast jitter are extra options.
+    horizontal flip, brightness/contrast jitter and hue / saturation jitter (``hue``: shift up
+    to this fraction of the hue circle; ``saturation``: gain within 1 +- this, as YOLOv8's
+    hsv_h / hsv_s) are extra options.
+    ``lovasz_weight``: weight of a Lovasz-softmax term (Berman et al. 2018, a surrogate of each
+    class's IoU) added to the cross-entropy, computed on every second pixel row and column.
     ``class_map``: export class name -> trailmap class name or id (255 / "unknown" = ignore);
     names not listed are matched by the default synonym table.
     ``class_weights``: "none", "inverse_sqrt" / "inverse" of training pixel frequencies, or 8
@@ -134,6 +138,9 @@ class TrainParams(_Params):
     hflip: bool = True
     brightness: float = Field(0.2, ge=0.0, le=1.0)
     contrast: float = Field(0.2, ge=0.0, le=1.0)
+    hue: float = Field(0.0, ge=0.0, le=0.5)
+    saturation: float = Field(0.0, ge=0.0, le=1.0)
+    lovasz_weight: float = Field(0.0, ge=0.0)
     class_weights: Literal["none", "inverse_sqrt", "inverse"] | list[float] = "none"
     class_bias: bool = True
     class_map: dict[str, str | int] = Field(default_factory=dict)

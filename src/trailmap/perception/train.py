@@ -1,12 +1,13 @@
 """Training of trailnet from a Roboflow / YOLO segmentation export (CPU-friendly, seeded).
 
 Images are resized to ``TrainParams.input_size`` (polygons rasterised straight at that size),
-augmented as in the paper (rotation, shear, salt-and-pepper noise; optional flip and
-brightness/contrast jitter), and fitted with cross-entropy (ignore_index = 255, optional class
-weights), AdamW and a one-cycle or warm-up + cosine schedule stepped per batch. A resumable
-training state is written atomically after every epoch; the final model checkpoint (plain dict,
-``torch.load(weights_only=True)``-loadable) is written atomically at the end and evaluated at
-the images' native size on the val and test splits.
+augmented as in the paper (rotation, shear, salt-and-pepper noise; optional flip,
+brightness/contrast and hue/saturation jitter), and fitted with cross-entropy (ignore_index =
+255, optional class weights, an optional Lovasz-softmax term), AdamW and a one-cycle or warm-up
++ cosine schedule stepped per batch. A resumable training state is written atomically after
+every epoch; the final model checkpoint (plain dict, ``torch.load(weights_only=True)``-loadable)
+is written atomically at the end and evaluated at the images' native size on the val and test
+splits.
 """
 
 from __future__ import annotations
@@ -145,8 +146,9 @@ def affine_matrix(width: int, height: int, angle_deg: float, shear_x_deg: float,
 
 def augment(rgb: np.ndarray, labels: np.ndarray, rng: np.random.Generator, p: TrainParams
             ) -> tuple[np.ndarray, np.ndarray]:
-    """Random flip, rotation (+-rotation_deg), shear (+-shear_deg), brightness/contrast, and
-    salt-and-pepper noise on a uniform 0..noise_fraction share of the pixels.
+    """Random flip, rotation (+-rotation_deg), shear (+-shear_deg), hue / saturation,
+    brightness/contrast, and salt-and-pepper noise on a uniform 0..noise_fraction share of the
+    pixels.
 
     Areas rotated in from outside are black in the image and 255 (ignored) in the labels.
     """
@@ -162,6 +164,13 @@ def augment(rgb: np.ndarray, labels: np.ndarray, rng: np.random.Generator, p: Tr
         labels = cv2.warpAffine(np.ascontiguousarray(labels), m, (w, h),
                                 flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                                 borderValue=UNKNOWN)
+    if p.hue or p.saturation:
+        hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)  # H in 0..179
+        shift = round(rng.uniform(-p.hue, p.hue) * 180)
+        gain = 1.0 + rng.uniform(-p.saturation, p.saturation)
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + shift) % 180).astype(np.uint8)
+        hsv[..., 1] = np.clip(hsv[..., 1] * gain, 0, 255).astype(np.uint8)
+        rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
     if p.brightness or p.contrast:
         c = 1.0 + rng.uniform(-p.contrast, p.contrast)
         b = 255.0 * rng.uniform(-p.brightness, p.brightness)
@@ -204,6 +213,31 @@ def _to_tensor(imgs: np.ndarray) -> torch.Tensor:
     std = torch.tensor(DEFAULT_STD).view(1, 3, 1, 1) * 255.0
     x = torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 3, 1, 2).float()
     return (x - mean) / std
+
+
+def lovasz_softmax(logits: torch.Tensor, labels: torch.Tensor, ignore: int = UNKNOWN
+                   ) -> torch.Tensor:
+    """Lovasz-softmax loss (Berman, Rannen Triki, Blaschko 2018): for each class present in
+    ``labels`` (B, H, W), the Lovasz extension of its Jaccard loss over the sorted errors of
+    the softmax of ``logits`` (B, C, H, W); the mean over those classes. Pixels ``ignore``
+    are left out."""
+    probs = logits.softmax(1).permute(0, 2, 3, 1).reshape(-1, logits.shape[1])
+    lab = labels.reshape(-1)
+    keep = lab != ignore
+    probs, lab = probs[keep], lab[keep]
+    losses = []
+    for c in torch.unique(lab):
+        fg = (lab == c).to(probs.dtype)
+        errors = (fg - probs[:, c]).abs()
+        errors, order = torch.sort(errors, descending=True)
+        fg = fg[order]
+        gts = fg.sum()
+        inter = gts - fg.cumsum(0)
+        union = gts + (1.0 - fg).cumsum(0)
+        jaccard = 1.0 - inter / union
+        grad = torch.cat((jaccard[:1], jaccard[1:] - jaccard[:-1]))
+        losses.append(torch.dot(errors, grad))
+    return torch.stack(losses).mean() if losses else logits.sum() * 0.0
 
 
 def _class_weights(p: TrainParams, labels: np.ndarray) -> torch.Tensor | None:
@@ -453,6 +487,9 @@ def train_segmenter(dataset_dir: str | Path, out_path: str | Path,
             logits = model(x)
             if bool((y != UNKNOWN).any()):
                 loss = F.cross_entropy(logits, y, weight=w_dev, ignore_index=UNKNOWN)
+                if p.lovasz_weight:
+                    loss = loss + p.lovasz_weight * lovasz_softmax(logits[:, :, ::2, ::2],
+                                                                   y[:, ::2, ::2])
             else:
                 loss = logits.sum() * 0.0
             opt.zero_grad(set_to_none=True)

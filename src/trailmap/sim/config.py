@@ -377,9 +377,17 @@ class SimConfig(_Model):
     odometry: OdometryConfig = OdometryConfig()
     drive: DriveConfig = DriveConfig()
     dataset_every: int = Field(5, ge=1, description="export every n-th camera frame")
-    dataset_near: DatasetNearConfig | None = Field(
-        None, description="also export frames with objects of rare classes in view"
+    dataset_near: tuple[DatasetNearConfig, ...] = Field(
+        (), description="also export frames with objects of rare classes in view: one rule, or a "
+        "list of rules (each with its classes, distance and step)"
     )
+
+    @field_validator("dataset_near", mode="before")
+    @classmethod
+    def _one_or_many(cls, v):
+        if v is None:
+            return ()
+        return [v] if isinstance(v, dict | DatasetNearConfig) else v
 
 
 def load_world(path: str | Path) -> WorldConfig:

@@ -86,29 +86,29 @@ class SimulationSummary:
 def exported_frames(world: World, sim: SimConfig, drive: Drive, t_base_cam: np.ndarray,
                    cam_stamps: Sequence[int]) -> set[int]:
     """Indices of the camera frames a data set exports: every ``dataset_every``-th, and with
-    ``dataset_near`` also every ``every``-th of those that see an object of its classes.
+    each ``dataset_near`` rule also every ``every``-th of those that see an object of its classes.
 
     An object is in view when its centre (half its height above its base, world frame) lies
     in front of the camera within ``within_m`` along the optical axis (z) and inside the
     horizontal field of view; occlusion is not checked.
     """
     picked = set(range(0, len(cam_stamps), sim.dataset_every))
-    near = sim.dataset_near
-    if near is None or not cam_stamps:
+    if not sim.dataset_near or not cam_stamps:
         return picked
-    ids = {CLASS_NAMES.index(c) for c in near.classes}
-    objs = [o for o in world.objects if o.class_id in ids]
-    if not objs:
-        return picked
-    centres = np.array([(o.x, o.y, o.z + o.height / 2) for o in objs])
     t_wc = drive.truth.transforms_at(list(cam_stamps)) @ t_base_cam  # (n, 4, 4), optical frame
-    rel = centres[None, :, :] - t_wc[:, None, :3, 3]
-    p_cam = np.einsum("nji,nkj->nki", t_wc[:, :3, :3], rel)  # R^T (p - t) per frame / object
-    z = p_cam[..., 2]
     half = np.tan(np.radians(sim.camera.hfov_deg) / 2)
-    seen = ((z > 0.3) & (z < near.within_m) & (np.abs(p_cam[..., 0]) < half * z)).any(axis=1)
-    candidates = np.flatnonzero(seen)
-    return picked | {int(i) for i in candidates[:: near.every]}
+    for near in sim.dataset_near:
+        ids = {CLASS_NAMES.index(c) for c in near.classes}
+        objs = [o for o in world.objects if o.class_id in ids]
+        if not objs:
+            continue
+        centres = np.array([(o.x, o.y, o.z + o.height / 2) for o in objs])
+        rel = centres[None, :, :] - t_wc[:, None, :3, 3]
+        p_cam = np.einsum("nji,nkj->nki", t_wc[:, :3, :3], rel)  # R^T (p - t) per frame / object
+        z = p_cam[..., 2]
+        seen = ((z > 0.3) & (z < near.within_m) & (np.abs(p_cam[..., 0]) < half * z)).any(axis=1)
+        picked |= {int(i) for i in np.flatnonzero(seen)[:: near.every]}
+    return picked
 
 
 def simulate(
