@@ -78,11 +78,11 @@ MODEL := $(SAMPLES)/models/trailnet.pt
 # Training and held-out worlds: the standard park and parks generated from world seeds
 # (trailmap simulate --world-seed); held-out seeds never appear in training. Whole routes,
 # every 40th camera frame (configs/sim/dataset_sim.yaml), sensor seed = world seed + route;
-# the training sets add every 6th frame with a structure in view (dataset_sim_train.yaml).
-TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011
+# the training sets add frames with a structure or a rock close (dataset_sim_train.yaml).
+TRAIN_WORLDS := 1001 1002 1003 1004 1005 1006 1007 1008 1009 1010 1011 1012
 HELDOUT_WORLDS := 2001 2002 2003 2004
 # a second held-out set, first judged after the weights were chosen (the card gives both)
-HELDOUT_WORLDS_B := 2005 2006 2007 2008
+HELDOUT_WORLDS_B := 4001 4002 4003 4004
 DATASET_SIM := configs/sim/dataset_sim.yaml
 DATASET_SIM_TRAIN := configs/sim/dataset_sim_train.yaml
 # the recipe of the shipped weights; its output replaces $(MODEL) only by hand, once its

@@ -27,13 +27,14 @@ def test_shipped_model_meets_the_accuracy_targets():
     metrics = evaluate_dataset(segmenter, standard_sample("heldout"), "all")
     print(metrics.as_dict())
     assert metrics.num_images >= 300
-    assert metrics.miou >= 0.80
+    assert metrics.miou >= 0.85
     assert metrics.iou[TrailClass.TRAIL] >= 0.90
+    assert min(metrics.iou) >= 0.60, dict(zip(metrics.class_names, metrics.iou, strict=True))
 
 
 def test_shipped_model_on_a_world_it_never_saw(tmp_path):
-    """A park generated from a held-out world seed (make model trains on 1001-1011 and the
-    standard park): both targets hold there too."""
+    """A park generated from a held-out world seed (make model trains on 1001-1012 and the
+    standard park): every class at IoU >= 0.60, mIoU >= 0.85, trail >= 0.90 there too."""
     from typer.testing import CliRunner
 
     from trailmap.cli import app
@@ -48,5 +49,7 @@ def test_shipped_model_on_a_world_it_never_saw(tmp_path):
     metrics = evaluate_dataset(segmenter, out, "all")
     print(metrics.as_dict())
     assert metrics.num_images >= 50
-    assert metrics.miou >= 0.80
+    assert not metrics.scarce.any()  # every class has enough pixels to be judged
+    assert metrics.miou >= 0.85
     assert metrics.iou[TrailClass.TRAIL] >= 0.90
+    assert min(metrics.iou) >= 0.60, dict(zip(metrics.class_names, metrics.iou, strict=True))

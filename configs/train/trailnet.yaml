@@ -1,11 +1,13 @@
 # Training of the shipped trailnet model on many worlds (make model). The paper trained
 # YOLOv8-seg for 100 epochs at batch 64 on a GPU; trailnet is ~0.5 M parameters and trains on a
-# CPU. The data: whole routes of 12 worlds (the standard park and 11 generated ones), every 40th
-# frame and every 6th with a structure in view, so fewer epochs over more varied frames than
-# one world's every 5th frame. After training, per-class logit offsets are fitted on the val
-# split (class_bias, on by default).
+# CPU. The data: whole routes of 13 worlds (the standard park and 12 generated ones), every 40th
+# frame and more where a structure or a rock is close (dataset_sim_train.yaml), so fewer epochs
+# over more varied frames than one world's every 5th frame. Hue / saturation jitter (as
+# YOLOv8's hsv_h / hsv_s) stands in for the colours of parks not trained on; the Lovasz term
+# works on each class's IoU, so the rare classes count as much as the common ones. After
+# training, per-class logit offsets are fitted on the val split (class_bias, on by default).
 train:
-  epochs: 10
+  epochs: 8
   batch_size: 8
   lr: 0.002
   input_size: [384, 224]
@@ -14,5 +16,8 @@ train:
   shear_deg: 4.0
   noise_fraction: 0.0018
   hflip: true
+  hue: 0.02
+  saturation: 0.3
   class_weights: inverse_sqrt
-  eval_every: 2
+  lovasz_weight: 1.0
+  eval_every: 4
