@@ -6,16 +6,16 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
 - the cold build-map (empty cache) in a child process, as ``trailmap build-map`` runs it (the
   camera and the LiDAR branch side by side, the terrain and the registration stage in
   processes of their own): wall time, real-time factor (log seconds / wall seconds, target
-  >= 1), CPU-seconds per log-second (all threads and the stages' processes), wall ms per item
-  of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS (``ru_maxrss``
-  of the build's process plus each stage process's own: an upper bound);
+  >= 2), CPU-seconds per log-second (all threads and the stages' processes, target <= 0.7),
+  wall ms per item of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS
+  (each process's own high-water mark, VmHWM, added up: an upper bound; target <= 1.5 GB);
 - the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
   zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
   a changed terrain setting; the cache size per minute of log, per stage, and one build's
   cache next to the log's own size per minute (target: at most a tenth of it);
 - a cold build of an M-minute drive (``--minutes``, 10 by default, 0 skips it): wall ms per
-  RGB-D frame and per scan in its first and in its last minute (target: last within 20 % of
-  first) and peak RSS (target <= 4 GB). Its recording takes about 1.5 GB of disk per minute
+  RGB-D frame and per scan in its first and in its last minute (target: last within 10 % of
+  first) and peak RSS (target <= 1.5 GB). Its recording takes about 1.5 GB of disk per minute
   (generated once, 12 minutes on a fast 2-core machine) and its cache about 0.15 GB per
   minute while it runs; with too little free disk the drive is skipped with a note saying how much
   it needs.
@@ -127,7 +127,12 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
     res = pipe.build_map(log, out)
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0 + kids_cpu() - k0
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:  # VmHWM: ru_maxrss would keep the peak of the bench process it was forked from
+        from trailmap.runtime import peak_rss_kb
+    except ImportError:  # the commits before it
+        def peak_rss_kb() -> int:
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    own = peak_rss_kb()
     kids = sum(pipe.worker_peak_rss_kb.values())  # each worker's own peak, added up
     result.write_text(json.dumps({
         "wall_s": wall, "cpu_s": cpu, "maxrss_kb": own, "children_maxrss_kb": kids,

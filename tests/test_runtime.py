@@ -11,7 +11,7 @@ import pytest
 
 from trailmap.errors import TrailmapError
 from trailmap.mapping.registration import RegistrationStage
-from trailmap.runtime import StageProcess, WorkerError, tune_allocator
+from trailmap.runtime import StageProcess, WorkerError, peak_rss_kb, tune_allocator
 
 
 def test_tune_allocator_is_idempotent_and_harmless():
@@ -59,6 +59,20 @@ def test_stage_process_runs_the_stage_in_a_child_with_its_state_and_errors():
     finally:
         worker.close()
     worker.close()  # idempotent
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads Linux's VmHWM")
+def test_a_stage_process_reports_its_own_peak_memory_not_its_parents():
+    ballast = np.ones(400 * 2**20 // 8)  # 400 MB resident here when the child is forked
+    assert peak_rss_kb() >= 400 * 1024
+    worker = StageProcess("test-counter", preload=("numpy",)).build(Counter, 0)
+    try:
+        assert worker.in_child
+        worker.process(np.ones(60 * 2**20 // 8))  # 60 MB there (sent, then doubled)
+    finally:
+        worker.close()
+    del ballast
+    assert 60 * 1024 <= worker.peak_rss_kb < 350 * 1024
 
 
 def test_stage_process_says_so_when_its_child_dies():

@@ -157,6 +157,24 @@ well under a second) before the child is taken as stuck: its threads' stacks are
 stderr, it is ended and the call raises :class:`WorkerError`."""
 
 
+def peak_rss_kb() -> int:
+    """This process's peak resident set (KiB) since it started its program: Linux's VmHWM.
+
+    ``getrusage``'s ``ru_maxrss`` keeps, across ``exec``, the peak of the process it was forked
+    from (a stage process started by a build would report the build's memory as its own); it
+    is the answer only where ``/proc/self/status`` has no VmHWM line."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 class _NoAnswer(Exception):
     """The child did not answer in time (not an OSError, unlike the builtin TimeoutError)."""
 
@@ -374,9 +392,7 @@ def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
         c0 = time.process_time()
         try:
             if method == "_peak_rss_kb":  # the child's own peak resident set (KiB)
-                import resource
-
-                out = ("ok", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+                out = ("ok", peak_rss_kb())
             else:
                 out = ("ok", getattr(stage, method)(*margs))
         except BaseException as exc:
