@@ -198,6 +198,16 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
         figures.append({"metric": f"{label}: {stage} CPU per {what} ({n}), {where}",
                         "value": round(1e3 * cpu.get(stage, 0.0) / n, 2),
                         "unit": units[stage].replace("ms", "CPU ms")})
+    if "terrain analyser" in cpu:  # the critical path: the LiDAR branch around its analyser
+        n = max(m["computed"]["terrain"], 1)
+        analyser_ms = 1e3 * cpu["terrain analyser"] / n
+        ratio = _per_item_ms(m)["terrain"][0] / max(analyser_ms, 1e-9)
+        figures += [
+            {"metric": f"{label}: terrain analyser's own CPU per scan ({n})",
+             "value": round(analyser_ms, 2), "unit": "CPU ms/scan"},
+            {"metric": f"{label}: terrain branch wall per scan / analyser CPU per scan",
+             "value": round(ratio, 2), "target": "<= 2", "ok": ratio <= 2},
+        ]
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
                     "value": round(rss_mb, 1), "unit": "MB", "target": "<= 1536",
                     "ok": rss_mb <= 1536})

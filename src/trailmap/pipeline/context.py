@@ -18,7 +18,7 @@ from trailmap.config import PipelineConfig
 from trailmap.pipeline.cache import CacheEntry, StageCache
 from trailmap.pipeline.graph import GRAPH, StageGraph
 from trailmap.pipeline.progress import StageProgress
-from trailmap.runtime import StageProcess
+from trailmap.runtime import StageProcess, WorkerError
 
 __all__ = ["CHUNK_ENV", "Clock", "RunContext", "StageCounter"]
 
@@ -42,6 +42,19 @@ class Clock:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
         self.cpu: dict[str, float] = defaultdict(float)
+        # CPU seconds of a part of a stage, read from the stage before its process ends:
+        # {figure name: (stage, read)}
+        self.parts: dict[str, tuple[str, Callable[[], float]]] = {}
+
+    def read_parts(self, stage: str | None = None) -> None:
+        """Add the parts of ``stage`` (None: of every stage) to :attr:`cpu`, once."""
+        for name, (of, read) in list(self.parts.items()):
+            if stage is None or of == stage:
+                del self.parts[name]
+                try:
+                    self.cpu[name] += read()
+                except (OSError, WorkerError):  # a figure: its process is gone
+                    pass
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -161,6 +174,7 @@ class RunContext:
     def close_worker(self, stage: str, worker: StageProcess) -> None:
         """End a stage's process; its CPU time and peak memory go to the run's figures, and
         a stage that had to run in the build's own process is said in the notes."""
+        self.clock.read_parts(stage)
         worker.close()
         self.clock.cpu[stage] += worker.cpu_seconds
         self.worker_peak_rss_kb[stage] = worker.peak_rss_kb
@@ -176,6 +190,8 @@ class RunContext:
     def stage_cpu_seconds(self) -> dict[str, float]:
         """CPU seconds of the thread that ran perception / terrain, per stage (the time of
         torch's or OpenCV's own pool threads, if more than one, is not in it), with those of
-        the terrain and registration stages' own processes (a parallel cold build's)."""
+        the terrain and registration stages' own processes (a parallel cold build's), and
+        ``terrain analyser``: the terrain analyser's own share of the terrain stage."""
+        self.clock.read_parts()  # of the stages that ran in this process
         return {k: round(v, 3) for k, v in self.clock.cpu.items()}
 

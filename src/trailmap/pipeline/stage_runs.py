@@ -97,6 +97,9 @@ def terrain_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
     def report() -> StageReport:
         return worker.attribute("report") if worker else stage.report
 
+    ctx.clock.parts["terrain analyser"] = (
+        "terrain", lambda: worker.attribute("analyser_cpu_s") if worker else stage.analyser_cpu_s)
+
     chunks, names, arrays = resume_point(entry, chunks, names)
     if arrays is not None:
         stage.restore({k: v for k, v in arrays.items() if k != "_report"})

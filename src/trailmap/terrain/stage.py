@@ -12,6 +12,7 @@ empty scans, state resets (pose jumps) and missing time fields are counted in
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
@@ -74,7 +75,9 @@ class TerrainStage:
     registration source); None: do not. ``millimetre_clouds``: the result's terrain cloud in
     whole millimetres (:func:`~trailmap.records.millimetre_cloud`: what the stage cache
     keeps, float32 where that holds them) with Cg from those heights, for a result sent
-    between processes. :attr:`report` holds the counts. :meth:`state` /
+    between processes. :attr:`report` holds the counts; :attr:`analyser_cpu_s` the CPU seconds
+    of this thread in the analyser itself (the rest of :meth:`process` is pose lookup, deskew
+    and the scan sample). :meth:`state` /
     :meth:`restore` carry the analyser's state across processes (the stage cache resumes from
     them).
     """
@@ -98,6 +101,7 @@ class TerrainStage:
         self.deskew = deskew
         self.report = StageReport()
         self.analyzer = TerrainAnalyzer(self.params, frame_id="map")
+        self.analyser_cpu_s = 0.0
 
     def state(self) -> dict[str, np.ndarray]:
         return self.analyzer.state()
@@ -149,7 +153,9 @@ class TerrainStage:
             report.deskewed += 1
         else:
             pts_map = apply(pose, pts)
+        c0 = time.thread_time()
         cloud = analyzer.process(pts_map, pose, stamp)
+        self.analyser_cpu_s += time.thread_time() - c0
         if self.millimetre_clouds:
             cloud = millimetre_cloud(cloud)
         if analyzer.last_reset:
