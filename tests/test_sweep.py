@@ -64,6 +64,21 @@ def test_sweep_writes_its_files_and_consistent_figures(swept):
     assert header.count("|") == 6  # w + time, distance, on trail, failed for one route
     assert len([ln for ln in table if ln.startswith("| 0") or ln.startswith("| 1")]) == 3
     assert "on trail %" in output and "wrote" in output
+    assert "(judged on ground truth)" in table[0]
+
+
+def test_runs_that_fail_still_say_what_they_are_judged_on(tmp_path):
+    out = tmp_path / "off"
+    args = ["sweep-weights", str(SMALL), "--segmenter", "labels", "--cache-dir",
+            str(tmp_path / "cache"), "--weights", "0,1", "--runs", "1", "--start", *START,
+            "--goal", "-20.0", "-36.41", "1.93", "--iterations", "100", "--out", str(out)]
+    result = runner.invoke(app, args)  # a goal 15 m off the map: every run fails
+    assert result.exit_code == 0, result.output
+    rows = _rows(out)
+    assert len(rows) == 2 and all("off the map" in r["error"] for r in rows)
+    assert {r["truth"] for r in rows} == {"ground truth"}
+    assert "(judged on ground truth)" in (out / "table.md").read_text().splitlines()[0]
+    assert "weight sweep (ground truth)" in result.output
 
 
 def test_the_sweep_does_no_upstream_work_and_jobs_do_not_change_results(swept):

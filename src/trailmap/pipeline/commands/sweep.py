@@ -97,7 +97,8 @@ def _one_run(task: tuple[str, str, float, int, int, tuple, tuple]) -> SweepRun:
     tmap = _STATE["maps"][name][0]
     cfg = ctx.config
     planner = cfg.planner.model_copy(update={"seed": seed})
-    base = SweepRun(route=route, weight=w, run=k, seed=seed)
+    # every run says what it is judged on, a failed one too (the tables take it from any run)
+    base = SweepRun(route=route, weight=w, run=k, seed=seed, truth=_judge(name).kind)
     try:
         outcome = run_plan(tmap, goal, start, w, planner=planner, waypoints=cfg.waypoints,
                            follower=cfg.follower, prepare=partial(prepared_map, ctx))
