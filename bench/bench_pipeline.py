@@ -15,7 +15,9 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
   cache next to the log's own size per minute (target: at most a tenth of it);
 - a cold build of an M-minute drive (``--minutes``, 10 by default, 0 skips it): wall ms per
   RGB-D frame and per scan in its first and in its last minute (target: last within 10 % of
-  first) and peak RSS (target <= 1.5 GB). Its recording takes about 1.5 GB of disk per minute
+  first), and on the first minute's stretch of trail driven again (the latest minute whose
+  poses lie within 2 m of the first minute's, ground truth: the same scenery later in an
+  out-and-back drive; same target), and peak RSS (target <= 1.5 GB). Its recording takes about 1.5 GB of disk per minute
   (generated once, 12 minutes on a fast 2-core machine) and its cache about 0.15 GB per
   minute while it runs; with too little free disk the drive is skipped with a note saying how much
   it needs.
@@ -39,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -224,12 +227,50 @@ def _minute_ms(times: list[float], seconds: float, last: bool) -> float:
     return 1e3 * (span[-1] - span[0]) / max(len(span) - 1, 1)
 
 
-def _long_figures(m: dict, seconds: float) -> list[dict]:
+def _same_stretch_s(log: Path, seconds: float, window: float = 60.0) -> float | None:
+    """Log time (s) of the latest minute that drives the first minute's stretch again (an
+    out-and-back drive passes it once a cycle): its poses within 2 m of the first minute's at
+    the same offsets (ground truth, 1 s steps); None when no later minute does."""
+    from trailmap.sim.truth import load_ground_truth
+
+    traj = load_ground_truth(log.with_suffix(".groundtruth")).trajectory
+    t0 = int(traj.stamps_ns[0])
+    offsets = np.arange(0.0, window, 1.0)
+
+    def xy(start_s: float) -> np.ndarray:
+        stamps = t0 + ((start_s + offsets) * 1e9).astype(np.int64)
+        return traj.transforms_at(list(stamps))[:, :2, 3]
+
+    first = xy(0.0)
+    for start in np.arange(seconds - window, window, -1.0):
+        if np.linalg.norm(xy(start) - first, axis=1).mean() < 2.0:
+            return float(start)
+    return None
+
+
+def _window_ms(times: list[float], seconds: float, start_s: float, window: float = 60.0
+               ) -> float:
+    """Wall ms per item over the items of log time ``start_s`` .. + ``window`` (items spread
+    evenly over the log: a sensor's constant rate)."""
+    n = len(times)
+    a = int(round(n * start_s / seconds))
+    span = times[a:a + max(int(round(n * window / seconds)), 2)]
+    return 1e3 * (span[-1] - span[0]) / max(len(span) - 1, 1)
+
+
+def _long_figures(m: dict, seconds: float, log: Path) -> list[dict]:
     label = f"{seconds / 60:g}-minute drive"
     figures = [f for f in _speed_figures(m, seconds, label) if "wall per item" not in f["metric"]]
+    again = _same_stretch_s(log, seconds)
     for stage, unit in (("perception", "ms/RGB-D frame"), ("terrain", "ms/scan")):
         first = _minute_ms(m["stamps"][stage], seconds, last=False)
         last = _minute_ms(m["stamps"][stage], seconds, last=True)
+        if again is not None:  # the first minute's scenery, later in the drive
+            same = _window_ms(m["stamps"][stage], seconds, again)
+            figures.append({
+                "metric": f"{label}: {stage} wall per item on the first minute's stretch "
+                          f"again (from {again:.0f} s) / first minute",
+                "value": round(same / first, 3), "target": "<= 1.1", "ok": same / first <= 1.1})
         figures += [
             {"metric": f"{label}: {stage} wall per item, first minute", "value": round(first, 2),
              "unit": unit},
@@ -324,7 +365,7 @@ def main() -> int:
         {"metric": "cold stage seconds", "value": measured["stage_seconds"]},
     ]
     if long is not None:
-        figures += _long_figures(long, 60.0 * minutes)
+        figures += _long_figures(long, 60.0 * minutes, _recording_path(60.0 * minutes))
     elif skipped is not None:
         figures.append({"metric": f"{minutes:g}-minute drive", "value": "skipped: " + skipped})
     out = BENCH / "results"
