@@ -17,10 +17,10 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
   RGB-D frame and per scan in its first and in its last minute (target: last within 10 % of
   first), and on the first minute's stretch of trail driven again (the latest minute whose
   poses lie within 2 m of the first minute's, ground truth: the same scenery later in an
-  out-and-back drive; same target), and peak RSS (target <= 1.5 GB). Its recording takes about 1.5 GB of disk per minute
-  (generated once, 12 minutes on a fast 2-core machine) and its cache about 0.15 GB per
-  minute while it runs; with too little free disk the drive is skipped with a note saying how much
-  it needs.
+  out-and-back drive; same target), and peak RSS (target <= 1.5 GB). Its recording takes
+  about 1.5 GB of disk per minute (generated once, 12 minutes on a fast 2-core machine) and its
+  cache about 0.15 GB per minute while it runs; with too little free disk the drive is skipped
+  with a note saying how much it needs.
 
 Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
 prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording
