@@ -67,36 +67,18 @@ def test_sweep_writes_its_files_and_consistent_figures(swept):
     assert "(judged on ground truth)" in table[0]
 
 
-def test_a_failed_run_records_what_it_is_judged_on():
-    """The tables take the judge from the runs: a failed run (here: its goal off the map, as a
-    goal in an obstacle at one w would be) says it too."""
-    from trailmap.config import load_config
-    from trailmap.evaluation.ground_truth import find_truth
-    from trailmap.pipeline import Pipeline
-    from trailmap.pipeline.commands import sweep as sweep_command
-
-    cfg = load_config().with_options(segmenter__backend="labels")
-    with Pipeline(cfg) as pipe:
-        tmap = pipe.build_map(SMALL, None).map
-    maps = {"small": (tmap, find_truth(SMALL).raster)}
-    sweep_command._init_worker(maps, sweep_command._sweep_config(cfg, 100), None)
-    start = tuple(float(v) for v in START)
-    run = sweep_command._one_run(("small", "custom", 0.0, 0, 0, start, (-20.0, -36.41, 1.93)))
-    assert "off the map" in run.error and not run.reached
-    assert run.truth == "ground truth"
-
-
-def test_a_start_or_goal_off_the_map_is_one_line_before_any_run(tmp_path):
+def test_runs_that_fail_still_say_what_they_are_judged_on(tmp_path):
     out = tmp_path / "off"
     args = ["sweep-weights", str(SMALL), "--segmenter", "labels", "--cache-dir",
             str(tmp_path / "cache"), "--weights", "0,1", "--runs", "1", "--start", *START,
             "--goal", "-20.0", "-36.41", "1.93", "--iterations", "100", "--out", str(out)]
-    result = runner.invoke(app, args)  # a goal 15 m off the map: no weight can reach it
-    assert result.exit_code == 2, result.output
-    lines = [ln for ln in result.output.splitlines() if ln.strip()]
-    assert lines[-1].startswith("error: ") and str(SMALL) in result.output
-    assert "goal (-20.00, -36.41, 1.93) is off the map" in result.output
-    assert "Traceback" not in result.output and not out.exists()
+    result = runner.invoke(app, args)  # a goal 15 m off the map: every run fails
+    assert result.exit_code == 0, result.output
+    rows = _rows(out)
+    assert len(rows) == 2 and all("off the map" in r["error"] for r in rows)
+    assert {r["truth"] for r in rows} == {"ground truth"}
+    assert "(judged on ground truth)" in (out / "table.md").read_text().splitlines()[0]
+    assert "weight sweep (ground truth)" in result.output
 
 
 def test_the_sweep_does_no_upstream_work_and_jobs_do_not_change_results(swept):
@@ -125,13 +107,11 @@ def test_bad_sweep_inputs_are_one_line_errors(tmp_path):
 def test_runs_whose_planner_fails_are_counted_and_the_sweep_goes_on(tmp_path):
     result = runner.invoke(app, ["sweep-weights", str(SMALL), "--segmenter", "labels",
                                  "--cache-dir", str(tmp_path / "cache"), "--weights", "0.5",
-                                 "--runs", "2", "--start", *START,
-                                 "--goal", "-39.14", "-37.73", "2.66",  # on a trunk
+                                 "--runs", "2", "--start", *START, "--goal", "200", "0", "0",
                                  "--iterations", "200", "--out", str(tmp_path / "s")])
     assert result.exit_code == 0, result.output
     rows = _rows(tmp_path / "s")
-    assert len(rows) == 2 and all("obstacle" in r["error"] for r in rows)
-    assert {r["truth"] for r in rows} == {"ground truth"}
+    assert len(rows) == 2 and all("goal" in r["error"] for r in rows)
     assert "| 0.5 |" in (tmp_path / "s" / "table.md").read_text()
     assert "2/2" in (tmp_path / "s" / "table.md").read_text()
 

@@ -25,55 +25,29 @@ def _where(q: np.ndarray) -> str:
     return "(" + ", ".join(f"{v:.2f}" for v in q) + ")"
 
 
-def _query(query, what: str) -> np.ndarray:
+def snap_to_map(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
     q = np.asarray(query, dtype=np.float64).ravel()
     if q.shape not in ((2,), (3,)) or not np.isfinite(q).all():
         raise PlanningError(f"{what} must be finite (x, y) or (x, y, z) in the map frame")
-    return q
-
-
-def _off_map(points: np.ndarray, kd, kd_xy, q: np.ndarray, tol: float, what: str
-             ) -> PlanningError:
-    """The error for ``q`` with no map point within ``tol`` (saying which z to give where the
-    map lies at this (x, y) at another height)."""
-    err = GoalOffMapError if what == "goal" else StartOffMapError
-    d, _ = (kd if len(q) == 3 else kd_xy).query(q)
-    below = kd_xy.query_ball_point(q[:2], tol) if len(q) == 3 else []
-    where = _where(q)
-    if len(below):
-        z = float(np.median(points[below, 2]))
-        return err(
-            f"{what} {where} is off the map: no map point within {tol} m, but the map "
-            f"surface at this (x, y) lies at z = {z:.2f} m ({z - q[2]:+.2f} m); give "
-            f"that z"
-        )
-    return err(
-        f"{what} {where} is off the map: the nearest map point is {d:.2f} m away "
-        f"(snap tolerance {tol} m); pick a {what} on the mapped area"
-    )
-
-
-def check_on_map(points: np.ndarray, query, tol: float, what: str) -> None:
-    """Raise :func:`snap_to_map`'s off-the-map error for ``query`` ((2,) or (3,), map frame,
-    m) when no map point (``points`` (N, 3)) lies within ``tol`` of it: whatever the weight,
-    a plan from or to it cannot start (a sweep checks this before its runs)."""
-    from scipy.spatial import cKDTree
-
-    q = _query(query, what)
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    kd, kd_xy = cKDTree(pts), cKDTree(pts[:, :2])
-    if len((kd if len(q) == 3 else kd_xy).query_ball_point(q, tol)) == 0:
-        raise _off_map(pts, kd, kd_xy, q, tol, what)
-
-
-def snap_to_map(pmap: PreparedMap, query, tol: float, what: str) -> tuple[int, float]:
-    q = _query(query, what)
     pts = pmap.points[:, : len(q)]
     tree = pmap.kd if len(q) == 3 else pmap.kd_xy
     near = np.asarray(tree.query_ball_point(q, tol), dtype=np.intp)
     where = _where(q)
     if len(near) == 0:
-        raise _off_map(pmap.points, pmap.kd, pmap.kd_xy, q, tol, what)
+        err = GoalOffMapError if what == "goal" else StartOffMapError
+        d, _ = tree.query(q)
+        below = pmap.kd_xy.query_ball_point(q[:2], tol) if len(q) == 3 else []
+        if len(below):  # mapped there, only at another height: say which z to give
+            z = float(np.median(pmap.points[below, 2]))
+            raise err(
+                f"{what} {where} is off the map: no map point within {tol} m, but the map "
+                f"surface at this (x, y) lies at z = {z:.2f} m ({z - q[2]:+.2f} m); give "
+                f"that z"
+            )
+        raise err(
+            f"{what} {where} is off the map: the nearest map point is {d:.2f} m away "
+            f"(snap tolerance {tol} m); pick a {what} on the mapped area"
+        )
     err = GoalInObstacleError if what == "goal" else StartInObstacleError
     d_near = np.linalg.norm(pts[near] - q, axis=1)
     free = pmap.traversability[near] > pmap.settings["obstacle_threshold"]

@@ -34,8 +34,6 @@ from trailmap.pipeline.executor import Executor
 from trailmap.pipeline.pools import LocalPool, TaskPool
 from trailmap.pipeline.stage_runs import prepared_map
 from trailmap.pipeline.sweep_folder import SweepResult, write_sweep_folder, write_sweeps_folder
-from trailmap.planning.results import PlanningError
-from trailmap.planning.snap import check_on_map
 from trailmap.types import TraversabilityMap
 
 __all__ = ["SweepSpec", "run_sweeps", "sweep"]
@@ -216,11 +214,6 @@ def sweep(
                          int(cfg.planner.seed if seed is None else seed),
                          route or "custom", tuple(map(float, s0)), tuple(map(float, g0)),
                          int(cfg.sweep.iterations if iterations is None else iterations))
-        for what, q in (("start", spec.start), ("goal", spec.goal)):  # before any run
-            try:
-                check_on_map(tmap.points, q, cfg.planner.snap_tolerance_m, what)
-            except PlanningError as exc:
-                raise type(exc)(f"{path}: {exc}") from None
         items.append((name, path, tmap, truth, spec))
     root = None if ctx.cache.ephemeral else str(ctx.cache.root)
     pool = pool or LocalPool(jobs)
