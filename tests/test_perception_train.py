@@ -201,7 +201,7 @@ def test_augment_hue_and_saturation_change_colours_not_labels():
                  noise_fraction=0)
     same, _ = augment(rgb, lab, np.random.default_rng(0), TrainParams(**plain))
     assert np.array_equal(same, rgb)
-    hues = []
+    hues, sats = [], []
     for seed in range(12):
         a, la = augment(rgb, lab, np.random.default_rng(seed),
                         TrainParams(**plain, hue=0.05, saturation=0.5))
@@ -209,10 +209,12 @@ def test_augment_hue_and_saturation_change_colours_not_labels():
         assert np.abs(a[:, 15:].astype(int) - 128).max() <= 1  # grey stays grey
         h, s, _ = cv2.cvtColor(a[:1, :1], cv2.COLOR_RGB2HSV)[0, 0]
         hues.append(int(h))
-        assert s <= 255
+        sats.append(int(s))
     h0 = int(cv2.cvtColor(rgb[:1, :1], cv2.COLOR_RGB2HSV)[0, 0, 0])
     assert max(abs(h - h0) for h in hues) <= round(0.05 * 180) + 1
     assert len(set(hues)) > 3  # the green's hue moves
+    s0 = int(cv2.cvtColor(rgb[:1, :1], cv2.COLOR_RGB2HSV)[0, 0, 1])
+    assert min(sats) < s0 < max(sats) and max(abs(v - s0) for v in sats) <= 0.5 * s0 + 1
 
 
 def test_lovasz_softmax_is_one_minus_iou_on_hard_predictions():
@@ -233,7 +235,7 @@ def test_lovasz_softmax_is_one_minus_iou_on_hard_predictions():
     loss = lovasz_softmax(x, y)
     loss.backward()
     assert float(loss.detach()) > 0.5 and x.grad[0, 2].sum() < 0  # raising the true class lowers it
-    assert float(lovasz_softmax(x, torch.full((1, 4, 4), 255))) == 0.0
+    assert float(lovasz_softmax(x.detach(), torch.full((1, 4, 4), 255))) == 0.0
 
 
 @pytest.fixture()

@@ -172,8 +172,9 @@ def eval_seg(
 ) -> None:
     """Per-class IoU, mIoU and pixel accuracy of a segmenter on labelled data.
 
-    A class with under 0.05 % of the labelled pixels is marked scarce (its IoU rests on a few
-    objects, or with none on false positives alone) and a second mIoU leaves such classes out.
+    A class with too few labelled pixels to judge is marked scarce (its IoU rests on a few
+    objects, or with none on false positives alone; the table's note gives the share) and a
+    second mIoU leaves such classes out.
     """
     from trailmap.fileio import check_output, place_output, write_json
     from trailmap.io import open_log
