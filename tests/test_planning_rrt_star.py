@@ -408,6 +408,28 @@ def test_edge_checker_fast_path_matches_brute_force():
     assert 0 < sum(answers) < len(answers)  # both outcomes occur
 
 
+def test_edge_checker_off_the_map_matches_brute_force():
+    """Edges whose far end leaves the raster (as refined path vertices may): outside it the
+    raster settles nothing, the k-d trees answer."""
+    rng = np.random.default_rng(5)
+    pts = grid(0, 10, 0, 10, spacing=0.15, z=lambda x, y: 0.2 * np.cos(y / 2))
+    t = np.full(len(pts), 0.8)
+    t[np.hypot(pts[:, 0] - 9.5, pts[:, 1] - 5) < 0.6] = 0.0  # a rock at the edge
+    p = params()
+    pm = prepare_map(pts, t, p)
+    checker = EdgeChecker(pm, p)
+    edge = np.flatnonzero(pm.usable & ((pm.points[:, 0] > 9.2) | (pm.points[:, 1] < 0.8)))
+    answers = []
+    for i in rng.choice(edge, 60):
+        a = pm.points[i]
+        b = a + np.c_[rng.uniform(-1.5, 1.5, (8, 2)), np.zeros(8)]
+        got = checker.check_from(a, b)
+        want = [reference_edge_valid(pts, t, p, a, x) for x in b]
+        np.testing.assert_array_equal(got, want)
+        answers += got.tolist()
+    assert 0 < sum(answers) < len(answers)
+
+
 def test_corridor_height_decides_what_blocks():
     pts = grid(0, 10, -3, 3)
     t = np.full(len(pts), 0.9)

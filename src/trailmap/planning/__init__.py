@@ -9,23 +9,16 @@ from typing import TYPE_CHECKING
 
 from trailmap.planning.follower import FollowerResult, follow_path
 from trailmap.planning.params import FollowerParams, PlannerParams, WaypointParams
-from trailmap.planning.rrt_star import (
-    EdgeChecker,
-    EdgeValidator,
+from trailmap.planning.prepared import PreparedMap, prepare_map, prepared_map_key
+from trailmap.planning.results import (
     EmptyMapError,
     GoalInObstacleError,
     GoalOffMapError,
-    ImproveCallback,
     NoValidEdgeError,
     PlanningError,
     PlanResult,
-    PreparedMap,
     StartInObstacleError,
     StartOffMapError,
-    plan_on_map,
-    plan_path,
-    prepare_map,
-    prepared_map_key,
 )
 from trailmap.planning.waypoints import (
     Waypoints,
@@ -36,6 +29,13 @@ from trailmap.planning.waypoints import (
 )
 
 if TYPE_CHECKING:
+    from trailmap.planning.rrt_star import (
+        EdgeChecker,
+        EdgeValidator,
+        ImproveCallback,
+        plan_on_map,
+        plan_path,
+    )
     from trailmap.planning.stage import (
         GoalUnreachableError,
         PlanOutcome,
@@ -50,7 +50,16 @@ _PIPELINE = frozenset(
 )
 
 
+# the search (compiled kernels: numba) is imported on first use too, so that reading a
+# config does not load the compiler
+_SEARCH = frozenset({"EdgeChecker", "EdgeValidator", "ImproveCallback", "plan_on_map", "plan_path"})
+
+
 def __getattr__(name: str):
+    if name in _SEARCH:
+        from trailmap.planning import rrt_star
+
+        return getattr(rrt_star, name)
     if name in _PIPELINE:
         from trailmap.planning import stage
 

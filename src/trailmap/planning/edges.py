@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from typing import Protocol
 
 import numpy as np
 
+from trailmap.planning import kernels
 from trailmap.planning.follower import segment_offsets
 from trailmap.planning.params import PlannerParams
 from trailmap.planning.prepared import PreparedMap
@@ -74,11 +74,19 @@ class EdgeChecker:
         if self.segment:
             if r is None:
                 raise PlanningError("the prepared map has no edge raster: prepare it again")
-            self.h, self.inv_h, self.origin, self.shape = r.h, 1.0 / r.h, r.origin, r.shape
-            self.clear_ok = None if r.clear_lb is None else r.clear_lb >= self.need_clear
-            self.cov_lo, self.cov_hi = r.cov_lo, r.cov_hi
-            self.near_point = r.near_point
-            self.cell_max = np.array([r.shape[1] - 1, r.shape[0] - 1], dtype=np.intp)
+            self.h, self.inv_h, self.shape = r.h, 1.0 / r.h, r.shape
+            self.origin = np.ascontiguousarray(r.origin, dtype=np.float64)
+            self.points = np.ascontiguousarray(pmap.points, dtype=np.float64)
+            # the kernel takes empty arrays for "none": no obstacles, no nearest-point table
+            self.clear_ok = (
+                np.zeros(0, dtype=bool) if r.clear_lb is None else r.clear_lb >= self.need_clear
+            )
+            self.cov_lo = np.ascontiguousarray(r.cov_lo, dtype=np.float64)
+            self.cov_hi = np.ascontiguousarray(r.cov_hi, dtype=np.float64)
+            self.near_point = (
+                np.zeros(0, dtype=np.intp) if r.near_point is None
+                else np.ascontiguousarray(r.near_point, dtype=np.intp)
+            )
 
     def _exact_obstacle(self, a: np.ndarray, seg: np.ndarray, l_max: float) -> np.ndarray:
         """Rows of ``seg`` (edges from ``a``) with an obstacle point in the robot corridor."""
@@ -111,47 +119,19 @@ class EdgeChecker:
         valid = np.ones(k, dtype=bool)
         if not self.segment or k == 0:
             return valid
-        seg = b - a
-        l_max = math.sqrt(float(np.einsum("ij,ij->i", seg, seg).max()))
-        ns = max(1, math.ceil(l_max / self.step))
-        frac = np.arange(ns + 1, dtype=np.float64) / ns
-        samples = a + frac[None, :, None] * seg[:, None, :]  # (k, ns + 1, 3)
-        cell = (samples[..., :2] - self.origin) * self.inv_h
-        ny, nx = self.shape
-        inside = None
-        if not on_map:
-            inside = (cell[..., 0] >= 0) & (cell[..., 0] < nx) & (cell[..., 1] >= 0)
-            inside &= cell[..., 1] < ny
-            if inside.all():
-                inside = None
-            else:
-                np.clip(cell[..., 0], 0, nx - 1, out=cell[..., 0])
-                np.clip(cell[..., 1], 0, ny - 1, out=cell[..., 1])
-        g = cell.astype(np.intp)  # truncation = floor for the non-negative cells
-        np.minimum(g, self.cell_max, out=g)
-        flat = g[..., 1] * nx + g[..., 0]
-        if obstacles and self.clear_ok is not None:
-            fast = self.clear_ok[flat]
-            if inside is not None:
-                fast &= inside
-            fast = fast.all(axis=1)
-            if not fast.all():
-                rows = np.flatnonzero(~fast)
-                valid[rows[self._exact_obstacle(a, seg[rows], l_max)]] = False
-        if not gaps:
-            return valid
-        z = samples[..., 2]
-        sure = (z >= self.cov_lo[flat]) & (z <= self.cov_hi[flat])
-        if inside is not None:
-            sure &= inside
-        sure[~valid] = True
-        if not sure.all():
-            r, c = np.nonzero(~sure)
-            q = samples[r, c]
-            if self.near_point is not None:  # the point of the nearest occupied cell
-                dq = q - self.pmap.points[self.near_point[flat[r, c]]]
-                far = np.einsum("ij,ij->i", dq, dq) > self.gap_radius * self.gap_radius
-                r, q = r[far], q[far]
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        l_max, unclear, far_row, far_q = kernels.raster_check(
+            a, b, self.step, self.origin, self.inv_h, self.shape[1], self.shape[0],
+            self.clear_ok, self.cov_lo, self.cov_hi, self.near_point, self.points,
+            self.gap_radius * self.gap_radius, on_map, obstacles, gaps,
+        )
+        if unclear.any():
+            rows = np.flatnonzero(unclear)
+            valid[rows[self._exact_obstacle(a, b[rows] - a, l_max)]] = False
+        if len(far_row):
+            keep = valid[far_row]
+            r, q = far_row[keep], far_q[keep]
             if len(r):
                 dist, _ = self.pmap.kd.query(q, distance_upper_bound=self.gap_radius)
                 valid[r[~np.isfinite(dist)]] = False

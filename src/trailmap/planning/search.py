@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from trailmap.planning import kernels
 from trailmap.planning.edges import EdgeChecker, EdgeValidator, edge_costs
 from trailmap.planning.params import PlannerParams
 from trailmap.planning.prepared import PreparedMap, rrt_radius_gamma
@@ -20,6 +21,7 @@ _LAZY_FIRST = 4  # otherwise: the cheapest parents first, plus possible rewires
 _INFORMED_REBUILD = 0.02  # rebuild the informed sample set after a 2 % cost fall
 _IN_SEARCH = (4, 120)  # refinement rounds and corridor stations on a path during the search
 _FINAL = (12, 600)  # and on the final path
+_COST_FORMS = {"paper": kernels.COST_PAPER, "per_metre": kernels.COST_PER_METRE}
 _RESERVE_FACTOR = 3.0  # the final refinement is estimated at this many in-search ones
 _RESERVE_EXTRA_S = 0.005
 
@@ -160,7 +162,9 @@ class RrtSearch:
         self.t_begin = t_begin
         cap = min(len(pmap), (params.max_iterations or 100_000) + 2)
         self.tree = RrtTree(cap)
-        self.index = GrowingIndex(cap, params.step_m)
+        xy = pmap.points[:, :2]
+        self.index = GrowingIndex(cap, params.step_m, xy.min(axis=0), xy.max(axis=0))
+        self.form = _COST_FORMS[params.cost_form]
         self.in_tree = np.zeros(len(pmap), dtype=bool)
         self.vert_of = np.full(len(pmap), -1, dtype=np.int64)
         self.goal_vertex = -1
@@ -236,39 +240,16 @@ class RrtSearch:
         q = self.pmap.points[map_index]
         n = tree.n
         radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, p.step_m)
-        nbrs = self.index.within(q, radius)
-        nbrs = nbrs[nbrs != v]
-        if not len(nbrs):
-            return False
-        cand = self.index.pts[nbrs]
-        diff = cand - q
-        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        ec = edge_costs(dist, tree.tval[nbrs], tree.tval[v], p.traversability_weight, p.cost_form)
-        c_n = tree.cost[nbrs]
-        through = c_n + ec
-        cv = float(tree.cost[v])
-        lower = through < cv - 1e-9
-        j_best = int(np.argmin(through))
-        # the new cost of v is at least min(through): the neighbours it could then improve
-        rewire = min(cv, float(through[j_best])) + ec < c_n - 1e-9
-        ask = np.flatnonzero(lower | rewire)
+        index = self.index
+        nbrs, cand, ec, through, ask = kernels.rewire_candidates(
+            index.head, index.nxt, index.ncx, index.ncy, index.ix0, index.iy0, index.inv_cell,
+            index.pts, q, radius, v, tree.tval, tree.cost, p.traversability_weight, self.form,
+        )
         if not len(ask):
             return False
-        valid = np.zeros(len(nbrs), dtype=bool)
-        valid[ask] = self.check(q, cand[ask])
-        changed = False
-        t_par = np.where(valid & lower, through, np.inf)
-        j = int(np.argmin(t_par))
-        if math.isfinite(t_par[j]):  # a cheaper valid parent (never a descendant of v)
-            tree.reparent(v, int(nbrs[j]), float(t_par[j]))
-            changed = True
-        new_cost = tree.cost[v] + ec
-        better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
-        for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
-            if c_u < tree.cost[u] - 1e-9:
-                tree.reparent(u, v, c_u)
-                changed = True
-        return changed
+        ok = np.ascontiguousarray(self.check(q, cand[ask]), dtype=np.bool_)
+        return kernels.rewire_apply(tree.parent, tree.first, tree.next, tree.prev, tree.cost, v,
+                                    nbrs, ec, through, ask, ok)
 
     def _add(self, map_index: int, parent: int, cost: float) -> int:
         t = float(self.pmap.traversability[map_index])
@@ -288,7 +269,7 @@ class RrtSearch:
         index = self.index
         in_tree = self.in_tree
         check = self.check
-        weight, form = p.traversability_weight, p.cost_form
+        weight, form = p.traversability_weight, self.form
         step = p.step_m
         # steer a little short of the step so that snapping rarely lands beyond it
         reach = step - min(0.5 * self.pmap.spacing_m, 0.1 * step)
@@ -372,13 +353,11 @@ class RrtSearch:
                     else:
                         nbrs = np.array([near_v], dtype=np.intp)
                 k = len(nbrs)
-                cand_pts = index.pts[nbrs]
-                diff = cand_pts - q
-                dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
                 t_q = float(tmap[q_idx])
-                ec = edge_costs(dist, tree.tval[nbrs], t_q, weight, form)
+                cand_pts, _, ec, through = kernels.candidate_costs(
+                    index.pts, nbrs, q, tree.tval, tree.cost, t_q, weight, form
+                )
                 c_n = tree.cost[nbrs]
-                through = c_n + ec
                 goal_row = False
                 if q_idx != g_idx:
                     gd = math.dist(q, goal_pt)
@@ -419,12 +398,10 @@ class RrtSearch:
                 new_cost = cx + ec
                 better = valid & (new_cost < tree.cost[nbrs] - 1e-9)
                 better[j] = False
-                for u, c_u in zip(nbrs[better].tolist(), new_cost[better].tolist(), strict=True):
-                    if c_u < tree.cost[u] - 1e-9:
-                        tree.reparent(u, x, c_u)
+                tree.rewire_through(x, nbrs, new_cost, better)
                 # connect to the goal when within the step boundary
                 if goal_ok:
-                    c_g = cx + float(edge_costs(gd, t_q, g_t, weight, form))
+                    c_g = cx + kernels.edge_cost(gd, t_q, g_t, weight, form)
                     if self.goal_vertex < 0:
                         self.goal_vertex = self._add(g_idx, x, c_g)
                     elif c_g < tree.cost[self.goal_vertex] - 1e-9:

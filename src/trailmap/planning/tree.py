@@ -7,37 +7,46 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from trailmap.planning import kernels
 from trailmap.planning.prepared import KD_OPTIONS
 
 _KD_REBUILD_MIN = 256
+_GRID_MAX_CELLS = 1 << 22
 
 
 class GrowingIndex:
     """Nearest / radius queries over a growing point set. Nearest: a k-d tree over the points
-    present at the last rebuild plus brute force over the ones added since (rebuilt
-    geometrically). Radius queries up to ``cell_m`` (the RRT* radius never exceeds the step):
-    a horizontal hash grid of cell ``cell_m`` (the 3 x 3 cells around the query hold every
-    point within ``cell_m``), cheaper per query than a k-d tree call."""
+    present at the last rebuild plus a scan of the ones added since (rebuilt geometrically).
+    Radius queries up to ``cell_m`` (the RRT* radius never exceeds the step): a horizontal
+    grid of cells of ``cell_m`` (at least; coarser for a grid of over 4M cells) over the
+    bounds ``lo_xy`` .. ``hi_xy`` of the points it will hold, whose 3 x 3 cells around the
+    query hold every point within ``cell_m``."""
 
-    def __init__(self, capacity: int, cell_m: float) -> None:
-        self.pts = np.empty((max(capacity, 16), 3))
+    def __init__(self, capacity: int, cell_m: float, lo_xy, hi_xy) -> None:
+        cap = max(capacity, 16)
+        self.pts = np.empty((cap, 3))
+        self.nxt = np.empty(cap, dtype=np.intp)
         self.n = 0
         self.kd: cKDTree | None = None
         self.n_built = 0
-        self.cell = float(cell_m)
+        lo, hi = np.asarray(lo_xy, dtype=float), np.asarray(hi_xy, dtype=float)
+        area = float(np.prod(hi - lo + cell_m))
+        self.cell = max(float(cell_m), math.sqrt(area / _GRID_MAX_CELLS))
         self.inv_cell = 1.0 / self.cell
-        self.grid: dict[tuple[int, int], list[int]] = {}
+        self.ix0 = math.floor(lo[0] * self.inv_cell)
+        self.iy0 = math.floor(lo[1] * self.inv_cell)
+        self.ncx = math.floor(hi[0] * self.inv_cell) - self.ix0 + 1
+        self.ncy = math.floor(hi[1] * self.inv_cell) - self.iy0 + 1
+        self.head = np.full(self.ncx * self.ncy, -1, dtype=np.intp)
+        self.tail = np.empty(self.ncx * self.ncy, dtype=np.intp)
 
     def add(self, p: np.ndarray) -> None:
         if self.n == len(self.pts):
             self.pts = np.concatenate([self.pts, np.empty_like(self.pts)])
+            self.nxt = np.concatenate([self.nxt, np.empty_like(self.nxt)])
         self.pts[self.n] = p
-        key = (math.floor(p[0] * self.inv_cell), math.floor(p[1] * self.inv_cell))
-        cell = self.grid.get(key)
-        if cell is None:
-            self.grid[key] = [self.n]
-        else:
-            cell.append(self.n)
+        kernels.grid_add(self.head, self.tail, self.nxt, self.ncx, self.ix0, self.iy0,
+                         self.inv_cell, float(p[0]), float(p[1]), self.n)
         self.n += 1
         if self.n - self.n_built >= max(_KD_REBUILD_MIN, self.n_built // 16):
             self.kd = cKDTree(self.pts[: self.n], **KD_OPTIONS)
@@ -49,30 +58,15 @@ class GrowingIndex:
             d, i = self.kd.query(q)
             best_i, best_d = int(i), float(d)
         if self.n > self.n_built:
-            r = self.pts[self.n_built : self.n] - q
-            d2 = np.einsum("ij,ij->i", r, r)
-            j = int(np.argmin(d2))
-            dj = math.sqrt(d2[j])
+            j, dj = kernels.nearest_in(self.pts, self.n_built, self.n, q)
             if dj < best_d:
-                best_i, best_d = self.n_built + j, dj
+                best_i, best_d = j, dj
         return best_i, best_d
 
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
-        """Ids of the points within ``radius`` (at most ``cell_m``) of ``q`` (ascending)."""
-        ix = math.floor(q[0] * self.inv_cell)
-        iy = math.floor(q[1] * self.inv_cell)
-        grid = self.grid
-        ids: list[int] = []
-        for cx in (ix - 1, ix, ix + 1):
-            for cy in (iy - 1, iy, iy + 1):
-                cell = grid.get((cx, cy))
-                if cell is not None:
-                    ids += cell
-        if not ids:
-            return np.empty(0, dtype=np.intp)
-        cand = np.array(ids, dtype=np.intp)
-        r = self.pts[cand] - q
-        return cand[np.einsum("ij,ij->i", r, r) <= radius * radius]
+        """Ids of the points within ``radius`` (at most ``cell_m``) of ``q``."""
+        return kernels.grid_within(self.head, self.nxt, self.ncx, self.ncy, self.ix0, self.iy0,
+                                   self.inv_cell, self.pts, q, radius)
 
 
 # --------------------------------------------------------------------------------------------
@@ -80,48 +74,46 @@ class GrowingIndex:
 
 
 class RrtTree:
-    """Vertex arrays of the RRT* tree with subtree-cost propagation on rewiring."""
+    """Vertex arrays of the RRT* tree (cost, parent, T, map index, child lists) with subtree
+    cost propagation on rewiring."""
 
     def __init__(self, capacity: int) -> None:
         cap = max(capacity, 16)
         self.cost = np.empty(cap)
-        self.parent = np.empty(cap, dtype=np.int64)
+        self.parent = np.empty(cap, dtype=np.intp)
         self.tval = np.empty(cap)
         self.midx = np.empty(cap, dtype=np.int64)
-        self.children: list[list[int]] = []
+        self.first = np.empty(cap, dtype=np.intp)  # first child, -1: none
+        self.next = np.empty(cap, dtype=np.intp)  # next / previous sibling
+        self.prev = np.empty(cap, dtype=np.intp)
         self.n = 0
 
     def add(self, map_index: int, t: float, parent: int, cost: float) -> int:
         if self.n == len(self.cost):
-            self.cost = np.concatenate([self.cost, np.empty_like(self.cost)])
-            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
-            self.tval = np.concatenate([self.tval, np.empty_like(self.tval)])
-            self.midx = np.concatenate([self.midx, np.empty_like(self.midx)])
+            for name in ("cost", "parent", "tval", "midx", "first", "next", "prev"):
+                a = getattr(self, name)
+                setattr(self, name, np.concatenate([a, np.empty_like(a)]))
         i = self.n
         self.cost[i] = cost
-        self.parent[i] = parent
         self.tval[i] = t
         self.midx[i] = map_index
-        self.children.append([])
+        self.first[i] = -1
         if parent >= 0:
-            self.children[parent].append(i)
+            kernels.tree_link(self.parent, self.first, self.next, self.prev, i, parent)
+        else:
+            self.parent[i] = -1
         self.n += 1
         return i
 
     def reparent(self, u: int, new_parent: int, new_cost: float) -> None:
-        self.children[int(self.parent[u])].remove(u)
-        self.parent[u] = new_parent
-        self.children[new_parent].append(u)
-        delta = self.cost[u] - new_cost
-        self.cost[u] = new_cost
-        children = self.children
-        level = children[u]
-        sub: list[int] = []
-        while level:  # the whole subtree gets cheaper by the same amount
-            sub.extend(level)
-            level = [c for w in level for c in children[w]]
-        if sub:
-            self.cost[sub] -= delta
+        kernels.tree_reparent(self.parent, self.first, self.next, self.prev, self.cost, u,
+                              new_parent, new_cost)
+
+    def rewire_through(self, x: int, ids: np.ndarray, new_cost: np.ndarray,
+                       better: np.ndarray) -> bool:
+        """Reparent ``ids[better]`` to ``x`` at ``new_cost`` where still cheaper."""
+        return kernels.rewire_through(self.parent, self.first, self.next, self.prev, self.cost,
+                                      x, ids, new_cost, better)
 
     def branch(self, v: int) -> np.ndarray:
         out = []
