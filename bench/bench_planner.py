@@ -38,13 +38,17 @@ with the best OMPL planner on the field: time to 10 % < 0.5x, costs at 5 s and a
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import math
+import multiprocessing
 import os
 import platform
 import statistics
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -420,6 +424,28 @@ def bench_field(f: Field, cfg: dict, best_data: dict, have_ompl: bool) -> dict:
     return out
 
 
+def _field_job(f: Field, cfg: dict, best_data: dict, have_ompl: bool) -> tuple[dict, str]:
+    """:func:`bench_field` in a worker process, its printout kept for the parent to print."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        out = bench_field(f, cfg, best_data, have_ompl)
+    return out, buf.getvalue()
+
+
+def run_fields(fields, cfg: dict, best_data: dict, have_ompl: bool) -> dict:
+    """Every field's results, ``cfg["jobs"]`` fields at a time (in the fields' order)."""
+    if cfg["jobs"] == 1:
+        return {f.name: bench_field(f, cfg, best_data, have_ompl) for f in fields}
+    done = {}
+    ctx = multiprocessing.get_context("fork")  # OMPL as imported and seeded here
+    with ProcessPoolExecutor(cfg["jobs"], mp_context=ctx) as pool:
+        jobs = {pool.submit(_field_job, f, cfg, best_data, have_ompl): f for f in fields}
+        for job in as_completed(jobs):
+            done[jobs[job].name], text = job.result()
+            print(text, end="", flush=True)
+    return {f.name: done[f.name] for f in fields}
+
+
 def _verdict(summary: dict, horizon: float) -> dict:
     peers = {k: v for k, v in summary.items() if k != "trailmap"}
     if not peers:
@@ -452,6 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--horizon", type=float, default=None, help="seconds per run")
     ap.add_argument("--no-prep-figures", action="store_true")
+    ap.add_argument("--jobs", type=int, default=1, help="fields benchmarked at a time, each in "
+                    "a process of its own (at most one per core; every planner of a field "
+                    "still runs interleaved in that process)")
     ap.add_argument("--out", type=Path, default=BENCH / "results/planner.json")
     args = ap.parse_args(argv)
     cfg = dict(QUICK if args.quick else FULL)
@@ -480,7 +509,8 @@ def main(argv: list[str] | None = None) -> int:
         have_ompl = False
     best_data = json.loads(BEST_FILE.read_text()) if BEST_FILE.exists() else {}
     figures = [] if args.no_prep_figures else prep_figures()
-    results = {f.name: bench_field(f, cfg, best_data, have_ompl) for f in fields}
+    cfg["jobs"] = max(1, min(args.jobs, len(fields), os.cpu_count() or 1))
+    results = run_fields(fields, cfg, best_data, have_ompl)
     for name, r in results.items():
         v = r["verdict"]
         if not v:
@@ -542,7 +572,10 @@ def _markdown(results: dict, cfg: dict) -> str:
     lines = [
         f"Medians over {cfg['seeds']} seeds, {h:g} s per run (preparation included), "
         f"interleaved; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the "
-        "end; CPU share = process time / wall time.",
+        "end"
+        + (f"; {cfg['jobs']} fields at a time, one process each" if cfg.get("jobs", 1) > 1
+           else "")
+        + "; CPU share = process time / wall time.",
         "",
         f"| field | points | planner (setting) | time to 10 % (s) | success 1/2/5 s | "
         f"cost at 5 s | cost at {h:g} s | CPU share | best known / lattice optimum |",
