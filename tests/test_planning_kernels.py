@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from trailmap.planning.edges import edge_costs
 from trailmap.planning.tree import GrowingIndex, RrtTree
@@ -75,3 +76,10 @@ def test_rewiring_keeps_every_cost_the_parent_cost_plus_the_edge():
             c = tree.next[c]
         assert sorted(listed) == sorted(kids[v])
     assert moved > 300
+
+
+def test_growing_index_refuses_a_point_outside_its_bounds():
+    index = GrowingIndex(16, 1.0, np.array([0.0, 0.0]), np.array([10.0, 10.0]))
+    index.add(np.array([10.0, 10.0, 0.0]))  # the far corner is inside
+    with pytest.raises(IndexError, match="outside"):
+        index.add(np.array([10.0, 11.5, 0.0]))

@@ -72,6 +72,8 @@ def grid_add(head, tail, nxt, ncx, ix0, iy0, inv_cell, x, y, i):
     """Append point ``i`` at (``x``, ``y``) to its cell's list (insertion order kept)."""
     cx = math.floor(x * inv_cell) - ix0
     cy = math.floor(y * inv_cell) - iy0
+    if cx < 0 or cx >= ncx or cy < 0 or cy * ncx + cx >= head.shape[0]:
+        raise IndexError("a point outside the growing index's bounds")
     c = cy * ncx + cx
     nxt[i] = -1
     if head[c] < 0:
@@ -277,7 +279,7 @@ def raster_check(a, b, step, origin, inv_h, nx, ny, clear_ok, cov_lo, cov_hi, ne
                 inside = cx >= 0 and cx < nx and cy >= 0 and cy < ny
                 cx = min(max(cx, 0.0), nx - 1.0)
                 cy = min(max(cy, 0.0), ny - 1.0)
-            gx, gy = min(int(cx), nx - 1), min(int(cy), ny - 1)
+            gx, gy = max(min(int(cx), nx - 1), 0), max(min(int(cy), ny - 1), 0)
             c = gy * nx + gx
             if use_clear and not (inside and clear_ok[c]):
                 unclear[i] = True

@@ -240,16 +240,14 @@ class RrtSearch:
         q = self.pmap.points[map_index]
         n = tree.n
         radius = min(gamma * (math.log(n + 1) / (n + 1)) ** inv_d, p.step_m)
-        index = self.index
         nbrs, cand, ec, through, ask = kernels.rewire_candidates(
-            index.head, index.nxt, index.ncx, index.ncy, index.ix0, index.iy0, index.inv_cell,
-            index.pts, q, radius, v, tree.tval, tree.cost, p.traversability_weight, self.form,
+            *self.index.grid, q, radius, v, tree.tval, tree.cost, p.traversability_weight,
+            self.form,
         )
         if not len(ask):
             return False
         ok = np.ascontiguousarray(self.check(q, cand[ask]), dtype=np.bool_)
-        return kernels.rewire_apply(tree.parent, tree.first, tree.next, tree.prev, tree.cost, v,
-                                    nbrs, ec, through, ask, ok)
+        return kernels.rewire_apply(*tree.links, v, nbrs, ec, through, ask, ok)
 
     def _add(self, map_index: int, parent: int, cost: float) -> int:
         t = float(self.pmap.traversability[map_index])

@@ -63,10 +63,15 @@ class GrowingIndex:
                 best_i, best_d = j, dj
         return best_i, best_d
 
+    @property
+    def grid(self) -> tuple:
+        """The grid and the points as the kernels take them (``kernels.grid_within``)."""
+        return (self.head, self.nxt, self.ncx, self.ncy, self.ix0, self.iy0, self.inv_cell,
+                self.pts)
+
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
         """Ids of the points within ``radius`` (at most ``cell_m``) of ``q``."""
-        return kernels.grid_within(self.head, self.nxt, self.ncx, self.ncy, self.ix0, self.iy0,
-                                   self.inv_cell, self.pts, q, radius)
+        return kernels.grid_within(*self.grid, q, radius)
 
 
 # --------------------------------------------------------------------------------------------
@@ -105,15 +110,18 @@ class RrtTree:
         self.n += 1
         return i
 
+    @property
+    def links(self) -> tuple:
+        """Parents, child lists and costs as the kernels take them (``kernels.tree_reparent``)."""
+        return self.parent, self.first, self.next, self.prev, self.cost
+
     def reparent(self, u: int, new_parent: int, new_cost: float) -> None:
-        kernels.tree_reparent(self.parent, self.first, self.next, self.prev, self.cost, u,
-                              new_parent, new_cost)
+        kernels.tree_reparent(*self.links, u, new_parent, new_cost)
 
     def rewire_through(self, x: int, ids: np.ndarray, new_cost: np.ndarray,
                        better: np.ndarray) -> bool:
         """Reparent ``ids[better]`` to ``x`` at ``new_cost`` where still cheaper."""
-        return kernels.rewire_through(self.parent, self.first, self.next, self.prev, self.cost,
-                                      x, ids, new_cost, better)
+        return kernels.rewire_through(*self.links, x, ids, new_cost, better)
 
     def branch(self, v: int) -> np.ndarray:
         out = []
