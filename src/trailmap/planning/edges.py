@@ -68,6 +68,7 @@ class EdgeChecker:
         self.below = s["corridor_below_m"]
         self.above = s["corridor_above_m"]
         self.gap_radius = 0.5 * pmap.max_gap_m
+        self.gap_r2 = self.gap_radius * self.gap_radius
         self.step = 0.25 * pmap.max_gap_m
         self.need_clear = self.hw + 0.5 * self.step
         r = pmap.raster
@@ -124,7 +125,7 @@ class EdgeChecker:
         l_max, unclear, far_row, far_q = kernels.raster_check(
             a, b, self.step, self.origin, self.inv_h, self.shape[1], self.shape[0],
             self.clear_ok, self.cov_lo, self.cov_hi, self.near_point, self.points,
-            self.gap_radius * self.gap_radius, on_map, obstacles, gaps,
+            self.gap_r2, on_map, obstacles, gaps,
         )
         if unclear.any():
             rows = np.flatnonzero(unclear)

@@ -84,39 +84,24 @@ def grid_add(head, tail, nxt, ncx, ix0, iy0, inv_cell, x, y, i):
 
 
 @numba.njit(**_JIT)
-def grid_within(head, nxt, ncx, ncy, ix0, iy0, inv_cell, pts, q, radius):
+def grid_within(head, nxt, found, ncx, ncy, ix0, iy0, inv_cell, pts, q, radius):
     """Ids of the points within ``radius`` (at most one cell) of ``q``: the 3 x 3 cells
-    around it, column by column, each in insertion order."""
+    around it, column by column, each in insertion order (``found``: scratch space for as
+    many ids as the index holds)."""
     ix = math.floor(q[0] * inv_cell) - ix0
     iy = math.floor(q[1] * inv_cell) - iy0
     r2 = radius * radius
-    n = 0
-    for cx in range(ix - 1, ix + 2):
-        if cx < 0 or cx >= ncx:
-            continue
-        for cy in range(iy - 1, iy + 2):
-            if cy < 0 or cy >= ncy:
-                continue
-            i = head[cy * ncx + cx]
-            while i >= 0:
-                n += 1
-                i = nxt[i]
-    out = np.empty(n, dtype=np.intp)
     m = 0
-    for cx in range(ix - 1, ix + 2):
-        if cx < 0 or cx >= ncx:
-            continue
-        for cy in range(iy - 1, iy + 2):
-            if cy < 0 or cy >= ncy:
-                continue
+    for cx in range(max(ix - 1, 0), min(ix + 2, ncx)):
+        for cy in range(max(iy - 1, 0), min(iy + 2, ncy)):
             i = head[cy * ncx + cx]
             while i >= 0:
                 dx, dy, dz = pts[i, 0] - q[0], pts[i, 1] - q[1], pts[i, 2] - q[2]
                 if sq_norm(dx, dy, dz) <= r2:
-                    out[m] = i
+                    found[m] = i
                     m += 1
                 i = nxt[i]
-    return out[:m]
+    return found[:m].copy()
 
 
 @numba.njit(**_JIT)
@@ -188,12 +173,12 @@ def rewire_through(parent, first, nxt, prv, cost, x, ids, new_cost, better):
 
 
 @numba.njit(**_JIT)
-def rewire_candidates(head, nxt, ncx, ncy, ix0, iy0, inv_cell, pts, q, radius, v, tval, cost,
-                      weight, form):
+def rewire_candidates(head, nxt, found, ncx, ncy, ix0, iy0, inv_cell, pts, q, radius, v, tval,
+                      cost, weight, form):
     """The neighbours of vertex ``v`` at ``q`` within ``radius`` (v left out) that an edge to
     ``v`` could make cheaper, as a cheaper parent of ``v`` or as a child of ``v``: their ids,
     end points, edge costs, costs through them and the rows worth checking."""
-    nbrs = grid_within(head, nxt, ncx, ncy, ix0, iy0, inv_cell, pts, q, radius)
+    nbrs = grid_within(head, nxt, found, ncx, ncy, ix0, iy0, inv_cell, pts, q, radius)
     keep = 0
     for i in range(nbrs.shape[0]):
         if nbrs[i] != v:
@@ -306,15 +291,16 @@ def _warm() -> None:
     candidate_costs(pts, i1, q, f1, f1, 1.0, 1.0, COST_PAPER)
     head, nxt = np.full(1, -1, dtype=np.intp), np.zeros(2, dtype=np.intp)
     grid_add(head, np.zeros(1, dtype=np.intp), nxt, 1, 0, 0, 1.0, 0.0, 0.0, 0)
-    grid_within(head, nxt, 1, 1, 0, 0, 1.0, pts, q, 1.0)
+    found = np.zeros(2, dtype=np.intp)
+    grid_within(head, nxt, found, 1, 1, 0, 0, 1.0, pts, q, 1.0)
     nearest_in(pts, 0, 1, q)
     edge_cost(1.0, 1.0, 0.5, 1.0, COST_PAPER)
     tree = [np.full(2, -1, dtype=np.intp) for _ in range(4)]
     tree_link(*tree, 1, 0)
     tree_reparent(*tree, np.zeros(2), 1, 0, 0.0)
     rewire_through(*tree, np.zeros(2), 0, i1 + 1, f1, np.zeros(1, dtype=np.bool_))
-    nbrs, _, ec, through, ask = rewire_candidates(head, nxt, 1, 1, 0, 0, 1.0, pts, q, 1.0, 0,
-                                                  f1, f1, 1.0, COST_PAPER)
+    nbrs, _, ec, through, ask = rewire_candidates(head, nxt, found, 1, 1, 0, 0, 1.0, pts, q,
+                                                  1.0, 0, f1, f1, 1.0, COST_PAPER)
     rewire_apply(*tree, np.zeros(2), 0, nbrs, ec, through, ask, np.zeros(0, dtype=np.bool_))
     flags = np.zeros(1, dtype=np.bool_)
     for on_map in (True, False):

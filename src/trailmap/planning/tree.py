@@ -26,6 +26,7 @@ class GrowingIndex:
         cap = max(capacity, 16)
         self.pts = np.empty((cap, 3))
         self.nxt = np.empty(cap, dtype=np.intp)
+        self.found = np.empty(cap, dtype=np.intp)  # the radius query's scratch space
         self.n = 0
         self.kd: cKDTree | None = None
         self.n_built = 0
@@ -44,6 +45,7 @@ class GrowingIndex:
         if self.n == len(self.pts):
             self.pts = np.concatenate([self.pts, np.empty_like(self.pts)])
             self.nxt = np.concatenate([self.nxt, np.empty_like(self.nxt)])
+            self.found = np.empty_like(self.nxt)
         self.pts[self.n] = p
         kernels.grid_add(self.head, self.tail, self.nxt, self.ncx, self.ix0, self.iy0,
                          self.inv_cell, float(p[0]), float(p[1]), self.n)
@@ -66,8 +68,8 @@ class GrowingIndex:
     @property
     def grid(self) -> tuple:
         """The grid and the points as the kernels take them (``kernels.grid_within``)."""
-        return (self.head, self.nxt, self.ncx, self.ncy, self.ix0, self.iy0, self.inv_cell,
-                self.pts)
+        return (self.head, self.nxt, self.found, self.ncx, self.ncy, self.ix0, self.iy0,
+                self.inv_cell, self.pts)
 
     def within(self, q: np.ndarray, radius: float) -> np.ndarray:
         """Ids of the points within ``radius`` (at most ``cell_m``) of ``q``."""
