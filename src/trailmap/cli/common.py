@@ -164,11 +164,17 @@ def _resend_lost_interrupt(hook):
     garbage collector ran) and would otherwise be printed and lost; the handler runs again at
     the main thread's next step. Anything else goes to ``hook``."""
     import signal
+    import threading
 
     def unraisable(info) -> None:
         if isinstance(info.exc_value, KeyboardInterrupt):
-            signal.raise_signal(signal.SIGTERM if isinstance(info.exc_value, Terminated)
-                                else signal.SIGINT)
+            sig = signal.SIGTERM if isinstance(info.exc_value, Terminated) else signal.SIGINT
+            if threading.current_thread() is threading.main_thread():
+                # raised here, the handler would run inside this hook, where its exception is
+                # lost too: send it from another thread, once this hook has returned
+                threading.Thread(target=signal.raise_signal, args=(sig,), daemon=True).start()
+            else:
+                signal.raise_signal(sig)
             return
         hook(info)
 
