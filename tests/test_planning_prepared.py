@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -342,3 +344,46 @@ def test_edge_check_near_point_stage_gives_the_k_d_tree_answers():
         np.testing.assert_array_equal(got, slow.check_from(a, b, on_map=True, obstacles=False))
         n_invalid += int((~got).sum())
     assert n_invalid > 50  # the hole rejected edges: the comparison covered both answers
+
+
+def test_path_tube_holds_the_points_within_the_radius_of_the_path():
+    """The tube, made by cells of a quarter radius: every positive-weight point within the
+    radius less a cell diagonal of the path is in it, none beyond the radius plus one."""
+    from trailmap.planning.search import PathTube
+
+    rng = np.random.default_rng(3)
+    xy = rng.uniform([-40.0, 10.0], [60.0, 70.0], (20000, 2))  # off the origin, irregular
+    w = np.where(rng.random(len(xy)) < 0.1, 0.0, rng.uniform(0.1, 1.0, len(xy)))
+    path = np.array([[-30.0, 20.0, 0.0], [0.0, 25.0, 1.0], [10.0, 60.0, 2.0], [50.0, 62.0, 0.0]])
+    radius = 4.0
+    tube = PathTube(xy, radius, w)
+    got = tube(path)
+    # exact horizontal distance of every point to the polyline
+    a, b = path[:-1, None, :2], path[1:, None, :2]
+    ab = b - a
+    s = np.clip(np.einsum("kni,kni->kn", xy[None] - a, ab) / np.einsum("kni,kni->kn", ab, ab), 0, 1)
+    dist = np.linalg.norm(xy[None] - (a + s[..., None] * ab), axis=-1).min(axis=0)
+    slack = tube.c * math.sqrt(2.0)
+    assert np.all(np.diff(got) > 0) and np.all(w[got] > 0)
+    assert dist[got].max() <= radius + slack
+    must = np.flatnonzero((dist <= radius - slack) & (w > 0))
+    assert len(must) > 500 and np.isin(must, got).all()
+
+
+def test_sampler_batches_grow_after_a_pool_change_and_draw_the_same_shares():
+    from trailmap.planning.rrt_star import Sampler
+
+    w = np.r_[np.full(900, 0.5), np.full(100, 1.0)]
+    s = Sampler(w, goal=0, bias=0.0, batch=4096, rng=np.random.default_rng(0))
+    sizes = []
+    for _ in range(6):
+        s.pos = len(s.buf)  # use the batch up
+        s.next()
+        sizes.append(len(s.buf))
+    assert sizes == [256, 512, 1024, 2048, 4096, 4096]
+    s.set_tube(np.arange(900, 1000), 0.5)
+    s.next()
+    assert len(s.buf) == 256
+    draws = np.array([s.next() for _ in range(30000)])
+    p_high = 0.5 + 0.5 * 100 / (100 + 900 * 0.5)  # the tube share, then proportional to T
+    assert abs((draws >= 900).mean() - p_high) < 0.01

@@ -236,7 +236,12 @@ class PlannerParams(_Frozen):
             "d in the RRT* radius gamma * (log n / n)^(1/d): the map is a terrain surface, so 2."
         ),
     )
-    sample_batch: int = Field(4096, ge=1, description="Samples drawn per vectorised batch.")
+    sample_batch: int = Field(
+        4096,
+        ge=1,
+        description="Samples drawn per vectorised batch, at most (after the sample pool "
+        "changes, batches start at 256 and double).",
+    )
     seed: int = Field(0, description="Seed of the numpy Generator (same seed, same tree).")
 
     @model_validator(mode="after")

@@ -25,6 +25,7 @@ Costs never rise: a move, shortcut or corridor path is taken only when it lowers
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable
@@ -46,7 +47,6 @@ _SHORTCUT_BACK = 64  # earlier vertices a vertex may connect to in the shortcut
 _TRY = 3  # cheapest candidates per vertex whose edges are checked
 _MIN_RADIUS = 0.02  # m: smallest move radius tried
 _OFFSETS = np.array([-4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0])  # corridor offsets (x spacing)
-_TRY_BATCH = 8  # corridor edges into a state checked per call
 
 
 @dataclass(frozen=True)
@@ -118,7 +118,7 @@ def _shortcut(pts, tv, near, check, step, weight, form):
 def _corridor(pts, tv, near, lift, check, step, weight, form, spacing, deadline, stations):
     """Cheapest path through a corridor of candidate states around the path: stations every
     ``ds`` along it with lateral offsets, joined forwards by valid edges of at most ``step``
-    (dynamic programming in station order; each station's edges checked cheapest first).
+    (dynamic programming in station order; each state's edges checked in one call).
     None when the deadline passes first."""
     total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
     ds = max(spacing, 0.25 * step, total / stations)
@@ -140,27 +140,41 @@ def _corridor(pts, tv, near, lift, check, step, weight, form, spacing, deadline,
     keep = np.flatnonzero(ok)
     q, tq, jq, station = q[keep], tq[keep], jq[keep], station[keep]
     n = len(q)
+    # every forward edge within the step, (u, v) with station[u] < station[v], grouped by v
+    preds = cKDTree(q).query_ball_point(q, step + 1e-9)  # sorted per state
+    counts = np.fromiter(map(len, preds), dtype=np.intp, count=n)
+    v_of = np.repeat(np.arange(n), counts)
+    u_of = np.fromiter(itertools.chain.from_iterable(preds), dtype=np.intp, count=len(v_of))
+    fwd = station[u_of] < station[v_of]
+    u_of, v_of = u_of[fwd], v_of[fwd]
+    ec = edge_costs(np.linalg.norm(q[u_of] - q[v_of], axis=1), tq[u_of], tq[v_of], weight, form)
+    # each state's edges checked in one call (validity does not depend on the costs)
+    valid = np.zeros(len(u_of), dtype=bool)
+    lo = np.searchsorted(v_of, np.arange(n + 1))
+    for i, v in enumerate(np.flatnonzero(lo[1:] > lo[:-1]).tolist()):
+        if i % 64 == 63 and time.perf_counter() >= deadline:
+            return None
+        a, b = lo[v], lo[v + 1]
+        valid[a:b] = check(q[v], q[u_of[a:b]])
+    u_of, v_of, ec = u_of[valid], v_of[valid], ec[valid]
+    # dynamic programming, a station at a time: each state takes its cheapest valid edge
+    # (the first of equal costs in index order)
     best = np.full(n, np.inf)
     prev = np.full(n, -1, dtype=np.intp)
     best[0] = 0.0
-    preds = cKDTree(q).query_ball_point(q, step + 1e-9)
-    for v in range(1, n):
-        if v % 64 == 0 and time.perf_counter() >= deadline:
-            return None
-        u = np.asarray(preds[v], dtype=np.intp)
-        u = u[(station[u] < station[v]) & np.isfinite(best[u])]
-        if not len(u):
+    cut = np.searchsorted(station[v_of], np.arange(m + 1))
+    for s_i in range(1, m):
+        a, b = cut[s_i], cut[s_i + 1]
+        if a == b:
             continue
-        d = np.linalg.norm(q[u] - q[v], axis=1)
-        c = best[u] + edge_costs(d, tq[u], tq[v], weight, form)
-        order = np.argsort(c, kind="stable")
-        for lo in range(0, len(order), _TRY_BATCH):
-            sel = order[lo : lo + _TRY_BATCH]
-            valid = check(q[v], q[u[sel]])
-            if valid.any():
-                i = sel[int(np.argmax(valid))]
-                best[v], prev[v] = c[i], u[i]
-                break
+        u, v = u_of[a:b], v_of[a:b]
+        c = best[u] + ec[a:b]
+        order = np.lexsort((c, v))  # stable: by state, then cost, then index
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = v[order[1:]] != v[order[:-1]]
+        win = order[first]
+        ok = np.isfinite(c[win])
+        best[v[win[ok]]], prev[v[win[ok]]] = c[win[ok]], u[win[ok]]
     if not np.isfinite(best[-1]):
         return None
     path = [n - 1]

@@ -7,7 +7,6 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from trailmap.planning import kernels
 from trailmap.planning.edges import EdgeChecker, EdgeValidator, edge_costs
@@ -31,17 +30,42 @@ the seconds since the planning call began (preparation included when :func:`plan
 it). Called from inside the search, so its own time counts against the budget."""
 
 
-def path_tube(kd_xy: cKDTree, path: np.ndarray, radius: float, weights: np.ndarray) -> np.ndarray:
-    """Map points within ``radius`` (horizontally) of ``path`` (K, 3), with weight > 0."""
-    seg = np.diff(path, axis=0)
-    n = np.maximum(np.ceil(np.linalg.norm(seg[:, :2], axis=1) / (0.5 * radius)), 1)
-    n = n.astype(np.intp)
-    frac = np.concatenate([np.arange(k) / k for k in n.tolist()])
-    rows = np.repeat(np.arange(len(seg)), n)
-    probe = np.vstack([path[rows, :2] + frac[:, None] * seg[rows, :2], path[-1:, :2]])
-    hits = kd_xy.query_ball_point(probe, radius, return_sorted=False)
-    idx = np.unique(np.concatenate([np.asarray(h, dtype=np.intp) for h in hits]))
-    return idx[weights[idx] > 0]
+class PathTube:
+    """The map points near a path (horizontally, map frame, metres), by cells of a quarter of
+    the tube radius (coarser on very large maps): the tube of a path (K, 3) holds the points of
+    weight > 0 whose cell centre lies within ``radius`` of a probe, the path sampled every half
+    radius; so within about a cell of ``radius`` of the path."""
+
+    def __init__(self, xy: np.ndarray, radius: float, weights: np.ndarray) -> None:
+        self.radius = radius
+        self.lo = xy.min(axis=0)
+        extent = xy.max(axis=0) - self.lo
+        self.c = max(0.25 * radius, math.sqrt(float((extent[0] + 1) * (extent[1] + 1)) / 4e6))
+        g = np.floor((xy - self.lo) / self.c).astype(np.int64)
+        self.nx, self.ny = int(g[:, 0].max()) + 1, int(g[:, 1].max()) + 1
+        self.cell = g[:, 1] * self.nx + g[:, 0]
+        self.positive = weights > 0
+        r = math.ceil(radius / self.c) + 1
+        w = np.arange(-r, r + 1)
+        self.window = np.stack(np.meshgrid(w, w, indexing="xy"), axis=-1).reshape(-1, 2)
+
+    def __call__(self, path: np.ndarray) -> np.ndarray:
+        """Indices of the map points in the tube of ``path`` (K, 3), ascending."""
+        radius = self.radius
+        seg = np.diff(path[:, :2], axis=0)
+        n = np.maximum(np.ceil(np.linalg.norm(seg, axis=1) / (0.5 * radius)), 1).astype(np.intp)
+        rows = np.repeat(np.arange(len(seg)), n)
+        frac = (np.arange(len(rows)) - np.repeat(np.cumsum(n) - n, n)) / n[rows]
+        probe = np.vstack([path[rows, :2] + frac[:, None] * seg[rows], path[-1:, :2]])
+        pc = np.floor((probe - self.lo) / self.c).astype(np.int64)
+        cells = pc[:, None, :] + self.window[None, :, :]  # (P, W, 2)
+        centre = (cells + 0.5) * self.c + self.lo
+        d = centre - probe[:, None, :]
+        near = np.einsum("pwi,pwi->pw", d, d) <= radius * radius
+        near &= (cells >= 0).all(axis=-1) & (cells[..., 0] < self.nx) & (cells[..., 1] < self.ny)
+        hit = np.zeros(self.nx * self.ny, dtype=bool)
+        hit[cells[near][:, 1] * self.nx + cells[near][:, 0]] = True
+        return np.flatnonzero(hit[self.cell] & self.positive)
 
 
 def rewire_branch(tree: RrtTree, points: np.ndarray, branch: np.ndarray, check, p) -> None:
@@ -83,7 +107,7 @@ class _Focus:
         self.focal: np.ndarray | None = None  # |x - start| + |x - goal| per map point
         self.informed_cost = math.inf
         self.tube_cost = math.inf
-        self.tube_r = p.path_tube_m or p.step_m
+        self.tube: PathTube | None = None  # made with the first path
         self.pool = np.flatnonzero(self.weights > 0)  # the points the samples come from
         self.window = self._covered_window()
         self.next_test = 0  # iteration of the next coverage test
@@ -129,7 +153,9 @@ class _Focus:
         if p.trail_bias > 0 and sampler.trail_mask is None:  # from the first path
             sampler.set_trail(trail_points(self.weights, p.trail_quantile), p.trail_bias)
         if path is not None:
-            tube = path_tube(self.pmap.kd_xy, path, self.tube_r, self.weights)
+            if self.tube is None:
+                self.tube = PathTube(pts[:, :2], p.path_tube_m or p.step_m, self.weights)
+            tube = self.tube(path)
             if len(tube):
                 sampler.set_tube(tube, p.path_bias)
                 self.tube_cost = best

@@ -147,12 +147,16 @@ def trail_points(weights: np.ndarray, quantile: float) -> np.ndarray:
     return mask
 
 
+_FIRST_BATCH = 256  # samples in the first batch after a pool changes
+
+
 class Sampler:
     """Map-point indices drawn with probability proportional to ``weights`` (T on usable
     points, 0 elsewhere) from a pool (all points, or the informed set), in vectorised batches;
     with probability ``tube_bias`` from a second pool (the tube around the best path), with
     probability ``trail_bias`` from the trail points within the pool, again proportional to T
-    in each; with probability ``goal_bias`` the goal index."""
+    in each; with probability ``goal_bias`` the goal index. After a pool changes, batches start
+    at ``_FIRST_BATCH`` samples and double up to ``batch`` (pools change often early on)."""
 
     def __init__(self, weights: np.ndarray, goal: int, bias: float, batch: int, rng) -> None:
         self.weights = weights
@@ -180,8 +184,13 @@ class Sampler:
             self.trail_idx = tr if len(tr) else None
             if self.trail_idx is not None:
                 self.trail_cdf = self._cdf(self.weights, tr)
+        self._restart()
+
+    def _restart(self) -> None:
+        """Drop the drawn batch; the next ones start small again."""
         self.buf: list[int] = []
         self.pos = 0
+        self.next_batch = min(_FIRST_BATCH, self.batch)
 
     def set_trail(self, mask: np.ndarray, bias: float) -> None:
         """Draw a share ``bias`` of the samples from the points of ``mask`` (M,) that lie in
@@ -195,8 +204,7 @@ class Sampler:
         self.tube_idx = idx
         self.tube_cdf = self._cdf(self.weights, idx)
         self.tube_bias = bias
-        self.buf = []
-        self.pos = 0
+        self._restart()
 
     def _draw(self, cdf, idx, n):
         u = self.rng.random(n) * float(cdf[-1])
@@ -206,15 +214,17 @@ class Sampler:
 
     def next(self) -> int:
         if self.pos >= len(self.buf):
-            idx = self._draw(self.cdf, self.idx, self.batch)
+            n = self.next_batch
+            self.next_batch = min(2 * n, self.batch)
+            idx = self._draw(self.cdf, self.idx, n)
             if self.tube_bias > 0:
-                tube = self.rng.random(self.batch) < self.tube_bias
+                tube = self.rng.random(n) < self.tube_bias
                 idx[tube] = self._draw(self.tube_cdf, self.tube_idx, int(tube.sum()))
             if self.trail_bias > 0 and self.trail_idx is not None:
-                tr = self.rng.random(self.batch) < self.trail_bias
+                tr = self.rng.random(n) < self.trail_bias
                 idx[tr] = self._draw(self.trail_cdf, self.trail_idx, int(tr.sum()))
             if self.bias > 0:
-                idx[self.rng.random(self.batch) < self.bias] = self.goal
+                idx[self.rng.random(n) < self.bias] = self.goal
             self.buf = idx.tolist()
             self.pos = 0
         i = self.buf[self.pos]
