@@ -387,3 +387,22 @@ def test_sampler_batches_grow_after_a_pool_change_and_draw_the_same_shares():
     draws = np.array([s.next() for _ in range(30000)])
     p_high = 0.5 + 0.5 * 100 / (100 + 900 * 0.5)  # the tube share, then proportional to T
     assert abs((draws >= 900).mean() - p_high) < 0.01
+
+
+def test_path_tube_on_a_huge_map_keeps_the_cells_the_path_crosses():
+    """Over 20 km the tube's cells are wider than its radius: the cells the path crosses stay
+    in it (never an empty tube), nothing beyond a cell diagonal plus the radius."""
+    from trailmap.planning.search import PathTube
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0.0, 20000.0, (50000, 2))
+    path = np.c_[xy[:3], np.zeros(3)]
+    tube = PathTube(xy, 4.0, np.ones(len(xy)))
+    assert tube.c > 4.0
+    got = tube(path)
+    assert np.isin(np.arange(3), got).all()  # the path's own vertices
+    a, b = path[:-1, None, :2], path[1:, None, :2]
+    ab = b - a
+    s = np.clip(np.einsum("kni,kni->kn", xy[None] - a, ab) / np.einsum("kni,kni->kn", ab, ab), 0, 1)
+    dist = np.linalg.norm(xy[None] - (a + s[..., None] * ab), axis=-1).min(axis=0)
+    assert dist[got].max() <= 4.0 + 2.0 * tube.c * math.sqrt(2.0)

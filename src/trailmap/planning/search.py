@@ -62,6 +62,7 @@ class PathTube:
         centre = (cells + 0.5) * self.c + self.lo
         d = centre - probe[:, None, :]
         near = np.einsum("pwi,pwi->pw", d, d) <= radius * radius
+        near[:, len(self.window) // 2] = True  # the probe's own cell (cells wider than r)
         near &= (cells >= 0).all(axis=-1) & (cells[..., 0] < self.nx) & (cells[..., 1] < self.ny)
         hit = np.zeros(self.nx * self.ny, dtype=bool)
         hit[cells[near][:, 1] * self.nx + cells[near][:, 0]] = True
