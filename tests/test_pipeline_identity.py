@@ -6,8 +6,10 @@ The digests were taken on the pipeline before its core was restructured into a d
 graph, by running this module with ``TRAILMAP_PRINT_DIGESTS=1`` (it prints the digests it
 computes) on an x86-64 Linux machine with the shared venv, and pasted below; a change of the
 code that moves any of them is a change of results (or of a cache key: then a stage's version
-was bumped on purpose and the pin is updated with it). Perception uses the recording's
-ground-truth labels (``--segmenter labels``), so no torch kernel's CPU rounding enters.
+was bumped on purpose and the pin is updated with it; the plan and sweep pins likewise follow
+a change of the planner's sampling, which draws other plans of the same quality). Perception
+uses the recording's ground-truth labels (``--segmenter labels``), so no torch kernel's CPU
+rounding enters.
 
 Array digests are SHA-256 over each array's dtype, shape and C-order bytes; the MCAP digest
 over every message's topic, log time and payload; the sweep's over its CSV rows without the
@@ -47,9 +49,9 @@ MAP_DIGESTS = {
     "weight": "b11fa44f37321bde4ec3781b657e6997436f3cdbeb05e5c577f290e7789e5f09",
 }
 TERRAIN_DIGEST = "396159c7ec44b1c7f316a28c3b7465856131054485c2c55f51c99b7821829300"
-PLAN_DIGEST = "1dfa26fe1c61518c9a376f368cde6b950a9836f69b82b74786a759337720bf1a"
-SWEEP_CSV_DIGEST = "bf2e04e5f419b97782430141cdb94a24212f84d9d6041d6d9bbe0100b0bea838"
-SWEEP_TABLE_DIGEST = "47db2fabd865770c3c1c0a68f6742bf2e7c25a35a8f0a44a4b0742291b5e4257"
+PLAN_DIGEST = "081f0e37d89f8a4504e8eec5509723aed97d4adbde4444f51a522825467dc3cd"
+SWEEP_CSV_DIGEST = "328491569a3232990abbe416e4bfa955a7187bdb93dff794907f0a16f2b5ea1b"
+SWEEP_TABLE_DIGEST = "af46d845173be6e885c1585673aab7c7f42f75b9156b20867465dc671c937aa6"
 CACHE_KEYS = {
     "perception": "e54079fa2ff59b91113f640c37f02a16",
     "terrain": "68fdf1181934a010e5a10c549bf675b3",
