@@ -64,8 +64,9 @@ class PathTube:
         near = np.einsum("pwi,pwi->pw", d, d) <= radius * radius
         near[:, len(self.window) // 2] = True  # the probe's own cell (cells wider than r)
         near &= (cells >= 0).all(axis=-1) & (cells[..., 0] < self.nx) & (cells[..., 1] < self.ny)
+        marked = cells[near]
         hit = np.zeros(self.nx * self.ny, dtype=bool)
-        hit[cells[near][:, 1] * self.nx + cells[near][:, 0]] = True
+        hit[marked[:, 1] * self.nx + marked[:, 0]] = True
         return np.flatnonzero(hit[self.cell] & self.positive)
 
 
