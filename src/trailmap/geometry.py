@@ -77,6 +77,25 @@ def voxel_means(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return sums / cnt[:, None]
 
 
+def voxel_means_around(points: np.ndarray, voxel_size: float, centre: np.ndarray,
+                       r_min: float, r_max: float) -> np.ndarray:
+    """:func:`voxel_means` of the points (N, 3, m) ``r_min`` to ``r_max`` (m) from ``centre``
+    (3,), the same values in the same order, in one compiled pass over the points
+    (:func:`trailmap.kernels.voxel_sums`) instead of a mask, a copy and a sort: for a whole
+    LiDAR scan (the terrain stage's scan sample), where that is 3-4x faster. Compiling costs
+    a process about 0.3 s once; small clouds are cheaper with :func:`voxel_means`."""
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    from trailmap.kernels import voxel_sums
+
+    centre = np.asarray(centre, dtype=np.float64).reshape(3)
+    keys, sums, cnt, m = voxel_sums(pts, float(voxel_size), _OFFSET, _BITS, centre,
+                                    float(r_min) ** 2, float(r_max) ** 2)
+    if m < 0:
+        voxel_keys(pts, voxel_size)  # raises its error
+    order = np.argsort(keys)
+    return sums[order] / cnt[order][:, None]
+
+
 def resample_path(path: np.ndarray, ds: float) -> tuple[np.ndarray, np.ndarray]:
     """Points along the polyline every ``ds`` metres, its vertices kept: (arc (M,), pts (M, 3))."""
     p = np.asarray(path, dtype=np.float64)

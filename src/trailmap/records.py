@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trailmap.geometry import voxel_means
+from trailmap.geometry import voxel_means_around
 from trailmap.types import TerrainCloud
 
 __all__ = ["MM_PER_M", "ScanSample", "TerrainResult", "millimetre_cloud"]
@@ -42,10 +42,8 @@ class ScanSample:
     def of(self, points_map: np.ndarray, sensor: np.ndarray) -> np.ndarray:
         """(M, 3) float32 voxel means of ``points_map`` (N, 3, map frame) around ``sensor``
         (3,, map frame: the sensor at the scan's stamp)."""
-        d = points_map - sensor
-        d2 = np.einsum("ij,ij->i", d, d)
-        keep = (d2 >= self.min_range_m ** 2) & (d2 <= self.max_range_m ** 2)
-        return voxel_means(points_map[keep], self.voxel_m).astype(np.float32)
+        return voxel_means_around(points_map, self.voxel_m, sensor, self.min_range_m,
+                                  self.max_range_m).astype(np.float32)
 
 
 @dataclass(frozen=True)

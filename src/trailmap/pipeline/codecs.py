@@ -171,12 +171,12 @@ def _pool_index(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class _Pool:
     """The distinct points of a chunk's clouds in order of first appearance, built cloud by
     cloud (no whole-chunk temporaries): :meth:`add` takes a cloud's points (n, 3) as integer
-    mm relative to the chunk's lowest corner and returns each point's index in the pool."""
+    mm relative to the chunk's lowest corner and returns each point's index in the pool (a
+    hash table of the packed keys, :func:`trailmap.kernels.pool_add`)."""
 
     def __init__(self) -> None:
-        self.keys = np.zeros(0, np.int64)  # the pool's packed keys, sorted
-        self.ids = np.zeros(0, np.int64)  # their pool indices
-        self.parts: list[np.ndarray] = []  # the pool's keys in order of first appearance
+        self.table = np.zeros((0, 2), np.int64)  # hash table: (cap, 2) key, id; key -1 free
+        self.ordered = np.zeros(0, np.int64)  # the pool's keys by id (first appearance)
         self.size = 0
         self.rows: list[np.ndarray] = []  # chunks too wide for packed keys: the clouds as rows
 
@@ -184,35 +184,23 @@ class _Pool:
         if wide:
             self.rows.append(rel)
             return None
+        from trailmap import kernels
+
         key = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
-        order = np.argsort(key)
-        key = key[order]
-        pos = np.searchsorted(self.keys, key)  # the points already in the pool
-        miss = np.flatnonzero(np.take(self.keys, pos, mode="clip") != key
-                              if len(self.keys) else np.ones(len(key), bool))
-        index = (np.take(self.ids, pos, mode="clip") if len(self.ids)
-                 else np.empty(len(key), np.int64))  # of the sorted keys
-        if len(miss):  # the new points, numbered in order of first appearance
-            new = key[miss]
-            start = np.empty(len(new), bool)
-            start[0] = True
-            np.not_equal(new[1:], new[:-1], out=start[1:])
-            starts = np.flatnonzero(start)
-            appear = np.argsort(np.minimum.reduceat(order[miss], starts))
-            ids = np.empty(len(starts), np.int64)
-            ids[appear] = self.size + np.arange(len(starts))
-            index[miss] = ids[np.cumsum(start) - 1]
-            self.size += len(starts)
-            self.parts.append(new[starts][appear])
-            self.keys = np.insert(self.keys, pos[miss][starts], new[starts])
-            self.ids = np.insert(self.ids, pos[miss][starts], ids)
-        out = np.empty(len(key), np.int64)
-        out[order] = index
-        return out
+        need = self.size + len(key)
+        cap = kernels.table_capacity(need)
+        if cap > len(self.table):  # at most half full once every key is new
+            self.table = kernels.rehash(self.table, kernels.empty_table(cap))
+        if need > len(self.ordered):
+            self.ordered = np.resize(self.ordered[:self.size],
+                                     max(need, 2 * len(self.ordered)))
+        index = np.empty(len(key), np.int64)
+        self.size = kernels.pool_add(self.table, self.ordered, self.size, key, index)
+        return index
 
     def points(self) -> np.ndarray:
         """(M, 3) int64: the pool's points relative to the chunk's corner."""
-        k = np.concatenate(self.parts) if self.parts else np.zeros(0, np.int64)
+        k = self.ordered[:self.size]
         mask = (1 << _KEY_BITS) - 1
         return np.stack([k >> 2 * _KEY_BITS, k >> _KEY_BITS & mask, k & mask], 1)
 
@@ -246,22 +234,11 @@ def _cloud_heights(q: np.ndarray, hq: np.ndarray, sensor: np.ndarray
     millimetre of the cell's border (which the rounding may have moved out of the analyser's
     cell) where the cell has any. The residuals are 0 or 1 but where a cell is not one of the
     analyser's. Returns (lowest cell (2,), grid size (2,), ground (cells,) int64 mm,
-    residual (N,) int64)."""
-    x = (q[:, :2] / _MM_PER_M - sensor[:2]) / _HEIGHT_CELL_M + 0.5
-    c = np.floor(x).astype(np.int64)
-    lo, hi = column_range(c) if len(c) else (np.zeros(2, np.int64), np.full(2, -1))
-    size = hi - lo + 1
-    cell = _numbered(c, lo, size)
-    x -= c
-    edge = 1.0 / (_HEIGHT_CELL_M * _MM_PER_M)  # a millimetre, in cells
-    inner = (x[:, 0] > edge) & (x[:, 0] < 1.0 - edge) & (x[:, 1] > edge) & (x[:, 1] < 1.0 - edge)
-    g = q[:, 2] - hq
-    none = np.iinfo(np.int64).min
-    top, top_inner = np.full(int(size.prod()), none), np.full(int(size.prod()), none)
-    np.maximum.at(top, cell, g)
-    np.maximum.at(top_inner, cell[inner], g[inner])
-    ground = np.where(top_inner > none, top_inner, np.where(top > none, top, 0))
-    return lo, size, ground, hq - np.abs(q[:, 2] - ground[cell])
+    residual (N,) int64). Compiled: :func:`trailmap.kernels.cloud_heights`."""
+    from trailmap.kernels import cloud_heights
+
+    return cloud_heights(q, hq, float(sensor[0]), float(sensor[1]), _HEIGHT_CELL_M,
+                         float(_MM_PER_M))
 
 
 def _finite_cloud(result: TerrainResult) -> tuple[np.ndarray, np.ndarray]:

@@ -17,17 +17,12 @@ import math
 import numba
 import numpy as np
 
+from trailmap.kernels import sq_norm
+
 _JIT = {"cache": True, "nogil": True}
 
 COST_PAPER = 0  # d + W / mean(T), d alone when both ends have T = 1
 COST_PER_METRE = 1  # d * (1 + W * (1 / mean(T) - 1))
-
-
-@numba.njit(**_JIT)
-def sq_norm(dx: float, dy: float, dz: float) -> float:
-    """dx² + dy² + dz², summed as numpy's einsum sums a row of three, (dx² + dz²) + dy², so
-    that distances here equal those of the planner's numpy code to the last bit."""
-    return (dx * dx + dz * dz) + dy * dy
 
 
 @numba.njit(**_JIT)

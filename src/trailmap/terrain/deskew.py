@@ -103,21 +103,11 @@ def deskew_scan(
     tt = np.where(np.isfinite(tt), tt, 0.0)
     res_ns = max(int(round(time_resolution_s * 1e9)), 1)
     stamps = int(stamp_ns) + np.round(tt * (1e9 / res_ns)).astype(np.int64) * res_ns
-    uniq, inv = np.unique(stamps, return_inverse=True)
+    from trailmap.kernels import transform_rows, unique_inverse
+
+    uniq, inv = unique_inverse(stamps)  # a firing's points share one time
     poses = _slerp_transforms(trajectory, uniq) @ np.asarray(T_base_sensor, dtype=np.float64)
-    inv = inv.reshape(-1)
-    # R p + t per point, one output axis at a time from the per-time entries (no (N, 3, 3)
-    # gather of rotations): row i = R[i, 0] x + R[i, 1] y + R[i, 2] z + t[i].
+    # R p + t per point from the per-time entries, one compiled pass (no (N, 3, 3) gather)
     m = poses[:, :3, :].reshape(len(uniq), 12).T.copy()  # (12, U): R row-major, t
-    p = pts.T
-    out = np.empty((len(pts), 3))
-    for i in range(3):
-        o = m[4 * i].take(inv)
-        o *= p[0]
-        for j in (1, 2):
-            term = m[4 * i + j].take(inv)
-            term *= p[j]
-            o += term
-        o += m[4 * i + 3].take(inv)
-        out[:, i] = o
+    out = transform_rows(m, inv, np.ascontiguousarray(pts))
     return out
