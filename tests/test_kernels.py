@@ -9,9 +9,9 @@ import pytest
 from trailmap import kernels
 from trailmap.geometry import voxel_keys, voxel_means, voxel_means_around
 from trailmap.pipeline import codecs
-from trailmap.records import ScanSample
+from trailmap.records import ScanSample, millimetre_cloud
 from trailmap.terrain.deskew import _slerp_transforms, deskew_scan
-from trailmap.types import Trajectory
+from trailmap.types import TerrainCloud, Trajectory
 
 
 def _scan_like(rng, offset, n=20_000):
@@ -143,3 +143,19 @@ def test_the_pool_numbers_points_in_order_of_first_appearance_across_clouds():
     first, want = codecs._pool_index(key)
     assert np.array_equal(got, want)
     assert np.array_equal(pool.points(), np.concatenate(clouds)[first])
+
+
+@pytest.mark.parametrize("offset", [0.0, 5000.0, 8191.9995, 8191.9996, 600_000.0])
+def test_millimetre_cloud_is_the_rounded_cloud_in_the_narrowest_exact_type(offset):
+    """Points and heights to the nearest millimetre (halves to even, as np.rint), float32
+    only where every value is within 8192 m of zero."""
+    rng = np.random.default_rng(9)
+    pts = rng.uniform(-30, 30, (5000, 3)) + offset
+    pts[:3, 0] = offset + np.array([0.0005, -0.0005, 0.0015])
+    h = np.abs(rng.normal(0, 0.2, 5000))
+    got = millimetre_cloud(TerrainCloud(7, "map", pts, h))
+    for v, g in ((pts, got.points), (h, got.height)):
+        r = np.rint(v * 1000) / 1000
+        want = r.astype(np.float32) if np.abs(r).max() < 8192.0 else r
+        assert g.dtype == want.dtype and np.array_equal(g, want)
+    assert got.stamp_ns == 7 and got.frame_id == "map"

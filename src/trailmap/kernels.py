@@ -133,6 +133,22 @@ def transform_rows(m, inverse, points):
 
 
 @numba.njit(**_JIT)
+def whole_millimetres(values, mm_per_m):
+    """``rint(v * mm_per_m) / mm_per_m`` of each of ``values`` (any shape, float64, m) and the
+    largest magnitude among them: the values to the nearest whole millimetre, in one pass."""
+    flat = values.reshape(-1)
+    out = np.empty(flat.shape[0])
+    top = 0.0
+    for i in range(flat.shape[0]):
+        r = np.rint(flat[i] * mm_per_m) / mm_per_m
+        out[i] = r
+        a = abs(r)
+        if a > top or a != a:  # NaN is the largest (as numpy's max gives it)
+            top = a
+    return out.reshape(values.shape), top
+
+
+@numba.njit(**_JIT)
 def cloud_heights(q, hq, sx, sy, cell_m, mm_per_m):
     """The terrain codec's height prediction of one cloud (``q`` (N, 3) int64 mm, ``hq`` (N,)
     int64 mm, the sensor at (``sx``, ``sy``) m): see ``codecs._cloud_heights``. Returns (lowest

@@ -21,10 +21,12 @@ def millimetre_cloud(cloud: TerrainCloud) -> TerrainCloud:
     """``cloud`` with points and heights rounded to the nearest whole millimetre (as the stage
     cache keeps them), as float32 where every value is within 8 km of zero (then the
     millimetres are exactly recoverable from it: ``rint(v * 1000)``), else float64."""
+    from trailmap.kernels import whole_millimetres
+
     out = []
     for v in (np.asarray(cloud.points, np.float64), np.asarray(cloud.height, np.float64)):
-        v = np.rint(v * MM_PER_M) / MM_PER_M
-        small = v.size == 0 or float(np.abs(v).max()) < _FLOAT32_MM_M
+        v, top = whole_millimetres(np.ascontiguousarray(v), float(MM_PER_M))
+        small = v.size == 0 or top < _FLOAT32_MM_M
         out.append(v.astype(np.float32) if small else v)
     return TerrainCloud(cloud.stamp_ns, cloud.frame_id, out[0], out[1])
 
