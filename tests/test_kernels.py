@@ -159,3 +159,23 @@ def test_millimetre_cloud_is_the_rounded_cloud_in_the_narrowest_exact_type(offse
         want = r.astype(np.float32) if np.abs(r).max() < 8192.0 else r
         assert g.dtype == want.dtype and np.array_equal(g, want)
     assert got.stamp_ns == 7 and got.frame_id == "map"
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (-7000.0, 3000.0, 50.0)])
+def test_registration_map_ball_query_is_the_whole_map_filtered(offset):
+    """VoxelPoints.within looks only at the columns the ball reaches; it gives what filtering
+    every voxel mean gives, in the same order."""
+    from trailmap.mapping.global_map import VoxelPoints
+
+    rng = np.random.default_rng(10)
+    vp = VoxelPoints(0.4)
+    for k in range(30):  # a drive's sweeps, each adding voxels along the way
+        centre = np.asarray(offset) + np.array([3.0 * k, 0.5 * k, 0.0])
+        vp.add(_scan_like(rng, centre, 3000))
+    assert len(vp) > 4096
+    means = vp.means()
+    for k in (0, 7, 29, 40):
+        for r in (0.3, 5.0, 20.0, 23.0):
+            c = np.asarray(offset) + np.array([3.0 * k, 0.5 * k, 0.2])
+            d2 = ((means - c) ** 2).sum(axis=1)
+            assert np.array_equal(vp.within(c, r), means[d2 <= r * r])

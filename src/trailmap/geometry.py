@@ -66,6 +66,17 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
 
 
+def voxel_column_bounds(i: np.ndarray, j_lo: int, j_hi: int) -> tuple[np.ndarray, np.ndarray]:
+    """[start, end) of the packed keys (:func:`voxel_keys`) of the voxels with x index ``i``
+    (each of an array), y index ``j_lo`` to ``j_hi`` and any z: one run of a sorted key array
+    per x index. Indices are clipped to the packed range."""
+    i = np.clip(np.asarray(i, np.int64), -_OFFSET, _OFFSET - 1) + _OFFSET
+    j_lo = min(max(int(j_lo), -_OFFSET), _OFFSET - 1) + _OFFSET
+    j_hi = min(max(int(j_hi), -_OFFSET), _OFFSET - 1) + _OFFSET
+    top = i << (2 * _BITS)
+    return top | (j_lo << _BITS), top + ((j_hi + 1) << _BITS)  # past j_hi: the next x's start
+
+
 def voxel_means(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Voxel-grid downsampling: the mean of the points in each occupied voxel, (M, 3)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)

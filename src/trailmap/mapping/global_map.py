@@ -13,13 +13,14 @@ the number of occupied voxels (the mapped area), not with the log's length.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import ClassVar
 
 import numpy as np
 
 from trailmap.classes import NUM_VOTES, VOTE_INDEX, VOTE_LABEL
-from trailmap.geometry import voxel_keys, voxel_means
+from trailmap.geometry import voxel_column_bounds, voxel_keys, voxel_means
 from trailmap.mapping.fusion import FusedCloud
 from trailmap.mapping.params import MappingParams
 from trailmap.types import TraversabilityMap
@@ -114,10 +115,25 @@ class VoxelPoints(_VoxelStore):
         return self._view("xyz") / self._view("count")[:, None]
 
     def within(self, centre, radius_m: float) -> np.ndarray:
-        """Voxel means within ``radius_m`` (3-D) of ``centre`` (3,)."""
-        pts = self.means()
-        d2 = ((pts - np.asarray(centre, dtype=np.float64)[:3]) ** 2).sum(axis=1)
-        return pts[d2 <= radius_m * radius_m]
+        """Voxel means within ``radius_m`` (3-D) of ``centre`` (3,), in the store's row order.
+        Only the voxels of the columns (x, y indices) that the ball reaches are looked at, a
+        run of the sorted keys per x index, so the cost follows the ball, not the map."""
+        c = np.asarray(centre, dtype=np.float64)[:3]
+        r, v = float(radius_m), self.voxel_size
+        # a voxel's mean lies in its voxel: one voxel of margin for the roundings
+        i_lo, i_hi = math.floor((c[0] - r) / v) - 1, math.floor((c[0] + r) / v) + 1
+        j_lo, j_hi = math.floor((c[1] - r) / v) - 1, math.floor((c[1] + r) / v) + 1
+        if i_hi - i_lo > 4096 or self._n < 4096:  # a ball as wide as the map: every voxel
+            pts = self.means()
+        else:
+            start, end = voxel_column_bounds(np.arange(i_lo, i_hi + 1), j_lo, j_hi)
+            lo, hi = np.searchsorted(self._sorted, start), np.searchsorted(self._sorted, end)
+            n = hi - lo
+            at = np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(int(n.sum()))
+            rows = np.sort(self._order[at])
+            pts = self._arrays["xyz"][rows] / self._arrays["count"][rows][:, None]
+        d2 = ((pts - c) ** 2).sum(axis=1)
+        return pts[d2 <= r * r]
 
 
 class GlobalMap(_VoxelStore):
