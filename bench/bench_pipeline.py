@@ -204,13 +204,25 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     if "terrain analyser" in cpu:  # the critical path: the LiDAR branch around its analyser
         n = max(m["computed"]["terrain"], 1)
         analyser_ms = 1e3 * cpu["terrain analyser"] / n
-        ratio = _per_item_ms(m)["terrain"][0] / max(analyser_ms, 1e-9)
+        wall_ms = _per_item_ms(m)["terrain"][0]
+        ratio = wall_ms / max(analyser_ms, 1e-9)
         figures += [
             {"metric": f"{label}: terrain analyser's own CPU per scan ({n})",
              "value": round(analyser_ms, 2), "unit": "CPU ms/scan"},
             {"metric": f"{label}: terrain branch wall per scan / analyser CPU per scan",
              "value": round(ratio, 2), "target": "<= 2", "ok": ratio <= 2},
         ]
+        if "terrain process" in cpu:  # where the branch's wall per scan goes
+            process_ms = 1e3 * cpu["terrain process"] / n
+            branch_ms = 1e3 * cpu["terrain"] / n
+            for what, ms in (("the terrain process around the analyser (de-skew, scan "
+                              "sample, millimetre clouds)", process_ms - analyser_ms),
+                             ("the LiDAR branch thread (decoding, the hop to the process)",
+                              branch_ms - process_ms),
+                             ("waiting (for a core, for the other end of the hop)",
+                              wall_ms - branch_ms)):
+                figures.append({"metric": f"{label}: terrain branch per scan: {what}",
+                                "value": round(ms, 2), "unit": "ms/scan"})
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
                     "value": round(rss_mb, 1), "unit": "MB", "target": "<= 1536",
                     "ok": rss_mb <= 1536})

@@ -221,6 +221,8 @@ def test_parallel_branches_build_the_same_map_as_a_serial_run():
         assert result.counters["registration"].computed > 0
         cpu = pipe.stage_cpu_seconds()  # the analyser's share, from its process or this one
         assert 0 < cpu["terrain analyser"] <= cpu["terrain"]
+        if parallel:  # the stage's own process: the analyser and the work around it
+            assert cpu["terrain analyser"] <= cpu["terrain process"] < cpu["terrain"]
         maps[parallel] = result.map
     a, b = maps[False], maps[True]
     np.testing.assert_array_equal(a.points, b.points)

@@ -177,6 +177,7 @@ class RunContext:
         self.clock.read_parts(stage)
         worker.close()
         self.clock.cpu[stage] += worker.cpu_seconds
+        self.clock.cpu[f"{stage} process"] += worker.cpu_seconds
         self.worker_peak_rss_kb[stage] = worker.peak_rss_kb
         if worker.fallback_reason:
             self.note(f"the {stage} stage ran in the build's own process "
@@ -190,8 +191,9 @@ class RunContext:
     def stage_cpu_seconds(self) -> dict[str, float]:
         """CPU seconds of the thread that ran perception / terrain, per stage (the time of
         torch's or OpenCV's own pool threads, if more than one, is not in it), with those of
-        the terrain and registration stages' own processes (a parallel cold build's), and
-        ``terrain analyser``: the terrain analyser's own share of the terrain stage."""
+        the terrain and registration stages' own processes (a parallel cold build's; those
+        alone also as ``terrain process`` and ``registration process``), and ``terrain
+        analyser``: the terrain analyser's own share of the terrain stage."""
         self.clock.read_parts()  # of the stages that ran in this process
         return {k: round(v, 3) for k, v in self.clock.cpu.items()}
 
