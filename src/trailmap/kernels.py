@@ -77,21 +77,21 @@ def rehash(table, out):
 
 
 @numba.njit(**_JIT)
-def pool_add(table, ordered, size, keys, index):
-    """Look ``keys`` (n,) up in the pool: each one's pool id into ``index`` (n,). A key not
-    yet in the pool gets the next id (``size``, then on, in order of first appearance),
-    goes into the table (at most half full after adding n keys) and is written to
-    ``ordered`` (the pool's keys by id, room for ``size + n``). Returns the pool's new size.
-    (The lookups do not depend on each other, so their cache misses overlap; trying the
-    point after the previous one's first, as consecutive clouds mostly repeat their order,
-    was measured slower.)"""
-    for i in range(keys.shape[0]):
+def pool_add(table, ordered, size, keys, index, start):
+    """Look ``keys[start:]`` up in the pool: each one's pool id into ``index``. A key not yet
+    in the pool gets the next id (``size``, then on, in order of first appearance), goes into
+    the table and is written to ``ordered`` (the pool's keys by id, room for ``size + n``).
+    Stops when the table is 3/4 full. Returns (the pool's new size, the keys done)."""
+    limit = (table.shape[0] * 3) // 4
+    for i in range(start, keys.shape[0]):
+        if size >= limit:
+            return size, i
         j, found = _find_or_add(table, keys[i], size)
         if not found:
             ordered[size] = keys[i]
             size += 1
         index[i] = j
-    return size
+    return size, keys.shape[0]
 
 
 @numba.njit(**_JIT)

@@ -188,14 +188,21 @@ class _Pool:
 
         key = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
         need = self.size + len(key)
-        cap = kernels.table_capacity(need)
-        if cap > len(self.table):  # at most half full once every key is new
-            self.table = kernels.rehash(self.table, kernels.empty_table(cap))
         if need > len(self.ordered):
             self.ordered = np.resize(self.ordered[:self.size],
                                      max(need, 2 * len(self.ordered)))
         index = np.empty(len(key), np.int64)
-        self.size = kernels.pool_add(self.table, self.ordered, self.size, key, index)
+        if len(self.table) == 0:
+            self.table = kernels.empty_table(1024)
+        done = 0
+        while True:
+            self.size, done = kernels.pool_add(self.table, self.ordered, self.size, key,
+                                               index, done)
+            if done == len(key):
+                break
+            # 3/4 full: twice the slots. The table stays small (at most 16 MB on a chunk of
+            # 0.6 M distinct points), as its random reads share the cache with the stages.
+            self.table = kernels.rehash(self.table, kernels.empty_table(2 * len(self.table)))
         return index
 
     def points(self) -> np.ndarray:
