@@ -6,7 +6,7 @@ modules, and no private name used outside the module that owns it.
 Layers, low to high (a module imports only its own package and lower layers)::
 
     base   trailmap (the package root), errors, types, classes, geometry, fileio, configfile,
-           runtime, records, robot
+           runtime, records, robot, kernels
     io     reading and writing logs, map files
     sim    the simulator: makes recordings and their ground truth from io and base
     stages perception, terrain, mapping, planning, evaluation: typed values in and out, none
@@ -32,7 +32,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = SRC / "trailmap"
 
 BASE = ("trailmap", "errors", "types", "classes", "geometry", "fileio", "configfile",
-        "runtime", "records", "robot", "resources", "settings")  # fmt: skip
+        "runtime", "records", "robot", "resources", "settings", "kernels")  # fmt: skip
 STAGES = ("perception", "terrain", "mapping", "planning", "evaluation")
 LAYER = {**dict.fromkeys(BASE, 0), "io": 1, "sim": 2, **dict.fromkeys(STAGES, 3),
          "config": 4, "pipeline": 5, "cli": 6}  # fmt: skip
