@@ -422,3 +422,28 @@ def test_ctrl_c_soon_after_simulate_starts_prints_no_traceback(tmp_path, sig, de
     else:
         assert p.returncode == code and line in err, (p.returncode, err)
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_while_typer_builds_the_command_prints_no_traceback(tmp_path, sig):
+    """A signal after the imports and before the command's own handling starts (while typer
+    builds the command and parses its options; on a loaded machine this takes a second):
+    exit 130 (143), no traceback."""
+    code, line = (130, "interrupted") if sig == "SIGINT" else (143, "terminated")
+    script = (
+        "import os, signal, sys, typer.main\n"
+        "import trailmap.cli\n"
+        "build = typer.main.get_command\n"
+        "def get_command(app):\n"
+        f"    os.kill(os.getpid(), signal.{sig})\n"
+        "    return build(app)\n"
+        "typer.main.get_command = get_command\n"
+        "sys.argv = ['trailmap', 'simulate', '--duration', '5', '--out', 'run.mcap']\n"
+        "sys.exit(trailmap.cli.app())\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    p = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert "Traceback" not in p.stderr, p.stderr
+    assert p.returncode == code and line in p.stderr, (p.returncode, p.stderr)
+    assert not list(tmp_path.iterdir())
