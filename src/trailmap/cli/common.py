@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from typer.core import TyperCommand, TyperGroup
 
+from trailmap.cli.loading import hold_loading_handlers, release_loading_handlers
 from trailmap.errors import ConfigKeyError, TrailmapError
 
 # torch's OpenMP threads spin while idle by default; on a shared few-core machine that slows
@@ -103,11 +104,11 @@ class CommandApp(typer.Typer):
         """Run the CLI; a Ctrl-C or SIGTERM while typer builds and parses the command (before
         the command's own handling starts, see :func:`user_errors`) exits 130 (143) without a
         traceback, as during the imports."""
-        held = _hold_loading_handlers()
+        held = hold_loading_handlers()
         try:
             return super().__call__(*args, **kwargs)
         finally:
-            _release_loading_handlers(held)
+            release_loading_handlers(held)
 
 
 app = CommandApp(
@@ -159,37 +160,6 @@ def _root(
     tune_allocator()
 
 
-_HELD: dict[int, Any] = {}
-"""The signals whose loading handler (``trailmap.cli``'s) :class:`CommandApp` holds until a
-command starts, and the handler each goes back to then."""
-
-
-def _hold_loading_handlers() -> dict[int, Any]:
-    """Install the loading handler for each signal that still has Python's default (main
-    thread of the CLI's own process only); returns what was installed."""
-    import signal
-    import threading
-
-    from trailmap.cli import _DEFAULTS, _interrupted_while_loading, _is_worker
-
-    if threading.current_thread() is not threading.main_thread() or _is_worker():
-        return {}
-    held = {sig: default for sig, default in _DEFAULTS.items()
-            if signal.getsignal(sig) is default}
-    for sig in held:
-        signal.signal(sig, _interrupted_while_loading)
-    _HELD.update(held)
-    return held
-
-
-def _release_loading_handlers(held: dict[int, Any]) -> None:
-    import signal
-
-    for sig, default in held.items():
-        signal.signal(sig, default)
-        _HELD.pop(sig, None)
-
-
 class Terminated(KeyboardInterrupt):
     """SIGTERM (``kill``, a service manager, a job's time limit), raised in the main thread like
     Ctrl-C so that the same clean-up runs."""
@@ -236,7 +206,7 @@ def user_errors(fn):
         previous = None
         hook = sys.unraisablehook
         if threading.current_thread() is threading.main_thread():
-            _release_loading_handlers(dict(_HELD))  # the command handles the signals now
+            release_loading_handlers()  # the command handles the signals from here on
             previous = signal.signal(signal.SIGTERM, _terminate)
             sys.unraisablehook = _resend_lost_interrupt(hook)
         try:
