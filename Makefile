@@ -166,11 +166,12 @@ bench: $(VENV)/.installed $(SAMPLES)/.standard
 
 # build-map's bench alone: the 60 s recording and a MINUTES-minute drive (default 10; time per
 # frame in its first and last minute, peak RSS, cache size); make bench runs it too.
-# `make bench-long MINUTES=60`: the hour-long drive (about 96 GB of recording on disk)
+# `make bench-long MINUTES=60`: the hour-long drive (about 96 GB of recording on disk; with
+# COMPRESSED=1 its images compressed and its LiDAR as packets, about 19 GB)
 MINUTES ?= 10
 bench-long: $(VENV)/.installed
 	$(PIP_INSTALL) -e '.[dev,onnx,ray,bench]'
-	$(BIN)/python bench/bench_pipeline.py --minutes $(MINUTES)
+	$(BIN)/python bench/bench_pipeline.py --minutes $(MINUTES) $(if $(COMPRESSED),--compressed-long)
 
 clean:
 	rm -rf out bench/results .pytest_cache .ruff_cache

@@ -51,46 +51,53 @@ from trailmap.pipeline import STAGES, Pipeline, StageCache, StageProgress
 BENCH = Path(__file__).resolve().parent
 
 
-def _recording_path(seconds: float) -> Path:
-    name = f"pipeline_p1_{seconds / 60:g}min.mcap" if seconds >= 600 else \
-        f"pipeline_p1_{seconds:g}s.mcap"
-    return BENCH / "recordings" / name
+# a compressed recording: the ZED images as image_transport's compressed transports and the
+# HDL-32E as packets, as field logs usually hold them
+COMPRESSED = ["--compressed-images", "--lidar-packets"]
 
 
-def _recording(seconds: float) -> Path:
-    path = _recording_path(seconds)
+def _recording_path(seconds: float, compressed: bool = False) -> Path:
+    name = f"pipeline_p1_{seconds / 60:g}min" if seconds >= 600 else \
+        f"pipeline_p1_{seconds:g}s"
+    return BENCH / "recordings" / f"{name}{'_compressed' if compressed else ''}.mcap"
+
+
+def _recording(seconds: float, compressed: bool = False) -> Path:
+    path = _recording_path(seconds, compressed)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         trailmap = Path(sys.executable).with_name("trailmap")
         # path1 takes under 3 minutes: a longer drive goes out and back along it
         longer = ["--out-and-back"] if seconds > 120 else []
         subprocess.run([str(trailmap), "simulate", "--route", "path1", "--seed", "41",
-                        "--duration", str(seconds), *longer, "--out", str(path)], check=True)
+                        "--duration", str(seconds), *longer, *(COMPRESSED if compressed else []),
+                        "--out", str(path)], check=True)
     return path
 
 
 # disk per minute of drive, with a margin over what was measured (the 10-minute recording
-# 15.2 GB, one build's cache 0.15 GB a minute, two thirds of it the terrain entry)
-RECORDING_GB_PER_MIN = 1.6
-CACHE_GB_PER_MIN = 0.25
+# 15.2 GB, compressed 0.31 GB a minute; one build's cache 0.15 GB a minute, two thirds of it
+# the terrain entry)
+RECORDING_GB_PER_MIN = {False: 1.6, True: 0.35}
+CACHE_GB_PER_MIN = 0.2
 
 
-def _short_of_disk(minutes: float, work: Path) -> str | None:
+def _short_of_disk(minutes: float, work: Path, compressed: bool) -> str | None:
     """Why an M-minute drive cannot run here (too little free disk), or None."""
-    rec = _recording_path(60.0 * minutes)
+    rec = _recording_path(60.0 * minutes, compressed)
     rec.parent.mkdir(parents=True, exist_ok=True)
     tmp = work.parent  # the cache goes in a temporary folder there
     need = {tmp: CACHE_GB_PER_MIN * minutes}  # GB per folder, folders on one disk summed
     if not rec.exists():
         if os.stat(rec.parent).st_dev == os.stat(tmp).st_dev:
-            need[tmp] += RECORDING_GB_PER_MIN * minutes
+            need[tmp] += RECORDING_GB_PER_MIN[compressed] * minutes
         else:
-            need[rec.parent] = RECORDING_GB_PER_MIN * minutes
+            need[rec.parent] = RECORDING_GB_PER_MIN[compressed] * minutes
     for folder, gb in need.items():
         free = shutil.disk_usage(folder).free / 1e9
         if free < gb:
             return (f"{free:.1f} GB free under {folder}, the drive needs about {gb:.0f} GB "
-                    "(free some, or run with --minutes 0)")
+                    "(free some, run with --compressed-long, or with --minutes 0)")
     return None
 
 
@@ -301,6 +308,9 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=None,
                     help="also time a cold build of a drive this long (default 10, 0 = none; "
                     "--quick: none)")
+    ap.add_argument("--compressed-long", action="store_true",
+                    help="record the long drive compressed (JPEG RGB, compressedDepth, LiDAR "
+                    "packets: about 0.31 GB a minute instead of 1.5)")
     ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
                     help="keyframe selection: fuse a frame after M metres or DEG degrees "
                     "(default: the config's; 0 0 = every frame)")
@@ -334,10 +344,10 @@ def main() -> int:
         long, skipped = None, None
         if minutes > 0:
             shutil.rmtree(cache, ignore_errors=True)  # room for the long drive's cache
-            skipped = _short_of_disk(minutes, work)
+            skipped = _short_of_disk(minutes, work, args.compressed_long)
             if skipped is None:
-                long = _cold(_recording(60.0 * minutes), work / "cache-long", work / "long",
-                             options)
+                long = _cold(_recording(60.0 * minutes, args.compressed_long),
+                             work / "cache-long", work / "long", options)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",
@@ -377,7 +387,8 @@ def main() -> int:
         {"metric": "cold stage seconds", "value": measured["stage_seconds"]},
     ]
     if long is not None:
-        figures += _long_figures(long, 60.0 * minutes, _recording_path(60.0 * minutes))
+        figures += _long_figures(long, 60.0 * minutes,
+                                _recording_path(60.0 * minutes, args.compressed_long))
     elif skipped is not None:
         figures.append({"metric": f"{minutes:g}-minute drive", "value": "skipped: " + skipped})
     out = BENCH / "results"

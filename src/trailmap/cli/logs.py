@@ -92,6 +92,13 @@ def simulate(
                      help="record the HDL-32E as raw velodyne_msgs/VelodyneScan packets on "
                      "/velodyne_packets instead of PointCloud2"),
     ] = False,
+    compressed_images: Annotated[
+        bool,
+        typer.Option("--compressed-images", rich_help_panel=SETTINGS,
+                     help="record the ZED images as image_transport's compressed transports do "
+                     "(RGB JPEG on .../compressed, depth on .../compressedDepth, labels PNG): "
+                     "about an eighth of the raw images' bytes"),
+    ] = False,
     out_and_back: Annotated[
         bool,
         typer.Option("--out-and-back", rich_help_panel=SETTINGS,
@@ -133,6 +140,9 @@ def simulate(
                 {**sim.model_dump(), "lidar": {**sim.lidar.model_dump(), "packets": True}})
         except ValidationError as exc:
             raise TrailmapError(validation_message("--lidar-packets", exc)) from None
+    if compressed_images:
+        sim = sim.model_copy(
+            update={"camera": sim.camera.model_copy(update={"compressed": True})})
     if out_and_back:
         if duration is None:
             raise TrailmapError("--out-and-back needs --duration SECONDS (the drive's length)")

@@ -303,6 +303,20 @@ class CameraConfig(_Model):
         "32FC1", description="32FC1 metres (ZED default) or 16UC1 millimetres (OpenNI mode)"
     )
     labels_topic: str = "/zed2i/zed_node/semantic/labels"
+    compressed: bool = Field(
+        False,
+        description=(
+            "record the images as image_transport's compressed transports do: RGB as JPEG "
+            "(sensor_msgs/CompressedImage on <rgb topic>/compressed), depth as compressedDepth "
+            "PNG (<depth topic>/compressedDepth; 32FC1 as quantised inverse depth up to "
+            "`compressed_depth_max` m) and labels as PNG (<labels topic>/compressed): about an "
+            "eighth of the raw images' bytes"
+        ),
+    )
+    jpeg_quality: int = Field(95, ge=1, le=100, description="JPEG quality of compressed RGB")
+    compressed_depth_max: float = Field(
+        10.0, gt=0, description="compressedDepth of 32FC1: farther depth is stored as invalid, m"
+    )
 
 
 class OdometryConfig(_Model):

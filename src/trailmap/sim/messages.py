@@ -4,6 +4,7 @@ poses. Stamps are nanoseconds; frames are the sensors' own (REP-103)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from trailmap.io.velodyne import (
@@ -76,6 +77,54 @@ def depth_msg(stamp_ns: int, frame_id: str, depth: np.ndarray, encoding: str) ->
         mm = np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535)
         return image_msg(stamp_ns, frame_id, np.round(mm).astype("<u2"), "16UC1")
     return image_msg(stamp_ns, frame_id, depth.astype("<f4"), "32FC1")
+
+
+def compressed_image_msg(stamp_ns: int, frame_id: str, fmt: str, data: bytes) -> dict:
+    """sensor_msgs/CompressedImage: ``data`` in ``fmt`` (image_transport's format string)."""
+    return {"header": header(stamp_ns, frame_id), "format": fmt,
+            "data": np.frombuffer(data, np.uint8)}
+
+
+def _encoded(ext: str, image: np.ndarray, params: list[int]) -> bytes:
+    ok, buf = cv2.imencode(ext, image, params)
+    if not ok:  # pragma: no cover - cv2 encodes any uint8/uint16 array
+        raise ValueError(f"cv2 could not encode a {image.dtype} {image.shape} image as {ext}")
+    return buf.tobytes()
+
+
+def jpeg_msg(stamp_ns: int, frame_id: str, bgr: np.ndarray, quality: int) -> dict:
+    """A BGR (H, W, 3) uint8 image as image_transport's ``compressed`` JPEG."""
+    data = _encoded(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return compressed_image_msg(stamp_ns, frame_id, "bgr8; jpeg compressed bgr8", data)
+
+
+def png_mono8_msg(stamp_ns: int, frame_id: str, image: np.ndarray) -> dict:
+    """A mono8 (H, W) image (class ids) as image_transport's ``compressed`` PNG (lossless)."""
+    data = _encoded(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    return compressed_image_msg(stamp_ns, frame_id, "mono8; png compressed mono8", data)
+
+
+def compressed_depth_msg(stamp_ns: int, frame_id: str, depth: np.ndarray, encoding: str,
+                         depth_max: float) -> dict:
+    """Depth (H, W) float32 metres, NaN invalid, as image_transport's ``compressedDepth``: a
+    12-byte header (int32 format, float32 quantA, quantB), then a 16-bit PNG. 16UC1 stores
+    millimetres; 32FC1 the inverse depth quantised as the transport does by default
+    (quantA / d + quantB with quantisation 100, 0 for invalid or beyond ``depth_max``)."""
+    import struct
+
+    if encoding == "16UC1":
+        mm = np.round(np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535)).astype(np.uint16)
+        head, image = struct.pack("<iff", 0, 0.0, 0.0), mm
+    else:
+        quant_a = np.float32(100.0 * (100.0 + depth_max))
+        quant_b = np.float32(1.0 - quant_a / np.float32(depth_max))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = quant_a / depth + quant_b
+        ok = np.isfinite(depth) & (depth > 0) & (depth < depth_max)
+        image = np.where(ok, inv, 0.0).clip(0, 65535).astype(np.uint16)
+        head = struct.pack("<iff", 0, float(quant_a), float(quant_b))
+    data = head + _encoded(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    return compressed_image_msg(stamp_ns, frame_id, f"{encoding}; compressedDepth png", data)
 
 
 def camera_info_msg(stamp_ns: int, k: CameraIntrinsics) -> dict:

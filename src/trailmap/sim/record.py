@@ -22,6 +22,7 @@ import numpy as np
 
 from trailmap.classes import CLASS_NAMES
 from trailmap.fileio import check_output, swap_folder_into_place
+from trailmap.io.roles import COMPRESSED_IMAGE
 from trailmap.io.velodyne import VELODYNE_SCAN
 from trailmap.io.writer import (
     BackgroundWriter,
@@ -32,20 +33,29 @@ from trailmap.io.writer import (
 )
 from trailmap.robot import RobotProfile
 from trailmap.sim import sensors
-from trailmap.sim.config import SimConfig
+from trailmap.sim.config import CameraConfig, SimConfig
 from trailmap.sim.dataset_export import DatasetExporter
 from trailmap.sim.drive import Drive, plan_drive
 from trailmap.sim.messages import (
     POSE_MESSAGES,
     camera_info_msg,
+    compressed_depth_msg,
     depth_msg,
     image_msg,
+    jpeg_msg,
     odometry_msg,
     packets_msg,
+    png_mono8_msg,
     pointcloud_msg,
 )
 from trailmap.sim.schedule import START_NS, message_schedule
-from trailmap.sim.sensors import CameraRenderer, Hdl32e, NoisePool, intrinsics_for
+from trailmap.sim.sensors import (
+    CameraFrameData,
+    CameraRenderer,
+    Hdl32e,
+    NoisePool,
+    intrinsics_for,
+)
 from trailmap.sim.truth import ground_truth_dir
 from trailmap.sim.truth_writer import write_ground_truth
 from trailmap.sim.world import World
@@ -140,12 +150,13 @@ def simulate(
     t_base_lidar = robot.extrinsic(sim.lidar.frame_id)
     t_base_cam = robot.extrinsic(sim.camera.frame_id)
     ns = sim.camera.namespace.rstrip("/")
+    compressed = sim.camera.compressed
     topics = {
-        "rgb": f"{ns}/rgb/image_rect_color",
+        "rgb": f"{ns}/rgb/image_rect_color" + ("/compressed" if compressed else ""),
         "rgb_info": f"{ns}/rgb/camera_info",
-        "depth": f"{ns}/depth/depth_registered",
+        "depth": f"{ns}/depth/depth_registered" + ("/compressedDepth" if compressed else ""),
         "depth_info": f"{ns}/depth/camera_info",
-        "labels": sim.camera.labels_topic,
+        "labels": sim.camera.labels_topic + ("/compressed" if compressed else ""),
     }
     summary = SimulationSummary(route, seed, drive.duration_s, 0.0, [o.path for o in outputs], [])
     writer = BackgroundWriter([LogWriter(o.path, o.format, overwrite=overwrite)
@@ -214,39 +225,24 @@ def simulate(
                     )
             elif kind == "camera":
                 frame = renderer.next()
-                fid = sim.camera.frame_id
-                bgra = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGRA)
                 info = camera_info_msg(stamp, intrinsics)
-                write(
-                    topics["rgb"],
-                    "sensor_msgs/msg/Image",
-                    log_ns,
-                    image_msg(stamp, fid, bgra, "bgra8"),
-                )
+                rgb_type, rgb_msg, depth_type, depth_msg_, labels_type, labels_msg = (
+                    _image_messages(sim.camera, stamp, frame))
+                write(topics["rgb"], rgb_type, log_ns, rgb_msg)
                 write(
                     topics["rgb_info"],
                     "sensor_msgs/msg/CameraInfo",
                     log_ns,
                     info,
                 )
-                write(
-                    topics["depth"],
-                    "sensor_msgs/msg/Image",
-                    log_ns,
-                    depth_msg(stamp, fid, frame.depth, sim.camera.depth_encoding),
-                )
+                write(topics["depth"], depth_type, log_ns, depth_msg_)
                 write(
                     topics["depth_info"],
                     "sensor_msgs/msg/CameraInfo",
                     log_ns,
                     info,
                 )
-                write(
-                    topics["labels"],
-                    "sensor_msgs/msg/Image",
-                    log_ns,
-                    image_msg(stamp, fid, frame.labels, "mono8"),
-                )
+                write(topics["labels"], labels_type, log_ns, labels_msg)
                 if exporter and cam_index in exported:
                     exporter.add(cam_index, frame.rgb, frame.labels)
                 cam_index += 1
@@ -309,6 +305,24 @@ def simulate(
     summary.ground_truth = gt_dirs
     summary.wall_s = time.perf_counter() - wall0
     return summary
+
+
+def _image_messages(camera: CameraConfig, stamp: int, frame: CameraFrameData
+                    ) -> tuple[str, dict, str, dict, str, dict]:
+    """(type, message) of a rendered frame's RGB, depth and labels: raw Images as the ZED
+    wrapper publishes them, or image_transport's compressed forms (``camera.compressed``)."""
+    fid = camera.frame_id
+    if camera.compressed:
+        bgr = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)
+        return (COMPRESSED_IMAGE, jpeg_msg(stamp, fid, bgr, camera.jpeg_quality),
+                COMPRESSED_IMAGE, compressed_depth_msg(stamp, fid, frame.depth,
+                                                       camera.depth_encoding,
+                                                       camera.compressed_depth_max),
+                COMPRESSED_IMAGE, png_mono8_msg(stamp, fid, frame.labels))
+    bgra = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGRA)
+    return ("sensor_msgs/msg/Image", image_msg(stamp, fid, bgra, "bgra8"),
+            "sensor_msgs/msg/Image", depth_msg(stamp, fid, frame.depth, camera.depth_encoding),
+            "sensor_msgs/msg/Image", image_msg(stamp, fid, frame.labels, "mono8"))
 
 
 def _exposure(stamp: int) -> float:
