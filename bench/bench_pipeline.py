@@ -146,6 +146,7 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
     kids = sum(pipe.worker_peak_rss_kb.values())  # each worker's own peak, added up
     result.write_text(json.dumps({
         "wall_s": wall, "cpu_s": cpu, "maxrss_kb": own, "children_maxrss_kb": kids,
+        "worker_maxrss_kb": dict(pipe.worker_peak_rss_kb),
         # (stage_seconds is public since the pipeline became a stage graph; the bench also
         # runs against the commits before, for side-by-side timings)
         "stage_seconds": (pipe.stage_seconds() if hasattr(pipe, "stage_seconds")
@@ -233,6 +234,10 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
                     "value": round(rss_mb, 1), "unit": "MB", "target": "<= 1536",
                     "ok": rss_mb <= 1536})
+    parts = {"the build process": m["maxrss_kb"], **m.get("worker_maxrss_kb", {})}
+    figures.append({"metric": f"{label}: peak RSS per process",
+                    "value": ", ".join(f"{k} {v / 1024:.0f}" for k, v in parts.items()),
+                    "unit": "MB"})
     figures.append({"metric": f"{label}: load average (1 min) at the end",
                     "value": round(m["load_average"], 2), "unit": f"on {os.cpu_count()} CPUs"})
     return figures
