@@ -111,3 +111,30 @@ def test_deskew_interpolates_the_poses_as_the_trajectory_does():
     one = Trajectory(stamps[:1], traj.positions[:1], quats[:1], "odom", "base_link")
     np.testing.assert_allclose(_slerp_transforms(one, query[:5]), one.transforms_at(query[:5]),
                                atol=1e-12)
+
+
+def test_deskew_of_per_laser_times_stays_within_its_pose_budget():
+    """Decoded HDL-32E packets give every point its own time (52k a turn): the poses are
+    interpolated on a grid of at most ``max_poses`` times, and each point lands within the
+    motion of half a grid step of its exact pose; a scan with fewer distinct times (a
+    PointCloud2 driver's firing columns) is de-skewed exactly as before."""
+    rng = np.random.default_rng(3)
+    traj = turning_trajectory()
+    n = 52_000
+    t = np.sort(rng.uniform(-0.05, 0.05, n))  # every point at its own time
+    r = rng.uniform(1.0, 100.0, n)
+    az, el = rng.uniform(-np.pi, np.pi, n), rng.uniform(-0.5, 0.2, n)
+    pts = np.column_stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az),
+                           r * np.sin(el)])
+    exact = deskew_scan(pts, t, T0_NS, traj, T_BASE_SENSOR, max_poses=10 * n)
+    grid = deskew_scan(pts, t, T0_NS, traj, T_BASE_SENSOR)
+    step_s = 25e-6  # 0.1 s over 4096 poses, in whole microseconds
+    bound = (SPEED + YAW_RATE * (r + 1.0)) * step_s / 2 + 1e-9
+    err = np.linalg.norm(grid - exact, axis=1)
+    assert (err <= bound).all(), (err / bound).max()
+    assert err.max() > 0  # the grid is coarser than the points' times
+    # few distinct times: the same numbers as with no budget at all
+    cols = np.round(t / 44e-6) * 44e-6  # 2273 firing columns
+    np.testing.assert_array_equal(
+        deskew_scan(pts, cols, T0_NS, traj, T_BASE_SENSOR),
+        deskew_scan(pts, cols, T0_NS, traj, T_BASE_SENSOR, max_poses=10 * n))

@@ -86,13 +86,19 @@ def deskew_scan(
     trajectory: Trajectory,
     T_base_sensor: np.ndarray,
     time_resolution_s: float = 1e-6,
+    max_poses: int = 4096,
 ) -> np.ndarray:
     """Points (N, 3) sensor frame -> map frame, each with the sensor pose at its own time.
 
     ``time_s``: per-point time (s) relative to ``stamp_ns`` (may be negative). Times are
     rounded to ``time_resolution_s`` and the pose is interpolated once per distinct time
-    (a Velodyne firing shares one time), then applied to all its points. Non-finite times use
-    the scan stamp. Poses outside the trajectory span are clamped to its ends.
+    (a firing column of a PointCloud2 driver shares one time), then applied to all its points.
+    Where that gives more than ``max_poses`` distinct times (decoded HDL-32E packets: every
+    laser fires at its own time, 1.152 us apart), the times are rounded to the coarsest whole
+    microseconds that keep a scan within ``max_poses`` poses: for a 0.1 s turn 25 us, a point
+    then moves at most 12.5 us of motion from its own pose (1.25 mm at 100 m while turning at
+    1 rad/s). Non-finite times use the scan stamp. Poses outside the trajectory span are
+    clamped to its ends.
     """
     pts = np.asarray(points_sensor, dtype=np.float64).reshape(-1, 3)
     tt = np.asarray(time_s, dtype=np.float64).reshape(-1)
@@ -106,6 +112,11 @@ def deskew_scan(
     from trailmap.kernels import transform_rows, unique_inverse
 
     uniq, inv = unique_inverse(stamps)  # a firing's points share one time
+    if len(uniq) > max_poses:
+        span_ns = int(stamps.max() - stamps.min())
+        res_ns = max(res_ns, -(-span_ns // max(max_poses - 1, 1) // 1000) * 1000)
+        stamps = int(stamp_ns) + np.round(tt * (1e9 / res_ns)).astype(np.int64) * res_ns
+        uniq, inv = unique_inverse(stamps)
     poses = _slerp_transforms(trajectory, uniq) @ np.asarray(T_base_sensor, dtype=np.float64)
     # R p + t per point from the per-time entries, one compiled pass (no (N, 3, 3) gather)
     m = poses[:, :3, :].reshape(len(uniq), 12).T.copy()  # (12, U): R row-major, t
