@@ -398,7 +398,14 @@ def main() -> int:
         figures.append({"metric": f"{minutes:g}-minute drive", "value": "skipped: " + skipped})
     out = BENCH / "results"
     out.mkdir(exist_ok=True)
-    (out / "pipeline.json").write_text(json.dumps({"figures": figures}, indent=1) + "\n")
+    result = {"figures": figures}
+    if long is not None:  # wall ms per item of each minute of the long drive, for a plot
+        result["long_drive_minutes"] = {
+            stage: [round(_window_ms(long["stamps"][stage], 60.0 * minutes, 60.0 * k), 2)
+                    for k in range(int(minutes))]
+            for stage in ("perception", "terrain", "registration", "fusion")
+            if len(long["stamps"].get(stage, ())) > 2}
+    (out / "pipeline.json").write_text(json.dumps(result, indent=1) + "\n")
     table = Table(title=f"build-map, {seconds:g} s full-rate recording"
                   + (f" and a {minutes:g}-minute drive" if long is not None else ""))
     for col in ("figure", "value", "target", "ok"):
