@@ -306,6 +306,23 @@ def _long_figures(m: dict, seconds: float, log: Path) -> list[dict]:
     return figures
 
 
+def _long_drive_chart(series: dict[str, list[float]], path: Path, title: str) -> None:
+    """A line chart of each stage's wall ms per item over the minutes of the long drive."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8.0, 3.6), layout="constrained")
+    for stage, ms in series.items():
+        ax.plot(np.arange(1, len(ms) + 1), ms, marker=".", label=stage)
+    ax.set(xlabel="minute of the drive", ylabel="wall ms per item", title=title, ylim=(0, None))
+    ax.grid(alpha=0.3)
+    ax.legend(ncols=len(series), fontsize="small")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -406,6 +423,9 @@ def main() -> int:
             for stage in ("perception", "terrain", "registration", "fusion")
             if len(long["stamps"].get(stage, ())) > 2}
     (out / "pipeline.json").write_text(json.dumps(result, indent=1) + "\n")
+    if long is not None:
+        _long_drive_chart(result["long_drive_minutes"], out / "pipeline_long_drive.png",
+                          f"build-map, {minutes:g}-minute drive: wall per item, minute by minute")
     table = Table(title=f"build-map, {seconds:g} s full-rate recording"
                   + (f" and a {minutes:g}-minute drive" if long is not None else ""))
     for col in ("figure", "value", "target", "ok"):
