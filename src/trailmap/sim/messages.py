@@ -4,6 +4,8 @@ poses. Stamps are nanoseconds; frames are the sensors' own (REP-103)."""
 
 from __future__ import annotations
 
+import struct
+
 import cv2
 import numpy as np
 
@@ -74,9 +76,13 @@ def image_msg(stamp_ns: int, frame_id: str, data: np.ndarray, encoding: str) -> 
 def depth_msg(stamp_ns: int, frame_id: str, depth: np.ndarray, encoding: str) -> dict:
     """32FC1 metres (NaN invalid) or 16UC1 millimetres (0 invalid), as the ZED wrapper does."""
     if encoding == "16UC1":
-        mm = np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535)
-        return image_msg(stamp_ns, frame_id, np.round(mm).astype("<u2"), "16UC1")
+        return image_msg(stamp_ns, frame_id, _millimetres(depth), "16UC1")
     return image_msg(stamp_ns, frame_id, depth.astype("<f4"), "32FC1")
+
+
+def _millimetres(depth: np.ndarray) -> np.ndarray:
+    """Depth (m, NaN invalid) as 16UC1 whole millimetres (0 invalid)."""
+    return np.round(np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535)).astype("<u2")
 
 
 def compressed_image_msg(stamp_ns: int, frame_id: str, fmt: str, data: bytes) -> dict:
@@ -110,11 +116,8 @@ def compressed_depth_msg(stamp_ns: int, frame_id: str, depth: np.ndarray, encodi
     12-byte header (int32 format, float32 quantA, quantB), then a 16-bit PNG. 16UC1 stores
     millimetres; 32FC1 the inverse depth quantised as the transport does by default
     (quantA / d + quantB with quantisation 100, 0 for invalid or beyond ``depth_max``)."""
-    import struct
-
     if encoding == "16UC1":
-        mm = np.round(np.nan_to_num(depth * 1000.0, nan=0.0).clip(0, 65535)).astype(np.uint16)
-        head, image = struct.pack("<iff", 0, 0.0, 0.0), mm
+        head, image = struct.pack("<iff", 0, 0.0, 0.0), _millimetres(depth)
     else:
         quant_a = np.float32(100.0 * (100.0 + depth_max))
         quant_b = np.float32(1.0 - quant_a / np.float32(depth_max))
