@@ -94,10 +94,10 @@ def deskew_scan(
     rounded to ``time_resolution_s`` and the pose is interpolated once per distinct time
     (a firing column of a PointCloud2 driver shares one time), then applied to all its points.
     Where that gives more than ``max_poses`` distinct times (decoded HDL-32E packets: every
-    laser fires at its own time, 1.152 us apart), the times are rounded to the coarsest whole
-    microseconds that keep a scan within ``max_poses`` poses: for a 0.1 s turn 25 us, a point
-    then moves at most 12.5 us of motion from its own pose (1.25 mm at 100 m while turning at
-    1 rad/s). Non-finite times use the scan stamp. Poses outside the trajectory span are
+    laser fires at its own time, 1.152 us apart), the times are rounded to the finest step of
+    whole microseconds that keeps a scan within ``max_poses`` poses: 25 us for a 0.1 s turn,
+    so each point takes the pose of a time at most 12.5 us from its own (1.25 mm at 100 m while
+    turning at 1 rad/s). Non-finite times use the scan stamp. Poses outside the trajectory span are
     clamped to its ends.
     """
     pts = np.asarray(points_sensor, dtype=np.float64).reshape(-1, 3)
