@@ -107,15 +107,17 @@ def deskew_scan(
     if len(pts) == 0:
         return np.empty((0, 3))
     tt = np.where(np.isfinite(tt), tt, 0.0)
-    res_ns = max(int(round(time_resolution_s * 1e9)), 1)
-    stamps = int(stamp_ns) + np.round(tt * (1e9 / res_ns)).astype(np.int64) * res_ns
     from trailmap.kernels import transform_rows, unique_inverse
 
+    def rounded(res_ns: int) -> np.ndarray:  # the point times (ns) on a grid of res_ns
+        return int(stamp_ns) + np.round(tt * (1e9 / res_ns)).astype(np.int64) * res_ns
+
+    res_ns = max(int(round(time_resolution_s * 1e9)), 1)
+    stamps = rounded(res_ns)
     uniq, inv = unique_inverse(stamps)  # a firing's points share one time
     if len(uniq) > max_poses:
         span_ns = int(stamps.max() - stamps.min())
-        res_ns = max(res_ns, -(-span_ns // max(max_poses - 1, 1) // 1000) * 1000)
-        stamps = int(stamp_ns) + np.round(tt * (1e9 / res_ns)).astype(np.int64) * res_ns
+        stamps = rounded(max(res_ns, -(-span_ns // max(max_poses - 1, 1) // 1000) * 1000))
         uniq, inv = unique_inverse(stamps)
     poses = _slerp_transforms(trajectory, uniq) @ np.asarray(T_base_sensor, dtype=np.float64)
     # R p + t per point from the per-time entries, one compiled pass (no (N, 3, 3) gather)
