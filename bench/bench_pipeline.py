@@ -76,7 +76,7 @@ def _recording(seconds: float, compressed: bool = False) -> Path:
 
 
 # disk per minute of drive, with a margin over what was measured (the 10-minute recording
-# 15.2 GB, compressed 0.31 GB a minute; one build's cache 0.15 GB a minute, two thirds of it
+# 15.2 GB, compressed 0.33 GB a minute; one build's cache 0.15 GB a minute, two thirds of it
 # the terrain entry)
 RECORDING_GB_PER_MIN = {False: 1.6, True: 0.35}
 CACHE_GB_PER_MIN = 0.2
@@ -332,7 +332,7 @@ def main() -> int:
                     "--quick: none)")
     ap.add_argument("--compressed-long", action="store_true",
                     help="record the long drive compressed (JPEG RGB, compressedDepth, LiDAR "
-                    "packets: about 0.31 GB a minute instead of 1.5)")
+                    "packets: about 0.33 GB a minute instead of 1.5)")
     ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
                     help="keyframe selection: fuse a frame after M metres or DEG degrees "
                     "(default: the config's; 0 0 = every frame)")
@@ -420,8 +420,7 @@ def main() -> int:
         result["long_drive_minutes"] = {
             stage: [round(_window_ms(long["stamps"][stage], 60.0 * minutes, 60.0 * k), 2)
                     for k in range(int(minutes))]
-            for stage in ("perception", "terrain", "registration", "fusion")
-            if len(long["stamps"].get(stage, ())) > 2}
+            for stage in long["stamps"]}
     (out / "pipeline.json").write_text(json.dumps(result, indent=1) + "\n")
     if long is not None:
         _long_drive_chart(result["long_drive_minutes"], out / "pipeline_long_drive.png",
