@@ -80,6 +80,11 @@ def test_keyframe_selector_by_distance_and_by_angle():
     assert [select.accept(t) for t in turns] == [True, False, False, True, False, False, True]
     off = KeyframeSelector()
     assert all(off.accept(t) for t in steps + turns)
+    select = KeyframeSelector(distance_m=0.25)  # the frame at 0.3 m taken back: as if absent
+    assert [select.accept(t) for t in steps[:4]] == [True, False, False, True]
+    select.retract()
+    assert [select.accept(t) for t in steps[4:]] == [True, False, False, True, False, False]
+    assert (select.accepted, select.skipped) == (3, 6)
 
 
 def test_keyframe_selection_off_keeps_every_frame_and_on_skips():

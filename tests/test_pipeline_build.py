@@ -142,8 +142,9 @@ def test_weight_and_odometry_only(tmp_path):
     assert report["icp"]["enabled"] is False and report["icp"]["mean_fitness"] is None
 
 
-def _copy_without(src: Path, dst: Path, drop: set[str]) -> Path:
-    """A copy of an MCAP recording without the topics in ``drop``."""
+def _copy_without(src: Path, dst: Path, drop: set[str], edit=None) -> Path:
+    """A copy of an MCAP recording without the topics in ``drop``; ``edit(topic, log_time,
+    data)``: each message's bytes as written (None: left out)."""
     with open(src, "rb") as f, open(dst, "wb") as g:
         reader = make_reader(f)
         writer = Writer(g)
@@ -160,7 +161,9 @@ def _copy_without(src: Path, dst: Path, drop: set[str]) -> Path:
                 channels[channel.id] = writer.register_channel(
                     channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
                 )
-            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+            data = msg.data if edit is None else edit(channel.topic, msg.log_time, msg.data)
+            if data is not None:
+                writer.add_message(channels[channel.id], msg.log_time, data, msg.publish_time)
         writer.finish()
     return dst
 
@@ -235,7 +238,7 @@ def test_parallel_branches_build_the_same_map_as_a_serial_run():
 def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
     """The reading thread only reads, pairs and orders: RGB and depth images are decoded in
     the camera branch's thread and LiDAR scans in the LiDAR branch's (a serial build decodes
-    in its one thread), every frame once."""
+    in its one thread), every scan once and of the RGB-D frames only the keyframes, once."""
     import threading
     from collections import Counter
 
@@ -267,8 +270,62 @@ def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
             pass
     main = threading.main_thread().name
     camera, lidar = ("trailmap-perception", "trailmap-terrain") if parallel else (main, main)
-    assert calls["decode_rgb"] == calls["decode_depth"] == Counter({camera: rgbd.frames})
+    keyframes = result.report["keyframe_selection"]
+    assert 0 < keyframes["used"] < rgbd.frames == keyframes["used"] + keyframes["skipped"]
+    assert calls["decode_rgb"] == calls["decode_depth"] == Counter({camera: keyframes["used"]})
     assert calls["decode_pointcloud2"] == Counter({lidar: scans.scans})
+
+
+def test_a_keyframe_that_does_not_decode_is_as_if_it_were_not_in_the_log(tmp_path):
+    """Only keyframes are decoded; one whose RGB image does not decode is counted corrupt and
+    taken back from the keyframe selection: the map is that of the log without the frames
+    (two keyframes and the frame after each made 0x0, against a copy without those four)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    def keyframes(out: Path) -> list[int]:
+        return [k["stamp_ns"] for k in json.loads((out / BUILD_JSON).read_text())["keyframes"]]
+
+    with Pipeline(cfg, parallel=False) as pipe:
+        pipe.build_map(SMALL, tmp_path / "intact")
+    fused = set(keyframes(tmp_path / "intact"))
+    with open_log(SMALL) as reader:  # the RGB frames' header stamps, by log time
+        stamps = {m.log_time_ns: m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
+                  for m in reader.messages([RGB_TOPIC])}
+    rgb = sorted(stamps)
+    kf = [t for t in rgb if stamps[t] in fused][1:4:2]  # the 2nd and 4th keyframes fused
+    gone = {*kf, *(rgb[rgb.index(t) + 1] for t in kf)}
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+
+    def empty(topic, log_time, data):
+        if topic != RGB_TOPIC or log_time not in gone:
+            return data
+        img = ts.deserialize_cdr(data, "sensor_msgs/msg/Image")
+        img.width = img.height = img.step = 0
+        img.data = np.zeros(0, np.uint8)
+        return ts.serialize_cdr(img, "sensor_msgs/msg/Image")
+
+    def without(topic, log_time, data):  # the frames' RGB, depth and labels images
+        image_topics = (RGB_TOPIC, LABELS_TOPIC, "/zed2i/zed_node/depth/depth_registered")
+        near = min(abs(log_time - t) for t in gone)
+        return None if topic in image_topics and near < 20_000_000 else data
+
+    builds = {}
+    for name, edit in (("corrupt", empty), ("without", without)):
+        log = _copy_without(SMALL, tmp_path / f"{name}.mcap", set(), edit)
+        with Pipeline(cfg, parallel=False) as pipe:
+            builds[name] = pipe.build_map(log, tmp_path / name)
+    a, b = builds["corrupt"], builds["without"]
+    sel_a, sel_b = a.report["keyframe_selection"], b.report["keyframe_selection"]
+    corrupt = a.report["frames_dropped"].get("corrupt", 0)
+    assert "corrupt" not in b.report["frames_dropped"] and b.report["frames_read"] == 16
+    assert corrupt >= 1 and sel_a["used"] == sel_b["used"]  # the 2nd kept its place at least
+    assert sel_a["skipped"] + corrupt == sel_b["skipped"] + 4  # not decoded: not a keyframe
+    assert keyframes(tmp_path / "corrupt") == keyframes(tmp_path / "without")
+    assert len(a.map) > 1000
+    np.testing.assert_array_equal(a.map.points, b.map.points)
+    np.testing.assert_array_equal(a.map.labels, b.map.labels)
+    np.testing.assert_array_equal(a.map.geometric_cost, b.map.geometric_cost)
 
 
 @pytest.mark.parametrize("where", ["thread", "process"])

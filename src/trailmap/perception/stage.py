@@ -60,12 +60,13 @@ class KeyframeSelector:
     least ``distance_m`` (m) or turned at least ``angle_deg`` (deg, the angle of the relative
     rotation) since the last accepted pose; the first pose is accepted; a threshold of 0 is no
     criterion, both 0 accept every pose. Stateful: feed poses in time order. ``accepted`` /
-    ``skipped`` count the decisions."""
+    ``skipped`` count the decisions; :meth:`retract` takes the last accepted pose back."""
 
     def __init__(self, distance_m: float = 0.0, angle_deg: float = 0.0) -> None:
         self.distance_m, self.angle_deg = float(distance_m), float(angle_deg)
         self._cos = np.cos(np.radians(self.angle_deg))
         self._last: np.ndarray | None = None
+        self._before: np.ndarray | None = None  # the accepted pose before the last
         self.accepted = self.skipped = 0
 
     @classmethod
@@ -84,11 +85,18 @@ class KeyframeSelector:
             turned = self.angle_deg > 0 and cos <= self._cos
             take = bool(moved or turned)
         if take:
-            self._last = t.copy()
+            self._before, self._last = self._last, t.copy()
             self.accepted += 1
         else:
             self.skipped += 1
         return take
+
+    def retract(self) -> None:
+        """Take back the pose just accepted (its frame could not be used): the next pose is
+        measured from the one accepted before, as if this one had never been offered. Only
+        right after an :meth:`accept` that returned True."""
+        self._last, self._before = self._before, None
+        self.accepted -= 1
 
 
 def perceive_frame(frame: RGBDFrame, T_map_base: np.ndarray, segmenter: Segmenter,

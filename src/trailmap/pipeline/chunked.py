@@ -28,15 +28,17 @@ class ChunkedRun:
     and write each chunk (and the state snapshot taken with it, in that order) in a thread of
     its own while the next chunk's items are computed, one chunk at a time (for a codec whose
     encoding costs more than a copy; an error there is raised at the next chunk or at
-    :meth:`finish`).
+    :meth:`finish`). ``decodes``: ``compute`` and ``counts`` take the encoded sensor frames
+    and decode those they use (:func:`feed_decoded` passes them on as they are).
     """
 
     def __init__(self, entry: CacheEntry, stage: str, chunks: int, names: list[str],
                  compute: Callable[[Any], Any], counts: Callable[[Any], bool],
                  encode: Callable[[list], dict], *, chunk_items: int,
                  state: Callable[[], dict[str, np.ndarray]] | None = None,
-                 summary: dict[str, Any] | None = None, background: bool = False) -> None:
-        self.entry, self.stage = entry, stage
+                 summary: dict[str, Any] | None = None, background: bool = False,
+                 decodes: bool = False) -> None:
+        self.entry, self.stage, self.decodes = entry, stage, decodes
         self.size = int(entry.info_json().get("chunk_items") or chunk_items)
         self.skip = chunks * self.size
         self.names = list(names)
@@ -129,7 +131,11 @@ def resume_point(entry: CacheEntry, chunks: int, names: list[str]
 
 def feed_decoded(run: ChunkedRun, item: EncodedRGBDFrame | EncodedScan) -> bool:
     """Decode ``item`` here (in the thread of the stage that uses it) and feed it to ``run``;
-    False when it was corrupt (counted in the reading's report, not fed)."""
+    False when it was corrupt (counted in the reading's report, not fed). A run that
+    ``decodes`` is fed the item as it is."""
+    if run.decodes:
+        run.feed(item)
+        return True
     frame = item.decode()
     if frame is None:
         return False

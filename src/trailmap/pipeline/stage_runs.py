@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from trailmap.io import EncodedRGBDFrame
 from trailmap.mapping.fusion import FusedCloud, fuse_keyframe, pair_keyframes, semantic_cost
 from trailmap.mapping.global_map import GlobalMap
 from trailmap.mapping.registration import Registration, RegistrationStage
@@ -43,9 +44,12 @@ __all__ = [
 
 def perception_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
                    names: list[str], segmenter: Any = None) -> ChunkedRun:
-    """The perception stage over the log's RGB-D frames (keyframes by motion, within the
-    trajectory), resumed after the entry's complete chunks; ``segmenter``: one already loaded
-    (None: made here from the config)."""
+    """The perception stage over the log's RGB-D frames, fed encoded (keyframes by motion,
+    within the trajectory), resumed after the entry's complete chunks; ``segmenter``: one
+    already loaded (None: made here from the config). Only the keyframes are decoded: a frame
+    the selection passes over is never looked at (a corrupt one among them counts as not a
+    keyframe), and a keyframe that does not decode (counted corrupt) is taken back from the
+    selection, which then chooses as if that frame had not been in the log."""
     from trailmap.perception.segmenter import make_segmenter
     from trailmap.perception.stage import KeyframeSelector, perceive_frame
 
@@ -57,27 +61,38 @@ def perception_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: in
     counter = ctx.counters["perception"]
     select = KeyframeSelector.from_params(sc)  # every frame unless configured
 
-    def covered(frame: RGBDFrame) -> bool:  # and a keyframe (advances the selection)
-        if not bool(trajectory.covers([frame.stamp_ns])[0]):
-            return False
-        return select.accept(trajectory.transforms_at([frame.stamp_ns])[0])
-
-    def compute(frame: RGBDFrame) -> SemanticCloud | None:
-        if not covered(frame):
+    def keyframe(enc: EncodedRGBDFrame) -> tuple[RGBDFrame, np.ndarray] | None:
+        """(the frame decoded, T_map_base) of a keyframe within the trajectory (advancing the
+        selection), else None."""
+        stamp = [enc.stamp_ns]
+        if not bool(trajectory.covers(stamp)[0]):
             return None
-        t_mb = trajectory.transforms_at([frame.stamp_ns])[0]
+        t_mb = trajectory.transforms_at(stamp)[0]
+        if not select.accept(t_mb):
+            return None
+        frame = enc.decode()
+        if frame is None:
+            select.retract()
+            return None
+        return frame, t_mb
+
+    def compute(enc: EncodedRGBDFrame) -> SemanticCloud | None:
+        taken = keyframe(enc)
+        if taken is None:
+            return None
         counter.computed += 1
-        return perceive_frame(frame, t_mb, segmenter, cam.transform, sc).cloud
+        return perceive_frame(taken[0], taken[1], segmenter, cam.transform, sc).cloud
 
     keyframes = {"distance_m": sc.keyframe_distance_m, "angle_deg": sc.keyframe_angle_deg,
                  "enabled": sc.keyframe_selection}
     decl = ctx.graph["perception"]
-    return ChunkedRun(entry, "perception", chunks, names, compute, covered,
-                      decl.codec.encode, chunk_items=decl.chunk_items,
-                       summary={"extrinsic": cam.source, "segmenter": segmenter.fingerprint(),
-                                "keyframe_selection": lambda: {
-                                    **keyframes, "used": select.accepted,
-                                    "skipped": select.skipped}})
+    return ChunkedRun(entry, "perception", chunks, names, compute,
+                      lambda enc: keyframe(enc) is not None, decl.codec.encode,
+                      chunk_items=decl.chunk_items, decodes=True,
+                      summary={"extrinsic": cam.source, "segmenter": segmenter.fingerprint(),
+                               "keyframe_selection": lambda: {
+                                   **keyframes, "used": select.accepted,
+                                   "skipped": select.skipped}})
 
 
 def terrain_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
