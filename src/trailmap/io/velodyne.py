@@ -214,9 +214,10 @@ def decode_velodyne_scan(
     if model is not None and model.startswith(CALIBRATION_FILE):
         calibration, model = model[len(CALIBRATION_FILE):].rsplit("#", 1)[0], None
     name = model or detect_model(data)  # None: velodyne-decoder's own detection
-    vec = vd.PacketVector()
-    for t, row in zip(stamps, data, strict=True):
-        vec.append(vd.VelodynePacket(t * 1e-9, row.tobytes()))
+    # the packets' bytes as lists of ints: the binding converts those element by element
+    # faster than it reads bytes objects
+    vec = vd.PacketVector([vd.VelodynePacket(t, row) for t, row in
+                           zip((stamps * 1e-9).tolist(), data.tolist(), strict=True)])
     try:
         times, pts = vd.ScanDecoder(_config(name, calibration)).decode(vec)
     except Exception as exc:
