@@ -24,7 +24,14 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
 
 Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
 prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording
-and no long drive.
+and no long drive; ``--compressed`` records the S-second recording compressed too.
+
+``--against REV [--pairs N]``: before and after side by side instead: N cold builds of the
+S-second recording with the working tree's code and N with commit REV's (a git worktree of it,
+removed after), one after the other in alternation (so that the machine's drift falls on both
+alike), after a build of the small sample with each (not counted: it compiles the kernels);
+prints each figure's median for both and their ratio, and writes
+``bench/results/pipeline_against.json``.
 Timings depend on what else the machine runs: the load average is recorded with them.
 """
 
@@ -160,10 +167,14 @@ def _child(log: Path, cache: Path, out: Path, result: Path, options: str) -> int
     return 0
 
 
-def _cold(log: Path, cache: Path, out: Path, options: dict) -> dict:
-    """Run :func:`_child` in a fresh interpreter (with the CLI's OMP_WAIT_POLICY)."""
+def _cold(log: Path, cache: Path, out: Path, options: dict, src: Path | None = None) -> dict:
+    """Run :func:`_child` in a fresh interpreter (with the CLI's OMP_WAIT_POLICY); ``src``:
+    the ``src`` folder of another checkout whose trailmap it imports instead."""
     result = out.parent / f"{out.name}.measure.json"
     env = {**os.environ, "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(src), env.get("PYTHONPATH", "")]).rstrip(
+            os.pathsep)
     subprocess.run([sys.executable, __file__, "--_child", str(log), str(cache), str(out),
                     str(result), json.dumps(options)], check=True, env=env)
     return json.loads(result.read_text())
@@ -223,12 +234,17 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
         if "terrain process" in cpu:  # where the branch's wall per scan goes
             process_ms = 1e3 * cpu["terrain process"] / n
             branch_ms = 1e3 * cpu["terrain"] / n
+            # decoded ahead in a thread of its own, beside the wall of feeding the stage
+            decode_ms = 1e3 * cpu.get("terrain decoding", 0.0) / n
             for what, ms in (("the terrain process around the analyser (de-skew, scan "
                               "sample, millimetre clouds)", process_ms - analyser_ms),
-                             ("the LiDAR branch thread (decoding, the hop to the process)",
-                              branch_ms - process_ms),
+                             ("the LiDAR branch thread (the hop to the process and back)"
+                              if decode_ms else "the LiDAR branch thread (decoding, the hop "
+                              "to the process)", branch_ms - process_ms - decode_ms),
+                             *((("decoding, ahead in a thread of its own (CPU beside the "
+                                 "wall)", decode_ms),) if decode_ms else ()),
                              ("waiting (for a core, for the other end of the hop)",
-                              wall_ms - branch_ms)):
+                              wall_ms - branch_ms + decode_ms)):
                 figures.append({"metric": f"{label}: terrain branch per scan: {what}",
                                 "value": round(ms, 2), "unit": "ms/scan"})
     figures.append({"metric": f"{label}: peak RSS (build process and its children)",
@@ -323,6 +339,73 @@ def _long_drive_chart(series: dict[str, list[float]], path: Path, title: str) ->
     plt.close(fig)
 
 
+def _side_figures(m: dict, seconds: float) -> dict[str, float]:
+    """The figures compared side by side, of one measured cold build."""
+    cpu, done = m.get("stage_cpu_seconds", {}), m["computed"]
+    per = {"RGB-D frame": max(m["frames_read"], 1), "segmented RGB-D frame":
+           max(done["perception"], 1), "scan": max(done["terrain"], 1)}
+    return {
+        "cold build wall (s)": m["wall_s"],
+        "real-time factor": seconds / m["wall_s"],
+        "CPU-s per log-second": m["cpu_s"] / seconds,
+        "camera branch CPU ms per RGB-D frame": 1e3 * cpu.get("perception", 0) / per["RGB-D frame"],
+        "camera branch CPU ms per segmented RGB-D frame":
+            1e3 * cpu.get("perception", 0) / per["segmented RGB-D frame"],
+        "terrain CPU ms per scan (thread and process)": 1e3 * cpu.get("terrain", 0) / per["scan"],
+        "terrain analyser CPU ms per scan": 1e3 * cpu.get("terrain analyser", 0) / per["scan"],
+        "registration process CPU ms per scan":
+            1e3 * cpu.get("registration process", cpu.get("registration", 0)) / per["scan"],
+        "terrain wall ms per scan": _per_item_ms(m)["terrain"][0],
+        "peak RSS (MB)": (m["maxrss_kb"] + m["children_maxrss_kb"]) / 1024,
+    }
+
+
+def _against(log: Path, seconds: float, rev: str, pairs: int, options: dict) -> int:
+    """Cold builds with the working tree and with ``rev``, alternately (see the docstring)."""
+    repo = BENCH.parent
+    sha = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", rev], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    work = Path(tempfile.mkdtemp(prefix="trailmap-bench-against-"))
+    tree = work / "tree"
+    subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", "--quiet",
+                    str(tree), sha], check=True)
+    sides = {sha: tree / "src", "working tree": None}
+    runs: dict[str, list[dict]] = {name: [] for name in sides}
+    small = repo / "data" / "samples" / "small" / "trail_small.mcap"
+    try:
+        for src in sides.values():  # not counted: compiles each side's numba kernels
+            _cold(small, work / "cache", work / "out", options, src)
+            shutil.rmtree(work / "cache")
+        for i in range(pairs):
+            for name in (list(sides) if i % 2 == 0 else list(sides)[::-1]):
+                m = _cold(log, work / "cache", work / "out", options, sides[name])
+                shutil.rmtree(work / "cache")  # each build cold
+                runs[name].append(_side_figures(m, seconds))
+                print(f"{name}: build {len(runs[name])} of {pairs}, "
+                      f"{runs[name][-1]['cold build wall (s)']:.1f} s", flush=True)
+    finally:
+        subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(tree)],
+                       check=False)
+        shutil.rmtree(work, ignore_errors=True)
+    medians = {name: {k: float(np.median([r[k] for r in rs])) for k in rs[0]}
+               for name, rs in runs.items()}
+    base, new = medians[sha], medians["working tree"]
+    out = BENCH / "results"
+    out.mkdir(exist_ok=True)
+    (out / "pipeline_against.json").write_text(json.dumps(
+        {"log": log.name, "seconds": seconds, "rev": sha, "pairs": pairs, "runs": runs,
+         "medians": medians, "load_average": os.getloadavg()[0]}, indent=1) + "\n")
+    table = Table(title=f"build-map of {log.name}: {sha} and the working tree, median of "
+                  f"{pairs} cold builds each, alternately")
+    for col in ("figure", sha, "working tree", "working tree / " + sha):
+        table.add_column(col)
+    for k in base:
+        table.add_row(k, f"{base[k]:.3g}", f"{new[k]:.3g}",
+                      f"{new[k] / base[k]:.3f}" if base[k] else "")
+    Console().print(table)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -336,6 +419,11 @@ def main() -> int:
     ap.add_argument("--keyframes", type=float, nargs=2, metavar=("M", "DEG"),
                     help="keyframe selection: fuse a frame after M metres or DEG degrees "
                     "(default: the config's; 0 0 = every frame)")
+    ap.add_argument("--compressed", action="store_true",
+                    help="record the S-second recording compressed too")
+    ap.add_argument("--against", metavar="REV",
+                    help="only cold builds, side by side with commit REV's code (see above)")
+    ap.add_argument("--pairs", type=int, default=3, help="cold builds each with --against")
     ap.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
@@ -346,7 +434,9 @@ def main() -> int:
         "semantic_cloud__keyframe_angle_deg": args.keyframes[1]}
     seconds = 10.0 if args.quick else args.seconds
     minutes = args.minutes if args.minutes is not None else (0.0 if args.quick else 10.0)
-    log = _recording(seconds)
+    log = _recording(seconds, args.compressed)
+    if args.against:
+        return _against(log, seconds, args.against, max(args.pairs, 1), options)
     work = Path(tempfile.mkdtemp(prefix="trailmap-bench-pipeline-"))
     cache = work / "cache"
     try:
