@@ -237,8 +237,9 @@ def test_parallel_branches_build_the_same_map_as_a_serial_run():
 @pytest.mark.parametrize("parallel", [True, False])
 def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
     """The reading thread only reads, pairs and orders: RGB and depth images are decoded in
-    the camera branch's thread and LiDAR scans in the LiDAR branch's (a serial build decodes
-    in its one thread), every scan once and of the RGB-D frames only the keyframes, once."""
+    the camera branch's thread and LiDAR scans in the LiDAR branch's decoding thread, ahead of
+    the stage (a serial build decodes in its one thread), every scan once and of the RGB-D
+    frames only the keyframes, once."""
     import threading
     from collections import Counter
 
@@ -269,7 +270,8 @@ def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
                                     scan_report=scans):
             pass
     main = threading.main_thread().name
-    camera, lidar = ("trailmap-perception", "trailmap-terrain") if parallel else (main, main)
+    camera, lidar = (("trailmap-perception", "trailmap-terrain-decode") if parallel
+                     else (main, main))
     keyframes = result.report["keyframe_selection"]
     assert 0 < keyframes["used"] < rgbd.frames == keyframes["used"] + keyframes["skipped"]
     assert calls["decode_rgb"] == calls["decode_depth"] == Counter({camera: keyframes["used"]})

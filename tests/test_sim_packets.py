@@ -178,3 +178,21 @@ def test_points_and_packets_give_the_same_terrain_clouds(recordings, fmt: str) -
         d, i = cKDTree(a.cloud.points).query(b.cloud.points)
         assert np.median(d) < 0.002 and np.percentile(d, 99) < 0.03
         assert np.mean(np.abs(b.cloud.height - a.cloud.height[i]) < 0.01) > 0.99
+
+
+def test_a_wrong_lidar_model_fails_the_build_in_one_line(recordings, tmp_path) -> None:
+    """The scans are decoded ahead of the terrain stage, in a thread of their own: a model that
+    contradicts the packets still ends the build with the one-line error, and no map."""
+    from typer.testing import CliRunner
+
+    from trailmap.cli import app
+
+    out = tmp_path / "map"
+    result = CliRunner().invoke(app, ["build-map", str(recordings / "pk.mcap"), "--segmenter",
+                                      "labels", "--lidar-model", "VLP-16", "--out", str(out),
+                                      "--no-cache"])
+    assert result.exit_code == 2, result.output
+    errors = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in result.output, result.output
+    assert "--lidar-model VLP-16 contradicts the packets" in " ".join(result.output.split())
+    assert not out.exists()

@@ -10,7 +10,7 @@ from typing import Any
 
 from trailmap.mapping.fusion import pair_keyframes
 from trailmap.mapping.registration import Registration, RegistrationStage
-from trailmap.pipeline.chunked import ChunkedRun, feed_decoded
+from trailmap.pipeline.chunked import ChunkedRun
 from trailmap.pipeline.context import RunContext
 from trailmap.pipeline.opened_log import OpenedLog
 from trailmap.pipeline.progress import StageProgress
@@ -33,8 +33,12 @@ class Branch:
     process of its own, a :class:`StageProcess`, as much of its numpy work holds the GIL in
     short steps that the other threads would stall). Items arrive in log order
     through a bounded queue, so the stage sees exactly the sequence of a serial run and its
-    results are identical. With ``decodes`` the items are encoded sensor frames, decoded here.
-    An error in the branch stops the read at the next item."""
+    results are identical. With ``decodes`` the items are encoded sensor frames: a run that
+    decodes them itself (perception: only its keyframes) is fed them as they are; for any other
+    a thread of its own decodes them ahead of the stage (the LiDAR branch: the next scan is
+    decoded while the terrain process analyses the one before), and a corrupt one is not fed.
+    An error in the branch stops the read at the next item. ``seconds`` / ``cpu_seconds``: the
+    wall and CPU time of feeding the stage; ``decode_cpu_seconds``: of decoding ahead."""
 
     _END = object()
 
@@ -43,32 +47,52 @@ class Branch:
         import queue
         import threading
 
-        self.stage, self.run, self.progress, self.decodes = stage, run, progress, decodes
+        self.stage, self.run, self.progress = stage, run, progress
         self.seconds = self.cpu_seconds = 0.0  # wall and this thread's CPU in the stage
+        self.decode_cpu_seconds = 0.0  # the decoding thread's CPU
         self.error: BaseException | None = None
         self.stopping = False
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._inbox = self._queue  # what the stage's thread takes its items from
+        self._decoder = None
+        if decodes and not run.decodes:
+            self._inbox = queue.Queue(maxsize=2)  # decoded ahead, one or two items
+            self._decoder = threading.Thread(target=self._decode, daemon=True,
+                                             name=f"trailmap-{stage}-decode")
+            self._decoder.start()
         self._thread = threading.Thread(target=self._work, name=f"trailmap-{stage}", daemon=True)
         self._thread.start()
 
-    def _work(self) -> None:
+    def _decode(self) -> None:
+        """Decode the items ahead of the stage (None: corrupt, counted in the read's report)."""
         while True:
             item = self._queue.get()
             if item is self._END:
+                self._inbox.put(self._END)
                 return
             if self.error is not None or self.stopping:
                 continue  # drain
             try:
+                c0 = time.thread_time()
+                frame = item.decode()
+                self.decode_cpu_seconds += time.thread_time() - c0
+                self._inbox.put(frame)
+            except BaseException as exc:  # re-raised in the reading thread
+                self.error = exc
+
+    def _work(self) -> None:
+        while True:
+            item = self._inbox.get()
+            if item is self._END:
+                return
+            if self.error is not None or self.stopping or item is None:
+                continue  # drain, or a corrupt item (not fed)
+            try:
                 t0, c0 = time.perf_counter(), time.thread_time()
-                if self.decodes:
-                    fed = feed_decoded(self.run, item)
-                else:
-                    self.run.feed(item)
-                    fed = True
+                self.run.feed(item)
                 self.seconds += time.perf_counter() - t0
                 self.cpu_seconds += time.thread_time() - c0
-                if fed:
-                    self.progress.advance(self.stage)
+                self.progress.advance(self.stage)
             except BaseException as exc:  # re-raised in the reading thread
                 self.error = exc
 
@@ -86,6 +110,8 @@ class Branch:
 
         self.stopping = sys.exc_info()[0] is not None
         self._queue.put(self._END)
+        if self._decoder is not None:
+            self._decoder.join()
         self._thread.join()
 
 

@@ -192,8 +192,9 @@ class RunContext:
         """CPU seconds of the thread that ran perception / terrain, per stage (the time of
         torch's or OpenCV's own pool threads, if more than one, is not in it), with those of
         the terrain and registration stages' own processes (a parallel cold build's; those
-        alone also as ``terrain process`` and ``registration process``), and ``terrain
-        analyser``: the terrain analyser's own share of the terrain stage."""
+        alone also as ``terrain process`` and ``registration process``) and of the thread that
+        decodes the scans ahead of the terrain stage (alone also as ``terrain decoding``), and
+        ``terrain analyser``: the terrain analyser's own share of the terrain stage."""
         self.clock.read_parts()  # of the stages that ran in this process
         return {k: round(v, 3) for k, v in self.clock.cpu.items()}
 

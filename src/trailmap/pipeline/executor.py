@@ -301,7 +301,9 @@ class LocalExecutor:
             for stage, b in branches.items():
                 b.raise_error()
                 self.ctx.clock.seconds[stage] += b.seconds
-                self.ctx.clock.cpu[stage] += b.cpu_seconds
+                self.ctx.clock.cpu[stage] += b.cpu_seconds + b.decode_cpu_seconds
+                if b.decode_cpu_seconds:  # decoded ahead, in a thread of its own
+                    self.ctx.clock.cpu[f"{stage} decoding"] += b.decode_cpu_seconds
             if join is not None and join.attached:
                 join.raise_error()
         else:
