@@ -234,6 +234,35 @@ def test_parallel_branches_build_the_same_map_as_a_serial_run():
     np.testing.assert_array_equal(a.geometric_cost, b.geometric_cost)
 
 
+def test_a_cold_build_starts_its_stage_processes_before_it_reads_the_trajectory(monkeypatch):
+    """The terrain and registration processes import their modules while the model loads and
+    the trajectory is read (the LiDAR branch, the build's critical path, then starts at once),
+    and both are the ones the build uses."""
+    from trailmap.pipeline import opened_log
+    from trailmap.runtime import StageProcess
+
+    events: list[str] = []
+    start, read = StageProcess.__init__, opened_log.load_trajectory
+
+    def started(self, name="trailmap-worker", *a, **kw):
+        events.append(name)
+        start(self, name, *a, **kw)
+
+    def reading(*a, **kw):
+        events.append("trajectory")
+        return read(*a, **kw)
+
+    monkeypatch.setattr(StageProcess, "__init__", started)
+    monkeypatch.setattr(opened_log, "load_trajectory", reading)
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    with Pipeline(cfg, parallel=True) as pipe:
+        result = pipe.build_map(SMALL, None)
+    assert sorted(events[:2]) == ["trailmap-registration", "trailmap-terrain"], events
+    assert events[2:] == ["trajectory"], events
+    assert result.counters["terrain"].computed > 0
+    assert pipe.worker_peak_rss_kb["terrain"] > 0 and pipe.worker_peak_rss_kb["registration"] > 0
+
+
 @pytest.mark.parametrize("parallel", [True, False])
 def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
     """The reading thread only reads, pairs and orders: RGB and depth images are decoded in

@@ -61,6 +61,28 @@ def test_stage_process_runs_the_stage_in_a_child_with_its_state_and_errors():
     worker.close()  # idempotent
 
 
+class Printer:
+    """A stage that prints what it is given (to the child's stdout, block-buffered in a file)."""
+
+    def process(self, text: str) -> int:
+        print(text)
+        return len(text)
+
+
+def test_a_closed_stage_process_exits_cleanly_with_its_output_flushed(capfd, monkeypatch):
+    """close() ends the child without its interpreter's teardown: what it printed is not lost
+    and its exit status is 0."""
+    monkeypatch.delenv("PYTHONUNBUFFERED", raising=False)  # the child's stdout buffered
+    worker = StageProcess("test-printer").build(Printer)
+    try:
+        assert worker.in_child
+        assert worker.process("line from the child") == 19
+    finally:
+        worker.close()
+    assert worker._process.returncode == 0
+    assert "line from the child" in capfd.readouterr().out
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads Linux's VmHWM")
 def test_a_stage_process_reports_its_own_peak_memory_not_its_parents():
     ballast = np.ones(400 * 2**20 // 8)  # 400 MB resident here when the child is forked

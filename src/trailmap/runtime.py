@@ -355,6 +355,19 @@ class StageProcess:
             self._process.wait()
 
 
+def _exit_now() -> None:
+    """End this process now, its output flushed (the parent has what it needs from it)."""
+    import os
+    import sys
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    os._exit(0)
+
+
 def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
     """The child's loop: import ``preload``, build the stage, then answer (method, args) until
     None or EOF."""
@@ -386,8 +399,8 @@ def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
             msg = conn.recv()
         except (EOFError, OSError):
             return
-        if msg is None:
-            return
+        if msg is None:  # the parent's close: the interpreter's teardown of the stage's
+            _exit_now()  # arrays and libraries would hold up the end of the build
         method, margs = msg
         c0 = time.process_time()
         try:

@@ -133,7 +133,7 @@ class Join:
     _END = object()
 
     def __init__(self, ctx: RunContext, keys: dict[str, str], lg: OpenedLog,
-                 depth: int = 64) -> None:
+                 depth: int = 64, worker: StageProcess | None = None) -> None:
         import queue
 
         self.ctx, self.keys, self.lg = ctx, keys, lg
@@ -151,11 +151,17 @@ class Join:
         # each item through the cache codec, as a later run reads it (in the fusion thread)
         self._frame_roundtrip: Callable[[Any], Any] | None = None
         self._cloud_roundtrip: Callable[[Any], Any] | None = None
-        # registration in a process of its own (started now: its imports overlap the
-        # trajectory's read), off the GIL that the LiDAR branch needs; see StageProcess
-        self._worker: StageProcess | None = StageProcess(
-            "trailmap-registration", preload=("trailmap.mapping.registration",)
-        ).build(RegistrationStage, ctx.config.mapping.registration)
+        # registration in a process of its own (``worker``: one of start_worker's, started
+        # earlier), off the GIL that the LiDAR branch needs; see StageProcess
+        self._worker: StageProcess | None = worker or self.start_worker(ctx)
+
+    @staticmethod
+    def start_worker(ctx: RunContext) -> StageProcess:
+        """Start the process of the registration stage of ``ctx``'s config (it imports and
+        builds the stage while the caller goes on)."""
+        return StageProcess("trailmap-registration",
+                            preload=("trailmap.mapping.registration",)
+                            ).build(RegistrationStage, ctx.config.mapping.registration)
 
     def attach(self, runs: dict[str, ChunkedRun]) -> None:
         """Tap the perception and terrain runs' outputs and start the threads."""

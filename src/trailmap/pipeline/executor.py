@@ -120,11 +120,42 @@ class LocalExecutor:
         cache is touched."""
         self.ctx = ctx
         keys = dict(keys)
-        if ("perception" in stages and isinstance(self._segmenter, Future)
-                and ctx.done("perception", keys["perception"]) is None):
-            self._load_segmenter(log)
-        with ctx.writing(keys, stages):
-            return self._run(log, keys, stages, deskew)
+        self._start_workers(keys, stages)
+        try:
+            if ("perception" in stages and isinstance(self._segmenter, Future)
+                    and ctx.done("perception", keys["perception"]) is None):
+                self._load_segmenter(log)
+            with ctx.writing(keys, stages):
+                return self._run(log, keys, stages, deskew)
+        finally:
+            self._close_workers()
+
+    def _start_workers(self, keys: dict[str, str], stages: Collection[str]) -> None:
+        """Start the processes of the terrain and registration stages that a cold parallel
+        build will use, so that their imports overlap the model's load and the trajectory's
+        read (the critical path starts with the first scan's analysis). Decided from the
+        cache before its writer locks are taken: a process that turns out not to be needed
+        (another build wrote the entries meanwhile) is ended unused."""
+        ctx = self.ctx
+        if not ctx.parallel or "fusion" not in stages:
+            return
+        if not any(ctx.done(s, keys[s]) for s in ("perception", "terrain") if s in stages):
+            self._start_terrain_worker()
+        if self._join_wanted(keys):
+            self._workers["registration"] = Join.start_worker(ctx)
+
+    def _start_terrain_worker(self) -> None:
+        """Start the LiDAR branch's process (the terrain stage; built when used), unless it
+        runs."""
+        if "terrain" not in self._workers:
+            self._workers["terrain"] = StageProcess("trailmap-terrain",
+                                                    preload=("trailmap.terrain.stage",))
+
+    def _close_workers(self) -> None:
+        """End the stage processes still held (their figures go to the run's)."""
+        for stage, worker in self._workers.items():
+            self.ctx.close_worker(stage, worker)
+        self._workers.clear()
 
     def _load_segmenter(self, lg: OpenedLog) -> None:
         """Wait for the segmenter's load, reading the trajectory meanwhile (its memo is held
@@ -144,9 +175,7 @@ class LocalExecutor:
             out.summaries = self._run_sensor_stages(log, keys, sensor, deskew)
             return out
         if ctx.parallel and not any(ctx.done(s, keys[s]) for s in sensor):
-            # the LiDAR branch's process imports its modules while the trajectory is read
-            self._workers["terrain"] = StageProcess("trailmap-terrain",
-                                                    preload=("trailmap.terrain.stage",))
+            self._start_terrain_worker()  # (a damaged entry discarded by the verification)
         # a cold build fuses and registers beside the sensor branches (see Join)
         join = self._join(keys, log) if ctx.parallel else None
         try:
@@ -154,9 +183,7 @@ class LocalExecutor:
         finally:
             if join is not None:
                 join.release()
-            for stage, worker in self._workers.items():
-                ctx.close_worker(stage, worker)
-            self._workers.clear()
+            self._close_workers()
         name, log_s = log.reader.name, log.reader.duration_s
         if join is not None and join.attached:
             out.fusion, out.registrations = join.fusion_summary, join.registrations()
@@ -191,11 +218,17 @@ class LocalExecutor:
     def _join(self, keys: dict[str, str], lg: OpenedLog) -> Join | None:
         """The fusion and registration of a cold build, to run beside the sensor branches; None
         when either has anything in the cache (then they run after, from the cache)."""
+        if not self._join_wanted(keys):
+            return None
+        return Join(self.ctx, keys, lg, worker=self._workers.pop("registration", None))
+
+    def _join_wanted(self, keys: dict[str, str]) -> bool:
+        """Whether fusion and registration both start from nothing (see :meth:`_join`)."""
         for stage in ("fusion", "registration"):
             entry = self.ctx.cache.entry(stage, keys[stage])
             if stage not in self.ctx.force and (entry.complete or entry.chunk_files()):
-                return None
-        return Join(self.ctx, keys, lg)
+                return False
+        return True
 
     # -------------------------------------------------------------------- sensor stages
     def _run_sensor_stages(self, lg: OpenedLog, keys: dict[str, str], want: Iterable[str],
