@@ -145,8 +145,8 @@ class LocalExecutor:
             self._workers["registration"] = Join.start_worker(ctx)
 
     def _start_terrain_worker(self) -> None:
-        """Start the LiDAR branch's process (the terrain stage; built when used), unless it
-        runs."""
+        """Start the LiDAR branch's process (the terrain stage; built when used), unless one
+        was started already."""
         if "terrain" not in self._workers:
             self._workers["terrain"] = StageProcess("trailmap-terrain",
                                                     preload=("trailmap.terrain.stage",))
