@@ -263,6 +263,65 @@ def test_a_cold_build_starts_its_stage_processes_before_it_reads_the_trajectory(
     assert pipe.worker_peak_rss_kb["terrain"] > 0 and pipe.worker_peak_rss_kb["registration"] > 0
 
 
+def test_the_stages_freed_memory_is_given_back_before_the_map_stage(monkeypatch):
+    """The per-scan and per-frame stages are done and their processes closed when the heap's
+    free pages are given back; then the map stage and the outputs allocate theirs."""
+    from trailmap.pipeline import executor
+
+    events: list[str] = []
+    trim, close, build = (executor.release_free_memory, executor.LocalExecutor._close_workers,
+                          executor.global_map)
+
+    def released():
+        events.append("release")
+        return trim()
+
+    def closed(self):
+        events.append("close")
+        return close(self)
+
+    def mapped(*a, **kw):
+        events.append("map")
+        return build(*a, **kw)
+
+    monkeypatch.setattr(executor, "release_free_memory", released)
+    monkeypatch.setattr(executor.LocalExecutor, "_close_workers", closed)
+    monkeypatch.setattr(executor, "global_map", mapped)
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    with Pipeline(cfg, parallel=True) as pipe:
+        result = pipe.build_map(SMALL, None)
+    assert result.counters["map"].computed == 1
+    at = events.index("release")
+    assert events[at - 1:at + 2] == ["close", "release", "map"], events
+
+
+@pytest.mark.parametrize("parallel", [True, False])
+def test_a_rebuild_from_the_cache_loads_no_segmenter(tmp_path, monkeypatch, parallel):
+    """The segmenter is loaded (torch's import, the model) only by a build that segments: a
+    rebuild whose perception entry is complete loads none, the same log with other
+    perception settings loads it in the run."""
+    from trailmap.perception import segmenter
+
+    loads: list[str] = []
+    make = segmenter.make_segmenter
+
+    def counted(params):
+        loads.append(params.backend)
+        return make(params)
+
+    monkeypatch.setattr(segmenter, "make_segmenter", counted)
+    cfg = PipelineConfig(segmenter=SegmenterParams(backend="labels"))
+    for weight, keyframe_m, loaded, segments in ((0.75, 0.3, 1, True), (0.5, 0.3, 1, False),
+                                                  (0.5, 0.6, 2, True)):
+        build = cfg.with_options(fusion__weight=weight,
+                                 semantic_cloud__keyframe_distance_m=keyframe_m)
+        with Pipeline(build, cache=tmp_path / "cache", parallel=parallel) as pipe:
+            result = pipe.build_map(SMALL, None)
+        assert len(loads) == loaded, (weight, keyframe_m, loads)
+        assert (result.counters["perception"].computed > 0) == segments
+        assert result.map.weight == weight
+
+
 @pytest.mark.parametrize("parallel", [True, False])
 def test_each_branch_decodes_the_frames_it_uses(monkeypatch, parallel):
     """The reading thread only reads, pairs and orders: RGB and depth images are decoded in

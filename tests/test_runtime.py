@@ -11,7 +11,13 @@ import pytest
 
 from trailmap.errors import TrailmapError
 from trailmap.mapping.registration import RegistrationStage
-from trailmap.runtime import StageProcess, WorkerError, peak_rss_kb, tune_allocator
+from trailmap.runtime import (
+    StageProcess,
+    WorkerError,
+    peak_rss_kb,
+    release_free_memory,
+    tune_allocator,
+)
 
 
 def test_tune_allocator_is_idempotent_and_harmless():
@@ -21,6 +27,41 @@ def test_tune_allocator_is_idempotent_and_harmless():
         assert first  # glibc accepts the thresholds
     a = np.ones(4_000_000)  # a large block still allocates and frees normally
     assert a.sum() == 4_000_000
+
+
+_FREED_BLOCKS = """
+import numpy as np
+from trailmap.runtime import release_free_memory, tune_allocator
+
+def anon_mb():
+    for line in open("/proc/self/status"):
+        if line.startswith("RssAnon:"):
+            return int(line.split()[1]) // 1024
+
+tune_allocator()
+base = anon_mb()
+blocks = [np.ones(2**20 // 8) for _ in range(300)]  # 300 MB in heap blocks (under 32 MB)
+pin = np.ones(16)  # allocated after them
+del blocks
+kept = anon_mb()
+released = release_free_memory()
+print(base, kept, anon_mb(), released)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's heap and /proc")
+def test_release_free_memory_gives_back_what_the_tuned_heap_kept():
+    """With the tuned allocator, freed heap blocks stay resident for reuse (why a build's
+    end phase would otherwise add to the stage phase's memory); releasing gives them back."""
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", _FREED_BLOCKS], capture_output=True, text=True,
+                         check=True).stdout.split()
+    base, kept, after, released = int(out[0]), int(out[1]), int(out[2]), out[3]
+    assert released == "True"
+    assert kept - base > 250, (base, kept)  # freed, still resident
+    assert kept - after > 250, (kept, after)  # given back
+    assert release_free_memory()  # and here, in the test's own process
 
 
 class Counter:

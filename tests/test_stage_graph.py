@@ -156,9 +156,9 @@ def test_commands_run_the_graph_through_the_executor_given(tmp_path):
         def __init__(self) -> None:
             self.local, self.calls = LocalExecutor(), []
 
-        def prepare(self, ctx, stages):
+        def prepare(self, ctx, stages, log_name=None):
             self.calls.append(("prepare", tuple(stages)))
-            self.local.prepare(ctx, stages)
+            self.local.prepare(ctx, stages, log_name)
 
         def run(self, ctx, log, keys, stages, *, deskew=None):
             self.calls.append(("run", tuple(stages), tuple(keys)))

@@ -244,7 +244,7 @@ def test_results_through_the_cache_codec():
 
 def test_millimetre_clouds_are_the_results_as_the_cache_gives_them_back():
     """``millimetre_clouds`` (the result sent from the LiDAR branch's process: float32 near
-    the origin) gives the same results through the cache as the float64 result."""
+    the origin, no Cg) gives the same results through the cache as the float64 result."""
     from trailmap.pipeline.codecs import decode_terrain, encode_terrain, terrain_as_stored
     from trailmap.terrain.stage import TerrainStage
 
@@ -255,6 +255,7 @@ def test_millimetre_clouds_are_the_results_as_the_cache_gives_them_back():
     for scan in scans(traj, 4, np.random.default_rng(2)):
         a, b = wide.process(scan), narrow.process(scan)
         assert a.cloud.points.dtype == np.float64 and b.cloud.points.dtype == np.float32
+        assert b.cost is None and len(a.cost) == len(a.cloud)
         x, y = (decode_terrain(encode_terrain([r]), params.cost)[0] for r in (a, b))
         for stored in (y, terrain_as_stored(b, params.cost)):
             assert np.array_equal(x.cloud.points, stored.cloud.points) and len(x.cloud) > 1000

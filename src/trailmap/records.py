@@ -58,11 +58,14 @@ class TerrainResult:
     de-skewed, in the map frame as odometry placed it (:class:`ScanSample`; None when the stage
     was not asked to keep it). The terrain ``cloud`` accumulates many scans (the analyser's
     rolling terrain map); ``scan`` is one sweep, so it carries this stamp's odometry error only.
+    ``cost``: Cg per cloud point; None in a result sent from the terrain stage's process (a
+    build reads such results as the cache gives them back, which computes Cg from the heights:
+    ``trailmap.pipeline.codecs.terrain_as_stored``).
     """
 
     stamp_ns: int
     cloud: TerrainCloud
-    cost: np.ndarray
+    cost: np.ndarray | None
     sensor_pose: np.ndarray
     deskewed: bool
     reset: bool

@@ -29,19 +29,26 @@ _ARENA_MAX = 2  # heaps shared by the threads: each keeps the blocks freed in it
 _tuned = False
 
 
+@functools.cache
+def _libc_function(name: str) -> Callable[..., int] | None:
+    """The C library's function ``name`` (None where there is no such C library or function)."""
+    lib = ctypes.util.find_library("c")
+    if not lib:
+        return None
+    try:
+        return getattr(ctypes.CDLL(lib), name)
+    except (OSError, AttributeError):
+        return None
+
+
 def tune_allocator() -> bool:
     """Keep large freed blocks in the heap for reuse, in at most two heaps for all threads
     (glibc only; a no-op elsewhere). Call before the threads start."""
     global _tuned
     if _tuned:
         return True
-    name = ctypes.util.find_library("c")
-    if not name:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    mallopt = _libc_function("mallopt")
+    if mallopt is None:
         return False
     ok = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD))
     ok &= bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
@@ -49,6 +56,17 @@ def tune_allocator() -> bool:
     ok &= bool(mallopt(_M_ARENA_MAX, _ARENA_MAX))
     _tuned = ok
     return ok
+
+
+def release_free_memory() -> bool:
+    """Give the heap's free pages back to the system (glibc's ``malloc_trim``; a no-op
+    elsewhere). For the end of a phase: what :func:`tune_allocator` keeps for reuse would
+    otherwise stay resident while the next phase allocates memory of its own."""
+    trim = _libc_function("malloc_trim")
+    if trim is None:
+        return False
+    trim(0)
+    return True
 
 
 _DEFERRED_SIGNALS = ("SIGINT", "SIGTERM")

@@ -102,6 +102,13 @@ def _per_topic(counts: Counter[str]) -> str:
     return ", ".join(f"{t} {n}" for t, n in sorted(counts.items()))
 
 
+def display_name(paths: Sequence[Path]) -> str:
+    """Short display name of a log of ``paths``: the first path's name, with the count of
+    further paths."""
+    first = paths[0].name or str(paths[0])
+    return first if len(paths) == 1 else f"{first} (+{len(paths) - 1} more)"
+
+
 class LogReader(ABC):
     """A log opened for streaming; use as a context manager.
 
@@ -120,9 +127,8 @@ class LogReader(ABC):
 
     @property
     def name(self) -> str:
-        """Short display name of the log (first path, with the count of further paths)."""
-        first = self.paths[0].name or str(self.paths[0])
-        return first if len(self.paths) == 1 else f"{first} (+{len(self.paths) - 1} more)"
+        """Short display name of the log (:func:`display_name` of its paths)."""
+        return display_name(self.paths)
 
     @property
     def duration_s(self) -> float:

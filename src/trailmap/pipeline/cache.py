@@ -526,6 +526,17 @@ class StageCache:
                     out.append(e)
         return out
 
+    def holds_log(self, stage: str, log_name: str) -> bool:
+        """Whether a complete entry of ``stage`` was written for a log of this display name
+        (a hint for what to prepare: a run reads the entry of its key)."""
+        if self.ephemeral or self.root.is_symlink():
+            return False
+        for d in self._dirs(self.root / stage, _KEY_RE):
+            entry = CacheEntry(d, stage, d.name)
+            if entry.info_json().get("log") == log_name and entry.complete:
+                return True
+        return False
+
     def memos(self) -> list[Path]:
         """The memo files under ``logs/`` (regular files named like a memo)."""
         folder = self.root / "logs"

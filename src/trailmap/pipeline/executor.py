@@ -52,7 +52,7 @@ from trailmap.pipeline.stage_runs import (
     registration_from_cache,
     terrain_run,
 )
-from trailmap.runtime import StageProcess
+from trailmap.runtime import StageProcess, release_free_memory
 from trailmap.types import TraversabilityMap
 
 __all__ = ["Executor", "GraphOutputs", "LocalExecutor"]
@@ -76,8 +76,10 @@ class GraphOutputs:
 class Executor(Protocol):
     """Runs the stage graph for a command (see the module docstring)."""
 
-    def prepare(self, ctx: RunContext, stages: Collection[str]) -> None:
-        """Before the log is opened: start what may overlap its opening."""
+    def prepare(self, ctx: RunContext, stages: Collection[str],
+                log_name: str | None = None) -> None:
+        """Before the log (display name ``log_name``) is opened: start what may overlap its
+        opening."""
 
     def run(self, ctx: RunContext, log: OpenedLog, keys: Mapping[str, str],
             stages: Collection[str], *, deskew: bool | None = None) -> GraphOutputs:
@@ -93,15 +95,24 @@ class LocalExecutor:
         self._segmenter: Any = None  # a loaded segmenter, or the Future of its load
         self._workers: dict[str, StageProcess] = {}  # started early, built when used
 
-    def prepare(self, ctx: RunContext, stages: Collection[str]) -> None:
-        """Start loading the segmenter (perception): beside the log's opening when parallel;
-        beside the LiDAR branch's thread torch and OpenCV get one intra-op thread unless
+    def prepare(self, ctx: RunContext, stages: Collection[str],
+                log_name: str | None = None) -> None:
+        """Start loading the segmenter (perception) beside the log's opening, when parallel
+        and the cache holds no complete perception entry of a log named ``log_name`` (else
+        the run loads it if its perception entry is incomplete: a rebuild from the cache
+        would otherwise import torch and load the model for nothing, beside its own work).
+        Beside the LiDAR branch's thread torch and OpenCV get one intra-op thread unless
         ``segmenter.num_threads`` says otherwise."""
         self.ctx = ctx
-        if "perception" not in stages:
-            return
+        if ("perception" in stages and ctx.parallel
+                and not (log_name and ctx.cache.holds_log("perception", log_name))):
+            self._start_segmenter_load()
+
+    def _start_segmenter_load(self) -> None:
+        """Load the segmenter: in a thread of its own when parallel (a Future), else here."""
         from trailmap.perception.segmenter import make_segmenter
 
+        ctx = self.ctx
         seg = ctx.config.segmenter
         if ctx.parallel and seg.num_threads is None:
             seg = seg.model_copy(update={"num_threads": 1})
@@ -111,6 +122,14 @@ class LocalExecutor:
             pool.shutdown(wait=False)  # the thread ends when the model is loaded
         else:
             self._segmenter = make_segmenter(seg)
+
+    def _segmenter_ready(self, lg: OpenedLog) -> None:
+        """The segmenter loaded (started now if :meth:`prepare` did not), the trajectory read
+        while a load in its thread finishes."""
+        if self._segmenter is None:
+            self._start_segmenter_load()
+        if isinstance(self._segmenter, Future):
+            self._load_segmenter(lg)
 
     def run(self, ctx: RunContext, log: OpenedLog, keys: Mapping[str, str],
             stages: Collection[str], *, deskew: bool | None = None) -> GraphOutputs:
@@ -122,9 +141,8 @@ class LocalExecutor:
         keys = dict(keys)
         self._start_workers(keys, stages)
         try:
-            if ("perception" in stages and isinstance(self._segmenter, Future)
-                    and ctx.done("perception", keys["perception"]) is None):
-                self._load_segmenter(log)
+            if "perception" in stages and ctx.done("perception", keys["perception"]) is None:
+                self._segmenter_ready(log)
             with ctx.writing(keys, stages):
                 return self._run(log, keys, stages, deskew)
         finally:
@@ -195,6 +213,10 @@ class LocalExecutor:
                                            log_s)
             out.registrations = registration_from_cache(ctx, keys["registration"], t_entry,
                                                         name, log_s)
+        # the per-scan and per-frame temporaries are freed: their heap pages go back before
+        # the map and the outputs allocate theirs (a long drive's end of build would
+        # otherwise set the build's peak memory)
+        release_free_memory()
         if "map" in stages:
             out.map, out.map_stats = global_map(ctx, keys["map"], keys["fusion"],
                                                 out.registrations, out.summaries, name, log_s)
@@ -252,8 +274,8 @@ class LocalExecutor:
                 pending.append(stage)
         if not pending:
             return summaries
-        if "perception" in pending and isinstance(self._segmenter, Future):
-            self._load_segmenter(lg)
+        if "perception" in pending:
+            self._segmenter_ready(lg)
         todo = {stage: self.ctx.entry(stage, keys[stage], lg.reader.name, lg.reader.duration_s)
                 for stage in pending}
         trajectory = lg.trajectory

@@ -105,7 +105,8 @@ def terrain_run(ctx: RunContext, lg: OpenedLog, entry: CacheEntry, chunks: int,
     ext = lg.extrinsic("lidar", "velodyne")
     args = (trajectory, ext.transform, ctx.config.terrain, deskew, scan_sample(ctx.config))
     # from the worker, the clouds come in whole millimetres as the cache keeps them (float32
-    # near the origin): half the bytes through the pipe and held here, the same results
+    # near the origin) and without Cg (computed from the heights wherever a result is read
+    # as the cache gives it back): 40 % of the float64 bytes through the pipe and held here
     stage: Any = worker.build(TerrainStage, *args, True) if worker else TerrainStage(*args)
     counter = ctx.counters["terrain"]
 

@@ -180,8 +180,11 @@ def _draw_map(img, pts, to_px, res, traversability, labels, colour_by) -> None:
     first = np.r_[True, fo[1:] != fo[:-1]]
     cells, colours = fo[first], colours[first]
     # paint each point's footprint (about half the point spacing) where nothing is yet
-    # point spacing from the covered area: sqrt(area / N) on a 1 m grid
-    area = len(np.unique(np.floor(pts[:, :2]).astype(np.int64), axis=0))
+    # point spacing from the covered area: sqrt(area / N) on a 1 m grid (cells numbered
+    # row by row: a 1-D key, as np.unique of rows sorts them as records, 50x slower)
+    cell = np.floor(pts[:, :2]).astype(np.int64)
+    cell -= cell.min(axis=0)
+    area = len(np.unique(cell[:, 1] * (int(cell[:, 0].max()) + 1) + cell[:, 0]))
     spacing = math.sqrt(area / len(pts))
     r = min(8, int(math.ceil(0.5 * spacing / res)))
     flat_img = img.reshape(-1, 3)

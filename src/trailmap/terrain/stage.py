@@ -74,12 +74,12 @@ class TerrainStage:
     ``scan_sample``: keep each scan's voxel means in the result (``TerrainResult.scan``, the
     registration source); None: do not. ``millimetre_clouds``: the result's terrain cloud in
     whole millimetres (:func:`~trailmap.records.millimetre_cloud`: what the stage cache
-    keeps, float32 where that holds them) with Cg from those heights, for a result sent
-    between processes. :attr:`report` holds the counts; :attr:`analyser_cpu_s` the CPU seconds
-    of this thread in the analyser itself (the rest of :meth:`process` is pose lookup, deskew
-    and the scan sample). :meth:`state` /
-    :meth:`restore` carry the analyser's state across processes (the stage cache resumes from
-    them).
+    keeps, float32 where that holds them) and no Cg (``cost`` None: a third fewer bytes),
+    for a result sent between processes to a build that reads it as the cache gives it back.
+    :attr:`report` holds the counts; :attr:`analyser_cpu_s` the CPU seconds of this thread in
+    the analyser itself (the rest of :meth:`process` is pose lookup, deskew and the scan
+    sample). :meth:`state` / :meth:`restore` carry the analyser's state across processes (the
+    stage cache resumes from them).
     """
 
     def __init__(
@@ -167,7 +167,7 @@ class TerrainStage:
         return TerrainResult(
             stamp_ns=stamp,
             cloud=cloud,
-            cost=geometric_cost(cloud.height, params.cost),
+            cost=None if self.millimetre_clouds else geometric_cost(cloud.height, params.cost),
             sensor_pose=pose,
             deskewed=bool(use_time and len(pts)),
             reset=analyzer.last_reset,

@@ -39,19 +39,22 @@ def build_map(
     auto); a log without one raises a one-line InputError naming what is missing.
     ``lidar_model`` names the LiDAR of a packet-only log (default: from the packets);
     ``executor`` runs the stage graph (default: a :class:`LocalExecutor`)."""
+    from trailmap.io.logbase import display_name
     from trailmap.io.reader import detect_format
 
     t_start = time.perf_counter()
     cfg = ctx.config
     if out_dir is not None:
         outputs.check_output_folder(out_dir, "map", ctx.overwrite)
-    for path in log if isinstance(log, list | tuple) else [log]:
+    paths = [Path(p) for p in (log if isinstance(log, list | tuple) else [log])]
+    for path in paths:
         detect_format(path)  # a missing log is said before the model is loaded
     checked_model(cfg.segmenter.model)  # a bad model fails before any reading
     executor = executor or LocalExecutor()
     # the model loads (torch's import, the checkpoint) while the log's index and trajectory
-    # are read; a bad model is raised before the first frame is
-    executor.prepare(ctx, BUILD_STAGES)
+    # are read, unless the cache suggests a rebuild; a bad model is raised before the first
+    # frame is
+    executor.prepare(ctx, BUILD_STAGES, log_name=display_name(paths))
     truth = find_build_truth(log)  # None unless a recording with ground truth
     lg = open_run_log(ctx, log, overrides, recover, ("rgb", "depth", "lidar"),
                       ctx.graph["perception"].topics + ctx.graph["terrain"].topics,
