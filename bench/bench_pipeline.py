@@ -7,8 +7,10 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
   camera and the LiDAR branch side by side, the terrain and the registration stage in
   processes of their own): wall time, real-time factor (log seconds / wall seconds, target
   >= 2), CPU-seconds per log-second (all threads and the stages' processes, target <= 0.7),
-  wall ms per item of each stage (perception per RGB-D frame, terrain per scan, ...), peak RSS
-  (each process's own high-water mark, VmHWM, added up: an upper bound; target <= 1.5 GB);
+  wall ms per item of each stage (perception per RGB-D frame, terrain per scan, ...), peak
+  memory (target <= 1.5 GB): the build's processes' PSS summed, sampled every second (the
+  libraries they share counted once), and each process's own high-water mark (VmHWM) added
+  up, an upper bound;
 - the warm rebuild with only the fusion weight w changed (target <= 5 % of the cold time, and
   zero perception / terrain / registration work by the pipeline's counters), and a rebuild with
   a changed terrain setting; the cache size per minute of log, per stage, and one build's
@@ -175,9 +177,75 @@ def _cold(log: Path, cache: Path, out: Path, options: dict, src: Path | None = N
     if src is not None:
         env["PYTHONPATH"] = os.pathsep.join([str(src), env.get("PYTHONPATH", "")]).rstrip(
             os.pathsep)
-    subprocess.run([sys.executable, __file__, "--_child", str(log), str(cache), str(out),
-                    str(result), json.dumps(options)], check=True, env=env)
-    return json.loads(result.read_text())
+    child = subprocess.Popen([sys.executable, __file__, "--_child", str(log), str(cache),
+                              str(out), str(result), json.dumps(options)], env=env)
+    sampler = _MemorySampler(child.pid)
+    try:
+        if child.wait():
+            raise subprocess.CalledProcessError(child.returncode, child.args)
+    finally:
+        sampler.stop()
+    return {**json.loads(result.read_text()), **sampler.figures()}
+
+
+def _process_tree(root: int) -> list[int]:
+    """``root`` and every process below it (from /proc/*/stat's parent pids)."""
+    parent: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # ended meanwhile
+        parent[int(stat.parent.name)] = int(fields[1])
+    tree, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        tree.append(pid)
+        todo += [c for c, p in parent.items() if p == pid]
+    return tree
+
+
+class _MemorySampler:
+    """The build's memory summed over its processes, read every ``period_s`` from each one's
+    /proc/PID/smaps_rollup: PSS (the shared pages, e.g. of the libraries the three processes
+    map, counted once over them) and RSS (counted in each). Their largest sums over the build
+    are its footprint, beside the processes' own peaks (VmHWM) added up, an upper bound as
+    those peaks need not fall at the same time. Sampled: a peak shorter than the period may
+    fall between two samples."""
+
+    def __init__(self, pid: int, period_s: float = 1.0) -> None:
+        import threading
+
+        self.pid, self.period_s = pid, period_s
+        self.peak_pss_kb = self.peak_rss_kb = 0
+        self.samples = 0
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._done.wait(self.period_s):
+            pss = rss = 0
+            for pid in _process_tree(self.pid):
+                try:
+                    for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+                        if line.startswith("Pss:"):
+                            pss += int(line.split()[1])
+                        elif line.startswith("Rss:"):
+                            rss += int(line.split()[1])
+                except (OSError, ValueError):
+                    continue  # ended meanwhile, or no smaps_rollup here
+            self.peak_pss_kb = max(self.peak_pss_kb, pss)
+            self.peak_rss_kb = max(self.peak_rss_kb, rss)
+            self.samples += 1
+
+    def stop(self) -> None:
+        self._done.set()
+        self._thread.join()
+
+    def figures(self) -> dict:
+        return {"sampled_peak_pss_kb": self.peak_pss_kb, "sampled_peak_rss_kb": self.peak_rss_kb,
+                "memory_samples": self.samples, "memory_period_s": self.period_s}
 
 
 def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
@@ -247,9 +315,19 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
                               wall_ms - branch_ms + decode_ms)):
                 figures.append({"metric": f"{label}: terrain branch per scan: {what}",
                                 "value": round(ms, 2), "unit": "ms/scan"})
-    figures.append({"metric": f"{label}: peak RSS (build process and its children)",
+    figures.append({"metric": f"{label}: peak RSS (build process and its children, their "
+                    "peaks added)",
                     "value": round(rss_mb, 1), "unit": "MB", "target": "<= 1536",
                     "ok": rss_mb <= 1536})
+    if m.get("memory_samples"):
+        pss_mb = m["sampled_peak_pss_kb"] / 1024
+        figures.append({"metric": f"{label}: peak memory of the build's processes together "
+                        f"(PSS summed, every {m['memory_period_s']:g} s)",
+                        "value": round(pss_mb, 1), "unit": "MB", "target": "<= 1536",
+                        "ok": pss_mb <= 1536})
+        figures.append({"metric": f"{label}: peak RSS of the build's processes together "
+                        "(shared pages counted in each, same samples)",
+                        "value": round(m["sampled_peak_rss_kb"] / 1024, 1), "unit": "MB"})
     parts = {"the build process": m["maxrss_kb"], **m.get("worker_maxrss_kb", {})}
     figures.append({"metric": f"{label}: peak RSS per process",
                     "value": ", ".join(f"{k} {v / 1024:.0f}" for k, v in parts.items()),
@@ -357,6 +435,7 @@ def _side_figures(m: dict, seconds: float) -> dict[str, float]:
             1e3 * cpu.get("registration process", cpu.get("registration", 0)) / per["scan"],
         "terrain wall ms per scan": _per_item_ms(m)["terrain"][0],
         "peak RSS (MB)": (m["maxrss_kb"] + m["children_maxrss_kb"]) / 1024,
+        "peak PSS together (MB)": m.get("sampled_peak_pss_kb", 0) / 1024,
     }
 
 
