@@ -76,8 +76,11 @@ def test_the_ray_tests_run_in_their_own_network_namespace():
                    and any(m.name == "ray_cluster" for m in getattr(f, "pytestmark", [])))
     ray_cli = Path(sys.executable).with_name("ray")
     script = (
-        "set -e; ip link set lo up; export HOME=$(mktemp -d) RAY_USAGE_STATS_ENABLED=0 "
-        f"{NETNS_ENV}=1; {ray_cli} get-auth-token --generate >/dev/null 2>&1; "
+        # Ray's own files (its current-cluster address) in a folder of this run's, not the
+        # machine's /tmp/ray, which a fresh machine does not have and Ray does not make
+        "set -e; ip link set lo up; export HOME=$(mktemp -d) RAY_TMPDIR=$(mktemp -d) "
+        f"RAY_USAGE_STATS_ENABLED=0 {NETNS_ENV}=1; mkdir \"$RAY_TMPDIR/ray\"; "
+        f"{ray_cli} get-auth-token --generate >/dev/null 2>&1; "
         f"exec {sys.executable} -m pytest -q -p no:cacheprovider -m ray_cluster "
         f"{Path(__file__).relative_to(REPO)}")
     r = subprocess.run(["unshare", "-n", "bash", "-c", script], cwd=REPO, capture_output=True,
