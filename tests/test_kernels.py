@@ -125,15 +125,23 @@ def test_cloud_heights_kernel_is_the_numpy_prediction(offset):
         assert np.array_equal(a, b)
 
 
-def test_the_pool_numbers_points_in_order_of_first_appearance_across_clouds():
+@pytest.mark.parametrize("reorder", [False, True])
+def test_the_pool_numbers_points_in_order_of_first_appearance_across_clouds(reorder):
     """The chunk's pool, cloud by cloud: each point's index is the place its key first appears
-    in the chunk's clouds, one after the other (what the encoder stored before: np.unique)."""
+    in the chunk's clouds, one after the other (what the encoder stored before: np.unique),
+    whether a cloud repeats the previous one's points in its order (taken without a look-up)
+    or in another (blocks of them moved: looked up, then in order again)."""
     rng = np.random.default_rng(8)
     pool = codecs._Pool()
     base = rng.integers(0, 2 ** 20, (30_000, 3))
     clouds = []
     for _ in range(6):  # rolling clouds: most points again, some new, some twice
         keep = base[rng.random(len(base)) < 0.8]
+        if reorder:  # blocks of 700 in reverse order, and a few points swapped
+            blocks = np.array_split(keep, len(keep) // 700)
+            keep = np.concatenate(blocks[::-1])
+            swap = rng.integers(0, len(keep), (50, 2))
+            keep[swap[:, 0]], keep[swap[:, 1]] = keep[swap[:, 1]], keep[swap[:, 0]]
         fresh = rng.integers(0, 2 ** 20, (5000, 3))
         cloud = np.concatenate([keep, fresh, keep[:100]])
         clouds.append(cloud)

@@ -77,21 +77,38 @@ def rehash(table, out):
 
 
 @numba.njit(**_JIT)
-def pool_add(table, ordered, size, keys, index, start):
+def pool_add(table, ordered, size, keys, index, start, prev_keys, prev_index, place, j):
     """Look ``keys[start:]`` up in the pool: each one's pool id into ``index``. A key not yet
     in the pool gets the next id (``size``, then on, in order of first appearance), goes into
     the table and is written to ``ordered`` (the pool's keys by id, room for ``size + n``).
-    Stops when the table is 3/4 full. Returns (the pool's new size, the keys done)."""
+    Stops when the table is 3/4 full. Returns (the pool's new size, the keys done, ``j``).
+
+    A rolling cloud repeats most of the previous one's points in the previous one's order:
+    ``prev_keys`` / ``prev_index`` are the previous cloud's keys and ids, ``j`` the place in it
+    of the last key matched. A key equal to the previous cloud's next one takes its id without
+    a look-up in the table (whose random reads miss the CPU's caches); a key found in the
+    table moves ``j`` to its place in the previous cloud, ``place[id]`` (a place that does
+    not hold that id there is stale: ``j`` stays). The ids are those of the table alone."""
     limit = (table.shape[0] * 3) // 4
+    m = prev_keys.shape[0]
     for i in range(start, keys.shape[0]):
+        key = keys[i]
+        if j + 1 < m and prev_keys[j + 1] == key:
+            j += 1
+            index[i] = prev_index[j]
+            continue
         if size >= limit:
-            return size, i
-        j, found = _find_or_add(table, keys[i], size)
-        if not found:
-            ordered[size] = keys[i]
+            return size, i, j
+        k, found = _find_or_add(table, key, size)
+        if found:
+            w = place[k]
+            if 0 <= w < m and prev_index[w] == k:
+                j = w
+        else:
+            ordered[size] = key
             size += 1
-        index[i] = j
-    return size, keys.shape[0]
+        index[i] = k
+    return size, keys.shape[0], j
 
 
 @numba.njit(**_JIT)

@@ -172,12 +172,15 @@ class _Pool:
     """The distinct points of a chunk's clouds in order of first appearance, built cloud by
     cloud (no whole-chunk temporaries): :meth:`add` takes a cloud's points (n, 3) as integer
     mm relative to the chunk's lowest corner and returns each point's index in the pool (a
-    hash table of the packed keys, :func:`trailmap.kernels.pool_add`)."""
+    hash table of the packed keys, :func:`trailmap.kernels.pool_add`, which takes the points
+    repeated from the previous cloud, in its order, without a look-up)."""
 
     def __init__(self) -> None:
         self.table = np.zeros((0, 2), np.int64)  # hash table: (cap, 2) key, id; key -1 free
         self.ordered = np.zeros(0, np.int64)  # the pool's keys by id (first appearance)
+        self.place = np.zeros(0, np.int64)  # by id: its place in the previous cloud (or stale)
         self.size = 0
+        self.prev_keys = self.prev_index = np.zeros(0, np.int64)  # the previous cloud's
         self.rows: list[np.ndarray] = []  # chunks too wide for packed keys: the clouds as rows
 
     def add(self, rel: np.ndarray, wide: bool) -> np.ndarray | None:
@@ -189,20 +192,24 @@ class _Pool:
         key = rel[:, 0] << 2 * _KEY_BITS | rel[:, 1] << _KEY_BITS | rel[:, 2]
         need = self.size + len(key)
         if need > len(self.ordered):
-            self.ordered = np.resize(self.ordered[:self.size],
-                                     max(need, 2 * len(self.ordered)))
+            cap = max(need, 2 * len(self.ordered))
+            self.ordered = np.resize(self.ordered[:self.size], cap)
+            self.place = np.resize(self.place[:self.size], cap)
         index = np.empty(len(key), np.int64)
         if len(self.table) == 0:
             self.table = kernels.empty_table(1024)
-        done = 0
+        done, j = 0, -1
         while True:
-            self.size, done = kernels.pool_add(self.table, self.ordered, self.size, key,
-                                               index, done)
+            self.size, done, j = kernels.pool_add(self.table, self.ordered, self.size, key,
+                                                  index, done, self.prev_keys,
+                                                  self.prev_index, self.place, j)
             if done == len(key):
                 break
             # 3/4 full: twice the slots. The table stays small (at most 16 MB on a chunk of
             # 0.6 M distinct points), as its random reads share the cache with the stages.
             self.table = kernels.rehash(self.table, kernels.empty_table(2 * len(self.table)))
+        self.place[index] = np.arange(len(index))
+        self.prev_keys, self.prev_index = key, index
         return index
 
     def points(self) -> np.ndarray:
