@@ -211,7 +211,10 @@ class _MemorySampler:
     map, counted once over them) and RSS (counted in each). Their largest sums over the build
     are its footprint, beside the processes' own peaks (VmHWM) added up, an upper bound as
     those peaks need not fall at the same time. Sampled: a peak shorter than the period may
-    fall between two samples."""
+    fall between two samples. Also, four times as often, the CPU time of each thread of each
+    process (/proc/PID/task/TID/stat), by the names trailmap gives them
+    (``trailmap.runtime.name_thread``): a thread's last reading before it ends is what is
+    counted of it, so up to a quarter second of each thread's CPU is missed."""
 
     def __init__(self, pid: int, period_s: float = 1.0) -> None:
         import threading
@@ -219,14 +222,22 @@ class _MemorySampler:
         self.pid, self.period_s = pid, period_s
         self.peak_pss_kb = self.peak_rss_kb = 0
         self.samples = 0
+        self.thread_cpu: dict[tuple[int, int], tuple[str, str, float]] = {}
+        self._tick = os.sysconf("SC_CLK_TCK")
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        while not self._done.wait(self.period_s):
+        ticks = 0
+        while not self._done.wait(self.period_s / 4):
+            tree = _process_tree(self.pid)
+            self._read_cpu(tree)
+            ticks += 1
+            if ticks % 4:
+                continue
             pss = rss = 0
-            for pid in _process_tree(self.pid):
+            for pid in tree:
                 try:
                     for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
                         if line.startswith("Pss:"):
@@ -239,13 +250,42 @@ class _MemorySampler:
             self.peak_rss_kb = max(self.peak_rss_kb, rss)
             self.samples += 1
 
+    def _read_cpu(self, tree: list[int]) -> None:
+        for pid in tree:
+            try:
+                tasks = os.listdir(f"/proc/{pid}/task")
+                process = "build" if pid == self.pid else \
+                    Path(f"/proc/{pid}/comm").read_text().strip()
+            except OSError:
+                continue  # ended meanwhile
+            for tid in tasks:
+                try:
+                    stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+                except OSError:
+                    continue
+                name = stat[stat.index("(") + 1:stat.rindex(")")]
+                fields = stat[stat.rindex(")") + 2:].split()
+                cpu = (int(fields[11]) + int(fields[12])) / self._tick  # utime + stime
+                if int(tid) == pid:
+                    name = "main"
+                self.thread_cpu[(pid, int(tid))] = (process, name, cpu)
+
     def stop(self) -> None:
         self._done.set()
         self._thread.join()
 
+    def cpu_by_thread(self) -> dict[str, float]:
+        """CPU seconds by process and thread name (threads of one name added up), largest
+        first."""
+        out: dict[str, float] = {}
+        for process, name, cpu in self.thread_cpu.values():
+            out[f"{process}: {name}"] = out.get(f"{process}: {name}", 0.0) + cpu
+        return dict(sorted(((k, round(v, 2)) for k, v in out.items()), key=lambda kv: -kv[1]))
+
     def figures(self) -> dict:
         return {"sampled_peak_pss_kb": self.peak_pss_kb, "sampled_peak_rss_kb": self.peak_rss_kb,
-                "memory_samples": self.samples, "memory_period_s": self.period_s}
+                "memory_samples": self.samples, "memory_period_s": self.period_s,
+                "cpu_by_thread": self.cpu_by_thread()}
 
 
 def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
@@ -274,6 +314,14 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
          "value": round(per_log_s, 3), "unit": "CPU-s/s", "target": "<= 0.7",
          "ok": per_log_s <= 0.7},
     ]
+    by_thread = m.get("cpu_by_thread")
+    if by_thread:  # where the CPU goes (the measuring process's whole life, imports included)
+        total = sum(by_thread.values())
+        top = [f"{k} {v:.1f} ({100 * v / total:.0f} %)" for k, v in by_thread.items()
+               if v >= 0.005 * total]
+        figures.append({"metric": f"{label}: CPU by process and thread (sampled; the "
+                        "build's processes from their start, imports included)",
+                        "value": f"{total:.1f} CPU-s: " + ", ".join(top)})
     for stage, (ms, n) in _per_item_ms(m).items():
         f = {"metric": f"{label}: {stage} wall per item ({n} items)", "value": round(ms, 2),
              "unit": units[stage]}

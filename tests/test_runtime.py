@@ -14,6 +14,7 @@ from trailmap.mapping.registration import RegistrationStage
 from trailmap.runtime import (
     StageProcess,
     WorkerError,
+    name_thread,
     peak_rss_kb,
     release_free_memory,
     tune_allocator,
@@ -82,6 +83,35 @@ class Counter:
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         self.total = int(state["total"])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl and /proc")
+def test_threads_and_stage_processes_carry_their_names_for_the_system():
+    """What top -H, ps -L and the pipeline bench's CPU by thread read: the thread's name
+    without "trailmap-", cut to the 15 bytes the system keeps; a stage process's own name."""
+    import threading
+
+    def comm(pid: int, tid: int | None = None) -> str:
+        task = f"/task/{tid}" if tid is not None else ""
+        with open(f"/proc/{pid}{task}/comm") as f:
+            return f.read().strip()
+
+    seen: dict[str, str] = {}
+
+    def named(name: str) -> None:
+        assert name_thread(name)
+        seen[name] = comm(os.getpid(), threading.get_native_id())
+
+    for name in ("trailmap-fusion", "trailmap-perception-decode"):
+        t = threading.Thread(target=named, args=(name,))
+        t.start()
+        t.join()
+    assert seen == {"trailmap-fusion": "fusion", "trailmap-perception-decode": "perception-deco"}
+    worker = StageProcess("trailmap-terrain").build(Counter, 0)
+    try:
+        assert comm(worker.attribute("pid")) == "terrain"
+    finally:
+        worker.close()
 
 
 def test_stage_process_runs_the_stage_in_a_child_with_its_state_and_errors():

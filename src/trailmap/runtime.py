@@ -69,6 +69,21 @@ def release_free_memory() -> bool:
     return True
 
 
+def name_thread(name: str) -> bool:
+    """Name the calling thread for the system, as ``top -H``, ``ps -L`` and
+    /proc/PID/task/TID/comm show it (Linux ``prctl(PR_SET_NAME)``; a no-op elsewhere):
+    ``name`` without the ``trailmap-`` of the Python thread names, cut to the 15 bytes the
+    system keeps. Named at the start of each of the pipeline's threads and stage processes
+    (there the process's own name). Returns whether it was set."""
+    import sys
+
+    prctl = _libc_function("prctl") if sys.platform.startswith("linux") else None
+    if prctl is None:
+        return False
+    short = name.removeprefix("trailmap-").encode()[:15]
+    return prctl(15, ctypes.c_char_p(short), 0, 0, 0) == 0  # PR_SET_NAME = 15
+
+
 _DEFERRED_SIGNALS = ("SIGINT", "SIGTERM")
 _deferral = {"depth": 0, "pending": [], "previous": {}}
 
@@ -244,7 +259,7 @@ class StageProcess:
         with theirs:
             self._process = subprocess.Popen(
                 [sys.executable, "-c", "from trailmap.runtime import _serve; "
-                 f"_serve({theirs.fileno()}, {tuple(preload)!r})"],
+                 f"_serve({theirs.fileno()}, {tuple(preload)!r}, {name!r})"],
                 pass_fds=(theirs.fileno(),), env=env, stdin=subprocess.DEVNULL)
         self._conn = Connection(ours.detach())
 
@@ -386,9 +401,9 @@ def _exit_now() -> None:
     os._exit(0)
 
 
-def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
-    """The child's loop: import ``preload``, build the stage, then answer (method, args) until
-    None or EOF."""
+def _serve(fd: int, preload: tuple[str, ...] = (), name: str = "") -> None:
+    """The child's loop (named ``name`` for the system): import ``preload``, build the stage,
+    then answer (method, args) until None or EOF."""
     import faulthandler
     import importlib
     import pickle
@@ -400,6 +415,8 @@ def _serve(fd: int, preload: tuple[str, ...] = ()) -> None:
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # the parent's "you are stuck"
     die_with_parent()
     tune_allocator()
+    if name:
+        name_thread(name)
     conn = Connection(fd)
     try:
         for module in preload:

@@ -14,6 +14,7 @@ from typing import IO, Any
 from trailmap.errors import DamagedLogError
 from trailmap.io.logbase import ReadReport
 from trailmap.io.typestore import ChannelInfo
+from trailmap.runtime import name_thread
 
 _AHEAD = 4  # chunks read and decompressed ahead of the one being parsed
 
@@ -50,7 +51,9 @@ class IndexedRead:
                          if any(cid in ids for cid in ci.message_index_offsets)),
                         key=lambda c: c.chunk_start_offset)
         seen: Counter[int] = Counter()
-        with self.paths[0].open("rb") as f, ThreadPoolExecutor(2) as pool:
+        with (self.paths[0].open("rb") as f,
+              ThreadPoolExecutor(2, "trailmap-digests", name_thread, ("trailmap-digests",))
+              as pool):
             fd = f.fileno()  # own handle: the reader's may be mid-read
             for ci, digest in zip(chunks, pool.map(lambda c: _chunk_digest(fd, c), chunks),
                                   strict=True):
@@ -80,7 +83,9 @@ class IndexedRead:
             return
         found = ReadReport()
         chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-        with self.paths[0].open("rb") as f, ThreadPoolExecutor(2) as pool:
+        with (self.paths[0].open("rb") as f,
+              ThreadPoolExecutor(2, "trailmap-verify", name_thread, ("trailmap-verify",))
+              as pool):
             fd = f.fileno()
             for ci, ok in zip(chunks, pool.map(lambda c: self._chunk_ok(fd, c), chunks),
                               strict=True):
@@ -127,7 +132,8 @@ class IndexedRead:
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         sparse = 4 * sum(counts.get(c, 0) for c in ids) < sum(counts.values())
         order = iter(sorted(heap, key=lambda h: h[:2]))
-        pool = ThreadPoolExecutor(2 if sparse else 1, thread_name_prefix="trailmap-chunks")
+        pool = ThreadPoolExecutor(2 if sparse else 1, "trailmap-chunks", name_thread,
+                                  ("trailmap-chunks",))
         self._pools.add(pool)
         ahead: dict[int, Any] = {}
 

@@ -30,6 +30,7 @@ from trailmap.errors import InputError
 from trailmap.fileio import check_output, forget_checks, place_output
 from trailmap.geometry import quaternion_of
 from trailmap.io.typestore import LogFormat, add_tf_types, add_velodyne_types
+from trailmap.runtime import name_thread
 
 # Durability for latched topics, as ROS 2 records it in offered_qos_profiles.
 _LATCHED_QOS = (
@@ -458,6 +459,7 @@ class BackgroundWriter:
         self._thread.start()
 
     def _run(self) -> None:
+        name_thread(threading.current_thread().name)
         while True:
             item = self._queue.get()
             if item is self._STOP:

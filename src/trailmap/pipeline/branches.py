@@ -4,6 +4,7 @@ and registration of a cold build beside the branches."""
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -21,7 +22,7 @@ from trailmap.pipeline.stage_runs import (
     without_cloud,
 )
 from trailmap.records import TerrainResult
-from trailmap.runtime import StageProcess
+from trailmap.runtime import StageProcess, name_thread
 
 __all__ = ["Branch", "Join"]
 
@@ -45,7 +46,6 @@ class Branch:
     def __init__(self, stage: str, run: ChunkedRun, progress: StageProgress,
                  depth: int = 8, *, decodes: bool = False) -> None:
         import queue
-        import threading
 
         self.stage, self.run, self.progress = stage, run, progress
         self.seconds = self.cpu_seconds = 0.0  # wall and this thread's CPU in the stage
@@ -65,6 +65,7 @@ class Branch:
 
     def _decode(self) -> None:
         """Decode the items ahead of the stage (None: corrupt, counted in the read's report)."""
+        name_thread(threading.current_thread().name)
         while True:
             item = self._queue.get()
             if item is self._END:
@@ -81,6 +82,7 @@ class Branch:
                 self.error = exc
 
     def _work(self) -> None:
+        name_thread(threading.current_thread().name)
         while True:
             item = self._inbox.get()
             if item is self._END:
@@ -165,8 +167,6 @@ class Join:
 
     def attach(self, runs: dict[str, ChunkedRun]) -> None:
         """Tap the perception and terrain runs' outputs and start the threads."""
-        import threading
-
         ctx, log_name, graph = self.ctx, self.lg.reader.name, self.ctx.graph
         cost = ctx.config.terrain.cost
         log_s = self.lg.reader.duration_s
@@ -225,6 +225,7 @@ class Join:
             yield item if roundtrip is None else roundtrip(item)
 
     def _work(self) -> None:
+        name_thread(threading.current_thread().name)
         max_dt = self.ctx.config.mapping.association.max_pair_dt_s
         roundtrip = self._cloud_roundtrip
         last: tuple[Any, Any] = (None, None)  # the last cloud paired, as the cache gives it

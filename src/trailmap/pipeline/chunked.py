@@ -13,6 +13,7 @@ import numpy as np
 from trailmap.errors import ConfigKeyError
 from trailmap.io import EncodedRGBDFrame, EncodedScan
 from trailmap.pipeline.cache import CacheEntry
+from trailmap.runtime import name_thread
 
 __all__ = ["ChunkedRun", "feed_decoded", "resume_point"]
 
@@ -46,7 +47,9 @@ class ChunkedRun:
         self.compute, self.counts, self.encode, self.state = compute, counts, encode, state
         self.summary = dict(summary or {})
         self.buf: list[Any] = []
-        self._writer = ThreadPoolExecutor(1, f"trailmap-{stage}-store") if background else None
+        self._writer = (ThreadPoolExecutor(1, f"trailmap-{stage}-store", name_thread,
+                                           (f"trailmap-{stage}-store",))
+                        if background else None)
         self._pending: Future | None = None
 
     def feed(self, item: Any) -> None:

@@ -52,7 +52,7 @@ from trailmap.pipeline.stage_runs import (
     registration_from_cache,
     terrain_run,
 )
-from trailmap.runtime import StageProcess, release_free_memory
+from trailmap.runtime import StageProcess, name_thread, release_free_memory
 from trailmap.types import TraversabilityMap
 
 __all__ = ["Executor", "GraphOutputs", "LocalExecutor"]
@@ -117,7 +117,7 @@ class LocalExecutor:
         if ctx.parallel and seg.num_threads is None:
             seg = seg.model_copy(update={"num_threads": 1})
         if ctx.parallel:
-            pool = ThreadPoolExecutor(1, thread_name_prefix="trailmap-load")
+            pool = ThreadPoolExecutor(1, "trailmap-load", name_thread, ("trailmap-load",))
             self._segmenter = pool.submit(make_segmenter, seg)
             pool.shutdown(wait=False)  # the thread ends when the model is loaded
         else:
