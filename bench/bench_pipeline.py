@@ -211,10 +211,12 @@ class _MemorySampler:
     map, counted once over them) and RSS (counted in each). Their largest sums over the build
     are its footprint, beside the processes' own peaks (VmHWM) added up, an upper bound as
     those peaks need not fall at the same time. Sampled: a peak shorter than the period may
-    fall between two samples. Also, four times as often, the CPU time of each thread of each
+    fall between two samples. Also, twice as often, the CPU time of each thread of each
     process (/proc/PID/task/TID/stat), by the names trailmap gives them
     (``trailmap.runtime.name_thread``): a thread's last reading before it ends is what is
-    counted of it, so up to a quarter second of each thread's CPU is missed."""
+    counted of it, so up to half a second of each thread's CPU is missed. The sampling costs
+    this process 3-4 % of one core during a build (most of it the kernel's walk of the
+    processes' pages for smaps_rollup)."""
 
     def __init__(self, pid: int, period_s: float = 1.0) -> None:
         import threading
@@ -229,13 +231,14 @@ class _MemorySampler:
         self._thread.start()
 
     def _run(self) -> None:
-        ticks = 0
-        while not self._done.wait(self.period_s / 4):
+        ticks, tree = 0, [self.pid]
+        while not self._done.wait(self.period_s / 2):
+            ticks += 1
+            if ticks % 2:  # CPU only, of the processes found a period ago
+                self._read_cpu(tree)
+                continue
             tree = _process_tree(self.pid)
             self._read_cpu(tree)
-            ticks += 1
-            if ticks % 4:
-                continue
             pss = rss = 0
             for pid in tree:
                 try:
