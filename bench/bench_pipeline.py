@@ -234,11 +234,11 @@ class _MemorySampler:
         ticks, tree = 0, [self.pid]
         while not self._done.wait(self.period_s / 2):
             ticks += 1
-            if ticks % 2:  # CPU only, of the processes found a period ago
-                self._read_cpu(tree)
-                continue
-            tree = _process_tree(self.pid)
+            if ticks % 2 == 0:  # else CPU only, of the processes found a period ago
+                tree = _process_tree(self.pid)
             self._read_cpu(tree)
+            if ticks % 2:
+                continue
             pss = rss = 0
             for pid in tree:
                 try:
