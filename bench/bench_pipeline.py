@@ -19,10 +19,14 @@ sensor rates (HDL-32E 10 Hz, ZED 640x360 15 Hz), then:
   RGB-D frame and per scan in its first and in its last minute (target: last within 10 % of
   first), and on the first minute's stretch of trail driven again (the latest minute whose
   poses lie within 2 m of the first minute's, ground truth: the same scenery later in an
-  out-and-back drive; same target), and peak RSS (target <= 1.5 GB). Its recording takes
-  about 1.5 GB of disk per minute (generated once, 12 minutes on a fast 2-core machine) and its
-  cache about 0.15 GB per minute while it runs; with too little free disk the drive is skipped
-  with a note saying how much it needs.
+  out-and-back drive; same target), the CPU the same items took (the terrain process's and
+  the camera branch's thread's, sampled: the work per item without the waits for a core), peak
+  RSS (target <= 1.5 GB), and its cache per stage and minute of log beside the log's own bytes
+  per minute (target: a tenth). Then the S-second recording is built again, cold: its figures
+  against its first build are the machine's own drift over the drive. The drive's recording
+  takes about 1.5 GB of disk per minute (generated once, 12 minutes on a fast 2-core machine)
+  and its cache about 0.15 GB per minute while it runs; with too little free disk the drive is
+  skipped with a note saying how much it needs.
 
 Usage: ``.venv/bin/python bench/bench_pipeline.py [--quick] [--seconds S] [--minutes M]``;
 prints a table and writes ``bench/results/pipeline.json``. ``--quick`` uses a 10 s recording
@@ -205,6 +209,10 @@ def _process_tree(root: int) -> list[int]:
     return tree
 
 
+# the threads whose CPU the sampler keeps as a series: (process, thread name) -> its name there
+_CPU_SERIES = {("terrain", "main"): "terrain", ("build", "perception"): "perception"}
+
+
 class _MemorySampler:
     """The build's memory summed over its processes, read every ``period_s`` from each one's
     /proc/PID/smaps_rollup: PSS (the shared pages, e.g. of the libraries the three processes
@@ -214,9 +222,12 @@ class _MemorySampler:
     fall between two samples. Also, twice as often, the CPU time of each thread of each
     process (/proc/PID/task/TID/stat), by the names trailmap gives them
     (``trailmap.runtime.name_thread``): a thread's last reading before it ends is what is
-    counted of it, so up to half a second of each thread's CPU is missed. The sampling costs
-    this process 3-4 % of one core during a build (most of it the kernel's walk of the
-    processes' pages for smaps_rollup)."""
+    counted of it, so up to half a second of each thread's CPU is missed. ``series``: at each
+    reading (perf_counter, the clock of the build's stamps) the CPU so far of the terrain
+    process and of the camera branch's thread, for their CPU per item minute by minute. The
+    sampling costs this process 3-4 % of one core during a build (most of it the kernel's walk
+    of the processes' pages for smaps_rollup)."""
+
 
     def __init__(self, pid: int, period_s: float = 1.0) -> None:
         import threading
@@ -225,6 +236,8 @@ class _MemorySampler:
         self.peak_pss_kb = self.peak_rss_kb = 0
         self.samples = 0
         self.thread_cpu: dict[tuple[int, int], tuple[str, str, float]] = {}
+        self.series: dict[str, list[tuple[float, float]]] = {k: [] for k in
+                                                             _CPU_SERIES.values()}
         self._tick = os.sysconf("SC_CLK_TCK")
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -272,6 +285,12 @@ class _MemorySampler:
                 if int(tid) == pid:
                     name = "main"
                 self.thread_cpu[(pid, int(tid))] = (process, name, cpu)
+        now, so_far = time.perf_counter(), dict.fromkeys(self.series, 0.0)
+        for process, name, cpu in self.thread_cpu.values():
+            if (process, name) in _CPU_SERIES:
+                so_far[_CPU_SERIES[process, name]] += cpu
+        for k, cpu in so_far.items():
+            self.series[k].append((now, cpu))
 
     def stop(self) -> None:
         self._done.set()
@@ -288,7 +307,7 @@ class _MemorySampler:
     def figures(self) -> dict:
         return {"sampled_peak_pss_kb": self.peak_pss_kb, "sampled_peak_rss_kb": self.peak_rss_kb,
                 "memory_samples": self.samples, "memory_period_s": self.period_s,
-                "cpu_by_thread": self.cpu_by_thread()}
+                "cpu_by_thread": self.cpu_by_thread(), "cpu_series": self.series}
 
 
 def _per_item_ms(m: dict) -> dict[str, tuple[float, int]]:
@@ -388,12 +407,18 @@ def _speed_figures(m: dict, seconds: float, label: str) -> list[dict]:
     return figures
 
 
+def _span(times: list[float], seconds: float, start_s: float, window: float = 60.0
+          ) -> list[float]:
+    """The stamps of the items of log time ``start_s`` .. + ``window`` (items spread evenly
+    over the log: a sensor's constant rate)."""
+    n = len(times)
+    a = min(int(round(n * start_s / seconds)), max(n - 2, 0))
+    return times[a:a + max(int(round(n * window / seconds)), 2)]
+
+
 def _minute_ms(times: list[float], seconds: float, last: bool) -> float:
     """Wall ms per item over the first (or the last) minute of the log's items."""
-    n = len(times)
-    per_min = max(int(round(n * 60.0 / seconds)), 2)
-    span = times[-per_min:] if last else times[:per_min]
-    return 1e3 * (span[-1] - span[0]) / max(len(span) - 1, 1)
+    return _window_ms(times, seconds, seconds - 60.0 if last else 0.0)
 
 
 def _same_stretch_s(log: Path, seconds: float, window: float = 60.0) -> float | None:
@@ -419,12 +444,25 @@ def _same_stretch_s(log: Path, seconds: float, window: float = 60.0) -> float | 
 
 def _window_ms(times: list[float], seconds: float, start_s: float, window: float = 60.0
                ) -> float:
-    """Wall ms per item over the items of log time ``start_s`` .. + ``window`` (items spread
-    evenly over the log: a sensor's constant rate)."""
-    n = len(times)
-    a = int(round(n * start_s / seconds))
-    span = times[a:a + max(int(round(n * window / seconds)), 2)]
+    """Wall ms per item over the items of log time ``start_s`` .. + ``window``."""
+    span = _span(times, seconds, start_s, window)
     return 1e3 * (span[-1] - span[0]) / max(len(span) - 1, 1)
+
+
+def _window_cpu_ms(times: list[float], series: list, seconds: float, start_s: float,
+                   window: float = 60.0) -> float | None:
+    """CPU ms per item of a sampled thread (``series``: (perf_counter, its CPU so far)) over
+    the same items as :func:`_window_ms` (its CPU read at their first and last stamp,
+    interpolated between the samples); None without samples."""
+    if len(series) < 2:
+        return None
+    span = _span(times, seconds, start_s, window)
+    t, cpu = np.asarray(series, np.float64).T
+    used = float(np.interp(span[-1], t, cpu) - np.interp(span[0], t, cpu))
+    return 1e3 * used / max(len(span) - 1, 1)
+
+
+_THREAD_OF = {"perception": "the camera branch's thread", "terrain": "the terrain process"}
 
 
 def _long_figures(m: dict, seconds: float, log: Path) -> list[dict]:
@@ -432,10 +470,10 @@ def _long_figures(m: dict, seconds: float, log: Path) -> list[dict]:
     figures = [f for f in _speed_figures(m, seconds, label) if "wall per item" not in f["metric"]]
     again = _same_stretch_s(log, seconds)
     for stage, unit in (("perception", "ms/RGB-D frame"), ("terrain", "ms/scan")):
-        first = _minute_ms(m["stamps"][stage], seconds, last=False)
-        last = _minute_ms(m["stamps"][stage], seconds, last=True)
+        times = m["stamps"][stage]
+        first, last = _minute_ms(times, seconds, last=False), _minute_ms(times, seconds, last=True)
         if again is not None:  # the first minute's scenery, later in the drive
-            same = _window_ms(m["stamps"][stage], seconds, again)
+            same = _window_ms(times, seconds, again)
             figures.append({
                 "metric": f"{label}: {stage} wall per item on the first minute's stretch "
                           f"again (from {again:.0f} s) / first minute",
@@ -448,20 +486,74 @@ def _long_figures(m: dict, seconds: float, log: Path) -> list[dict]:
             {"metric": f"{label}: {stage} last / first minute", "value": round(last / first, 3),
              "target": "<= 1.1", "ok": last / first <= 1.1},
         ]
+        # the CPU the same items took (not waiting for a core): the work per item, as the
+        # route and the machine's speed make it
+        series = m.get("cpu_series", {}).get(stage, [])
+        cpu_first = _window_cpu_ms(times, series, seconds, 0.0)
+        if not cpu_first:
+            continue
+        cpu_unit = unit.replace("ms", "CPU ms")
+        cpu_last = _window_cpu_ms(times, series, seconds, seconds - 60.0)
+        what = f"{label}: {stage} CPU per item ({_THREAD_OF[stage]}, sampled)"
+        figures += [
+            {"metric": f"{what}, first minute", "value": round(cpu_first, 2), "unit": cpu_unit},
+            {"metric": f"{what}, last minute / first", "value": round(cpu_last / cpu_first, 3)},
+        ]
+        if again is not None:
+            cpu_same = _window_cpu_ms(times, series, seconds, again)
+            figures.append({"metric": f"{what}, the first minute's stretch again / first",
+                            "value": round(cpu_same / cpu_first, 3)})
     return figures
 
 
+def _cache_figures(sizes: dict[str, int], log: Path, seconds: float) -> list[dict]:
+    """One build's cache of the long drive per stage and minute of log, beside the log's own
+    bytes per minute."""
+    label = f"{seconds / 60:g}-minute drive"
+    minutes = seconds / 60.0
+    log_per_min = log.stat().st_size / 1e6 / minutes
+    cache_per_min = sum(sizes.values()) / 1e6 / minutes
+    return [
+        *({"metric": f"{label}: cache size per minute of log: {s}",
+           "value": round(sizes.get(s, 0) / 1e6 / minutes, 1), "unit": "MB/min"}
+          for s in STAGES if s in sizes),
+        {"metric": f"{label}: log size per minute of log", "value": round(log_per_min, 1),
+         "unit": "MB/min"},
+        {"metric": f"{label}: cache size per minute of log: the build", "unit": "MB/min",
+         "value": round(cache_per_min, 1)},
+        {"metric": f"{label}: cache / log size", "value": round(cache_per_min / log_per_min, 4),
+         "target": "<= 0.10", "ok": cache_per_min <= 0.10 * log_per_min},
+    ]
+
+
+def _control_figures(before: dict, after: dict, seconds: float, minutes: float) -> list[dict]:
+    """The S-second recording built again after the long drive, against its build before it:
+    the machine's own drift over the drive (the same code, log and cache state)."""
+    label = f"{seconds:g} s recording built again after the {minutes:g}-minute drive"
+    a, b = _side_figures(after, seconds), _side_figures(before, seconds)
+    return [{"metric": f"{label}: {k} / before", "value": round(a[k] / b[k], 3)}
+            for k in ("cold build wall (s)", "CPU-s per log-second",
+                      "terrain analyser CPU ms per scan", "camera branch CPU ms per RGB-D frame")
+            if b.get(k)]
+
+
 def _long_drive_chart(series: dict[str, list[float]], path: Path, title: str) -> None:
-    """A line chart of each stage's wall ms per item over the minutes of the long drive."""
+    """A line chart of each stage's wall ms per item over the minutes of the long drive, and
+    (dashed, the same colour) the CPU ms its items took where ``series`` holds it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8.0, 3.6), layout="constrained")
-    for stage, ms in series.items():
-        ax.plot(np.arange(1, len(ms) + 1), ms, marker=".", label=stage)
-    ax.set(xlabel="minute of the drive", ylabel="wall ms per item", title=title, ylim=(0, None))
+    colour = {}
+    for name, ms in series.items():
+        stage, cpu = name.removesuffix(" CPU"), name.endswith(" CPU")
+        line, = ax.plot(np.arange(1, len(ms) + 1), ms, marker=".", color=colour.get(stage),
+                        linestyle="--" if cpu else "-",
+                        label=f"{stage}, CPU" if cpu else f"{stage}, wall")
+        colour.setdefault(stage, line.get_color())
+    ax.set(xlabel="minute of the drive", ylabel="ms per item", title=title, ylim=(0, None))
     ax.grid(alpha=0.3)
     ax.legend(ncols=len(series), fontsize="small")
     fig.savefig(path, dpi=100)
@@ -583,13 +675,18 @@ def main() -> int:
         # the terrain rebuild added a second terrain / fusion / registration / map entry
         per_min = {s: sizes.get(s, 0) / 1e6 / (seconds / 60.0) for s in STAGES
                    if s != "planning"}  # a build prepares no planning map
-        long, skipped = None, None
+        long, skipped, long_sizes, control = None, None, {}, None
         if minutes > 0:
             shutil.rmtree(cache, ignore_errors=True)  # room for the long drive's cache
             skipped = _short_of_disk(minutes, work, args.compressed_long)
             if skipped is None:
                 long = _cold(_recording(60.0 * minutes, args.compressed_long),
                              work / "cache-long", work / "long", options)
+                for e in StageCache(work / "cache-long").entries():
+                    info = e.info()
+                    long_sizes[info.stage] = long_sizes.get(info.stage, 0) + info.size_bytes
+                shutil.rmtree(work / "cache-long", ignore_errors=True)
+                control = _cold(log, cache, work / "control", options)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     upstream_work = sum(warm.counters[s].computed for s in ("perception", "terrain",
@@ -629,22 +726,29 @@ def main() -> int:
         {"metric": "cold stage seconds", "value": measured["stage_seconds"]},
     ]
     if long is not None:
-        figures += _long_figures(long, 60.0 * minutes,
-                                _recording_path(60.0 * minutes, args.compressed_long))
+        long_log = _recording_path(60.0 * minutes, args.compressed_long)
+        figures += _long_figures(long, 60.0 * minutes, long_log)
+        figures += _cache_figures(long_sizes, long_log, 60.0 * minutes)
+        figures += _control_figures(measured, control, seconds, minutes)
     elif skipped is not None:
         figures.append({"metric": f"{minutes:g}-minute drive", "value": "skipped: " + skipped})
     out = BENCH / "results"
     out.mkdir(exist_ok=True)
     result = {"figures": figures}
-    if long is not None:  # wall ms per item of each minute of the long drive, for a plot
+    if long is not None:  # wall and CPU ms per item of each minute of the drive, for a plot
         result["long_drive_minutes"] = {
             stage: [round(_window_ms(long["stamps"][stage], 60.0 * minutes, 60.0 * k), 2)
                     for k in range(int(minutes))]
             for stage in long["stamps"]}
+        for stage, series in long.get("cpu_series", {}).items():
+            cpu = [_window_cpu_ms(long["stamps"][stage], series, 60.0 * minutes, 60.0 * k)
+                   for k in range(int(minutes))]
+            if all(c is not None for c in cpu):
+                result["long_drive_minutes"][f"{stage} CPU"] = [round(c, 2) for c in cpu]
     (out / "pipeline.json").write_text(json.dumps(result, indent=1) + "\n")
     if long is not None:
         _long_drive_chart(result["long_drive_minutes"], out / "pipeline_long_drive.png",
-                          f"build-map, {minutes:g}-minute drive: wall per item, minute by minute")
+                          f"build-map, {minutes:g}-minute drive: per item, minute by minute")
     table = Table(title=f"build-map, {seconds:g} s full-rate recording"
                   + (f" and a {minutes:g}-minute drive" if long is not None else ""))
     for col in ("figure", "value", "target", "ok"):
