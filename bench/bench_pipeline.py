@@ -58,6 +58,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from tables import print_figures
 from trailmap.config import load_config
 from trailmap.pipeline import STAGES, Pipeline, StageCache, StageProgress
 
@@ -749,15 +750,8 @@ def main() -> int:
     if long is not None:
         _long_drive_chart(result["long_drive_minutes"], out / "pipeline_long_drive.png",
                           f"build-map, {minutes:g}-minute drive: per item, minute by minute")
-    table = Table(title=f"build-map, {seconds:g} s full-rate recording"
-                  + (f" and a {minutes:g}-minute drive" if long is not None else ""))
-    for col in ("figure", "value", "target", "ok"):
-        table.add_column(col)
-    for f in figures:
-        ok = f.get("ok")
-        table.add_row(f["metric"], f"{f['value']} {f.get('unit', '')}", str(f.get("target", "")),
-                      "" if ok is None else ("yes" if ok else "[red]no[/]"))
-    Console().print(table)
+    print_figures(f"build-map, {seconds:g} s full-rate recording"
+                  + (f" and a {minutes:g}-minute drive" if long is not None else ""), figures)
     return 0
 
 

@@ -162,3 +162,57 @@ def test_build_global_map_is_the_integrate_and_export_entry_point():
     assert len(m) == 1 and m.weight == 0.3  # the voxel without geometry is dropped
     np.testing.assert_allclose(m.points, [[0.01, 0.0, 0.0]])
     assert (m.semantic_cost[0], m.geometric_cost[0], int(m.observations[0])) == (0.0, 0.2, 2)
+
+
+@pytest.mark.parametrize("store", [VoxelPoints, GlobalMap])
+def test_the_new_keys_index_merged_or_not_changes_nothing_the_store_gives(store, monkeypatch):
+    """A drive that keeps reaching new ground: the new keys' index merged into the main one
+    every few clouds gives the same voxels, rows, ball queries and state as one merge at the
+    end, and a store restored from a state taken between merges goes on as one never
+    stopped."""
+    rng = np.random.default_rng(12)
+    clouds = []
+    for k in range(40):  # each cloud around the robot: old voxels and new ones ahead
+        pts = rng.uniform(-4.0, 4.0, (400, 3)) + np.array([0.6 * k, 0.1 * k, 0.0])
+        clouds.append(fused(pts, rng.choice([0, 2, 5], 400), rng.uniform(0, 1, 400),
+                            rng.uniform(0, 1, 400), k))
+
+    def add(s, c):
+        if isinstance(s, GlobalMap):
+            s.integrate(c)
+        else:
+            s.add(c.points)
+
+    def built(new_min: int, scale: int, restore_at: int | None = None):
+        monkeypatch.setattr(store, "_NEW_MIN", new_min)
+        monkeypatch.setattr(store, "_NEW_SCALE", scale)
+        s, balls, both = store(0.5), [], 0
+        for k, c in enumerate(clouds):
+            if k == restore_at:
+                fresh = store(0.5)
+                fresh.restore(s.state())
+                s = fresh
+            add(s, c)
+            both += len(s._sorted) > 0 and len(s._new_sorted) > 0
+            if isinstance(s, VoxelPoints):
+                balls.append(s.within(c.points.mean(axis=0), 3.0))
+        return s, balls, both
+
+    merged_often, balls_often, both = built(1000, 1)  # a merge every two or three clouds
+    merged_once, balls_once, _ = built(10**9, 1)
+    assert both >= 10  # clouds added (and balls queried) with keys in both indexes
+    assert len(merged_once._sorted) == 0 < len(merged_once._new_sorted)  # never merged
+    for a, b in ((merged_often, merged_once), (built(1000, 1, restore_at=23)[0], merged_once)):
+        sa, sb = a.state(), b.state()
+        assert sa.keys() == sb.keys()
+        for key in sa:
+            np.testing.assert_array_equal(sa[key], sb[key])
+    assert len(merged_often) == len({tuple(k) for c in clouds
+                                    for k in np.floor(c.points / 0.5).astype(int)})
+    for x, y in zip(balls_often, balls_once, strict=True):
+        np.testing.assert_array_equal(x, y)
+    if store is VoxelPoints:  # the ball query is the whole map filtered, between merges too
+        means = merged_often.means()
+        c = clouds[-1].points.mean(axis=0)
+        np.testing.assert_array_equal(
+            balls_often[-1], means[((means - c) ** 2).sum(axis=1) <= 9.0])

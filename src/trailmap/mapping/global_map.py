@@ -4,9 +4,13 @@ Each voxel (edge ``voxel_size_m``, cells ``floor(p / s)`` of the map frame = the
 frame, metres) keeps running sums, hence means, of x, y, z, the semantic cost Cs and the
 geometric cost Cg (Cg over matched points only), the class votes (majority label) and the number
 of fused points it received (observations). Integration is vectorised: the voxel keys of a
-keyframe are packed into int64, grouped with ``np.unique`` and merged into a sorted key index
-with ``np.searchsorted`` / ``np.insert``; per-voxel sums are ``np.bincount``s. Memory grows with
-the number of occupied voxels (the mapped area), not with the log's length.
+keyframe are packed into int64, grouped with ``np.unique`` and looked up in a sorted key index
+with ``np.searchsorted``; per-voxel sums are ``np.bincount``s. New keys go to a second, small
+sorted index that is merged into the first when it outgrows 32·√n keys (n voxels): adding a
+cloud costs that small index's size and the cloud's, and the merges O(n) once in many clouds,
+where inserting into one index would copy all of it for every cloud (on a drive that keeps
+reaching new ground, a cost per scan that grows with the drive). Memory grows with the number of
+occupied voxels (the mapped area), not with the log's length.
 
 :class:`VoxelPoints` is the same index with positions only (the ICP registration map).
 """
@@ -30,11 +34,35 @@ __all__ = ["GlobalMap", "VoxelPoints", "build_global_map", "voxel_keys", "voxel_
 _Fields = dict[str, tuple[tuple[int, ...], type]]  # name -> (trailing shape, dtype)
 
 
+def _rows_of(keys: np.ndarray, rows: np.ndarray, query: np.ndarray, out: np.ndarray) -> None:
+    """``out[i]`` = the row of ``query[i]`` where the sorted ``keys`` (rows ``rows``) hold it;
+    the other entries of ``out`` are left as they are."""
+    if len(keys) == 0 or len(query) == 0:
+        return
+    pos = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+    hit = keys[pos] == query
+    out[hit] = rows[pos[hit]]
+
+
+def _column_rows(keys: np.ndarray, rows: np.ndarray, start: np.ndarray, end: np.ndarray
+                 ) -> np.ndarray:
+    """The rows of the sorted ``keys`` in the runs [``start``, ``end``) (unordered)."""
+    lo, hi = np.searchsorted(keys, start), np.searchsorted(keys, end)
+    n = hi - lo
+    at = np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(int(n.sum()))
+    return rows[at]
+
+
 class _VoxelStore:
     """Sorted packed voxel keys -> rows of per-voxel accumulator arrays (rows in first-seen
-    order, capacity doubled as needed)."""
+    order, capacity doubled as needed). The keys are in two sorted indexes: the main one and
+    the keys added since it was last merged with them (see the module's docstring); which
+    index holds a key changes nothing that the store gives."""
 
     _FIELDS: ClassVar[_Fields] = {}
+    # the new keys' index is merged into the main one past max(_NEW_MIN, _NEW_SCALE·√n) keys
+    _NEW_MIN: ClassVar[int] = 4096
+    _NEW_SCALE: ClassVar[int] = 32
 
     def __init__(self, voxel_size_m: float) -> None:
         if not voxel_size_m > 0:
@@ -42,6 +70,8 @@ class _VoxelStore:
         self.voxel_size = float(voxel_size_m)
         self._sorted = np.empty(0, np.int64)  # keys, ascending
         self._order = np.empty(0, np.int64)  # row of each sorted key
+        self._new_sorted = np.empty(0, np.int64)  # keys added since the last merge, ascending
+        self._new_order = np.empty(0, np.int64)
         self._n = 0
         self._arrays = {k: np.zeros((64, *shape), dt) for k, (shape, dt) in self._FIELDS.items()}
 
@@ -49,16 +79,27 @@ class _VoxelStore:
         return self._n
 
     def state(self) -> dict[str, np.ndarray]:
-        """The store as numpy arrays; :meth:`restore` continues bit-identically."""
+        """The store as numpy arrays (one index); :meth:`restore` continues bit-identically."""
+        self._merge()
         return {"sorted": self._sorted.copy(), "order": self._order.copy(),
                 **{f"a.{k}": self._view(k).copy() for k in self._arrays}}
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         self._sorted = np.array(state["sorted"], np.int64)
         self._order = np.array(state["order"], np.int64)
+        self._new_sorted, self._new_order = np.empty(0, np.int64), np.empty(0, np.int64)
         self._arrays = {k: np.array(state[f"a.{k}"], a.dtype) for k, a in self._arrays.items()}
         self._n = len(self._sorted)
         self._reserve(max(self._n, 64))
+
+    def _merge(self) -> None:
+        """Move the new keys' index into the main one."""
+        if len(self._new_sorted) == 0:
+            return
+        pos = np.searchsorted(self._sorted, self._new_sorted)
+        self._sorted = np.insert(self._sorted, pos, self._new_sorted)
+        self._order = np.insert(self._order, pos, self._new_order)
+        self._new_sorted, self._new_order = np.empty(0, np.int64), np.empty(0, np.int64)
 
     def _view(self, name: str) -> np.ndarray:
         return self._arrays[name][: self._n]
@@ -77,19 +118,24 @@ class _VoxelStore:
         """Rows (one per distinct voxel of ``points``, new voxels created) and each point's index
         into them."""
         ukeys, inv = np.unique(voxel_keys(points, self.voxel_size), return_inverse=True)
-        pos = np.searchsorted(self._sorted, ukeys)
-        found = pos < len(self._sorted)
-        found[found] = self._sorted[pos[found]] == ukeys[found]
-        rows = np.empty(len(ukeys), np.int64)
-        rows[found] = self._order[pos[found]]
-        new = ~found
-        n_new = int(new.sum())
-        rows[new] = np.arange(self._n, self._n + n_new)
-        if n_new:
-            self._sorted = np.insert(self._sorted, pos[new], ukeys[new])
-            self._order = np.insert(self._order, pos[new], rows[new])
-            self._reserve(self._n + n_new)
-            self._n += n_new
+        rows = np.full(len(ukeys), -1, np.int64)
+        _rows_of(self._sorted, self._order, ukeys, rows)
+        new = np.flatnonzero(rows < 0)
+        if len(new) and len(self._new_sorted):  # not in the main index: in the new keys'?
+            found = rows[new]
+            _rows_of(self._new_sorted, self._new_order, ukeys[new], found)
+            rows[new] = found
+            new = new[found < 0]
+        if len(new):
+            rows[new] = np.arange(self._n, self._n + len(new))
+            pos = np.searchsorted(self._new_sorted, ukeys[new])
+            self._new_sorted = np.insert(self._new_sorted, pos, ukeys[new])
+            self._new_order = np.insert(self._new_order, pos, rows[new])
+            self._reserve(self._n + len(new))
+            self._n += len(new)
+            if len(self._new_sorted) > max(self._NEW_MIN,
+                                           self._NEW_SCALE * math.isqrt(len(self._sorted))):
+                self._merge()
         return rows, inv.reshape(-1)
 
 
@@ -127,10 +173,9 @@ class VoxelPoints(_VoxelStore):
             pts = self.means()
         else:
             start, end = voxel_column_bounds(np.arange(i_lo, i_hi + 1), j_lo, j_hi)
-            lo, hi = np.searchsorted(self._sorted, start), np.searchsorted(self._sorted, end)
-            n = hi - lo
-            at = np.repeat(lo - np.r_[0, np.cumsum(n)[:-1]], n) + np.arange(int(n.sum()))
-            rows = np.sort(self._order[at])
+            rows = np.sort(np.concatenate([
+                _column_rows(self._sorted, self._order, start, end),
+                _column_rows(self._new_sorted, self._new_order, start, end)]))
             pts = self._arrays["xyz"][rows] / self._arrays["count"][rows][:, None]
         d2 = ((pts - c) ** 2).sum(axis=1)
         return pts[d2 <= r * r]
