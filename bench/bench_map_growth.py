@@ -85,7 +85,7 @@ def run(distances_km: list[float], seed: int = 0) -> dict:
         c = time.process_time()
         reg_map.add(voxel_means(sample, 0.4))
         c1 = time.process_time()
-        ball = reg_map.within(o, 20.0)
+        reg_map.within(o, 20.0)
         c2 = time.process_time()
         global_map.integrate(cloud)
         c3 = time.process_time()
@@ -93,7 +93,6 @@ def run(distances_km: list[float], seed: int = 0) -> dict:
             timed["registration map add"].append(1e3 * (c1 - c))
             timed["registration map ball query"].append(1e3 * (c2 - c1))
             timed["global map integrate"].append(1e3 * (c3 - c2))
-            timed["ball"].append(len(ball))
 
     x, stamp = 0.0, 0
     for km in sorted(distances_km):
@@ -105,7 +104,7 @@ def run(distances_km: list[float], seed: int = 0) -> dict:
             stamp += int(FILL_STEP_M * 1e9)
         for name in stores:
             timed = {"registration map add": [], "registration map ball query": [],
-                     "global map integrate": [], "ball": []}
+                     "global map integrate": []}
             for k in range(TIMED):  # then the full rate: 0.1 m a scan
                 o, pts = scan_at(x + 0.1 * k)
                 add(name, o, pts, stamp + int(k * 1e8), timed)

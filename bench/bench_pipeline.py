@@ -229,7 +229,6 @@ class _MemorySampler:
     sampling costs this process 3-4 % of one core during a build (most of it the kernel's walk
     of the processes' pages for smaps_rollup)."""
 
-
     def __init__(self, pid: int, period_s: float = 1.0) -> None:
         import threading
 
@@ -507,6 +506,15 @@ def _long_figures(m: dict, seconds: float, log: Path) -> list[dict]:
     return figures
 
 
+def _cache_sizes(cache: Path) -> dict[str, int]:
+    """Bytes of the stage cache ``cache`` per stage (its entries added up)."""
+    sizes: dict[str, int] = {}
+    for e in StageCache(cache).entries():
+        info = e.info()
+        sizes[info.stage] = sizes.get(info.stage, 0) + info.size_bytes
+    return sizes
+
+
 def _cache_figures(sizes: dict[str, int], log: Path, seconds: float) -> list[dict]:
     """One build's cache of the long drive per stage and minute of log, beside the log's own
     bytes per minute."""
@@ -665,14 +673,11 @@ def main() -> int:
     try:
         measured = _cold(log, cache, work / "cold", options)
         cold_s = measured["wall_s"]
-        one_build = sum(e.info().size_bytes for e in StageCache(cache).entries())
+        one_build = sum(_cache_sizes(cache).values())
         warm_s, warm = _build(log, cache, work / "warm", fusion__weight=0.5, **options)
         terr_s, terr = _build(log, cache, work / "terrain", terrain__cost__threshold=0.15,
                               **options)
-        sizes: dict[str, int] = {}
-        for e in StageCache(cache).entries():
-            info = e.info()
-            sizes[info.stage] = sizes.get(info.stage, 0) + info.size_bytes
+        sizes = _cache_sizes(cache)
         # the terrain rebuild added a second terrain / fusion / registration / map entry
         per_min = {s: sizes.get(s, 0) / 1e6 / (seconds / 60.0) for s in STAGES
                    if s != "planning"}  # a build prepares no planning map
@@ -683,9 +688,7 @@ def main() -> int:
             if skipped is None:
                 long = _cold(_recording(60.0 * minutes, args.compressed_long),
                              work / "cache-long", work / "long", options)
-                for e in StageCache(work / "cache-long").entries():
-                    info = e.info()
-                    long_sizes[info.stage] = long_sizes.get(info.stage, 0) + info.size_bytes
+                long_sizes = _cache_sizes(work / "cache-long")
                 shutil.rmtree(work / "cache-long", ignore_errors=True)
                 control = _cold(log, cache, work / "control", options)
     finally:
